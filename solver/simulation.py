@@ -1,0 +1,95 @@
+"""The whole wet-cloth simulation: liquid (DFSPH), cloth (projective dynamics) and the coupler.
+
+One substep, in the order of docs/architecture.md:
+
+1. control: animated colliders and pins for time t; sources append particles into free capacity.
+2. coupler.update_pore_particles: pore particles follow the cloth nodes (barycentric weights).
+3-4. liquid.step: neighbour search (liquid + collider boundary + pore particles), DFSPH
+     divergence-free solve, non-pressure forces, constant-density solve, advection. Reaction
+     forces on pore particles are accumulated in liquid.pore_force.
+5. coupler.liquid_cloth_ccd: swept particle segments vs moving cloth triangles (no tunnelling).
+6. coupler.liquid_to_cloth_forces (pore forces -> nodes by w), cloth.step (PD + collisions).
+7. coupler.porous_step: seed eqs 1-9 (saturation, pore flow, absorption, emission, diffusion).
+8. liquid.compact (removed particles), coupler.ledger.
+
+The solver imports only warp and numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .spec import SceneSpec
+
+
+class Simulation:
+    """Static model + per-step state of one shot, on one Warp device."""
+
+    def __init__(self, scene: SceneSpec, device: str | None = None):
+        from .liquid import LiquidSolver
+        from .cloth.solver import ClothSolver
+        from .coupling.coupler import Coupler
+
+        self.scene = scene
+        self.device = wp.get_device(device)
+        self.dt = scene.frame_dt / scene.substeps
+        """Fixed substep [s]."""
+        self.time = 0.0
+        """Simulated time [s] (float64 on the host)."""
+        self.frame_index = 0
+        """Frames completed since the start of the shot [count]."""
+        with wp.ScopedDevice(self.device):
+            self.liquid = LiquidSolver(scene, self.device)
+            self.cloth = ClothSolver(scene, self.device)
+            self.coupler = Coupler(scene, self.liquid, self.cloth, self.device)
+
+    # ----------------------------------------------------------------------------------
+    def substep(self):
+        dt = self.dt
+        t = self.time
+        with wp.ScopedDevice(self.device):
+            self.liquid.update_colliders(t + dt)
+            self.cloth.update_control(t + dt)
+            self.liquid.emit_sources(t, dt)
+            self.coupler.update_pore_particles()
+            self.liquid.step(dt)
+            self.coupler.liquid_cloth_ccd(dt)
+            self.coupler.liquid_to_cloth_forces()
+            self.cloth.step(dt)
+            self.coupler.porous_step(dt)
+            self.liquid.compact()
+        self.time = t + dt
+
+    def step_frame(self):
+        for _ in range(self.scene.substeps):
+            self.substep()
+        self.frame_index += 1
+        self.coupler.check_ledger()
+
+    # ----------------------------------------------------------------------------------
+    def frame_state(self) -> dict:
+        """Host copy of what a frame writes: liquid particles, cloth nodes, colliders, ledger."""
+        out = {"time": np.float64(self.time), "frame_index": np.int64(self.frame_index)}
+        out.update(self.liquid.frame_state())
+        out.update(self.cloth.frame_state())
+        out.update(self.coupler.frame_state())
+        return out
+
+    def state_dict(self) -> dict:
+        """Everything needed for an identical continuation (checkpoints)."""
+        out = {"time": np.float64(self.time), "frame_index": np.int64(self.frame_index)}
+        for prefix, part in (("liquid.", self.liquid), ("cloth.", self.cloth), ("coupler.", self.coupler)):
+            for k, v in part.state_dict().items():
+                out[prefix + k] = v
+        return out
+
+    def load_state_dict(self, d: dict):
+        self.time = float(d["time"])
+        self.frame_index = int(d["frame_index"])
+        for prefix, part in (("liquid.", self.liquid), ("cloth.", self.cloth), ("coupler.", self.coupler)):
+            part.load_state_dict({k[len(prefix):]: v for k, v in d.items() if k.startswith(prefix)})
+
+    def ledger(self) -> dict:
+        """Mass ledger [kg]: injected, free, absorbed, in_flight, error (relative)."""
+        return self.coupler.ledger()

@@ -1,0 +1,266 @@
+"""Plain-data scene and parameter specs: the only thing the solver receives from outside.
+
+`pipeline/` turns a validated shot config (pydantic) and `io/` turns USD assets into these
+dataclasses; `solver/` never sees YAML, USD or files. Everything is SI (metres, kilograms,
+seconds) in the solver frame, which is **Y-up** (gravity defaults to (0, -9.81, 0)); the
+USD boundary (`wick.io`) converts units and up axis exactly once.
+
+Arrays are NumPy (float32 / int32) on the host; the solver copies them to its device once,
+at build time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+
+# --------------------------------------------------------------------------------------
+# Liquid
+# --------------------------------------------------------------------------------------
+@dataclass
+class LiquidParams:
+    """DFSPH liquid parameters (Bender & Koschier 2017; Adams et al. 2007 mixed radii)."""
+
+    particle_radius: float = 0.005
+    """Nominal particle radius r0 [m]; spacing is 2 r0, support h0 = 4 r0."""
+    rest_density: float = 1000.0
+    """Rest density rho0 [kg/m^3]."""
+    density_tolerance: float = 0.001
+    """Constant-density solve: max average density error (fraction of rho0) [-]."""
+    divergence_tolerance: float = 0.001
+    """Divergence-free solve: max average density-change error per step (fraction of rho0) [-]."""
+    min_density_iterations: int = 2
+    max_density_iterations: int = 100
+    min_divergence_iterations: int = 1
+    max_divergence_iterations: int = 100
+    xsph_viscosity: float = 0.01
+    """XSPH viscosity coefficient k^v (seed constant 0.01) [-]."""
+    surface_tension: float = 0.05
+    """Akinci 2013 cohesion coefficient gamma [-] (force scale per unit mass^2)."""
+    adhesion: float = 0.05
+    """Akinci 2013 adhesion coefficient beta toward boundary particles [-]."""
+    capacity: int = 100_000
+    """Maximum number of liquid particles held on the device (sources + drips) [count]."""
+    mass_min_ratio: float = 0.1
+    """m_f,min as a fraction of the nominal particle mass (seed 2.5 decision) [-]."""
+    mass_max_ratio: float = 1.0
+    """m_f,max as a fraction of the nominal particle mass [-]."""
+    cfl_number: float = 0.4
+    """CFL safety factor for the dt warning: dt <= cfl * 2 r0 / v_max [-]."""
+    domain_min: Optional[tuple] = None
+    """Optional kill box lower corner [m]; particles leaving it are removed (and counted)."""
+    domain_max: Optional[tuple] = None
+    """Optional kill box upper corner [m]."""
+
+    @property
+    def nominal_mass(self) -> float:
+        """Mass of a particle of radius r0 at rest density on a cubic lattice [kg]."""
+        return self.rest_density * (2.0 * self.particle_radius) ** 3
+
+
+@dataclass
+class BoxSource:
+    """A block of liquid filled on a cubic lattice of spacing 2 r0 at `start_time` [s]."""
+
+    lower: tuple
+    """Lower corner [m]."""
+    upper: tuple
+    """Upper corner [m]."""
+    velocity: tuple = (0.0, 0.0, 0.0)
+    """Initial velocity [m/s]."""
+    start_time: float = 0.0
+    """Time at which the block appears [s]."""
+    name: str = "box"
+
+
+@dataclass
+class SphereSource:
+    """A ball of liquid (lattice points inside the sphere) appearing at `start_time` [s]."""
+
+    center: tuple
+    radius: float
+    velocity: tuple = (0.0, 0.0, 0.0)
+    start_time: float = 0.0
+    name: str = "sphere"
+
+
+@dataclass
+class NozzleSource:
+    """A circular nozzle emitting a stream of particles at `speed` along `direction`.
+
+    Emission is deterministic: the nozzle disc is filled with a hexagonal pattern of spacing
+    2 r0 and a new layer is emitted each time the stream has advanced by 2 r0, between
+    `start_time` and `stop_time`. Delivered mass = rho0 * pi R^2 * speed * duration (within
+    one layer).
+    """
+
+    origin: tuple
+    """Centre of the nozzle disc [m]."""
+    direction: tuple
+    """Stream direction (normalised by the solver) [-]."""
+    radius: float
+    """Nozzle radius [m]."""
+    speed: float
+    """Inflow speed [m/s]."""
+    start_time: float = 0.0
+    stop_time: float = 1.0e9
+    name: str = "nozzle"
+
+
+# --------------------------------------------------------------------------------------
+# Colliders
+# --------------------------------------------------------------------------------------
+@dataclass
+class ColliderSpec:
+    """A rigid or animated collider.
+
+    kind: "plane" (point + normal, infinite), "box" (centre, half_extents, optional rotation),
+    "sphere" (centre, radius) or "mesh" (vertices/triangles). Analytic shapes are also
+    triangulated by the builder for boundary sampling and CCD. Animation, if any, comes as
+    time samples: `transforms` (4x4 row-major world matrices, applied to the rest vertices,
+    row-vector convention p' = p @ M[:3,:3] + M[3,:3] as in USD) or `points` (per-sample
+    vertex positions, constant topology). The solver interpolates linearly in time.
+    """
+
+    name: str
+    kind: str
+    vertices: Optional[np.ndarray] = None
+    """Rest vertex positions [m], shape [V, 3], float32 (mesh kind; filled for analytic kinds)."""
+    triangles: Optional[np.ndarray] = None
+    """Triangle vertex indices, shape [T, 3], int32."""
+    center: tuple = (0.0, 0.0, 0.0)
+    normal: tuple = (0.0, 1.0, 0.0)
+    radius: float = 0.0
+    half_extents: tuple = (0.0, 0.0, 0.0)
+    sample_times: Optional[np.ndarray] = None
+    """Time of each animation sample [s], shape [S], float64 (None = static)."""
+    transforms: Optional[np.ndarray] = None
+    """Per-sample world transforms, shape [S, 4, 4], float64 (row-vector convention)."""
+    points: Optional[np.ndarray] = None
+    """Per-sample vertex positions [m], shape [S, V, 3], float32."""
+    friction: float = 0.3
+    """Coulomb friction coefficient against cloth [-]."""
+    thickness: float = 0.0
+    """Extra contact offset for cloth [m]."""
+
+
+# --------------------------------------------------------------------------------------
+# Cloth
+# --------------------------------------------------------------------------------------
+@dataclass
+class ClothMaterial:
+    areal_density: float = 0.2
+    """Solid mass per area [kg/m^2]."""
+    stretch_stiffness: float = 1.0e4
+    """PD strain-constraint weight per rest area [N/m]."""
+    shear_stiffness: float = 1.0e3
+    """Weight of the shear part of the strain constraint [N/m] (used where the model separates it)."""
+    bend_stiffness: float = 1.0e-3
+    """PD bending-constraint weight [N m]."""
+    damping: float = 0.01
+    """Velocity damping per second [1/s]."""
+    thickness: float = 0.002
+    """Collision thickness (proximity distance) [m]."""
+    friction: float = 0.3
+    """Cloth-cloth and cloth-collider friction coefficient [-]."""
+    stretch_limit: float = 1.1
+    """Maximum principal stretch allowed by the strain constraint [-]."""
+    compress_limit: float = 0.95
+    """Minimum principal stretch allowed by the strain constraint [-]."""
+    porosity: float = 0.5
+    """Pore-space fraction 1 - Phi of the fabric [-] (seed eq 1)."""
+
+
+@dataclass
+class ClothSpec:
+    name: str
+    vertices: np.ndarray
+    """Rest vertex positions in the solver frame [m], shape [V, 3], float32."""
+    triangles: np.ndarray
+    """Triangle indices, shape [T, 3], int32."""
+    material: ClothMaterial = field(default_factory=ClothMaterial)
+    pin_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    """Pinned vertex indices, shape [P], int32."""
+    pin_sample_times: Optional[np.ndarray] = None
+    """Times of pin-target samples [s], shape [S] (None = pins stay at rest positions)."""
+    pin_targets: Optional[np.ndarray] = None
+    """Pin target positions [m], shape [S, P, 3], float32."""
+    initial_velocity: tuple = (0.0, 0.0, 0.0)
+    """Initial velocity of every vertex [m/s]."""
+    initial_saturation: float = 0.0
+    """Initial node saturation s_n (liquid pre-loaded into the cloth) [-]."""
+    source_path: str = ""
+    """Where the cloth came from (USD file and prim path) for messages and output naming."""
+
+
+# --------------------------------------------------------------------------------------
+# Porous coupling (seed 2.3-2.7)
+# --------------------------------------------------------------------------------------
+@dataclass
+class PorousParams:
+    enabled: bool = True
+    k_p: float = 16.8
+    """Virtual pore pressure coefficient k^p (seed eq 4, §2.4) [-]."""
+    k_a: float = 0.5
+    """Absorption coefficient k^a in [0, 1] (seed §2.5 eq 4; no published value) [-]."""
+    k_d: float = 0.1
+    """Diffusion coefficient k^d in [0, 1] (seed eq 8) [-]."""
+    s_max: float = 1.18
+    """Maximum saturation s_max in [1, 2] (seed §2.5) [-]."""
+    cone_angle_deg: float = 80.0
+    """Emission cone half angle theta (seed §2.6) [deg]."""
+    eta_d: float = 0.01
+    """Gravity bias eta^d of diffusion (seed eq 8) [-]."""
+    epsilon: float = 1.0e-3
+    """epsilon of the pore-flow normalisation (seed eq 5) [m/s^2]."""
+    diffusion_substeps: int = 0
+    """Diffusion sub-steps n (seed §2.7); 0 = choose automatically so no node goes negative."""
+    drip_limit_frames: int = 3
+    """Frames during which a new drip's density and velocity are limited (Solenthaler & Gross 2011)."""
+    drip_max_speed: float = 2.0
+    """Speed cap on new drips [m/s]."""
+
+
+@dataclass
+class CollisionParams:
+    self_collision: bool = True
+    ccd: bool = True
+    iterations: int = 4
+    """Collision/CCD resolve passes per substep [count]."""
+
+
+@dataclass
+class ClothParams:
+    pd_iterations: int = 20
+    """Jacobi projective-dynamics iterations per substep [count]."""
+    chebyshev_rho: float = 0.9
+    """Spectral radius estimate for Chebyshev acceleration (Wang 2015) [-]."""
+    jacobi_omega: float = 0.66
+    """Under-relaxation of the Jacobi update [-]."""
+
+
+@dataclass
+class SceneSpec:
+    """Everything the builder needs to make a Model."""
+
+    gravity: tuple = (0.0, -9.81, 0.0)
+    """Gravity in the solver frame [m/s^2]."""
+    liquid: LiquidParams = field(default_factory=LiquidParams)
+    sources: list = field(default_factory=list)
+    """BoxSource | SphereSource | NozzleSource."""
+    colliders: list = field(default_factory=list)
+    """ColliderSpec."""
+    cloths: list = field(default_factory=list)
+    """ClothSpec."""
+    cloth: ClothParams = field(default_factory=ClothParams)
+    collision: CollisionParams = field(default_factory=CollisionParams)
+    porous: PorousParams = field(default_factory=PorousParams)
+    frame_dt: float = 1.0 / 24.0
+    """Frame duration [s]."""
+    substeps: int = 8
+    """Fixed substeps per frame [count]; dt = frame_dt / substeps."""
+    seed: int = 0
+    """Random seed (jitter of sampled particles)."""
