@@ -145,6 +145,13 @@ class ColliderSpec:
     """Coulomb friction coefficient against cloth [-]."""
     thickness: float = 0.0
     """Extra contact offset for cloth [m]."""
+    size: float = 10.0
+    """Edge length of the square patch that triangulates an infinite plane [m]."""
+    boundary_face: Optional[np.ndarray] = None
+    """Akinci 2012 boundary samples: triangle of each sample, shape [B], int32 (filled by
+    wick.io.sampling.prepare_scene at spacing 2 r0; positions follow the animated mesh)."""
+    boundary_bary: Optional[np.ndarray] = None
+    """Barycentric weights of each boundary sample, shape [B, 3], float32."""
 
 
 # --------------------------------------------------------------------------------------
@@ -192,6 +199,11 @@ class ClothSpec:
     """Initial velocity of every vertex [m/s]."""
     initial_saturation: float = 0.0
     """Initial node saturation s_n (liquid pre-loaded into the cloth) [-]."""
+    pore_face: Optional[np.ndarray] = None
+    """Pore particles (seed 2.1): triangle of each sample, shape [P], int32 (filled by
+    wick.io.sampling.prepare_scene at the liquid particle spacing)."""
+    pore_bary: Optional[np.ndarray] = None
+    """Barycentric weights w of each pore particle, shape [P, 3], float32."""
     source_path: str = ""
     """Where the cloth came from (USD file and prim path) for messages and output naming."""
 
