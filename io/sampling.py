@@ -1,0 +1,211 @@
+"""Surface sampling of colliders and cloths (boundary and pore particles).
+
+`prepare_scene(scene)` turns a `SceneSpec` coming from the config / USD reader into one the
+solver can build directly:
+
+(a) analytic colliders (plane, box, sphere) are triangulated with `trimesh.creation`, filling
+    `ColliderSpec.vertices` float32[V, 3] and `ColliderSpec.triangles` int32[T, 3];
+(b) every collider surface gets Akinci et al. 2012 boundary particles at spacing ~ 2 r0
+    (`ColliderSpec.boundary_face` int32[B], `ColliderSpec.boundary_bary` float32[B, 3]);
+    their positions follow the (animated) mesh through the barycentric weights;
+(c) every cloth gets pore particles (seed 2.1) at the liquid particle spacing 2 r0, at least
+    one per triangle (`ClothSpec.pore_face` int32[P], `ClothSpec.pore_bary` float32[P, 3]).
+
+Sampling is a deterministic per-triangle lattice (see `sample_surface`), so the same scene
+always gives the same particles; `seed` only drives an optional jitter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from wick.solver.spec import ClothSpec, ColliderSpec, SceneSpec
+
+__all__ = ["prepare_scene", "sample_surface", "triangulate_collider", "sample_points"]
+
+
+# --------------------------------------------------------------------------------------
+def sample_surface(vertices, triangles, spacing: float, seed: int = 0, jitter: float = 0.0):
+    """Sample a triangle mesh with about one point per `spacing`^2 of area.
+
+    Each triangle of area A is split into n^2 congruent sub-triangles by the regular
+    barycentric subdivision of order n = max(1, round(sqrt(A) / spacing)), and one sample is
+    placed at the centroid of each sub-triangle. This gives (for well-shaped triangles) a
+    uniform density of 1 / spacing^2 samples per m^2 (like a square lattice of that spacing),
+    nearest-neighbour distances close to `spacing`, and at least one sample per triangle.
+
+    Args:
+        vertices: [V, 3] float positions [m].
+        triangles: [T, 3] int vertex indices.
+        spacing: target sample spacing [m].
+        seed: seed of the optional jitter (deterministic for a given seed).
+        jitter: optional random displacement in barycentric space as a fraction of a
+            sub-triangle (0 = exact lattice) [-].
+
+    Returns:
+        (face int32[S], bary float32[S, 3]) with each row of `bary` summing to 1.
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if t.shape[0] == 0:
+        return np.zeros(0, np.int32), np.zeros((0, 3), np.float32)
+    if spacing <= 0.0:
+        raise ValueError(f"sample_surface: spacing must be > 0, got {spacing}")
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    n = np.maximum(1, np.rint(np.sqrt(area) / spacing)).astype(np.int64)
+
+    faces = []
+    barys = []
+    # group triangles by subdivision order so each group is one vectorised pattern
+    for order in np.unique(n):
+        idx = np.nonzero(n == order)[0]
+        pat = _subdivision_centroids(int(order))  # [n^2, 3]
+        faces.append(np.repeat(idx, pat.shape[0]))
+        barys.append(np.tile(pat, (idx.shape[0], 1)))
+    face = np.concatenate(faces)
+    bary = np.concatenate(barys)
+    # keep the output ordered by face, then pattern (independent of grouping)
+    order_ = np.argsort(face, kind="stable")
+    face, bary = face[order_], bary[order_]
+
+    if jitter > 0.0:
+        rng = np.random.default_rng(seed)
+        nn = n[face].astype(np.float64)
+        d = rng.uniform(-1.0, 1.0, size=(face.shape[0], 2)) * (jitter / (3.0 * nn))[:, None]
+        bary[:, 1] += d[:, 0]
+        bary[:, 2] += d[:, 1]
+        bary[:, 0] = 1.0 - bary[:, 1] - bary[:, 2]
+        bary = np.clip(bary, 0.0, 1.0)
+        bary /= bary.sum(axis=1, keepdims=True)
+    return face.astype(np.int32), bary.astype(np.float32)
+
+
+def _subdivision_centroids(n: int) -> np.ndarray:
+    """Barycentric centroids of the n^2 sub-triangles of the order-n subdivision, [n^2, 3]."""
+    out = []
+    for i in range(n):  # rows along the (v1) direction
+        for j in range(n - i):  # "up" triangles
+            out.append(((i + 1.0 / 3.0), (j + 1.0 / 3.0)))
+        for j in range(n - i - 1):  # "down" triangles
+            out.append(((i + 2.0 / 3.0), (j + 2.0 / 3.0)))
+    uv = np.asarray(out, dtype=np.float64) / n
+    return np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+
+
+def sample_points(vertices, triangles, face, bary) -> np.ndarray:
+    """Positions [m] float32[S, 3] of samples (face, bary) on a mesh."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    tri = t[np.asarray(face, dtype=np.int64)]
+    b = np.asarray(bary, dtype=np.float64)
+    p = v[tri[:, 0]] * b[:, 0:1] + v[tri[:, 1]] * b[:, 1:2] + v[tri[:, 2]] * b[:, 2:3]
+    return p.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------
+def _frame_from_normal(normal):
+    n = np.asarray(normal, dtype=np.float64)
+    nrm = np.linalg.norm(n)
+    if nrm < 1e-12:
+        raise ValueError("plane collider: normal must be non-zero")
+    n = n / nrm
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    t1 = np.cross(n, helper)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(n, t1)
+    return t1, t2, n
+
+
+def triangulate_collider(c: ColliderSpec, r0: float):
+    """Triangle mesh of an analytic collider: (vertices float32[V, 3], triangles int32[T, 3]).
+
+    * plane: a square patch of edge `size` centred at `center`, facing `normal`
+      (counter-clockwise seen from the normal side), split in a grid of at most 64 x 64 quads;
+    * box: the 12 triangles of `half_extents` around `center` (outward normals);
+    * sphere: an icosphere of `radius` around `center` with the smallest subdivision (<= 7)
+      whose edge length is <= 2 r0;
+    * mesh: returned as given.
+    """
+    import trimesh  # io/ may use trimesh
+
+    kind = c.kind.lower()
+    if kind == "mesh":
+        if c.vertices is None or c.triangles is None:
+            raise ValueError(f"collider {c.name!r}: mesh kind needs vertices and triangles")
+        return (np.asarray(c.vertices, np.float32).reshape(-1, 3),
+                np.asarray(c.triangles, np.int32).reshape(-1, 3))
+    center = np.asarray(c.center, dtype=np.float64)
+    if kind == "plane":
+        t1, t2, n = _frame_from_normal(c.normal)
+        k = int(min(64, max(1, math.ceil(c.size / max(64.0 * r0, 1e-9)))))
+        s = np.linspace(-0.5 * c.size, 0.5 * c.size, k + 1)
+        uu, vv = np.meshgrid(s, s, indexing="ij")
+        verts = center + uu.reshape(-1, 1) * t1 + vv.reshape(-1, 1) * t2
+        tris = []
+        for i in range(k):
+            for j in range(k):
+                a = i * (k + 1) + j
+                b = (i + 1) * (k + 1) + j
+                tris.append((a, b, b + 1))
+                tris.append((a, b + 1, a + 1))
+        tris = np.asarray(tris, np.int64)
+        # make the winding agree with the normal
+        v0, v1, v2 = verts[tris[0, 0]], verts[tris[0, 1]], verts[tris[0, 2]]
+        if np.dot(np.cross(v1 - v0, v2 - v0), n) < 0.0:
+            tris = tris[:, [0, 2, 1]]
+        return verts.astype(np.float32), tris.astype(np.int32)
+    if kind == "box":
+        ext = 2.0 * np.asarray(c.half_extents, dtype=np.float64)
+        if np.any(ext <= 0.0):
+            raise ValueError(f"collider {c.name!r}: box half_extents must be > 0, got {c.half_extents}")
+        m = trimesh.creation.box(extents=ext)
+        return (np.asarray(m.vertices + center, np.float32),
+                np.asarray(m.faces, np.int32))
+    if kind == "sphere":
+        if c.radius <= 0.0:
+            raise ValueError(f"collider {c.name!r}: sphere radius must be > 0, got {c.radius}")
+        # icosahedron edge = R * 4 / sqrt(10 + 2 sqrt 5) ~ 1.0515 R; each subdivision halves it
+        edge0 = c.radius * 4.0 / math.sqrt(10.0 + 2.0 * math.sqrt(5.0))
+        sub = 0
+        while edge0 / (2 ** sub) > 2.0 * r0 and sub < 7:
+            sub += 1
+        m = trimesh.creation.icosphere(subdivisions=sub, radius=c.radius)
+        return (np.asarray(m.vertices + center, np.float32),
+                np.asarray(m.faces, np.int32))
+    raise ValueError(f"collider {c.name!r}: unknown kind {c.kind!r} (plane, box, sphere, mesh)")
+
+
+# --------------------------------------------------------------------------------------
+def prepare_scene(scene: SceneSpec) -> SceneSpec:
+    """Return a copy of `scene` with collider meshes, boundary samples and pore samples.
+
+    Fields already present (mesh vertices, boundary_face/bary, pore_face/bary) are kept.
+    The input scene is not modified.
+    """
+    r0 = float(scene.liquid.particle_radius)
+    spacing = 2.0 * r0
+    colliders = []
+    for i, c in enumerate(scene.colliders):
+        if c.vertices is None or c.triangles is None:
+            verts, tris = triangulate_collider(c, r0)
+        else:
+            verts = np.asarray(c.vertices, np.float32).reshape(-1, 3)
+            tris = np.asarray(c.triangles, np.int32).reshape(-1, 3)
+        bf, bb = c.boundary_face, c.boundary_bary
+        if bf is None or bb is None:
+            bf, bb = sample_surface(verts, tris, spacing, seed=scene.seed + 1000 + i)
+        colliders.append(dataclasses.replace(
+            c, vertices=verts, triangles=tris,
+            boundary_face=np.asarray(bf, np.int32), boundary_bary=np.asarray(bb, np.float32)))
+    cloths = []
+    for i, cl in enumerate(scene.cloths):
+        pf, pb = cl.pore_face, cl.pore_bary
+        if pf is None or pb is None:
+            pf, pb = sample_surface(cl.vertices, cl.triangles, spacing, seed=scene.seed + 2000 + i)
+        cloths.append(dataclasses.replace(
+            cl, pore_face=np.asarray(pf, np.int32), pore_bary=np.asarray(pb, np.float32)))
+    return dataclasses.replace(scene, colliders=colliders, cloths=cloths)
