@@ -1,0 +1,125 @@
+"""Atomic file writing: a killed process never leaves a half-written output file.
+
+Every output of a shot (frame layers, state npz, VDB grids, checkpoints, ledgers, status
+files) is first written to a temporary name in the *same directory* as its target
+(``.<name>.tmp-<pid>``), flushed and fsynced, then moved into place with ``os.replace``
+(atomic on POSIX and Windows for files on one file system). On failure the temporary file
+is removed and the target is left untouched (either absent or the previous complete
+version).
+
+Usage::
+
+    from wick.pipeline.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+
+    atomic_write_text(out / "status.json", json.dumps(status))
+
+    with atomic_path(out / "usd" / "frames" / "shot.0001.usd") as tmp:
+        layer.Export(str(tmp))          # any writer that takes a file name
+
+Writers that pick the format from the file extension (USD, ``numpy.savez``) must be given
+the temporary name with the right suffix: ``atomic_path`` keeps the target's suffixes
+(``.<name>.tmp-<pid>.usd``), and ``numpy.savez`` does not append ``.npz`` to a name that
+already ends with it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Iterator, Union
+
+PathLike = Union[str, os.PathLike]
+
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "temp_name_for", "fsync_dir"]
+
+
+def temp_name_for(path: PathLike) -> Path:
+    """Temporary sibling of ``path``: ``<dir>/.<stem>.tmp-<pid><suffixes>``.
+
+    The suffixes of the target are kept at the end so that writers choosing a format from
+    the extension (``Sdf.Layer.Export``, ``numpy.savez``, OpenVDB) still work. The leading dot
+    hides the file from globbing such as ``*.usd``, so a half-written temporary is never
+    mistaken for a frame.
+    """
+    p = Path(path)
+    name = p.name
+    suffixes = "".join(p.suffixes)
+    stem = name[: len(name) - len(suffixes)] if suffixes else name
+    if not stem:  # names like ".hidden"
+        stem, suffixes = name, ""
+    return p.with_name(f".{stem}.tmp-{os.getpid()}{suffixes}")
+
+
+def fsync_dir(directory: PathLike) -> None:
+    """fsync a directory so that a rename inside it survives a power loss (POSIX only)."""
+    if os.name != "posix":
+        return
+    try:
+        fd = os.open(str(directory), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    try:
+        fd = os.open(str(path), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path: PathLike, *, fsync: bool = True) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success fsync it and ``os.replace`` it onto
+    ``path``; on any exception remove it and re-raise (the target is left as it was).
+
+    The parent directory is created if missing. The body must write a complete file at the
+    yielded path (it may also leave it absent, which is an error: ``FileNotFoundError``).
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_name_for(target)
+    try:
+        if tmp.exists():  # stale leftover of an earlier process with the same pid
+            tmp.unlink()
+        yield tmp
+        if not tmp.exists():
+            raise FileNotFoundError(f"atomic_path: the writer did not create {tmp} for {target}")
+        if fsync:
+            _fsync_file(tmp)
+        os.replace(tmp, target)
+        if fsync:
+            fsync_dir(target.parent)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def atomic_write_bytes(path: PathLike, data: bytes, *, fsync: bool = True) -> Path:
+    """Write ``data`` to ``path`` atomically; return the target path."""
+    target = Path(path)
+    with atomic_path(target, fsync=fsync) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+    return target
+
+
+def atomic_write_text(path: PathLike, text: str, *, encoding: str = "utf-8", fsync: bool = True) -> Path:
+    """Write ``text`` to ``path`` atomically (``encoding``, default UTF-8); return the target."""
+    return atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
