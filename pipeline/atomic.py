@@ -17,8 +17,8 @@ Usage::
         layer.Export(str(tmp))          # any writer that takes a file name
 
 Writers that pick the format from the file extension (USD, ``numpy.savez``) must be given
-the temporary name with the right suffix: ``atomic_path`` keeps the target's suffixes
-(``.<name>.tmp-<pid>.usd``), and ``numpy.savez`` does not append ``.npz`` to a name that
+the temporary name with the right suffix: ``atomic_path`` keeps the target's extension
+(``.shot.0001.tmp-<pid>.usd``), and ``numpy.savez`` does not append ``.npz`` to a name that
 already ends with it.
 """
 
@@ -35,20 +35,17 @@ __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "temp_name_
 
 
 def temp_name_for(path: PathLike) -> Path:
-    """Temporary sibling of ``path``: ``<dir>/.<stem>.tmp-<pid><suffixes>``.
+    """Temporary sibling of ``path``: ``<dir>/.<stem>.tmp-<pid><suffix>``.
 
-    The suffixes of the target are kept at the end so that writers choosing a format from
+    The (last) suffix of the target is kept at the end so that writers choosing a format from
     the extension (``Sdf.Layer.Export``, ``numpy.savez``, OpenVDB) still work. The leading dot
     hides the file from globbing such as ``*.usd``, so a half-written temporary is never
     mistaken for a frame.
     """
     p = Path(path)
-    name = p.name
-    suffixes = "".join(p.suffixes)
-    stem = name[: len(name) - len(suffixes)] if suffixes else name
-    if not stem:  # names like ".hidden"
-        stem, suffixes = name, ""
-    return p.with_name(f".{stem}.tmp-{os.getpid()}{suffixes}")
+    suffix = p.suffix  # last one only: "shot.0001.usd" -> ".shot.0001.tmp-<pid>.usd"
+    stem = p.name[: len(p.name) - len(suffix)] if suffix else p.name
+    return p.with_name(f".{stem}.tmp-{os.getpid()}{suffix}")
 
 
 def fsync_dir(directory: PathLike) -> None:
