@@ -145,6 +145,8 @@ class ColliderSpec:
     """Coulomb friction coefficient against cloth [-]."""
     thickness: float = 0.0
     """Extra contact offset for cloth [m]."""
+    inside: bool = False
+    """Box only: the free side is the inside (a tank); triangles are wound so normals point inward."""
     size: float = 10.0
     """Edge length of the square patch that triangulates an infinite plane [m]."""
     boundary_face: Optional[np.ndarray] = None

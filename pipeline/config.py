@@ -1,0 +1,596 @@
+"""Shot configuration: YAML layers validated by pydantic.
+
+Layers, lowest first: ``configs/defaults.yaml`` < the shot file < ``--set dotted.key=value``
+overrides. Every length in a config is in metres, every time in seconds from the first frame
+of the shot, every vector in the shot's world frame (``world.up_axis``); the runner converts
+to the solver frame (SI, Y-up) once.
+
+Errors are raised as :class:`ConfigError` naming the file, the key path and, where the YAML
+has one, the line.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from pathlib import Path
+from typing import Annotated, Any, Literal, Optional, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
+
+DEFAULTS_PATH = Path(__file__).resolve().parent.parent / "configs" / "defaults.yaml"
+if not DEFAULTS_PATH.exists():  # installed (non-editable): configs ship as package data
+    from importlib.resources import files as _files
+
+    DEFAULTS_PATH = Path(str(_files("wick.configs") / "defaults.yaml"))
+
+MAX_CONFIG_BYTES = 1 << 20
+"""Config files larger than 1 MiB are refused (no legitimate shot needs more)."""
+MAX_ALIASES = 100
+"""YAML alias references allowed in one file (alias 'billion laughs' bombs are refused)."""
+MAX_SCALAR_CHARS = 64 * 1024
+"""Longest scalar accepted in a config [characters]."""
+
+
+class ConfigError(Exception):
+    """A config that cannot be used. The message names the file, key path and line."""
+
+    def __init__(self, message: str, file: str | None = None, key: str | None = None, line: int | None = None):
+        self.file, self.key, self.line = file, key, line
+        where = []
+        if file:
+            where.append(f"{file}" + (f":{line}" if line else ""))
+        if key:
+            where.append(f"key '{key}'")
+        super().__init__((" ".join(where) + ": " if where else "") + message)
+
+
+# ======================================================================================
+# Schema
+# ======================================================================================
+Vec3 = tuple[float, float, float]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+def _finite_vec(v):
+    if v is not None:
+        for c in v:
+            if not math.isfinite(c):
+                raise ValueError("components must be finite numbers")
+    return v
+
+
+class ShotSection(_Model):
+    name: str = Field("shot", min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.-]+$",
+                      description="Shot name; used in output file names [-].")
+    fps: float = Field(24.0, gt=0, le=1000, description="Frames per second [1/s].")
+    frame_start: int = Field(1001, ge=0, le=10_000_000, description="First frame number [frame].")
+    frame_end: int = Field(1048, ge=0, le=10_000_000, description="Last frame number, inclusive [frame].")
+    substeps: int = Field(8, ge=1, le=1000, description="Fixed substeps per frame [count]; dt = 1/(fps*substeps).")
+    device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$",
+                        description="Warp device: auto (cuda if present, else cpu), cpu, cuda or cuda:N.")
+    seed: int = Field(0, ge=0, description="Random seed for particle sampling [-].")
+
+    @model_validator(mode="after")
+    def _range(self):
+        if self.frame_end < self.frame_start:
+            raise ValueError(f"frame_end ({self.frame_end}) is before frame_start ({self.frame_start})")
+        return self
+
+
+class WorldSection(_Model):
+    up_axis: Literal["Y", "Z"] = Field("Y", description="Up axis of config vectors and of the output caches.")
+    gravity: Vec3 = Field((0.0, -9.81, 0.0), description="Gravity in the world frame [m/s^2].")
+    meters_per_unit: float = Field(1.0, gt=0, le=1e3, description="Output cache units: metres per USD unit [m].")
+
+    _v = field_validator("gravity")(classmethod(lambda cls, v: _finite_vec(v)))
+
+
+class DomainSection(_Model):
+    min: Vec3 = Field(..., description="Lower corner of the kill box [m].")
+    max: Vec3 = Field(..., description="Upper corner of the kill box [m].")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if any(a >= b for a, b in zip(self.min, self.max)):
+            raise ValueError("domain.min must be below domain.max on every axis")
+        return self
+
+
+class LiquidSection(_Model):
+    particle_radius: float = Field(0.005, gt=1e-5, le=1.0, description="Nominal particle radius r0 [m]; support h = 4 r0.")
+    rest_density: float = Field(1000.0, gt=1.0, le=1e5, description="Rest density rho0 [kg/m^3].")
+    density_tolerance: float = Field(0.001, gt=0, le=0.1, description="Max average density error of the constant-density solve [fraction of rho0].")
+    divergence_tolerance: float = Field(0.001, gt=0, le=0.1, description="Max average divergence error per step [fraction of rho0].")
+    min_density_iterations: int = Field(2, ge=1, le=1000, description="Minimum constant-density iterations [count].")
+    max_density_iterations: int = Field(100, ge=1, le=10000, description="Iteration cap of the constant-density solve [count].")
+    min_divergence_iterations: int = Field(1, ge=1, le=1000, description="Minimum divergence-free iterations [count].")
+    max_divergence_iterations: int = Field(100, ge=1, le=10000, description="Iteration cap of the divergence-free solve [count].")
+    viscosity: float = Field(0.01, ge=0, le=1.0, description="XSPH viscosity k^v (seed 0.01) [-].")
+    surface_tension: float = Field(0.05, ge=0, le=100.0, description="Akinci 2013 cohesion coefficient gamma [-].")
+    adhesion: float = Field(0.05, ge=0, le=100.0, description="Akinci 2013 adhesion coefficient beta [-].")
+    capacity: int = Field(100_000, ge=1, le=100_000_000, description="Particle capacity on the device [count].")
+    mass_min_ratio: float = Field(0.1, gt=0, lt=1, description="m_f,min / nominal particle mass [-].")
+    mass_max_ratio: float = Field(1.0, gt=0, le=4, description="m_f,max / nominal particle mass [-].")
+    cfl_number: float = Field(0.4, gt=0, le=2, description="CFL factor for the dt warning [-].")
+    domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
+
+
+class BoxSourceCfg(_Model):
+    type: Literal["box"]
+    name: str = "box"
+    lower: Vec3 = Field(..., description="Lower corner [m].")
+    upper: Vec3 = Field(..., description="Upper corner [m].")
+    velocity: Vec3 = Field((0.0, 0.0, 0.0), description="Initial velocity [m/s].")
+    start_time: float = Field(0.0, ge=0, description="Time the block appears [s].")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        _finite_vec(self.lower), _finite_vec(self.upper), _finite_vec(self.velocity)
+        if any(a >= b for a, b in zip(self.lower, self.upper)):
+            raise ValueError("lower must be below upper on every axis")
+        return self
+
+
+class SphereSourceCfg(_Model):
+    type: Literal["sphere"]
+    name: str = "sphere"
+    center: Vec3 = Field(..., description="Centre [m].")
+    radius: float = Field(..., gt=0, le=100, description="Radius [m].")
+    velocity: Vec3 = Field((0.0, 0.0, 0.0), description="Initial velocity [m/s].")
+    start_time: float = Field(0.0, ge=0, description="Time the sphere appears [s].")
+
+
+class NozzleSourceCfg(_Model):
+    type: Literal["nozzle"]
+    name: str = "nozzle"
+    origin: Vec3 = Field(..., description="Centre of the nozzle disc [m].")
+    direction: Vec3 = Field(..., description="Stream direction [-] (normalised).")
+    radius: float = Field(..., gt=0, le=10, description="Nozzle radius [m].")
+    speed: float = Field(..., gt=0, le=1000, description="Inflow speed [m/s].")
+    start_time: float = Field(0.0, ge=0, description="Start of emission [s].")
+    stop_time: float = Field(1.0e9, ge=0, description="End of emission [s].")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if sum(c * c for c in self.direction) < 1e-12:
+            raise ValueError("direction must be non-zero")
+        if self.stop_time <= self.start_time:
+            raise ValueError("stop_time must be after start_time")
+        return self
+
+
+SourceCfg = Annotated[Union[BoxSourceCfg, SphereSourceCfg, NozzleSourceCfg], Field(discriminator="type")]
+
+
+class UsdRef(_Model):
+    file: str = Field(..., min_length=1, description="USD file, relative to the shot file.")
+    prim: str = Field(..., pattern=r"^/", description="Prim path in that file.")
+
+
+class _ColliderBase(_Model):
+    name: str = Field("collider", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
+    friction: float = Field(0.3, ge=0, le=10, description="Coulomb friction against cloth [-].")
+    thickness: float = Field(0.0, ge=0, le=1, description="Extra contact offset for cloth [m].")
+
+
+class PlaneColliderCfg(_ColliderBase):
+    type: Literal["plane"]
+    point: Vec3 = Field((0.0, 0.0, 0.0), description="A point on the plane [m].")
+    normal: Vec3 = Field((0.0, 1.0, 0.0), description="Plane normal (solid below) [-].")
+    size: float = Field(10.0, gt=0, le=1e4, description="Edge of the square patch that samples the plane [m].")
+
+
+class BoxColliderCfg(_ColliderBase):
+    type: Literal["box"]
+    center: Vec3 = Field(..., description="Centre [m].")
+    half_extents: Vec3 = Field(..., description="Half sizes [m].")
+    inside: bool = Field(False, description="True: liquid is kept inside (a tank); False: a solid box.")
+
+    @field_validator("half_extents")
+    @classmethod
+    def _pos(cls, v):
+        if any(not (c > 0) for c in v):
+            raise ValueError("half_extents must be positive")
+        return v
+
+
+class SphereColliderCfg(_ColliderBase):
+    type: Literal["sphere"]
+    center: Vec3 = Field(..., description="Centre [m].")
+    radius: float = Field(..., gt=0, le=1e3, description="Radius [m].")
+
+
+class UsdColliderCfg(_ColliderBase):
+    type: Literal["usd"]
+    file: str = Field(..., min_length=1, description="USD file, relative to the shot file.")
+    prim: str = Field(..., pattern=r"^/", description="Mesh prim path (time-sampled transforms or points are followed).")
+
+
+ColliderCfg = Annotated[
+    Union[PlaneColliderCfg, BoxColliderCfg, SphereColliderCfg, UsdColliderCfg], Field(discriminator="type")
+]
+
+
+class MaterialCfg(_Model):
+    areal_density: float = Field(0.2, gt=0, le=100, description="Solid mass per area [kg/m^2].")
+    stretch_stiffness: float = Field(1.0e4, gt=0, description="Strain-constraint weight [N/m].")
+    shear_stiffness: float = Field(1.0e3, ge=0, description="Shear weight [N/m].")
+    bend_stiffness: float = Field(1.0e-3, ge=0, description="Bending weight [N m].")
+    damping: float = Field(0.01, ge=0, le=100, description="Velocity damping [1/s].")
+    thickness: float = Field(0.002, gt=0, le=0.5, description="Collision thickness [m].")
+    friction: float = Field(0.3, ge=0, le=10, description="Friction coefficient [-].")
+    stretch_limit: float = Field(1.1, ge=1.0, le=10, description="Max principal stretch [-].")
+    compress_limit: float = Field(0.95, gt=0, le=1.0, description="Min principal stretch [-].")
+    porosity: float = Field(0.5, gt=0, lt=1, description="Pore fraction 1 - Phi (seed eq 1) [-].")
+
+
+class GridClothCfg(_Model):
+    size: tuple[float, float] = Field(..., description="Width and depth of a procedural sheet [m].")
+    resolution: tuple[int, int] = Field(..., description="Vertices along width and depth [count].")
+    center: Vec3 = Field((0.0, 1.0, 0.0), description="Sheet centre [m].")
+    orientation: Literal["horizontal", "vertical"] = Field("horizontal", description="Horizontal (normal up) or vertical (hanging).")
+
+    @field_validator("size")
+    @classmethod
+    def _size(cls, v):
+        if any(not (c > 0) for c in v):
+            raise ValueError("size must be positive")
+        return v
+
+    @field_validator("resolution")
+    @classmethod
+    def _res(cls, v):
+        if any(c < 2 or c > 4096 for c in v):
+            raise ValueError("resolution must be between 2 and 4096 per side")
+        return v
+
+
+class PinsCfg(_Model):
+    primvar: Optional[str] = Field("wick:pin", description="Vertex primvar marking pinned vertices (> 0.5).")
+    indices: list[int] = Field(default_factory=list, description="Pinned vertex indices.")
+    corners: list[Literal["x0y0", "x1y0", "x0y1", "x1y1"]] = Field(default_factory=list, description="Pinned corners of a grid cloth.")
+
+
+class ClothCfg(_Model):
+    name: str = Field(..., pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
+    usd: Optional[UsdRef] = None
+    grid: Optional[GridClothCfg] = None
+    material: MaterialCfg = Field(default_factory=MaterialCfg)
+    pins: PinsCfg = Field(default_factory=PinsCfg)
+    initial_velocity: Vec3 = Field((0.0, 0.0, 0.0), description="Initial velocity [m/s].")
+    initial_saturation: float = Field(0.0, ge=0, le=2, description="Initial saturation s_n [-].")
+    drop_degenerate: bool = Field(True, description="Drop degenerate triangles (with a warning) instead of failing.")
+
+    @model_validator(mode="after")
+    def _one(self):
+        if (self.usd is None) == (self.grid is None):
+            raise ValueError("give exactly one of 'usd' or 'grid'")
+        return self
+
+
+class ClothSolverSection(_Model):
+    pd_iterations: int = Field(20, ge=1, le=1000, description="Jacobi PD iterations per substep [count].")
+    chebyshev_rho: float = Field(0.9, ge=0, lt=1, description="Chebyshev spectral radius estimate [-].")
+    jacobi_omega: float = Field(0.66, gt=0, le=1, description="Jacobi under-relaxation [-].")
+
+
+class CollisionSection(_Model):
+    self_collision: bool = Field(True, description="Cloth-cloth collisions.")
+    ccd: bool = Field(True, description="Continuous collision detection.")
+    iterations: int = Field(4, ge=1, le=100, description="Collision resolve passes per substep [count].")
+
+
+class PorousSection(_Model):
+    enabled: bool = Field(True, description="Porous liquid-cloth model (seed 2.3-2.7).")
+    k_p: float = Field(16.8, ge=0, description="Virtual pressure coefficient k^p (eq 4) [-].")
+    k_a: float = Field(0.5, ge=0, le=1, description="Absorption coefficient k^a [-].")
+    k_d: float = Field(0.1, ge=0, le=1, description="Diffusion coefficient k^d (eq 8) [-].")
+    s_max: float = Field(1.18, ge=1, le=2, description="Maximum saturation s_max [-].")
+    cone_angle_deg: float = Field(80.0, gt=0, le=180, description="Emission cone angle theta [deg].")
+    eta_d: float = Field(0.01, ge=0, le=1, description="Diffusion gravity bias eta^d [-].")
+    epsilon: float = Field(1.0e-3, gt=0, description="Pore-flow epsilon (eq 5) [m/s^2].")
+    diffusion_substeps: int = Field(0, ge=0, le=1000, description="Diffusion sub-steps n; 0 = automatic.")
+    drip_limit_frames: int = Field(3, ge=0, le=100, description="Frames new drips are density/velocity limited.")
+    drip_max_speed: float = Field(2.0, gt=0, description="Speed cap of new drips [m/s].")
+
+
+class VdbSection(_Model):
+    enabled: Literal["auto", True, False] = Field("auto", description="Write VDB volumes (auto: when OpenVDB is installed).")
+    voxel_size: float = Field(0.01, gt=0, le=10, description="Voxel edge [m].")
+    band_width: float = Field(3.0, gt=0, le=100, description="Band around the cloth / level-set half width [voxels].")
+
+
+class OutputSection(_Model):
+    dir: Optional[str] = Field(None, description="Output folder (relative to the working directory); default out/<shot>.")
+    usd: bool = Field(True, description="Write the USD point cache.")
+    states: bool = Field(True, description="Write compact per-frame states (for export-volumes and previews).")
+    vdb: VdbSection = Field(default_factory=VdbSection)
+    checkpoint_every: int = Field(10, ge=0, le=100000, description="Checkpoint every N frames; 0 = off [frames].")
+    keep_checkpoints: int = Field(3, ge=1, le=1000, description="Checkpoints kept [count].")
+    allow_absolute_paths: bool = Field(False, description="Allow an absolute output.dir.")
+
+
+class ShotConfig(_Model):
+    shot: ShotSection = Field(default_factory=ShotSection)
+    world: WorldSection = Field(default_factory=WorldSection)
+    liquid: LiquidSection = Field(default_factory=LiquidSection)
+    sources: list[SourceCfg] = Field(default_factory=list)
+    colliders: list[ColliderCfg] = Field(default_factory=list)
+    cloths: list[ClothCfg] = Field(default_factory=list)
+    cloth_solver: ClothSolverSection = Field(default_factory=ClothSolverSection)
+    collision: CollisionSection = Field(default_factory=CollisionSection)
+    porous: PorousSection = Field(default_factory=PorousSection)
+    output: OutputSection = Field(default_factory=OutputSection)
+
+    _base_dir: str = PrivateAttr(".")
+    _source_path: str = PrivateAttr("")
+
+    @model_validator(mode="after")
+    def _unique_names(self):
+        for label, items in (("colliders", self.colliders), ("cloths", self.cloths)):
+            names = [c.name for c in items]
+            dup = {n for n in names if names.count(n) > 1}
+            if dup:
+                raise ValueError(f"{label} names must be unique (repeated: {', '.join(sorted(dup))})")
+        if self.output.dir is not None:
+            p = Path(self.output.dir)
+            if ".." in p.parts:
+                raise ValueError("output.dir may not contain '..'")
+            if p.is_absolute() and not self.output.allow_absolute_paths:
+                raise ValueError("output.dir is absolute; set output.allow_absolute_paths: true to allow it")
+        return self
+
+    # convenience -----------------------------------------------------------------------
+    @property
+    def frames(self) -> range:
+        return range(self.shot.frame_start, self.shot.frame_end + 1)
+
+
+# ======================================================================================
+# Loading
+# ======================================================================================
+class _Layer:
+    """One YAML layer: its data and a map key-path -> line number."""
+
+    def __init__(self, name: str, data: dict, lines: dict):
+        self.name, self.data, self.lines = name, data, lines
+
+
+def _node_lines(node, path=(), out=None):
+    out = {} if out is None else out
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            key = k.value if isinstance(k, yaml.ScalarNode) else str(k)
+            out[path + (key,)] = k.start_mark.line + 1
+            _node_lines(v, path + (key,), out)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            out[path + (i,)] = v.start_mark.line + 1
+            _node_lines(v, path + (i,), out)
+    return out
+
+
+class _CountingLoader(yaml.SafeLoader):
+    """SafeLoader that refuses alias bombs and huge scalars."""
+
+    def __init__(self, stream, filename):
+        super().__init__(stream)
+        self._aliases = 0
+        self._filename = filename
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            self._aliases += 1
+            if self._aliases > MAX_ALIASES:
+                raise ConfigError(f"more than {MAX_ALIASES} YAML aliases (refusing a possible alias bomb)", self._filename)
+        node = super().compose_node(parent, index)
+        if isinstance(node, yaml.ScalarNode) and len(node.value) > MAX_SCALAR_CHARS:
+            raise ConfigError(f"a scalar of {len(node.value)} characters is too long (max {MAX_SCALAR_CHARS})",
+                              self._filename, line=node.start_mark.line + 1)
+        return node
+
+
+def _count_nodes(node, limit=200_000):
+    """Expanded size of a composed tree (aliases counted each time they are used)."""
+    stack, n = [node], 0
+    while stack:
+        cur = stack.pop()
+        n += 1
+        if n > limit:
+            return n
+        if isinstance(cur, yaml.MappingNode):
+            for k, v in cur.value:
+                stack.append(v)
+        elif isinstance(cur, yaml.SequenceNode):
+            stack.extend(cur.value)
+    return n
+
+
+def read_yaml_layer(path: str | os.PathLike) -> _Layer:
+    path = str(path)
+    try:
+        size = os.path.getsize(path)
+    except OSError as e:
+        raise ConfigError(f"cannot read config: {e.strerror}", path) from None
+    if size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config is {size} bytes; refusing files over {MAX_CONFIG_BYTES}", path)
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read config: {e}", path) from None
+    try:
+        loader = _CountingLoader(text, path)
+        try:
+            node = loader.get_single_node()
+            if node is not None and _count_nodes(node) >= 200_000:
+                raise ConfigError("config expands to too many nodes (alias bomb?)", path)
+            data = loader.construct_document(node) if node is not None else None
+        finally:
+            loader.dispose()
+    except ConfigError:
+        raise
+    except yaml.MarkedYAMLError as e:
+        line = e.problem_mark.line + 1 if e.problem_mark else None
+        raise ConfigError(f"invalid YAML: {e.problem}", path, line=line) from None
+    except (yaml.YAMLError, RecursionError) as e:
+        raise ConfigError(f"invalid YAML: {e}", path) from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"top level must be a mapping, not {type(data).__name__}", path)
+    return _Layer(path, data, _node_lines(node) if node is not None else {})
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def parse_override(text: str) -> tuple[tuple, Any]:
+    if "=" not in text:
+        raise ConfigError(f"override '{text}' must look like dotted.key=value", "--set")
+    key, _, raw = text.partition("=")
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override '{text}' has an empty key", "--set")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as e:
+        raise ConfigError(f"cannot parse value '{raw}': {e}", "--set", key) from None
+    path = tuple(int(p) if p.isdigit() else p for p in key.split("."))
+    return path, value
+
+
+def _apply_override(data: dict, path: tuple, value, raw: str):
+    cur = data
+    for i, part in enumerate(path[:-1]):
+        nxt = path[i + 1]
+        if isinstance(cur, list):
+            if not isinstance(part, int) or part >= len(cur):
+                raise ConfigError(f"no list item {part}", "--set", ".".join(map(str, path)))
+            cur = cur[part]
+        else:
+            if not isinstance(cur, dict):
+                raise ConfigError("is not a mapping", "--set", ".".join(map(str, path[: i + 1])))
+            if part not in cur or cur[part] is None:
+                cur[part] = [] if isinstance(nxt, int) else {}
+            cur = cur[part]
+    last = path[-1]
+    if isinstance(cur, list):
+        if not isinstance(last, int) or last >= len(cur):
+            raise ConfigError(f"no list item {last}", "--set", ".".join(map(str, path)))
+        cur[last] = value
+    elif isinstance(cur, dict):
+        cur[last] = value
+    else:
+        raise ConfigError("is not a mapping", "--set", ".".join(map(str, path[:-1])))
+
+
+def _loc_to_key(loc) -> tuple:
+    out = []
+    for part in loc:
+        if isinstance(part, str) and part in ("box", "sphere", "nozzle", "plane", "usd") and out and isinstance(out[-1], int):
+            continue  # discriminated-union tag inserted by pydantic
+        if isinstance(part, str) and part.startswith("function-"):
+            continue
+        out.append(part)
+    return tuple(out)
+
+
+def _override_known(path: tuple, model=None) -> bool:
+    """True if every key of an override path names a field of the schema."""
+    import typing
+
+    model = ShotConfig if model is None else model
+    tp: Any = model
+    for part in path:
+        origin = typing.get_origin(tp)
+        if origin is Annotated:
+            tp = typing.get_args(tp)[0]
+            origin = typing.get_origin(tp)
+        if origin is Union or (origin is not None and str(origin) == "types.UnionType"):
+            args = [a for a in typing.get_args(tp) if a is not type(None)]
+            # a list-of-union element (sources/colliders): accept a key present in any member
+            if isinstance(part, str) and all(isinstance(a, type) and issubclass(a, BaseModel) for a in args):
+                hits = [a for a in args if part in a.model_fields]
+                if not hits:
+                    return False
+                tp = hits[0].model_fields[part].annotation
+                continue
+            tp = args[0] if args else tp
+            origin = typing.get_origin(tp)
+        if isinstance(tp, type) and issubclass(tp, BaseModel):
+            if not isinstance(part, str) or part not in tp.model_fields:
+                return False
+            tp = tp.model_fields[part].annotation
+        elif origin in (list, tuple):
+            if not isinstance(part, int):
+                return False
+            args = typing.get_args(tp)
+            tp = args[0] if args else Any
+        else:
+            return False
+    return True
+
+
+def load_config(path: str | os.PathLike, overrides: list[str] | tuple = (), defaults: str | os.PathLike | None = None) -> ShotConfig:
+    """Layer defaults < shot file < overrides, validate, and return the ShotConfig.
+
+    The shot file's directory is remembered on the result (``cfg._base_dir``) so relative
+    asset paths resolve against it.
+    """
+    layers = [read_yaml_layer(defaults or DEFAULTS_PATH), read_yaml_layer(path)]
+    data = {}
+    for layer in layers:
+        data = _deep_merge(data, layer.data)
+    override_paths = []
+    for text in overrides:
+        opath, value = parse_override(text)
+        if not _override_known(opath):
+            raise ConfigError("names no config field", "--set", ".".join(map(str, opath)))
+        _apply_override(data, opath, value, text)
+        override_paths.append(opath)
+    try:
+        cfg = ShotConfig.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        key = _loc_to_key(err["loc"])
+        keystr = ".".join(map(str, key)) or "<top>"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key (no such field)"
+        elif err["type"] == "missing":
+            msg = "required key is missing"
+        # which layer set it?
+        for opath in reversed(override_paths):
+            if key[: len(opath)] == opath:
+                raise ConfigError(msg, "--set", keystr) from None
+        for layer in reversed(layers):
+            for n in range(len(key), 0, -1):
+                if key[:n] in layer.lines:
+                    raise ConfigError(msg, layer.name, keystr, layer.lines[key[:n]]) from None
+        raise ConfigError(msg, str(path), keystr) from None
+    cfg._base_dir = str(Path(path).resolve().parent)
+    cfg._source_path = str(Path(path).resolve())
+    return cfg
+
+
+def base_dir(cfg: ShotConfig) -> Path:
+    return Path(cfg._base_dir)
+
+
+def resolved_yaml(cfg: ShotConfig) -> str:
+    """The fully layered config as YAML (written beside the outputs)."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
