@@ -254,6 +254,9 @@ class ClothParams:
     """Spectral radius estimate for Chebyshev acceleration (Wang 2015) [-]."""
     jacobi_omega: float = 0.66
     """Under-relaxation of the Jacobi update [-]."""
+    strain_limit_iterations: int = 16
+    """Edge strain-limiting passes after the PD solve (Provot 1995) keeping edge lengths within
+    [compress_limit, stretch_limit] x rest length; 0 = off [count]."""
 
 
 @dataclass
