@@ -45,6 +45,14 @@ class Simulation:
             self.coupler = Coupler(scene, self.liquid, self.cloth, self.device)
 
     # ----------------------------------------------------------------------------------
+    def prime(self):
+        """Before the first frame is written: emit sources that start at t = 0, place pores."""
+        with wp.ScopedDevice(self.device):
+            self.liquid.update_colliders(self.time)
+            self.cloth.update_control(self.time)
+            self.liquid.emit_sources(self.time, 0.0)
+            self.coupler.update_pore_particles()
+
     def substep(self):
         dt = self.dt
         t = self.time

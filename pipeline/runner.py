@@ -1,0 +1,248 @@
+"""Shot runner: config -> scene -> Simulation -> per-frame outputs, with progress and a summary.
+
+Frame f shows the state at t = (f - frame_start) / fps: the first frame is the initial state
+(sources that start at t = 0 already emitted), so USD time code f of an animated collider
+asset lines up with solver time t.
+"""
+
+from __future__ import annotations
+
+import csv
+import io as _pyio
+import json
+import os
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path, atomic_write_text
+from .config import ConfigError, ShotConfig, resolved_yaml
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    root_usd: Path | None
+    frames_written: list = field(default_factory=list)
+    particles: int = 0
+    ms_per_frame: float = 0.0
+    ledger: dict = field(default_factory=dict)
+    device: str = "cpu"
+    status: str = "done"
+    """done | resumable (stopped by SIGTERM after writing a checkpoint)."""
+
+
+def resolve_device(requested: str | None) -> str:
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    req = (requested or "auto").lower()
+    if req == "auto":
+        return "cuda:0" if wp.is_cuda_available() else "cpu"
+    if req.startswith("cuda"):
+        if not wp.is_cuda_available():
+            raise ConfigError("device 'cuda' requested but no CUDA device is available", "shot.device", None)
+        return req if ":" in req else "cuda:0"
+    return "cpu"
+
+
+def output_dir(cfg: ShotConfig, override: str | None) -> Path:
+    if override:
+        return Path(override)
+    if cfg.output.dir:
+        return Path(cfg.output.dir)
+    return Path("out") / cfg.shot.name
+
+
+def parse_frames(text: str | None, cfg: ShotConfig) -> list[int]:
+    if not text:
+        return list(cfg.frames)
+    try:
+        if "-" in text.strip("-"):
+            a, b = text.split("-", 1)
+            lo, hi = int(a), int(b)
+        else:
+            lo = hi = int(text)
+    except ValueError:
+        raise ConfigError(f"--frames '{text}' must look like 1001-1048", "--frames") from None
+    if lo > hi or lo < cfg.shot.frame_start or hi > cfg.shot.frame_end:
+        raise ConfigError(f"--frames {lo}-{hi} is outside the shot range {cfg.shot.frame_start}-{cfg.shot.frame_end}",
+                          "--frames")
+    return list(range(lo, hi + 1))
+
+
+def state_path(out: Path, shot: str, frame: int) -> Path:
+    return out / "states" / f"{shot}.{frame:04d}.npz"
+
+
+def _write_npz(path: Path, arrays: dict):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+
+
+class _Progress:
+    """A per-frame progress bar with ETA and live particle count (stderr)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.done, self.t0 = total, 0, time.perf_counter()
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+
+    def update(self, frame: int, particles: int, extra: str = ""):
+        self.done += 1
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        eta = el / self.done * (self.total - self.done)
+        width = 28
+        fill = int(width * self.done / max(self.total, 1))
+        bar = "#" * fill + "-" * (width - fill)
+        line = (f"[{bar}] {self.done}/{self.total} frame {frame} | {particles} particles | "
+                f"{1000 * el / self.done:.0f} ms/frame | ETA {eta:5.1f} s{extra}")
+        end = "\r" if self.tty and self.done < self.total else "\n"
+        print(line, end=end, file=sys.stderr, flush=True)
+        # farm-friendly progress line (OpenJD reads it from stdout)
+        if os.environ.get("OPENJD_SESSION_ID") or os.environ.get("WICK_OPENJD_PROGRESS"):
+            print(f"openjd_progress: {100.0 * self.done / max(self.total, 1):.1f}", flush=True)
+
+
+def _topologies(sim, scene):
+    cloth_topo = {}
+    if hasattr(sim.cloth, "topology"):
+        for name, (counts, idx) in sim.cloth.topology().items():
+            cloth_topo[name] = (np.asarray(counts), np.asarray(idx))
+    col_topo = {}
+    for c in scene.colliders:
+        if c.triangles is not None:
+            col_topo[c.name] = (np.full(len(c.triangles), 3, np.int32), np.asarray(c.triangles).reshape(-1))
+    return cloth_topo, col_topo
+
+
+def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: list[int] | None = None,
+             device: str | None = None, force: bool = False, resume: bool = False, progress: bool = True,
+             echo=print) -> RunResult:
+    from wick.solver.simulation import Simulation
+
+    from .scene_builder import build_scene
+
+    t_start = time.perf_counter()
+    frames = list(frames) if frames else list(cfg.frames)
+    out = output_dir(cfg, out_dir)
+    dev = resolve_device(device or cfg.shot.device)
+
+    # 1. everything that can fail on bad input happens before any output is touched
+    scene = build_scene(cfg)
+    resolved = resolved_yaml(cfg)
+    prev_cfg = out / "resolved_config.yaml"
+    if prev_cfg.exists() and not force:
+        if prev_cfg.read_text() != resolved and not resume:
+            raise ConfigError(f"output folder {out} holds results of a different config; "
+                              "pass --force to overwrite or choose another --out", str(prev_cfg))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(prev_cfg, resolved)
+
+    sim = Simulation(scene, dev)
+    shot = cfg.shot.name
+    cloth_topo, col_topo = _topologies(sim, scene)
+    writer = None
+    if cfg.output.usd:
+        from wick.io.usd_out import UsdCacheWriter
+
+        writer = UsdCacheWriter(out, shot, cfg.shot.fps, cfg.shot.frame_start, cfg.shot.frame_end,
+                                cfg.world.meters_per_unit, cfg.world.up_axis, cloth_topo, col_topo)
+        writer.write_static()
+    _write_meta(out, cfg, cloth_topo, col_topo, scene)
+
+    ledger_rows, timing_rows = [], []
+    prog = _Progress(len(frames), progress)
+    wanted = set(frames)
+    last = max(frames)
+    sim.prime()
+    frame = cfg.shot.frame_start
+    sim_ms = []
+    state = None
+    while frame <= last:
+        t0 = time.perf_counter()
+        if frame > cfg.shot.frame_start:
+            sim.step_frame()
+        t_sim = time.perf_counter()
+        if frame in wanted:
+            state = sim.frame_state()
+            if writer is not None:
+                writer.write_frame(frame, state)
+            if cfg.output.states:
+                _write_npz(state_path(out, shot, frame), state)
+            led = sim.ledger()
+            ledger_rows.append({"frame": frame, "time": float(sim.time), **led})
+            timing_rows.append({"frame": frame, "simulate_ms": 1000 * (t_sim - t0),
+                                "output_ms": 1000 * (time.perf_counter() - t_sim)})
+            sim_ms.append(1000 * (time.perf_counter() - t0))
+            prog.update(frame, int(len(state.get("liquid_x", ()))))
+        frame += 1
+
+    _write_csv(out / "ledger.csv", ledger_rows)
+    _write_csv(out / "timings.csv", timing_rows)
+    root = None
+    if writer is not None:
+        done = sorted(f for f in cfg.frames if (out / "usd" / "frames" / f"{shot}.{f:04d}.usd").exists())
+        root = writer.write_root(done)
+    _maybe_export_volumes(cfg, out, frames, echo)
+    led = sim.ledger()
+    res = RunResult(out_dir=out, root_usd=root, frames_written=frames,
+                    particles=int(len(state.get("liquid_x", ()))) if state else 0,
+                    ms_per_frame=float(np.mean(sim_ms)) if sim_ms else 0.0, ledger=led, device=dev)
+    res.wall_s = time.perf_counter() - t_start
+    return res
+
+
+def _maybe_export_volumes(cfg, out, frames, echo):
+    if cfg.output.vdb.enabled is False or not cfg.output.states:
+        return
+    try:
+        from . import export_volumes as ev
+    except ImportError:
+        return
+    if not ev.have_openvdb():
+        if cfg.output.vdb.enabled is True:
+            raise RuntimeError("output.vdb.enabled is true but OpenVDB (python3-openvdb) is not installed")
+        echo("wick: OpenVDB not installed here; run `wick export-volumes` on a machine with it")
+        return
+    ev.export_volumes(out, frames=(min(frames), max(frames)), vdb_cfg=cfg.output.vdb)
+
+
+def _write_meta(out: Path, cfg: ShotConfig, cloth_topo: dict, col_topo: dict, scene):
+    meta = {
+        "shot": cfg.shot.name, "fps": cfg.shot.fps, "frames": [cfg.shot.frame_start, cfg.shot.frame_end],
+        "meters_per_unit": cfg.world.meters_per_unit, "up_axis": cfg.world.up_axis,
+        "cloth_topology": {n: {"faceVertexCounts": np.asarray(c).tolist(), "faceVertexIndices": np.asarray(i).tolist()}
+                           for n, (c, i) in cloth_topo.items()},
+        "colliders": {n: {"faceVertexCounts": np.asarray(c).tolist(), "faceVertexIndices": np.asarray(i).tolist()}
+                      for n, (c, i) in col_topo.items()},
+        "s_max": cfg.porous.s_max, "particle_radius": cfg.liquid.particle_radius,
+        "vdb": cfg.output.vdb.model_dump(mode="json"),
+    }
+    (out / "states").mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "states" / "meta.json", json.dumps(meta))
+
+
+def _write_csv(path: Path, rows: list[dict]):
+    if not rows:
+        return
+    keys = list(rows[0].keys())
+    for r in rows[1:]:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+    buf = _pyio.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(path, buf.getvalue())
