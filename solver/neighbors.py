@@ -1,0 +1,225 @@
+"""Device-side, count-aware uniform grid for fixed-radius neighbour search.
+
+A particle at x lies in cell c = floor(x / cell_size) (cell_size = the largest support radius
+h_max); the cell coordinates are hashed into a power-of-two table, particles are sorted by
+hash with `wp.utils.radix_sort_pairs` and each table slot gets its [start, end) range in the
+sorted order. A query visits the 27 cells around the query point; because two cells can share
+a hash slot, every candidate's own cell is compared with the visited cell so no particle is
+seen twice.
+
+The active count lives on the device (`count` int32[1]): particles with index >= count[0]
+get the sentinel key (the table size) and sort to the end, so building never needs a host
+round trip (the sort always runs over the full capacity).
+
+`build_neighbor_list` writes explicit neighbour lists (at most `max_neighbors` per particle),
+used by every DFSPH kernel of one step. Pairs use the symmetric support
+h_ij = (h_i + h_j) / 2 (Adams et al. 2007) and are neighbours when |x_i - x_j| < h_ij.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+__all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash",
+           "build_neighbor_list"]
+
+
+@wp.struct
+class GridView:
+    """What a kernel needs to query a built grid."""
+
+    cell_start: wp.array(dtype=wp.int32)
+    """First sorted slot of each hash bucket, int32[table_size]."""
+    cell_end: wp.array(dtype=wp.int32)
+    """One past the last sorted slot of each hash bucket, int32[table_size]."""
+    sorted_index: wp.array(dtype=wp.int32)
+    """Particle index at each sorted slot, int32[2 capacity] (first `capacity` used)."""
+    inv_cell_size: float
+    """1 / cell size [1/m]."""
+    mask: int
+    """table_size - 1 (table size is a power of two)."""
+
+
+@wp.func
+def grid_cell(x: wp.vec3, inv_cell_size: float):
+    return wp.vec3i(int(wp.floor(x[0] * inv_cell_size)),
+                    int(wp.floor(x[1] * inv_cell_size)),
+                    int(wp.floor(x[2] * inv_cell_size)))
+
+
+@wp.func
+def grid_hash(c: wp.vec3i, mask: int):
+    h = (wp.uint32(c[0]) * wp.uint32(73856093)) ^ (wp.uint32(c[1]) * wp.uint32(19349663)) ^ (
+        wp.uint32(c[2]) * wp.uint32(83492791))
+    return int(h & wp.uint32(mask))
+
+
+@wp.kernel
+def _compute_keys(
+    x: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
+    inv_cell_size: float,
+    mask: int,
+    sentinel: int,
+    keys: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    if tid < count[0]:
+        keys[tid] = grid_hash(grid_cell(x[tid], inv_cell_size), mask)
+    else:
+        keys[tid] = sentinel
+    values[tid] = tid
+
+
+@wp.kernel
+def _clear_cells(cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32)):
+    tid = wp.tid()
+    cell_start[tid] = 0
+    cell_end[tid] = 0
+
+
+@wp.kernel
+def _find_cell_bounds(
+    keys: wp.array(dtype=wp.int32),
+    n: int,
+    sentinel: int,
+    cell_start: wp.array(dtype=wp.int32),
+    cell_end: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    k = keys[i]
+    if k == sentinel:
+        return
+    if i == 0:
+        cell_start[k] = i
+    elif keys[i - 1] != k:
+        cell_start[k] = i
+    if i == n - 1:
+        cell_end[k] = i + 1
+    elif keys[i + 1] != k:
+        cell_end[k] = i + 1
+
+
+class UniformGrid:
+    """Hashed uniform grid over up to `capacity` points (active ones: index < count[0])."""
+
+    def __init__(self, capacity: int, cell_size: float, device=None, table_size: int | None = None):
+        self.device = wp.get_device(device)
+        self.capacity = int(max(1, capacity))
+        """Maximum number of points [count]."""
+        self.cell_size = float(cell_size)
+        """Cell edge length = largest support radius [m]."""
+        if table_size is None:
+            table_size = 1 << int(np.ceil(np.log2(max(64, 2 * self.capacity))))
+        if table_size & (table_size - 1):
+            raise ValueError("UniformGrid: table_size must be a power of two")
+        self.table_size = int(table_size)
+        """Number of hash buckets (power of two) [count]."""
+        d = self.device
+        self.keys = wp.zeros(2 * self.capacity, dtype=wp.int32, device=d)
+        """Hash key of each sorted slot, int32[2 capacity] (radix sort scratch included)."""
+        self.sorted_index = wp.zeros(2 * self.capacity, dtype=wp.int32, device=d)
+        """Point index of each sorted slot, int32[2 capacity]: the sorted order by cell (use it
+        to reorder per-particle data for memory coherence)."""
+        self.cell_start = wp.zeros(self.table_size, dtype=wp.int32, device=d)
+        """First sorted slot of each bucket, int32[table_size]."""
+        self.cell_end = wp.zeros(self.table_size, dtype=wp.int32, device=d)
+        """One past the last sorted slot of each bucket, int32[table_size]."""
+        self._end_bit = int(np.ceil(np.log2(self.table_size + 1))) + 1
+
+    @property
+    def view(self) -> GridView:
+        g = GridView()
+        g.cell_start = self.cell_start
+        g.cell_end = self.cell_end
+        g.sorted_index = self.sorted_index
+        g.inv_cell_size = 1.0 / self.cell_size
+        g.mask = self.table_size - 1
+        return g
+
+    def build(self, x: wp.array, count: wp.array):
+        """Sort points x (vec3, length >= capacity) with active count count[0] (device)."""
+        d = self.device
+        n = self.capacity
+        wp.launch(_compute_keys, dim=n,
+                  inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1, self.table_size],
+                  outputs=[self.keys, self.sorted_index], device=d)
+        wp.utils.radix_sort_pairs(self.keys, self.sorted_index, n, 0, self._end_bit)
+        wp.launch(_clear_cells, dim=self.table_size, inputs=[self.cell_start, self.cell_end], device=d)
+        wp.launch(_find_cell_bounds, dim=n,
+                  inputs=[self.keys, n, self.table_size], outputs=[self.cell_start, self.cell_end],
+                  device=d)
+
+
+@wp.kernel
+def build_neighbor_list(
+    qx: wp.array(dtype=wp.vec3),
+    qh: wp.array(dtype=wp.float32),
+    qcount: wp.array(dtype=wp.int32),
+    grid: GridView,
+    px: wp.array(dtype=wp.vec3),
+    ph: wp.array(dtype=wp.float32),
+    exclude_self: int,
+    max_neighbors: int,
+    out_count: wp.array(dtype=wp.int32),
+    out_list: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """For each query point i < qcount[0]: the grid points j with |x_i - x_j| < (h_i + h_j) / 2.
+
+    Writes out_count[i] (capped at max_neighbors) and out_list[i * max_neighbors + k];
+    overflow[0] receives the largest uncapped count seen (atomic max)."""
+    i = wp.tid()
+    if i >= qcount[0]:
+        return
+    xi = qx[i]
+    hi = qh[i]
+    c = grid_cell(xi, grid.inv_cell_size)
+    n = int(0)
+    base = i * max_neighbors
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, grid.mask)
+                for s in range(grid.cell_start[b], grid.cell_end[b]):
+                    j = grid.sorted_index[s]
+                    if exclude_self != 0 and j == i:
+                        continue
+                    xj = px[j]
+                    cj = grid_cell(xj, grid.inv_cell_size)
+                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                        continue  # another cell sharing this hash bucket
+                    hij = 0.5 * (hi + ph[j])
+                    if wp.length_sq(xi - xj) < hij * hij:
+                        if n < max_neighbors:
+                            out_list[base + n] = j
+                        n += 1
+    if n > max_neighbors:
+        wp.atomic_max(overflow, 0, n)
+    out_count[i] = wp.min(n, max_neighbors)
+
+
+class NeighborList:
+    """Capped neighbour lists of `capacity` query points against one `UniformGrid`."""
+
+    def __init__(self, capacity: int, max_neighbors: int, device=None):
+        self.device = wp.get_device(device)
+        self.capacity = int(max(1, capacity))
+        self.max_neighbors = int(max_neighbors)
+        """Cap per query point [count]."""
+        self.count = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
+        """Neighbours of each query point, int32[capacity]."""
+        self.list = wp.zeros(self.capacity * self.max_neighbors, dtype=wp.int32, device=self.device)
+        """Neighbour indices, int32[capacity * max_neighbors] (row i at i * max_neighbors)."""
+        self.overflow = wp.zeros(1, dtype=wp.int32, device=self.device)
+        """Largest uncapped neighbour count seen when a row overflowed (0 = none), int32[1]."""
+
+    def build(self, qx, qh, qcount, grid: UniformGrid, px, ph, exclude_self: bool):
+        """Fill the lists: query points (qx, qh, qcount) against the grid's points (px, ph)."""
+        wp.launch(build_neighbor_list, dim=self.capacity,
+                  inputs=[qx, qh, qcount, grid.view, px, ph, 1 if exclude_self else 0,
+                          self.max_neighbors],
+                  outputs=[self.count, self.list, self.overflow], device=self.device)

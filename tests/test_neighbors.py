@@ -1,0 +1,98 @@
+"""Uniform-grid neighbour search vs brute force (numpy) and vs wp.HashGrid."""
+
+import os
+
+import numpy as np
+import pytest
+import warp as wp
+
+from wick.solver.neighbors import NeighborList, UniformGrid
+
+DEVICE = os.environ.get("WICK_TEST_DEVICE", "cpu")
+
+
+def _brute(x, h, qx, qh, exclude_self):
+    d2 = ((qx[:, None, :].astype(np.float64) - x[None, :, :]) ** 2).sum(-1)
+    hij = 0.5 * (qh[:, None] + h[None, :])
+    m = d2 < hij * hij
+    if exclude_self:
+        np.fill_diagonal(m, False)
+    return [set(np.nonzero(row)[0].tolist()) for row in m]
+
+
+def _lists(nl, n):
+    cnt = nl.count.numpy()[:n]
+    lst = nl.list.numpy().reshape(-1, nl.max_neighbors)
+    return [set(lst[i, :cnt[i]].tolist()) for i in range(n)]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_grid_matches_brute_force_mixed_radii(seed):
+    rng = np.random.default_rng(seed)
+    cap = 700
+    n_active = 523  # fewer than capacity: the count lives on the device
+    x = rng.uniform(-0.3, 0.25, size=(cap, 3)).astype(np.float32)
+    h = rng.uniform(0.04, 0.1, size=cap).astype(np.float32)  # mixed supports
+    d = wp.get_device(DEVICE)
+    xd = wp.array(x, dtype=wp.vec3, device=d)
+    hd = wp.array(h, dtype=wp.float32, device=d)
+    cnt = wp.array([n_active], dtype=wp.int32, device=d)
+    # small table -> many hash collisions, which must not duplicate neighbours
+    grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=64)
+    grid.build(xd, cnt)
+    nl = NeighborList(cap, 256, device=d)
+    nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
+    got = _lists(nl, n_active)
+    ref = _brute(x[:n_active], h[:n_active], x[:n_active], h[:n_active], True)
+    assert nl.overflow.numpy()[0] == 0
+    assert got == ref
+    # rows never contain duplicates
+    cnt_np = nl.count.numpy()[:n_active]
+    assert all(len(got[i]) == cnt_np[i] for i in range(n_active))
+    # inactive points (index >= count) are never neighbours
+    assert all(max(s, default=0) < n_active for s in got)
+
+
+def test_grid_other_set_and_hashgrid():
+    """Query points against a second point set (the boundary case) + wp.HashGrid agreement."""
+    rng = np.random.default_rng(3)
+    nq, npnt = 300, 900
+    qx = rng.uniform(0.0, 0.5, size=(nq, 3)).astype(np.float32)
+    px = rng.uniform(-0.1, 0.6, size=(npnt, 3)).astype(np.float32)
+    hval = 0.1
+    d = wp.get_device(DEVICE)
+    qxd = wp.array(qx, dtype=wp.vec3, device=d)
+    pxd = wp.array(px, dtype=wp.vec3, device=d)
+    qhd = wp.full(nq, hval, dtype=wp.float32, device=d)
+    phd = wp.full(npnt, hval, dtype=wp.float32, device=d)
+    grid = UniformGrid(npnt, cell_size=hval, device=d)
+    grid.build(pxd, wp.array([npnt], dtype=wp.int32, device=d))
+    nl = NeighborList(nq, 128, device=d)
+    nl.build(qxd, qhd, wp.array([nq], dtype=wp.int32, device=d), grid, pxd, phd, exclude_self=False)
+    got = _lists(nl, nq)
+    ref = _brute(px, np.full(npnt, hval), qx, np.full(nq, hval), False)
+    assert got == ref
+
+    # wp.HashGrid reference (its query returns candidates; filter by distance)
+    hg = wp.HashGrid(32, 32, 32, device=d)
+    hg.build(pxd, hval)
+
+    @wp.kernel
+    def hq(grid: wp.uint64, qx: wp.array(dtype=wp.vec3), px: wp.array(dtype=wp.vec3), r: float,
+           out: wp.array2d(dtype=wp.int32), cnt: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        q = wp.hash_grid_query(grid, qx[i], r)
+        n = int(0)
+        for j in q:
+            if wp.length(px[j] - qx[i]) < r:
+                out[i, n] = j
+                n += 1
+        cnt[i] = n
+
+    out = wp.zeros((nq, 128), dtype=wp.int32, device=d)
+    hc = wp.zeros(nq, dtype=wp.int32, device=d)
+    wp.launch(hq, dim=nq, inputs=[hg.id, qxd, pxd, hval], outputs=[out, hc], device=d)
+    o, c = out.numpy(), hc.numpy()
+    ref_hg = [set(o[i, :c[i]].tolist()) for i in range(nq)]
+    assert got == ref_hg
+    assert sum(len(s) for s in got) > 5 * nq  # the test is not vacuous
