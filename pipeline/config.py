@@ -594,3 +594,68 @@ def base_dir(cfg: ShotConfig) -> Path:
 def resolved_yaml(cfg: ShotConfig) -> str:
     """The fully layered config as YAML (written beside the outputs)."""
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def schema_markdown() -> str:
+    """Reference tables of every config key (unit, default, bounds), generated from the schema."""
+    import typing
+
+    lines = []
+
+    def fmt_default(f):
+        from pydantic_core import PydanticUndefined
+
+        if f.default is PydanticUndefined and f.default_factory is None:
+            return "**required**"
+        if f.default_factory is not None:
+            try:
+                v = f.default_factory()
+            except TypeError:
+                return ""
+            if isinstance(v, BaseModel):
+                return "(section)"
+            return f"`{v!r}`"
+        return f"`{f.default!r}`" if f.default is not None else "`null`"
+
+    def bounds(f):
+        out = []
+        for m in f.metadata:
+            for attr, sym in (("gt", ">"), ("ge", "≥"), ("lt", "<"), ("le", "≤")):
+                v = getattr(m, attr, None)
+                if v is not None:
+                    out.append(f"{sym} {v}")
+            if getattr(m, "pattern", None):
+                out.append(f"matches `{m.pattern}`".replace("|", "\\|"))
+        return ", ".join(out)
+
+    def table(title, model, prefix):
+        lines.append(f"\n### `{prefix}`" + (f" — {title}" if title else "") + "\n")
+        lines.append("| key | default | bounds | description |")
+        lines.append("|---|---|---|---|")
+        nested = []
+        for name, f in model.model_fields.items():
+            ann = f.annotation
+            inner = [a for a in typing.get_args(ann) if isinstance(a, type) and issubclass(a, BaseModel)]
+            if isinstance(ann, type) and issubclass(ann, BaseModel):
+                nested.append((name, ann))
+            elif inner and typing.get_origin(ann) is Union:
+                nested.append((name, inner[0]))
+            desc = (f.description or "").replace("|", "\\|")
+            lines.append(f"| `{name}` | {fmt_default(f)} | {bounds(f)} | {desc} |")
+        for name, sub in nested:
+            table("", sub, f"{prefix}.{name}")
+
+    for sec, model in ShotConfig.model_fields.items():
+        ann = model.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            table("", ann, sec)
+    lines.append("\n### `sources[]` — one of\n")
+    for m in (BoxSourceCfg, SphereSourceCfg, NozzleSourceCfg):
+        table(f"type: {m.model_fields['type'].annotation.__args__[0]}", m, "sources[]")
+    lines.append("\n### `colliders[]` — one of\n")
+    for m in (PlaneColliderCfg, BoxColliderCfg, SphereColliderCfg, UsdColliderCfg):
+        table(f"type: {m.model_fields['type'].annotation.__args__[0]}", m, "colliders[]")
+    table("", ClothCfg, "cloths[]")
+    for name, m in (("grid", GridClothCfg), ("usd", UsdRef), ("material", MaterialCfg), ("pins", PinsCfg)):
+        table("", m, f"cloths[].{name}")
+    return "\n".join(lines) + "\n"
