@@ -80,20 +80,21 @@ def _sidecar(npz: Path) -> Path:
     return npz.with_suffix(".json")
 
 
-def _canonical(obj: Any) -> Any:
-    """JSON-able canonical form (sorted dict keys, tuples as lists, numpy as python)."""
+def _canonical(obj: Any, sort: bool = True) -> Any:
+    """JSON-able form (tuples as lists, numpy as python; dict keys sorted if ``sort``)."""
     if isinstance(obj, dict):
-        return {str(k): _canonical(obj[k]) for k in sorted(obj, key=str)}
+        keys = sorted(obj, key=str) if sort else list(obj)
+        return {str(k): _canonical(obj[k], sort) for k in keys}
     if isinstance(obj, (list, tuple)):
-        return [_canonical(v) for v in obj]
+        return [_canonical(v, sort) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _canonical(obj.tolist())
+        return _canonical(obj.tolist(), sort)
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, Path):
         return str(obj)
     if hasattr(obj, "model_dump"):  # pydantic models
-        return _canonical(obj.model_dump(mode="json"))
+        return _canonical(obj.model_dump(mode="json"), sort)
     return obj
 
 
@@ -128,7 +129,7 @@ def _encode_state(state: dict, meta: dict) -> bytes:
         if a.dtype == object:
             raise TypeError(f"checkpoint state {k!r} has dtype object (not storable without pickle)")
         arrays[k] = a
-    arrays[_META_KEY] = np.frombuffer(json.dumps(_canonical(meta), sort_keys=True).encode(), dtype=np.uint8)
+    arrays[_META_KEY] = np.frombuffer(json.dumps(_canonical(meta, sort=False)).encode(), dtype=np.uint8)
     buf = _pyio.BytesIO()
     np.savez(buf, **arrays)  # uncompressed: fast, and bitwise round trip
     return buf.getvalue()
@@ -161,9 +162,9 @@ def write_checkpoint(ckpt_dir: PathLike, frame: int, state: dict, meta: Optional
         "file": path.name,
         "size": len(data),
         "sha256": hashlib.sha256(data).hexdigest(),
-        "meta": _canonical(meta),
+        "meta": _canonical(meta, sort=False),
     }
-    atomic_write_bytes(side, (json.dumps(sidecar, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(side, (json.dumps(sidecar, indent=2) + "\n").encode())
     if keep is not None and keep > 0:
         prune_checkpoints(ckpt_dir, keep)
     return path
@@ -235,16 +236,19 @@ def load_checkpoint(path: PathLike, verify: bool = True) -> tuple[int, dict, dic
     return frame, state, meta
 
 
-def load_latest_valid(ckpt_dir: PathLike, config_hash: Optional[str] = None
-                      ) -> Optional[tuple[int, dict, dict]]:
+def load_latest_valid(ckpt_dir: PathLike, config_hash: Optional[str] = None,
+                      max_frame: Optional[int] = None) -> Optional[tuple[int, dict, dict]]:
     """Newest checkpoint that verifies and loads: ``(frame, state, meta)``, or None.
 
     A truncated, corrupted or incomplete newer checkpoint is skipped with a
     :class:`CheckpointWarning` (and a log line) naming the file, and the previous one is
     tried. If ``config_hash`` is given, checkpoints whose ``meta["config_hash"]`` differs are
-    skipped the same way (they belong to another config).
+    skipped the same way (they belong to another config). Checkpoints of frames above
+    ``max_frame`` are not considered (silently).
     """
     for frame, path in reversed(list_checkpoints(ckpt_dir)):
+        if max_frame is not None and frame > max_frame:
+            continue
         try:
             f, state, meta = load_checkpoint(path)
         except CheckpointError as e:

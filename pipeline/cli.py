@@ -61,7 +61,14 @@ def _cmd_run(args) -> int:
                    resume=getattr(args, "resume", False), progress=not args.quiet)
     led = res.ledger
     print(f"wick: shot '{cfg.shot.name}' {res.status} on {res.device}")
-    print(f"  frames      {len(res.frames_written)} ({min(res.frames_written)}-{max(res.frames_written)})")
+    if res.frames_written:
+        print(f"  frames      {len(res.frames_written)} ({min(res.frames_written)}-{max(res.frames_written)})")
+    if res.frames_skipped:
+        print(f"  skipped     {len(res.frames_skipped)} frames already complete (--force recomputes)")
+    if res.resumed_from is not None:
+        print(f"  resumed     after checkpoint frame {res.resumed_from}")
+    if res.status == "resumable":
+        print(f"  status      resumable: checkpoint {res.checkpoint}; re-run with --resume")
     print(f"  particles   {res.particles}")
     print(f"  ms/frame    {res.ms_per_frame:.1f} (wall {res.wall_s:.1f} s)")
     if led:
@@ -134,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override shot.device")
     p.add_argument("--out", help="output folder (default: output.dir or out/<shot>)")
     p.add_argument("--force", action="store_true", help="overwrite outputs of a different config / recompute frames")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the newest valid checkpoint in the output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_common(p)
     p.set_defaults(func=_cmd_run)

@@ -61,6 +61,8 @@ __all__ = [
     "write_status",
     "parse_frame_chunk",
     "wedge_dirname",
+    "ShotCheckpoints",
+    "sim_config_hash",
 ]
 
 TEMPLATE_VERSION = "jobtemplate-2023-09"
@@ -522,6 +524,104 @@ class GracefulStop:
         return False
 
 
+# ======================================================================================
+# Checkpoints and resume (used by pipeline.runner.run_shot)
+# ======================================================================================
+SIM_HASH_EXCLUDE = ("output", "shot.frame_end", "shot.device", "shot.name")
+"""Config keys that do not change the simulated states: a checkpoint written under one value
+resumes under another (extend a shot, change outputs, resume a CPU checkpoint on a GPU)."""
+
+
+def sim_config_hash(cfg_or_dict) -> str:
+    """SHA-256 of the config without :data:`SIM_HASH_EXCLUDE` (checkpoint compatibility)."""
+    from wick.io.checkpoint import config_hash
+
+    return config_hash(cfg_or_dict, exclude=SIM_HASH_EXCLUDE)
+
+
+class ShotCheckpoints:
+    """The checkpoint / resume / skip policy of one ``run_shot`` call.
+
+    * checkpoints every ``output.checkpoint_every`` frames (0 = off), at the last frame of a
+      run and on SIGTERM, into ``<out>/checkpoints/``, keeping ``output.keep_checkpoints``;
+    * ``resume`` (and any re-run without ``force`` whose previous config simulates the same
+      thing) starts from the newest valid checkpoint before the first frame still to write;
+    * frames whose outputs all exist are not written again unless ``force``.
+    """
+
+    def __init__(self, cfg, out: Path, resume: bool = False, force: bool = False):
+        from .config import ConfigError
+
+        self.cfg, self.out = cfg, Path(out)
+        self.dir = self.out / "checkpoints"
+        self.every = int(cfg.output.checkpoint_every)
+        self.keep = int(cfg.output.keep_checkpoints)
+        self.hash = sim_config_hash(cfg)
+        self.force = bool(force)
+        self.resume = bool(resume)
+        prev = self.out / "resolved_config.yaml"
+        self.same_sim = False
+        if prev.exists():
+            try:
+                self.same_sim = sim_config_hash(yaml.safe_load(prev.read_text()) or {}) == self.hash
+            except yaml.YAMLError:
+                self.same_sim = False
+        if self.resume and prev.exists() and not self.same_sim and not self.force:
+            raise ConfigError(f"--resume: {self.out} was simulated with a different config "
+                              "(only output.*, shot.frame_end and shot.device may change); "
+                              "pass --force to start over", str(prev))
+        self.reuse = self.same_sim and not self.force
+        """Reuse earlier outputs and checkpoints of this folder."""
+
+    # -- frames ------------------------------------------------------------------------
+    def frame_complete(self, frame: int) -> bool:
+        """Every output of ``frame`` exists (they are written atomically, so present = whole)."""
+        shot = self.cfg.shot.name
+        paths = []
+        if self.cfg.output.usd:
+            paths.append(self.out / "usd" / "frames" / f"{shot}.{frame:04d}.usd")
+        if self.cfg.output.states:
+            paths.append(self.out / "states" / f"{shot}.{frame:04d}.npz")
+        return bool(paths) and all(p.exists() for p in paths)
+
+    def complete_frames(self, frames: Iterable[int]) -> set:
+        if not self.reuse:
+            return set()
+        return {f for f in frames if self.frame_complete(f)}
+
+    # -- checkpoints -------------------------------------------------------------------
+    def restore(self, sim, before: int) -> Optional[tuple[int, dict]]:
+        """Load the newest valid checkpoint with frame < ``before`` into ``sim``.
+
+        Returns ``(frame, meta)`` or None (start from the first frame). Only when resuming or
+        reusing the folder.
+        """
+        from wick.io.checkpoint import load_latest_valid
+
+        if not (self.resume or self.reuse) or self.force:
+            return None
+        got = load_latest_valid(self.dir, config_hash=self.hash, max_frame=before - 1)
+        if got is None:
+            return None
+        frame, state, meta = got
+        sim.load_state_dict(state)
+        return frame, meta
+
+    def due(self, frame: int, last: int) -> bool:
+        """Write a checkpoint after ``frame``? (every N frames from frame_start, and at the end)."""
+        if self.every <= 0 or frame <= self.cfg.shot.frame_start:
+            return False
+        return (frame - self.cfg.shot.frame_start) % self.every == 0 or frame == last
+
+    def save(self, sim, frame: int, **meta) -> Path:
+        """Checkpoint the state after ``frame`` (``meta`` goes into the sidecar; JSON-able)."""
+        from wick.io.checkpoint import write_checkpoint
+
+        m = {"config_hash": self.hash, "shot": self.cfg.shot.name, "time": float(sim.time)}
+        m.update(meta)
+        return write_checkpoint(self.dir, frame, sim.state_dict(), m, keep=self.keep)
+
+
 def task_simulate(bundle, output_root, wedge: int, device: Optional[str] = None) -> int:
     """Simulate one wedge into ``<output_root>/wedge_<WWWW>``, resuming from its checkpoints."""
     from .runner import run_shot
@@ -530,37 +630,55 @@ def task_simulate(bundle, output_root, wedge: int, device: Optional[str] = None)
     cfg, name = _wedge_config(b, manifest, int(wedge))
     out = Path(output_root) / name
     print(f"openjd_status: wedge {wedge} -> {out}", flush=True)
-    result = run_shot(cfg, out, device=device, resume=True)
-    return int(result) if isinstance(result, int) else 0
+    os.environ["WICK_OPENJD_PROGRESS"] = "1"  # the runner prints openjd_progress: lines
+    res = run_shot(cfg, out, device=device, resume=True)
+    print(f"openjd_status: wedge {wedge} {getattr(res, 'status', 'done')}", flush=True)
+    return 0
 
 
 def task_export_volumes(bundle, output_root, wedge: int, frames: str) -> int:
-    """Export the volumes of frames ``frames`` (a chunk like ``1001-1010``) of one wedge."""
+    """Export the volumes of frames ``frames`` (a chunk like ``1001-1010``) of one wedge.
+
+    Only the VDB files of the chunk are written (chunks run in parallel); the USD volume and
+    lighting layers over all frames are written once by the Assemble task.
+    """
+    from .export_volumes import BadInput, export_volumes
+
     b, manifest = _load_bundle(bundle)
     cfg, name = _wedge_config(b, manifest, int(wedge))
     out = Path(output_root) / name
     frame_list = parse_frame_chunk(frames)
-    fn = _find_callable(["wick.pipeline.outputs:export_volumes", "wick.pipeline.runner:export_volumes",
-                         "wick.pipeline.cli:export_volumes"])
-    if fn is None:
-        print("openjd_status: export-volumes is not available in this wick build; nothing to do", flush=True)
-        return 0
-    fn(cfg, out, frames=frame_list)
+    done = []
+
+    def _progress(frame, _summary):
+        done.append(frame)
+        print_progress(100.0 * len(done) / len(frame_list))
+
+    try:
+        export_volumes(out, frames=frame_list, vdb_cfg=cfg.output.vdb, layers=False, progress=_progress)
+    except BadInput as e:
+        raise BundleError(f"wedge {wedge}: {e}") from None
     print_progress(100.0, f"volumes written for frames {frames}")
     return 0
 
 
 def task_assemble(bundle, output_root, wedge: int) -> int:
-    """Lighting root layer and previews of one wedge."""
+    """Lighting root layer (USD volumes over the point cache) and previews of one wedge."""
+    from .export_volumes import write_layers
+
     b, manifest = _load_bundle(bundle)
     cfg, name = _wedge_config(b, manifest, int(wedge))
     out = Path(output_root) / name
-    fn = _find_callable(["wick.pipeline.outputs:assemble", "wick.pipeline.runner:assemble",
-                         "wick.pipeline.cli:assemble"])
-    if fn is None:
-        print("openjd_status: assemble is not available in this wick build; nothing to do", flush=True)
-        return 0
-    fn(cfg, out)
+    if not (out / "states" / "meta.json").exists():
+        raise BundleError(f"wedge {wedge}: {out} has no simulation outputs (states/meta.json)")
+    paths = write_layers(out)
+    for k, p in paths.items():
+        print(f"openjd_status: {k} layer {p}", flush=True)
+    preview = _find_callable(["wick.pipeline.preview:render_previews", "wick.pipeline.preview:preview_shot"])
+    if preview is not None:
+        preview(out)
+    else:
+        print("openjd_status: previews are not available in this wick build; skipped", flush=True)
     print_progress(100.0, "assembled")
     return 0
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from .atomic import atomic_path, atomic_write_text
 from .config import ConfigError, ShotConfig, resolved_yaml
+from .farm import GracefulStop, ShotCheckpoints, write_status
 
 
 @dataclass
@@ -34,6 +35,12 @@ class RunResult:
     device: str = "cpu"
     status: str = "done"
     """done | resumable (stopped by SIGTERM after writing a checkpoint)."""
+    frames_skipped: list = field(default_factory=list)
+    """Frames already complete in the output folder (not rewritten; --force recomputes)."""
+    resumed_from: int | None = None
+    """Frame of the checkpoint the run continued from (None: from the first frame)."""
+    checkpoint: Path | None = None
+    """Last checkpoint written by this run."""
 
 
 def resolve_device(requested: str | None) -> str:
@@ -141,6 +148,7 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     scene = build_scene(cfg)
     resolved = resolved_yaml(cfg)
     prev_cfg = out / "resolved_config.yaml"
+    ckpts = ShotCheckpoints(cfg, out, resume=resume, force=force)  # reads prev_cfg: before it is rewritten
     if prev_cfg.exists() and not force:
         if prev_cfg.read_text() != resolved and not resume:
             raise ConfigError(f"output folder {out} holds results of a different config; "
@@ -164,28 +172,56 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     prog = _Progress(len(frames), progress)
     wanted = set(frames)
     last = max(frames)
-    sim.prime()
+    # Checkpoints / resume (issue 6): frames an earlier run completed are not rewritten, and the
+    # run continues from the newest valid checkpoint before the first frame still to write.
+    skipped = ckpts.complete_frames(frames)
+    todo = sorted(wanted - skipped)
     frame = cfg.shot.frame_start
+    restored = ckpts.restore(sim, before=todo[0]) if todo else None
+    if not todo:
+        echo(f"wick: all {len(frames)} frames in {out} are complete; nothing to simulate (--force recomputes)")
+        last = frame - 1
+    if restored is not None:
+        ck_frame, ck_meta = restored
+        frame = ck_frame + 1
+        ledger_rows = [r for r in ck_meta.get("ledger_rows", []) if r["frame"] <= ck_frame]
+        timing_rows = [r for r in ck_meta.get("timing_rows", []) if r["frame"] <= ck_frame]
+        prog.done = sum(1 for f in frames if f <= ck_frame)
+        echo(f"wick: resuming after checkpoint frame {ck_frame} ({ckpts.dir})")
+    else:
+        sim.prime()
+    write_status(out, "running", frame=frame, pid=os.getpid())
     sim_ms = []
     state = None
-    while frame <= last:
-        t0 = time.perf_counter()
-        if frame > cfg.shot.frame_start:
-            sim.step_frame()
-        t_sim = time.perf_counter()
-        if frame in wanted:
-            state = sim.frame_state()
-            if writer is not None:
-                writer.write_frame(frame, state)
-            if cfg.output.states:
-                _write_npz(state_path(out, shot, frame), state)
-            led = sim.ledger()
-            ledger_rows.append({"frame": frame, "time": float(sim.time), **led})
-            timing_rows.append({"frame": frame, "simulate_ms": 1000 * (t_sim - t0),
-                                "output_ms": 1000 * (time.perf_counter() - t_sim)})
-            sim_ms.append(1000 * (time.perf_counter() - t0))
-            prog.update(frame, int(len(state.get("liquid_x", ()))))
-        frame += 1
+    written = []
+    ckpt_path = None
+    stopped = False
+    with GracefulStop() as stop:
+        while frame <= last:
+            t0 = time.perf_counter()
+            if frame > cfg.shot.frame_start:
+                sim.step_frame()
+            t_sim = time.perf_counter()
+            if frame in wanted:
+                if frame not in skipped:
+                    state = sim.frame_state()
+                    if writer is not None:
+                        writer.write_frame(frame, state)
+                    if cfg.output.states:
+                        _write_npz(state_path(out, shot, frame), state)
+                    written.append(frame)
+                    timing_rows.append({"frame": frame, "simulate_ms": 1000 * (t_sim - t0),
+                                        "output_ms": 1000 * (time.perf_counter() - t_sim)})
+                led = sim.ledger()
+                ledger_rows.append({"frame": frame, "time": float(sim.time), **led})
+                sim_ms.append(1000 * (time.perf_counter() - t0))
+                prog.update(frame, int(len(state.get("liquid_x", ()))) if state else 0)
+            if ckpts.due(frame, last) or (stop.requested and frame < last):
+                ckpt_path = ckpts.save(sim, frame, ledger_rows=ledger_rows, timing_rows=timing_rows)
+            if stop.requested and frame < last:
+                stopped = True
+                break
+            frame += 1
 
     _write_csv(out / "ledger.csv", ledger_rows)
     _write_csv(out / "timings.csv", timing_rows)
@@ -193,17 +229,33 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     if writer is not None:
         done = sorted(f for f in cfg.frames if (out / "usd" / "frames" / f"{shot}.{f:04d}.usd").exists())
         root = writer.write_root(done)
-    _maybe_export_volumes(cfg, out, frames, echo)
+    if stopped:
+        write_status(out, "resumable", frame=frame, checkpoint=str(ckpt_path),
+                     resume=f"wick run <shot.yaml> --out {out} --resume")
+        echo(f"wick: stopped by signal after frame {frame}; checkpoint {ckpt_path}; "
+             f"status resumable (re-run with --resume)")
+        print(f"openjd_status: resumable after frame {frame}", flush=True)
+    else:
+        _maybe_export_volumes(cfg, out, _volume_frames(out, shot, frames, written), echo)
+        write_status(out, "complete", frame=last if todo else max(frames))
     led = sim.ledger()
-    res = RunResult(out_dir=out, root_usd=root, frames_written=frames,
+    res = RunResult(out_dir=out, root_usd=root, frames_written=written,
                     particles=int(len(state.get("liquid_x", ()))) if state else 0,
-                    ms_per_frame=float(np.mean(sim_ms)) if sim_ms else 0.0, ledger=led, device=dev)
+                    ms_per_frame=float(np.mean(sim_ms)) if sim_ms else 0.0, ledger=led, device=dev,
+                    status="resumable" if stopped else "done", frames_skipped=sorted(skipped),
+                    resumed_from=restored[0] if restored else None, checkpoint=ckpt_path)
     res.wall_s = time.perf_counter() - t_start
     return res
 
 
+def _volume_frames(out: Path, shot: str, frames: list, written: list) -> list:
+    """Frames whose volumes are due: written by this run, or complete but without a VDB yet."""
+    new = set(written)
+    return [f for f in frames if f in new or not (out / "vdb" / f"{shot}.liquid.{f:04d}.vdb").exists()]
+
+
 def _maybe_export_volumes(cfg, out, frames, echo):
-    if cfg.output.vdb.enabled is False or not cfg.output.states:
+    if cfg.output.vdb.enabled is False or not cfg.output.states or not frames:
         return
     try:
         from . import export_volumes as ev
@@ -214,7 +266,7 @@ def _maybe_export_volumes(cfg, out, frames, echo):
             raise RuntimeError("output.vdb.enabled is true but OpenVDB (python3-openvdb) is not installed")
         echo("wick: OpenVDB not installed here; run `wick export-volumes` on a machine with it")
         return
-    ev.export_volumes(out, frames=(min(frames), max(frames)), vdb_cfg=cfg.output.vdb)
+    ev.export_volumes(out, frames=list(frames), vdb_cfg=cfg.output.vdb)
 
 
 def _write_meta(out: Path, cfg: ShotConfig, cloth_topo: dict, col_topo: dict, scene):
