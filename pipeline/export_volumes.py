@@ -169,6 +169,11 @@ def _triangles(topology: Mapping) -> np.ndarray:
     return np.asarray(tris, np.int64).reshape(-1, 3)
 
 
+def _in_units(metres: float, meters_per_unit: float) -> float:
+    """A length [m] in output units, rounded to 12 significant digits (0.005 / 0.01 -> 0.5)."""
+    return float(f"{float(metres) / float(meters_per_unit):.12g}")
+
+
 def _to_output(points, meta) -> np.ndarray:
     from wick.io.frames import from_solver
 
@@ -222,7 +227,7 @@ def export_frame(out_dir, frame: int, meta: Optional[dict] = None, vdb_cfg=None)
                      voxel_size_m=settings.voxel_size)
             result["wetness"] = write_wetness_vdb(
                 vdb_path(out, shot, "wetness", frame), np.concatenate(pts), np.concatenate(tris),
-                np.concatenate(wet), settings.voxel_size / mpu, settings.band_width, meta=m,
+                np.concatenate(wet), _in_units(settings.voxel_size, mpu), settings.band_width, meta=m,
                 s_max=None if s_max is None else float(s_max))
         x = np.asarray(st["liquid_x"], np.float32).reshape(-1, 3) if "liquid_x" in st else np.zeros((0, 3), np.float32)
         if "liquid_radius" in st:
@@ -232,7 +237,7 @@ def export_frame(out_dir, frame: int, meta: Optional[dict] = None, vdb_cfg=None)
         m = dict(common, voxel_size_m=settings.liquid_voxel)
         result["liquid"] = write_liquid_vdb(
             vdb_path(out, shot, "liquid", frame), _to_output(x, meta), r / mpu,
-            settings.liquid_voxel / mpu, settings.band_width, meta=m)
+            _in_units(settings.liquid_voxel, mpu), settings.band_width, meta=m)
     return result
 
 
