@@ -631,6 +631,8 @@ def task_simulate(bundle, output_root, wedge: int, device: Optional[str] = None)
     out = Path(output_root) / name
     print(f"openjd_status: wedge {wedge} -> {out}", flush=True)
     os.environ["WICK_OPENJD_PROGRESS"] = "1"  # the runner prints openjd_progress: lines
+    # Volumes are the ExportVolumes step's job (a GPU node may lack OpenVDB; no double work).
+    cfg.output.vdb.enabled = False
     res = run_shot(cfg, out, device=device, resume=True)
     print(f"openjd_status: wedge {wedge} {getattr(res, 'status', 'done')}", flush=True)
     return 0
