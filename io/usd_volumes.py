@@ -260,8 +260,11 @@ def blender_type_problems(stage_or_path, time=None) -> List[str]:
             pts = UsdGeom.Points(prim)
             n = len(pts.GetPointsAttr().Get(t) or [])
             ids = pts.GetIdsAttr()
-            if ids.HasAuthoredValue() and str(ids.GetTypeName()) != "int64[]":
-                problems.append(f"{prim.GetPath()}.ids is {ids.GetTypeName()}, not int64[]")
+            if ids.HasAuthoredValue():
+                specs = ids.GetPropertyStack(t)
+                tn = str(specs[0].typeName) if specs else str(ids.GetTypeName())
+                if tn != "int64[]" or not isinstance(ids.Get(t), (Vt.Int64Array, type(None))):
+                    problems.append(f"{prim.GetPath()}.ids is {tn}, not int64[]")
             w = pts.GetWidthsAttr()
             if w.HasAuthoredValue():
                 nw = len(w.Get(t) or [])

@@ -124,18 +124,25 @@ def _get(obj, key, default=None):
 
 
 def resolve_vdb_settings(out_dir, vdb_cfg=None) -> VdbSettings:
-    """VDB settings: `vdb_cfg` (dict, pydantic ``VdbSection`` or VdbSettings) over
-    ``output.vdb`` of ``<out>/resolved_config.yaml`` over the defaults."""
+    """VDB settings: `vdb_cfg` (dict, pydantic ``VdbSection`` or VdbSettings; None entries
+    ignored) over ``output.vdb`` of ``<out>/resolved_config.yaml`` over the ``vdb`` entry of
+    ``states/meta.json`` over the defaults."""
     if isinstance(vdb_cfg, VdbSettings):
         return vdb_cfg
     base: dict = {}
+    meta_file = Path(out_dir) / "states" / "meta.json"
+    if meta_file.is_file():  # wick run copies output.vdb into meta.json as well
+        try:
+            base.update(json.loads(meta_file.read_text()).get("vdb") or {})
+        except (OSError, ValueError):
+            pass
     cfg_file = Path(out_dir) / "resolved_config.yaml"
     if cfg_file.is_file():
         try:
             import yaml
 
             data = yaml.safe_load(cfg_file.read_text()) or {}
-            base = dict(((data.get("output") or {}).get("vdb") or {}))
+            base.update((data.get("output") or {}).get("vdb") or {})
         except Exception as e:  # a broken config must not hide the states
             print(f"wick export-volumes: ignoring {cfg_file}: {e}", file=sys.stderr)
     vals = {}
