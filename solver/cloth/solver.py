@@ -1,4 +1,16 @@
-"""Cloth solver: all cloths of a scene in one node array (skeleton, being filled in)."""
+"""Cloth solver: every cloth of a scene in one node array.
+
+One `step(h)` (docs/architecture.md, substep item 6):
+
+1. projective dynamics, Jacobi + Chebyshev (pd_wang2015.py) with the node mass
+   m = node_solid_mass + node_liquid_mass and the coupler's `external_force`;
+2. collisions (collisions_bridson2002.py): proximity repulsion, continuous vertex-triangle and
+   edge-edge tests against the moving colliders and the cloth itself, Coulomb friction,
+   `collision.iterations` passes, then the fail-safe;
+3. v = (x_{n+1} - x_n) / h, `external_force` cleared.
+
+With zero cloths every method is a cheap no-op.
+"""
 
 from __future__ import annotations
 
@@ -6,74 +18,291 @@ import numpy as np
 import warp as wp
 
 from ..spec import SceneSpec
+from .constraints import bending_hinges, lumped_mass, nearest_pin_paths, triangle_rest_data, unique_edges
+from .pd_wang2015 import JacobiPD, apply_averaged, limit_edge_strain, limit_tethers
+
+STRAIN_LIMIT_RELAX = 1.5
+"""Over-relaxation of the averaged (Jacobi) strain-limiting corrections [-]."""
+
+
+@wp.kernel
+def _interpolate_pins(
+    times: wp.array(dtype=float),
+    targets: wp.array(dtype=wp.vec3),
+    slot_start: wp.array(dtype=wp.int32),
+    slot_cloth: wp.array(dtype=wp.int32),
+    cloth_sample_start: wp.array(dtype=wp.int32),
+    cloth_sample_count: wp.array(dtype=wp.int32),
+    cloth_pin_count: wp.array(dtype=wp.int32),
+    cloth_target_start: wp.array(dtype=wp.int32),
+    t: float,
+    out: wp.array(dtype=wp.vec3),
+):
+    """Pin target of slot p at time t: linear in time between samples, clamped at the ends."""
+    p = wp.tid()
+    c = slot_cloth[p]
+    j = p - slot_start[c]  # pin index within its cloth
+    s0 = cloth_sample_start[c]
+    ns = cloth_sample_count[c]
+    npin = cloth_pin_count[c]
+    base = cloth_target_start[c]  # targets of cloth c are stored [sample, pin] from here
+    if ns == 1 or t <= times[s0]:
+        out[p] = targets[base + j]
+        return
+    if t >= times[s0 + ns - 1]:
+        out[p] = targets[base + (ns - 1) * npin + j]
+        return
+    k = int(0)
+    for q in range(ns - 1):
+        if times[s0 + q] <= t:
+            k = q
+    ta = times[s0 + k]
+    tb = times[s0 + k + 1]
+    a = (t - ta) / wp.max(tb - ta, 1.0e-12)
+    out[p] = targets[base + k * npin + j] * (1.0 - a) + targets[base + (k + 1) * npin + j] * a
+
+
+@wp.kernel
+def _finish_step(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    inv_h: float,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    f_ext: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    v[i] = (x1[i] - x0[i]) * inv_h
+    x[i] = x1[i]
+    f_ext[i] = wp.vec3(0.0)
 
 
 class ClothSolver:
-    """Projective-dynamics cloth (Wang 2015 Jacobi + Chebyshev) with Bridson 2002 collisions."""
+    """Projective-dynamics cloth (Wang 2015 Jacobi + Chebyshev) with Bridson 2002 collisions.
+
+    Args:
+        scene: the scene spec (all `scene.cloths` are concatenated).
+        device: Warp device.
+        colliders: optional `wick.solver.colliders.ColliderSet` shared with the liquid; when
+            None the solver builds its own from `scene.colliders` and updates it in
+            `update_control`.
+    """
 
     def __init__(self, scene: SceneSpec, device=None, colliders=None):
         self.scene = scene
         self.device = wp.get_device(device)
         self.cloth_ranges = []
+        """(name, node_start, node_end, tri_start, tri_end) of every cloth."""
+        self.time = 0.0
         xs, tris, masses, vels, sats = [], [], [], [], []
+        mats_t, mats_n = [], []
+        pins = []
         n0 = t0 = 0
-        for c in scene.cloths:
+        for ci, c in enumerate(scene.cloths):
             v = np.asarray(c.vertices, np.float32).reshape(-1, 3)
             t = np.asarray(c.triangles, np.int32).reshape(-1, 3)
             self.cloth_ranges.append((c.name, n0, n0 + len(v), t0, t0 + len(t)))
             xs.append(v)
             tris.append(t + n0)
-            a = 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
-            m = np.zeros(len(v), np.float64)
-            for k in range(3):
-                np.add.at(m, t[:, k], a / 3.0)
-            masses.append((m * c.material.areal_density).astype(np.float32))
+            masses.append(lumped_mass(v, t, c.material.areal_density))
             vels.append(np.tile(np.asarray(c.initial_velocity, np.float32), (len(v), 1)))
             sats.append(np.full(len(v), c.initial_saturation, np.float32))
+            mats_t.append(np.full(len(t), ci, np.int32))
+            mats_n.append(np.full(len(v), ci, np.int32))
+            pins.append(np.asarray(c.pin_indices, np.int32).reshape(-1))
             n0 += len(v)
             t0 += len(t)
         self.node_count = n0
+        """Total number of cloth nodes N [count]."""
         self.tri_count = t0
-        N = max(n0, 0)
+        """Total number of cloth triangles T [count]."""
+        N, T = n0, t0
         d = self.device
         cat3 = lambda a: np.concatenate(a).astype(np.float32) if a else np.zeros((0, 3), np.float32)
-        self.x = wp.array(cat3(xs), dtype=wp.vec3, device=d)
+        cat1 = lambda a, dt: np.concatenate(a).astype(dt) if a else np.zeros(0, dt)
+        x_host = cat3(xs)
+        tri_host = np.concatenate(tris).astype(np.int32) if tris else np.zeros((0, 3), np.int32)
+        self.x = wp.array(x_host, dtype=wp.vec3, device=d)
         """Node positions [m], shape [N], vec3."""
         self.v = wp.array(cat3(vels), dtype=wp.vec3, device=d)
         """Node velocities [m/s], shape [N], vec3."""
-        self.tri_indices = wp.array(
-            np.concatenate(tris).reshape(-1).astype(np.int32) if tris else np.zeros(0, np.int32), dtype=wp.int32, device=d
-        )
-        """Triangle node indices, shape [3T], int32."""
-        self.node_solid_mass = wp.array(np.concatenate(masses) if masses else np.zeros(0, np.float32), dtype=wp.float32, device=d)
-        """Solid mass per node [kg], shape [N], float32."""
+        self.tri_indices = wp.array(tri_host.reshape(-1), dtype=wp.int32, device=d)
+        """Triangle node indices (global), shape [3T], int32."""
+        self.node_solid_mass = wp.array(cat1(masses, np.float32), dtype=wp.float32, device=d)
+        """Solid mass per node [kg], shape [N], float32 (areal density x area share)."""
         self.node_liquid_mass = wp.zeros(N, dtype=wp.float32, device=d)
         """Absorbed liquid mass per node [kg], shape [N], float32 (filled by the coupler)."""
         self.external_force = wp.zeros(N, dtype=wp.vec3, device=d)
-        """External force per node [N], shape [N], vec3 (added by the coupler, cleared after step)."""
-        self.node_saturation = wp.array(np.concatenate(sats) if sats else np.zeros(0, np.float32), dtype=wp.float32, device=d)
+        """External force per node [N], shape [N], vec3 (added by the coupler, cleared by step)."""
+        self.node_saturation = wp.array(cat1(sats, np.float32), dtype=wp.float32, device=d)
         """Node saturation s_n [-], shape [N], float32 (written by the coupler)."""
         self.contact_adhesion = wp.zeros(N, dtype=wp.float32, device=d)
         """Wet contact adhesion per node [N], shape [N], float32 (zero for now)."""
+        if N == 0:
+            self.pd = None
+            self.collisions = None
+            return
 
+        # ---- materials, per triangle / node ------------------------------------------------
+        mats = [c.material for c in scene.cloths]
+        tri_cloth = cat1(mats_t, np.int32)
+        node_cloth = cat1(mats_n, np.int32)
+        self.node_cloth = node_cloth
+        dm_inv, area = triangle_rest_data(x_host, tri_host)
+        self.tri_rest_area = area
+        """Rest area per triangle [m^2] (host), float32[T]."""
+        ks = np.array([m.stretch_stiffness for m in mats], np.float32)[tri_cloth] * area
+        ksh = np.array([m.shear_stiffness for m in mats], np.float32)[tri_cloth] * area
+        self.tri_dm_inv = wp.array(dm_inv, dtype=wp.mat22, device=d)
+        """Inverse rest shape D_m^{-1} [1/m], shape [T], mat22."""
+        self.tri_w_strain = wp.array(ks, dtype=float, device=d)
+        """Strain-constraint weight stretch_stiffness x rest area [N m], shape [T], float32."""
+        self.tri_w_shear = wp.array(ksh, dtype=float, device=d)
+        """Shear-constraint weight shear_stiffness x rest area [N m], shape [T], float32."""
+        self.tri_compress = wp.array(np.array([m.compress_limit for m in mats], np.float32)[tri_cloth], dtype=float, device=d)
+        """Lower singular-value limit [-], shape [T], float32."""
+        self.tri_stretch = wp.array(np.array([m.stretch_limit for m in mats], np.float32)[tri_cloth], dtype=float, device=d)
+        """Upper singular-value limit [-], shape [T], float32."""
+        hinge, K, rest, asum = bending_hinges(x_host, tri_host)
+        hinge_cloth = node_cloth[hinge[:, 0]] if len(hinge) else np.zeros(0, np.int32)
+        kb = np.array([m.bend_stiffness for m in mats], np.float32)[hinge_cloth] * 3.0 / np.maximum(asum, 1e-20)
+        kb = np.where(asum > 1e-14, kb, 0.0).astype(np.float32)
+        self.hinge = wp.array(hinge, dtype=wp.vec4i, device=d)
+        """Bending hinges (edge nodes 0, 1; opposite nodes 2, 3), shape [H], vec4i."""
+        self.hinge_K = wp.array(K, dtype=wp.vec4, device=d)
+        """Bergou 2006 isometric-bending stencil [-], shape [H], vec4."""
+        self.hinge_rest = wp.array(np.linalg.norm(rest, axis=1).astype(np.float32) if len(rest) else np.zeros(0, np.float32), dtype=float, device=d)
+        """Rest length |sum_k K_k x_k| [m], shape [H], float32 (0 for flat rest cloth)."""
+        self.hinge_w = wp.array(kb, dtype=float, device=d)
+        """Bending weight bend_stiffness x 3 / (A_0 + A_1) [N/m], shape [H], float32."""
+        # static part of the Jacobi diagonal: sum w |g_k|^2 + sum w_b K_k^2
+        g1 = dm_inv[:, 0, :].astype(np.float64)
+        g2 = dm_inv[:, 1, :].astype(np.float64)
+        g0 = -(g1 + g2)
+        wt = (ks + ksh).astype(np.float64)
+        diag = np.zeros(N)
+        for k, g in enumerate((g0, g1, g2)):
+            np.add.at(diag, tri_host[:, k], wt * np.einsum("ij,ij->i", g, g))
+        for k in range(4):
+            if len(hinge):
+                np.add.at(diag, hinge[:, k], kb.astype(np.float64) * K[:, k].astype(np.float64) ** 2)
+        self.node_diag = wp.array(diag.astype(np.float32), dtype=float, device=d)
+        """Static diagonal of the PD global matrix [N/m], shape [N], float32."""
+        self.node_damping = wp.array(np.array([m.damping for m in mats], np.float32)[node_cloth], dtype=float, device=d)
+        """Velocity damping rate [1/s], shape [N], float32."""
+        self.node_thickness = np.array([m.thickness for m in mats], np.float32)[node_cloth]
+        self.node_friction = np.array([m.friction for m in mats], np.float32)[node_cloth]
+
+        # ---- pins -------------------------------------------------------------------------
+        slot = np.full(N, -1, np.int32)
+        slot_start, slot_cloth, times, targets = [], [], [], []
+        s_start, s_count, p_count, tg_start = [], [], [], []
+        p0 = 0
+        for ci, (c, pidx) in enumerate(zip(scene.cloths, pins)):
+            name, a, b, _, _ = self.cloth_ranges[ci]
+            slot_start.append(p0)
+            p_count.append(len(pidx))
+            s_start.append(sum(s_count))
+            if len(pidx) and (pidx.min() < 0 or pidx.max() >= b - a):
+                raise ValueError(f"cloth {name}: pin index out of range [0, {b - a})")
+            slot[a + pidx] = p0 + np.arange(len(pidx), dtype=np.int32)
+            slot_cloth.append(np.full(len(pidx), ci, np.int32))
+            if c.pin_sample_times is not None and c.pin_targets is not None and len(pidx):
+                st = np.asarray(c.pin_sample_times, np.float64).reshape(-1)
+                tg = np.asarray(c.pin_targets, np.float32).reshape(len(st), len(pidx), 3)
+            else:
+                st = np.zeros(1)
+                tg = x_host[a + pidx][None]
+            tg_start.append(sum(len(q) for q in targets))
+            s_count.append(len(st))
+            times.append(st.astype(np.float32))
+            targets.append(tg.reshape(-1, 3))
+            p0 += len(pidx)
+        self.pin_count = p0
+        self.node_pin_slot = wp.array(slot, dtype=wp.int32, device=d)
+        """Pin slot of each node (-1 = free), shape [N], int32."""
+        self.pin_target = wp.array(x_host[slot >= 0][np.argsort(slot[slot >= 0])] if p0 else np.zeros((0, 3), np.float32),
+                                   dtype=wp.vec3, device=d)
+        """Current pin targets [m], shape [P], vec3 (set by update_control)."""
+        self._pin_times = wp.array(np.concatenate(times), dtype=float, device=d)
+        self._pin_samples = wp.array(np.concatenate(targets).astype(np.float32), dtype=wp.vec3, device=d)
+        self._pin_slot_start = wp.array(np.array(slot_start, np.int32), dtype=wp.int32, device=d)
+        self._pin_slot_cloth = wp.array(cat1(slot_cloth, np.int32), dtype=wp.int32, device=d)
+        self._pin_sample_start = wp.array(np.array(s_start, np.int32), dtype=wp.int32, device=d)
+        self._pin_sample_count = wp.array(np.array(s_count, np.int32), dtype=wp.int32, device=d)
+        self._pin_count = wp.array(np.array(p_count, np.int32), dtype=wp.int32, device=d)
+        self._pin_target_start = wp.array(np.array(tg_start, np.int32), dtype=wp.int32, device=d)
+        self.node_inv_mass_scale = wp.array((slot < 0).astype(np.float32), dtype=float, device=d)
+        """1 for free nodes, 0 for pinned ones (collisions do not move pins) [-], shape [N]."""
+
+        # ---- solvers ----------------------------------------------------------------------
+        p = scene.cloth
+        self.pd = JacobiPD(N, T, len(hinge), p.pd_iterations, p.chebyshev_rho, p.jacobi_omega, d)
+        self.edges = unique_edges(tri_host)
+        """Unique cloth edges (host), int32[E, 2]."""
+        ecl = node_cloth[self.edges[:, 0]]
+        self.edge_indices = wp.array(self.edges, dtype=wp.vec2i, device=d)
+        """Unique cloth edges, shape [E], vec2i."""
+        self.edge_rest = wp.array(np.linalg.norm(x_host[self.edges[:, 1]] - x_host[self.edges[:, 0]], axis=1).astype(np.float32),
+                                  dtype=float, device=d)
+        """Rest edge length [m], shape [E], float32."""
+        self.edge_compress = wp.array(np.array([m.compress_limit for m in mats], np.float32)[ecl], dtype=float, device=d)
+        self.edge_stretch = wp.array(np.array([m.stretch_limit for m in mats], np.float32)[ecl], dtype=float, device=d)
+        # long-range attachments to the nearest pin (global pin slots)
+        pin_nodes = np.nonzero(slot >= 0)[0]
+        pin_nodes = pin_nodes[np.argsort(slot[pin_nodes])]
+        src, plen = nearest_pin_paths(N, self.edges, np.linalg.norm(x_host[self.edges[:, 1]] - x_host[self.edges[:, 0]], axis=1), pin_nodes)
+        self.tether_count = int((src >= 0).sum())
+        self.node_tether_slot = wp.array(src, dtype=wp.int32, device=d)
+        """Pin slot each node is tethered to (-1 = none), shape [N], int32."""
+        self.node_tether_length = wp.array(plen * np.array([m.stretch_limit for m in mats], np.float32)[node_cloth], dtype=float, device=d)
+        """Maximum distance to the tether's pin, stretch_limit x rest path length [m], shape [N], float32."""
+        self._sl_dx = wp.zeros(N, dtype=wp.vec3, device=d)
+        self._sl_cnt = wp.zeros(N, dtype=float, device=d)
+        self.collisions = None
+        if scene.colliders or scene.collision.self_collision or scene.collision.ccd:
+            from .collisions_bridson2002 import BridsonCollisions
+
+            self.collisions = BridsonCollisions(self, scene, colliders, d)
+        self.update_control(0.0)
+
+    # ----------------------------------------------------------------------------------
     def update_control(self, t: float):
+        """Pin targets (and owned colliders) at time t [s]."""
         if self.node_count == 0:
             return
+        self.time = float(t)
+        if self.pin_count:
+            wp.launch(_interpolate_pins, dim=self.pin_count, device=self.device,
+                      inputs=[self._pin_times, self._pin_samples, self._pin_slot_start, self._pin_slot_cloth,
+                              self._pin_sample_start, self._pin_sample_count, self._pin_count,
+                              self._pin_target_start, float(t)],
+                      outputs=[self.pin_target])
+        if self.collisions is not None:
+            self.collisions.update_control(t)
 
     def step(self, dt: float):
+        """Advance the cloth by one substep dt [s]."""
         if self.node_count == 0:
             return
-        x = self.x.numpy()
-        v = self.v.numpy()
-        f = self.external_force.numpy()
-        m = self.node_solid_mass.numpy() + self.node_liquid_mass.numpy()
-        v += dt * (np.asarray(self.scene.gravity, np.float32) + f / np.maximum(m, 1e-12)[:, None])
-        x += dt * v
-        self.x.assign(x)
-        self.v.assign(v)
-        self.external_force.zero_()
+        self.pd.solve(self, dt)
+        if self.tether_count and self.scene.cloth.strain_limit_iterations > 0:
+            wp.launch(limit_tethers, dim=self.node_count, device=self.device,
+                      inputs=[self.pd.xk, self.node_tether_slot, self.node_tether_length, self.pin_target])
+        for _ in range(self.scene.cloth.strain_limit_iterations):
+            wp.launch(limit_edge_strain, dim=len(self.edges), device=self.device,
+                      inputs=[self.pd.xk, self.edge_indices, self.edge_rest, self.edge_compress, self.edge_stretch,
+                              self.node_inv_mass_scale], outputs=[self._sl_dx, self._sl_cnt])
+            wp.launch(apply_averaged, dim=self.node_count, device=self.device,
+                      inputs=[self.pd.xk, self._sl_dx, self._sl_cnt, STRAIN_LIMIT_RELAX])
+        if self.collisions is not None:
+            self.collisions.resolve(self.pd.x0, self.pd.xk, dt)
+        wp.launch(_finish_step, dim=self.node_count, device=self.device,
+                  inputs=[self.pd.x0, self.pd.xk, 1.0 / dt], outputs=[self.x, self.v, self.external_force])
 
+    # ----------------------------------------------------------------------------------
     def topology(self) -> dict:
+        """name -> (faceVertexCounts int32[T], faceVertexIndices int32[3T]) of every cloth."""
         tri = self.tri_indices.numpy().reshape(-1, 3)
         out = {}
         for name, n0, n1, t0, t1 in self.cloth_ranges:
@@ -81,36 +310,54 @@ class ClothSolver:
             out[name] = (np.full(len(t), 3, np.int32), t.reshape(-1).astype(np.int32))
         return out
 
+    @staticmethod
+    def vertex_normals(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
+        """Area-weighted unit vertex normals, float32[V, 3]."""
+        fn = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]]).astype(np.float64)
+        n = np.zeros((len(x), 3))
+        for k in range(3):
+            np.add.at(n, tri[:, k], fn)
+        ln = np.linalg.norm(n, axis=1)
+        n /= np.where(ln > 0, ln, 1.0)[:, None]
+        return n.astype(np.float32)
+
     def frame_state(self) -> dict:
+        """Host numpy arrays of every cloth: points [m], velocities [m/s], normals, wetness, adhesion."""
         if self.node_count == 0:
             return {}
         x = self.x.numpy()
         v = self.v.numpy()
         s = self.node_saturation.numpy()
         a = self.contact_adhesion.numpy()
+        tri = self.tri_indices.numpy().reshape(-1, 3)
         out = {}
         for name, n0, n1, t0, t1 in self.cloth_ranges:
             out[f"cloth_{name}_points"] = x[n0:n1].copy()
             out[f"cloth_{name}_velocities"] = v[n0:n1].copy()
-            out[f"cloth_{name}_normals"] = np.zeros((n1 - n0, 3), np.float32)
+            out[f"cloth_{name}_normals"] = self.vertex_normals(x[n0:n1], tri[t0:t1] - n0)
             out[f"cloth_{name}_wetness"] = s[n0:n1].copy()
             out[f"cloth_{name}_contact_adhesion"] = a[n0:n1].copy()
         return out
 
+    _STATE = ("x", "v", "node_liquid_mass", "node_saturation", "contact_adhesion")
+
     def state_dict(self) -> dict:
+        """Everything needed for an identical continuation (host numpy)."""
         if self.node_count == 0:
             return {}
-        return {
-            "x": self.x.numpy(),
-            "v": self.v.numpy(),
-            "node_liquid_mass": self.node_liquid_mass.numpy(),
-            "node_saturation": self.node_saturation.numpy(),
-            "contact_adhesion": self.contact_adhesion.numpy(),
-        }
+        out = {k: getattr(self, k).numpy() for k in self._STATE}
+        out["time"] = np.float64(self.time)
+        if self.collisions is not None:
+            out.update({"collisions." + k: v for k, v in self.collisions.state_dict().items()})
+        return out
 
     def load_state_dict(self, d: dict):
         if self.node_count == 0:
             return
-        for k in ("x", "v", "node_liquid_mass", "node_saturation", "contact_adhesion"):
+        for k in self._STATE:
             if k in d:
                 getattr(self, k).assign(np.asarray(d[k]))
+        if "time" in d:
+            self.update_control(float(d["time"]))
+        if self.collisions is not None:
+            self.collisions.load_state_dict({k[11:]: v for k, v in d.items() if k.startswith("collisions.")})

@@ -1,0 +1,776 @@
+"""Cloth collisions after Bridson, Fedkiw & Anderson 2002 ("Robust treatment of collisions,
+contact and friction for cloth animation").
+
+The PD solve proposes end-of-substep positions x1 from the (collision-free) start positions
+x0. `BridsonCollisions.resolve(x0, x1, h)` then, `collision.iterations` times:
+
+* refits swept bounding-volume hierarchies (`wp.Bvh` over the boxes of every triangle/edge
+  from x0 to x1, grown by the thickness) of the cloth and of the colliders (whose vertices
+  move from their previous to their current position during the substep);
+* cloth vertex vs collider triangle: continuous test (the earliest time in [0, 1] at which
+  the moving vertex is coplanar with, and within eta of, the moving triangle: the cubic of
+  Bridson 2002 sec. 6.4) then proximity repulsion within the thickness at the end positions
+  (closest point on the collider `wp.Mesh`), with Coulomb friction on the relative tangential
+  displacement (|delta_t| <= mu |delta_n|, Bridson 2002 sec. 7.2);
+* cloth vs cloth: vertex-triangle proximity (repulsion to the thickness, sec. 7.2) and
+  continuous vertex-triangle and edge-edge tests (sec. 6.4) whose response is an inelastic
+  impulse distributed with the barycentric weights and inverse masses (sec. 7.1-7.3), all
+  corrections of one pass averaged per node (Jacobi) so the pass runs in parallel;
+
+and finally runs the fail-safe (in the spirit of sec. 7.4, with reverting instead of rigid
+impact zones): while any continuous cloth-cloth collision remains in x0 -> x1, the vertices
+involved are put back to their (intersection-free) start positions, which removes their
+motion; after `FAILSAFE_PASSES` passes every cloth node is reverted. Vertices that still end
+inside a collider are projected out to the thickness. Pinned nodes never move.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .constraints import unique_edges
+
+FAILSAFE_PASSES = 8
+"""Revert passes before the whole cloth is reverted for the substep [count]."""
+CCD_ETA = 0.1
+"""Hit tolerance of the continuous tests, as a fraction of the thickness [-]."""
+CCD_TARGET = 0.5
+"""Separation restored by a continuous-collision response, fraction of the thickness [-]."""
+
+
+# --------------------------------------------------------------------------------------
+# geometry helpers
+# --------------------------------------------------------------------------------------
+@wp.func
+def closest_point_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Barycentric weights (wa, wb, wc) of the point of triangle abc closest to p (Ericson 5.1.5)."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return wp.vec3(1.0, 0.0, 0.0)
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return wp.vec3(0.0, 1.0, 0.0)
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        return wp.vec3(1.0 - v, v, 0.0)
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return wp.vec3(0.0, 0.0, 1.0)
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        return wp.vec3(1.0 - w, 0.0, w)
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return wp.vec3(0.0, 1.0 - w, w)
+    denom = 1.0 / wp.max(va + vb + vc, 1.0e-30)
+    v = vb * denom
+    w = vc * denom
+    return wp.vec3(1.0 - v - w, v, w)
+
+
+@wp.func
+def closest_segments(p1: wp.vec3, q1: wp.vec3, p2: wp.vec3, q2: wp.vec3):
+    """Parameters (s, t) in [0, 1] of the closest points p1 + s (q1 - p1), p2 + t (q2 - p2) (Ericson 5.1.9)."""
+    d1 = q1 - p1
+    d2 = q2 - p2
+    r = p1 - p2
+    a = wp.dot(d1, d1)
+    e = wp.dot(d2, d2)
+    f = wp.dot(d2, r)
+    s = float(0.0)
+    t = float(0.0)
+    eps = 1.0e-20
+    if a <= eps and e <= eps:
+        return wp.vec2(0.0, 0.0)
+    if a <= eps:
+        return wp.vec2(0.0, wp.clamp(f / e, 0.0, 1.0))
+    c = wp.dot(d1, r)
+    if e <= eps:
+        return wp.vec2(wp.clamp(-c / a, 0.0, 1.0), 0.0)
+    b = wp.dot(d1, d2)
+    den = a * e - b * b
+    if den > eps * a * e:
+        s = wp.clamp((b * f - c * e) / den, 0.0, 1.0)
+    t = (b * s + f) / e
+    if t < 0.0:
+        t = 0.0
+        s = wp.clamp(-c / a, 0.0, 1.0)
+    elif t > 1.0:
+        t = 1.0
+        s = wp.clamp((b - c) / a, 0.0, 1.0)
+    return wp.vec2(s, t)
+
+
+@wp.func
+def coplanarity_cubic(e1: wp.vec3, de1: wp.vec3, e2: wp.vec3, de2: wp.vec3, ep: wp.vec3, dep: wp.vec3):
+    """Coefficients (a, b, c, d) of f(t) = ((e1 + t de1) x (e2 + t de2)) . (ep + t dep)."""
+    c0 = wp.cross(e1, e2)
+    c1 = wp.cross(e1, de2) + wp.cross(de1, e2)
+    c2 = wp.cross(de1, de2)
+    return wp.vec4(wp.dot(c2, dep), wp.dot(c1, dep) + wp.dot(c2, ep), wp.dot(c0, dep) + wp.dot(c1, ep), wp.dot(c0, ep))
+
+
+@wp.func
+def cubic_eval(k: wp.vec4, t: float):
+    return ((k[0] * t + k[1]) * t + k[2]) * t + k[3]
+
+
+@wp.func
+def cubic_root_in(k: wp.vec4, t0: float, t1: float):
+    """A root of the cubic in [t0, t1] by bisection when the signs at the ends differ, else -1."""
+    f0 = cubic_eval(k, t0)
+    f1 = cubic_eval(k, t1)
+    if f0 == 0.0:
+        return t0
+    if f0 * f1 > 0.0:
+        return -1.0
+    a = t0
+    b = t1
+    fa = f0
+    for _ in range(40):
+        m = 0.5 * (a + b)
+        fm = cubic_eval(k, m)
+        if fa * fm <= 0.0:
+            b = m
+        else:
+            a = m
+            fa = fm
+    return b
+
+
+@wp.func
+def cubic_intervals(k: wp.vec4):
+    """Split points of [0, 1] at the cubic's critical points: (t_a, t_b) with 0 <= t_a <= t_b <= 1."""
+    # f'(t) = 3 a t^2 + 2 b t + c
+    qa = 3.0 * k[0]
+    qb = 2.0 * k[1]
+    qc = k[2]
+    ta = float(0.0)
+    tb = float(0.0)
+    if wp.abs(qa) > 1.0e-30:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc > 0.0:
+            sd = wp.sqrt(disc)
+            r1 = (-qb - sd) / (2.0 * qa)
+            r2 = (-qb + sd) / (2.0 * qa)
+            ta = wp.clamp(wp.min(r1, r2), 0.0, 1.0)
+            tb = wp.clamp(wp.max(r1, r2), 0.0, 1.0)
+    elif wp.abs(qb) > 1.0e-30:
+        ta = wp.clamp(-qc / qb, 0.0, 1.0)
+        tb = ta
+    return wp.vec2(ta, tb)
+
+
+@wp.func
+def vf_ccd(p0: wp.vec3, p1: wp.vec3, a0: wp.vec3, a1: wp.vec3, b0: wp.vec3, b1: wp.vec3, c0: wp.vec3, c1: wp.vec3, eta: float):
+    """Earliest t in [0, 1] at which point p meets triangle abc (all moving linearly), else -1."""
+    k = coplanarity_cubic(b0 - a0, (b1 - b0) - (a1 - a0), c0 - a0, (c1 - c0) - (a1 - a0), p0 - a0, (p1 - p0) - (a1 - a0))
+    sp = cubic_intervals(k)
+    result = float(-1.0)
+    for seg in range(3):
+        if result < 0.0:
+            lo = float(0.0)
+            hi = float(1.0)
+            if seg == 0:
+                hi = sp[0]
+            elif seg == 1:
+                lo = sp[0]
+                hi = sp[1]
+            else:
+                lo = sp[1]
+            if hi >= lo:
+                t = cubic_root_in(k, lo, hi)
+                if t >= 0.0:
+                    p = p0 + t * (p1 - p0)
+                    a = a0 + t * (a1 - a0)
+                    b = b0 + t * (b1 - b0)
+                    c = c0 + t * (c1 - c0)
+                    w = closest_point_triangle(p, a, b, c)
+                    q = w[0] * a + w[1] * b + w[2] * c
+                    if wp.length(p - q) <= eta:
+                        result = t
+    return result
+
+
+@wp.func
+def ee_ccd(p0: wp.vec3, p1: wp.vec3, q0: wp.vec3, q1: wp.vec3, r0: wp.vec3, r1: wp.vec3, s0: wp.vec3, s1: wp.vec3, eta: float):
+    """Earliest t in [0, 1] at which edges pq and rs meet (moving linearly), else -1."""
+    k = coplanarity_cubic(q0 - p0, (q1 - q0) - (p1 - p0), s0 - r0, (s1 - s0) - (r1 - r0), r0 - p0, (r1 - r0) - (p1 - p0))
+    sp = cubic_intervals(k)
+    result = float(-1.0)
+    for seg in range(3):
+        if result < 0.0:
+            lo = float(0.0)
+            hi = float(1.0)
+            if seg == 0:
+                hi = sp[0]
+            elif seg == 1:
+                lo = sp[0]
+                hi = sp[1]
+            else:
+                lo = sp[1]
+            if hi >= lo:
+                t = cubic_root_in(k, lo, hi)
+                if t >= 0.0:
+                    p = p0 + t * (p1 - p0)
+                    q = q0 + t * (q1 - q0)
+                    r = r0 + t * (r1 - r0)
+                    s = s0 + t * (s1 - s0)
+                    st = closest_segments(p, q, r, s)
+                    d = (p + st[0] * (q - p)) - (r + st[1] * (s - r))
+                    if wp.length(d) <= eta:
+                        result = t
+    return result
+
+
+# --------------------------------------------------------------------------------------
+# kernels
+# --------------------------------------------------------------------------------------
+@wp.kernel
+def swept_tri_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32), pad: float,
+                    lower: wp.array(dtype=wp.vec3), upper: wp.array(dtype=wp.vec3)):
+    t = wp.tid()
+    lo = wp.vec3(1.0e30)
+    hi = wp.vec3(-1.0e30)
+    for k in range(3):
+        i = tri[3 * t + k]
+        lo = wp.min(lo, wp.min(x0[i], x1[i]))
+        hi = wp.max(hi, wp.max(x0[i], x1[i]))
+    lower[t] = lo - wp.vec3(pad)
+    upper[t] = hi + wp.vec3(pad)
+
+
+@wp.kernel
+def swept_edge_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), edges: wp.array(dtype=wp.vec2i), pad: float,
+                     lower: wp.array(dtype=wp.vec3), upper: wp.array(dtype=wp.vec3)):
+    e = wp.tid()
+    a = edges[e][0]
+    b = edges[e][1]
+    lower[e] = wp.min(wp.min(x0[a], x1[a]), wp.min(x0[b], x1[b])) - wp.vec3(pad)
+    upper[e] = wp.max(wp.max(x0[a], x1[a]), wp.max(x0[b], x1[b])) + wp.vec3(pad)
+
+
+@wp.func
+def friction_delta(d_rel: wp.vec3, n: wp.vec3, push: float, mu: float):
+    """Change of the relative displacement that Coulomb friction allows: the tangential part
+    of d_rel reduced by at most mu * push (Bridson 2002 eq. 15 in displacement form)."""
+    dt = d_rel - wp.dot(d_rel, n) * n
+    lt = wp.length(dt)
+    if lt <= 1.0e-12:
+        return wp.vec3(0.0)
+    return -dt * (wp.min(lt, mu * push) / lt)
+
+
+@wp.kernel
+def collide_colliders(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    inv_mass_scale: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    col_x0: wp.array(dtype=wp.vec3),
+    col_x1: wp.array(dtype=wp.vec3),
+    col_tri: wp.array(dtype=wp.int32),
+    col_thickness: wp.array(dtype=float),
+    col_friction: wp.array(dtype=float),
+    col_bvh: wp.uint64,
+    col_mesh: wp.uint64,
+    hits: wp.array(dtype=wp.int32),
+):
+    """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1."""
+    i = wp.tid()
+    if inv_mass_scale[i] == 0.0:
+        return
+    p0 = x0[i]
+    p1 = x1[i]
+    h = thickness[i]
+    # --- continuous test against the swept collider triangles
+    lo = wp.min(p0, p1) - wp.vec3(h)
+    hi = wp.max(p0, p1) + wp.vec3(h)
+    query = wp.bvh_query_aabb(col_bvh, lo, hi)
+    f = int(0)
+    t_best = float(2.0)
+    f_best = int(-1)
+    while wp.bvh_query_next(query, f):
+        ia = col_tri[3 * f]
+        ib = col_tri[3 * f + 1]
+        ic = col_tri[3 * f + 2]
+        hh = h + col_thickness[f]
+        t = vf_ccd(p0, p1, col_x0[ia], col_x1[ia], col_x0[ib], col_x1[ib], col_x0[ic], col_x1[ic], CCD_ETA * hh)
+        if t >= 0.0 and t < t_best:
+            t_best = t
+            f_best = f
+    if f_best >= 0:
+        ia = col_tri[3 * f_best]
+        ib = col_tri[3 * f_best + 1]
+        ic = col_tri[3 * f_best + 2]
+        hh = h + col_thickness[f_best]
+        a0 = col_x0[ia]
+        b0 = col_x0[ib]
+        c0 = col_x0[ic]
+        n0 = wp.normalize(wp.cross(b0 - a0, c0 - a0))
+        w0 = closest_point_triangle(p0, a0, b0, c0)
+        side = wp.sign(wp.dot(p0 - (w0[0] * a0 + w0[1] * b0 + w0[2] * c0), n0))
+        if side == 0.0:
+            side = 1.0
+        a1 = col_x1[ia]
+        b1 = col_x1[ib]
+        c1 = col_x1[ic]
+        n1 = wp.normalize(wp.cross(b1 - a1, c1 - a1)) * side
+        tt = t_best
+        pt = p0 + tt * (p1 - p0)
+        w = closest_point_triangle(pt, a0 + tt * (a1 - a0), b0 + tt * (b1 - b0), c0 + tt * (c1 - c0))
+        q0 = w[0] * a0 + w[1] * b0 + w[2] * c0
+        q1 = w[0] * a1 + w[1] * b1 + w[2] * c1
+        sep = wp.dot(p1 - q1, n1)
+        push = hh - sep
+        if push > 0.0:
+            d_rel = (p1 - p0) - (q1 - q0)
+            mu = wp.max(friction[i], col_friction[f_best])
+            p1 = p1 + push * n1 + friction_delta(d_rel, n1, push, mu)
+        wp.atomic_add(hits, 0, 1)
+    # --- proximity (and inside) at the end positions
+    qr = wp.mesh_query_point(col_mesh, p1, 1.0e6)
+    if qr.result:
+        ia = col_tri[3 * qr.face]
+        ib = col_tri[3 * qr.face + 1]
+        ic = col_tri[3 * qr.face + 2]
+        # wp.Mesh barycentrics: point = u * v0 + v * v1 + (1 - u - v) * v2
+        bu = qr.u
+        bv = qr.v
+        bw = 1.0 - bu - bv
+        q1 = bu * col_x1[ia] + bv * col_x1[ib] + bw * col_x1[ic]
+        q0 = bu * col_x0[ia] + bv * col_x0[ib] + bw * col_x0[ic]
+        hh = h + col_thickness[qr.face]
+        d = p1 - q1
+        dist = wp.length(d)
+        n = wp.vec3(0.0)
+        if qr.sign < 0.0:
+            # inside: push out through the closest point
+            if dist > 1.0e-12:
+                n = -d / dist
+            else:
+                n = wp.normalize(wp.cross(col_x1[ib] - col_x1[ia], col_x1[ic] - col_x1[ia]))
+            dist = -dist
+        elif dist < hh:
+            if dist > 1.0e-12:
+                n = d / dist
+            else:
+                n = wp.normalize(wp.cross(col_x1[ib] - col_x1[ia], col_x1[ic] - col_x1[ia]))
+        if dist < hh:
+            push = hh - dist
+            d_rel = (p1 - p0) - (q1 - q0)
+            mu = wp.max(friction[i], col_friction[qr.face])
+            p1 = p1 + push * n + friction_delta(d_rel, n, push, mu)
+    x1[i] = p1
+
+
+@wp.func
+def inv_m(i: int, scale: wp.array(dtype=float), ms: wp.array(dtype=float), ml: wp.array(dtype=float)):
+    return scale[i] / wp.max(ms[i] + ml[i], 1.0e-12)
+
+
+@wp.kernel
+def self_vertex_triangle(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    tri_bvh: wp.uint64,
+    ccd: int,
+    respond: int,
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.int32),
+):
+    """Cloth vertex i vs cloth triangles: proximity repulsion at x1 and continuous test x0 -> x1.
+
+    respond = 1: accumulate corrections into dx / cnt; respond = 0: only flag the nodes of
+    every pair still colliding continuously (fail-safe detection)."""
+    i = wp.tid()
+    p0 = x0[i]
+    p1 = x1[i]
+    h = thickness[i]
+    lo = wp.min(p0, p1) - wp.vec3(h)
+    hi = wp.max(p0, p1) + wp.vec3(h)
+    query = wp.bvh_query_aabb(tri_bvh, lo, hi)
+    f = int(0)
+    wi = inv_m(i, inv_mass_scale, m_solid, m_liquid)
+    while wp.bvh_query_next(query, f):
+        ia = tri[3 * f]
+        ib = tri[3 * f + 1]
+        ic = tri[3 * f + 2]
+        if ia == i or ib == i or ic == i:
+            continue
+        a0 = x0[ia]
+        b0 = x0[ib]
+        c0 = x0[ic]
+        a1 = x1[ia]
+        b1 = x1[ib]
+        c1 = x1[ic]
+        hit = float(-1.0)
+        if ccd != 0:
+            hit = vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, CCD_ETA * h)
+        if respond == 0:
+            if hit >= 0.0:
+                flag[i] = 1
+                flag[ia] = 1
+                flag[ib] = 1
+                flag[ic] = 1
+                wp.atomic_add(hits, 0, 1)
+            continue
+        # side of the pair at the start of the substep
+        w0 = closest_point_triangle(p0, a0, b0, c0)
+        q0 = w0[0] * a0 + w0[1] * b0 + w0[2] * c0
+        n0 = wp.cross(b0 - a0, c0 - a0)
+        ln0 = wp.length(n0)
+        if ln0 < 1.0e-20:
+            continue
+        n0 = n0 / ln0
+        side = wp.sign(wp.dot(p0 - q0, n0))
+        if side == 0.0:
+            side = 1.0
+        w = wp.vec3(0.0)
+        n = wp.vec3(0.0)
+        target = float(0.0)
+        if hit >= 0.0:
+            pt = p0 + hit * (p1 - p0)
+            at = a0 + hit * (a1 - a0)
+            bt = b0 + hit * (b1 - b0)
+            ct = c0 + hit * (c1 - c0)
+            w = closest_point_triangle(pt, at, bt, ct)
+            n = wp.normalize(wp.cross(bt - at, ct - at)) * side
+            target = CCD_TARGET * h
+            wp.atomic_add(hits, 0, 1)
+        else:
+            # proximity at the end positions, only for a pair that stays on its side
+            w = closest_point_triangle(p1, a1, b1, c1)
+            q1 = w[0] * a1 + w[1] * b1 + w[2] * c1
+            d = p1 - q1
+            dist = wp.length(d)
+            if dist >= h or dist < 1.0e-12:
+                continue
+            n = d / dist
+            n1 = wp.cross(b1 - a1, c1 - a1)
+            if wp.dot(n1, n0) <= 0.0 or wp.dot(n, n0) * side <= 0.0:
+                continue
+            target = h
+        q1 = w[0] * a1 + w[1] * b1 + w[2] * c1
+        sep = wp.dot(p1 - q1, n)
+        c = target - sep
+        if c <= 0.0:
+            continue
+        wa = inv_m(ia, inv_mass_scale, m_solid, m_liquid)
+        wb = inv_m(ib, inv_mass_scale, m_solid, m_liquid)
+        wc = inv_m(ic, inv_mass_scale, m_solid, m_liquid)
+        den = wi + w[0] * w[0] * wa + w[1] * w[1] * wb + w[2] * w[2] * wc
+        if den <= 0.0:
+            continue
+        q0b = w[0] * a0 + w[1] * b0 + w[2] * c0
+        d_rel = (p1 - p0) - (q1 - q0b)
+        corr = c * n + friction_delta(d_rel, n, c, friction[i])
+        imp = corr / den
+        wp.atomic_add(dx, i, imp * wi)
+        wp.atomic_add(cnt, i, 1.0)
+        wp.atomic_sub(dx, ia, imp * (w[0] * wa))
+        wp.atomic_sub(dx, ib, imp * (w[1] * wb))
+        wp.atomic_sub(dx, ic, imp * (w[2] * wc))
+        wp.atomic_add(cnt, ia, 1.0)
+        wp.atomic_add(cnt, ib, 1.0)
+        wp.atomic_add(cnt, ic, 1.0)
+
+
+@wp.kernel
+def self_edge_edge(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    edge_bvh: wp.uint64,
+    respond: int,
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.int32),
+):
+    """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node)."""
+    e = wp.tid()
+    ia = edges[e][0]
+    ib = edges[e][1]
+    p0 = x0[ia]
+    p1 = x1[ia]
+    q0 = x0[ib]
+    q1 = x1[ib]
+    h = wp.max(thickness[ia], thickness[ib])
+    lo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(h)
+    hi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(h)
+    query = wp.bvh_query_aabb(edge_bvh, lo, hi)
+    f = int(0)
+    while wp.bvh_query_next(query, f):
+        if f <= e:
+            continue
+        ic = edges[f][0]
+        idd = edges[f][1]
+        if ic == ia or ic == ib or idd == ia or idd == ib:
+            continue
+        r0 = x0[ic]
+        r1 = x1[ic]
+        s0 = x0[idd]
+        s1 = x1[idd]
+        t = ee_ccd(p0, p1, q0, q1, r0, r1, s0, s1, CCD_ETA * h)
+        if t < 0.0:
+            continue
+        wp.atomic_add(hits, 0, 1)
+        if respond == 0:
+            flag[ia] = 1
+            flag[ib] = 1
+            flag[ic] = 1
+            flag[idd] = 1
+            continue
+        pt = p0 + t * (p1 - p0)
+        qt = q0 + t * (q1 - q0)
+        rt = r0 + t * (r1 - r0)
+        st_ = s0 + t * (s1 - s0)
+        ab = closest_segments(pt, qt, rt, st_)
+        u = ab[0]
+        v = ab[1]
+        n = wp.cross(qt - pt, st_ - rt)
+        ln = wp.length(n)
+        if ln < 1.0e-20:
+            # parallel edges: use the direction between the closest points at the start
+            n = (p0 + u * (q0 - p0)) - (r0 + v * (s0 - r0))
+            ln = wp.length(n)
+            if ln < 1.0e-20:
+                continue
+        n = n / ln
+        # orient n from edge f towards edge e using the start configuration
+        d0 = (p0 + u * (q0 - p0)) - (r0 + v * (s0 - r0))
+        if wp.dot(d0, n) < 0.0:
+            n = -n
+        e1 = p1 + u * (q1 - p1)
+        f1 = r1 + v * (s1 - r1)
+        sep = wp.dot(e1 - f1, n)
+        c = CCD_TARGET * h - sep
+        if c <= 0.0:
+            continue
+        wa = inv_m(ia, inv_mass_scale, m_solid, m_liquid)
+        wb = inv_m(ib, inv_mass_scale, m_solid, m_liquid)
+        wc = inv_m(ic, inv_mass_scale, m_solid, m_liquid)
+        wd = inv_m(idd, inv_mass_scale, m_solid, m_liquid)
+        ca = 1.0 - u
+        cb = u
+        cc = 1.0 - v
+        cd = v
+        den = ca * ca * wa + cb * cb * wb + cc * cc * wc + cd * cd * wd
+        if den <= 0.0:
+            continue
+        e0 = p0 + u * (q0 - p0)
+        f0 = r0 + v * (s0 - r0)
+        d_rel = (e1 - e0) - (f1 - f0)
+        corr = c * n + friction_delta(d_rel, n, c, friction[ia])
+        imp = corr / den
+        wp.atomic_add(dx, ia, imp * (ca * wa))
+        wp.atomic_add(dx, ib, imp * (cb * wb))
+        wp.atomic_sub(dx, ic, imp * (cc * wc))
+        wp.atomic_sub(dx, idd, imp * (cd * wd))
+        wp.atomic_add(cnt, ia, 1.0)
+        wp.atomic_add(cnt, ib, 1.0)
+        wp.atomic_add(cnt, ic, 1.0)
+        wp.atomic_add(cnt, idd, 1.0)
+
+
+@wp.kernel
+def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float)):
+    """x += dx / count (averaged Jacobi corrections), buffers cleared."""
+    i = wp.tid()
+    c = cnt[i]
+    if c > 0.0:
+        x[i] = x[i] + dx[i] / c
+    dx[i] = wp.vec3(0.0)
+    cnt[i] = 0.0
+
+
+@wp.kernel
+def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), flag: wp.array(dtype=wp.int32),
+                   inv_mass_scale: wp.array(dtype=float), all_nodes: int):
+    """Fail-safe: flagged nodes (or all when all_nodes = 1) go back to their start positions."""
+    i = wp.tid()
+    if (flag[i] != 0 or all_nodes != 0) and inv_mass_scale[i] != 0.0:
+        x1[i] = x0[i]
+    flag[i] = 0
+
+
+@wp.kernel
+def copy_vec3(src: wp.array(dtype=wp.vec3), dst: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    dst[i] = src[i]
+
+
+# --------------------------------------------------------------------------------------
+class BridsonCollisions:
+    """Preallocated BVHs and buffers for the collision passes of one ClothSolver."""
+
+    def __init__(self, cs, scene, colliders, device):
+        self.cs = cs
+        self.scene = scene
+        self.device = d = device
+        p = scene.collision
+        self.iterations = int(p.iterations)
+        self.self_collision = bool(p.self_collision)
+        self.ccd = bool(p.ccd)
+        N, T = cs.node_count, cs.tri_count
+        self.owns_colliders = False
+        if colliders is None and scene.colliders:
+            from ..colliders import ColliderSet
+
+            colliders = ColliderSet(scene.colliders, d)
+            self.owns_colliders = True
+        self.colliders = colliders if (colliders is not None and colliders.triangle_count > 0) else None
+        self.thickness = wp.array(cs.node_thickness, dtype=float, device=d)
+        """Collision thickness per node [m], shape [N], float32."""
+        self.friction = wp.array(cs.node_friction, dtype=float, device=d)
+        """Friction coefficient per node [-], shape [N], float32."""
+        self.pad = float(cs.node_thickness.max()) if N else 0.0
+        self.dx = wp.zeros(N, dtype=wp.vec3, device=d)
+        self.cnt = wp.zeros(N, dtype=float, device=d)
+        self.flag = wp.zeros(N, dtype=wp.int32, device=d)
+        self.hits = wp.zeros(1, dtype=wp.int32, device=d)
+        """Continuous-collision hits counted since the last `stats()` read [count]."""
+        self.failsafe_hits = wp.zeros(1, dtype=wp.int32, device=d)
+        self.failsafe_reverts = 0
+        """Substeps in which the fail-safe had to revert nodes (host counter) [count]."""
+        self.failsafe_full_reverts = 0
+        self.edges = wp.array(cs.edges, dtype=wp.vec2i, device=d)
+        E = len(cs.edges)
+        self.tri_lower = wp.zeros(T, dtype=wp.vec3, device=d)
+        self.tri_upper = wp.zeros(T, dtype=wp.vec3, device=d)
+        self.edge_lower = wp.zeros(E, dtype=wp.vec3, device=d)
+        self.edge_upper = wp.zeros(E, dtype=wp.vec3, device=d)
+        self._boxes(cs.x, cs.x)
+        self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
+        self.edge_bvh = wp.Bvh(self.edge_lower, self.edge_upper)
+        if self.colliders is not None:
+            c = self.colliders
+            self.col_x0 = wp.clone(c.vertices)
+            """Collider vertices at the start of the substep [m], shape [Vc], vec3."""
+            CT = c.triangle_count
+            self.col_lower = wp.zeros(CT, dtype=wp.vec3, device=d)
+            self.col_upper = wp.zeros(CT, dtype=wp.vec3, device=d)
+            self._col_boxes()
+            self.col_bvh = wp.Bvh(self.col_lower, self.col_upper)
+
+    # ----------------------------------------------------------------------------------
+    def _boxes(self, x0, x1):
+        d = self.device
+        cs = self.cs
+        if cs.tri_count:
+            wp.launch(swept_tri_boxes, dim=cs.tri_count, device=d, inputs=[x0, x1, cs.tri_indices, self.pad],
+                      outputs=[self.tri_lower, self.tri_upper])
+        if self.edges.shape[0]:
+            wp.launch(swept_edge_boxes, dim=self.edges.shape[0], device=d, inputs=[x0, x1, self.edges, self.pad],
+                      outputs=[self.edge_lower, self.edge_upper])
+
+    def _col_boxes(self):
+        c = self.colliders
+        wp.launch(swept_tri_boxes, dim=c.triangle_count, device=self.device,
+                  inputs=[self.col_x0, c.vertices, c.triangles, 0.0], outputs=[self.col_lower, self.col_upper])
+
+    def update_control(self, t: float):
+        if self.owns_colliders and self.colliders is not None:
+            self.colliders.update(t)
+
+    # ----------------------------------------------------------------------------------
+    def _collider_pass(self, x0, x1):
+        c = self.colliders
+        cs = self.cs
+        wp.launch(collide_colliders, dim=cs.node_count, device=self.device,
+                  inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
+                          c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id],
+                  outputs=[self.hits])
+
+    def _self_pass(self, x0, x1, respond: int):
+        cs = self.cs
+        d = self.device
+        self._boxes(x0, x1)
+        self.tri_bvh.refit()
+        self.edge_bvh.refit()
+        wp.launch(self_vertex_triangle, dim=cs.node_count, device=d,
+                  inputs=[x0, x1, cs.tri_indices, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
+                          self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond],
+                  outputs=[self.dx, self.cnt, self.flag, self.hits if respond else self.failsafe_hits])
+        if self.ccd:
+            wp.launch(self_edge_edge, dim=self.edges.shape[0], device=d,
+                      inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
+                              self.thickness, self.friction, self.edge_bvh.id, respond],
+                      outputs=[self.dx, self.cnt, self.flag, self.hits if respond else self.failsafe_hits])
+        if respond:
+            wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt])
+
+    def resolve(self, x0, x1, h: float):
+        """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place."""
+        cs = self.cs
+        d = self.device
+        if self.colliders is not None:
+            self._col_boxes()
+            self.col_bvh.refit()
+        for _ in range(self.iterations):
+            if self.colliders is not None:
+                self._collider_pass(x0, x1)
+            if self.self_collision:
+                self._self_pass(x0, x1, 1)
+        # ---- fail-safe: revert nodes of remaining cloth-cloth collisions (host reads one int)
+        if self.self_collision and self.ccd:
+            for k in range(FAILSAFE_PASSES + 1):
+                self.failsafe_hits.zero_()
+                self._self_pass(x0, x1, 0)
+                if int(self.failsafe_hits.numpy()[0]) == 0:
+                    break
+                self.failsafe_reverts += 1
+                last = k == FAILSAFE_PASSES
+                if last:
+                    self.failsafe_full_reverts += 1
+                wp.launch(revert_flagged, dim=cs.node_count, device=d,
+                          inputs=[x0, x1, self.flag, cs.node_inv_mass_scale, int(last)])
+        if self.colliders is not None:
+            # no vertex ends inside a collider: one more proximity/inside projection
+            self._collider_pass(x0, x1)
+            wp.launch(copy_vec3, dim=self.colliders.vertex_count, device=d,
+                      inputs=[self.colliders.vertices], outputs=[self.col_x0])
+
+    # ----------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        return {
+            "ccd_hits": int(self.hits.numpy()[0]),
+            "failsafe_reverts": self.failsafe_reverts,
+            "failsafe_full_reverts": self.failsafe_full_reverts,
+        }
+
+    def state_dict(self) -> dict:
+        if self.colliders is None:
+            return {}
+        return {"collider_x0": self.col_x0.numpy()}
+
+    def load_state_dict(self, d: dict):
+        if self.colliders is not None and "collider_x0" in d:
+            self.col_x0.assign(np.asarray(d["collider_x0"], np.float32))

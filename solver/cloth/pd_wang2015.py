@@ -1,0 +1,290 @@
+"""Projective dynamics (Bouaziz et al. 2014) solved by Chebyshev-accelerated Jacobi (Wang 2015).
+
+One substep of length h, for nodes of mass m = m_solid + m_liquid:
+
+    s = x_n + h v_n + h^2 M^{-1} f_ext                                   (Bouaziz 2014, eq. 7)
+    minimise  1/(2h^2) ||M^{1/2}(x - s)||^2 + sum_i w_i/2 ||A_i S_i x - p_i||^2     (eq. 8)
+
+Each iteration k is one local step (projections p_i, constraints.py) and one Jacobi step of
+the global system (M/h^2 + sum_i w_i S_i^T A_i^T A_i S_i) x = M/h^2 s + sum_i w_i S_i^T A_i^T p_i,
+written in residual form with D the block diagonal of the matrix:
+
+    x_hat = x^k + D^{-1} ( M/h^2 (s - x^k) - sum_i w_i S_i^T A_i^T (A_i S_i x^k - p_i) )
+
+followed by Wang 2015's Chebyshev semi-iteration (eqs. 11-12), with under-relaxation gamma:
+
+    x^{k+1} = omega_{k+1} (gamma (x_hat - x^k) + x^k - x^{k-1}) + x^{k-1}
+    omega_k = 1 (k < S),  2 / (2 - rho^2) (k = S),  4 / (4 - rho^2 omega_{k-1}) (k > S)
+
+Damping: the velocity is scaled by exp(-damping h) before the prediction. Pinned nodes
+(infinite-weight attachment constraints) are set to their target every iteration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import warp as wp
+
+from .constraints import project_strain
+
+
+CHEBYSHEV_DELAY = 2
+"""S of Wang 2015 eq. 12: plain (under-relaxed) Jacobi for the first S iterations [count]."""
+
+
+@wp.kernel
+def predict(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    f_ext: wp.array(dtype=wp.vec3),
+    gravity: wp.vec3,
+    damp: wp.array(dtype=float),
+    pinned: wp.array(dtype=wp.int32),
+    pin_target: wp.array(dtype=wp.vec3),
+    h: float,
+    x0: wp.array(dtype=wp.vec3),
+    s: wp.array(dtype=wp.vec3),
+    xk: wp.array(dtype=wp.vec3),
+    xkm1: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    m = m_solid[i] + m_liquid[i]
+    vi = v[i] * wp.exp(-damp[i] * h)
+    si = x[i] + h * vi + h * h * (gravity + f_ext[i] / wp.max(m, 1.0e-12))  # eq. 7
+    if pinned[i] >= 0:
+        si = pin_target[pinned[i]]
+    x0[i] = x[i]
+    s[i] = si
+    xk[i] = si  # initial guess: the inertial prediction
+    xkm1[i] = si
+
+
+@wp.kernel
+def accumulate_strain(
+    x: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    grad: wp.array(dtype=wp.vec3),
+):
+    """grad_k += w (F - T) g_k for the strain + shear constraints of one triangle."""
+    t = wp.tid()
+    ws = tri_w_strain[t]
+    wsh = tri_w_shear[t]
+    w = ws + wsh
+    if w <= 0.0:
+        return
+    i0 = tri[3 * t + 0]
+    i1 = tri[3 * t + 1]
+    i2 = tri[3 * t + 2]
+    a = x[i0]
+    e1 = x[i1] - a
+    e2 = x[i2] - a
+    d = dm_inv[t]
+    # F = [e1 e2] D_m^{-1}: columns f0, f1
+    f0 = e1 * d[0, 0] + e2 * d[1, 0]
+    f1 = e1 * d[0, 1] + e2 * d[1, 1]
+    p0, p1 = project_strain(f0, f1, lo[t], hi[t], wsh, ws)
+    r0 = (f0 - p0) * w
+    r1 = (f1 - p1) * w
+    # g_1 = row 0 of D_m^{-1}, g_2 = row 1, g_0 = -(g_1 + g_2)
+    g1 = wp.vec2(d[0, 0], d[0, 1])
+    g2 = wp.vec2(d[1, 0], d[1, 1])
+    gr1 = r0 * g1[0] + r1 * g1[1]
+    gr2 = r0 * g2[0] + r1 * g2[1]
+    wp.atomic_add(grad, i1, gr1)
+    wp.atomic_add(grad, i2, gr2)
+    wp.atomic_sub(grad, i0, gr1 + gr2)
+
+
+@wp.kernel
+def accumulate_bending(
+    x: wp.array(dtype=wp.vec3),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+    grad: wp.array(dtype=wp.vec3),
+):
+    """grad_k += w K_k (A x - p), A x = sum_k K_k x_k, p = |A x_rest| (A x)/|A x|."""
+    e = wp.tid()
+    w = w_bend[e]
+    if w <= 0.0:
+        return
+    h = hinge[e]
+    k = K[e]
+    ax = x[h[0]] * k[0] + x[h[1]] * k[1] + x[h[2]] * k[2] + x[h[3]] * k[3]
+    l = wp.length(ax)
+    p = wp.vec3(0.0)
+    if l > 1.0e-12:
+        p = ax * (rest_len[e] / l)
+    r = (ax - p) * w
+    for j in range(4):
+        wp.atomic_add(grad, h[j], r * k[j])
+
+
+@wp.kernel
+def jacobi_chebyshev_update(
+    s: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    diag_static: wp.array(dtype=float),
+    pinned: wp.array(dtype=wp.int32),
+    pin_target: wp.array(dtype=wp.vec3),
+    inv_h2: float,
+    gamma: float,
+    omega: float,
+    grad: wp.array(dtype=wp.vec3),
+    xk: wp.array(dtype=wp.vec3),
+    xkm1: wp.array(dtype=wp.vec3),
+):
+    """One Jacobi step in residual form, then the Chebyshev blend (Wang 2015 eq. 11)."""
+    i = wp.tid()
+    if pinned[i] >= 0:
+        t = pin_target[pinned[i]]
+        xk[i] = t
+        xkm1[i] = t
+        grad[i] = wp.vec3(0.0)
+        return
+    mh = (m_solid[i] + m_liquid[i]) * inv_h2
+    xi = xk[i]
+    x_hat = xi + (mh * (s[i] - xi) - grad[i]) / (mh + diag_static[i])
+    x_new = omega * (gamma * (x_hat - xi) + xi - xkm1[i]) + xkm1[i]
+    xkm1[i] = xi
+    xk[i] = x_new
+    grad[i] = wp.vec3(0.0)  # ready for the next iteration
+
+
+def chebyshev_omegas(iterations: int, rho: float, delay: int = CHEBYSHEV_DELAY):
+    """omega_1..omega_K of Wang 2015 eq. 12 (host floats, computed once)."""
+    out = []
+    om = 1.0
+    for k in range(iterations):
+        if k < delay or rho <= 0.0:
+            om = 1.0
+        elif k == delay:
+            om = 2.0 / (2.0 - rho * rho)
+        else:
+            om = 4.0 / (4.0 - rho * rho * om)
+        out.append(float(om))
+    return out
+
+
+class JacobiPD:
+    """Preallocated buffers and the iteration loop of one PD solve (no allocation per substep)."""
+
+    def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device):
+        self.n = n_nodes
+        self.t = n_tris
+        self.e = n_hinges
+        self.iterations = int(iterations)
+        self.gamma = float(gamma)
+        self.omegas = chebyshev_omegas(self.iterations, float(rho))
+        d = device
+        self.x0 = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
+        """Positions at the start of the substep [m], shape [N], vec3."""
+        self.s = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
+        """Inertial prediction s (eq. 7) [m], shape [N], vec3."""
+        self.xk = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
+        """Iterate x^k [m], shape [N], vec3 (the PD result after solve)."""
+        self.xkm1 = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
+        """Iterate x^{k-1} [m], shape [N], vec3."""
+        self.grad = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
+        """Constraint gradient accumulator sum_i w_i S^T A^T (A S x - p) [N], shape [N], vec3."""
+
+    def solve(self, cs, h: float):
+        """Run the PD solve for ClothSolver `cs`; the result is left in self.xk."""
+        dev = cs.device
+        wp.launch(
+            predict, dim=self.n, device=dev,
+            inputs=[cs.x, cs.v, cs.node_solid_mass, cs.node_liquid_mass, cs.external_force,
+                    wp.vec3(*cs.scene.gravity), cs.node_damping, cs.node_pin_slot, cs.pin_target, h],
+            outputs=[self.x0, self.s, self.xk, self.xkm1],
+        )
+        inv_h2 = 1.0 / (h * h)
+        for k in range(self.iterations):
+            if self.t:
+                wp.launch(accumulate_strain, dim=self.t, device=dev,
+                          inputs=[self.xk, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
+                                  cs.tri_compress, cs.tri_stretch], outputs=[self.grad])
+            if self.e:
+                wp.launch(accumulate_bending, dim=self.e, device=dev,
+                          inputs=[self.xk, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w], outputs=[self.grad])
+            wp.launch(jacobi_chebyshev_update, dim=self.n, device=dev,
+                      inputs=[self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_diag, cs.node_pin_slot,
+                              cs.pin_target, inv_h2, self.gamma, self.omegas[k]],
+                      outputs=[self.grad, self.xk, self.xkm1])
+
+
+# --------------------------------------------------------------------------------------
+# Strain limiting (Provot 1995, used after the dynamics solve as in Bridson et al. 2002 sec. 8)
+# --------------------------------------------------------------------------------------
+@wp.kernel
+def limit_edge_strain(
+    x: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+):
+    """Edges longer than hi * L0 (shorter than lo * L0) are pulled back to the limit, the
+    correction shared by inverse mass (pinned nodes do not move)."""
+    e = wp.tid()
+    a = edges[e][0]
+    b = edges[e][1]
+    d = x[b] - x[a]
+    l = wp.length(d)
+    l0 = rest[e]
+    target = wp.clamp(l, lo[e] * l0, hi[e] * l0)
+    if l < 1.0e-12 or wp.abs(target - l) <= 1.0e-7 * l0:
+        return
+    wa = inv_mass[a]
+    wb = inv_mass[b]
+    ws = wa + wb
+    if ws <= 0.0:
+        return
+    c = d * ((l - target) / (l * ws))
+    wp.atomic_add(dx, a, c * wa)
+    wp.atomic_sub(dx, b, c * wb)
+    wp.atomic_add(cnt, a, 1.0)
+    wp.atomic_add(cnt, b, 1.0)
+
+
+@wp.kernel
+def apply_averaged(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float), relax: float):
+    """x += relax * dx / count (Jacobi averaging of the corrections), then clear the buffers."""
+    i = wp.tid()
+    c = cnt[i]
+    if c > 0.0:
+        x[i] = x[i] + dx[i] * (relax / c)
+    dx[i] = wp.vec3(0.0)
+    cnt[i] = 0.0
+
+
+@wp.kernel
+def limit_tethers(
+    x: wp.array(dtype=wp.vec3),
+    tether_slot: wp.array(dtype=wp.int32),
+    tether_len: wp.array(dtype=float),
+    pin_target: wp.array(dtype=wp.vec3),
+):
+    """Long-range attachments (Kim, Chentanez & Mueller 2012): a free node may not be farther
+    from its nearest pin than stretch_limit x the rest path length (unilateral, one pass)."""
+    i = wp.tid()
+    p = tether_slot[i]
+    if p < 0:
+        return
+    d = x[i] - pin_target[p]
+    l = wp.length(d)
+    lmax = tether_len[i]
+    if l > lmax:
+        x[i] = pin_target[p] + d * (lmax / l)
