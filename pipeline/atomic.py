@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from pathlib import Path
 from typing import Iterator, Union
 
 PathLike = Union[str, os.PathLike]
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "temp_name_for", "fsync_dir"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "temp_name_for", "fsync_dir",
+           "remove_stale_temps"]
 
 
 def temp_name_for(path: PathLike) -> Path:
@@ -120,3 +122,35 @@ def atomic_write_bytes(path: PathLike, data: bytes, *, fsync: bool = True) -> Pa
 def atomic_write_text(path: PathLike, text: str, *, encoding: str = "utf-8", fsync: bool = True) -> Path:
     """Write ``text`` to ``path`` atomically (``encoding``, default UTF-8); return the target."""
     return atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
+
+
+_TMP_RE = re.compile(r"^\..+\.tmp-(\d+)(\.[^.]*)?$")
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # exists (another user) or unknown: leave it
+    return True
+
+
+def remove_stale_temps(directory: PathLike, recursive: bool = True) -> list:
+    """Delete temporaries (``.<stem>.tmp-<pid><ext>``) left by processes that no longer run
+    (killed mid-write); return the removed paths. Temporaries of live processes are kept."""
+    root = Path(directory)
+    if not root.is_dir():
+        return []
+    removed = []
+    it = root.rglob(".*.tmp-*") if recursive else root.glob(".*.tmp-*")
+    for p in it:
+        m = _TMP_RE.match(p.name)
+        if m and p.is_file() and not _pid_alive(int(m.group(1))):
+            with contextlib.suppress(OSError):
+                p.unlink()
+                removed.append(p)
+    return removed

@@ -572,6 +572,10 @@ class ShotCheckpoints:
                               "pass --force to start over", str(prev))
         self.reuse = self.same_sim and not self.force
         """Reuse earlier outputs and checkpoints of this folder."""
+        if self.out.is_dir():  # temporaries of a killed earlier run (never complete files)
+            from .atomic import remove_stale_temps
+
+            remove_stale_temps(self.out)
 
     # -- frames ------------------------------------------------------------------------
     def frame_complete(self, frame: int) -> bool:

@@ -139,3 +139,27 @@ def test_atomic_path_works_with_numpy_savez(tmp_path):
     assert os.listdir(target.parent) == ["s.0002.npz"]
     with np.load(target) as z:
         assert z["a"].tolist() == [0, 1, 2, 3]
+
+
+def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
+    from wick.pipeline.atomic import remove_stale_temps
+
+    dead = subprocess_dead_pid()
+    (tmp_path / "states").mkdir()
+    stale = tmp_path / "states" / f".s.0003.tmp-{dead}.npz"
+    stale.write_bytes(b"half")
+    live = tmp_path / f".x.tmp-{os.getpid()}.usd"
+    live.write_bytes(b"mine")
+    keep = tmp_path / "states" / "s.0003.npz"
+    keep.write_bytes(b"whole")
+    assert remove_stale_temps(tmp_path) == [stale]
+    assert live.exists() and keep.exists() and not stale.exists()
+
+
+def subprocess_dead_pid():
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
