@@ -35,6 +35,8 @@ FAILSAFE_PASSES = 8
 """Revert passes before the whole cloth is reverted for the substep [count]."""
 CCD_ETA = 0.1
 """Hit tolerance of the continuous tests, as a fraction of the thickness [-]."""
+STATIC_EPS = 0.05
+"""Tolerance of the fail-safe's static edge-triangle test, fraction of the thickness [-]."""
 CCD_TARGET = 0.5
 """Separation restored by a continuous-collision response, fraction of the thickness [-]."""
 
@@ -134,7 +136,7 @@ def cubic_root_in(k: wp.vec4, t0: float, t1: float):
     f1 = cubic_eval(k, t1)
     if f0 == 0.0:
         return t0
-    if f0 * f1 > 0.0:
+    if (f0 > 0.0 and f1 > 0.0) or (f0 < 0.0 and f1 < 0.0):
         return -1.0
     a = t0
     b = t1
@@ -142,7 +144,7 @@ def cubic_root_in(k: wp.vec4, t0: float, t1: float):
     for _ in range(40):
         m = 0.5 * (a + b)
         fm = cubic_eval(k, m)
-        if fa * fm <= 0.0:
+        if (fa <= 0.0 and fm >= 0.0) or (fa >= 0.0 and fm <= 0.0):
             b = m
         else:
             a = m
@@ -287,15 +289,22 @@ def collide_colliders(
     col_friction: wp.array(dtype=float),
     col_bvh: wp.uint64,
     col_mesh: wp.uint64,
+    inside_only: int,
     hits: wp.array(dtype=wp.int32),
 ):
-    """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1."""
+    """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1.
+
+    inside_only = 1: only vertices that end inside a collider are projected out (fail-safe)."""
     i = wp.tid()
     if inv_mass_scale[i] == 0.0:
         return
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
+    if inside_only != 0:
+        qi = wp.mesh_query_point(col_mesh, p1, 1.0e6)
+        if not qi.result or qi.sign >= 0.0:
+            return
     # --- continuous test against the swept collider triangles
     lo = wp.min(p0, p1) - wp.vec3(h)
     hi = wp.max(p0, p1) + wp.vec3(h)
@@ -358,6 +367,7 @@ def collide_colliders(
         dist = wp.length(d)
         n = wp.vec3(0.0)
         if qr.sign < 0.0:
+            wp.atomic_add(hits, 0, inside_only)
             # inside: push out through the closest point
             if dist > 1.0e-12:
                 n = -d / dist
@@ -600,6 +610,77 @@ def self_edge_edge(
         wp.atomic_add(cnt, idd, 1.0)
 
 
+@wp.func
+def edge_triangle_near(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, eps: float):
+    """True when segment pq crosses triangle abc or passes within eps of crossing it (both
+    ends within eps of the plane or on opposite sides, at a point within eps of the triangle)."""
+    n = wp.cross(b - a, c - a)
+    ln = wp.length(n)
+    if ln < 1.0e-20:
+        return False
+    n = n / ln
+    dp = wp.dot(p - a, n)
+    dq = wp.dot(q - a, n)
+    if (dp > eps and dq > eps) or (dp < -eps and dq < -eps):
+        return False
+    r = p
+    if dp * dq < 0.0:
+        r = p + (dp / (dp - dq)) * (q - p)
+    elif wp.abs(dq) < wp.abs(dp):
+        r = q
+    w = closest_point_triangle(r, a, b, c)
+    if wp.length(r - (w[0] * a + w[1] * b + w[2] * c)) <= eps:
+        return True
+    if wp.abs(dp) <= eps and wp.abs(dq) <= eps:
+        # segment lying in the plane: test its other end too
+        r2 = q
+        if wp.abs(dq) < wp.abs(dp):
+            r2 = p
+        w2 = closest_point_triangle(r2, a, b, c)
+        return wp.length(r2 - (w2[0] * a + w2[1] * b + w2[2] * c)) <= eps
+    return False
+
+
+@wp.kernel
+def static_edge_triangle(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    tri: wp.array(dtype=wp.int32),
+    tri_bvh: wp.uint64,
+    eps: float,
+    flag: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.int32),
+):
+    """Fail-safe detection at the end positions: edge-triangle pairs (no shared node) that
+    cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes."""
+    e = wp.tid()
+    ia = edges[e][0]
+    ib = edges[e][1]
+    p1 = x1[ia]
+    q1 = x1[ib]
+    lo = wp.min(p1, q1) - wp.vec3(eps)
+    hi = wp.max(p1, q1) + wp.vec3(eps)
+    query = wp.bvh_query_aabb(tri_bvh, lo, hi)
+    f = int(0)
+    while wp.bvh_query_next(query, f):
+        a = tri[3 * f]
+        b = tri[3 * f + 1]
+        c = tri[3 * f + 2]
+        if a == ia or a == ib or b == ia or b == ib or c == ia or c == ib:
+            continue
+        if not edge_triangle_near(p1, q1, x1[a], x1[b], x1[c], eps):
+            continue
+        if edge_triangle_near(x0[ia], x0[ib], x0[a], x0[b], x0[c], eps):
+            continue
+        flag[ia] = 1
+        flag[ib] = 1
+        flag[a] = 1
+        flag[b] = 1
+        flag[c] = 1
+        wp.atomic_add(hits, 0, 1)
+
+
 @wp.kernel
 def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float)):
     """x += dx / count (averaged Jacobi corrections), buffers cleared."""
@@ -652,6 +733,8 @@ class BridsonCollisions:
         self.friction = wp.array(cs.node_friction, dtype=float, device=d)
         """Friction coefficient per node [-], shape [N], float32."""
         self.pad = float(cs.node_thickness.max()) if N else 0.0
+        self.static_eps = STATIC_EPS * float(cs.node_thickness.min()) if N else 0.0
+        """Tolerance of the fail-safe's static edge-triangle test [m]."""
         self.dx = wp.zeros(N, dtype=wp.vec3, device=d)
         self.cnt = wp.zeros(N, dtype=float, device=d)
         self.flag = wp.zeros(N, dtype=wp.int32, device=d)
@@ -701,20 +784,20 @@ class BridsonCollisions:
             self.colliders.update(t)
 
     # ----------------------------------------------------------------------------------
-    def _collider_pass(self, x0, x1):
+    def _collider_pass(self, x0, x1, inside_only: int = 0):
         c = self.colliders
         cs = self.cs
         wp.launch(collide_colliders, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
-                          c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id],
-                  outputs=[self.hits])
+                          c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only],
+                  outputs=[self.failsafe_hits if inside_only else self.hits])
 
     def _self_pass(self, x0, x1, respond: int):
         cs = self.cs
         d = self.device
         self._boxes(x0, x1)
         self.tri_bvh.refit()
-        self.edge_bvh.refit()
+        self.edge_bvh.refit()  # swept boxes (x0 -> x1) grown by the thickness >= static_eps
         wp.launch(self_vertex_triangle, dim=cs.node_count, device=d,
                   inputs=[x0, x1, cs.tri_indices, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
                           self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond],
@@ -724,6 +807,10 @@ class BridsonCollisions:
                       inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
                               self.thickness, self.friction, self.edge_bvh.id, respond],
                       outputs=[self.dx, self.cnt, self.flag, self.hits if respond else self.failsafe_hits])
+        if not respond:
+            wp.launch(static_edge_triangle, dim=self.edges.shape[0], device=d,
+                      inputs=[x0, x1, self.edges, cs.tri_indices, self.tri_bvh.id, self.static_eps],
+                      outputs=[self.flag, self.failsafe_hits])
         if respond:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt])
 
@@ -739,6 +826,8 @@ class BridsonCollisions:
                 self._collider_pass(x0, x1)
             if self.self_collision:
                 self._self_pass(x0, x1, 1)
+        if self.colliders is not None:
+            self._collider_pass(x0, x1)
         # ---- fail-safe: revert nodes of remaining cloth-cloth collisions (host reads one int)
         if self.self_collision and self.ccd:
             for k in range(FAILSAFE_PASSES + 1):
@@ -753,8 +842,10 @@ class BridsonCollisions:
                 wp.launch(revert_flagged, dim=cs.node_count, device=d,
                           inputs=[x0, x1, self.flag, cs.node_inv_mass_scale, int(last)])
         if self.colliders is not None:
-            # no vertex ends inside a collider: one more proximity/inside projection
-            self._collider_pass(x0, x1)
+            # no vertex ends inside a collider: reverted nodes that a moving collider has
+            # swallowed are projected out (static colliders never need this)
+            self.failsafe_hits.zero_()
+            self._collider_pass(x0, x1, 1)
             wp.launch(copy_vec3, dim=self.colliders.vertex_count, device=d,
                       inputs=[self.colliders.vertices], outputs=[self.col_x0])
 
