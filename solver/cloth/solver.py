@@ -104,7 +104,10 @@ class ClothSolver:
             self.cloth_ranges.append((c.name, n0, n0 + len(v), t0, t0 + len(t)))
             xs.append(v)
             tris.append(t + n0)
-            masses.append(lumped_mass(v, t, c.material.areal_density))
+            m = lumped_mass(v, t, c.material.areal_density)
+            if (m <= 0).any():  # nodes in no triangle: a tiny mass so they fall freely
+                m = np.where(m > 0, m, 1e-6 * max(float(m.max()), 1e-9)).astype(np.float32)
+            masses.append(m)
             vels.append(np.tile(np.asarray(c.initial_velocity, np.float32), (len(v), 1)))
             sats.append(np.full(len(v), c.initial_saturation, np.float32))
             mats_t.append(np.full(len(t), ci, np.int32))
