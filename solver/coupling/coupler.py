@@ -1,15 +1,41 @@
 """The coupler: every exchange between liquid and cloth (issue 4; seed paper by Moon & Kim).
 
-Placeholder with the full contract; with no cloth in the scene every method is a cheap no-op
-and the ledger is liquid-only (injected vs free vs killed).
+`Coupler(scene, liquid, cloth, device)` owns
+
+* the pore particles (seed 2.1, `pore_particles.py`): boundary particles on the cloth faces
+  that follow the nodes by barycentric weights and carry the liquid's forces back to them;
+* the porous model (seed 2.3-2.7, eqs 1-9, `porous_moonkim.py`): node saturation, pore flow,
+  absorption (particles shrink or are removed), emission (drips appended to the liquid),
+  diffusion in n sub-steps; node liquid mass goes to `cloth.node_liquid_mass` (wet weight);
+* the liquid-cloth CCD (`liquid_cloth_ccd.py`): no tunnelling;
+* the mass ledger (`ledger.py`).
+
+`Simulation.substep` calls, in this order: `update_pore_particles()`, (liquid.step),
+`liquid_cloth_ccd(dt)`, `liquid_to_cloth_forces()`, (cloth.step), `porous_step(dt)`,
+(liquid.compact); and `check_ledger()` once per frame. With no cloth every method is a cheap
+no-op and the ledger is liquid-only (injected vs free vs killed).
+
+The coupler reads the liquid through its documented attributes (`x, v, mass, radius, ids,
+density, count, next_id, remove_flag, drip_age, pore_force, set_pore_particles`, optional
+`boundary_x`, `boundary_volume`, `emitted_mass`, `killed_mass`) and the cloth through
+(`x, v, tri_indices, node_liquid_mass, node_saturation, external_force, cloth_ranges`).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import warp as wp
 
+from ..neighbors import UniformGrid
+from ..sph.kernels import cubic_w_np, viscosity_laplacian_np
 from . import ledger as _ledger
+from . import porous_moonkim as pm
+from .liquid_cloth_ccd import LiquidClothCCD
+from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
+
+__all__ = ["Coupler"]
 
 
 class Coupler:
@@ -20,54 +46,381 @@ class Coupler:
         self.liquid = liquid
         self.cloth = cloth
         self.device = wp.get_device(device)
-        self.has_cloth = bool(scene.cloths)
+        self.params = scene.porous
+        """PorousParams (seed constants by default)."""
         self.frame_count = 0
+        """Frames checked by check_ledger [count]."""
         self.injected_initial = 0.0
         """Liquid pre-loaded into the cloths at build time [kg] (float64 on the host)."""
         self._last_ledger = None
+        node_count = int(getattr(cloth, "node_count", 0) or 0) if cloth is not None else 0
+        if cloth is not None and node_count == 0 and getattr(cloth, "x", None) is not None:
+            node_count = int(cloth.x.shape[0])
+        self.has_cloth = bool(scene.cloths) and cloth is not None and node_count > 0
+        """False when the scene has no cloth: every method is then a no-op."""
+        self.pore_count = 0
+        """Number of pore particles P [count]."""
+        self.stats = {"ccd_hits": 0, "diffusion_substeps": 0, "drips": 0}
+        if not self.has_cloth:
+            return
+        with wp.ScopedDevice(self.device):
+            self._build(node_count)
+
+    # ==================================================================================
+    def _build(self, N: int):
+        scene, liquid, cloth, d = self.scene, self.liquid, self.cloth, self.device
+        lp = scene.liquid
+        self.r0 = float(lp.particle_radius)
+        """Nominal liquid particle radius r0 = pore particle radius [m]."""
+        self.rho0 = float(lp.rest_density)
+        self.m_nominal = float(lp.nominal_mass)
+        """Mass of a particle of radius r0 [kg]."""
+        self.m_max = float(lp.mass_max_ratio) * self.m_nominal
+        """m_f,max: largest SPH particle mass [kg] (seed 2.5-2.6)."""
+        self.m_min = float(lp.mass_min_ratio) * self.m_nominal
+        """m_f,min: smallest SPH particle mass [kg] (seed 2.5-2.6)."""
+        self.h_pore = 4.0 * self.r0
+        """Support radius of pore particles h = 4 r0 [m]."""
+        r_max = self.r0 * (self.m_max / self.m_nominal) ** (1.0 / 3.0)
+        self.cell_size = 0.5 * (4.0 * max(r_max, self.r0) + self.h_pore)
+        """Grid cell = largest pair support of the coupler's queries [m]."""
+        self.node_count = N
+
+        tri = cloth.tri_indices.numpy().reshape(-1, 3).astype(np.int64)
+        ranges = list(getattr(cloth, "cloth_ranges", []) or [])
+        if len(ranges) != len(scene.cloths):
+            ranges, n0, t0 = [], 0, 0
+            for c in scene.cloths:
+                nv, nt = len(np.asarray(c.vertices).reshape(-1, 3)), len(np.asarray(c.triangles).reshape(-1, 3))
+                ranges.append((c.name, n0, n0 + nv, t0, t0 + nt))
+                n0, t0 = n0 + nv, t0 + nt
+        self.cloth_ranges = ranges
+
+        # ---- pore particles (seed 2.1): faces, weights, cloth of each ----------------
+        faces, barys, pcloth = [], [], []
+        for ci, (c, (name, n0, n1, t0, t1)) in enumerate(zip(scene.cloths, ranges)):
+            pf, pb = c.pore_face, c.pore_bary
+            if pf is None or pb is None or len(pf) == 0:
+                pf, pb = sample_pores(c.vertices, c.triangles, 2.0 * self.r0)
+            faces.append(np.asarray(pf, np.int64).reshape(-1) + t0)
+            barys.append(np.asarray(pb, np.float64).reshape(-1, 3))
+            pcloth.append(np.full(len(faces[-1]), ci, np.int64))
+        face = np.concatenate(faces)
+        bary = np.concatenate(barys)
+        bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-30)
+        bary[:, 2] = 1.0 - bary[:, 0] - bary[:, 1]  # weights sum to 1 in float64 (eq 5 exact)
+        pcl = np.concatenate(pcloth)
+        P = len(face)
+        self.pore_count = P
+        pnodes = tri[face].astype(np.int32)
+        self.pore_face = wp.array(face.astype(np.int32), dtype=wp.int32, device=d)
+        """Global cloth triangle of each pore particle, int32[P]."""
+        self.pore_bary = wp.array(bary.astype(np.float32), dtype=wp.vec3, device=d)
+        """Barycentric weights w of each pore particle [-], vec3[P]."""
+        self.pore_nodes = wp.array(pnodes, dtype=wp.vec3i, device=d)
+        """The three cloth nodes of each pore particle's face, vec3i[P]."""
+        self.pore_wd = wp.array(bary, dtype=wp.vec3d, device=d)
+        """Barycentric weights in float64 (w2 = 1 - w0 - w1) for mass transfers [-], vec3d[P]."""
+        self.pore_x = wp.zeros(P, dtype=wp.vec3, device=d)
+        """Pore particle positions [m], vec3[P] (handed to the liquid as boundary particles)."""
+        self.pore_v = wp.zeros(P, dtype=wp.vec3, device=d)
+        """Pore particle velocities [m/s], vec3[P]."""
+        wp.launch(interpolate_pores, dim=P, inputs=[cloth.x, cloth.v, self.pore_nodes, self.pore_bary],
+                  outputs=[self.pore_x, self.pore_v], device=d)
+        self._pore_count_arr = wp.array([P], dtype=wp.int32, device=d)
+        self.pore_grid = UniformGrid(P, self.cell_size, device=d)
+        self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self.pore_volume = wp.zeros(P, dtype=wp.float32, device=d)
+        """Akinci 2012 volume of each pore particle (at rest) [m^3], float32[P]."""
+        wp.launch(pore_akinci_volume, dim=P, inputs=[self.pore_x, self.pore_grid.view, self.h_pore],
+                  outputs=[self.pore_volume], device=d)
+
+        # ---- eq 1: node maximum liquid mass; eq 6: w'_n --------------------------------
+        porosity = np.array([float(c.material.porosity) for c in scene.cloths], np.float64)[pcl]
+        vol = self.pore_volume.numpy().astype(np.float64)
+        cap = (porosity * vol * self.rho0)  # (1 - Phi_i) V_i rho_f^0 [kg]
+        node_max = np.zeros(N, np.float64)
+        wsum = np.zeros(N, np.float64)
+        for k in range(3):
+            np.add.at(node_max, pnodes[:, k], bary[:, k] * cap)  # eq 1
+            np.add.at(wsum, pnodes[:, k], bary[:, k])  # eq 6
+        self.node_max_mass_host = node_max
+        self.pore_cap = wp.array(cap.astype(np.float32), dtype=wp.float32, device=d)
+        """Pore liquid capacity m_p,cap = (1 - Phi) V rho0 [kg], float32[P] (term of eq 1)."""
+        self.node_max_mass = wp.array(node_max, dtype=wp.float64, device=d)
+        """m_n,f max (eq 1) [kg], float64[N]."""
+        self.node_wsum = wp.array(wsum, dtype=wp.float64, device=d)
+        """w'_n = sum of the weights of the pore particles around node n (eq 6) [-], float64[N]."""
+
+        # ---- node liquid mass (float64 master), initial saturation ---------------------
+        m0 = np.zeros(N, np.float64)
+        for c, (name, n0, n1, t0, t1) in zip(scene.cloths, ranges):
+            m0[n0:n1] = float(c.initial_saturation) * node_max[n0:n1]
+        self.injected_initial = float(m0.sum())
+        self.node_mass = wp.array(m0, dtype=wp.float64, device=d)
+        """Liquid mass m_n,f held by each node [kg], float64[N] (master copy)."""
+        self.node_snap = wp.array(m0, dtype=wp.float64, device=d)
+        self.node_sat = wp.zeros(N, dtype=wp.float32, device=d)
+        """Node saturation s_n (eq 2) [-], float32[N]."""
+        self.node_excess = wp.zeros(N, dtype=wp.float64, device=d)
+        self.pore_sat = wp.zeros(P, dtype=wp.float32, device=d)
+        """Pore saturation s_p (eq 3) [-], float32[P]."""
+        self.pore_mass = wp.zeros(P, dtype=wp.float64, device=d)
+        """Pore liquid mass (eq 7 split of the node masses) [kg], float64[P]."""
+        self.pore_pressure = wp.zeros(P, dtype=wp.vec3, device=d)
+        """Virtual pore pressure P' (eq 4), vec3[P]."""
+        self.pore_flow = wp.zeros(P, dtype=wp.vec3, device=d)
+        """Pore flow direction v_p,f (eq 5) [-], vec3[P]."""
+        self._demand = wp.zeros(P, dtype=wp.float64, device=d)
+        self._stats = wp.zeros(4, dtype=wp.float64, device=d)
+        """[mass emitted as drips, mass given out by emission, mass passed pore to pore, drips] (float64)."""
+        self._absorbed = wp.zeros(1, dtype=wp.float64, device=d)
+        """Mass absorbed from liquid particles since the start [kg] (float64[1])."""
+        self._write_cloth()
+
+        # ---- liquid-side buffers ----------------------------------------------------
+        C = int(liquid.x.shape[0])
+        self.capacity = C
+        self.x_old = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Liquid positions before liquid.step [m], vec3[C] (start of the CCD segments)."""
+        self._touched = wp.zeros(C, dtype=wp.int32, device=d)
+        self._count0 = wp.zeros(1, dtype=wp.int32, device=d)
+        if getattr(liquid, "drip_age", None) is None:
+            liquid.drip_age = wp.full(C, -1.0, dtype=wp.float32, device=d)
+        self.liquid_grid = UniformGrid(C, self.cell_size, device=d)
+        bx = getattr(liquid, "boundary_x", None)
+        bvol = getattr(liquid, "boundary_volume", None)
+        if bx is not None and bvol is not None and bx.shape[0] > 0:
+            self._bnd_x, self._bnd_vol = bx, bvol
+        else:
+            self._bnd_x = wp.zeros(1, dtype=wp.vec3, device=d)
+            self._bnd_vol = wp.zeros(1, dtype=wp.float32, device=d)
+            bx = None
+        nb = int(bx.shape[0]) if bx is not None else 0
+        self._bnd_count = wp.array([nb], dtype=wp.int32, device=d)
+        self.boundary_grid = UniformGrid(max(1, nb), self.cell_size, device=d)
+        self.boundary_grid.build(self._bnd_x, self._bnd_count)
+        self._bnd_static = getattr(liquid, "boundary_v", None) is None
+
+        g = np.asarray(scene.gravity, np.float64)
+        gl = float(np.linalg.norm(g))
+        self.gravity = wp.vec3(*[float(a) for a in g])
+        self.gdir = wp.vec3(*[float(a) for a in (g / gl if gl > 0 else g)])
+
+        # ---- diffusion sub-steps: bound of the outflow rate at rest (seed 2.7) ----------
+        self._diffusion_rate_bound = self._estimate_diffusion_rate(bary, pnodes)
+
+        # ---- CCD --------------------------------------------------------------------
+        self.ccd = LiquidClothCCD(cloth.tri_indices, cloth.x, self.r0, d)
+
+        if hasattr(liquid, "set_pore_particles"):
+            liquid.set_pore_particles(self.pore_x, self.pore_v, self.pore_volume)
+
+    def _estimate_diffusion_rate(self, bary, pnodes) -> float:
+        """max_p sum_j h^2 V lapW (s-difference bound) [-] at rest, for choosing n (2.7)."""
+        x = self.pore_x.numpy().astype(np.float64)
+        vol = self.pore_volume.numpy().astype(np.float64)
+        h = self.h_pore
+        if len(x) < 2:
+            return 0.0
+        cell = np.floor(x / h).astype(np.int64)
+        buckets = {}
+        for i, c in enumerate(map(tuple, cell)):
+            buckets.setdefault(c, []).append(i)
+        best = 0.0
+        offs = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+        for i in range(len(x)):
+            ci = cell[i]
+            js = []
+            for o in offs:
+                js.extend(buckets.get((ci[0] + o[0], ci[1] + o[1], ci[2] + o[2]), ()))
+            js = np.asarray([j for j in js if j != i], np.int64)
+            if len(js) == 0:
+                continue
+            r = np.linalg.norm(x[js] - x[i], axis=1)
+            # compression can bring neighbours closer: bound lapW by its value at r = 0.5 r_rest
+            lap = viscosity_laplacian_np(0.5 * r, h)
+            best = max(best, float(np.sum(h * h * 0.5 * (vol[i] + vol[js]) * lap)))
+        return best
+
+    # ==================================================================================
+    def _write_cloth(self):
+        wp.launch(pm.write_cloth_wetness, dim=self.node_count, device=self.device,
+                  inputs=[self.node_mass, self.node_max_mass],
+                  outputs=[self.cloth.node_liquid_mass, self.cloth.node_saturation])
+
+    def _liquid_grid_build(self):
+        self.liquid_grid.build(self.liquid.x, self.liquid.count)
 
     # ------------------------------------------------------------------ substep hooks
     def update_pore_particles(self):
+        """Pore particles follow the cloth nodes (seed 2.1); remember liquid x for the CCD."""
         if not self.has_cloth:
             return
+        d = self.device
+        wp.launch(interpolate_pores, dim=self.pore_count, device=d,
+                  inputs=[self.cloth.x, self.cloth.v, self.pore_nodes, self.pore_bary],
+                  outputs=[self.pore_x, self.pore_v])
+        wp.copy(self.x_old, self.liquid.x)
 
     def liquid_cloth_ccd(self, dt: float):
+        """Swept liquid segments against the moving cloth: no tunnelling (issue 4 item 8)."""
         if not self.has_cloth:
             return
+        self.ccd.run(self.liquid, self.x_old, self.cloth)
 
     def liquid_to_cloth_forces(self):
+        """liquid.pore_force -> cloth.external_force by the weights w (two-way coupling)."""
         if not self.has_cloth:
             return
+        pf = getattr(self.liquid, "pore_force", None)
+        if pf is None or pf.shape[0] != self.pore_count:
+            return
+        wp.launch(scatter_pore_forces, dim=self.pore_count, device=self.device,
+                  inputs=[pf, self.pore_nodes, self.pore_bary], outputs=[self.cloth.external_force])
+
+    def diffusion_substeps(self, dt: float) -> int:
+        """n of seed 2.7: sub-steps of dt / n so that no pore gives more than half its mass."""
+        p = self.params
+        if p.diffusion_substeps and p.diffusion_substeps > 0:
+            return int(p.diffusion_substeps)
+        smax = max(float(p.s_max), 1.0, max(float(c.initial_saturation) for c in self.scene.cloths))
+        rate = dt * float(p.k_d) * self._diffusion_rate_bound * (smax + abs(float(p.eta_d)))
+        return int(max(1, math.ceil(rate / 0.5)))
 
     def porous_step(self, dt: float):
+        """Seed 2.3-2.7: saturation (1-3), pore flow (4-5), absorption (2.5), emission (6-7),
+        diffusion (8-9) in n sub-steps; then the wet weight goes to the cloth."""
         if not self.has_cloth:
             return
+        p = self.params
+        liq, cl, d = self.liquid, self.cloth, self.device
+        P, N, C = self.pore_count, self.node_count, self.capacity
+        # pore particles at the cloth's new positions
+        wp.launch(interpolate_pores, dim=P, device=d,
+                  inputs=[cl.x, cl.v, self.pore_nodes, self.pore_bary], outputs=[self.pore_x, self.pore_v])
+        if not p.enabled:
+            return
+        self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self._liquid_grid_build()
+        if not self._bnd_static:
+            self.boundary_grid.build(self._bnd_x, self._bnd_count)
+        # eqs 2-3
+        wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
+                  outputs=[self.node_sat, self.node_snap])
+        wp.launch(pm.pore_saturation, dim=P, device=d,
+                  inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
+                  outputs=[self.pore_sat, self.pore_mass])
+        # eqs 4-5
+        wp.launch(pm.pore_flow, dim=P, device=d,
+                  inputs=[self.pore_x, self.h_pore, self.liquid_grid.view, liq.count, liq.x, liq.mass,
+                          liq.density, liq.radius, liq.remove_flag, self.boundary_grid.view, self._bnd_count,
+                          self._bnd_x, self._bnd_vol, self.rho0, float(p.k_p), self.gravity, float(p.epsilon)],
+                  outputs=[self.pore_pressure, self.pore_flow])
+        # 2.5 absorption (eq 4 of the section, eq 5)
+        if p.k_a > 0.0:
+            wp.launch(pm.absorb_liquid, dim=C, device=d,
+                      inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
+                              self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
+                              self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
+                              self.r0, self.m_nominal, self.m_min, float(dt)],
+                      outputs=[self.node_mass, self._absorbed])
+        # 2.6 emission (eqs 6-7)
+        wp.launch(pm.node_excess, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
+                  outputs=[self.node_excess])
+        wp.copy(self._count0, liq.count)
+        wp.launch(pm.emit_liquid, dim=P, device=d,
+                  inputs=[self.pore_x, self.pore_v, self.pore_flow, self.pore_nodes, self.pore_wd,
+                          self.node_excess, self.node_wsum, self.pore_grid.view, self.h_pore,
+                          float(math.cos(math.radians(p.cone_angle_deg))), self.liquid_grid.view, self._count0,
+                          liq.x, liq.v, liq.mass, liq.radius, liq.ids, liq.density, liq.remove_flag,
+                          liq.drip_age, self._touched, liq.count, liq.next_id, C, self.boundary_grid.view,
+                          self._bnd_count, self._bnd_x, self.m_min, self.m_max, self.r0, self.m_nominal,
+                          self.rho0],
+                  outputs=[self.node_mass, self._stats])
+        wp.launch(pm.resize_touched, dim=C, device=d,
+                  inputs=[liq.count, liq.mass, liq.radius, self._touched, self.r0, self.m_nominal])
+        # 2.7 diffusion (eqs 8-9) in n sub-steps of dt / n
+        if p.k_d > 0.0:
+            n = self.diffusion_substeps(dt)
+            self.stats["diffusion_substeps"] = n
+            dts = float(dt) / n
+            for _ in range(n):
+                wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
+                          outputs=[self.node_sat, self.node_snap])
+                wp.launch(pm.pore_saturation, dim=P, device=d,
+                          inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
+                          outputs=[self.pore_sat, self.pore_mass])
+                wp.launch(pm.diffusion_demand, dim=P, device=d,
+                          inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                                  self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
+                          outputs=[self._demand])
+                wp.launch(pm.diffusion_exchange, dim=P, device=d,
+                          inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                                  self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
+                                  self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
+                          outputs=[self.node_mass])
+        # new drips: limited speed for a few frames (Solenthaler & Gross 2011)
+        wp.launch(pm.limit_drips, dim=C, device=d,
+                  inputs=[liq.count, liq.drip_age, liq.v, float(p.drip_limit_frames) * float(self.scene.frame_dt),
+                          float(p.drip_max_speed), float(dt)])
+        # wet weight and saturation for the cloth (item 7)
+        self._write_cloth()
 
     # ------------------------------------------------------------------ ledger
+    def absorbed_mass(self) -> float:
+        """Liquid held in the cloth nodes [kg] (host float64 sum)."""
+        if not self.has_cloth:
+            return 0.0
+        return float(self.node_mass.numpy().sum())
+
     def ledger(self) -> dict:
+        """Mass ledger [kg]: injected, free, in_flight, absorbed, killed and the relative error."""
         injected = _ledger._host_scalar(getattr(self.liquid, "emitted_mass", None)) + self.injected_initial
         free, in_flight = _ledger.liquid_mass_split(self.liquid)
         killed = _ledger._host_scalar(getattr(self.liquid, "killed_mass", None))
-        absorbed = 0.0
-        out = _ledger.compute_ledger(injected, free, in_flight, absorbed, killed)
+        out = _ledger.compute_ledger(injected, free, in_flight, self.absorbed_mass(), killed)
         self._last_ledger = out
         return out
 
     def check_ledger(self):
+        """Once per frame: raise RuntimeError('mass ledger drifted ...') beyond 1e-5 relative."""
         self.frame_count += 1
         led = self.ledger()
         _ledger.check(led, frame=self.frame_count)
         return led
 
     def frame_state(self) -> dict:
+        """Ledger numbers (`ledger_<key>`, float64) and, with cloth, the pore particles."""
         led = self._last_ledger if self._last_ledger is not None else self.ledger()
-        return {"ledger_" + k: np.float64(v) for k, v in led.items()}
+        out = {"ledger_" + k: np.float64(v) for k, v in led.items()}
+        if self.has_cloth:
+            out["pore_x"] = self.pore_x.numpy()
+            out["pore_saturation"] = self.pore_sat.numpy()
+        return out
 
     def state_dict(self) -> dict:
-        return {"injected_initial": np.float64(self.injected_initial), "frame_count": np.int64(self.frame_count)}
+        out = {"injected_initial": np.float64(self.injected_initial), "frame_count": np.int64(self.frame_count)}
+        if self.has_cloth:
+            out["node_mass"] = self.node_mass.numpy()
+            out["absorbed_total"] = self._absorbed.numpy()
+            out["emission_stats"] = self._stats.numpy()
+            out.update(self.ccd.state_dict())
+        return out
 
     def load_state_dict(self, d: dict):
         if "injected_initial" in d:
             self.injected_initial = float(d["injected_initial"])
         if "frame_count" in d:
             self.frame_count = int(d["frame_count"])
+        if not self.has_cloth:
+            return
+        if "node_mass" in d:
+            self.node_mass.assign(np.asarray(d["node_mass"], np.float64))
+        if "absorbed_total" in d:
+            self._absorbed.assign(np.asarray(d["absorbed_total"], np.float64))
+        if "emission_stats" in d:
+            self._stats.assign(np.asarray(d["emission_stats"], np.float64))
+        self.ccd.load_state_dict(d)
+        with wp.ScopedDevice(self.device):
+            self._write_cloth()

@@ -1,0 +1,710 @@
+"""The porous model of the seed paper (Moon & Kim, "Physics-Based Cloth and Liquid Interaction
+using GPU Optimization"), sections 2.3-2.7, eqs 1-9, as Warp kernels.
+
+Readings (see /work/shared/seed/NOTES.md and docs/wet_cloth.md):
+
+* Liquid masses of nodes and pore particles are float64 (exact bookkeeping for the ledger);
+  liquid particle masses are the liquid's float32, and every change of a particle's mass is
+  measured as float64(m_old) - float64(m_new) so what leaves a particle is exactly what the
+  nodes receive.
+* Pore-particle weights are used in float64 with w2 = 1 - w0 - w1, so eq 5 conserves mass.
+* The seed's rate equations (§2.5 "eq 4", eq 8) are not dimensionally closed. wick reads
+  them as SPH exchanges with the dimensionless kernel weight h_ij^2 V_j lap W_ij
+  (lap W = Mueller 2003 viscosity-kernel Laplacian, >= 0, NOTES decision), so k^a and k^d
+  are rates [1/s] in [0, 1] and the absorption/diffusion time scales do not depend on the
+  particle size:
+    absorption (2.5):  dm_i = dt sum_j k^a a_ij |v_jf| h_ij^2 V_j lapW_ij m_j,cap
+    diffusion (8-9):   dm_{a<-b} = dt k^d h^2 (V_a + V_b)/2 lapW_ab (s_b - s_a + eta^d cos th_ab) m_donor
+  with m_j,cap = (1 - Phi_j) V_j rho0 (the pore's term of eq 1).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+from ..neighbors import GridView, grid_cell, grid_hash
+from ..sph.kernels import cubic_grad_w, viscosity_laplacian
+
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
+SUPPORT = wp.constant(4.0)
+"""Support radius per particle radius h = 4 r [-] (same as solver.sph.kernels)."""
+
+
+# --------------------------------------------------------------------------------------
+# 2.3 Porosity (eqs 1-3)
+# --------------------------------------------------------------------------------------
+@wp.kernel
+def node_saturation(
+    node_mass: wp.array(dtype=wp.float64),
+    node_max_mass: wp.array(dtype=wp.float64),
+    node_sat: wp.array(dtype=wp.float32),
+    node_snap: wp.array(dtype=wp.float64),
+):
+    """Eq 2: s_n = m_nf / m_nf,max (0 where the node holds no pore particle); snapshot m_nf."""
+    n = wp.tid()
+    m = node_mass[n]
+    mx = node_max_mass[n]
+    node_snap[n] = m
+    if mx > wp.float64(0.0):
+        node_sat[n] = wp.float32(m / mx)
+    else:
+        node_sat[n] = 0.0
+
+
+@wp.kernel
+def pore_saturation(
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    node_sat: wp.array(dtype=wp.float32),
+    node_snap: wp.array(dtype=wp.float64),
+    node_wsum: wp.array(dtype=wp.float64),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+):
+    """Eq 3: s_p = s_0 w_0 + s_1 w_1 + s_2 w_2; pore liquid mass by eq 7's split of the node
+    masses, m_p = sum_k w_k m_k / w'_k (2.7: 'hand node mass to pore particles the same way';
+    sums over p back to the node masses exactly)."""
+    p = wp.tid()
+    n = pore_nodes[p]
+    w = pore_wd[p]
+    s = float(0.0)
+    m = wp.float64(0.0)
+    for k in range(3):
+        s += wp.float32(w[k]) * node_sat[n[k]]
+        ws = node_wsum[n[k]]
+        if ws > wp.float64(0.0):
+            m += w[k] * node_snap[n[k]] / ws
+    pore_sat[p] = s
+    pore_mass[p] = m
+
+
+# --------------------------------------------------------------------------------------
+# 2.4 Pore flow (eqs 4-5)
+# --------------------------------------------------------------------------------------
+@wp.kernel
+def pore_flow(
+    pore_x: wp.array(dtype=wp.vec3),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_density: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    bnd_grid: GridView,
+    bnd_count: wp.array(dtype=wp.int32),
+    bnd_x: wp.array(dtype=wp.vec3),
+    bnd_volume: wp.array(dtype=wp.float32),
+    rho0: float,
+    k_p: float,
+    gravity: wp.vec3,
+    eps: float,
+    pore_pressure: wp.array(dtype=wp.vec3),
+    flow: wp.array(dtype=wp.vec3),
+):
+    """Eq 4: P' = k^p sum_i V_i grad_p W(x_p - x_i) over neighbouring SPH particles
+    (V_i = m_i / rho_i) and non-pore boundary particles (Akinci volumes);
+    eq 5: v_pf = (P' + g) / (|P' + g| + eps).
+
+    grad_p W(x_p - x_i) points from p toward i, so P' points toward the neighbouring liquid
+    (the standard SPH convention, read literally): a pore under liquid draws from it; a pore
+    with no liquid around flows along gravity (dripping)."""
+    p = wp.tid()
+    xp = pore_x[p]
+    acc = wp.vec3(0.0)
+    n_liq = liq_count[0]
+    c = grid_cell(xp, liq_grid.inv_cell_size)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, liq_grid.mask)
+                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+                    i = liq_grid.sorted_index[q]
+                    if i >= n_liq:
+                        continue
+                    if remove_flag[i] != 0:
+                        continue
+                    xi = liq_x[i]
+                    ci = grid_cell(xi, liq_grid.inv_cell_size)
+                    if ci[0] != cc[0] or ci[1] != cc[1] or ci[2] != cc[2]:
+                        continue
+                    hij = 0.5 * (h_pore + SUPPORT * liq_radius[i])
+                    d = xp - xi
+                    if wp.length_sq(d) >= hij * hij:
+                        continue
+                    rho = liq_density[i]
+                    if rho <= 0.0:
+                        rho = rho0
+                    acc += (liq_mass[i] / rho) * cubic_grad_w(d, hij)
+    n_b = bnd_count[0]
+    if n_b > 0:
+        c = grid_cell(xp, bnd_grid.inv_cell_size)
+        for dz in range(-1, 2):
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                    b = grid_hash(cc, bnd_grid.mask)
+                    for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
+                        k = bnd_grid.sorted_index[q]
+                        if k >= n_b:
+                            continue
+                        xk = bnd_x[k]
+                        ck = grid_cell(xk, bnd_grid.inv_cell_size)
+                        if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
+                            continue
+                        d = xp - xk
+                        if wp.length_sq(d) >= h_pore * h_pore:
+                            continue
+                        acc += bnd_volume[k] * cubic_grad_w(d, h_pore)
+    pp = k_p * acc  # eq 4
+    pore_pressure[p] = pp
+    a = pp + gravity
+    flow[p] = a / (wp.length(a) + eps)  # eq 5
+
+
+# --------------------------------------------------------------------------------------
+# 2.5 Absorption (section eq "4" and eq 5)
+# --------------------------------------------------------------------------------------
+@wp.func
+def absorption_weight(
+    d: wp.vec3, r: float, hij: float, s_j: float, vf: wp.vec3, cap: float, vol: float, k_a: float, s_max: float
+):
+    """k^a a_ij |v_jf| h_ij^2 V_j lapW_ij m_j,cap [kg/s] for SPH particle i and pore j, d = x_i - x_j.
+
+    a_ij = max(0, min(s_max - s_j, s_max - s_j + (s_max - 1) cos th_ij)), th_ij the angle
+    between x_i - x_j and v_jf. The seed's term s_max - s_j + (s_max - 1) cos th fills a pore
+    to 1 from the side opposite the flow ("cannot pass"); wick caps it at s_max - s_j since
+    s_max is 'the maximum saturation that can be absorbed' (text of 2.5), and clamps it at 0
+    (absorption never gives mass back; emission does). |v_jf| = 0 means no flow (text of 2.4)."""
+    lv = wp.length(vf)
+    if lv <= 1.0e-12 or r <= 1.0e-12 * hij:
+        return 0.0
+    cos_t = wp.dot(d, vf) / (r * lv)
+    a0 = s_max - s_j
+    a1 = a0 + (s_max - 1.0) * cos_t
+    a = wp.max(0.0, wp.min(a0, a1))
+    return k_a * a * lv * hij * hij * vol * viscosity_laplacian(r, hij) * cap
+
+
+@wp.kernel
+def absorb_liquid(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_sat: wp.array(dtype=wp.float32),
+    flow: wp.array(dtype=wp.vec3),
+    pore_cap: wp.array(dtype=wp.float32),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    h_pore: float,
+    k_a: float,
+    s_max: float,
+    r0: float,
+    m_nom: float,
+    m_min: float,
+    dt: float,
+    node_mass: wp.array(dtype=wp.float64),
+    absorbed: wp.array(dtype=wp.float64),
+):
+    """Seed 2.5: dm_i = dt sum_j k^a (s_max - s_j + (s_max - 1) cos th_ij) V_j lapW_ij (read
+    as absorption_weight); if dm_i >= m_i - m_f,min the whole particle is absorbed and flagged
+    for removal, else r_i (and h_i = 4 r_i) scale with (m_i / m_f,max)^(1/3) (NOTES decision:
+    rest density kept). dm_i is split among the pores j by their share of the sum, then goes
+    to the nodes by w (eq 5)."""
+    i = wp.tid()
+    if i >= liq_count[0]:
+        return
+    if remove_flag[i] != 0:
+        return
+    m = liq_mass[i]
+    if m <= 0.0:
+        return
+    xi = liq_x[i]
+    hi = SUPPORT * liq_radius[i]
+    hij = 0.5 * (hi + h_pore)
+    c = grid_cell(xi, pore_grid.inv_cell_size)
+    total = wp.float64(0.0)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    j = pore_grid.sorted_index[q]
+                    xj = pore_x[j]
+                    cj = grid_cell(xj, pore_grid.inv_cell_size)
+                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                        continue
+                    d = xi - xj
+                    r = wp.length(d)
+                    if r >= hij:
+                        continue
+                    total += wp.float64(absorption_weight(d, r, hij, pore_sat[j], flow[j], pore_cap[j],
+                                                          pore_volume[j], k_a, s_max))
+    if total <= wp.float64(0.0):
+        return
+    dm = wp.float64(dt) * total
+    m64 = wp.float64(m)
+    new_m = float(0.0)
+    if dm >= m64 - wp.float64(m_min):
+        remove_flag[i] = 1  # whole particle absorbed (2.5), removed at compaction
+    else:
+        new_m = wp.float32(m64 - dm)
+        liq_radius[i] = r0 * wp.pow(new_m / m_nom, 1.0 / 3.0)
+    liq_mass[i] = new_m
+    removed = m64 - wp.float64(new_m)  # exact in float64
+    wp.atomic_add(absorbed, 0, removed)
+    scale = removed / total
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    j = pore_grid.sorted_index[q]
+                    xj = pore_x[j]
+                    cj = grid_cell(xj, pore_grid.inv_cell_size)
+                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                        continue
+                    d = xi - xj
+                    r = wp.length(d)
+                    if r >= hij:
+                        continue
+                    wj = wp.float64(absorption_weight(d, r, hij, pore_sat[j], flow[j], pore_cap[j],
+                                                      pore_volume[j], k_a, s_max))
+                    if wj <= wp.float64(0.0):
+                        continue
+                    dmj = wj * scale  # pore j's share of dm_i
+                    n = pore_nodes[j]
+                    w = pore_wd[j]
+                    for k in range(3):  # eq 5: dm_n = sum_j w_j dm_j
+                        wp.atomic_add(node_mass, n[k], w[k] * dmj)
+
+
+# --------------------------------------------------------------------------------------
+# 2.6 Emission (eqs 6-7)
+# --------------------------------------------------------------------------------------
+@wp.kernel
+def node_excess(
+    node_mass: wp.array(dtype=wp.float64),
+    node_max_mass: wp.array(dtype=wp.float64),
+    excess: wp.array(dtype=wp.float64),
+):
+    """2.6: a node over saturation 1 must release dm_n = m_nf - m_nf,max."""
+    n = wp.tid()
+    e = node_mass[n] - node_max_mass[n]
+    if node_max_mass[n] <= wp.float64(0.0) or e < wp.float64(0.0):
+        e = wp.float64(0.0)
+    excess[n] = e
+
+
+@wp.kernel
+def emit_liquid(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_v: wp.array(dtype=wp.vec3),
+    flow: wp.array(dtype=wp.vec3),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    excess: wp.array(dtype=wp.float64),
+    node_wsum: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    h_pore: float,
+    cos_cone: float,
+    liq_grid: GridView,
+    liq_count0: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_v: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    liq_ids: wp.array(dtype=wp.int32),
+    liq_density: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    drip_age: wp.array(dtype=wp.float32),
+    touched: wp.array(dtype=wp.int32),
+    liq_count: wp.array(dtype=wp.int32),
+    next_id: wp.array(dtype=wp.int32),
+    capacity: int,
+    bnd_grid: GridView,
+    bnd_count: wp.array(dtype=wp.int32),
+    bnd_x: wp.array(dtype=wp.vec3),
+    m_min: float,
+    m_max: float,
+    r0: float,
+    m_nom: float,
+    rho0: float,
+    node_mass: wp.array(dtype=wp.float64),
+    stats: wp.array(dtype=wp.float64),
+):
+    """Eqs 6-7: pore i receives dm_i = sum_k w_k dm_k / w'_k (w'_n = sum_j w_j over the pores
+    around n). It first tops up neighbouring SPH particles j with (x_j - x_i) inside the cone
+    theta around v_if and m_j < m_f,max (at most m_f,max - m_j each); if the remainder exceeds
+    m_f,min a new SPH particle (mass <= m_f,max) is emitted along v_if, unless the nearest
+    boundary particle inside the cone is a collider one (then nothing is emitted) or a pore
+    particle (it receives the remainder, eq 5). What pore i gave out is charged to the nodes
+    in proportion to what each contributed (inverse of eq 7), so no node goes below
+    saturation 1 and mass is conserved exactly (float64)."""
+    i = wp.tid()
+    n = pore_nodes[i]
+    w = pore_wd[i]
+    share0 = wp.float64(0.0)
+    share1 = wp.float64(0.0)
+    share2 = wp.float64(0.0)
+    if node_wsum[n[0]] > wp.float64(0.0):
+        share0 = w[0] * excess[n[0]] / node_wsum[n[0]]
+    if node_wsum[n[1]] > wp.float64(0.0):
+        share1 = w[1] * excess[n[1]] / node_wsum[n[1]]
+    if node_wsum[n[2]] > wp.float64(0.0):
+        share2 = w[2] * excess[n[2]] / node_wsum[n[2]]
+    dm = share0 + share1 + share2  # eq 7
+    if dm <= wp.float64(0.0):
+        return
+    vf = flow[i]
+    lv = wp.length(vf)
+    if lv < 1.0e-6:
+        return  # no pore flow, no emission (2.4)
+    dirf = vf / lv
+    xi = pore_x[i]
+    remaining = dm
+    given = wp.float64(0.0)
+    n_liq = liq_count0[0]
+    # (a) top up SPH particles inside the cone
+    c = grid_cell(xi, liq_grid.inv_cell_size)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, liq_grid.mask)
+                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+                    if remaining <= wp.float64(0.0):
+                        continue
+                    j = liq_grid.sorted_index[q]
+                    if j >= n_liq:
+                        continue
+                    if remove_flag[j] != 0:
+                        continue
+                    xj = liq_x[j]
+                    cj = grid_cell(xj, liq_grid.inv_cell_size)
+                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                        continue
+                    d = xj - xi
+                    r = wp.length(d)
+                    hij = 0.5 * (h_pore + SUPPORT * liq_radius[j])
+                    if r >= hij or r <= 1.0e-9:
+                        continue
+                    if wp.dot(d, dirf) < cos_cone * r:
+                        continue
+                    room = m_max - liq_mass[j]
+                    if room <= 0.0:
+                        continue
+                    add = wp.float32(wp.min(wp.float64(room), remaining))
+                    if add <= 0.0:
+                        continue
+                    old = wp.atomic_add(liq_mass, j, add)
+                    if old + add > m_max:  # another pore topped it up meanwhile
+                        back = wp.min(add, old + add - m_max)
+                        wp.atomic_sub(liq_mass, j, back)
+                        add = add - back
+                    if add > 0.0:
+                        touched[j] = 1
+                        given += wp.float64(add)
+                        remaining -= wp.float64(add)
+    if remaining > wp.float64(m_min):
+        # (b) nearest boundary particle inside the cone
+        best = h_pore
+        kind = int(0)
+        target = int(-1)
+        c = grid_cell(xi, pore_grid.inv_cell_size)
+        for dz in range(-1, 2):
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                    b = grid_hash(cc, pore_grid.mask)
+                    for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                        k = pore_grid.sorted_index[q]
+                        if k == i:
+                            continue
+                        xk = pore_x[k]
+                        ck = grid_cell(xk, pore_grid.inv_cell_size)
+                        if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
+                            continue
+                        d = xk - xi
+                        r = wp.length(d)
+                        if r < best and r > 1.0e-9 and wp.dot(d, dirf) >= cos_cone * r:
+                            best = r
+                            kind = 1
+                            target = k
+        n_b = bnd_count[0]
+        if n_b > 0:
+            c = grid_cell(xi, bnd_grid.inv_cell_size)
+            for dz in range(-1, 2):
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                        b = grid_hash(cc, bnd_grid.mask)
+                        for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
+                            k = bnd_grid.sorted_index[q]
+                            if k >= n_b:
+                                continue
+                            xk = bnd_x[k]
+                            ck = grid_cell(xk, bnd_grid.inv_cell_size)
+                            if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
+                                continue
+                            d = xk - xi
+                            r = wp.length(d)
+                            if r < best and r > 1.0e-9 and wp.dot(d, dirf) >= cos_cone * r:
+                                best = r
+                                kind = 2
+                                target = k
+        if kind == 1:
+            # a porous boundary particle inside the cone receives the remainder (eq 5)
+            nk = pore_nodes[target]
+            wk = pore_wd[target]
+            for k in range(3):
+                wp.atomic_add(node_mass, nk[k], wk[k] * remaining)
+            wp.atomic_add(stats, 2, remaining)
+            given += remaining
+            remaining = wp.float64(0.0)
+        elif kind == 0:
+            # (c) emit a new SPH particle along v_if
+            idx = wp.atomic_add(liq_count, 0, 1)
+            if idx < capacity:
+                m_new = wp.float32(wp.min(remaining, wp.float64(m_max)))
+                r_new = r0 * wp.pow(m_new / m_nom, 1.0 / 3.0)
+                liq_x[idx] = xi + dirf * (r0 + r_new)
+                liq_v[idx] = pore_v[i]
+                liq_mass[idx] = m_new
+                liq_radius[idx] = r_new
+                liq_density[idx] = rho0
+                liq_ids[idx] = wp.atomic_add(next_id, 0, 1)
+                remove_flag[idx] = 0
+                drip_age[idx] = 0.0
+                touched[idx] = 0
+                given += wp.float64(m_new)
+                remaining -= wp.float64(m_new)
+                wp.atomic_add(stats, 0, wp.float64(m_new))
+                wp.atomic_add(stats, 3, wp.float64(1.0))
+            else:
+                wp.atomic_sub(liq_count, 0, 1)  # capacity full: keep the mass in the cloth
+    if given <= wp.float64(0.0):
+        return
+    wp.atomic_add(stats, 1, given)
+    f = given / dm
+    wp.atomic_add(node_mass, n[0], -f * share0)
+    wp.atomic_add(node_mass, n[1], -f * share1)
+    wp.atomic_add(node_mass, n[2], -f * share2)
+
+
+@wp.kernel
+def resize_touched(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    touched: wp.array(dtype=wp.int32),
+    r0: float,
+    m_nom: float,
+):
+    """Topped-up particles grow: r = r0 (m / m_nominal)^(1/3) (h = 4 r)."""
+    i = wp.tid()
+    if i >= liq_count[0]:
+        return
+    if touched[i] != 0:
+        liq_radius[i] = r0 * wp.pow(liq_mass[i] / m_nom, 1.0 / 3.0)
+        touched[i] = 0
+
+
+@wp.kernel
+def limit_drips(
+    liq_count: wp.array(dtype=wp.int32),
+    drip_age: wp.array(dtype=wp.float32),
+    liq_v: wp.array(dtype=wp.vec3),
+    limit_time: float,
+    max_speed: float,
+    dt: float,
+):
+    """New drips: speed capped at max_speed for limit_time after emission (Solenthaler &
+    Gross 2011 style limiter); drip_age advances by dt."""
+    i = wp.tid()
+    if i >= liq_count[0]:
+        return
+    a = drip_age[i]
+    if a < 0.0:
+        return
+    if a < limit_time:
+        v = liq_v[i]
+        s = wp.length(v)
+        if s > max_speed:
+            liq_v[i] = v * (max_speed / s)
+    drip_age[i] = a + dt
+
+
+# --------------------------------------------------------------------------------------
+# 2.7 Diffusion (eqs 8-9)
+# --------------------------------------------------------------------------------------
+@wp.func
+def diffusion_rate(
+    xa: wp.vec3, xb: wp.vec3, sa: float, sb: float, va: float, vb: float, h: float,
+    k_d: float, eta: float, gdir: wp.vec3, dt: float,
+):
+    """G_ab: share of the donor's mass moving from b into a in one sub-step (sign = direction).
+
+    Eqs 8-9 read with the NOTES decision: antisymmetric (G_ba = -G_ab), from high to low
+    saturation, and the gravity term moves liquid downhill: th_ab is the angle between
+    x_a - x_b and g, and +eta^d cos th_ab favours flow into a when a lies below b (the seed's
+    sign, -eta^d cos th, would push liquid uphill)."""
+    d = xa - xb
+    r = wp.length(d)
+    if r >= h or r <= 1.0e-9 * h:
+        return 0.0
+    cos_t = wp.dot(d, gdir) / r
+    return dt * k_d * h * h * 0.5 * (va + vb) * viscosity_laplacian(r, h) * (sb - sa + eta * cos_t)
+
+
+@wp.kernel
+def diffusion_demand(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    demand: wp.array(dtype=wp.float64),
+):
+    """Total mass pore p would give away in this sub-step (for the no-negative limiter)."""
+    p = wp.tid()
+    xp = pore_x[p]
+    out = wp.float64(0.0)
+    c = grid_cell(xp, pore_grid.inv_cell_size)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    j = pore_grid.sorted_index[q]
+                    if j == p:
+                        continue
+                    xj = pore_x[j]
+                    cj = grid_cell(xj, pore_grid.inv_cell_size)
+                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                        continue
+                    lo = wp.min(p, j)
+                    hi = wp.max(p, j)
+                    g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                                       pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+                    donor = lo
+                    if g > 0.0:
+                        donor = hi
+                    if donor == p:
+                        out += wp.float64(wp.abs(g)) * pore_mass[p]
+    demand[p] = out
+
+
+@wp.kernel
+def diffusion_exchange(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    demand: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    node_snap: wp.array(dtype=wp.float64),
+    node_wsum: wp.array(dtype=wp.float64),
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    node_mass: wp.array(dtype=wp.float64),
+):
+    """Eq 9: dm_p = sum_j (flow in from j - flow out to j), each pair evaluated in the same
+    (lower index, higher index) order by both pores so dm_j = -dm_i bit for bit; the donor's
+    flows are scaled by min(1, m_donor / demand_donor) so no pore (hence no node) goes
+    negative. Gains go to the nodes by w (eq 5); losses are charged to the nodes in proportion
+    to what they lent the pore (eq 7 split)."""
+    p = wp.tid()
+    xp = pore_x[p]
+    delta = wp.float64(0.0)
+    c = grid_cell(xp, pore_grid.inv_cell_size)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    j = pore_grid.sorted_index[q]
+                    if j == p:
+                        continue
+                    xj = pore_x[j]
+                    cj = grid_cell(xj, pore_grid.inv_cell_size)
+                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                        continue
+                    lo = wp.min(p, j)
+                    hi = wp.max(p, j)
+                    g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                                       pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+                    if g == 0.0:
+                        continue
+                    donor = lo
+                    sgn = wp.float64(-1.0)  # flow leaves lo
+                    if g > 0.0:
+                        donor = hi
+                        sgn = wp.float64(1.0)  # flow enters lo
+                    md = pore_mass[donor]
+                    lam = wp.float64(1.0)
+                    dd = demand[donor]
+                    if dd > md:
+                        lam = md / dd
+                    flux = wp.float64(wp.abs(g)) * md * lam  # eq 8, one direction of the pair
+                    if p == lo:
+                        delta += sgn * flux
+                    else:
+                        delta -= sgn * flux
+    if delta == wp.float64(0.0):
+        return
+    n = pore_nodes[p]
+    w = pore_wd[p]
+    mp = pore_mass[p]
+    if delta > wp.float64(0.0) or mp <= wp.float64(0.0):
+        for k in range(3):
+            wp.atomic_add(node_mass, n[k], w[k] * delta)  # eq 5
+    else:
+        for k in range(3):
+            ws = node_wsum[n[k]]
+            if ws > wp.float64(0.0):
+                wp.atomic_add(node_mass, n[k], delta * (w[k] * node_snap[n[k]] / ws) / mp)
+
+
+# --------------------------------------------------------------------------------------
+# Wet weight (issue 4, item 7)
+# --------------------------------------------------------------------------------------
+@wp.kernel
+def write_cloth_wetness(
+    node_mass: wp.array(dtype=wp.float64),
+    node_max_mass: wp.array(dtype=wp.float64),
+    cloth_liquid_mass: wp.array(dtype=wp.float32),
+    cloth_saturation: wp.array(dtype=wp.float32),
+):
+    """node_liquid_mass (PD uses solid + liquid every substep) and node_saturation (eq 2)."""
+    n = wp.tid()
+    m = node_mass[n]
+    cloth_liquid_mass[n] = wp.float32(wp.max(m, wp.float64(0.0)))
+    mx = node_max_mass[n]
+    if mx > wp.float64(0.0):
+        cloth_saturation[n] = wp.float32(m / mx)
+    else:
+        cloth_saturation[n] = 0.0
