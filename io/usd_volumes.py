@@ -21,7 +21,8 @@ Layers written into the shot folder ``<out>/`` (all asset paths relative, ``./..
     the root lighting opens: ``subLayers = [./<shot>_volumes.usd, ./<shot>.usd]`` (the
     volumes over the point cache root written by ``wick.io.usd_out``: liquid points, cloth
     meshes, colliders), stage metadata ``upAxis``, ``metersPerUnit``, ``framesPerSecond``,
-    ``timeCodesPerSecond``, ``startTimeCode``/``endTimeCode`` and ``defaultPrim = "World"``.
+    ``timeCodesPerSecond``, ``startTimeCode``/``endTimeCode`` (the point cache's range, widened
+    to the volume frames) and ``defaultPrim = "World"``.
 
 Checks used by the tests and by ``wick export-volumes``: `validate_stage` (UsdValidation, all
 registered validators), `missing_assets` (every layer and asset named, through
@@ -161,6 +162,13 @@ def write_lighting_root(out_dir, shot: str, meta: Mapping, frames: Sequence[int]
     """
     out = Path(out_dir)
     first, last = _frame_range(meta, list(frames))
+    cache = out / f"{shot}.usd"
+    if cache.exists():  # the same time range as the point cache (the frames it holds)
+        c = Sdf.Layer.OpenAsAnonymous(str(cache), metadataOnly=True)
+        if c is not None and c.HasStartTimeCode() and c.HasEndTimeCode():
+            first, last = float(c.startTimeCode), float(c.endTimeCode)
+            if frames:
+                first, last = min(first, float(min(frames))), max(last, float(max(frames)))
     layer = Sdf.Layer.CreateAnonymous(".usda")
     _set_stage_metadata(layer, meta, first, last)
     layer.comment = f"wick lighting root of shot {shot}: volumes over the point cache"
@@ -182,11 +190,12 @@ def _rel(p: str) -> str:
 
 
 def _frame_range(meta: Mapping, frames: Sequence[int]) -> Tuple[float, float]:
+    """Start/end time codes: the frames written, else the shot's range of meta.json."""
+    if frames:
+        return float(min(frames)), float(max(frames))
     fr = meta.get("frames")
     if fr and len(fr) == 2:
         return float(fr[0]), float(fr[1])
-    if frames:
-        return float(min(frames)), float(max(frames))
     return 1001.0, 1001.0
 
 

@@ -40,6 +40,7 @@ __all__ = [
     "plot_ledger",
     "plot_timings",
     "preview",
+    "preview_shot",
     "register",
     "main",
 ]
@@ -362,7 +363,7 @@ rel_error is plotted after them."""
 
 
 def plot_ledger(csv_path, png_path, shot: str = "") -> Dict[str, np.ndarray]:
-    """Plot ledger.csv (masses [kg] per frame, and |rel_error| [-] on a log axis).
+    """Plot ledger.csv (masses [kg] per frame, and |rel_error| (or |error|) [-] on a log axis).
 
     Returns the plotted series {column: y values} (x = ``frame``)."""
     _, plt = _mpl()
@@ -375,7 +376,8 @@ def plot_ledger(csv_path, png_path, shot: str = "") -> Dict[str, np.ndarray]:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), dpi=100, sharex=True,
                                  gridspec_kw={"height_ratios": [3, 1]})
     plotted = {}
-    others = [k for k in d if k not in LEDGER_MASSES and k not in ("frame", "time", "rel_error")]
+    err_key = "rel_error" if "rel_error" in d else ("error" if "error" in d else None)
+    others = [k for k in d if k not in LEDGER_MASSES and k not in ("frame", "time", err_key)]
     for k in [k for k in LEDGER_MASSES if k in d] + others:
         if np.any(np.isfinite(d[k])):
             a1.plot(x, d[k], label=k)
@@ -384,10 +386,10 @@ def plot_ledger(csv_path, png_path, shot: str = "") -> Dict[str, np.ndarray]:
     a1.legend(loc="upper left", fontsize=8)
     a1.set_title(f"{shot} mass ledger")
     a1.grid(alpha=0.3)
-    if "rel_error" in d:
-        e = np.abs(d["rel_error"])
+    if err_key is not None:
+        e = np.abs(d[err_key])
         a2.semilogy(x, np.maximum(e, 1e-16), color="k")
-        plotted["rel_error"] = d["rel_error"]
+        plotted[err_key] = d[err_key]
     a2.set_ylabel("|rel. error| [-]")
     a2.set_xlabel("frame")
     a2.grid(alpha=0.3)
@@ -453,6 +455,10 @@ def preview(out, frames: Optional[Sequence[int]] = None, view: str = "persp", wi
     return res
 
 
+preview_shot = preview
+"""Alias used by the farm's Assemble task (``wick.pipeline.farm``)."""
+
+
 # --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
@@ -516,3 +522,4 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
