@@ -680,11 +680,14 @@ def task_assemble(bundle, output_root, wedge: int) -> int:
     paths = write_layers(out)
     for k, p in paths.items():
         print(f"openjd_status: {k} layer {p}", flush=True)
-    preview = _find_callable(["wick.pipeline.preview:render_previews", "wick.pipeline.preview:preview_shot"])
-    if preview is not None:
-        preview(out)
-    else:
-        print("openjd_status: previews are not available in this wick build; skipped", flush=True)
+    preview = _find_callable(["wick.pipeline.preview:preview_shot"])
+    try:
+        if preview is None:
+            raise ImportError("wick.pipeline.preview")
+        res = preview(out)
+        print(f"openjd_status: previews in {out / 'preview'} ({len(res.get('frames', {}))} frames)", flush=True)
+    except ImportError as e:  # the optional preview extras (matplotlib, imageio) are missing
+        print(f"openjd_status: previews skipped ({e}; pip install 'wick[preview]')", flush=True)
     print_progress(100.0, "assembled")
     return 0
 
