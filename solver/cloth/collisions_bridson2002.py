@@ -860,7 +860,7 @@ class BridsonCollisions:
     def state_dict(self) -> dict:
         if self.colliders is None:
             return {}
-        return {"collider_x0": self.col_x0.numpy()}
+        return {"collider_x0": self.col_x0.numpy().copy()}
 
     def load_state_dict(self, d: dict):
         if self.colliders is not None and "collider_x0" in d:

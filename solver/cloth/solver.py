@@ -348,7 +348,7 @@ class ClothSolver:
         """Everything needed for an identical continuation (host numpy)."""
         if self.node_count == 0:
             return {}
-        out = {k: getattr(self, k).numpy() for k in self._STATE}
+        out = {k: getattr(self, k).numpy().copy() for k in self._STATE}  # copies: CPU arrays alias
         out["time"] = np.float64(self.time)
         if self.collisions is not None:
             out.update({"collisions." + k: v for k, v in self.collisions.state_dict().items()})

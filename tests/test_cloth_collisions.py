@@ -1,0 +1,103 @@
+"""Cloth collisions (Bridson, Fedkiw & Anderson 2002): sphere drape, 20 m/s throw at a thin
+box, self-folding with no edge-triangle intersection."""
+
+import numpy as np
+import pytest
+
+from wick.io.sampling import triangulate_collider
+from wick.solver.cloth.solver import ClothSolver
+from wick.solver.spec import ColliderSpec, ClothSpec, SceneSpec
+
+from cloth_helpers import convex_inside, edge_triangle_intersections, grid
+
+
+def _mesh_collider(**kw):
+    c = ColliderSpec(**kw)
+    c.vertices, c.triangles = triangulate_collider(c, 0.01)
+    return c
+
+
+def test_cloth_dropped_on_sphere_never_has_a_vertex_inside(device):
+    R = 0.25
+    ball = _mesh_collider(name="ball", kind="sphere", center=(0.0, 0.0, 0.0), radius=R)
+    v, t = grid(15, 0.8, origin=(-0.4, -0.4), y=0.3)
+    sc = SceneSpec(cloths=[ClothSpec("c", v, t)], colliders=[ball])
+    s = ClothSolver(sc, device)
+    dt = sc.frame_dt / sc.substeps
+    worst = 0
+    for _ in range(24 * sc.substeps):  # 1 s
+        s.step(dt)
+        x = s.x.numpy()
+        worst = max(worst, int(convex_inside(x, ball.vertices, ball.triangles).sum()))
+    assert worst == 0
+    # it drapes: the centre rests on top of the ball (thickness 2 mm), the rim hangs below the equator
+    centre = x[len(x) // 2]
+    assert centre[1] == pytest.approx(R, abs=0.01)
+    assert x[:, 1].min() < -0.1
+    assert edge_triangle_intersections(x, s.edges, t) == 0
+
+
+def _segment_hits_box(p, q, lo, hi):
+    """Per row: does the segment p -> q enter the open box (lo, hi)? (slab test)"""
+    d = q - p
+    t0 = np.zeros(len(p))
+    t1 = np.ones(len(p))
+    for k in range(3):
+        dk = d[:, k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = (lo[k] - p[:, k]) / dk
+            b = (hi[k] - p[:, k]) / dk
+        par = np.abs(dk) < 1e-15
+        inside = (p[:, k] > lo[k]) & (p[:, k] < hi[k])
+        a = np.where(par, np.where(inside, -np.inf, np.inf), a)
+        b = np.where(par, np.inf, b)  # parallel: the whole segment inside the slab, or never
+        t0 = np.maximum(t0, np.minimum(a, b))
+        t1 = np.minimum(t1, np.maximum(a, b))
+    return t0 < t1
+
+
+def test_cloth_thrown_at_20_m_per_s_never_passes_through_a_thin_box(device):
+    half = np.array([0.1, 0.005, 0.1])  # a 1 cm thick board, smaller than the cloth
+    board = _mesh_collider(name="board", kind="box", center=(0.0, 0.0, 0.0), half_extents=tuple(half))
+    v, t = grid(14, 0.4, origin=(-0.2, -0.2), y=0.25)
+    sc = SceneSpec(cloths=[ClothSpec("c", v, t, initial_velocity=(0.0, -20.0, 0.0))], colliders=[board])
+    s = ClothSolver(sc, device)
+    dt = sc.frame_dt / sc.substeps
+    assert 20.0 * dt > 10 * 2 * half[1]  # one substep moves ten board thicknesses
+    lo, hi = -half + 1e-6, half - 1e-6
+    crossings = 0
+    x_prev = s.x.numpy().copy()
+    for _ in range(12 * sc.substeps):  # 0.5 s
+        s.step(dt)
+        x = s.x.numpy().copy()
+        crossings += int(_segment_hits_box(x_prev.astype(np.float64), x.astype(np.float64), lo, hi).sum())
+        x_prev = x
+    assert crossings == 0
+    # the cloth was stopped by the board: its middle (rest |x|, |z| < 5 cm) sits on the top face
+    mid = (np.abs(v[:, 0]) < 0.05) & (np.abs(v[:, 2]) < 0.05)
+    assert mid.sum() >= 9 and np.all(x[mid, 1] > half[1]) and np.all(x[mid, 1] < 0.06)
+    assert (x[mid, 1] < half[1] + 0.005).sum() >= 4  # in contact (thickness 2 mm); the rest folded on top
+    # and the rest wrapped around it
+    assert x[:, 1].min() < -0.05
+
+
+def test_cloth_folding_onto_itself_never_self_intersects(device):
+    n = 12
+    g, t = grid(n, 0.4)
+    # a vertical, slightly wavy sheet standing on its lower edge 1 cm above the ground: it buckles
+    v = np.stack([g[:, 0] - 0.2, g[:, 2] + 0.01, 0.03 * np.sin(7.0 * g[:, 2])], 1).astype(np.float32)
+    ground = _mesh_collider(name="ground", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=2.0)
+    sc = SceneSpec(cloths=[ClothSpec("c", v, t)], colliders=[ground])
+    s = ClothSolver(sc, device)
+    dt = sc.frame_dt / sc.substeps
+    counts = []
+    for _ in range(24):  # 1 s
+        for _ in range(sc.substeps):
+            s.step(dt)
+        counts.append(edge_triangle_intersections(s.x.numpy(), s.edges, t))
+    x = s.x.numpy()
+    assert counts == [0] * 24
+    # it did fold: the 40 cm sheet lies in a pile a few cm high, so layers overlap
+    assert x[:, 1].max() < 0.1
+    assert s.collisions.stats()["ccd_hits"] > 0
+    assert x[:, 1].min() >= 0.0019  # and stays on top of the ground (thickness 2 mm)
