@@ -402,10 +402,12 @@ def emit_liquid(
                         continue
                     if wp.dot(d, dirf) < cos_cone * r:
                         continue
-                    room = m_max - liq_mass[j]
+                    mj = liq_mass[j]
+                    room = m_max - mj
                     if room <= 0.0:
                         continue
                     add = wp.float32(wp.min(wp.float64(room), remaining))
+                    add = (mj + add) - mj  # exactly representable increment (float32 bookkeeping)
                     if add <= 0.0:
                         continue
                     old = wp.atomic_add(liq_mass, j, add)
