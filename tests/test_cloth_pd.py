@@ -89,7 +89,7 @@ def test_sheet_pinned_at_two_corners_comes_to_rest_within_stretch_limit(device):
     # the sheet hangs: its far edge is well below the pins
     assert s.x.numpy()[:, 1].min() < 1.0 - 0.4
     # strain limiting keeps every edge within the configured limit: to 1 % at rest, to 2 %
-    # while the sheet swings down (PD alone overshoots by ~5 %, see docs/cloth.md)
+    # while the sheet swings down (PD alone overshoots by 5-8 %, see docs/cloth.md)
     assert max(stretch[-24:]) <= mat.stretch_limit * 1.01, stretch[-24:]
     assert max(stretch) <= mat.stretch_limit * 1.02, max(stretch)
     assert min(stretch[-24:]) > 1.0
