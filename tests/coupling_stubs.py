@@ -94,7 +94,7 @@ class StubLiquid:
         self.emitted_mass = wp.array([float(m[:n].astype(np.float64).sum())], dtype=wp.float64, device=device)
         self.pore_force = None
 
-    def set_pore_particles(self, pore_x, pore_v, pore_volume):
+    def set_pore_particles(self, pore_x, pore_v, pore_volume, compute_volume=True):
         self.pore_x, self.pore_v, self.pore_volume = pore_x, pore_v, pore_volume
         self.pore_force = wp.zeros(pore_x.shape[0], dtype=wp.vec3, device=pore_x.device)
 

@@ -13,6 +13,7 @@ import warp as wp
 from coupling_stubs import DEVICE, build, grid_cloth, make_scene
 from wick.solver.coupling import porous_moonkim as pm
 from wick.solver.spec import PorousParams
+from wick.solver.sph.boundary_akinci2012 import BOUNDARY_GAMMA
 from wick.solver.sph.kernels import cubic_w_np
 
 R0 = 0.005
@@ -45,7 +46,8 @@ def test_eq1_to_eq3_exact_on_2x2_cloth():
     x = _pore_positions(c)
     h = 4 * R0
     W = cubic_w_np(np.linalg.norm(x[:, None] - x[None], axis=2), h).sum(axis=1)
-    np.testing.assert_allclose(c.pore_volume.numpy(), 1.0 / W, rtol=1e-5)
+    np.testing.assert_allclose(c.pore_volume.numpy(), BOUNDARY_GAMMA / W, rtol=1e-5)
+    W = W / BOUNDARY_GAMMA
     # eq 1: m_n,fmax = sum_i w_i (1 - Phi_i) V_i rho0
     face_nodes = t[c.pore_face.numpy()]
     ref = np.zeros(len(v))

@@ -29,7 +29,8 @@ import numpy as np
 import warp as wp
 
 from ..neighbors import UniformGrid
-from ..sph.kernels import cubic_w_np, viscosity_laplacian_np
+from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
+from ..sph.kernels import viscosity_laplacian_np
 from . import ledger as _ledger
 from . import porous_moonkim as pm
 from .liquid_cloth_ccd import LiquidClothCCD
@@ -131,8 +132,9 @@ class Coupler:
         self.pore_grid = UniformGrid(P, self.cell_size, device=d)
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self.pore_volume = wp.zeros(P, dtype=wp.float32, device=d)
-        """Akinci 2012 volume of each pore particle (at rest) [m^3], float32[P]."""
-        wp.launch(pore_akinci_volume, dim=P, inputs=[self.pore_x, self.pore_grid.view, self.h_pore],
+        """Akinci 2012 volume gamma / sum_k W_pk of each pore particle, at rest [m^3], float32[P]
+        (gamma = the liquid's BOUNDARY_GAMMA; DFSPH uses these volumes as given)."""
+        wp.launch(pore_akinci_volume, dim=P, inputs=[self.pore_x, self.pore_grid.view, self.h_pore, BOUNDARY_GAMMA],
                   outputs=[self.pore_volume], device=d)
 
         # ---- eq 1: node maximum liquid mass; eq 6: w'_n --------------------------------
@@ -188,19 +190,28 @@ class Coupler:
         if getattr(liquid, "drip_age", None) is None:
             liquid.drip_age = wp.full(C, -1.0, dtype=wp.float32, device=d)
         self.liquid_grid = UniformGrid(C, self.cell_size, device=d)
+        # pore particles become boundary particles of the liquid (their volumes as given)
+        if hasattr(liquid, "set_pore_particles"):
+            try:
+                liquid.set_pore_particles(self.pore_x, self.pore_v, self.pore_volume, compute_volume=False)
+            except TypeError:
+                liquid.set_pore_particles(self.pore_x, self.pore_v, self.pore_volume)
+        # collider (non-pore) boundary particles for eq 4 and the emission cone: the liquid
+        # stores them first in boundary_x (pores follow at offset collider_boundary_count)
         bx = getattr(liquid, "boundary_x", None)
         bvol = getattr(liquid, "boundary_volume", None)
-        if bx is not None and bvol is not None and bx.shape[0] > 0:
+        nb = int(getattr(liquid, "collider_boundary_count", bx.shape[0] if bx is not None else 0) or 0)
+        if bx is not None and bvol is not None and nb > 0:
             self._bnd_x, self._bnd_vol = bx, bvol
         else:
+            nb = 0
             self._bnd_x = wp.zeros(1, dtype=wp.vec3, device=d)
             self._bnd_vol = wp.zeros(1, dtype=wp.float32, device=d)
-            bx = None
-        nb = int(bx.shape[0]) if bx is not None else 0
         self._bnd_count = wp.array([nb], dtype=wp.int32, device=d)
         self.boundary_grid = UniformGrid(max(1, nb), self.cell_size, device=d)
         self.boundary_grid.build(self._bnd_x, self._bnd_count)
-        self._bnd_static = getattr(liquid, "boundary_v", None) is None
+        colliders = getattr(liquid, "colliders", None)
+        self._bnd_static = nb == 0 or (colliders is not None and not getattr(colliders, "animated", True))
 
         g = np.asarray(scene.gravity, np.float64)
         gl = float(np.linalg.norm(g))
@@ -212,9 +223,6 @@ class Coupler:
 
         # ---- CCD --------------------------------------------------------------------
         self.ccd = LiquidClothCCD(cloth.tri_indices, cloth.x, self.r0, d)
-
-        if hasattr(liquid, "set_pore_particles"):
-            liquid.set_pore_particles(self.pore_x, self.pore_v, self.pore_volume)
 
     def _estimate_diffusion_rate(self, bary, pnodes) -> float:
         """max_p sum_j h^2 V lapW (s-difference bound) [-] at rest, for choosing n (2.7)."""
@@ -360,10 +368,8 @@ class Coupler:
                                   self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
                                   self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
                           outputs=[self.node_mass])
-        # new drips: limited speed for a few frames (Solenthaler & Gross 2011)
-        wp.launch(pm.limit_drips, dim=C, device=d,
-                  inputs=[liq.count, liq.drip_age, liq.v, float(p.drip_limit_frames) * float(self.scene.frame_dt),
-                          float(p.drip_max_speed), float(dt)])
+        # new drips (drip_age = 0) are aged, speed-capped and density-limited for
+        # drip_limit_frames by the liquid (Solenthaler & Gross 2011)
         # wet weight and saturation for the cloth (item 7)
         self._write_cloth()
 

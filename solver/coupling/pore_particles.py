@@ -6,7 +6,8 @@ Each pore particle p lies on one cloth face (`pore_face`) at barycentric weights
     x_p = sum_k w_pk x_k,    v_p = sum_k w_pk v_k,
 
 and DFSPH treats it as an Akinci et al. (2012/2013) boundary particle of volume
-V_p = 1 / sum_k W(x_p - x_k, h) over the pore particles k (computed once, at rest). The
+V_p = gamma / sum_k W(x_p - x_k, h) over the pore particles k (computed once, at rest;
+gamma = 0.7 as the liquid's colliders). The
 liquid's reaction force on p goes back to the three nodes by the same weights (the two-way
 coupling, Akinci et al. 2013 "Coupling elastic solids with SPH fluids").
 
@@ -101,9 +102,10 @@ def pore_akinci_volume(
     pore_x: wp.array(dtype=wp.vec3),
     grid: GridView,
     h: float,
+    gamma: float,
     pore_volume: wp.array(dtype=wp.float32),
 ):
-    """Akinci et al. 2012 boundary volume V_p = 1 / sum_k W(x_p - x_k, h) over pore particles."""
+    """Akinci et al. 2012 boundary volume V_p = gamma / sum_k W(x_p - x_k, h) over pore particles."""
     p = wp.tid()
     xp = pore_x[p]
     c = grid_cell(xp, grid.inv_cell_size)
@@ -120,4 +122,4 @@ def pore_akinci_volume(
                     if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
                         continue
                     s += cubic_w(wp.length(xp - xk), h)
-    pore_volume[p] = 1.0 / wp.max(s, 1.0e-12)
+    pore_volume[p] = gamma / wp.max(s, 1.0e-12)

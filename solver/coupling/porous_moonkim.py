@@ -523,31 +523,6 @@ def resize_touched(
         touched[i] = 0
 
 
-@wp.kernel
-def limit_drips(
-    liq_count: wp.array(dtype=wp.int32),
-    drip_age: wp.array(dtype=wp.float32),
-    liq_v: wp.array(dtype=wp.vec3),
-    limit_time: float,
-    max_speed: float,
-    dt: float,
-):
-    """New drips: speed capped at max_speed for limit_time after emission (Solenthaler &
-    Gross 2011 style limiter); drip_age advances by dt."""
-    i = wp.tid()
-    if i >= liq_count[0]:
-        return
-    a = drip_age[i]
-    if a < 0.0:
-        return
-    if a < limit_time:
-        v = liq_v[i]
-        s = wp.length(v)
-        if s > max_speed:
-            liq_v[i] = v * (max_speed / s)
-    drip_age[i] = a + dt
-
-
 # --------------------------------------------------------------------------------------
 # 2.7 Diffusion (eqs 8-9)
 # --------------------------------------------------------------------------------------
