@@ -30,6 +30,7 @@ cloth_solver:
   pd_iterations: 20
   chebyshev_rho: 0.9
   jacobi_omega: 0.66
+  strain_limit_iterations: 16
 collision:
   self_collision: true
   ccd: true

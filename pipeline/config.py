@@ -278,6 +278,7 @@ class ClothSolverSection(_Model):
     pd_iterations: int = Field(20, ge=1, le=1000, description="Jacobi PD iterations per substep [count].")
     chebyshev_rho: float = Field(0.9, ge=0, lt=1, description="Chebyshev spectral radius estimate [-].")
     jacobi_omega: float = Field(0.66, gt=0, le=1, description="Jacobi under-relaxation [-].")
+    strain_limit_iterations: int = Field(16, ge=0, le=1000, description="Edge strain-limiting passes per substep after PD [count].")
 
 
 class CollisionSection(_Model):

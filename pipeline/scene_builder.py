@@ -151,7 +151,9 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
     P = cfg.porous
     scene = S.SceneSpec(
         gravity=_v(cfg.world.gravity, up), liquid=liquid, sources=sources, colliders=colliders, cloths=cloths,
-        cloth=S.ClothParams(cfg.cloth_solver.pd_iterations, cfg.cloth_solver.chebyshev_rho, cfg.cloth_solver.jacobi_omega),
+        cloth=S.ClothParams(pd_iterations=cfg.cloth_solver.pd_iterations, chebyshev_rho=cfg.cloth_solver.chebyshev_rho,
+                            jacobi_omega=cfg.cloth_solver.jacobi_omega,
+                            strain_limit_iterations=cfg.cloth_solver.strain_limit_iterations),
         collision=S.CollisionParams(cfg.collision.self_collision, cfg.collision.ccd, cfg.collision.iterations),
         porous=S.PorousParams(enabled=P.enabled, k_p=P.k_p, k_a=P.k_a, k_d=P.k_d, s_max=P.s_max,
                               cone_angle_deg=P.cone_angle_deg, eta_d=P.eta_d, epsilon=P.epsilon,
