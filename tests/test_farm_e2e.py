@@ -191,3 +191,41 @@ def test_two_wedge_bundle_runs_with_openjd(tmp_path):
             xs.append(z["liquid_v"].copy())
     # the wedges really differ (viscosity changes the motion), and both started identical
     assert xs[0].shape == xs[1].shape and not np.array_equal(xs[0], xs[1])
+
+
+WET = """
+shot: {{name: wet, frame_start: 1, frame_end: 8, substeps: 2, device: {device}}}
+liquid: {{particle_radius: 0.01, capacity: 1000}}
+sources:
+  - {{type: box, lower: [-0.04, 0.14, -0.04], upper: [0.04, 0.22, 0.04]}}
+colliders:
+  - {{type: plane, name: ground}}
+cloths:
+  - name: sheet
+    grid: {{size: [0.3, 0.3], resolution: [8, 8], center: [0, 0.1, 0]}}
+    pins: {{corners: [x0y0, x1y0, x0y1, x1y1]}}
+output: {{checkpoint_every: 3, vdb: {{enabled: false}}}}
+"""
+
+
+def test_resume_with_cloth_and_porous_state_is_bitwise(tmp_path):
+    """Cloth nodes, pore particles, saturation and the ledger survive a checkpoint exactly."""
+    shot = tmp_path / "wet.yaml"
+    shot.write_text(WET.format(device=DEVICE))
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    assert _run("run", shot, "--out", ref, "--quiet").returncode == 0
+    r = _run("run", shot, "--out", out, "--frames", "1-6", "--quiet")  # checkpoints 4 and 6
+    assert r.returncode == 0, r.stdout + r.stderr
+    (out / "states" / "wet.0006.npz").unlink()  # as if killed while writing frame 6
+    r = _run("run", shot, "--out", out, "--resume", "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "after checkpoint frame 4" in r.stdout
+    names = sorted(p.name for p in (ref / "states").glob("wet.*.npz"))
+    assert len(names) == 8
+    with np.load(ref / "states" / "wet.0008.npz") as z:
+        assert z["cloth_sheet_wetness"].max() > 0  # the liquid reached the cloth: coupling state matters
+    for n in names:
+        with np.load(ref / "states" / n) as a, np.load(out / "states" / n) as b:
+            assert a.files == b.files
+            for k in a.files:
+                assert a[k].tobytes() == b[k].tobytes(), f"{n}:{k}"
