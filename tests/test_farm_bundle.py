@@ -41,7 +41,7 @@ def shot(tmp_path):
 
 
 def _bundle(shot, out, *args):
-    return subprocess.run([sys.executable, "-m", "wick.pipeline.farm", "bundle", str(shot), "-o", str(out), *args],
+    return subprocess.run([str(Path(sys.executable).parent / "wick"), "farm", "bundle", str(shot), "-o", str(out), *args],
                           capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
