@@ -116,7 +116,8 @@ class _Progress:
         end = "\r" if self.tty and self.done < self.total else "\n"
         print(line, end=end, file=sys.stderr, flush=True)
         # farm-friendly progress line (OpenJD reads it from stdout)
-        if os.environ.get("OPENJD_SESSION_ID") or os.environ.get("WICK_OPENJD_PROGRESS"):
+        if (os.environ.get("OPENJD_SESSION_ID") or os.environ.get("OPENJD_SESSION_WORKING_DIR")
+                or os.environ.get("WICK_OPENJD_PROGRESS")):
             print(f"openjd_progress: {100.0 * self.done / max(self.total, 1):.1f}", flush=True)
 
 
