@@ -8,7 +8,7 @@ Layout of a checkpoint folder (``<out>/checkpoints/``)::
 
 ``frame`` is the number of frames *completed* when the state was taken (the state continues
 with frame ``frame + 1`` of the shot, in the runner's numbering). The npz is written first,
-the sidecar last, both through :mod:`wick.pipeline.atomic` (temporary name, fsync, rename),
+the sidecar last, both through :mod:`wick.io.atomic` (temporary name, fsync, rename),
 so a checkpoint is *valid* only once its sidecar exists and the npz matches the sidecar's
 size and SHA-256 and loads completely. A process killed between the two writes leaves an
 npz without a sidecar: it is ignored (with a warning) and the previous checkpoint is used.
@@ -35,7 +35,7 @@ from typing import Any, Iterable, Optional, Union
 
 import numpy as np
 
-from wick.pipeline.atomic import atomic_write_bytes
+from wick.io.atomic import atomic_write_bytes
 
 __all__ = [
     "CheckpointError",

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdUtils, Vt
 
+from .atomic import atomic_path
 from .frames import from_solver, vector_from_solver
 
 WORLD = "/World"
@@ -42,10 +43,9 @@ def frame_layer_path(out_dir, shot: str, frame: int) -> Path:
 
 def _export_atomic(layer: Sdf.Layer, path: Path):
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    if not layer.Export(str(tmp)):
-        raise OSError(f"could not write USD layer {tmp}")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        if not layer.Export(str(tmp)):
+            raise OSError(f"could not write USD layer {path}")
 
 
 def _extent(p: np.ndarray, pad: np.ndarray | float = 0.0):

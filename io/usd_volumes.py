@@ -69,7 +69,7 @@ def lighting_root_name(shot: str) -> str:
 
 
 def _export(layer: Sdf.Layer, path: Path) -> None:
-    from wick.pipeline.atomic import atomic_path
+    from wick.io.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         if not layer.Export(str(tmp), args={"format": "usda"}):

@@ -46,6 +46,7 @@ __all__ = [
     "closest_points_on_triangles",
     "rasterize_wetness",
     "rasterize_liquid",
+    "candidate_voxels",
     "write_wetness_vdb",
     "write_liquid_vdb",
     "read_vdb",
@@ -192,8 +193,75 @@ def _min_combine(ijk: np.ndarray, dist: np.ndarray, *payload: np.ndarray):
     return (ijk[sel], dist[sel]) + tuple(p[sel] for p in payload)
 
 
+def _dilate(mask: np.ndarray, d: int) -> np.ndarray:
+    """Dilation of a boolean 3-D array by a cube of half width `d` voxels (separable)."""
+    for ax in range(3):
+        out = mask.copy()
+        n = mask.shape[ax]
+        for s in range(1, min(d, n - 1) + 1):
+            a = [slice(None)] * 3
+            b = [slice(None)] * 3
+            a[ax], b[ax] = slice(s, None), slice(None, -s)
+            out[tuple(a)] |= mask[tuple(b)]
+            out[tuple(b)] |= mask[tuple(a)]
+        mask = out
+    return mask
+
+
+def candidate_voxels(lo: np.ndarray, hi: np.ndarray, dilate: int, max_cells: int = 1 << 24) -> np.ndarray:
+    """Every voxel within `dilate` voxels (per axis) of the index boxes [lo_k, hi_k].
+
+    Args: lo, hi: int [K, 3] inclusive box corners; dilate: int >= 0.
+    Returns int64 [M, 3] sorted by voxel key. Dense boolean tiles of at most `max_cells`
+    cells keep the memory bounded for large scenes.
+    """
+    lo = np.asarray(lo, np.int64).reshape(-1, 3)
+    hi = np.asarray(hi, np.int64).reshape(-1, 3)
+    if len(lo) == 0:
+        return np.zeros((0, 3), np.int64)
+    d = int(dilate)
+    g0 = lo.min(0) - d
+    g1 = hi.max(0) + d
+    side = max(16, int(round(max_cells ** (1.0 / 3.0))) - 2 * d)
+    out = []
+    for i0 in range(int(g0[0]), int(g1[0]) + 1, side):
+        for j0 in range(int(g0[1]), int(g1[1]) + 1, side):
+            for k0 in range(int(g0[2]), int(g1[2]) + 1, side):
+                t0 = np.array([i0, j0, k0])
+                t1 = np.minimum(t0 + side - 1, g1)
+                e0, e1 = t0 - d, t1 + d  # the tile extended by the dilation
+                sel = np.all(hi >= e0, axis=1) & np.all(lo <= e1, axis=1)
+                if not np.any(sel):
+                    continue
+                blo = np.maximum(lo[sel], e0)
+                bhi = np.minimum(hi[sel], e1)
+                _, v = _box_voxels(blo, bhi)
+                mask = np.zeros(tuple(e1 - e0 + 1), bool)
+                v = v - e0
+                mask[v[:, 0], v[:, 1], v[:, 2]] = True
+                mask = _dilate(mask, d)[d:d + (t1 - t0 + 1)[0], d:d + (t1 - t0 + 1)[1], d:d + (t1 - t0 + 1)[2]]
+                out.append(np.argwhere(mask) + t0)
+    if not out:
+        return np.zeros((0, 3), np.int64)
+    ijk = np.concatenate(out).astype(np.int64)
+    return ijk[np.argsort(_voxel_keys(ijk), kind="stable")]
+
+
+def _backend(backend: str) -> str:
+    """'warp' (Warp's CPU device, fast) or 'numpy' (reference); 'auto' = warp when importable."""
+    if backend not in ("auto", "warp", "numpy"):
+        raise ValueError(f"backend must be auto, warp or numpy, not {backend!r}")
+    if backend == "auto":
+        try:
+            import warp  # noqa: F401
+        except ImportError:
+            return "numpy"
+        return "warp"
+    return backend
+
+
 def rasterize_wetness(points, triangles, wetness, voxel_size: float, band_width: float = 3.0,
-                      s_max: Optional[float] = None):
+                      s_max: Optional[float] = None, backend: str = "auto"):
     """Saturation of a triangle surface rasterised onto the voxels of a band around it.
 
     Args:
@@ -204,6 +272,8 @@ def rasterize_wetness(points, triangles, wetness, voxel_size: float, band_width:
         band_width: band half width [voxels]; a voxel is kept when the distance from its
             centre (i, j, k) * voxel_size to the closest triangle is <= band_width * voxel_size.
         s_max: upper clamp of the values (None: no upper clamp); the lower clamp is 0.
+        backend: "warp" (BVH closest-point queries on Warp's CPU device), "numpy" (exact
+            per-triangle reference in float64) or "auto" (warp when importable).
 
     Returns:
         (ijk int32 [M, 3], value float32 [M] saturation of the closest surface point,
@@ -219,17 +289,40 @@ def rasterize_wetness(points, triangles, wetness, voxel_size: float, band_width:
     if len(tri) == 0:
         return np.zeros((0, 3), np.int32), np.zeros(0, np.float32), np.zeros(0, np.float32)
     A, B, C = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    hi_clamp = np.inf if s_max is None else float(s_max)
+    if _backend(backend) == "warp":
+        from . import _vdb_warp
+
+        bmin = np.minimum(np.minimum(A, B), C)
+        bmax = np.maximum(np.maximum(A, B), C)
+        cand = candidate_voxels(np.floor(bmin / vs).astype(np.int64), np.ceil(bmax / vs).astype(np.int64),
+                                int(np.ceil(float(band_width) - 1e-9)))
+        d, val = _vdb_warp.wetness_query(pts, tri, sat, cand, vs, band * 1.001)
+        keep = d <= band * (1.0 + 1e-6)
+        val = np.clip(val[keep], 0.0, hi_clamp)
+        return cand[keep].astype(np.int32), val.astype(np.float32), d[keep].astype(np.float32)
     tmin = np.minimum(np.minimum(A, B), C) - band
     tmax = np.maximum(np.maximum(A, B), C) + band
     lo = np.ceil(tmin / vs - 1e-9).astype(np.int64)
     hi = np.floor(tmax / vs + 1e-9).astype(np.int64)
     ext = np.maximum(hi - lo + 1, 0)
     counts = ext.prod(axis=1)
+    amin, amax = tmin + band, tmax - band  # the triangles' own bounding boxes
+    nrm = np.cross(B - A, C - A)
+    nlen = np.linalg.norm(nrm, axis=1)
+    nhat = np.where(nlen[:, None] > 0.0, nrm / np.where(nlen > 0.0, nlen, 1.0)[:, None], 0.0)
+    band_cull = band * (1.0 + 1e-9)
     parts = []
     for sl in _chunks(counts):
         owner, ijk = _box_voxels(lo[sl], hi[sl])
         owner = owner + sl.start
         centre = ijk.astype(np.float64) * vs
+        # cheap lower bounds of the distance (to the triangle's box, to its plane) drop most
+        # pairs before the exact test; they only remove pairs farther than the band
+        q = np.maximum(np.maximum(amin[owner] - centre, centre - amax[owner]), 0.0)
+        near = np.einsum("ij,ij->i", q, q) <= band_cull * band_cull
+        near &= np.abs(np.einsum("ij,ij->i", nhat[owner], centre - A[owner])) <= band_cull
+        owner, ijk, centre = owner[near], ijk[near], centre[near]
         d, bary = closest_points_on_triangles(centre, A[owner], B[owner], C[owner])
         keep = d <= band * (1.0 + 1e-9)
         owner, ijk, d, bary = owner[keep], ijk[keep], d[keep], bary[keep]
@@ -239,12 +332,11 @@ def rasterize_wetness(points, triangles, wetness, voxel_size: float, band_width:
     d = np.concatenate([p[1] for p in parts])
     val = np.concatenate([p[2] for p in parts])
     ijk, d, val = _min_combine(ijk, d, val)
-    hi_clamp = np.inf if s_max is None else float(s_max)
     val = np.clip(val, 0.0, hi_clamp)
     return ijk.astype(np.int32), val.astype(np.float32), d.astype(np.float32)
 
 
-def rasterize_liquid(x, radii, voxel_size: float, band_width: float = 3.0):
+def rasterize_liquid(x, radii, voxel_size: float, band_width: float = 3.0, backend: str = "auto"):
     """Signed distance to a union of spheres on the voxels that can be within the band.
 
     Args:
@@ -252,6 +344,8 @@ def rasterize_liquid(x, radii, voxel_size: float, band_width: float = 3.0):
         radii: particle radii [output units], shape [N].
         voxel_size: voxel edge [output units].
         band_width: level-set half width [voxels].
+        backend: "warp" (hash-grid queries on Warp's CPU device), "numpy" (float64
+            reference) or "auto" (warp when importable).
 
     Returns:
         (ijk int32 [M, 3], sdf float32 [M]) for every voxel within radius_i + band of some
@@ -266,6 +360,15 @@ def rasterize_liquid(x, radii, voxel_size: float, band_width: float = 3.0):
     band = float(band_width) * vs
     if len(xs) == 0:
         return np.zeros((0, 3), np.int32), np.zeros(0, np.float32)
+    if _backend(backend) == "warp":
+        from . import _vdb_warp
+
+        reach = float(rs.max()) + band
+        c0 = np.floor(xs / vs).astype(np.int64)
+        cand = candidate_voxels(c0, np.ceil(xs / vs).astype(np.int64), int(np.ceil(reach / vs - 1e-9)))
+        sdf = _vdb_warp.sphere_query(xs, rs, cand, vs, reach * 1.001)
+        keep = sdf < band
+        return cand[keep].astype(np.int32), sdf[keep].astype(np.float32)
     reach = (rs + band)[:, None]
     lo = np.ceil((xs - reach) / vs - 1e-9).astype(np.int64)
     hi = np.floor((xs + reach) / vs + 1e-9).astype(np.int64)
@@ -345,7 +448,7 @@ def _new_grid(name: str, grid_class, background: float, voxel_size: float, meta:
 
 
 def _write_atomic(path, grids, meta: Mapping) -> Path:
-    from wick.pipeline.atomic import atomic_path  # noqa: WPS433 (stdlib-only helper)
+    from wick.io.atomic import atomic_path  # noqa: WPS433 (stdlib-only helper)
 
     vdb = openvdb_module()
     target = Path(path)
@@ -355,7 +458,8 @@ def _write_atomic(path, grids, meta: Mapping) -> Path:
 
 
 def write_wetness_vdb(path, points, triangles, wetness, voxel_size: float, band_width: float = 3.0,
-                      meta: Optional[Mapping] = None, s_max: Optional[float] = None) -> Dict[str, object]:
+                      meta: Optional[Mapping] = None, s_max: Optional[float] = None,
+                      backend: str = "auto") -> Dict[str, object]:
     """Write the ``wetness`` fog grid of one frame (see the module docstring).
 
     Args:
@@ -367,6 +471,7 @@ def write_wetness_vdb(path, points, triangles, wetness, voxel_size: float, band_
         band_width: band half width [voxels].
         meta: metadata (``shot``, ``frame``, ``meters_per_unit``, ``up_axis``, ``s_max`` ...).
         s_max: clamp of the values (default ``meta["s_max"]``, else unclamped above).
+        backend: rasteriser, see `rasterize_wetness`.
 
     Returns: a summary dict (``path``, ``active_voxels``, ``bbox_world`` ((min), (max)) of the
     active voxels' cells in output units or None when empty, ``max_value``).
@@ -377,7 +482,7 @@ def write_wetness_vdb(path, points, triangles, wetness, voxel_size: float, band_
         s_max = float(m["s_max"])
     m["voxel_size"] = float(voxel_size)
     m["band_width_voxels"] = float(band_width)
-    ijk, val, _ = rasterize_wetness(points, triangles, wetness, voxel_size, band_width, s_max)
+    ijk, val, _ = rasterize_wetness(points, triangles, wetness, voxel_size, band_width, s_max, backend)
     g = _new_grid("wetness", vdb.GridClass.FOG_VOLUME, 0.0, voxel_size, m)
     _fill_grid(g, ijk, val, 0.0)
     _write_atomic(path, [g], m)
@@ -385,7 +490,7 @@ def write_wetness_vdb(path, points, triangles, wetness, voxel_size: float, band_
 
 
 def write_liquid_vdb(path, x, radii, voxel_size: float, band_width: float = 3.0,
-                     meta: Optional[Mapping] = None) -> Dict[str, object]:
+                     meta: Optional[Mapping] = None, backend: str = "auto") -> Dict[str, object]:
     """Write the ``surface`` level set and the ``density`` fog of the liquid of one frame.
 
     Args:
@@ -395,6 +500,7 @@ def write_liquid_vdb(path, x, radii, voxel_size: float, band_width: float = 3.0,
         voxel_size: voxel edge [output units].
         band_width: level-set half width [voxels] (background = band_width * voxel_size).
         meta: metadata as for `write_wetness_vdb`.
+        backend: rasteriser, see `rasterize_liquid`.
 
     Returns: a summary dict (``path``, ``active_voxels`` of ``surface``, ``bbox_world`` of the
     ``density`` grid's active cells in output units or None when empty).
@@ -405,7 +511,7 @@ def write_liquid_vdb(path, x, radii, voxel_size: float, band_width: float = 3.0,
     m["band_width_voxels"] = float(band_width)
     vs = float(voxel_size)
     bg = float(band_width) * vs
-    ijk, sdf = rasterize_liquid(x, radii, vs, band_width)
+    ijk, sdf = rasterize_liquid(x, radii, vs, band_width, backend)
     surf = _new_grid("surface", vdb.GridClass.LEVEL_SET, bg, vs, m)
     band = np.abs(sdf) < bg
     _fill_grid(surf, ijk[band], sdf[band], bg)
