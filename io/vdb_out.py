@@ -28,8 +28,11 @@ metadata ``creator``, ``shot``, ``frame``, ``meters_per_unit``, ``up_axis``, ``u
 the file. Files are written to a hidden temporary sibling and moved into place with
 ``os.replace`` (atomic).
 
-The rasterisers are plain numpy (deterministic: the same inputs give the same voxels
-bit for bit), so ``wick export-volumes`` on another machine reproduces ``wick run``.
+The rasterisers run on Warp's CPU device (`wick.io._vdb_warp`: BVH closest-point and
+hash-grid queries over candidate voxels from `candidate_voxels`), with the float64 numpy code
+here as the reference and the fallback (``backend="numpy"``). Both are deterministic (the
+same inputs give the same voxels bit for bit), so ``wick export-volumes`` on another machine
+reproduces ``wick run``.
 """
 
 from __future__ import annotations
