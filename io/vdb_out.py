@@ -37,7 +37,6 @@ reproduces ``wick run``.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Dict, Iterable, Mapping, Optional, Tuple
 
