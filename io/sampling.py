@@ -180,14 +180,16 @@ def triangulate_collider(c: ColliderSpec, r0: float):
 
 
 # --------------------------------------------------------------------------------------
-def prepare_scene(scene: SceneSpec) -> SceneSpec:
+def prepare_scene(scene: SceneSpec, boundary_spacing: float | None = None) -> SceneSpec:
     """Return a copy of `scene` with collider meshes, boundary samples and pore samples.
 
-    Fields already present (mesh vertices, boundary_face/bary, pore_face/bary) are kept.
-    The input scene is not modified.
+    `boundary_spacing` [m] is the collider sample spacing (default 2 r0, the liquid particle
+    spacing); pore particles always use 2 r0. Fields already present (mesh vertices,
+    boundary_face/bary, pore_face/bary) are kept. The input scene is not modified.
     """
     r0 = float(scene.liquid.particle_radius)
     spacing = 2.0 * r0
+    b_spacing = spacing if boundary_spacing is None else float(boundary_spacing)
     colliders = []
     for i, c in enumerate(scene.colliders):
         if c.vertices is None or c.triangles is None:
@@ -197,7 +199,7 @@ def prepare_scene(scene: SceneSpec) -> SceneSpec:
             tris = np.asarray(c.triangles, np.int32).reshape(-1, 3)
         bf, bb = c.boundary_face, c.boundary_bary
         if bf is None or bb is None:
-            bf, bb = sample_surface(verts, tris, spacing, seed=scene.seed + 1000 + i)
+            bf, bb = sample_surface(verts, tris, b_spacing, seed=scene.seed + 1000 + i)
         colliders.append(dataclasses.replace(
             c, vertices=verts, triangles=tris,
             boundary_face=np.asarray(bf, np.int32), boundary_bary=np.asarray(bb, np.float32)))

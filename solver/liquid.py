@@ -1,0 +1,567 @@
+"""The liquid: DFSPH (Bender & Koschier 2017) with mixed particle radii (Adams et al. 2007),
+Akinci 2012 boundaries (colliders + the coupler's pore particles), XSPH viscosity and
+Akinci 2013 surface tension / adhesion.
+
+Per step (`step(dt)`), all on the device:
+  1. boundary: pore particles copied in, boundary grid + Akinci volumes (when it moved);
+  2. neighbours: fluid grid (radix-sorted hash grid), fluid-fluid and fluid-boundary lists;
+  3. densities and DFSPH factors alpha;
+  4. divergence-free solve (warm-started);
+  5. non-pressure forces: gravity, XSPH viscosity, cohesion + curvature, adhesion;
+  6. velocity prediction;
+  7. constant-density solve (warm-started);
+  8. advection (collider anti-tunnelling ray test, drip speed cap, domain kill box).
+Reaction forces on boundary particles go to `boundary_force`; the pore part is copied to
+`pore_force` for the coupler.
+
+Public device arrays (capacity C = scene.liquid.capacity; active particles are
+0 .. count[0]-1): see the attribute docstrings in `LiquidSolver.__init__`.
+
+Appending particles from outside (the coupler's drips): reserve a slot with
+`slot = wp.atomic_add(count, 0, 1)` and an id with `wp.atomic_add(next_id, 0, 1)`; if
+slot >= capacity undo the reservation (atomic_sub) and report it; write x, v, mass,
+radius (= r0 (m / m0)^(1/3)), ids, density (= rho0), drip_age = 0. Free slots always have
+remove_flag = 0 and zero warm-start pressures (`compact` clears them).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import warp as wp
+
+from .colliders import ColliderSet
+from .neighbors import NeighborList, UniformGrid
+from .spec import SceneSpec
+from .sph import dfsph_bender2017 as dfsph
+from .sph.boundary_akinci2012 import (BOUNDARY_GAMMA, compute_boundary_volume, copy_pore_force,
+                                      copy_pore_particles, copy_pore_volume)
+from .sph.kernels import SUPPORT_PER_RADIUS
+from .sph.sources import SourceSet
+
+__all__ = ["LiquidSolver"]
+
+
+# ---- compaction kernels ---------------------------------------------------------------
+@wp.kernel
+def _mark_keep(count: wp.array(dtype=wp.int32), remove_flag: wp.array(dtype=wp.int32),
+               keep: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if i < count[0] and remove_flag[i] == 0:
+        keep[i] = 1
+    else:
+        keep[i] = 0
+
+
+@wp.kernel
+def _scatter_kept(keep: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.int32),
+                  x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), xo: wp.array(dtype=wp.vec3),
+                  mass: wp.array(dtype=wp.float32), radius: wp.array(dtype=wp.float32),
+                  density: wp.array(dtype=wp.float32), drip_age: wp.array(dtype=wp.float32),
+                  kappa: wp.array(dtype=wp.float32), kappa_v: wp.array(dtype=wp.float32),
+                  ids: wp.array(dtype=wp.int32),
+                  tx: wp.array(dtype=wp.vec3), tv: wp.array(dtype=wp.vec3), txo: wp.array(dtype=wp.vec3),
+                  tmass: wp.array(dtype=wp.float32), tradius: wp.array(dtype=wp.float32),
+                  tdensity: wp.array(dtype=wp.float32), tdrip: wp.array(dtype=wp.float32),
+                  tkappa: wp.array(dtype=wp.float32), tkappa_v: wp.array(dtype=wp.float32),
+                  tids: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if keep[i] == 0:
+        return
+    k = dst[i]
+    tx[k] = x[i]
+    tv[k] = v[i]
+    txo[k] = xo[i]
+    tmass[k] = mass[i]
+    tradius[k] = radius[i]
+    tdensity[k] = density[i]
+    tdrip[k] = drip_age[i]
+    tkappa[k] = kappa[i]
+    tkappa_v[k] = kappa_v[i]
+    tids[k] = ids[i]
+
+
+@wp.kernel
+def _new_count(keep: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.int32), n: int,
+               count: wp.array(dtype=wp.int32), old_count: wp.array(dtype=wp.int32)):
+    old_count[0] = count[0]
+    count[0] = dst[n - 1] + keep[n - 1]
+
+
+@wp.kernel
+def _gather_back(count: wp.array(dtype=wp.int32), old_count: wp.array(dtype=wp.int32),
+                 x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), xo: wp.array(dtype=wp.vec3),
+                 mass: wp.array(dtype=wp.float32), radius: wp.array(dtype=wp.float32),
+                 density: wp.array(dtype=wp.float32), drip_age: wp.array(dtype=wp.float32),
+                 kappa: wp.array(dtype=wp.float32), kappa_v: wp.array(dtype=wp.float32),
+                 ids: wp.array(dtype=wp.int32), remove_flag: wp.array(dtype=wp.int32),
+                 tx: wp.array(dtype=wp.vec3), tv: wp.array(dtype=wp.vec3), txo: wp.array(dtype=wp.vec3),
+                 tmass: wp.array(dtype=wp.float32), tradius: wp.array(dtype=wp.float32),
+                 tdensity: wp.array(dtype=wp.float32), tdrip: wp.array(dtype=wp.float32),
+                 tkappa: wp.array(dtype=wp.float32), tkappa_v: wp.array(dtype=wp.float32),
+                 tids: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if i < count[0]:
+        x[i] = tx[i]
+        v[i] = tv[i]
+        xo[i] = txo[i]
+        mass[i] = tmass[i]
+        radius[i] = tradius[i]
+        density[i] = tdensity[i]
+        drip_age[i] = tdrip[i]
+        kappa[i] = tkappa[i]
+        kappa_v[i] = tkappa_v[i]
+        ids[i] = tids[i]
+        remove_flag[i] = 0
+    elif i < old_count[0]:
+        # freed slots are left clean for whoever appends next
+        remove_flag[i] = 0
+        kappa[i] = 0.0
+        kappa_v[i] = 0.0
+        drip_age[i] = -1.0
+        mass[i] = 0.0
+
+
+@wp.kernel
+def _zero_vec3(a: wp.array(dtype=wp.vec3)):
+    a[wp.tid()] = wp.vec3(0.0)
+
+
+# --------------------------------------------------------------------------------------
+class LiquidSolver:
+    """DFSPH liquid with mixed radii, Akinci boundaries and sources (see module docstring)."""
+
+    MIN_DIVERGENCE_NEIGHBORS = 20
+    """Particles with fewer fluid + boundary neighbours get no divergence correction (free
+    surface; as in SPlisHSPlasH's DFSPH) [count]."""
+
+    def __init__(self, scene: SceneSpec, device=None, max_fluid_neighbors: int = 96,
+                 max_boundary_neighbors: int = 64, check_interval: int | None = None):
+        self.scene = scene
+        self.device = wp.get_device(device)
+        p = scene.liquid
+        self.params = p
+        self.r0 = float(p.particle_radius)
+        """Nominal particle radius r0 [m]."""
+        self.rho0 = float(p.rest_density)
+        """Rest density [kg/m^3]."""
+        self.h0 = SUPPORT_PER_RADIUS * self.r0
+        """Nominal support h0 = 4 r0 [m] (also the boundary particles' support)."""
+        self.m0 = p.nominal_mass
+        """Nominal particle mass m0 = rho0 (2 r0)^3 [kg]."""
+        self.h_max = self.h0 * max(1.0, float(p.mass_max_ratio)) ** (1.0 / 3.0)
+        """Largest support radius (grid cell size) [m]."""
+        self.gravity = tuple(float(g) for g in scene.gravity)
+        """Gravity [m/s^2]."""
+        self.capacity = C = int(p.capacity)
+        """Capacity C [count]."""
+        if check_interval is None:
+            check_interval = 1 if self.device.is_cpu else 4
+        self.check_interval = int(max(1, check_interval))
+        """Solver iterations between host convergence reads [count]."""
+        d = self.device
+
+        # ---- public particle arrays ---------------------------------------------------
+        self.x = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Liquid positions [m], vec3[C]."""
+        self.v = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Liquid velocities [m/s], vec3[C]."""
+        self.mass = wp.zeros(C, dtype=wp.float32, device=d)
+        """Particle masses [kg], float32[C]."""
+        self.radius = wp.zeros(C, dtype=wp.float32, device=d)
+        """Particle radii r_i [m], float32[C] (support h_i = 4 r_i; r_i = r0 (m_i/m0)^(1/3))."""
+        self.ids = wp.zeros(C, dtype=wp.int32, device=d)
+        """Unique particle ids (never reused), int32[C]."""
+        self.density = wp.zeros(C, dtype=wp.float32, device=d)
+        """SPH densities of the last step [kg/m^3], float32[C]."""
+        self.count = wp.zeros(1, dtype=wp.int32, device=d)
+        """Active particle count, int32[1] (active particles are 0 .. count-1)."""
+        self.next_id = wp.zeros(1, dtype=wp.int32, device=d)
+        """Next unused particle id, int32[1]."""
+        self.remove_flag = wp.zeros(C, dtype=wp.int32, device=d)
+        """1 = remove at the next `compact()`, int32[C]."""
+        self.drip_age = wp.full(C, -1.0, dtype=wp.float32, device=d)
+        """Time since the particle was emitted as a drip [s], float32[C]; < 0 for non-drips."""
+        self.x_old = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Positions at the start of the last advection [m], vec3[C] (for swept tests)."""
+        self.emitted_mass = wp.zeros(1, dtype=wp.float64, device=d)
+        """Running total of mass injected by sources [kg], float64[1] (device)."""
+        self.emitted_mass_total = 0.0
+        """Same total accumulated on the host [kg] (float64)."""
+        self.killed_mass = wp.zeros(1, dtype=wp.float64, device=d)
+        """Running total of mass removed by the domain kill box [kg], float64[1]."""
+        self.killed_count = wp.zeros(1, dtype=wp.int32, device=d)
+        """Running number of particles removed by the kill box, int32[1]."""
+
+        # ---- internal per-particle arrays --------------------------------------------
+        self.support = wp.zeros(C, dtype=wp.float32, device=d)
+        """Support radii h_i = 4 r_i [m], float32[C]."""
+        self.alpha = wp.zeros(C, dtype=wp.float32, device=d)
+        """DFSPH factor alpha_i [m^2], float32[C]."""
+        self.kappa = wp.zeros(C, dtype=wp.float32, device=d)
+        """Accumulated constant-density pressure k_i = rho0 p_i / rho_i^2 [m^2/s^2] (warm start)."""
+        self.kappa_v = wp.zeros(C, dtype=wp.float32, device=d)
+        """Accumulated divergence-free pressure k^v_i [m^2/s^2] (warm start)."""
+        self._dk = wp.zeros(C, dtype=wp.float32, device=d)
+        self.accel = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Non-pressure acceleration of the last step [m/s^2], vec3[C]."""
+        self.normal = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Akinci 2013 surface normals [-], vec3[C]."""
+        self.n_neighbors = wp.zeros(C, dtype=wp.int32, device=d)
+        """Fluid + boundary neighbour count, int32[C]."""
+        self._err = wp.zeros(1, dtype=wp.float32, device=d)
+        self.residual = wp.zeros(1, dtype=wp.float32, device=d)
+        """Last solver residual (average, fraction of rho0 per step), float32[1]."""
+        self.not_converged = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 while the running solve is above tolerance, int32[1]."""
+        self._vmax = wp.zeros(1, dtype=wp.float32, device=d)
+
+        # compaction scratch
+        self._keep = wp.zeros(C, dtype=wp.int32, device=d)
+        self._dst = wp.zeros(C, dtype=wp.int32, device=d)
+        self._old_count = wp.zeros(1, dtype=wp.int32, device=d)
+        self._tmp_vec = [wp.zeros(C, dtype=wp.vec3, device=d) for _ in range(3)]
+        self._tmp_f = [wp.zeros(C, dtype=wp.float32, device=d) for _ in range(6)]
+        self._tmp_i = wp.zeros(C, dtype=wp.int32, device=d)
+
+        # ---- colliders and boundary particles ----------------------------------------
+        self.colliders = ColliderSet(scene.colliders, d)
+        """All collider meshes (shared with the cloth)."""
+        faces, barys = [], []
+        for ci, c in enumerate(scene.colliders):
+            if c.boundary_face is None or c.boundary_bary is None:
+                raise ValueError(
+                    f"collider {c.name!r} has no boundary samples; run "
+                    "wick.io.sampling.prepare_scene(scene) before building the solver")
+            t0 = self.colliders.ranges[ci][3]
+            faces.append(np.asarray(c.boundary_face, np.int32) + t0)
+            barys.append(np.asarray(c.boundary_bary, np.float32).reshape(-1, 3))
+        self.collider_boundary_count = int(sum(f.shape[0] for f in faces))
+        """Collider boundary particles B_c [count]."""
+        self.boundary_face = wp.array(np.concatenate(faces) if faces else np.zeros(0, np.int32),
+                                      dtype=wp.int32, device=d)
+        """Global collider triangle of each collider boundary particle, int32[B_c]."""
+        self.boundary_bary = wp.array(np.concatenate(barys) if barys else np.zeros((0, 3), np.float32),
+                                      dtype=wp.vec3, device=d)
+        """Barycentric weights of each collider boundary particle, vec3[B_c]."""
+        self.pore_count = 0
+        """Pore particles P handed in by the coupler [count]."""
+        self._pore_x = self._pore_v = self._pore_volume = None
+        self._pore_volume_from_coupler = False
+        self.pore_force = wp.zeros(0, dtype=wp.vec3, device=d)
+        """Reaction force of the liquid on each pore particle over the last step [N], vec3[P]."""
+        self._alloc_boundary()
+
+        # ---- neighbour search ---------------------------------------------------------
+        self.fluid_grid = UniformGrid(C, self.h_max, d)
+        """Grid over the liquid particles (cell = largest support)."""
+        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d)
+        """Fluid-fluid neighbour lists (self excluded)."""
+        self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d)
+        """Fluid-boundary neighbour lists."""
+
+        # ---- sources ------------------------------------------------------------------
+        self.sources = SourceSet(scene.sources, self.r0, self.rho0, d)
+
+        # ---- parameters derived -------------------------------------------------------
+        fd = float(scene.frame_dt)
+        self.drip_limit_age = float(scene.porous.drip_limit_frames) * fd
+        """Age below which a drip has its speed and density limited [s]."""
+        self.drip_max_speed = float(scene.porous.drip_max_speed)
+        """Speed cap of young drips [m/s]."""
+        self._use_domain = p.domain_min is not None and p.domain_max is not None
+        self._domain = (tuple(p.domain_min) if self._use_domain else (0.0, 0.0, 0.0),
+                        tuple(p.domain_max) if self._use_domain else (0.0, 0.0, 0.0))
+        self._cfl_warned = False
+        self._stats = {
+            "divergence_iterations": 0, "density_iterations": 0,
+            "divergence_error": 0.0, "density_error": 0.0, "max_speed": 0.0,
+            "cfl_dt": float("inf"), "neighbor_overflow": 0, "steps": 0,
+        }
+
+    # ----------------------------------------------------------------------------------
+    def _alloc_boundary(self):
+        d = self.device
+        n = self.collider_boundary_count + self.pore_count
+        self.boundary_count = n
+        """Boundary particles B = B_c + P [count] (colliders first, then pores)."""
+        self.boundary_x = wp.zeros(n, dtype=wp.vec3, device=d)
+        """Boundary particle positions [m], vec3[B]."""
+        self.boundary_v = wp.zeros(n, dtype=wp.vec3, device=d)
+        """Boundary particle velocities [m/s], vec3[B]."""
+        self.boundary_volume = wp.zeros(n, dtype=wp.float32, device=d)
+        """Akinci 2012 volumes V_b [m^3], float32[B]."""
+        self.boundary_force = wp.zeros(n, dtype=wp.vec3, device=d)
+        """Reaction force of the liquid on each boundary particle over the last step [N], vec3[B]."""
+        self.boundary_support = wp.full(max(n, 1), self.h0, dtype=wp.float32, device=d)
+        self._boundary_count_dev = wp.array([n], dtype=wp.int32, device=d)
+        self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d)
+        """Grid over the boundary particles."""
+        self._boundary_dirty = True
+        if self.collider_boundary_count > 0:
+            self.colliders.eval_samples(self.boundary_face, self.boundary_bary,
+                                        self.boundary_x, self.boundary_v, 0)
+
+    def set_pore_particles(self, pore_x: wp.array, pore_v: wp.array, pore_volume: wp.array,
+                           compute_volume: bool = True):
+        """Register the coupler's pore particles (arrays owned by the coupler, size P).
+
+        They are boundary particles for the liquid from the next `step` on; their positions
+        and velocities are read every step. With `compute_volume` (default) the solver
+        writes the Akinci volume of each pore particle into `pore_volume` every step (so the
+        coupler's porous model uses the same V_i as DFSPH); otherwise `pore_volume` is read
+        and used as given. The reaction forces land in `pore_force` [N] vec3[P]."""
+        P = int(pore_x.shape[0])
+        if pore_v.shape[0] != P or pore_volume.shape[0] != P:
+            raise ValueError("set_pore_particles: pore_x, pore_v and pore_volume must have one size")
+        self._pore_x, self._pore_v, self._pore_volume = pore_x, pore_v, pore_volume
+        self._pore_volume_from_coupler = not compute_volume
+        self.pore_count = P
+        self.pore_force = wp.zeros(P, dtype=wp.vec3, device=self.device)
+        self._alloc_boundary()
+
+    # ----------------------------------------------------------------------------------
+    def update_colliders(self, t: float):
+        """Move animated colliders to time t [s]; boundary particles follow."""
+        if not self.colliders.animated:
+            return
+        self.colliders.update(t)
+        if self.collider_boundary_count > 0:
+            self.colliders.eval_samples(self.boundary_face, self.boundary_bary,
+                                        self.boundary_x, self.boundary_v, 0)
+        self._boundary_dirty = True
+
+    def emit_sources(self, t: float, dt: float):
+        """Append the particles the sources emit during [t, t + dt)."""
+        self.emitted_mass_total += self.sources.emit(self, float(t), float(dt))
+
+    # ----------------------------------------------------------------------------------
+    def _views(self):
+        F = dfsph.FluidView()
+        F.x, F.v, F.mass, F.h = self.x, self.v, self.mass, self.support
+        F.density, F.alpha, F.count = self.density, self.alpha, self.count
+        B = dfsph.BoundaryView()
+        B.x, B.v, B.volume, B.force = self.boundary_x, self.boundary_v, self.boundary_volume, self.boundary_force
+        B.h = self.h0
+        N = dfsph.NeighborView()
+        fn, bn = self.fluid_neighbors, self.boundary_neighbors
+        N.f_count, N.f_list, N.f_max = fn.count, fn.list, fn.max_neighbors
+        N.b_count, N.b_list, N.b_max = bn.count, bn.list, bn.max_neighbors
+        return F, B, N
+
+    def _update_boundary(self):
+        d = self.device
+        nb = self.boundary_count
+        if nb == 0:
+            return
+        wp.launch(_zero_vec3, dim=nb, inputs=[self.boundary_force], device=d)
+        P = self.pore_count
+        off = self.collider_boundary_count
+        if P > 0:
+            wp.launch(copy_pore_particles, dim=P, inputs=[self._pore_x, self._pore_v, off],
+                      outputs=[self.boundary_x, self.boundary_v], device=d)
+            self._boundary_dirty = True
+        if self._boundary_dirty:
+            self.boundary_grid.build(self.boundary_x, self._boundary_count_dev)
+            wp.launch(compute_boundary_volume, dim=nb,
+                      inputs=[self.boundary_x, nb, self.boundary_grid.view, self.h0, BOUNDARY_GAMMA],
+                      outputs=[self.boundary_volume], device=d)
+            if P > 0:
+                wp.launch(copy_pore_volume, dim=P,
+                          inputs=[self.boundary_volume, off, 0 if self._pore_volume_from_coupler else 1,
+                                  self._pore_volume], device=d)
+            self._boundary_dirty = False
+
+    def _solve(self, F, B, N, dt, kind: str):
+        """Warm-started Jacobi loop of the divergence-free ('divergence') or constant-density
+        ('density') solve. Returns (iterations, final average residual)."""
+        d = self.device
+        C = self.capacity
+        p = self.params
+        if kind == "divergence":
+            kap = self.kappa_v
+            tol, it_min, it_max = p.divergence_tolerance, p.min_divergence_iterations, p.max_divergence_iterations
+            scale = dt  # average |D_i| dt: density-ratio change per step
+        else:
+            kap = self.kappa
+            tol, it_min, it_max = p.density_tolerance, p.min_density_iterations, p.max_density_iterations
+            scale = 1.0
+        # warm start (Bender & Koschier 2017): apply last step's pressure first
+        wp.launch(dfsph.warm_start, dim=C, inputs=[self.count, kap, self._dk], device=d)
+        wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap], device=d)
+        it = 0
+        residual = 0.0
+        while it < max(it_max, 1):
+            if kind == "divergence":
+                wp.launch(dfsph.compute_divergence_residual, dim=C,
+                          inputs=[F, B, N, self.rho0, dt, dfsph.JACOBI_OMEGA, self.MIN_DIVERGENCE_NEIGHBORS,
+                                  self.n_neighbors, kap, self._dk, self._err], device=d)
+            else:
+                wp.launch(dfsph.compute_density_residual, dim=C,
+                          inputs=[F, B, N, self.rho0, dt, dfsph.JACOBI_OMEGA, self.drip_age, self.drip_limit_age,
+                                  kap, self._dk, self._err], device=d)
+            wp.launch(dfsph.check_convergence, dim=1,
+                      inputs=[self._err, self.count, float(scale), float(tol)],
+                      outputs=[self.residual, self.not_converged], device=d)
+            # the increment is always applied (also in the last iteration), so a stale warm
+            # start is corrected every step even when the average residual is already small
+            wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap], device=d)
+            it += 1
+            if it >= it_min and (it % self.check_interval == 0 or it >= it_max):
+                if int(self.not_converged.numpy()[0]) == 0:
+                    break
+        residual = float(self.residual.numpy()[0])
+        return it, residual
+
+    def step(self, dt: float):
+        """Advance the liquid by dt [s] (one substep)."""
+        d = self.device
+        C = self.capacity
+        dt = float(dt)
+        # 1. boundary particles (pores copied in, grid + Akinci volumes when moved)
+        self._update_boundary()
+        # 2. neighbours
+        wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS],
+                  outputs=[self.support], device=d)
+        self.fluid_grid.build(self.x, self.count)
+        self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
+                                   self.x, self.support, exclude_self=True)
+        if self.boundary_count > 0:
+            self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid,
+                                          self.boundary_x, self.boundary_support, exclude_self=False)
+        F, B, N = self._views()
+        # 3. densities and factors alpha
+        wp.launch(dfsph.compute_density_alpha, dim=C, inputs=[F, B, N, self.rho0, self.n_neighbors],
+                  device=d)
+        # 4. divergence-free solve
+        it_div, err_div = self._solve(F, B, N, dt, "divergence")
+        # 5. non-pressure forces
+        p = self.params
+        if p.surface_tension != 0.0:
+            wp.launch(dfsph.compute_normals, dim=C, inputs=[F, N, self.normal], device=d)
+        wp.launch(dfsph.compute_non_pressure_accel, dim=C,
+                  inputs=[F, B, N, self.rho0, dt, wp.vec3(*self.gravity), float(p.xsph_viscosity),
+                          float(p.surface_tension), float(p.adhesion), self.normal, self.accel],
+                  device=d)
+        # 6. velocity prediction
+        wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v], device=d)
+        # 7. constant-density solve
+        it_den, err_den = self._solve(F, B, N, dt, "density")
+        # 8. advection
+        self._vmax.zero_()
+        mesh_id = self.colliders.mesh.id if self.colliders.mesh is not None else wp.uint64(0)
+        wp.launch(dfsph.advect, dim=C,
+                  inputs=[self.count, dt, self.x, self.v, self.radius, self.mass, self.drip_age,
+                          self.drip_limit_age, self.drip_max_speed, mesh_id,
+                          1 if self._use_domain else 0, wp.vec3(*self._domain[0]), wp.vec3(*self._domain[1]),
+                          self.remove_flag, self.killed_mass, self.killed_count, self.x_old, self._vmax],
+                  device=d)
+        if self.pore_count > 0:
+            wp.launch(copy_pore_force, dim=self.pore_count,
+                      inputs=[self.boundary_force, self.collider_boundary_count], outputs=[self.pore_force],
+                      device=d)
+        # statistics and the CFL warning (one small host read per step)
+        vmax = float(self._vmax.numpy()[0])
+        cfl_dt = p.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")
+        s = self._stats
+        s.update(divergence_iterations=it_div, density_iterations=it_den,
+                 divergence_error=err_div, density_error=err_den, max_speed=vmax, cfl_dt=cfl_dt,
+                 steps=s["steps"] + 1)
+        if dt > cfl_dt and not self._cfl_warned:
+            self._cfl_warned = True
+            warnings.warn(
+                f"liquid: dt = {dt:.3g} s exceeds the CFL estimate {cfl_dt:.3g} s "
+                f"(cfl_number {p.cfl_number} * 2 r0 / v_max, v_max = {vmax:.3g} m/s); "
+                "raise substeps", RuntimeWarning, stacklevel=2)
+
+    # ----------------------------------------------------------------------------------
+    def compact(self):
+        """Remove flagged particles (stable: the survivors keep their order and ids)."""
+        d = self.device
+        C = self.capacity
+        wp.launch(_mark_keep, dim=C, inputs=[self.count, self.remove_flag], outputs=[self._keep], device=d)
+        wp.utils.array_scan(self._keep, self._dst, inclusive=False)
+        tv, tf = self._tmp_vec, self._tmp_f
+        arrays = [self.x, self.v, self.x_old, self.mass, self.radius, self.density, self.drip_age,
+                  self.kappa, self.kappa_v, self.ids]
+        tmps = [tv[0], tv[1], tv[2], tf[0], tf[1], tf[2], tf[3], tf[4], tf[5], self._tmp_i]
+        wp.launch(_scatter_kept, dim=C, inputs=[self._keep, self._dst] + arrays + tmps, device=d)
+        wp.launch(_new_count, dim=1, inputs=[self._keep, self._dst, C, self.count, self._old_count], device=d)
+        wp.launch(_gather_back, dim=C,
+                  inputs=[self.count, self._old_count] + arrays + [self.remove_flag] + tmps, device=d)
+
+    # ----------------------------------------------------------------------------------
+    def active_count(self) -> int:
+        """Host read of the active count [count] (synchronises)."""
+        return int(self.count.numpy()[0])
+
+    def frame_state(self) -> dict:
+        """Host copies of the active particles and the collider vertices."""
+        n = self.active_count()
+        out = {
+            "liquid_x": self.x.numpy()[:n].copy(),
+            "liquid_v": self.v.numpy()[:n].copy(),
+            "liquid_radius": self.radius.numpy()[:n].copy(),
+            "liquid_mass": self.mass.numpy()[:n].copy(),
+            "liquid_ids": self.ids.numpy()[:n].astype(np.int64),
+            "liquid_density": self.density.numpy()[:n].copy(),
+        }
+        out.update(self.colliders.frame_state())
+        return out
+
+    _STATE_ARRAYS = ("x", "v", "mass", "radius", "ids", "density", "drip_age", "kappa", "kappa_v",
+                     "remove_flag", "x_old")
+
+    def state_dict(self) -> dict:
+        """Everything needed for an identical continuation (active particles only)."""
+        n = self.active_count()
+        out = {name: getattr(self, name).numpy()[:n].copy() for name in self._STATE_ARRAYS}
+        out["count"] = np.array([n], np.int64)
+        out["next_id"] = self.next_id.numpy().astype(np.int64)
+        out["emitted_mass"] = self.emitted_mass.numpy().astype(np.float64)
+        out["emitted_mass_total"] = np.array([self.emitted_mass_total], np.float64)
+        out["killed_mass"] = self.killed_mass.numpy().astype(np.float64)
+        out["killed_count"] = self.killed_count.numpy().astype(np.int64)
+        out["collider_time"] = np.array([np.nan if self.colliders.time is None else self.colliders.time])
+        out.update(self.sources.state_dict())
+        return out
+
+    def load_state_dict(self, d: dict):
+        n = int(np.asarray(d["count"]).reshape(-1)[0])
+        if n > self.capacity:
+            raise RuntimeError(f"checkpoint holds {n} particles but liquid.capacity is {self.capacity}")
+        dev = self.device
+        for name in self._STATE_ARRAYS:
+            arr = getattr(self, name)
+            if name in ("kappa", "kappa_v", "remove_flag"):
+                arr.zero_()
+            elif name == "drip_age":
+                arr.fill_(-1.0)
+            if name not in d or n == 0:
+                continue
+            src = wp.array(np.asarray(d[name]).astype(arr.numpy().dtype), dtype=arr.dtype, device=dev)
+            wp.copy(arr, src, count=n)
+        self.count.assign(np.array([n], np.int32))
+        self.next_id.assign(np.asarray(d["next_id"]).astype(np.int32).reshape(1))
+        self.emitted_mass.assign(np.asarray(d["emitted_mass"], np.float64).reshape(1))
+        self.emitted_mass_total = float(np.asarray(d["emitted_mass_total"]).reshape(-1)[0])
+        self.killed_mass.assign(np.asarray(d["killed_mass"], np.float64).reshape(1))
+        self.killed_count.assign(np.asarray(d["killed_count"]).astype(np.int32).reshape(1))
+        ct = float(np.asarray(d.get("collider_time", [np.nan])).reshape(-1)[0])
+        if not math.isnan(ct) and self.colliders.animated:
+            self.update_colliders(ct)
+        self.sources.load_state_dict(d)
+        self._boundary_dirty = True
+
+    def stats(self) -> dict:
+        """Last step's solver statistics: iterations, average residuals (fraction of rho0),
+        max speed [m/s], CFL dt [s], neighbour overflow (largest uncapped count, 0 = none)."""
+        s = dict(self._stats)
+        s["neighbor_overflow"] = int(max(self.fluid_neighbors.overflow.numpy()[0],
+                                         self.boundary_neighbors.overflow.numpy()[0]))
+        s["count"] = self.active_count()
+        s["emitted_mass"] = self.emitted_mass_total
+        s["killed_mass"] = float(self.killed_mass.numpy()[0])
+        return s

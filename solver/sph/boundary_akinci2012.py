@@ -1,0 +1,102 @@
+"""Boundary handling of Akinci et al. 2012, "Versatile rigid-fluid coupling for incompressible
+SPH" (ACM TOG 31(4)).
+
+Collider surfaces (and the coupler's pore particles) are sampled with boundary particles b.
+Each gets the volume (Akinci 2012, Sec. 3.1, with a scale gamma)
+
+    V_b = gamma / sum_k W(x_b - x_k, h0),
+
+summed over all boundary particles k within the support h0 = 4 r0, including b itself; the
+fluid sees b with the rest-density-scaled volume Psi_b = rho0 V_b, which compensates
+for uneven sampling. wick sums over the boundary particles of *all* colliders and cloths
+together, so overlapping surfaces (a cloth lying on a floor) do not double the boundary
+density. Volumes are recomputed on the device whenever the boundary moves or deforms.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from ..neighbors import GridView, grid_cell, grid_hash
+from .kernels import cubic_w
+
+__all__ = ["compute_boundary_volume", "copy_pore_particles", "BOUNDARY_GAMMA"]
+
+BOUNDARY_GAMMA = 0.7
+"""Akinci 2012 volume scale gamma [-]: a fluid lattice at distance 2 r0 from a flat boundary
+sampled at spacing 2 r0 has rest density for gamma = 0.66 (1.0 over-estimates it by ~7 %,
+so fluid would rest further from walls and start compressed there); 0.7 is used."""
+
+
+@wp.kernel
+def compute_boundary_volume(
+    bx: wp.array(dtype=wp.vec3),
+    n_boundary: int,
+    grid: GridView,
+    h: float,
+    gamma: float,
+    volume: wp.array(dtype=wp.float32),
+):
+    """V_b = gamma / sum_k W_bk (Akinci 2012) [m^3]."""
+    b = wp.tid()
+    if b >= n_boundary:
+        return
+    xb = bx[b]
+    c = grid_cell(xb, grid.inv_cell_size)
+    delta = float(0.0)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                hb = grid_hash(cc, grid.mask)
+                for s in range(grid.cell_start[hb], grid.cell_end[hb]):
+                    k = grid.sorted_index[s]
+                    xk = bx[k]
+                    ck = grid_cell(xk, grid.inv_cell_size)
+                    if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
+                        continue
+                    delta += cubic_w(wp.length(xb - xk), h)
+    if delta > 0.0:
+        volume[b] = gamma / delta
+    else:
+        volume[b] = 0.0
+
+
+@wp.kernel
+def copy_pore_particles(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_v: wp.array(dtype=wp.vec3),
+    offset: int,
+    bx: wp.array(dtype=wp.vec3),
+    bv: wp.array(dtype=wp.vec3),
+):
+    """Pore particles p -> boundary slots offset + p."""
+    p = wp.tid()
+    bx[offset + p] = pore_x[p]
+    bv[offset + p] = pore_v[p]
+
+
+@wp.kernel
+def copy_pore_volume(
+    bvol: wp.array(dtype=wp.float32),
+    offset: int,
+    write_back: int,
+    pore_volume: wp.array(dtype=wp.float32),
+):
+    """write_back = 1: pore_volume[p] = V_(offset+p) (Akinci volume for the coupler);
+    write_back = 0: the coupler's pore_volume overrides the boundary volume."""
+    p = wp.tid()
+    if write_back != 0:
+        pore_volume[p] = bvol[offset + p]
+    else:
+        bvol[offset + p] = pore_volume[p]
+
+
+@wp.kernel
+def copy_pore_force(
+    bforce: wp.array(dtype=wp.vec3),
+    offset: int,
+    pore_force: wp.array(dtype=wp.vec3),
+):
+    p = wp.tid()
+    pore_force[p] = bforce[offset + p]

@@ -1,0 +1,422 @@
+"""Divergence-free SPH (DFSPH) of Bender & Koschier 2017, "Divergence-Free SPH for
+Incompressible and Viscous Fluids" (IEEE TVCG 23(3)), with mixed particle masses / radii
+(Adams et al. 2007: h_ij = (h_i + h_j) / 2) and Akinci 2012 boundaries.
+
+Notation (per fluid particle i; j fluid neighbours, b boundary neighbours):
+  V_j = m_j / rho0 (fluid volume at rest density), V_b = Akinci volume,
+  grad W_ij = grad_i W(x_i - x_j, h_ij).
+  Density ratio        rho^_i = V_i W(0, h_i) + sum_j V_j W_ij + sum_b V_b W_ib,  rho_i = rho0 rho^_i.
+  Density-ratio rate   D_i = sum_j V_j (v_i - v_j) . grad W_ij + sum_b V_b (v_i - v_b) . grad W_ib
+                       (continuity equation, SPH form) [1/s].
+  Pressure update      v_i -= dt [ sum_j V_j (k_i + k_j) grad W_ij + sum_b V_b k_i grad W_ib ]
+                       (the paper's symmetric pressure acceleration with k = p / rho^2 rho0,
+                       boundary pressure mirrored into k_i; conserves momentum between fluid
+                       particles of any masses because m_i V_j = m_j V_i).
+  Factor (the paper's alpha_i, in volume form; exact Jacobi diagonal for mixed masses)
+                       alpha_i = 1 / ( |sum_j V_j grad W_ij + sum_b V_b grad W_ib|^2
+                                       + V_i sum_j V_j |grad W_ij|^2 ).
+  Divergence-free solve: k^v_i = D_i alpha_i / dt,
+                       iterate until avg(D_i) dt <= divergence_tolerance.
+  Constant-density solve: rho*_i = rho^_i + dt D_i, k_i = (rho*_i - 1) alpha_i / dt^2,
+                       iterate until avg(rho*_i - 1) <= density_tolerance.
+Both solves are warm-started with the previous step's accumulated k. The Jacobi
+updates are projected so the accumulated k_i stays >= 0 (no tension): an increment may
+undo an over-shooting warm start but never makes k_i negative. The residual summed for the
+convergence test is the projected one (what the update acts on).
+
+Relaxation (wick's choice, `JACOBI_OMEGA`): the increments are scaled by omega = 0.5. With
+two-sided (projected) updates the unrelaxed Jacobi iteration of this operator diverges in
+practice (largest eigenvalue of D^-1 A measured ~2.5 on a lattice block: omega = 0.8 stalls,
+0.7 converges); SPlisHSPlasH's DFSPH avoids that by allowing only non-negative increments,
+which converges in the compression-only error but over-pushes. omega = 0.5 (as IISPH)
+converges monotonically and gives the hydrostatic pressure p = rho g d.
+
+The constant-density k relates to pressure by p_i = rho0 k_i rho^_i^2 [Pa] (k has units
+m^2/s^2; hydrostatics: k = g depth).
+
+Reaction forces: every velocity change a boundary particle b causes on fluid particle i is
+accumulated, with the opposite sign, into `boundary_force[b]` [N] (atomic adds); for pore
+particles this is the coupling force the cloth receives.
+
+The iteration loops keep their residual on the device (`err_sum`, `residual`,
+`not_converged`), so the host loop can later become `wp.capture_while`.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .kernels import cubic_grad_w, cubic_w, cubic_w0
+from .surface_tension_akinci2013 import adhesion_a, cohesion_c
+from .viscosity_xsph import xsph_term
+
+JACOBI_OMEGA = 0.5
+"""Relaxation of the Jacobi pressure increments [-] (see the module docstring)."""
+
+__all__ = ["JACOBI_OMEGA", "FluidView", "BoundaryView", "NeighborView", "compute_support",
+           "compute_density_alpha", "compute_divergence_residual", "compute_density_residual",
+           "apply_pressure", "warm_start", "check_convergence", "compute_normals",
+           "compute_non_pressure_accel", "predict_velocity", "advect"]
+
+
+@wp.struct
+class FluidView:
+    x: wp.array(dtype=wp.vec3)
+    """Positions [m]."""
+    v: wp.array(dtype=wp.vec3)
+    """Velocities [m/s]."""
+    mass: wp.array(dtype=wp.float32)
+    """Masses [kg]."""
+    h: wp.array(dtype=wp.float32)
+    """Support radii h = 4 r [m]."""
+    density: wp.array(dtype=wp.float32)
+    """Densities [kg/m^3]."""
+    alpha: wp.array(dtype=wp.float32)
+    """DFSPH factor alpha [m^2]."""
+    count: wp.array(dtype=wp.int32)
+    """Active count, int32[1]."""
+
+
+@wp.struct
+class BoundaryView:
+    x: wp.array(dtype=wp.vec3)
+    v: wp.array(dtype=wp.vec3)
+    volume: wp.array(dtype=wp.float32)
+    force: wp.array(dtype=wp.vec3)
+    h: float
+    """Support of boundary particles h0 [m]."""
+
+
+@wp.struct
+class NeighborView:
+    f_count: wp.array(dtype=wp.int32)
+    f_list: wp.array(dtype=wp.int32)
+    f_max: int
+    b_count: wp.array(dtype=wp.int32)
+    b_list: wp.array(dtype=wp.int32)
+    b_max: int
+
+
+@wp.kernel
+def compute_support(radius: wp.array(dtype=wp.float32), count: wp.array(dtype=wp.int32),
+                    support_per_radius: float, h: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    h[i] = support_per_radius * radius[i]
+
+
+@wp.kernel
+def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                          n_neighbors: wp.array(dtype=wp.int32)):
+    """rho_i (SPH density with Akinci boundary) and the DFSPH factor alpha_i."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    xi = F.x[i]
+    hi = F.h[i]
+    Vi = F.mass[i] / rho0
+    rho_hat = Vi * cubic_w0(hi)
+    grad_sum = wp.vec3(0.0)
+    sq_sum = float(0.0)
+    nf = N.f_count[i]
+    for k in range(nf):
+        j = N.f_list[i * N.f_max + k]
+        d = xi - F.x[j]
+        hij = 0.5 * (hi + F.h[j])
+        Vj = F.mass[j] / rho0
+        rho_hat += Vj * cubic_w(wp.length(d), hij)
+        g = cubic_grad_w(d, hij)
+        grad_sum += Vj * g
+        sq_sum += Vi * Vj * wp.dot(g, g)
+    nb = N.b_count[i]
+    for k in range(nb):
+        b = N.b_list[i * N.b_max + k]
+        d = xi - B.x[b]
+        hib = 0.5 * (hi + B.h)
+        Vb = B.volume[b]
+        rho_hat += Vb * cubic_w(wp.length(d), hib)
+        grad_sum += Vb * cubic_grad_w(d, hib)
+    F.density[i] = rho0 * rho_hat
+    den = wp.dot(grad_sum, grad_sum) + sq_sum
+    if den > 1.0e-6:
+        F.alpha[i] = 1.0 / den
+    else:
+        F.alpha[i] = 0.0
+    n_neighbors[i] = nf + nb
+
+
+@wp.func
+def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
+    """D_i = sum_j V_j (v_i - v_j) . grad W_ij + sum_b V_b (v_i - v_b) . grad W_ib [1/s]."""
+    xi = F.x[i]
+    vi = F.v[i]
+    hi = F.h[i]
+    s = float(0.0)
+    for k in range(N.f_count[i]):
+        j = N.f_list[i * N.f_max + k]
+        hij = 0.5 * (hi + F.h[j])
+        s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - F.x[j], hij))
+    for k in range(N.b_count[i]):
+        b = N.b_list[i * N.b_max + k]
+        hib = 0.5 * (hi + B.h)
+        s += B.volume[b] * wp.dot(vi - B.v[b], cubic_grad_w(xi - B.x[b], hib))
+    return s
+
+
+@wp.kernel
+def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                dt: float, omega: float, min_neighbors: int,
+                                n_neighbors: wp.array(dtype=wp.int32),
+                                kappa_v: wp.array(dtype=wp.float32),
+                                dk: wp.array(dtype=wp.float32),
+                                err_sum: wp.array(dtype=wp.float32)):
+    """Divergence-free solver: dk_i = D_i alpha_i / dt, projected so kappa_v_i + dk_i >= 0.
+    Particles with too few neighbours (free surface) get no divergence correction."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    a = F.alpha[i]
+    if n_neighbors[i] < min_neighbors or a <= 0.0:
+        # gated (free surface) or isolated: release any warm-start pressure at once, so a
+        # stale k^v is never re-applied step after step
+        dk[i] = -kappa_v[i]
+        return
+    rate = density_rate(i, F, B, N, rho0)
+    inc = wp.max(rate * a / dt, -kappa_v[i])
+    dk[i] = omega * inc
+    wp.atomic_add(err_sum, 0, wp.abs(inc) * dt / a)  # projected |D_i| [1/s]
+
+
+@wp.kernel
+def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                             dt: float, omega: float,
+                             drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
+                             kappa: wp.array(dtype=wp.float32),
+                             dk: wp.array(dtype=wp.float32),
+                             err_sum: wp.array(dtype=wp.float32)):
+    """Constant-density solver: rho*_i = rho^_i + dt D_i, dk_i = (rho*_i - 1) alpha_i / dt^2,
+    projected so kappa_i + dk_i >= 0. Young drips (0 <= drip_age < drip_limit_age) use
+    min(rho^_i, 1): their birth overlap is not corrected at once (density limit of new
+    particles, Solenthaler & Gross 2011 as read by the seed paper 2.6)."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    a = F.alpha[i]
+    if a <= 0.0:
+        dk[i] = -kappa[i]  # isolated: no pressure
+        return
+    rho_hat = F.density[i] / rho0
+    age = drip_age[i]
+    if age >= 0.0 and age < drip_limit_age:
+        rho_hat = wp.min(rho_hat, 1.0)
+    rho_star = rho_hat + dt * density_rate(i, F, B, N, rho0)
+    inc = wp.max((rho_star - 1.0) * a / (dt * dt), -kappa[i])
+    dk[i] = omega * inc
+    if a > 0.0:
+        wp.atomic_add(err_sum, 0, wp.abs(inc) * dt * dt / a)  # projected |rho*_i - 1|
+
+
+@wp.kernel
+def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                   dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32)):
+    """v_i -= dt [sum_j V_j (dk_i + dk_j) grad W_ij + sum_b V_b dk_i grad W_ib]; kappa += dk;
+    boundary reaction F_b += m_i dk_i V_b grad W_ib (the negated force on i)."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    ki = dk[i]
+    xi = F.x[i]
+    hi = F.h[i]
+    dv = wp.vec3(0.0)
+    for k in range(N.f_count[i]):
+        j = N.f_list[i * N.f_max + k]
+        kj = dk[j]
+        if ki != 0.0 or kj != 0.0:
+            hij = 0.5 * (hi + F.h[j])
+            dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - F.x[j], hij)
+    if ki != 0.0:
+        mi = F.mass[i]
+        for k in range(N.b_count[i]):
+            b = N.b_list[i * N.b_max + k]
+            hib = 0.5 * (hi + B.h)
+            g = B.volume[b] * ki * cubic_grad_w(xi - B.x[b], hib)
+            dv -= g
+            wp.atomic_add(B.force, b, mi * g)
+    F.v[i] = F.v[i] + dt * dv
+    kappa[i] = kappa[i] + ki
+
+
+@wp.kernel
+def warm_start(count: wp.array(dtype=wp.int32), kappa: wp.array(dtype=wp.float32),
+               dk: wp.array(dtype=wp.float32)):
+    """dk = previous step's accumulated kappa, kappa = 0 (apply_pressure re-accumulates)."""
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    dk[i] = wp.max(kappa[i], 0.0)
+    kappa[i] = 0.0
+
+
+@wp.kernel
+def check_convergence(err_sum: wp.array(dtype=wp.float32), count: wp.array(dtype=wp.int32),
+                      scale: float, tol: float, residual: wp.array(dtype=wp.float32),
+                      not_converged: wp.array(dtype=wp.int32)):
+    """residual = scale * err_sum / count; not_converged = residual > tol; err_sum = 0."""
+    n = wp.max(count[0], 1)
+    r = scale * err_sum[0] / float(n)
+    residual[0] = r
+    if r > tol:
+        not_converged[0] = 1
+    else:
+        not_converged[0] = 0
+    err_sum[0] = 0.0
+
+
+@wp.kernel
+def compute_normals(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec3)):
+    """Akinci 2013 surface normal n_i = h_i sum_j (m_j / rho_j) grad W_ij."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    xi = F.x[i]
+    hi = F.h[i]
+    n = wp.vec3(0.0)
+    for k in range(N.f_count[i]):
+        j = N.f_list[i * N.f_max + k]
+        hij = 0.5 * (hi + F.h[j])
+        n += (F.mass[j] / F.density[j]) * cubic_grad_w(xi - F.x[j], hij)
+    normal[i] = hi * n
+
+
+@wp.kernel
+def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                               dt: float, gravity: wp.vec3, xsph: float, gamma: float,
+                               beta: float, normal: wp.array(dtype=wp.vec3),
+                               accel: wp.array(dtype=wp.vec3)):
+    """a_i = g + XSPH viscosity + Akinci 2013 cohesion/curvature + adhesion to boundary.
+    Adhesion reactions go to boundary_force."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    xi = F.x[i]
+    vi = F.v[i]
+    hi = F.h[i]
+    mi = F.mass[i]
+    rho_i = F.density[i]
+    ni = normal[i]
+    a = gravity
+    visc = wp.vec3(0.0)
+    for k in range(N.f_count[i]):
+        j = N.f_list[i * N.f_max + k]
+        d = xi - F.x[j]
+        r = wp.length(d)
+        hij = 0.5 * (hi + F.h[j])
+        mj = F.mass[j]
+        rho_j = F.density[j]
+        visc += xsph_term(vi, F.v[j], mj, rho_i, rho_j, r, hij)
+        if gamma != 0.0:
+            kij = 2.0 * rho0 / (rho_i + rho_j)
+            st = -gamma * (ni - normal[j])  # curvature term / m_i
+            if r > 1.0e-9:
+                st -= gamma * mj * cohesion_c(r, hij) * (d / r)  # cohesion / m_i
+            a += kij * st
+    a += (xsph / dt) * visc
+    if beta != 0.0:
+        for k in range(N.b_count[i]):
+            b = N.b_list[i * N.b_max + k]
+            d = xi - B.x[b]
+            r = wp.length(d)
+            if r > 1.0e-9:
+                hib = 0.5 * (hi + B.h)
+                f = -beta * mi * (rho0 * B.volume[b]) * adhesion_a(r, hib) * (d / r)  # [N]
+                a += f / mi
+                wp.atomic_sub(B.force, b, f)
+    accel[i] = a
+
+
+@wp.kernel
+def predict_velocity(count: wp.array(dtype=wp.int32), dt: float,
+                     accel: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    v[i] = v[i] + dt * accel[i]
+
+
+@wp.kernel
+def advect(count: wp.array(dtype=wp.int32), dt: float,
+           x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3),
+           radius: wp.array(dtype=wp.float32), mass: wp.array(dtype=wp.float32),
+           drip_age: wp.array(dtype=wp.float32), drip_limit_age: float, drip_max_speed: float,
+           mesh: wp.uint64, use_domain: int, domain_min: wp.vec3, domain_max: wp.vec3,
+           remove_flag: wp.array(dtype=wp.int32), killed_mass: wp.array(dtype=wp.float64),
+           killed_count: wp.array(dtype=wp.int32), x_old: wp.array(dtype=wp.vec3),
+           v_max: wp.array(dtype=wp.float32)):
+    """x += dt v, with: speed cap on young drips; collider contact (no tunnelling and a
+    minimum distance r_i / 2 to every collider surface, below which the Akinci boundary loses its
+    repulsion: (a) the swept segment is ray-cast against the collider mesh, a hit stops the
+    particle before the surface; (b) a particle closer than r_i / 2 to the surface is moved out
+    to that distance on the side it came from; both remove the approaching normal velocity
+    relative to the surface); removal (flag + killed mass) outside the domain box."""
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    vi = v[i]
+    age = drip_age[i]
+    if age >= 0.0:
+        if age < drip_limit_age:
+            s = wp.length(vi)
+            if s > drip_max_speed:
+                vi = vi * (drip_max_speed / s)
+        drip_age[i] = age + dt
+    xi = x[i]
+    x_old[i] = xi
+    disp = dt * vi
+    xn = xi + disp
+    if mesh != wp.uint64(0):
+        ri = radius[i]
+        L = wp.length(disp)
+        if L > 0.0:
+            dirn = disp / L
+            q = wp.mesh_query_ray(mesh, xi, dirn, L)
+            if q.result:
+                n = q.normal
+                if wp.dot(n, dirn) > 0.0:
+                    n = -n
+                back = wp.min(0.5 * ri, q.t)
+                xn = xi + dirn * (q.t - back)
+                vm = wp.mesh_eval_velocity(mesh, q.face, q.u, q.v)
+                vr = vi - vm
+                vn = wp.dot(vr, n)
+                if vn < 0.0:
+                    vi = vm + vr - vn * n
+        dmin = 0.5 * ri
+        cq = wp.mesh_query_point_no_sign(mesh, xn, dmin)
+        if cq.result:
+            cp = wp.mesh_eval_position(mesh, cq.face, cq.u, cq.v)
+            fn = wp.mesh_eval_face_normal(mesh, cq.face)
+            side = wp.dot(xi - cp, fn)
+            if side < 0.0:
+                fn = -fn  # fn now points to the side the particle came from
+            dvec = xn - cp
+            dist = wp.length(dvec)
+            n = fn
+            if dist > 1.0e-6 * ri and wp.dot(dvec, fn) > 0.0:
+                n = dvec / dist  # edges / corners: push away from the closest point
+            if dist < dmin or wp.dot(dvec, fn) <= 0.0:
+                xn = cp + dmin * n
+                vm = wp.mesh_eval_velocity(mesh, cq.face, cq.u, cq.v)
+                vr = vi - vm
+                vn = wp.dot(vr, n)
+                if vn < 0.0:
+                    vi = vm + vr - vn * n
+    x[i] = xn
+    v[i] = vi
+    if use_domain != 0 and remove_flag[i] == 0:
+        if (xn[0] < domain_min[0] or xn[1] < domain_min[1] or xn[2] < domain_min[2]
+                or xn[0] > domain_max[0] or xn[1] > domain_max[1] or xn[2] > domain_max[2]):
+            remove_flag[i] = 1
+            wp.atomic_add(killed_mass, 0, wp.float64(mass[i]))
+            wp.atomic_add(killed_count, 0, 1)
+    wp.atomic_max(v_max, 0, wp.length(vi))
