@@ -305,6 +305,7 @@ class VdbSection(_Model):
     enabled: Literal["auto", True, False] = Field("auto", description="Write VDB volumes (auto: when OpenVDB is installed).")
     voxel_size: float = Field(0.01, gt=0, le=10, description="Voxel edge [m].")
     band_width: float = Field(3.0, gt=0, le=100, description="Band around the cloth / level-set half width [voxels].")
+    liquid_voxel_size: Optional[float] = Field(None, gt=0, le=10, description="Voxel edge of the liquid volumes [m]; default voxel_size.")
 
 
 class OutputSection(_Model):
