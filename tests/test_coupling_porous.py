@@ -221,8 +221,9 @@ def test_presaturated_cloth_drips_below_and_node_mass_falls_by_what_drips_carry(
     assert (drips_x[:, 1] < -R0).all()  # below the cloth (flow along gravity)
     assert (drips_m > scene.liquid.mass_min_ratio * scene.liquid.nominal_mass).all()
     assert (drips_m <= scene.liquid.nominal_mass * (1 + 1e-6)).all()
-    m_after = c.node_mass.numpy().sum()
+    m_after = c.node_mass.numpy().sum() + c.pore_pending.numpy().sum()  # nodes + hanging drops
     assert m_before - m_after == pytest.approx(drips_m.sum(), rel=1e-12)
+    assert c.node_mass.numpy().sum() <= m_before - drips_m.sum() + 1e-15
     assert len(np.unique(liq.active("ids"))) == count
     assert (liq.active("drip_age") >= 0).all()
     led = c.ledger()
@@ -245,7 +246,6 @@ def test_emission_tops_up_particle_in_cone_first():
     assert m0 <= m_nom * (1 + 1e-6)  # never above m_f,max
     assert liq.active("radius")[0] == pytest.approx(R0 * (m0 / m_nom) ** (1 / 3), rel=1e-5)
     assert c.ledger()["error"] < 1e-9
-    assert c.node_mass.numpy().sum() >= c.node_max_mass.numpy().sum() * 1.1 - excess - 1e-12
 
 
 def test_pore_forces_go_to_nodes_by_weights():

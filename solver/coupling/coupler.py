@@ -173,6 +173,9 @@ class Coupler:
         """Virtual pore pressure P' (eq 4), vec3[P]."""
         self.pore_flow = wp.zeros(P, dtype=wp.vec3, device=d)
         """Pore flow direction v_p,f (eq 5) [-], vec3[P]."""
+        self.pore_pending = wp.zeros(P, dtype=wp.float64, device=d)
+        """Hanging-drop mass waiting at each pore until it exceeds m_f,min [kg], float64[P]
+        (cloth liquid: counted as absorbed)."""
         self._demand = wp.zeros(P, dtype=wp.float64, device=d)
         self._stats = wp.zeros(4, dtype=wp.float64, device=d)
         """[mass emitted as drips, mass given out by emission, mass passed pore to pore, drips] (float64)."""
@@ -256,6 +259,8 @@ class Coupler:
         wp.launch(pm.write_cloth_wetness, dim=self.node_count, device=self.device,
                   inputs=[self.node_mass, self.node_max_mass],
                   outputs=[self.cloth.node_liquid_mass, self.cloth.node_saturation])
+        wp.launch(pm.add_pending_weight, dim=self.pore_count, device=self.device,
+                  inputs=[self.pore_pending, self.pore_nodes, self.pore_bary], outputs=[self.cloth.node_liquid_mass])
 
     def _liquid_grid_build(self):
         self.liquid_grid.build(self.liquid.x, self.liquid.count)
@@ -339,13 +344,13 @@ class Coupler:
         wp.copy(self._count0, liq.count)
         wp.launch(pm.emit_liquid, dim=P, device=d,
                   inputs=[self.pore_x, self.pore_v, self.pore_flow, self.pore_nodes, self.pore_wd,
-                          self.node_excess, self.node_wsum, self.pore_grid.view, self.h_pore,
+                          self.pore_sat, self.node_excess, self.node_wsum, self.pore_grid.view, self.h_pore,
                           float(math.cos(math.radians(p.cone_angle_deg))), self.liquid_grid.view, self._count0,
                           liq.x, liq.v, liq.mass, liq.radius, liq.ids, liq.density, liq.remove_flag,
                           liq.drip_age, self._touched, liq.count, liq.next_id, C, self.boundary_grid.view,
                           self._bnd_count, self._bnd_x, self.m_min, self.m_max, self.r0, self.m_nominal,
                           self.rho0],
-                  outputs=[self.node_mass, self._stats])
+                  outputs=[self.pore_pending, self.node_mass, self._stats])
         wp.launch(pm.resize_touched, dim=C, device=d,
                   inputs=[liq.count, liq.mass, liq.radius, self._touched, self.r0, self.m_nominal])
         # 2.7 diffusion (eqs 8-9) in n sub-steps of dt / n
@@ -378,7 +383,7 @@ class Coupler:
         """Liquid held in the cloth nodes [kg] (host float64 sum)."""
         if not self.has_cloth:
             return 0.0
-        return float(self.node_mass.numpy().sum())
+        return float(self.node_mass.numpy().sum()) + float(self.pore_pending.numpy().sum())
 
     def ledger(self) -> dict:
         """Mass ledger [kg]: injected, free, in_flight, absorbed, killed and the relative error."""
@@ -409,6 +414,7 @@ class Coupler:
         out = {"injected_initial": np.float64(self.injected_initial), "frame_count": np.int64(self.frame_count)}
         if self.has_cloth:
             out["node_mass"] = self.node_mass.numpy()
+            out["pore_pending"] = self.pore_pending.numpy()
             out["absorbed_total"] = self._absorbed.numpy()
             out["emission_stats"] = self._stats.numpy()
             out.update(self.ccd.state_dict())
@@ -423,6 +429,8 @@ class Coupler:
             return
         if "node_mass" in d:
             self.node_mass.assign(np.asarray(d["node_mass"], np.float64))
+        if "pore_pending" in d:
+            self.pore_pending.assign(np.asarray(d["pore_pending"], np.float64))
         if "absorbed_total" in d:
             self._absorbed.assign(np.asarray(d["absorbed_total"], np.float64))
         if "emission_stats" in d:

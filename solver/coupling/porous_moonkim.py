@@ -109,8 +109,11 @@ def pore_flow(
     (V_i = m_i / rho_i) and non-pore boundary particles (Akinci volumes);
     eq 5: v_pf = (P' + g) / (|P' + g| + eps).
 
-    grad_p W(x_p - x_i) points from p toward i, so P' points toward the neighbouring liquid
-    (the standard SPH convention, read literally): a pore under liquid draws from it; a pore
+    Sign (wick's reading, the seed does not fix the gradient's convention): P' is added to g
+    in eq 5 like a body force, so it is read as the virtual pressure *force* of Darcy flow,
+    v ~ -grad P + rho g, which pushes liquid away from where liquid is: P' = -k^p sum_i V_i
+    grad_p W(x_p - x_i) = k^p sum_i V_i grad_i W(x_i - x_p) points from the neighbouring liquid
+    toward (and through) the pore. A pore under a puddle flows down through the cloth, a pore
     with no liquid around flows along gravity (dripping)."""
     p = wp.tid()
     xp = pore_x[p]
@@ -160,7 +163,7 @@ def pore_flow(
                         if wp.length_sq(d) >= h_pore * h_pore:
                             continue
                         acc += bnd_volume[k] * cubic_grad_w(d, h_pore)
-    pp = k_p * acc  # eq 4
+    pp = -k_p * acc  # eq 4 (pressure force: away from the neighbouring liquid)
     pore_pressure[p] = pp
     a = pp + gravity
     flow[p] = a / (wp.length(a) + eps)  # eq 5
@@ -314,6 +317,7 @@ def emit_liquid(
     flow: wp.array(dtype=wp.vec3),
     pore_nodes: wp.array(dtype=wp.vec3i),
     pore_wd: wp.array(dtype=wp.vec3d),
+    pore_sat: wp.array(dtype=wp.float32),
     excess: wp.array(dtype=wp.float64),
     node_wsum: wp.array(dtype=wp.float64),
     pore_grid: GridView,
@@ -341,6 +345,7 @@ def emit_liquid(
     r0: float,
     m_nom: float,
     rho0: float,
+    pending: wp.array(dtype=wp.float64),
     node_mass: wp.array(dtype=wp.float64),
     stats: wp.array(dtype=wp.float64),
 ):
@@ -349,9 +354,15 @@ def emit_liquid(
     theta around v_if and m_j < m_f,max (at most m_f,max - m_j each); if the remainder exceeds
     m_f,min a new SPH particle (mass <= m_f,max) is emitted along v_if, unless the nearest
     boundary particle inside the cone is a collider one (then nothing is emitted) or a pore
-    particle (it receives the remainder, eq 5). What pore i gave out is charged to the nodes
-    in proportion to what each contributed (inverse of eq 7), so no node goes below
-    saturation 1 and mass is conserved exactly (float64)."""
+    particle (it receives the remainder, eq 5).
+
+    wick's reading of the remainder below m_f,min (the seed is silent): it waits at the pore
+    as a hanging drop (`pending`, still cloth liquid) and grows until it can be emitted; it
+    is re-absorbed (eq 5) when the pore's saturation falls below 1. Without it no drip could
+    form with the seed's s_max = 1.18, since (s_max - 1) times a pore's capacity is below
+    m_f,min at the particle spacing. What the pore took from the nodes is charged to them in
+    proportion to what each contributed (inverse of eq 7): mass is conserved exactly
+    (float64) and no node is taken below saturation 1."""
     i = wp.tid()
     n = pore_nodes[i]
     w = pore_wd[i]
@@ -365,15 +376,23 @@ def emit_liquid(
     if node_wsum[n[2]] > wp.float64(0.0):
         share2 = w[2] * excess[n[2]] / node_wsum[n[2]]
     dm = share0 + share1 + share2  # eq 7
+    pend = pending[i]
     if dm <= wp.float64(0.0):
-        return
+        if pend <= wp.float64(0.0):
+            return
+        if pore_sat[i] < 1.0:
+            # the cloth around is no longer saturated: the hanging drop soaks back (eq 5)
+            for k in range(3):
+                wp.atomic_add(node_mass, n[k], w[k] * pend)
+            pending[i] = wp.float64(0.0)
+            return
     vf = flow[i]
     lv = wp.length(vf)
     if lv < 1.0e-6:
-        return  # no pore flow, no emission (2.4)
+        return  # no pore flow, no emission (2.4): everything stays where it is
     dirf = vf / lv
     xi = pore_x[i]
-    remaining = dm
+    remaining = dm + pend
     given = wp.float64(0.0)
     n_liq = liq_count0[0]
     # (a) top up SPH particles inside the cone
@@ -419,6 +438,7 @@ def emit_liquid(
                         touched[j] = 1
                         given += wp.float64(add)
                         remaining -= wp.float64(add)
+    blocked = int(0)
     if remaining > wp.float64(m_min):
         # (b) nearest boundary particle inside the cone
         best = h_pore
@@ -475,7 +495,9 @@ def emit_liquid(
             wp.atomic_add(stats, 2, remaining)
             given += remaining
             remaining = wp.float64(0.0)
-        elif kind == 0:
+        elif kind == 2:
+            blocked = 1  # a collider inside the cone: nothing is emitted
+        else:
             # (c) emit a new SPH particle along v_if
             idx = wp.atomic_add(liq_count, 0, 1)
             if idx < capacity:
@@ -496,13 +518,40 @@ def emit_liquid(
                 wp.atomic_add(stats, 3, wp.float64(1.0))
             else:
                 wp.atomic_sub(liq_count, 0, 1)  # capacity full: keep the mass in the cloth
-    if given <= wp.float64(0.0):
-        return
+                blocked = 1
+    # bookkeeping: sources dm (nodes) + pend, sinks given + new pending
+    taken = dm  # what the nodes give up
+    new_pend = remaining
+    if blocked != 0:
+        # nothing more leaves the nodes than what was given out, drawn from the drop first
+        from_pend = wp.min(pend, given)
+        new_pend = pend - from_pend
+        taken = given - from_pend
+    pending[i] = new_pend
     wp.atomic_add(stats, 1, given)
-    f = given / dm
+    if taken <= wp.float64(0.0) or dm <= wp.float64(0.0):
+        return
+    f = taken / dm
     wp.atomic_add(node_mass, n[0], -f * share0)
     wp.atomic_add(node_mass, n[1], -f * share1)
     wp.atomic_add(node_mass, n[2], -f * share2)
+
+
+@wp.kernel
+def add_pending_weight(
+    pending: wp.array(dtype=wp.float64),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_w: wp.array(dtype=wp.vec3),
+    cloth_liquid_mass: wp.array(dtype=wp.float32),
+):
+    """Hanging drops weigh on their face nodes by w (wet weight)."""
+    p = wp.tid()
+    m = pending[p]
+    if m > wp.float64(0.0):
+        n = pore_nodes[p]
+        w = pore_w[p]
+        for k in range(3):
+            wp.atomic_add(cloth_liquid_mass, n[k], w[k] * wp.float32(m))
 
 
 @wp.kernel
