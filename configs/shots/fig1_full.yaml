@@ -1,0 +1,24 @@
+# Seed Fig. 1 at the paper's size (Table 2): water falling on cloth.
+# 121 x 121 = 14,641 cloth nodes (Table 2: 14,569, +0.5 %), 42^3 = 74,088 liquid particles.
+# Frame = 1/30 s. 20 substeps (dt = 1.67 ms): CFL 0.4 at the ~2.4 m/s impact speed
+# with 1 cm particle spacing is 1.7 ms, so 20 is the fewest substeps that stay stable.
+shot:
+  name: fig1_full
+  fps: 30
+  frame_start: 1001
+  frame_end: 1090
+  substeps: 20
+  device: auto
+liquid:
+  particle_radius: 0.005
+  capacity: 120000
+  domain: {min: [-1.5, -0.3, -1.5], max: [1.5, 2.0, 1.5]}
+sources:
+  - {type: box, name: water_block, lower: [-0.21, 0.75, -0.21], upper: [0.21, 1.17, 0.21]}
+colliders:
+  - {type: plane, name: floor, point: [0, 0, 0], normal: [0, 1, 0], size: 3.0}
+cloths:
+  - name: cloth
+    grid: {size: [1.2, 1.2], resolution: [121, 121], center: [0.0, 0.6, 0.0]}
+    pins: {corners: [x0y0, x1y0, x0y1, x1y1]}
+    material: {areal_density: 0.2, thickness: 0.004, porosity: 0.6}
