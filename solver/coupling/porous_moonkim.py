@@ -520,8 +520,8 @@ def emit_liquid(
                 wp.atomic_sub(liq_count, 0, 1)  # capacity full: keep the mass in the cloth
                 blocked = 1
     # bookkeeping: sources dm (nodes) + pend, sinks given + new pending
-    taken = dm  # what the nodes give up
-    new_pend = remaining
+    new_pend = wp.max(remaining, wp.float64(0.0))  # float32 rounding of a drip can overdraw by an ulp
+    taken = given + new_pend - pend  # what the nodes give up (= dm up to that ulp)
     if blocked != 0:
         # nothing more leaves the nodes than what was given out, drawn from the drop first
         from_pend = wp.min(pend, given)
