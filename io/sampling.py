@@ -127,7 +127,7 @@ def triangulate_collider(c: ColliderSpec, r0: float):
       (counter-clockwise seen from the normal side), split in a grid of at most 64 x 64 quads;
     * box: the 12 triangles of `half_extents` around `center` (outward normals);
     * sphere: an icosphere of `radius` around `center` with the smallest subdivision (<= 7)
-      whose edge length is <= 2 r0;
+      whose longest edge is <= 2 r0;
     * mesh: returned as given.
     """
     import trimesh  # io/ may use trimesh
@@ -168,12 +168,12 @@ def triangulate_collider(c: ColliderSpec, r0: float):
     if kind == "sphere":
         if c.radius <= 0.0:
             raise ValueError(f"collider {c.name!r}: sphere radius must be > 0, got {c.radius}")
-        # icosahedron edge = R * 4 / sqrt(10 + 2 sqrt 5) ~ 1.0515 R; each subdivision halves it
-        edge0 = c.radius * 4.0 / math.sqrt(10.0 + 2.0 * math.sqrt(5.0))
-        sub = 0
-        while edge0 / (2 ** sub) > 2.0 * r0 and sub < 7:
-            sub += 1
-        m = trimesh.creation.icosphere(subdivisions=sub, radius=c.radius)
+        # smallest subdivision whose longest edge is <= 2 r0 (at most 7: 327,680 faces)
+        for sub in range(8):
+            m = trimesh.creation.icosphere(subdivisions=sub, radius=c.radius)
+            e = m.vertices[m.edges_unique[:, 0]] - m.vertices[m.edges_unique[:, 1]]
+            if np.linalg.norm(e, axis=1).max() <= 2.0 * r0:
+                break
         return (np.asarray(m.vertices + center, np.float32),
                 np.asarray(m.faces, np.int32))
     raise ValueError(f"collider {c.name!r}: unknown kind {c.kind!r} (plane, box, sphere, mesh)")

@@ -1,0 +1,294 @@
+"""DFSPH liquid: hydrostatics, mass conservation, sources, free fall, compaction (CPU, small)."""
+
+import math
+import os
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+from wick.io.sampling import prepare_scene
+from wick.solver.liquid import LiquidSolver
+from wick.solver.spec import (BoxSource, ColliderSpec, LiquidParams, NozzleSource, SceneSpec,
+                              SphereSource)
+
+DEVICE = os.environ.get("WICK_TEST_DEVICE", "cpu")
+G = 9.81
+
+
+def _run(ls, t0, dt, n, callback=None):
+    t = t0
+    for k in range(n):
+        ls.update_colliders(t + dt)
+        ls.emit_sources(t, dt)
+        ls.step(dt)
+        ls.compact()
+        t += dt
+        if callback is not None:
+            callback(k, t)
+    return t
+
+
+def _tank(L, H, r0):
+    """Box collider whose inner faces lie one particle spacing outside [0, L] x [0, H] x [0, L]."""
+    s = 2 * r0
+    return ColliderSpec("tank", "box", center=(L / 2, H / 2 + 0.05, L / 2),
+                        half_extents=(L / 2 + s / 2, H / 2 + 0.05 + s / 2, L / 2 + s / 2))
+
+
+def test_hydrostatic_tank():
+    """10 x 10 x 16 column at rest in a box for 2 s: incompressible to < 1 %, floor carries the
+    weight, pressure follows rho g d, nothing leaves the tank."""
+    r0 = 0.01
+    nx, ny = 10, 16
+    L, H = nx * 2 * r0, ny * 2 * r0
+    dt = 0.0025
+    scene = prepare_scene(SceneSpec(
+        liquid=LiquidParams(particle_radius=r0, capacity=nx * nx * ny, surface_tension=0.0, adhesion=0.0),
+        sources=[BoxSource(lower=(0, 0, 0), upper=(L, H, L))],
+        colliders=[_tank(L, H, r0)]))
+    ls = LiquidSolver(scene, DEVICE)
+    rec = {"floor": [], "p": [], "pd": [], "rho_err": [], "solver_err": []}
+    wall_lo = -r0  # inner faces of the tank
+    wall_hi = L + r0
+
+    def cb(k, t):
+        if t < 1.5:
+            return
+        n = ls.active_count()
+        x = ls.x.numpy()[:n]
+        rho = ls.density.numpy()[:n].astype(np.float64)
+        m = ls.mass.numpy()[:n].astype(np.float64)
+        kap = (ls.kappa.numpy()[:n] + ls.kappa_v.numpy()[:n]).astype(np.float64)
+        rec["floor"].append(-ls.boundary_force.numpy()[:, 1].astype(np.float64).sum() / (m.sum() * G))
+        # pressure p = rho0 k (rho / rho0)^2 in the core (away from walls, floor, surface)
+        top = np.percentile(x[:, 1], 99.0) + r0
+        core = ((np.abs(x[:, 0] - L / 2) < L / 2 - 3 * r0) & (np.abs(x[:, 2] - L / 2) < L / 2 - 3 * r0)
+                & (x[:, 1] > 4 * r0) & (x[:, 1] < top - 8 * r0))
+        p = 1000.0 * kap * (rho / 1000.0) ** 2
+        rec["p"].append(p[core].mean())
+        rec["pd"].append(1000.0 * G * (top - x[core, 1]).mean())
+        full = ls.n_neighbors.numpy()[:n] >= 24  # interior particles (full neighbourhoods)
+        rec["rho_err"].append(np.abs(rho[full] / 1000.0 - 1.0).mean())
+        rec["solver_err"].append(ls.stats()["density_error"])
+        assert np.all(x >= wall_lo) and np.all(x[:, [0, 2]] <= wall_hi)
+
+    _run(ls, 0.0, dt, int(round(2.0 / dt)), cb)
+    n = ls.active_count()
+    x = ls.x.numpy()[:n]
+    assert n == nx * nx * ny and np.all(np.isfinite(x))
+    assert np.all(x >= wall_lo) and np.all(x[:, [0, 2]] <= wall_hi) and np.all(x[:, 1] < H + 0.1)
+    floor = float(np.mean(rec["floor"]))
+    p, pd = float(np.mean(rec["p"])), float(np.mean(rec["pd"]))
+    print(f"floor/weight={floor:.4f} p={p:.1f} rho*g*d={pd:.1f} rho_err={np.mean(rec['rho_err']):.4f} "
+          f"solver_err={np.mean(rec['solver_err']):.2e}")
+    assert np.mean(rec["rho_err"]) < 0.01
+    assert np.mean(rec["solver_err"]) <= 1.5 * scene.liquid.density_tolerance
+    assert abs(floor - 1.0) < 0.05  # the boundary carries the weight (time-averaged)
+    assert abs(p / pd - 1.0) < 0.05  # hydrostatic pressure at depth
+
+
+def test_sphere_drop_mass_and_containment():
+    r0 = 0.01
+    dt = 0.002
+    half = 0.1
+    scene = prepare_scene(SceneSpec(
+        liquid=LiquidParams(particle_radius=r0, capacity=400),
+        sources=[SphereSource(center=(0.0, 0.2, 0.0), radius=0.06, velocity=(0.3, 0.0, 0.0))],
+        colliders=[ColliderSpec("box", "box", center=(0.0, 0.15, 0.0), half_extents=(half, 0.15, half))]))
+    ls = LiquidSolver(scene, DEVICE)
+    ls.emit_sources(0.0, dt)
+    n0 = ls.active_count()
+    m0 = ls.mass.numpy()[:n0].astype(np.float64).sum()
+    assert n0 > 100
+    assert m0 == pytest.approx(ls.emitted_mass_total, rel=1e-12)
+    ids0 = np.sort(ls.ids.numpy()[:n0])
+
+    def cb(k, t):
+        n = ls.active_count()
+        x = ls.x.numpy()[:n]
+        assert n == n0
+        assert np.all(np.abs(x[:, [0, 2]]) <= half) and np.all(x[:, 1] >= 0.0) and np.all(x[:, 1] <= 0.3)
+
+    _run(ls, dt, dt, 300, cb)
+    n = ls.active_count()
+    m = ls.mass.numpy()[:n].astype(np.float64).sum()
+    assert m == m0  # no mass created or destroyed (same float32 masses, summed in float64)
+    assert np.array_equal(np.sort(ls.ids.numpy()[:n]), ids0)
+    x = ls.x.numpy()[:n]
+    assert x[:, 1].mean() < 0.1  # it fell and settled on the floor
+
+
+def test_nozzle_delivers_configured_mass():
+    r0 = 0.005
+    rho0 = 1000.0
+    R, speed, t_on, t_off = 0.012, 1.5, 0.01, 0.11
+    dt = 0.0017  # not commensurate with the layer period on purpose
+    scene = SceneSpec(
+        gravity=(0.0, 0.0, 0.0),
+        liquid=LiquidParams(particle_radius=r0, rest_density=rho0, capacity=3000,
+                            surface_tension=0.0, adhesion=0.0),
+        sources=[NozzleSource(origin=(0.0, 0.0, 0.0), direction=(1.0, 0.0, 0.0), radius=R, speed=speed,
+                              start_time=t_on, stop_time=t_off)])
+    ls = LiquidSolver(scene, DEVICE)
+    expected = rho0 * math.pi * R ** 2 * speed * (t_off - t_on)
+    seen = []
+    t = 0.0
+    while t < t_off + 3 * dt:
+        ls.emit_sources(t, dt)
+        seen.append((t, ls.emitted_mass_total))
+        ls.step(dt)
+        ls.compact()
+        t += dt
+    n = ls.active_count()
+    m = ls.mass.numpy()[:n].astype(np.float64)
+    one = m.max()
+    print(f"nozzle: delivered {ls.emitted_mass_total:.6e} kg, expected {expected:.6e} kg, particle {one:.2e} kg")
+    assert abs(ls.emitted_mass_total - expected) <= one
+    assert abs(m.sum() - ls.emitted_mass_total) <= 1e-6 * expected
+    assert float(ls.emitted_mass.numpy()[0]) == pytest.approx(ls.emitted_mass_total, rel=1e-12)
+    # nothing before start_time, nothing after stop_time
+    assert all(mm == 0.0 for tt, mm in seen if tt + dt <= t_on)
+    after = [mm for tt, mm in seen if tt >= t_off]
+    assert after and all(mm == after[0] for mm in after)
+    # the stream moves at the nozzle speed along +x, layers ~2 r0 apart
+    x = ls.x.numpy()[:n]
+    v = ls.v.numpy()[:n]
+    assert np.allclose(v.mean(axis=0), (speed, 0.0, 0.0), atol=0.05 * speed)
+    assert np.all(np.hypot(x[:, 1], x[:, 2]) <= R + 2 * r0)
+    ids = ls.ids.numpy()[:n]
+    assert len(np.unique(ids)) == n
+
+
+def test_capacity_error_is_clear():
+    r0 = 0.01
+    scene = SceneSpec(liquid=LiquidParams(particle_radius=r0, capacity=50),
+                      sources=[BoxSource(lower=(0, 0, 0), upper=(0.1, 0.1, 0.1))])
+    ls = LiquidSolver(scene, DEVICE)
+    with pytest.raises(RuntimeError, match=r"capacity is 50 particles.*request 125"):
+        ls.emit_sources(0.0, 0.001)
+
+
+def test_free_fall_single_particle():
+    r0 = 0.01
+    dt = 0.001
+    y0 = 1.0
+    scene = SceneSpec(liquid=LiquidParams(particle_radius=r0, capacity=4),
+                      sources=[BoxSource(lower=(0.0, y0 - r0, 0.0), upper=(2 * r0, y0 + r0, 2 * r0))])
+    ls = LiquidSolver(scene, DEVICE)
+    n_steps = 500
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        t = _run(ls, 0.0, dt, n_steps)
+    assert ls.active_count() == 1
+    y = float(ls.x.numpy()[0, 1])
+    vy = float(ls.v.numpy()[0, 1])
+    # symplectic Euler: y_n = y0 - g dt^2 n (n + 1) / 2 exactly; analytic 1/2 g t^2 within g t dt / 2
+    y_discrete = y0 - 0.5 * G * dt * dt * n_steps * (n_steps + 1)
+    assert abs(y - y_discrete) < 2e-5
+    assert abs(y - (y0 - 0.5 * G * t * t)) <= 0.5 * G * t * dt + 2e-5
+    assert vy == pytest.approx(-G * t, rel=1e-4)
+
+
+def test_domain_kill_and_compaction_keep_ids():
+    r0 = 0.01
+    dt = 0.002
+    scene = SceneSpec(gravity=(0.0, -9.81, 0.0),
+                      liquid=LiquidParams(particle_radius=r0, capacity=64, domain_min=(-1.0, -0.05, -1.0),
+                                          domain_max=(1.0, 1.0, 1.0), surface_tension=0.0, adhesion=0.0),
+                      sources=[BoxSource(lower=(0.0, 0.0, 0.0), upper=(0.2, 0.02, 0.02))])
+    ls = LiquidSolver(scene, DEVICE)
+    ls.emit_sources(0.0, dt)
+    n0 = ls.active_count()
+    assert n0 == 10
+    m_each = float(ls.mass.numpy()[0])
+    # flag every other particle by hand (as the coupler does) and compact
+    flags = np.zeros(ls.capacity, np.int32)
+    flags[1:n0:2] = 1
+    ls.remove_flag.assign(flags)
+    ids_before = ls.ids.numpy()[:n0].copy()
+    x_before = ls.x.numpy()[:n0].copy()
+    ls.compact()
+    n1 = ls.active_count()
+    assert n1 == n0 // 2
+    assert np.array_equal(ls.ids.numpy()[:n1], ids_before[0::2])  # stable, ids kept
+    assert np.array_equal(ls.x.numpy()[:n1], x_before[0::2])
+    assert not ls.remove_flag.numpy().any()
+    assert int(ls.next_id.numpy()[0]) == n0  # ids are never reused
+    # the rest falls out of the kill box: counted in killed_mass, then compacted away
+    _run(ls, dt, dt, 60)
+    assert ls.active_count() == 0
+    assert float(ls.killed_mass.numpy()[0]) == pytest.approx(n1 * m_each, rel=1e-6)
+    assert int(ls.killed_count.numpy()[0]) == n1
+
+
+def test_state_dict_roundtrip_continues_identically():
+    r0 = 0.01
+    dt = 0.002
+    scene = prepare_scene(SceneSpec(
+        liquid=LiquidParams(particle_radius=r0, capacity=300),
+        sources=[SphereSource(center=(0.0, 0.1, 0.0), radius=0.05)],
+        colliders=[ColliderSpec("floor", "plane", center=(0.0, 0.0, 0.0), size=0.5)]))
+    a = LiquidSolver(scene, DEVICE)
+    t = _run(a, 0.0, dt, 10)
+    state = a.state_dict()
+    b = LiquidSolver(scene, DEVICE)
+    b.load_state_dict(state)
+    _run(a, t, dt, 5)
+    _run(b, t, dt, 5)
+    n = a.active_count()
+    assert b.active_count() == n
+    np.testing.assert_array_equal(a.x.numpy()[:n], b.x.numpy()[:n])
+    np.testing.assert_array_equal(a.ids.numpy()[:n], b.ids.numpy()[:n])
+
+
+def test_pore_particles_carry_the_weight():
+    """Pore particles (the coupler's hook) act as an Akinci boundary: liquid resting on a sheet
+    of pore particles spanning a tank pushes on them with (time-averaged) its weight; the tank
+    floor lies beyond the kernel support below the sheet, the walls only hold it laterally."""
+    r0 = 0.01
+    s = 2 * r0
+    dt = 0.0025
+    k = np.arange(-3, 4) * s
+    gx, gz = np.meshgrid(k, k, indexing="ij")
+    pore = np.column_stack([gx.ravel(), np.full(gx.size, -s), gz.ravel()]).astype(np.float32)
+    P = pore.shape[0]
+    scene = prepare_scene(SceneSpec(
+        liquid=LiquidParams(particle_radius=r0, capacity=200, surface_tension=0.0, adhesion=0.0),
+        sources=[BoxSource(lower=(-0.06, 0.0, -0.06), upper=(0.06, 0.08, 0.06))],
+        colliders=[ColliderSpec("tank", "box", center=(0.0, 0.02, 0.0), half_extents=(0.07, 0.08, 0.07)),
+                   # stand-in for the coupler's liquid-cloth CCD: a mesh at the sheet with no
+                   # boundary samples of its own (the seed paper: SPH alone tunnels through cloth)
+                   ColliderSpec("ccd", "plane", center=(0.0, -s, 0.0), size=0.14,
+                                boundary_face=np.zeros(0, np.int32), boundary_bary=np.zeros((0, 3), np.float32))]))
+    ls = LiquidSolver(scene, DEVICE)
+    d = wp.get_device(DEVICE)
+    pore_x = wp.array(pore, dtype=wp.vec3, device=d)
+    pore_v = wp.zeros(P, dtype=wp.vec3, device=d)
+    pore_volume = wp.zeros(P, dtype=wp.float32, device=d)
+    ls.set_pore_particles(pore_x, pore_v, pore_volume)
+    forces = []
+    _run(ls, 0.0, dt, 320, lambda k_, t: forces.append(ls.pore_force.numpy().astype(np.float64).sum(0))
+         if t > 0.4 else None)
+    n = ls.active_count()
+    weight = ls.mass.numpy()[:n].astype(np.float64).sum() * G
+    f = np.mean(forces, axis=0)
+    print(f"pore force {f} weight {weight:.4f}")
+    assert ls.x.numpy()[:n, 1].min() > -s  # nobody went through the sheet
+    assert abs(-f[1] / weight - 1.0) < 0.05
+    assert abs(f[0]) < 0.02 * weight and abs(f[2]) < 0.02 * weight
+    vol = pore_volume.numpy()
+    assert np.all(vol > 0.0)  # Akinci volumes written back for the coupler
+    np.testing.assert_allclose(vol, ls.boundary_volume.numpy()[ls.collider_boundary_count:])
+
+
+def test_cfl_warning_once():
+    scene = SceneSpec(gravity=(0.0, 0.0, 0.0), liquid=LiquidParams(particle_radius=0.01, capacity=4),
+                      sources=[BoxSource(lower=(0, 0, 0), upper=(0.02, 0.02, 0.02), velocity=(50.0, 0.0, 0.0))])
+    ls = LiquidSolver(scene, DEVICE)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        _run(ls, 0.0, 0.001, 3)
+    msgs = [str(x.message) for x in w if issubclass(x.category, RuntimeWarning) and "CFL" in str(x.message)]
+    assert len(msgs) == 1
