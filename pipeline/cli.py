@@ -24,7 +24,9 @@ def bad_input_types() -> tuple:
     from .config import ConfigError
     from .scene_builder import AssetInputError
 
-    types = [ConfigError, AssetInputError]
+    from .resources import ResourceError
+
+    types = [ConfigError, AssetInputError, ResourceError]
     try:
         from wick.io.usd_in import AssetError
 
@@ -32,6 +34,15 @@ def bad_input_types() -> tuple:
     except Exception:
         pass
     return tuple(types)
+
+
+def failure_types() -> tuple:
+    """Run-time failures reported without a traceback (exit 1): blow-ups, unwritable outputs."""
+    from wick.solver.health import SimulationBlowUp
+
+    from .runner import OutputError
+
+    return (SimulationBlowUp, OutputError)
 
 
 def _add_common(p):
@@ -178,6 +189,9 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("wick: interrupted", file=sys.stderr)
+        return EXIT_ERROR
+    except failure_types() as e:  # blow-up, full disk: a clear message, no traceback (exit 1)
+        print(f"wick: failed: {e}", file=sys.stderr)
         return EXIT_ERROR
     except SystemExit:
         raise

@@ -32,6 +32,8 @@ MAX_ALIASES = 100
 """YAML alias references allowed in one file (alias 'billion laughs' bombs are refused)."""
 MAX_SCALAR_CHARS = 64 * 1024
 """Longest scalar accepted in a config [characters]."""
+MAX_GRID_VERTICES = 1 << 20
+"""Most vertices of one procedural grid cloth (1024 x 1024) [count]."""
 
 
 class ConfigError(Exception):
@@ -66,7 +68,7 @@ def _finite_vec(v):
 
 
 class ShotSection(_Model):
-    name: str = Field("shot", min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.-]+$",
+    name: str = Field("shot", min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
                       description="Shot name; used in output file names [-].")
     fps: float = Field(24.0, gt=0, le=1000, description="Frames per second [1/s].")
     frame_start: int = Field(1001, ge=0, le=10_000_000, description="First frame number [frame].")
@@ -74,7 +76,7 @@ class ShotSection(_Model):
     substeps: int = Field(8, ge=1, le=1000, description="Fixed substeps per frame [count]; dt = 1/(fps*substeps).")
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$",
                         description="Warp device: auto (cuda if present, else cpu), cpu, cuda or cuda:N.")
-    seed: int = Field(0, ge=0, description="Random seed for particle sampling [-].")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="Random seed for particle sampling [-].")
 
     @model_validator(mode="after")
     def _range(self):
@@ -248,6 +250,8 @@ class GridClothCfg(_Model):
     def _res(cls, v):
         if any(c < 2 or c > 4096 for c in v):
             raise ValueError("resolution must be between 2 and 4096 per side")
+        if v[0] * v[1] > MAX_GRID_VERTICES:
+            raise ValueError(f"resolution {v[0]}x{v[1]} has more than {MAX_GRID_VERTICES} vertices")
         return v
 
 
@@ -317,6 +321,23 @@ class OutputSection(_Model):
     keep_checkpoints: int = Field(3, ge=1, le=1000, description="Checkpoints kept [count].")
     allow_absolute_paths: bool = Field(False, description="Allow an absolute output.dir.")
 
+    @field_validator("dir")
+    @classmethod
+    def _dir_inside(cls, v):
+        if v is not None:
+            if not v.strip() or any(ord(ch) < 32 or ord(ch) == 127 for ch in v):
+                raise ValueError("output.dir may not be blank or contain control characters")
+            if ".." in Path(v).parts or ".." in Path(v.replace("\\", "/")).parts:
+                raise ValueError("output.dir may not contain '..'")
+        return v
+
+    @model_validator(mode="after")
+    def _dir_absolute(self):
+        if self.dir is not None and (Path(self.dir).is_absolute() or self.dir.startswith(("\\", "~"))) \
+                and not self.allow_absolute_paths:
+            raise ValueError("output.dir is absolute; set output.allow_absolute_paths: true to allow it")
+        return self
+
 
 class ShotConfig(_Model):
     shot: ShotSection = Field(default_factory=ShotSection)
@@ -340,12 +361,6 @@ class ShotConfig(_Model):
             dup = {n for n in names if names.count(n) > 1}
             if dup:
                 raise ValueError(f"{label} names must be unique (repeated: {', '.join(sorted(dup))})")
-        if self.output.dir is not None:
-            p = Path(self.output.dir)
-            if ".." in p.parts:
-                raise ValueError("output.dir may not contain '..'")
-            if p.is_absolute() and not self.output.allow_absolute_paths:
-                raise ValueError("output.dir is absolute; set output.allow_absolute_paths: true to allow it")
         return self
 
     # convenience -----------------------------------------------------------------------

@@ -22,6 +22,25 @@ import numpy as np
 from .atomic import atomic_path, atomic_write_text
 from .config import ConfigError, ShotConfig, resolved_yaml
 from .farm import GracefulStop, ShotCheckpoints, write_status
+from wick.solver.health import SimulationBlowUp
+
+
+class OutputError(Exception):
+    """An output file could not be written (disk full, permissions); exit code 1.
+
+    The message names the path; frames written before it are complete (atomic writes).
+    `errno` and `filename` are those of the OSError."""
+
+    def __init__(self, message: str, errno: int | None = None, filename: str | None = None):
+        super().__init__(message)
+        self.errno, self.filename = errno, filename
+
+
+def _output_error(e: OSError, path: Path, frame: int | None = None) -> OutputError:
+    target = getattr(e, "filename", None) or path
+    what = f"frame {frame} " if frame is not None else ""
+    reason = e.strerror or str(e) or type(e).__name__
+    return OutputError(f"cannot write {what}output {target}: {reason}", e.errno, str(target))
 
 
 @dataclass
@@ -157,6 +176,9 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(prev_cfg, resolved)
 
+    from .resources import check_memory
+
+    check_memory(scene, dev)  # refuse (exit 2) a shot that cannot fit, before allocating (issue 8)
     sim = Simulation(scene, dev)
     shot = cfg.shot.name
     cloth_topo, col_topo = _topologies(sim, scene)
@@ -201,15 +223,34 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
         while frame <= last:
             t0 = time.perf_counter()
             if frame > cfg.shot.frame_start:
-                sim.step_frame()
+                try:
+                    sim.step_frame()
+                except SimulationBlowUp as e:
+                    last_ck = ckpt_path  # written by this run, or the one it resumed from
+                    if last_ck is None and restored is not None:
+                        from wick.io.checkpoint import checkpoint_path
+
+                        last_ck = checkpoint_path(ckpts.dir, restored[0])
+                    e.locate(frame, last_ck)
+                    _safe_status(out, "failed", frame=frame, stage=e.stage, error=str(e),
+                                 checkpoint=str(last_ck) if last_ck else None)
+                    raise
             t_sim = time.perf_counter()
             if frame in wanted:
                 if frame not in skipped:
                     state = sim.frame_state()
-                    if writer is not None:
-                        writer.write_frame(frame, state)
-                    if cfg.output.states:
-                        _write_npz(state_path(out, shot, frame), state)
+                    target = out
+                    try:
+                        if writer is not None:
+                            target = out / "usd" / "frames" / f"{shot}.{frame:04d}.usd"
+                            writer.write_frame(frame, state)
+                        if cfg.output.states:
+                            target = state_path(out, shot, frame)
+                            _write_npz(target, state)
+                    except OSError as e:  # disk full: earlier frames stay whole (atomic writes)
+                        err = _output_error(e, target, frame)
+                        _safe_status(out, "failed", frame=frame, error=str(err))
+                        raise err from e
                     written.append(frame)
                     timing_rows.append({"frame": frame, "simulate_ms": 1000 * (t_sim - t0),
                                         "output_ms": 1000 * (time.perf_counter() - t_sim)})
@@ -218,7 +259,12 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
                 sim_ms.append(1000 * (time.perf_counter() - t0))
                 prog.update(frame, int(len(state.get("liquid_x", ()))) if state else 0)
             if ckpts.due(frame, last) or (stop.requested and frame < last):
-                ckpt_path = ckpts.save(sim, frame, ledger_rows=ledger_rows, timing_rows=timing_rows)
+                try:
+                    ckpt_path = ckpts.save(sim, frame, ledger_rows=ledger_rows, timing_rows=timing_rows)
+                except OSError as e:
+                    err = _output_error(e, ckpts.dir, frame)
+                    _safe_status(out, "failed", frame=frame, error=str(err))
+                    raise err from e
             if stop.requested and frame < last:
                 stopped = True
                 break
@@ -247,6 +293,14 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
                     resumed_from=restored[0] if restored else None, checkpoint=ckpt_path)
     res.wall_s = time.perf_counter() - t_start
     return res
+
+
+def _safe_status(out: Path, status: str, **fields):
+    """write_status that never masks the original error (the disk may be full)."""
+    try:
+        write_status(out, status, **fields)
+    except OSError:
+        pass
 
 
 def _volume_frames(out: Path, shot: str, frames: list, written: list) -> list:

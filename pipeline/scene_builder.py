@@ -163,4 +163,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
     )
     from wick.io.sampling import prepare_scene
 
+    from .resources import check_scene_size
+
+    check_scene_size(scene)  # refuse oversized sampling / source blocks before doing any (issue 8)
     return prepare_scene(scene)

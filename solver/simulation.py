@@ -43,6 +43,10 @@ class Simulation:
             self.liquid = LiquidSolver(scene, self.device)
             self.cloth = ClothSolver(scene, self.device)
             self.coupler = Coupler(scene, self.liquid, self.cloth, self.device)
+        from .health import HealthMonitor
+
+        self.health = HealthMonitor(self.liquid, self.cloth, self.coupler, self.device)
+        """Per-frame blow-up checks (solver/health.py); `health.limits.enabled = False` turns them off."""
 
     # ----------------------------------------------------------------------------------
     def prime(self):
@@ -73,6 +77,8 @@ class Simulation:
         for _ in range(self.scene.substeps):
             self.substep()
         self.frame_index += 1
+        with wp.ScopedDevice(self.device):
+            self.health.check(self.frame_index)  # raises SimulationBlowUp (issue 8)
         self.coupler.check_ledger()
 
     # ----------------------------------------------------------------------------------
