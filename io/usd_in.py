@@ -59,6 +59,13 @@ MATERIAL_ATTRIBUTES = {
 }
 """Prim attribute -> ClothMaterial field (values in SI units, whatever the stage units)."""
 
+MAX_MESH_VERTICES = 4_000_000
+"""Largest point count of one mesh prim [count]; bigger meshes are refused before any
+processing (a cloth or collider that size does not fit a GPU next to its liquid)."""
+
+MAX_MESH_FACE_VERTICES = 16_000_000
+"""Largest faceVertexIndices length of one mesh prim [count]."""
+
 DEGENERATE_AREA = 1.0e-12
 """A triangle is degenerate when its area is below this fraction of the mesh's bounding-box
 diagonal squared, or when it repeats a vertex [-]."""
@@ -152,6 +159,9 @@ def _world_points(prim, code, mpu, up, where):
     pts = UsdGeom.Mesh(prim).GetPointsAttr().Get(tc)
     if pts is None or len(pts) == 0:
         raise AssetError(f"{where}: empty mesh (no points)")
+    if len(pts) > MAX_MESH_VERTICES:
+        raise AssetError(f"{where}: {len(pts)} points is more than the {MAX_MESH_VERTICES} wick accepts for one "
+                         "mesh (decimate it or split it)")
     p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     if not np.all(np.isfinite(p)):
         bad = int((~np.isfinite(p)).any(axis=1).sum())
@@ -172,6 +182,9 @@ def _triangulate(prim, n_points: int, where: str):
     idx = mesh.GetFaceVertexIndicesAttr().Get()
     if counts is None or idx is None or len(counts) == 0:
         raise AssetError(f"{where}: empty mesh (no faces)")
+    if len(idx) > MAX_MESH_FACE_VERTICES:
+        raise AssetError(f"{where}: {len(idx)} face-vertex indices is more than the {MAX_MESH_FACE_VERTICES} "
+                         "wick accepts for one mesh")
     counts = np.asarray(counts, np.int64)
     idx = np.asarray(idx, np.int64)
     if np.any(counts < 3):
@@ -212,6 +225,12 @@ def _check_triangles(tri, x, where, drop_degenerate: bool):
             raise AssetError(f"{where}: {nbad} degenerate triangle(s) of {len(tri)} (zero area or repeated vertex)")
         warnings.warn(f"{where}: dropped {nbad} degenerate triangle(s) of {len(tri)}", AssetWarning, stacklevel=3)
         tri = tri[~bad]
+    key = np.sort(tri, axis=1)
+    _, first = np.unique(key, axis=0, return_index=True)
+    ndup = len(tri) - len(first)
+    if ndup:  # the same three vertices twice (either winding): keep the first, warn
+        warnings.warn(f"{where}: dropped {ndup} duplicate triangle(s) of {len(tri)}", AssetWarning, stacklevel=3)
+        tri = tri[np.sort(first)]
     e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     e.sort(axis=1)
     _, cnt = np.unique(e, axis=0, return_counts=True)
@@ -220,6 +239,35 @@ def _check_triangles(tri, x, where, drop_degenerate: bool):
         warnings.warn(f"{where}: {nm} non-manifold edge(s) (shared by more than two triangles)", AssetWarning,
                       stacklevel=3)
     return tri, nbad, nm
+
+
+def _check_normals(prim, x, tri, where):
+    """Warn when authored normals point against the winding (wick uses the winding)."""
+    from pxr import UsdGeom
+
+    try:
+        nrm = UsdGeom.Mesh(prim).GetNormalsAttr().Get()
+    except Exception:
+        return
+    if nrm is None or len(nrm) != len(x) or len(tri) == 0:
+        return  # only per-vertex normals are compared; others are ignored like all normals
+    n = np.asarray(nrm, np.float64).reshape(-1, 3)
+    if not np.all(np.isfinite(n)):
+        warnings.warn(f"{where}: authored normals are not finite (ignored; wick uses the winding)", AssetWarning,
+                      stacklevel=3)
+        return
+    xx = np.asarray(x, np.float64)
+    fn = np.cross(xx[tri[:, 1]] - xx[tri[:, 0]], xx[tri[:, 2]] - xx[tri[:, 0]])
+    # normals are in the prim's local frame; a rotation keeps the sign of the comparison only
+    # without a transform, so compare in the local frame of the authored points
+    pts = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(), np.float64).reshape(-1, 3)
+    if len(pts) == len(xx):
+        fn = np.cross(pts[tri[:, 1]] - pts[tri[:, 0]], pts[tri[:, 2]] - pts[tri[:, 0]])
+    dots = np.einsum("ij,ij->i", fn, n[tri].sum(axis=1))
+    frac = float(np.mean(dots < 0.0))
+    if frac > 0.5:
+        warnings.warn(f"{where}: {100 * frac:.0f}% of authored normals point against the face winding "
+                      "(inverted normals; ignored, wick uses the winding)", AssetWarning, stacklevel=3)
 
 
 def read_mesh(path: str, prim_path: str, time_code=None, drop_degenerate: bool = True):
@@ -232,12 +280,13 @@ def read_mesh(path: str, prim_path: str, time_code=None, drop_degenerate: bool =
     where = f"{path}: prim {prim_path}"
     mpu, up = stage_frame(stage)
     if up not in ("Y", "Z"):
-        raise AssetError(f"{path}: unsupported upAxis {up!r}")
+        raise AssetError(f"{where}: unsupported stage upAxis {up!r} (Y or Z)")
     if not (mpu > 0.0 and math.isfinite(mpu)):
-        raise AssetError(f"{path}: invalid metersPerUnit {mpu}")
+        raise AssetError(f"{where}: invalid stage metersPerUnit {mpu} (must be a positive finite number)")
     x, _ = _world_points(prim, time_code, mpu, up, where)
     tri, _face = _triangulate(prim, len(x), where)
     tri, nbad, nm = _check_triangles(tri, x, where, drop_degenerate)
+    _check_normals(prim, x, tri, where)
     return dict(vertices=x, triangles=tri.astype(np.int32), meters_per_unit=mpu, up_axis=up, degenerate=nbad,
                 non_manifold=nm, stage=stage, prim=prim, where=where)
 
