@@ -280,7 +280,7 @@ class Coupler:
         """Swept liquid segments against the moving cloth: no tunnelling (issue 4 item 8)."""
         if not self.has_cloth:
             return
-        self.ccd.run(self.liquid, self.x_old, self.cloth)
+        self.ccd.before_cloth(self.liquid, self.x_old, self.cloth)
 
     def liquid_to_cloth_forces(self):
         """liquid.pore_force -> cloth.external_force by the weights w (two-way coupling)."""
@@ -309,6 +309,8 @@ class Coupler:
         p = self.params
         liq, cl, d = self.liquid, self.cloth, self.device
         P, N, C = self.pore_count, self.node_count, self.capacity
+        # CCD pass 2: the cloth has moved, particles near it are carried along (no tunnelling)
+        self.ccd.after_cloth(liq, self.x_old, cl)
         # pore particles at the cloth's new positions
         wp.launch(interpolate_pores, dim=P, device=d,
                   inputs=[cl.x, cl.v, self.pore_nodes, self.pore_bary], outputs=[self.pore_x, self.pore_v])
@@ -417,7 +419,6 @@ class Coupler:
             out["pore_pending"] = self.pore_pending.numpy()
             out["absorbed_total"] = self._absorbed.numpy()
             out["emission_stats"] = self._stats.numpy()
-            out.update(self.ccd.state_dict())
         return out
 
     def load_state_dict(self, d: dict):
@@ -435,6 +436,5 @@ class Coupler:
             self._absorbed.assign(np.asarray(d["absorbed_total"], np.float64))
         if "emission_stats" in d:
             self._stats.assign(np.asarray(d["emission_stats"], np.float64))
-        self.ccd.load_state_dict(d)
         with wp.ScopedDevice(self.device):
             self._write_cloth()

@@ -1,20 +1,22 @@
 """Liquid-cloth continuous collision test (issue 4, item 8: no tunnelling).
 
 The seed (III) notes that SPH alone tunnels through cloth at a fixed time step and uses CCD.
-wick tests the swept segment of every liquid particle against the cloth triangles:
+wick tests swept segments of the liquid particles against the cloth triangles twice per
+substep, so both the liquid's and the cloth's motion are covered:
 
-1. the start point x_old (position before `liquid.step`) is carried along with the cloth's
-   own motion since the previous test: its closest point on the previous cloth configuration
-   (face f, barycentric u, v, signed normal offset d0, within `map_distance`) is re-evaluated
-   on the current configuration, x_old' = p_cur(f, u, v) + n_cur d0 + (tangential residual);
-   so the test is in the cloth's frame and a moving cloth cannot sweep past a particle;
-2. the segment x_old' -> x_new is cast against a `wp.Mesh` of the current cloth positions
-   (refit every substep; `wp.mesh_query_ray` is a watertight ray-triangle test);
-3. on a hit the particle is put back on its own side, `offset` from the surface, and its
-   velocity relative to the cloth loses its component into the cloth.
+* pass 1 (`before_cloth`, after `liquid.step`): each particle's segment x_old -> x_new
+  against the cloth as the liquid saw it (a `wp.Mesh` over the cloth positions, refit);
+* pass 2 (`after_cloth`, after `cloth.step`): the cloth has moved; each particle near it is
+  carried along with the cloth's motion: its closest point on the cloth before the step (face
+  f, barycentric u, v, normal offset d0, within `map_distance`) is re-evaluated after the step,
+  x' = p_new(f, u, v) + n_new d0 + (tangential residual), and the segment x' -> x is tested
+  against the moved cloth; so a cloth cannot sweep past a particle either.
 
-With this, a liquid particle can reach the other side of a cloth only by absorption and
-emission (seed 2.5-2.6).
+`wp.mesh_query_ray` is a watertight ray-triangle test. On a hit the particle is put back on
+its own side, at max(`offset`, half its previous normal distance) from the surface at the hit
+point (so a column of fast particles does not collapse onto one point), and its velocity
+relative to the cloth loses its component into the cloth. With this, a liquid particle
+reaches the other side of a cloth only by absorption and emission (seed 2.5-2.6).
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ def ccd_liquid_cloth(
     cloth_prev: wp.array(dtype=wp.vec3),
     cloth_cur: wp.array(dtype=wp.vec3),
     cloth_v: wp.array(dtype=wp.vec3),
-    map_distance: float,
+    use_map: int,
+    map_distance: wp.array(dtype=wp.float32),
     offset: float,
     hits: wp.array(dtype=wp.int32),
 ):
@@ -69,15 +72,16 @@ def ccd_liquid_cloth(
         return
     x0 = x_old[i]
     x1 = liq_x[i]
-    # 1. carry the start point with the cloth's motion since the previous test
-    qp = wp.mesh_query_point_no_sign(mesh_prev, x0, map_distance)
-    if qp.result:
-        p_prev = _tri_point(cloth_prev, tri, qp.face, qp.u, qp.v)
-        n_prev = _tri_normal(cloth_prev, tri, qp.face)
-        d0 = wp.dot(x0 - p_prev, n_prev)
-        tang = x0 - p_prev - d0 * n_prev
-        x0 = _tri_point(cloth_cur, tri, qp.face, qp.u, qp.v) + d0 * _tri_normal(cloth_cur, tri, qp.face) + tang
-    # 2. swept segment against the current cloth
+    # carry the start point with the cloth's motion (pass 2)
+    if use_map != 0:
+        qp = wp.mesh_query_point_no_sign(mesh_prev, x0, map_distance[0])
+        if qp.result:
+            p_prev = _tri_point(cloth_prev, tri, qp.face, qp.u, qp.v)
+            n_prev = _tri_normal(cloth_prev, tri, qp.face)
+            dp = wp.dot(x0 - p_prev, n_prev)
+            tang = x0 - p_prev - dp * n_prev
+            x0 = _tri_point(cloth_cur, tri, qp.face, qp.u, qp.v) + dp * _tri_normal(cloth_cur, tri, qp.face) + tang
+    # swept segment against the current cloth
     seg = x1 - x0
     ln = wp.length(seg)
     if ln <= 1.0e-12:
@@ -90,8 +94,10 @@ def ccd_liquid_cloth(
     if wp.dot(x0 - x1, n) < 0.0:
         n = -n  # normal toward the side the particle came from
     hit = x0 + dirs * hq.t
-    # 3. stop just on its own side and remove the normal relative velocity
-    liq_x[i] = hit + offset * n
+    # stop on its own side, at max(offset, half its previous distance) from the surface (a
+    # column of particles does not collapse onto one point), and remove the normal velocity
+    d0 = wp.abs(wp.dot(x0 - hit, n))
+    liq_x[i] = hit + wp.max(offset, 0.5 * d0) * n
     vc = _tri_point(cloth_v, tri, hq.face, hq.u, hq.v)
     vi = liq_v[i]
     vn = wp.dot(vi - vc, n)
@@ -100,43 +106,55 @@ def ccd_liquid_cloth(
     wp.atomic_add(hits, 0, 1)
 
 
+@wp.kernel
+def _max_displacement(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), base: float,
+                      out: wp.array(dtype=wp.float32)):
+    """out[0] = max(base, 2 max_n |x1_n - x0_n|): the reach of the carry-along query [m]."""
+    n = wp.tid()
+    wp.atomic_max(out, 0, wp.max(base, 2.0 * wp.length(x1[n] - x0[n])))
+
+
 class LiquidClothCCD:
-    """Two refit-only meshes (previous and current cloth positions) and the CCD launch."""
+    """Two refit-only meshes (cloth before / after `cloth.step`) and the two CCD passes."""
 
     def __init__(self, tri_indices: wp.array, node_x: wp.array, r0: float, device):
         self.device = device
         self.tri = tri_indices
         """Cloth triangle node indices (global), int32[3T]."""
         self.x_prev = wp.clone(node_x)
-        """Cloth node positions at the previous CCD [m], vec3[N]."""
+        """Cloth node positions before cloth.step [m], vec3[N]."""
         self.x_cur = wp.clone(node_x)
-        """Cloth node positions at this CCD [m], vec3[N]."""
+        """Cloth node positions after cloth.step [m], vec3[N]."""
         self.mesh_prev = wp.Mesh(points=self.x_prev, indices=self.tri)
         self.mesh_cur = wp.Mesh(points=self.x_cur, indices=self.tri)
         self.offset = 0.5 * r0
-        """Distance a stopped particle keeps from the cloth surface [m]."""
-        self.map_distance = 4.0 * r0
-        """Distance within which a start point is carried with the cloth motion [m]."""
+        """Smallest distance a stopped particle keeps from the cloth surface [m]."""
+        self.map_base = 4.0 * r0
+        """Least distance within which a particle is carried with the cloth motion [m]."""
+        self.map_distance = wp.array([self.map_base], dtype=wp.float32, device=device)
+        """Carry-along reach of this substep: max(map_base, 2 x largest node displacement) [m], float32[1]."""
         self.hits = wp.zeros(1, dtype=wp.int32, device=device)
-        """Particles stopped by the CCD since the last reset [count], int32[1]."""
+        """Particles stopped by the CCD since the start [count], int32[1]."""
 
-    def run(self, liquid, x_old: wp.array, cloth):
-        # previous <- current, current <- cloth now (refit, no allocation)
-        wp.copy(self.x_prev, self.x_cur)
-        wp.copy(self.x_cur, cloth.x)
+    def before_cloth(self, liquid, x_old: wp.array, cloth):
+        """Pass 1: segments x_old -> x against the cloth as the liquid saw it."""
+        wp.copy(self.x_prev, cloth.x)
         self.mesh_prev.refit()
+        self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0)
+
+    def after_cloth(self, liquid, x_tmp: wp.array, cloth):
+        """Pass 2: the cloth moved from x_prev to cloth.x; particles are carried along."""
+        wp.copy(self.x_cur, cloth.x)
         self.mesh_cur.refit()
-        cap = liquid.x.shape[0]
-        wp.launch(ccd_liquid_cloth, dim=cap, device=self.device,
+        wp.copy(x_tmp, liquid.x)
+        self.map_distance.fill_(self.map_base)
+        wp.launch(_max_displacement, dim=self.x_cur.shape[0], device=self.device,
+                  inputs=[self.x_prev, self.x_cur, self.map_base], outputs=[self.map_distance])
+        self._launch(liquid, x_tmp, self.mesh_prev, self.mesh_cur, self.x_prev, self.x_cur, cloth, 1)
+
+    def _launch(self, liquid, x_old, mesh_prev, mesh_cur, x_prev, x_cur, cloth, use_map):
+        wp.launch(ccd_liquid_cloth, dim=liquid.x.shape[0], device=self.device,
                   inputs=[liquid.count, x_old, liquid.x, liquid.v, liquid.remove_flag,
-                          self.mesh_prev.id, self.mesh_cur.id, self.tri, self.x_prev, self.x_cur,
-                          cloth.v, self.map_distance, self.offset],
+                          mesh_prev.id, mesh_cur.id, self.tri, x_prev, x_cur,
+                          cloth.v, int(use_map), self.map_distance, self.offset],
                   outputs=[self.hits])
-
-    def state_dict(self) -> dict:
-        return {"ccd_x_cur": self.x_cur.numpy()}
-
-    def load_state_dict(self, d: dict):
-        if "ccd_x_cur" in d:
-            self.x_cur.assign(np.asarray(d["ccd_x_cur"], np.float32))
-            self.mesh_cur.refit()
