@@ -19,10 +19,17 @@ def _advect(count: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), v: wp.a
         x[i] = x[i] + dt * v[i]
 
 
-def _step(c, liq, dt):
+def _step(c, liq, dt, cloth=None, cloth_dx=None):
+    """One substep in Simulation's order, the liquid step replaced by x += v dt and the cloth
+    step by an optional rigid displacement cloth_dx [m] (velocity cloth_dx / dt)."""
     c.update_pore_particles()  # remembers x_old
     wp.launch(_advect, dim=liq.x.shape[0], inputs=[liq.count, liq.x, liq.v, dt], device=DEVICE)
-    c.liquid_cloth_ccd(dt)
+    c.liquid_cloth_ccd(dt)  # pass 1
+    if cloth_dx is not None:
+        xc = cloth.x.numpy()
+        cloth.x.assign(xc + np.asarray(cloth_dx, np.float32))
+        cloth.v.assign(np.tile(np.asarray(cloth_dx, np.float32) / dt, (len(xc), 1)))
+    c.porous_step(dt)  # pass 2 (porous model itself disabled in these tests)
 
 
 def test_10k_particles_at_10_m_per_s_never_cross_a_sheet():
@@ -48,13 +55,14 @@ def test_10k_particles_at_10_m_per_s_never_cross_a_sheet():
         assert (x[:, 1] > 0.0).sum() == n, "a particle crossed the sheet"
     x = liq.active("x")
     vv = liq.active("v")
-    stopped = x[:, 1] < 0.01
-    assert stopped.sum() == n  # all reached the sheet and were stopped there
-    assert np.allclose(x[stopped, 1], c.ccd.offset, atol=1e-6)
-    assert (vv[stopped, 1] >= -1e-6).all()  # approaching normal velocity removed
-    # tangential velocity is kept
-    np.testing.assert_allclose(vv[:, 0], vel[:, 0], atol=1e-5)
+    # every particle met the sheet: it sits on its side, at least the offset away, with its
+    # approaching normal velocity removed and its tangential velocity kept
     assert int(c.ccd.hits.numpy()[0]) >= n
+    assert (x[:, 1] >= c.ccd.offset - 1e-6).all()
+    assert (x[:, 1] <= np.maximum(pos[:, 1], c.ccd.offset) + 1e-6).all()
+    assert (vv[:, 1] >= -1e-6).all()
+    np.testing.assert_allclose(vv[:, 0], vel[:, 0], atol=1e-5)
+    np.testing.assert_allclose(vv[:, 2], vel[:, 2], atol=1e-5)
 
 
 def test_particles_from_both_sides_stay_on_their_side():
@@ -73,7 +81,7 @@ def test_particles_from_both_sides_stay_on_their_side():
 
 
 def test_moving_cloth_does_not_sweep_past_resting_particles():
-    # particles rest 10 mm above a sheet; the sheet then jumps 30 mm up in one substep
+    # particles rest 10 mm above a sheet; the sheet then sweeps up through where they are
     v, t = grid_cloth(6, 6, 0.05, origin=(-0.15, 0.0, -0.15))
     n = 200
     rng = np.random.default_rng(5)
@@ -82,12 +90,13 @@ def test_moving_cloth_does_not_sweep_past_resting_particles():
     c, liq, cloth = build(scene, positions=pos)
     _step(c, liq, DT)  # nothing moves
     assert np.allclose(liq.active("x")[:, 1], 0.01)
-    xc = cloth.x.numpy()
-    xc[:, 1] += 0.03
-    cloth.x.assign(xc)  # what cloth.step would do
-    cloth.v.assign(np.tile(np.array([0.0, 0.03 / DT, 0.0], np.float32), (len(xc), 1)))
-    _step(c, liq, DT)
+    _step(c, liq, DT, cloth, (0.0, 0.03, 0.0))  # the sheet jumps 30 mm up in one substep
     y = liq.active("x")[:, 1]
     assert (y > 0.03).all()  # still above the sheet, pushed along with it
     vy = liq.active("v")[:, 1]
     np.testing.assert_allclose(vy, 0.03 / DT, rtol=1e-4)  # moves with the cloth (no approach)
+    # and a sideways-and-down sweep of a tilted sheet (carry-along reach grows with the motion)
+    for _ in range(3):
+        _step(c, liq, DT, cloth, (0.004, 0.02, -0.003))
+        cy = cloth.x.numpy()[0, 1]
+        assert (liq.active("x")[:, 1] > cy).all()
