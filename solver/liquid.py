@@ -160,6 +160,8 @@ class LiquidSolver:
         if check_interval is None:
             check_interval = 1 if self.device.is_cpu else 4
         self.check_interval = int(max(1, check_interval))
+        self.profiler = None
+        """Optional StageProfiler (solver/profiler.py); set by Simulation.set_profiler."""
         """Solver iterations between host convergence reads [count]."""
         d = self.device
 
@@ -420,8 +422,11 @@ class LiquidSolver:
         d = self.device
         C = self.capacity
         dt = float(dt)
+        prof = self.profiler
+        mark = prof.mark if prof is not None else (lambda name: None)
         # 1. boundary particles (pores copied in, grid + Akinci volumes when moved)
         self._update_boundary()
+        mark("sph_boundary")
         # 2. neighbours
         wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS],
                   outputs=[self.support], device=d)
@@ -432,11 +437,14 @@ class LiquidSolver:
             self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid,
                                           self.boundary_x, self.boundary_support, exclude_self=False)
         F, B, N = self._views()
+        mark("sph_neighbor_search")
         # 3. densities and factors alpha
         wp.launch(dfsph.compute_density_alpha, dim=C, inputs=[F, B, N, self.rho0, self.n_neighbors],
                   device=d)
+        mark("sph_density_alpha")
         # 4. divergence-free solve
         it_div, err_div = self._solve(F, B, N, dt, "divergence")
+        mark("sph_divergence_solve")
         # 5. non-pressure forces
         p = self.params
         if p.surface_tension != 0.0:
@@ -447,8 +455,10 @@ class LiquidSolver:
                   device=d)
         # 6. velocity prediction
         wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v], device=d)
+        mark("sph_non_pressure")
         # 7. constant-density solve
         it_den, err_den = self._solve(F, B, N, dt, "density")
+        mark("sph_density_solve")
         # 8. advection
         self._vmax.zero_()
         mesh_id = self.colliders.mesh.id if self.colliders.mesh is not None else wp.uint64(0)
@@ -462,6 +472,7 @@ class LiquidSolver:
             wp.launch(copy_pore_force, dim=self.pore_count,
                       inputs=[self.boundary_force, self.collider_boundary_count], outputs=[self.pore_force],
                       device=d)
+        mark("sph_advect")
         # statistics and the CFL warning (one small host read per step)
         vmax = float(self._vmax.numpy()[0])
         cfl_dt = p.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")

@@ -39,6 +39,8 @@ class Simulation:
         """Simulated time [s] (float64 on the host)."""
         self.frame_index = 0
         """Frames completed since the start of the shot [count]."""
+        self.profiler = None
+        """Optional StageProfiler (benchmarks only)."""
         with wp.ScopedDevice(self.device):
             self.liquid = LiquidSolver(scene, self.device)
             self.cloth = ClothSolver(scene, self.device)
@@ -60,18 +62,32 @@ class Simulation:
     def substep(self):
         dt = self.dt
         t = self.time
+        prof = self.profiler
+        mark = prof.mark if prof is not None else (lambda name: None)
         with wp.ScopedDevice(self.device):
             self.liquid.update_colliders(t + dt)
             self.cloth.update_control(t + dt)
             self.liquid.emit_sources(t, dt)
+            mark("control")
             self.coupler.update_pore_particles()
-            self.liquid.step(dt)
+            mark("coupling_pores")
+            self.liquid.step(dt)  # marks its own stages (neighbour search, DFSPH solves, ...)
             self.coupler.liquid_cloth_ccd(dt)
+            mark("liquid_cloth_ccd")
             self.coupler.liquid_to_cloth_forces()
+            mark("coupling_forces")
             self.cloth.step(dt)
+            mark("cloth_pd_collisions")
             self.coupler.porous_step(dt)
+            mark("porous")
             self.liquid.compact()
+            mark("compact")
         self.time = t + dt
+
+    def set_profiler(self, profiler):
+        """Attach a StageProfiler (solver/profiler.py) to time every stage; None detaches."""
+        self.profiler = profiler
+        self.liquid.profiler = profiler
 
     def step_frame(self):
         for _ in range(self.scene.substeps):

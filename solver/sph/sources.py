@@ -186,7 +186,7 @@ class _Emitter:
         """(n_layers, shift0, layer_step) to emit in [t, t + dt); n_layers = 0 if none."""
         sp = self.spec
         if self.kind == "block":
-            if not self.done and sp.start_time < t + dt:
+            if not self.done and sp.start_time <= t + dt:
                 return 1, np.zeros(3), np.zeros(3)
             return 0, None, None
         # nozzle: layers k with t_k = start + k tau < t + dt (and k < N)
