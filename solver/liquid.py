@@ -160,9 +160,9 @@ class LiquidSolver:
         if check_interval is None:
             check_interval = 1 if self.device.is_cpu else 4
         self.check_interval = int(max(1, check_interval))
+        """Solver iterations between host convergence reads [count]."""
         self.profiler = None
         """Optional StageProfiler (solver/profiler.py); set by Simulation.set_profiler."""
-        """Solver iterations between host convergence reads [count]."""
         d = self.device
 
         # ---- public particle arrays ---------------------------------------------------
