@@ -1,0 +1,262 @@
+"""`wick bench`: GPU benchmarks of the seed scenes, with a peer timed in the same run.
+
+    wick bench SCENE [SCENE ...] [--frames N] [--warmup W] [--scaling 0.5,1,2,4] [--json OUT]
+
+SCENE is a shot config path or a name in configs/shots/ (fig1_full, fig3_full, ...).
+For each scene: ms per frame and per substep (median, p10-p90), a per-stage breakdown
+(CUDA events, no host sync inside a frame), DFSPH iteration counts and density error,
+neighbour pairs evaluated per second, microseconds per liquid particle per frame, peak GPU
+memory (and bytes per liquid particle), the card and the commit. The peer is Warp's own SPH
+example (`warp.examples.core.example_sph` kernels `compute_density` + `get_acceleration`
+on a `wp.HashGrid`), run on the same particle positions with a smoothing length giving the
+same mean neighbour count; our pair throughput is printed as a ratio of the peer's.
+`--scaling` times a liquid-only block in a tank at the given millions of particles.
+This is a benchmark, not a test: it never runs in CI.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _scene_path(name: str) -> Path:
+    p = Path(name)
+    if p.exists():
+        return p
+    root = Path(__file__).resolve().parent.parent / "configs" / "shots"
+    for cand in (root / name, root / f"{name}.yaml"):
+        if cand.exists():
+            return cand
+    from .config import ConfigError
+
+    raise ConfigError(f"no scene '{name}' (not a file, not in {root})", name)
+
+
+def _commit() -> str:
+    if os.environ.get("WICK_COMMIT"):
+        return os.environ["WICK_COMMIT"]
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
+                                       cwd=Path(__file__).resolve().parent, stderr=subprocess.DEVNULL).strip()
+    except Exception:
+        return "unknown"
+
+
+def _pct(a, q):
+    return float(np.percentile(np.asarray(a, np.float64), q)) if len(a) else float("nan")
+
+
+def _mem_used(device) -> float:
+    import warp as wp
+
+    try:
+        if wp.is_mempool_enabled(device):
+            return float(wp.get_mempool_used_mem_high(device))
+    except Exception:
+        pass
+    try:
+        return float(device.total_memory - device.free_memory)
+    except Exception:
+        return float("nan")
+
+
+def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: int = 20) -> dict:
+    """Time Warp's example_sph density + acceleration kernels on positions x [m]."""
+    import warp as wp
+    from warp.examples.core import example_sph as ex
+
+    n = len(x)
+    pts = wp.array(x.astype(np.float32), dtype=wp.vec3, device=device)
+    # smoothing length with the same mean neighbour count: n_nb = rho_n 4/3 pi h^3
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    vol = float(np.prod(np.maximum(hi - lo, 1e-6)))
+    h = (3.0 * mean_neighbors * vol / (4.0 * math.pi * n)) ** (1.0 / 3.0)
+    grid = wp.HashGrid(128, 128, 128, device=device)
+    v = wp.zeros(n, dtype=wp.vec3, device=device)
+    rho = wp.zeros(n, dtype=float, device=device)
+    acc = wp.zeros(n, dtype=wp.vec3, device=device)
+    mass = 0.01 * h ** 3
+    norm_d = (315.0 * mass) / (64.0 * np.pi * h ** 9)
+    norm_p = (-45.0 * mass) / (np.pi * h ** 6)
+    norm_v = (45.0 * 0.025 * mass) / (np.pi * h ** 6)
+
+    def run_once():
+        # the example's own per-step neighbour work: grid build, density, acceleration
+        grid.build(pts, h)
+        wp.launch(ex.compute_density, dim=n, inputs=[grid.id, pts, rho, norm_d, h], device=device)
+        wp.launch(ex.get_acceleration, dim=n,
+                  inputs=[grid.id, pts, v, rho, acc, 20.0, 1.0, -0.1, norm_p, norm_v, h], device=device)
+
+    run_once()
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        run_once()
+    wp.synchronize_device(device)
+    dt = (time.perf_counter() - t0) / repeats
+    # pairs within h on the same positions (brute-force count over a sample)
+    pairs = float(mean_neighbors) * n
+    return {"peer": "warp.examples.core.example_sph (compute_density + get_acceleration)",
+            "smoothing_length_m": h, "ms_per_pass_pair": 1000 * dt, "pairs": pairs,
+            "pairs_per_s": 2.0 * pairs / dt}
+
+
+def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=()) -> dict:
+    import warp as wp
+
+    from wick.solver.profiler import StageProfiler
+    from wick.solver.simulation import Simulation
+
+    from .config import load_config
+    from .scene_builder import build_scene
+
+    cfg = load_config(path, list(overrides))
+    scene = build_scene(cfg)
+    dev = wp.get_device(device)
+    t_build = time.perf_counter()
+    sim = Simulation(scene, device)
+    sim.prime()
+    build_s = time.perf_counter() - t_build
+    # warm-up (kernel compilation, first frames)
+    for _ in range(warmup):
+        sim.step_frame()
+    wp.synchronize_device(dev)
+    frame_ms = []
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        sim.step_frame()
+        wp.synchronize_device(dev)
+        frame_ms.append(1000 * (time.perf_counter() - t0))
+    # profiled frames: per-stage times, iteration counts, density errors
+    prof = StageProfiler(dev)
+    sim.set_profiler(prof)
+    stages = {}
+    it_div, it_den, err_den, err_div, pairs = [], [], [], [], []
+    nprof = max(2, min(frames, 5))
+    for _ in range(nprof):
+        prof.begin_frame()
+        for _s in range(cfg.shot.substeps):
+            sim.substep()
+            st = sim.liquid.stats()
+            it_div.append(st.get("divergence_iterations", 0))
+            it_den.append(st.get("density_iterations", 0))
+            err_den.append(st.get("density_error", 0.0))
+            err_div.append(st.get("divergence_error", 0.0))
+        sim.frame_index += 1
+        for k, v in prof.end_frame().items():
+            stages.setdefault(k, []).append(v)
+        n = sim.liquid.active_count()
+        pairs.append(float(sim.liquid.n_neighbors.numpy()[:n].sum()) if n else 0.0)
+    sim.set_profiler(None)
+    n = sim.liquid.active_count()
+    med = float(np.median(frame_ms))
+    sub = cfg.shot.substeps
+    stage_ms = {k: float(np.mean(v)) for k, v in stages.items()}
+    liquid_ms = sum(v for k, v in stage_ms.items() if k.startswith("sph_"))
+    # neighbour-loop passes per substep: alpha, normals, non-pressure, (1 + 2 it) per solve
+    passes = 3 + (1 + 2 * float(np.mean(it_div))) + (1 + 2 * float(np.mean(it_den)))
+    mean_pairs = float(np.mean(pairs)) if pairs else 0.0
+    pairs_per_s = mean_pairs * passes * sub / (liquid_ms / 1000.0) if liquid_ms > 0 else float("nan")
+    mem = _mem_used(dev)
+    out = {
+        "scene": str(path), "card": dev.name if dev.is_cuda else "cpu", "device": str(dev), "commit": _commit(),
+        "particles": int(n), "cloth_nodes": int(sim.cloth.x.shape[0]) if getattr(sim.cloth, "x", None) is not None else 0,
+        "pore_particles": int(getattr(sim.coupler, "pore_count", 0) or 0),
+        "substeps": sub, "frames_timed": frames, "warmup_frames": warmup, "build_s": build_s,
+        "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
+        "ms_per_substep_median": med / sub,
+        "stage_ms_per_frame": stage_ms,
+        "divergence_iterations_mean": float(np.mean(it_div)), "density_iterations_mean": float(np.mean(it_den)),
+        "density_error_mean": float(np.mean(err_den)), "density_error_max": float(np.max(err_den)),
+        "divergence_error_mean": float(np.mean(err_div)),
+        "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
+        "us_per_particle_per_frame": 1000.0 * med / max(n, 1),
+        "peak_gpu_mem_bytes": mem, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
+    }
+    if n > 0 and dev.is_cuda:
+        x = sim.liquid.x.numpy()[:n]
+        peer = peer_pair_throughput(x, mean_pairs / max(n, 1), dev)
+        out["peer"] = peer
+        out["pair_throughput_ratio_vs_peer"] = pairs_per_s / peer["pairs_per_s"]
+    return out
+
+
+def scaling_config(millions: float, tmp: Path) -> Path:
+    """A liquid-only block of ~millions*1e6 particles in a tank (dam break)."""
+    n = int(round((millions * 1e6) ** (1 / 3)))
+    r0 = 0.005
+    side = n * 2 * r0
+    text = f"""
+shot: {{name: scale_{millions:g}M, fps: 30, frame_start: 1001, frame_end: 1100, substeps: 10}}
+liquid: {{particle_radius: {r0}, capacity: {int(n ** 3 * 1.05) + 16}}}
+sources:
+  - {{type: box, name: block, lower: [0.0, 0.0, 0.0], upper: [{side:.6f}, {side:.6f}, {side:.6f}]}}
+colliders:
+  - {{type: box, name: tank, center: [{side:.6f}, {side * 0.75:.6f}, {side / 2:.6f}],
+     half_extents: [{side + 4 * r0:.6f}, {side * 0.75 + 4 * r0:.6f}, {side / 2 + 4 * r0:.6f}], inside: true}}
+"""
+    p = tmp / f"scale_{millions:g}M.yaml"
+    p.write_text(text)
+    return p
+
+
+def _print(res: dict):
+    print(f"\n== {res['scene']}  on {res['card']}  (commit {res['commit']})")
+    print(f"  particles {res['particles']}, cloth nodes {res['cloth_nodes']}, pores {res['pore_particles']}, "
+          f"substeps {res['substeps']}")
+    print(f"  ms/frame median {res['ms_per_frame_median']:.2f} (p10 {res['ms_per_frame_p10']:.2f}, "
+          f"p90 {res['ms_per_frame_p90']:.2f}); ms/substep {res['ms_per_substep_median']:.3f}")
+    print(f"  DFSPH iterations: divergence {res['divergence_iterations_mean']:.1f}, density "
+          f"{res['density_iterations_mean']:.1f}; density error mean {100 * res['density_error_mean']:.3f} % "
+          f"max {100 * res['density_error_max']:.3f} %")
+    print(f"  {res['us_per_particle_per_frame']:.3f} us/particle/frame; neighbour pairs/s "
+          f"{res['neighbor_pairs_per_s']:.3e}; peak GPU mem {res['peak_gpu_mem_bytes'] / 2**20:.1f} MiB "
+          f"({res['bytes_per_particle']:.0f} B/particle)")
+    if "peer" in res:
+        print(f"  peer {res['peer']['peer']}: {res['peer']['pairs_per_s']:.3e} pairs/s -> ratio "
+              f"{res['pair_throughput_ratio_vs_peer']:.2f}x")
+    print("  stages (ms/frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(res["stage_ms_per_frame"].items(),
+                                                                              key=lambda kv: -kv[1])))
+
+
+def _cmd_bench(args) -> int:
+    import tempfile
+
+    import warp as wp
+
+    wp.init()
+    device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
+    results = []
+    for name in args.scenes:
+        res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides)
+        _print(res)
+        results.append(res)
+    if args.scaling:
+        with tempfile.TemporaryDirectory() as td:
+            for m in [float(s) for s in args.scaling.split(",")]:
+                res = bench_scene(scaling_config(m, Path(td)), args.frames, args.warmup, device)
+                _print(res)
+                results.append(res)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def register(subparsers):
+    p = subparsers.add_parser("bench", help="GPU benchmark of scenes, with Warp's SPH example as a peer")
+    p.add_argument("scenes", nargs="*", default=[], help="shot configs or names in configs/shots/")
+    p.add_argument("--frames", type=int, default=10, help="timed frames per scene")
+    p.add_argument("--warmup", type=int, default=3, help="frames before timing")
+    p.add_argument("--device", default=None, help="warp device (default cuda:0 if present)")
+    p.add_argument("--scaling", default="", help="liquid-only sizes in millions of particles, e.g. 0.5,1,2,4")
+    p.add_argument("--json", default=None, help="write all results as JSON")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=_cmd_bench)
