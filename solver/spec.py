@@ -260,6 +260,44 @@ class ClothParams:
 
 
 @dataclass
+class AdhesionParams:
+    """Wet cohesion (seed §III, its reference [6]: Lin 2014, saturation-driven adhesion).
+
+    A cloth vertex within `contact_distance` (gap beyond the collision thickness) of a cloth
+    triangle (its own cloth or another) or of a collider gets a bond that pulls it back into
+    contact with a force of at most phi(s) x max_pressure x its area, phi(s) = clamp((s -
+    saturation_threshold) / (1 - saturation_threshold), 0, 1) of the pair's saturation s: dry
+    cloth never sticks. The bond lets go once the gap exceeds `release_distance`. Collisions and
+    the fail-safe run after it, unchanged. The friction coefficient of cloth contacts goes
+    linearly from `friction_dry` (s = 0) to `friction_wet` (s >= 1), and the adhesive pull adds
+    to the normal load of the friction cone. See solver/cloth/adhesion_lin2014.py.
+    """
+
+    enabled: bool = True
+    """Wet adhesion and wet friction on/off."""
+    max_pressure: float = 50.0
+    """Largest separation force per unit contact area of soaked cloth [Pa = N/m^2]: pulling
+    two soaked sheets apart takes max_pressure x overlap area."""
+    contact_distance: float = 0.002
+    """Gap (beyond the collision thickness) within which a wet bond forms [m]."""
+    release_distance: float = 0.006
+    """Gap beyond which a wet bond lets go [m] (>= contact_distance)."""
+    saturation_threshold: float = 0.1
+    """Saturation below which nothing sticks [-]; full adhesion from s = 1."""
+    cloth_cloth: bool = True
+    """Bonds between cloth layers (self and other cloths; needs collision.self_collision)."""
+    cloth_collider: bool = True
+    """Bonds between cloth and colliders."""
+    friction_dry: Optional[float] = None
+    """Friction coefficient of dry cloth contacts [-] (None = each cloth's material.friction)."""
+    friction_wet: Optional[float] = 0.8
+    """Friction coefficient of soaked (s >= 1) cloth contacts [-] (None = no wet friction)."""
+    normal_cosine: float = 0.7
+    """Cloth-cloth bonds need |cos| >= this between the vertex offset and the triangle normal,
+    so in-sheet neighbours never stick to each other [-]."""
+
+
+@dataclass
 class SceneSpec:
     """Everything the builder needs to make a Model."""
 
@@ -275,6 +313,8 @@ class SceneSpec:
     cloth: ClothParams = field(default_factory=ClothParams)
     collision: CollisionParams = field(default_factory=CollisionParams)
     porous: PorousParams = field(default_factory=PorousParams)
+    adhesion: AdhesionParams = field(default_factory=AdhesionParams)
+    """Wet cohesion: saturation-driven cloth adhesion and wet friction (solver/cloth/adhesion_lin2014.py)."""
     frame_dt: float = 1.0 / 24.0
     """Frame duration [s]."""
     substeps: int = 8

@@ -290,6 +290,7 @@ def collide_colliders(
     col_bvh: wp.uint64,
     col_mesh: wp.uint64,
     inside_only: int,
+    adhesion_push: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
 ):
     """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1.
@@ -348,7 +349,7 @@ def collide_colliders(
         if push > 0.0:
             d_rel = (p1 - p0) - (q1 - q0)
             mu = wp.max(friction[i], col_friction[f_best])
-            p1 = p1 + push * n1 + friction_delta(d_rel, n1, push, mu)
+            p1 = p1 + push * n1 + friction_delta(d_rel, n1, push + adhesion_push[i], mu)
         wp.atomic_add(hits, 0, 1)
     # --- proximity (and inside) at the end positions
     qr = wp.mesh_query_point(col_mesh, p1, 1.0e6)
@@ -383,7 +384,7 @@ def collide_colliders(
             push = hh - dist
             d_rel = (p1 - p0) - (q1 - q0)
             mu = wp.max(friction[i], col_friction[qr.face])
-            p1 = p1 + push * n + friction_delta(d_rel, n, push, mu)
+            p1 = p1 + push * n + friction_delta(d_rel, n, push + adhesion_push[i], mu)
     x1[i] = p1
 
 
@@ -405,6 +406,7 @@ def self_vertex_triangle(
     tri_bvh: wp.uint64,
     ccd: int,
     respond: int,
+    adhesion_push: wp.array(dtype=float),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -495,7 +497,7 @@ def self_vertex_triangle(
             continue
         q0b = w[0] * a0 + w[1] * b0 + w[2] * c0
         d_rel = (p1 - p0) - (q1 - q0b)
-        corr = c * n + friction_delta(d_rel, n, c, friction[i])
+        corr = c * n + friction_delta(d_rel, n, c + adhesion_push[i], friction[i])
         imp = corr / den
         wp.atomic_add(dx, i, imp * wi)
         wp.atomic_add(cnt, i, 1.0)
@@ -731,7 +733,11 @@ class BridsonCollisions:
         self.thickness = wp.array(cs.node_thickness, dtype=float, device=d)
         """Collision thickness per node [m], shape [N], float32."""
         self.friction = wp.array(cs.node_friction, dtype=float, device=d)
-        """Friction coefficient per node [-], shape [N], float32."""
+        """Friction coefficient per node [-], shape [N], float32 (wet friction rewrites it every
+        substep, adhesion_lin2014.py eq. A6)."""
+        self.adhesion_push = wp.zeros(N, dtype=float, device=d)
+        """Adhesive load of wet bonds as a normal displacement h^2 F_adh / m [m], shape [N],
+        float32: added to the Coulomb budget of contact responses (adhesion_lin2014.py eq. A7)."""
         self.pad = float(cs.node_thickness.max()) if N else 0.0
         self.static_eps = STATIC_EPS * float(cs.node_thickness.min()) if N else 0.0
         """Tolerance of the fail-safe's static edge-triangle test [m]."""
@@ -789,7 +795,8 @@ class BridsonCollisions:
         cs = self.cs
         wp.launch(collide_colliders, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
-                          c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only],
+                          c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
+                          self.adhesion_push],
                   outputs=[self.failsafe_hits if inside_only else self.hits])
 
     def _self_pass(self, x0, x1, respond: int):
@@ -800,7 +807,7 @@ class BridsonCollisions:
         self.edge_bvh.refit()  # swept boxes (x0 -> x1) grown by the thickness >= static_eps
         wp.launch(self_vertex_triangle, dim=cs.node_count, device=d,
                   inputs=[x0, x1, cs.tri_indices, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
-                          self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond],
+                          self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond, self.adhesion_push],
                   outputs=[self.dx, self.cnt, self.flag, self.hits if respond else self.failsafe_hits])
         if self.ccd:
             wp.launch(self_edge_edge, dim=self.edges.shape[0], device=d,

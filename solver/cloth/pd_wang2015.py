@@ -198,8 +198,19 @@ class JacobiPD:
         self.grad = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
         """Constraint gradient accumulator sum_i w_i S^T A^T (A S x - p) [N], shape [N], vec3."""
 
-    def solve(self, cs, h: float):
-        """Run the PD solve for ClothSolver `cs`; the result is left in self.xk."""
+    def solve(self, cs, h: float, pre=None):
+        """Run the PD solve for ClothSolver `cs`; the result is left in self.xk.
+
+        pre: optional callable `pre(pd, h)` run between the prediction (eq. 7) and the
+        iterations; it may move the inertial targets `s` (and must then set `xk`, `xkm1` to
+        them): the wet adhesion of adhesion_lin2014.py does."""
+        self.predict(cs, h)
+        if pre is not None:
+            pre(self, h)
+        self.iterate(cs, h)
+
+    def predict(self, cs, h: float):
+        """x0 = x_n, s = x_n + h v + h^2 (g + f_ext / m) (eq. 7), xk = xkm1 = s."""
         dev = cs.device
         wp.launch(
             predict, dim=self.n, device=dev,
@@ -207,6 +218,10 @@ class JacobiPD:
                     wp.vec3(*cs.scene.gravity), cs.node_damping, cs.node_pin_slot, cs.pin_target, h],
             outputs=[self.x0, self.s, self.xk, self.xkm1],
         )
+
+    def iterate(self, cs, h: float):
+        """The local/global Jacobi iterations with Chebyshev blending from xk = s."""
+        dev = cs.device
         inv_h2 = 1.0 / (h * h)
         for k in range(self.iterations):
             if self.t:

@@ -140,7 +140,8 @@ class ClothSolver:
         self.node_saturation = wp.array(cat1(sats, np.float32), dtype=wp.float32, device=d)
         """Node saturation s_n [-], shape [N], float32 (written by the coupler)."""
         self.contact_adhesion = wp.zeros(N, dtype=wp.float32, device=d)
-        """Wet contact adhesion per node [N], shape [N], float32 (zero for now)."""
+        """Magnitude of the wet adhesion force on each node in the last substep [N], shape [N],
+        float32 (adhesion_lin2014.py; zero when dry)."""
         if N == 0:
             self.pd = None
             self.collisions = None
@@ -267,6 +268,12 @@ class ClothSolver:
             from .collisions_bridson2002 import BridsonCollisions
 
             self.collisions = BridsonCollisions(self, scene, colliders, d)
+        self.adhesion = None
+        """Wet cohesion (adhesion_lin2014.WetAdhesion), None when off or without collisions."""
+        if scene.adhesion.enabled and self.collisions is not None:
+            from .adhesion_lin2014 import WetAdhesion
+
+            self.adhesion = WetAdhesion(self, scene, d)
         self.update_control(0.0)
 
     # ----------------------------------------------------------------------------------
@@ -288,7 +295,11 @@ class ClothSolver:
         """Advance the cloth by one substep dt [s]."""
         if self.node_count == 0:
             return
-        self.pd.solve(self, dt)
+        if self.adhesion is not None:
+            self.adhesion.prepare()  # wet friction, adhesion pairs at x_n (adhesion_lin2014.py)
+            self.pd.solve(self, dt, self.adhesion.apply)  # adhesion moves the inertial targets
+        else:
+            self.pd.solve(self, dt)
         if self.tether_count and self.scene.cloth.strain_limit_iterations > 0:
             wp.launch(limit_tethers, dim=self.node_count, device=self.device,
                       inputs=[self.pd.xk, self.node_tether_slot, self.node_tether_length, self.pin_target])
@@ -352,6 +363,8 @@ class ClothSolver:
         out["time"] = np.float64(self.time)
         if self.collisions is not None:
             out.update({"collisions." + k: v for k, v in self.collisions.state_dict().items()})
+        if self.adhesion is not None:
+            out.update({"adhesion." + k: v for k, v in self.adhesion.state_dict().items()})
         return out
 
     def load_state_dict(self, d: dict):
@@ -364,3 +377,5 @@ class ClothSolver:
             self.update_control(float(d["time"]))
         if self.collisions is not None:
             self.collisions.load_state_dict({k[11:]: v for k, v in d.items() if k.startswith("collisions.")})
+        if self.adhesion is not None:
+            self.adhesion.load_state_dict({k[9:]: v for k, v in d.items() if k.startswith("adhesion.")})

@@ -1,0 +1,523 @@
+"""Wet cohesion: saturation-driven adhesion of cloth to cloth and to colliders, wet friction.
+
+Seed §III uses the model of its reference [6] (W.-C. Lin 2014, "Coupling hair with smoothed
+particle hydrodynamics fluids"): the saturation of each hair strand derives an adhesive force
+between wet strands in contact, so wet hair clumps and dry hair slides free. wick applies the
+idea to cloth vertices in contact, as a force-limited attachment acting on the inertial
+targets of projective dynamics (before the PD iterations), with the collision pass and its
+fail-safe unchanged and last.
+
+* **Pairs**, found once per substep at the (collision-free) start positions x_n:
+  - cloth-cloth: vertex i and its nearest cloth triangle t (of any cloth, not incident to i)
+    whose closest point q = sum_k w_k x_k is within `thickness + contact_distance` of it
+    (`release_distance` if i was stuck in the previous substep: a liquid bridge stretches
+    before it breaks), with the offset along the triangle normal, |d . n_t| >= normal_cosine
+    |d| for d = x_i - q (in-sheet neighbours, whose offsets lie in the sheet, never pair);
+    n = sign(d . n_t) n_t;
+  - cloth-collider: vertex i and the closest collider point within `thickness + collider
+    thickness + contact_distance` (resp. `release_distance`); n = d / |d|.
+* **Wetness** of a pair (Lin 2014: adhesion from the saturation of the elements in contact):
+      s = (s_i + sum_k w_k s_k) / 2   (cloth-cloth),   s = s_i   (cloth-collider)      (A1)
+      phi(s) = clamp((s - s_thr) / (1 - s_thr), 0, 1)                                   (A2)
+  phi = 0 (dry, or below the threshold) makes no pair.
+* **Bond**: gap g(x) = n . (x_i - q(x)) - h, h the distance the collision pass keeps (the
+  cloth thickness, plus the collider's). A bond holds g <= -GAP_SLACK h with a pulling force
+  lambda in [0, F_max] (a unilateral constraint with a force limit, like a Coulomb friction
+  cone in the normal direction):
+      F_max = phi(s) p_max A,   A = (rest area of vertex i) / 2                          (A3)
+  (each overlap is seen from both layers, hence half the area). So a wet bond never pushes,
+  only pulls as hard as needed to keep the layers in contact, never harder than F_max: the
+  force that pulls two wet sheets apart is sum F_max = phi p_max x (overlap area).
+* **Solve** (eq. A4), on the PD's inertial targets s = x_n + h v + h^2 (g + f_ext / m)
+  (Bouaziz 2014 eq. 7), ITERATIONS projected Jacobi passes with mass splitting (Macklin et
+  al. 2014: node k of a pass counts n_k times, once per bond it is in):
+      W = h^2 (n_i / m_i + sum_k w_k^2 n_k / m_k),  lambda <- clamp(lambda + g / W, 0, F_max)
+      s_i -= h^2 / m_i dlambda n,   s_k += h^2 w_k / m_k dlambda n
+  Pinned nodes have 1/m = 0. The PD iterations then start from, and are pulled to, these
+  targets (so elasticity and adhesion balance in the PD solve), and the collision passes and
+  the fail-safe run after it: no penetration is ever traded for stickiness.
+* **Output**: contact_adhesion_i = |sum of the bond forces on node i| [N] (eq. A5).
+* **Wet friction**: the collision stage's friction coefficient of every node goes linearly
+  from mu_dry (s = 0) to mu_wet (s >= 1):
+      mu_i = mu_dry,i + (mu_wet - mu_dry,i) clamp(s_i, 0, 1)                            (A6)
+  and the adhesive pull loads the friction cone (Derjaguin's form of Amontons' law,
+  F_t <= mu (N + F_adh)): the Coulomb budget of a contact response at node i grows by
+  mu h^2 F_adh,i / m_i, F_adh,i = sum of the F_max of the bonds on i (adhesion_push).     (A7)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .collisions_bridson2002 import closest_point_triangle, swept_tri_boxes
+
+ITERATIONS = 8
+"""Projected Jacobi passes of eq. A4 per substep [count]."""
+GAP_SLACK = 0.01
+"""Bonds hold the gap at -GAP_SLACK x thickness, so a bonded vertex stays inside the collision
+pass's proximity zone (which then restores the full thickness and applies friction) [-]."""
+
+
+@wp.func
+def wet_factor(s: float, s_thr: float):
+    """phi(s) of eq. A2 [-]."""
+    return wp.clamp((s - s_thr) / wp.max(1.0 - s_thr, 1.0e-6), 0.0, 1.0)
+
+
+@wp.func
+def inv_mass(i: int, scale: wp.array(dtype=float), ms: wp.array(dtype=float), ml: wp.array(dtype=float)):
+    return scale[i] / wp.max(ms[i] + ml[i], 1.0e-12)
+
+
+@wp.kernel
+def wet_friction(sat: wp.array(dtype=float), mu_dry: wp.array(dtype=float), mu_wet: float,
+                 mu: wp.array(dtype=float)):
+    """Eq. A6: friction coefficient of each node from its saturation."""
+    i = wp.tid()
+    md = mu_dry[i]
+    mu[i] = md + (mu_wet - md) * wp.clamp(sat[i], 0.0, 1.0)
+
+
+@wp.kernel
+def find_cloth_pairs(
+    x: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    tri_bvh: wp.uint64,
+    thickness: wp.array(dtype=float),
+    sat: wp.array(dtype=float),
+    half_area: wp.array(dtype=float),
+    contact_d: float,
+    release_d: float,
+    cos_min: float,
+    p_max: float,
+    s_thr: float,
+    active: wp.array(dtype=wp.int32),
+    pair_tri: wp.array(dtype=wp.int32),
+    pair_bary: wp.array(dtype=wp.vec3),
+    pair_n: wp.array(dtype=wp.vec3),
+    pair_cap: wp.array(dtype=float),
+    pair_lam: wp.array(dtype=float),
+):
+    """Cloth vertex i vs its nearest facing cloth triangle (eqs. A1-A3)."""
+    i = wp.tid()
+    p = x[i]
+    h = thickness[i]
+    r = contact_d
+    if active[i] != 0:
+        r = release_d
+    reach = h + r
+    query = wp.bvh_query_aabb(tri_bvh, p - wp.vec3(reach), p + wp.vec3(reach))
+    f = int(0)
+    best = int(-1)
+    best_d = float(reach)
+    best_w = wp.vec3(0.0)
+    best_n = wp.vec3(0.0)
+    while wp.bvh_query_next(query, f):
+        ia = tri[3 * f]
+        ib = tri[3 * f + 1]
+        ic = tri[3 * f + 2]
+        if ia == i or ib == i or ic == i:
+            continue
+        a = x[ia]
+        b = x[ib]
+        c = x[ic]
+        w = closest_point_triangle(p, a, b, c)
+        d = p - (w[0] * a + w[1] * b + w[2] * c)
+        dist = wp.length(d)
+        if dist < 1.0e-9 or dist >= best_d:
+            continue
+        nt = wp.cross(b - a, c - a)
+        ln = wp.length(nt)
+        if ln < 1.0e-20:
+            continue
+        nt = nt / ln
+        dn = wp.dot(d, nt)
+        if wp.abs(dn) < cos_min * dist:
+            continue  # offset in the sheet: a neighbour, not a layer
+        best = f
+        best_d = dist
+        best_w = w
+        best_n = nt * wp.sign(dn)
+    pair_tri[i] = -1
+    pair_lam[i] = 0.0
+    active[i] = 0
+    if best < 0:
+        return
+    ia = tri[3 * best]
+    ib = tri[3 * best + 1]
+    ic = tri[3 * best + 2]
+    s = 0.5 * (sat[i] + best_w[0] * sat[ia] + best_w[1] * sat[ib] + best_w[2] * sat[ic])  # A1
+    phi = wet_factor(s, s_thr)  # A2
+    if phi <= 0.0:
+        return
+    pair_tri[i] = best
+    pair_bary[i] = best_w
+    pair_n[i] = best_n
+    pair_cap[i] = phi * p_max * half_area[i]  # A3
+    active[i] = 1
+
+
+@wp.kernel
+def find_collider_pairs(
+    x: wp.array(dtype=wp.vec3),
+    col_mesh: wp.uint64,
+    col_x: wp.array(dtype=wp.vec3),
+    col_tri: wp.array(dtype=wp.int32),
+    col_thickness: wp.array(dtype=float),
+    col_pad: float,
+    thickness: wp.array(dtype=float),
+    sat: wp.array(dtype=float),
+    half_area: wp.array(dtype=float),
+    contact_d: float,
+    release_d: float,
+    p_max: float,
+    s_thr: float,
+    active: wp.array(dtype=wp.int32),
+    col_face: wp.array(dtype=wp.int32),
+    col_bary: wp.array(dtype=wp.vec3),
+    col_n: wp.array(dtype=wp.vec3),
+    col_rest: wp.array(dtype=float),
+    col_cap: wp.array(dtype=float),
+    col_lam: wp.array(dtype=float),
+):
+    """Cloth vertex i vs the closest point of the colliders (eqs. A1-A3 with s = s_i)."""
+    i = wp.tid()
+    p = x[i]
+    h = thickness[i]
+    r = contact_d
+    if active[i] != 0:
+        r = release_d
+    col_face[i] = -1
+    col_lam[i] = 0.0
+    active[i] = 0
+    phi = wet_factor(sat[i], s_thr)
+    if phi <= 0.0:
+        return
+    qr = wp.mesh_query_point_no_sign(col_mesh, p, h + r + col_pad)
+    if not qr.result:
+        return
+    f = qr.face
+    # wp.Mesh barycentrics: point = u v0 + v v1 + (1 - u - v) v2
+    w = wp.vec3(qr.u, qr.v, 1.0 - qr.u - qr.v)
+    q = w[0] * col_x[col_tri[3 * f]] + w[1] * col_x[col_tri[3 * f + 1]] + w[2] * col_x[col_tri[3 * f + 2]]
+    d = p - q
+    dist = wp.length(d)
+    hh = h + col_thickness[f]
+    if dist < 1.0e-9 or dist - hh >= r:
+        return
+    col_face[i] = f
+    col_bary[i] = w
+    col_n[i] = d / dist
+    col_rest[i] = hh
+    col_cap[i] = phi * p_max * half_area[i]
+    active[i] = 1
+
+
+@wp.kernel
+def count_bonds(
+    tri: wp.array(dtype=wp.int32),
+    pair_tri: wp.array(dtype=wp.int32),
+    pair_bary: wp.array(dtype=wp.vec3),
+    pair_cap: wp.array(dtype=float),
+    col_face: wp.array(dtype=wp.int32),
+    col_cap: wp.array(dtype=float),
+    count: wp.array(dtype=float),
+    load: wp.array(dtype=float),
+):
+    """Bonds per node (mass splitting of eq. A4) and the adhesive load F_adh [N] of eq. A7."""
+    i = wp.tid()
+    f = pair_tri[i]
+    if f >= 0:
+        w = pair_bary[i]
+        c = pair_cap[i]
+        wp.atomic_add(count, i, 1.0)
+        wp.atomic_add(load, i, c)
+        for k in range(3):
+            if w[k] > 1.0e-6:
+                j = tri[3 * f + k]
+                wp.atomic_add(count, j, 1.0)
+                wp.atomic_add(load, j, c * w[k])
+    if col_face[i] >= 0:
+        wp.atomic_add(count, i, 1.0)
+        wp.atomic_add(load, i, col_cap[i])
+
+
+@wp.kernel
+def bond_load_push(
+    load: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    h2: float,
+    push: wp.array(dtype=float),
+):
+    """Eq. A7: the adhesive load as a normal displacement h^2 F_adh / m [m] for the friction budget."""
+    i = wp.tid()
+    push[i] = h2 * load[i] / wp.max(m_solid[i] + m_liquid[i], 1.0e-12)
+
+
+@wp.kernel
+def solve_bonds(
+    s: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    thickness: wp.array(dtype=float),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    count: wp.array(dtype=float),
+    h2: float,
+    pair_tri: wp.array(dtype=wp.int32),
+    pair_bary: wp.array(dtype=wp.vec3),
+    pair_n: wp.array(dtype=wp.vec3),
+    pair_cap: wp.array(dtype=float),
+    pair_lam: wp.array(dtype=float),
+    col_x: wp.array(dtype=wp.vec3),
+    col_tri: wp.array(dtype=wp.int32),
+    col_face: wp.array(dtype=wp.int32),
+    col_bary: wp.array(dtype=wp.vec3),
+    col_n: wp.array(dtype=wp.vec3),
+    col_rest: wp.array(dtype=float),
+    col_cap: wp.array(dtype=float),
+    col_lam: wp.array(dtype=float),
+    dx: wp.array(dtype=wp.vec3),
+):
+    """One projected Jacobi pass of eq. A4 over the bonds of vertex i (corrections into dx)."""
+    i = wp.tid()
+    mi = inv_mass(i, inv_mass_scale, m_solid, m_liquid)
+    f = pair_tri[i]
+    if f >= 0:
+        ia = tri[3 * f]
+        ib = tri[3 * f + 1]
+        ic = tri[3 * f + 2]
+        w = pair_bary[i]
+        n = pair_n[i]
+        ma = inv_mass(ia, inv_mass_scale, m_solid, m_liquid)
+        mb = inv_mass(ib, inv_mass_scale, m_solid, m_liquid)
+        mc = inv_mass(ic, inv_mass_scale, m_solid, m_liquid)
+        W = h2 * (count[i] * mi + w[0] * w[0] * count[ia] * ma + w[1] * w[1] * count[ib] * mb
+                  + w[2] * w[2] * count[ic] * mc)
+        if W > 0.0:
+            g = wp.dot(n, s[i] - (w[0] * s[ia] + w[1] * s[ib] + w[2] * s[ic])) - thickness[i] * (1.0 - GAP_SLACK)
+            lam = pair_lam[i]
+            lam_new = wp.clamp(lam + g / W, 0.0, pair_cap[i])
+            dl = (lam_new - lam) * h2
+            pair_lam[i] = lam_new
+            wp.atomic_sub(dx, i, n * (dl * mi))
+            wp.atomic_add(dx, ia, n * (dl * w[0] * ma))
+            wp.atomic_add(dx, ib, n * (dl * w[1] * mb))
+            wp.atomic_add(dx, ic, n * (dl * w[2] * mc))
+    c = col_face[i]
+    if c >= 0 and mi > 0.0:
+        w = col_bary[i]
+        q = w[0] * col_x[col_tri[3 * c]] + w[1] * col_x[col_tri[3 * c + 1]] + w[2] * col_x[col_tri[3 * c + 2]]
+        n = col_n[i]
+        g = wp.dot(n, s[i] - q) - col_rest[i] * (1.0 - GAP_SLACK)
+        lam = col_lam[i]
+        lam_new = wp.clamp(lam + g / (h2 * count[i] * mi), 0.0, col_cap[i])
+        col_lam[i] = lam_new
+        wp.atomic_sub(dx, i, n * ((lam_new - lam) * h2 * mi))
+
+
+@wp.kernel
+def apply_dx(s: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    s[i] = s[i] + dx[i]
+    dx[i] = wp.vec3(0.0)
+
+
+@wp.kernel
+def bond_forces(
+    tri: wp.array(dtype=wp.int32),
+    pair_tri: wp.array(dtype=wp.int32),
+    pair_bary: wp.array(dtype=wp.vec3),
+    pair_n: wp.array(dtype=wp.vec3),
+    pair_lam: wp.array(dtype=float),
+    col_face: wp.array(dtype=wp.int32),
+    col_n: wp.array(dtype=wp.vec3),
+    col_lam: wp.array(dtype=float),
+    force: wp.array(dtype=wp.vec3),
+):
+    """Sum of the bond forces on every node [N] (eq. A5)."""
+    i = wp.tid()
+    f = pair_tri[i]
+    if f >= 0:
+        w = pair_bary[i]
+        fv = pair_n[i] * pair_lam[i]
+        wp.atomic_sub(force, i, fv)
+        wp.atomic_add(force, tri[3 * f], fv * w[0])
+        wp.atomic_add(force, tri[3 * f + 1], fv * w[1])
+        wp.atomic_add(force, tri[3 * f + 2], fv * w[2])
+    if col_face[i] >= 0:
+        wp.atomic_sub(force, i, col_n[i] * col_lam[i])
+
+
+@wp.kernel
+def finish_bonds(force: wp.array(dtype=wp.vec3), s: wp.array(dtype=wp.vec3), out: wp.array(dtype=float),
+                 xk: wp.array(dtype=wp.vec3), xkm1: wp.array(dtype=wp.vec3)):
+    """contact_adhesion = |force| [N]; the PD iterations start from the bonded targets."""
+    i = wp.tid()
+    out[i] = wp.length(force[i])
+    force[i] = wp.vec3(0.0)
+    si = s[i]
+    xk[i] = si
+    xkm1[i] = si
+
+
+class WetAdhesion:
+    """Preallocated bond buffers and the per-substep passes of wet cohesion for a ClothSolver."""
+
+    def __init__(self, cs, scene, device):
+        p = scene.adhesion
+        self.cs = cs
+        self.params = p
+        self.device = d = device
+        N = cs.node_count
+        col = cs.collisions
+        if p.release_distance < p.contact_distance:
+            raise ValueError("adhesion.release_distance must be >= adhesion.contact_distance")
+        self.cloth_cloth = bool(p.cloth_cloth and col is not None and col.self_collision and cs.tri_count)
+        """Cloth-cloth adhesion is active (needs self-collision, which keeps the layers apart)."""
+        self.colliders = col.colliders if (p.cloth_collider and col is not None) else None
+        """The ColliderSet the cloth adheres to (None: no collider adhesion)."""
+        tri = cs.tri_indices.numpy().reshape(-1, 3)
+        area = np.zeros(N, np.float64)
+        for k in range(3):
+            np.add.at(area, tri[:, k], cs.tri_rest_area.astype(np.float64) / 3.0)
+        self.half_area = wp.array((0.5 * area).astype(np.float32), dtype=float, device=d)
+        """Half the lumped rest area of each node, the A of eq. A3 [m^2], shape [N], float32."""
+        self.count = wp.zeros(N, dtype=float, device=d)
+        """Bonds each node takes part in (mass splitting of eq. A4) [count], shape [N], float32."""
+        self.load = wp.zeros(N, dtype=float, device=d)
+        """Adhesive load F_adh of eq. A7 (sum of the bond caps on the node) [N], shape [N], float32."""
+        self.dx = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Scratch: bond corrections of one pass [m], shape [N], vec3."""
+        self.force = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Scratch: bond force sum per node [N], shape [N], vec3."""
+        self.pair_tri = wp.full(N, -1, dtype=wp.int32, device=d)
+        """Cloth triangle each vertex is bonded to (-1 = none), shape [N], int32."""
+        self.pair_bary = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Barycentric weights of the closest point on pair_tri [-], shape [N], vec3."""
+        self.pair_n = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Unit bond normal, from the triangle towards the vertex [-], shape [N], vec3."""
+        self.pair_cap = wp.zeros(N, dtype=float, device=d)
+        """Force limit F_max of the bond (eq. A3) [N], shape [N], float32."""
+        self.pair_lam = wp.zeros(N, dtype=float, device=d)
+        """Bond force lambda of this substep [N], shape [N], float32."""
+        self.active_cloth = wp.zeros(N, dtype=wp.int32, device=d)
+        """1 where the vertex was bonded to cloth in the last substep (release hysteresis), int32[N]."""
+        self.col_face = wp.full(N, -1, dtype=wp.int32, device=d)
+        """Collider triangle each vertex is bonded to (-1 = none), shape [N], int32."""
+        self.col_bary = wp.zeros(N, dtype=wp.vec3, device=d)
+        """wp.Mesh barycentrics (u, v, 1 - u - v) of the collider point [-], shape [N], vec3."""
+        self.col_n = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Unit normal from the collider point towards the vertex [-], shape [N], vec3."""
+        self.col_rest = wp.zeros(N, dtype=float, device=d)
+        """Distance kept by collisions, cloth + collider thickness [m], shape [N], float32."""
+        self.col_cap = wp.zeros(N, dtype=float, device=d)
+        """Force limit F_max of the collider bond (eq. A3) [N], shape [N], float32."""
+        self.col_lam = wp.zeros(N, dtype=float, device=d)
+        """Collider bond force of this substep [N], shape [N], float32."""
+        self.active_collider = wp.zeros(N, dtype=wp.int32, device=d)
+        """1 where the vertex was bonded to a collider in the last substep, int32[N]."""
+        # wet friction (eq. A6) writes the collision stage's per-node friction
+        self.wet_friction = p.friction_wet is not None or p.friction_dry is not None
+        if self.wet_friction:
+            mu_dry = cs.node_friction if p.friction_dry is None else np.full(N, p.friction_dry, np.float32)
+            self.mu_dry = wp.array(mu_dry.astype(np.float32), dtype=float, device=d)
+            """Dry friction coefficient per node [-], shape [N], float32."""
+            self.mu_wet = float(p.friction_wet) if p.friction_wet is not None else None
+        if self.cloth_cloth:
+            self.tri_lower = wp.zeros(cs.tri_count, dtype=wp.vec3, device=d)
+            self.tri_upper = wp.zeros(cs.tri_count, dtype=wp.vec3, device=d)
+            self.pad = float(cs.node_thickness.max()) + float(p.release_distance)
+            """Box growth of the pair search [m]."""
+            self._boxes()
+            self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
+        if self.colliders is not None:
+            self.col_pad = float(self.colliders.tri_thickness.numpy().max()) if self.colliders.triangle_count else 0.0
+        self._dummy_v = wp.zeros(1, dtype=wp.vec3, device=d)
+        self._dummy_i = wp.zeros(3, dtype=wp.int32, device=d)
+
+    def _boxes(self):
+        cs = self.cs
+        wp.launch(swept_tri_boxes, dim=cs.tri_count, device=self.device,
+                  inputs=[cs.x, cs.x, cs.tri_indices, self.pad], outputs=[self.tri_lower, self.tri_upper])
+
+    def _col_arrays(self):
+        if self.colliders is not None:
+            return self.colliders.vertices, self.colliders.triangles
+        return self._dummy_v, self._dummy_i
+
+    # ----------------------------------------------------------------------------------
+    def prepare(self):
+        """Start of a substep (positions cs.x, saturation cs.node_saturation, colliders at the
+        end of the substep): wet friction (eq. A6) and the bonds (eqs. A1-A3)."""
+        cs, p, d = self.cs, self.params, self.device
+        N = cs.node_count
+        if self.wet_friction:
+            if self.mu_wet is None:
+                wp.copy(cs.collisions.friction, self.mu_dry)
+            else:
+                wp.launch(wet_friction, dim=N, device=d, inputs=[cs.node_saturation, self.mu_dry, self.mu_wet],
+                          outputs=[cs.collisions.friction])
+        if self.cloth_cloth:
+            self._boxes()
+            self.tri_bvh.refit()
+            wp.launch(find_cloth_pairs, dim=N, device=d,
+                      inputs=[cs.x, cs.tri_indices, self.tri_bvh.id, cs.collisions.thickness, cs.node_saturation,
+                              self.half_area, float(p.contact_distance), float(p.release_distance),
+                              float(p.normal_cosine), float(p.max_pressure), float(p.saturation_threshold)],
+                      outputs=[self.active_cloth, self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap,
+                               self.pair_lam])
+        if self.colliders is not None:
+            c = self.colliders
+            wp.launch(find_collider_pairs, dim=N, device=d,
+                      inputs=[cs.x, c.mesh.id, c.vertices, c.triangles, c.tri_thickness, self.col_pad,
+                              cs.collisions.thickness, cs.node_saturation, self.half_area,
+                              float(p.contact_distance), float(p.release_distance), float(p.max_pressure),
+                              float(p.saturation_threshold)],
+                      outputs=[self.active_collider, self.col_face, self.col_bary, self.col_n, self.col_rest,
+                               self.col_cap, self.col_lam])
+        self.count.zero_()
+        self.load.zero_()
+        wp.launch(count_bonds, dim=N, device=d,
+                  inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_cap, self.col_face, self.col_cap],
+                  outputs=[self.count, self.load])
+
+    def apply(self, pd, h: float):
+        """Eq. A4 on the PD's inertial targets pd.s (called by JacobiPD.solve between the
+        prediction and the iterations); contact_adhesion (eq. A5) and the friction load (A7)."""
+        cs, d = self.cs, self.device
+        N = cs.node_count
+        h2 = float(h) * float(h)
+        cx, ct = self._col_arrays()
+        for _ in range(ITERATIONS):
+            wp.launch(solve_bonds, dim=N, device=d,
+                      inputs=[pd.s, cs.tri_indices, cs.collisions.thickness, cs.node_inv_mass_scale,
+                              cs.node_solid_mass, cs.node_liquid_mass, self.count, h2,
+                              self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap, self.pair_lam,
+                              cx, ct, self.col_face, self.col_bary, self.col_n, self.col_rest, self.col_cap,
+                              self.col_lam], outputs=[self.dx])
+            wp.launch(apply_dx, dim=N, device=d, inputs=[pd.s, self.dx])
+        wp.launch(bond_forces, dim=N, device=d,
+                  inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_n, self.pair_lam,
+                          self.col_face, self.col_n, self.col_lam], outputs=[self.force])
+        wp.launch(finish_bonds, dim=N, device=d, inputs=[self.force, pd.s],
+                  outputs=[cs.contact_adhesion, pd.xk, pd.xkm1])
+        wp.launch(bond_load_push, dim=N, device=d,
+                  inputs=[self.load, cs.node_solid_mass, cs.node_liquid_mass, h2],
+                  outputs=[cs.collisions.adhesion_push])
+
+    # ----------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Host counts of the current bonds (reads the device)."""
+        return {"cloth_bonds": int((self.pair_tri.numpy() >= 0).sum()),
+                "collider_bonds": int((self.col_face.numpy() >= 0).sum())}
+
+    def state_dict(self) -> dict:
+        return {"active_cloth": self.active_cloth.numpy().copy(), "active_collider": self.active_collider.numpy().copy()}
+
+    def load_state_dict(self, d: dict):
+        for k in ("active_cloth", "active_collider"):
+            if k in d:
+                getattr(self, k).assign(np.asarray(d[k], np.int32))
