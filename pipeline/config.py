@@ -52,11 +52,15 @@ class ConfigError(Exception):
 # ======================================================================================
 # Schema
 # ======================================================================================
-Vec3 = tuple[float, float, float]
+MAX_COORD = 1.0e6
+"""Largest magnitude of a vector component in a config [m, m/s, m/s^2] (float32 stays exact enough)."""
+Coord = Annotated[float, Field(ge=-MAX_COORD, le=MAX_COORD)]
+Vec3 = tuple[Coord, Coord, Coord]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # allow_inf_nan=False: every float of a config must be finite (NaN / .inf are refused by key)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 def _finite_vec(v):
@@ -458,6 +462,9 @@ def read_yaml_layer(path: str | os.PathLike) -> _Layer:
         raise ConfigError(f"invalid YAML: {e.problem}", path, line=line) from None
     except (yaml.YAMLError, RecursionError) as e:
         raise ConfigError(f"invalid YAML: {e}", path) from None
+    except (ValueError, TypeError, IndexError, KeyError, OverflowError, AttributeError) as e:
+        # PyYAML's constructors raise these for malformed tagged scalars (`!!int ''`, `!!float x`)
+        raise ConfigError(f"invalid YAML value: {type(e).__name__}: {e}", path) from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -484,7 +491,8 @@ def parse_override(text: str) -> tuple[tuple, Any]:
         raise ConfigError(f"override '{text}' has an empty key", "--set")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError as e:
+    except (yaml.YAMLError, RecursionError, ValueError, TypeError, IndexError, KeyError, OverflowError,
+            AttributeError) as e:
         raise ConfigError(f"cannot parse value '{raw}': {e}", "--set", key) from None
     path = tuple(int(p) if p.isdigit() else p for p in key.split("."))
     return path, value

@@ -96,8 +96,18 @@ def surface_sample_count(vertices, triangles, spacing: float) -> int:
 def _tri_count(area: float, spacing: float, n_tri: int) -> float:
     """Samples on n_tri congruent triangles of total area `area`."""
     per = area / max(n_tri, 1)
-    n = max(1.0, round(math.sqrt(per) / spacing))
+    if not (math.isfinite(per) and per >= 0.0 and spacing > 0.0):
+        return math.inf
+    q = math.sqrt(per) / spacing
+    if q > 1e9:  # beyond any limit; avoid float -> int overflow
+        return math.inf
+    n = max(1.0, float(round(q)))
     return n_tri * n * n
+
+
+def _as_count(x: float) -> int:
+    """A (possibly infinite) float count as an int, saturating at 2^62."""
+    return int(x) if math.isfinite(x) and x < 2.0 ** 62 else 2 ** 62
 
 
 def collider_sample_count(c, r0: float) -> tuple[int, int, int]:
@@ -113,20 +123,20 @@ def collider_sample_count(c, r0: float) -> tuple[int, int, int]:
         return (surface_sample_count(c.vertices, c.triangles, s), len(c.vertices), len(c.triangles))
     if kind == "plane":
         k = int(min(64, max(1, math.ceil(c.size / max(64.0 * r0, 1e-9)))))
-        return int(_tri_count(c.size ** 2, s, 2 * k * k)), (k + 1) ** 2, 2 * k * k
+        return _as_count(_tri_count(c.size ** 2, s, 2 * k * k)), (k + 1) ** 2, 2 * k * k
     if kind == "box":
         ex, ey, ez = (2.0 * float(h) for h in c.half_extents)
         total = 0.0
         for a, b in ((ex, ey), (ey, ez), (ex, ez)):
             total += 2 * _tri_count(a * b, s, 2)
-        return int(total), 8, 12
+        return _as_count(total), 8, 12
     if kind == "sphere":
         edge0 = c.radius * 4.0 / math.sqrt(10.0 + 2.0 * math.sqrt(5.0))
         sub = 0
         while edge0 / (2 ** sub) > 2.0 * r0 and sub < 7:
             sub += 1
         nt = 20 * 4 ** sub
-        return int(_tri_count(4.0 * math.pi * c.radius ** 2, s, nt)), nt // 2 + 2, nt
+        return _as_count(_tri_count(4.0 * math.pi * c.radius ** 2, s, nt)), nt // 2 + 2, nt
     return 0, 0, 0
 
 
