@@ -127,7 +127,7 @@ class LiquidClothCCD:
         """Cloth node positions after cloth.step [m], vec3[N]."""
         self.mesh_prev = wp.Mesh(points=self.x_prev, indices=self.tri)
         self.mesh_cur = wp.Mesh(points=self.x_cur, indices=self.tri)
-        self.offset = 0.5 * r0
+        self.offset = 1.0 * r0
         """Smallest distance a stopped particle keeps from the cloth surface [m]."""
         self.map_base = 4.0 * r0
         """Least distance within which a particle is carried with the cloth motion [m]."""
