@@ -166,6 +166,9 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
 
     # 1. everything that can fail on bad input happens before any output is touched
     scene = build_scene(cfg)
+    from .resources import check_memory
+
+    check_memory(scene, dev)  # refuse (exit 2) a shot that cannot fit, before allocating (issue 8)
     resolved = resolved_yaml(cfg)
     prev_cfg = out / "resolved_config.yaml"
     ckpts = ShotCheckpoints(cfg, out, resume=resume, force=force)  # reads prev_cfg: before it is rewritten
@@ -176,9 +179,6 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(prev_cfg, resolved)
 
-    from .resources import check_memory
-
-    check_memory(scene, dev)  # refuse (exit 2) a shot that cannot fit, before allocating (issue 8)
     sim = Simulation(scene, dev)
     shot = cfg.shot.name
     cloth_topo, col_topo = _topologies(sim, scene)

@@ -123,7 +123,7 @@ def test_cli_refuses_with_exit_2_before_simulating(shot, tmp_path, monkeypatch, 
     assert main(["run", str(shot), "--out", str(out), "--quiet", "--set", "liquid.capacity=100000"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "needs about" in err and "WICK_MEMORY_LIMIT is 1.00 MiB" in err, err
-    assert not (out / "states" / "res.0001.npz").exists()
+    assert not out.exists()  # refused before the output folder is touched
     monkeypatch.setenv("WICK_MEMORY_LIMIT", "64G")
     assert main(["run", str(shot), "--out", str(tmp_path / "ok"), "--quiet"]) == 0
 
