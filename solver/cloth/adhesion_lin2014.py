@@ -352,15 +352,20 @@ def bond_forces(
 
 
 @wp.kernel
-def finish_bonds(force: wp.array(dtype=wp.vec3), s: wp.array(dtype=wp.vec3), out: wp.array(dtype=float),
-                 xk: wp.array(dtype=wp.vec3), xkm1: wp.array(dtype=wp.vec3)):
-    """contact_adhesion = |force| [N]; the PD iterations start from the bonded targets."""
+def set_iterates(s: wp.array(dtype=wp.vec3), xk: wp.array(dtype=wp.vec3), xkm1: wp.array(dtype=wp.vec3)):
+    """xk = xkm1 = s: the PD iterations start from the bonded inertial targets."""
     i = wp.tid()
-    out[i] = wp.length(force[i])
-    force[i] = wp.vec3(0.0)
     si = s[i]
     xk[i] = si
     xkm1[i] = si
+
+
+@wp.kernel
+def force_magnitude(force: wp.array(dtype=wp.vec3), out: wp.array(dtype=float)):
+    """contact_adhesion = |force| [N] (eq. A5), buffer cleared."""
+    i = wp.tid()
+    out[i] = wp.length(force[i])
+    force[i] = wp.vec3(0.0)
 
 
 class WetAdhesion:
@@ -484,26 +489,38 @@ class WetAdhesion:
                   inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_cap, self.col_face, self.col_cap],
                   outputs=[self.count, self.load])
 
-    def apply(self, pd, h: float):
-        """Eq. A4 on the PD's inertial targets pd.s (called by JacobiPD.solve between the
-        prediction and the iterations); contact_adhesion (eq. A5) and the friction load (A7)."""
+    def _solve(self, x, h2: float):
         cs, d = self.cs, self.device
         N = cs.node_count
-        h2 = float(h) * float(h)
         cx, ct = self._col_arrays()
         for _ in range(ITERATIONS):
             wp.launch(solve_bonds, dim=N, device=d,
-                      inputs=[pd.s, cs.tri_indices, cs.collisions.thickness, cs.node_inv_mass_scale,
+                      inputs=[x, cs.tri_indices, cs.collisions.thickness, cs.node_inv_mass_scale,
                               cs.node_solid_mass, cs.node_liquid_mass, self.count, h2,
                               self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap, self.pair_lam,
                               cx, ct, self.col_face, self.col_bary, self.col_n, self.col_rest, self.col_cap,
                               self.col_lam], outputs=[self.dx])
-            wp.launch(apply_dx, dim=N, device=d, inputs=[pd.s, self.dx])
+            wp.launch(apply_dx, dim=N, device=d, inputs=[x, self.dx])
+
+    def apply(self, pd, h: float):
+        """Eq. A4 on the PD's inertial targets pd.s (called by JacobiPD.solve between the
+        prediction and the iterations), which then also start the iterations (xk = xkm1 = s)."""
+        self._solve(pd.s, float(h) * float(h))
+        wp.launch(set_iterates, dim=self.cs.node_count, device=self.device, inputs=[pd.s], outputs=[pd.xk, pd.xkm1])
+
+    def correct(self, x, h: float):
+        """After the PD iterations, before strain limiting and collisions: eq. A4 again on the
+        PD result x [m] (in place), continuing the bond forces of `apply` within the same limit
+        F_max (the bonds also hold against the elastic forces); then contact_adhesion (eq. A5)
+        and the friction load of eq. A7."""
+        cs, d = self.cs, self.device
+        N = cs.node_count
+        h2 = float(h) * float(h)
+        self._solve(x, h2)
         wp.launch(bond_forces, dim=N, device=d,
                   inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_n, self.pair_lam,
                           self.col_face, self.col_n, self.col_lam], outputs=[self.force])
-        wp.launch(finish_bonds, dim=N, device=d, inputs=[self.force, pd.s],
-                  outputs=[cs.contact_adhesion, pd.xk, pd.xkm1])
+        wp.launch(force_magnitude, dim=N, device=d, inputs=[self.force], outputs=[cs.contact_adhesion])
         wp.launch(bond_load_push, dim=N, device=d,
                   inputs=[self.load, cs.node_solid_mass, cs.node_liquid_mass, h2],
                   outputs=[cs.collisions.adhesion_push])

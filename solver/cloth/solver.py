@@ -297,7 +297,8 @@ class ClothSolver:
             return
         if self.adhesion is not None:
             self.adhesion.prepare()  # wet friction, adhesion pairs at x_n (adhesion_lin2014.py)
-            self.pd.solve(self, dt, self.adhesion.apply)  # adhesion moves the inertial targets
+            self.pd.solve(self, dt, self.adhesion.apply)  # bonds move the inertial targets
+            self.adhesion.correct(self.pd.xk, dt)  # and hold against the elastic forces
         else:
             self.pd.solve(self, dt)
         if self.tether_count and self.scene.cloth.strain_limit_iterations > 0:
