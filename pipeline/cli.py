@@ -97,7 +97,7 @@ def _cmd_info(args) -> int:
     import numpy
     import warp as wp
 
-    wp.config.quiet = True
+    quiet_warp()
     wp.init()
     print(f"wick       {_version()}")
     print(f"python     {sys.version.split()[0]}")
@@ -178,7 +178,19 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def quiet_warp():
+    """Keep Warp's init banner and module-load lines off stdout (they would mix with our output)."""
+    import logging
+
+    import warp as wp
+
+    wp.config.log_level = logging.WARNING
+    if hasattr(wp.config, "quiet"):
+        wp.config.quiet = True
+
+
 def main(argv=None) -> int:
+    quiet_warp()
     ap = build_parser()
     args = ap.parse_args(argv)
     bad = bad_input_types()

@@ -65,7 +65,9 @@ class RunResult:
 def resolve_device(requested: str | None) -> str:
     import warp as wp
 
-    wp.config.quiet = True
+    from .cli import quiet_warp
+
+    quiet_warp()
     wp.init()
     req = (requested or "auto").lower()
     if req == "auto":

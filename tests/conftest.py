@@ -11,6 +11,8 @@ os.environ.setdefault("WICK_TEST_DEVICE", "cpu")
 def device():
     import warp as wp
 
-    wp.config.quiet = True
+    from wick.pipeline.cli import quiet_warp
+
+    quiet_warp()
     wp.init()
     return os.environ.get("WICK_TEST_DEVICE", "cpu")
