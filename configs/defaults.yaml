@@ -43,6 +43,17 @@ porous:                         # seed constants
   s_max: 1.18
   cone_angle_deg: 80.0
   eta_d: 0.01
+cloth_adhesion:                 # wet cohesion (docs/wet_cohesion.md)
+  enabled: true
+  max_pressure: 50.0            # Pa, soaked cloth
+  contact_distance: 0.002       # m, gap beyond the collision thickness
+  release_distance: 0.006       # m
+  saturation_threshold: 0.1
+  cloth_cloth: true
+  cloth_collider: true
+  friction_dry: null            # null = each cloth's material.friction
+  friction_wet: 0.8
+  normal_cosine: 0.7
 output:
   usd: true
   states: true

@@ -309,6 +309,34 @@ class PorousSection(_Model):
     drip_max_speed: float = Field(2.0, gt=0, description="Speed cap of new drips [m/s].")
 
 
+class ClothAdhesionSection(_Model):
+    """Wet cohesion (docs/wet_cohesion.md): soaked cloth sticks to cloth and colliders."""
+
+    enabled: bool = Field(True, description="Wet adhesion and wet friction on/off.")
+    max_pressure: float = Field(50.0, ge=0, le=1.0e6, description="Largest separation force per contact area of "
+                                "soaked cloth [Pa] (0 to 1e6); scaled by wetness.")
+    contact_distance: float = Field(0.002, ge=0, le=0.1, description="Gap beyond the collision thickness within "
+                                    "which a wet bond forms [m] (0 to 0.1).")
+    release_distance: float = Field(0.006, ge=0, le=0.5, description="Gap beyond which a wet bond lets go [m] "
+                                    "(0 to 0.5, at least contact_distance).")
+    saturation_threshold: float = Field(0.1, ge=0, lt=1, description="Saturation below which nothing sticks [-] "
+                                        "(0 to < 1); full adhesion from saturation 1.")
+    cloth_cloth: bool = Field(True, description="Bonds between cloth layers (needs collision.self_collision).")
+    cloth_collider: bool = Field(True, description="Bonds between cloth and colliders.")
+    friction_dry: Optional[float] = Field(None, ge=0, le=10, description="Friction coefficient of dry cloth "
+                                          "contacts [-] (0 to 10); null = each cloth's material.friction.")
+    friction_wet: Optional[float] = Field(0.8, ge=0, le=10, description="Friction coefficient of soaked cloth "
+                                          "contacts (saturation >= 1) [-] (0 to 10); null = no wet friction.")
+    normal_cosine: float = Field(0.7, ge=0, le=1, description="Cloth-cloth bonds need this |cos| between the offset "
+                                 "and the triangle normal [-] (0 to 1).")
+
+    @model_validator(mode="after")
+    def _release(self):
+        if self.release_distance < self.contact_distance:
+            raise ValueError("release_distance must be >= contact_distance")
+        return self
+
+
 class VdbSection(_Model):
     enabled: Literal["auto", True, False] = Field("auto", description="Write VDB volumes (auto: when OpenVDB is installed).")
     voxel_size: float = Field(0.01, gt=0, le=10, description="Voxel edge [m].")
@@ -353,6 +381,7 @@ class ShotConfig(_Model):
     cloth_solver: ClothSolverSection = Field(default_factory=ClothSolverSection)
     collision: CollisionSection = Field(default_factory=CollisionSection)
     porous: PorousSection = Field(default_factory=PorousSection)
+    cloth_adhesion: ClothAdhesionSection = Field(default_factory=ClothAdhesionSection)
     output: OutputSection = Field(default_factory=OutputSection)
 
     _base_dir: str = PrivateAttr(".")

@@ -149,6 +149,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         cloths.append(spec)
 
     P = cfg.porous
+    A = cfg.cloth_adhesion
     scene = S.SceneSpec(
         gravity=_v(cfg.world.gravity, up), liquid=liquid, sources=sources, colliders=colliders, cloths=cloths,
         cloth=S.ClothParams(pd_iterations=cfg.cloth_solver.pd_iterations, chebyshev_rho=cfg.cloth_solver.chebyshev_rho,
@@ -159,6 +160,11 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
                               cone_angle_deg=P.cone_angle_deg, eta_d=P.eta_d, epsilon=P.epsilon,
                               diffusion_substeps=P.diffusion_substeps, drip_limit_frames=P.drip_limit_frames,
                               drip_max_speed=P.drip_max_speed),
+        adhesion=S.AdhesionParams(enabled=A.enabled, max_pressure=A.max_pressure, contact_distance=A.contact_distance,
+                                  release_distance=A.release_distance, saturation_threshold=A.saturation_threshold,
+                                  cloth_cloth=A.cloth_cloth, cloth_collider=A.cloth_collider,
+                                  friction_dry=A.friction_dry, friction_wet=A.friction_wet,
+                                  normal_cosine=A.normal_cosine),
         frame_dt=1.0 / cfg.shot.fps, substeps=cfg.shot.substeps, seed=cfg.shot.seed,
     )
     from wick.io.sampling import prepare_scene
