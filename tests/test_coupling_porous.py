@@ -275,3 +275,25 @@ def test_ledger_drift_raises():
     c.node_mass.assign(m * 0.99)
     with pytest.raises(RuntimeError, match="mass ledger drifted"):
         c.check_ledger()
+
+
+def test_state_dict_round_trip_continues_identically():
+    n = 6
+    v, t = grid_cloth(n, n, 2 * R0)
+    scene = make_scene(v, t, r0=R0, initial_saturation=1.05, capacity=128)
+    pos = [(n * R0, 1.6 * R0, n * R0), (n * R0 + R0, 1.6 * R0, n * R0)]
+    c, liq, cloth = build(scene, positions=pos)
+    _sweep(c, liq, DT, 5)
+    state = c.state_dict()
+    names = ("x", "v", "mass", "radius", "ids", "count", "next_id", "drip_age", "remove_flag", "density")
+    liq_state = {k: getattr(liq, k).numpy().copy() for k in names}
+    _sweep(c, liq, DT, 3)
+    ref_nodes, ref_mass = c.node_mass.numpy().copy(), liq.active("mass").copy()
+    c2, liq2, cloth2 = build(scene, positions=pos)
+    for k, a in liq_state.items():
+        getattr(liq2, k).assign(a)
+    c2.load_state_dict(state)
+    _sweep(c2, liq2, DT, 3)
+    np.testing.assert_array_equal(c2.node_mass.numpy(), ref_nodes)
+    np.testing.assert_array_equal(liq2.active("mass"), ref_mass)
+    assert c2.ledger()["error"] < 1e-9

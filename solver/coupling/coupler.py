@@ -405,20 +405,20 @@ class Coupler:
 
     def frame_state(self) -> dict:
         """Ledger numbers (`ledger_<key>`, float64) and, with cloth, the pore particles."""
-        led = self._last_ledger if self._last_ledger is not None else self.ledger()
+        led = self.ledger()
         out = {"ledger_" + k: np.float64(v) for k, v in led.items()}
         if self.has_cloth:
-            out["pore_x"] = self.pore_x.numpy()
-            out["pore_saturation"] = self.pore_sat.numpy()
+            out["pore_x"] = self.pore_x.numpy().copy()
+            out["pore_saturation"] = self.pore_sat.numpy().copy()
         return out
 
     def state_dict(self) -> dict:
         out = {"injected_initial": np.float64(self.injected_initial), "frame_count": np.int64(self.frame_count)}
         if self.has_cloth:
-            out["node_mass"] = self.node_mass.numpy()
-            out["pore_pending"] = self.pore_pending.numpy()
-            out["absorbed_total"] = self._absorbed.numpy()
-            out["emission_stats"] = self._stats.numpy()
+            out["node_mass"] = self.node_mass.numpy().copy()
+            out["pore_pending"] = self.pore_pending.numpy().copy()
+            out["absorbed_total"] = self._absorbed.numpy().copy()
+            out["emission_stats"] = self._stats.numpy().copy()
         return out
 
     def load_state_dict(self, d: dict):
