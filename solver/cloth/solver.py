@@ -2,8 +2,12 @@
 
 One `step(h)` (docs/architecture.md, substep item 6):
 
+0. wet cohesion (adhesion_lin2014.py, when `scene.adhesion.enabled`): wet friction from
+   `node_saturation`, bonds of wet vertices to the cloth layers and colliders they touch;
 1. projective dynamics, Jacobi + Chebyshev (pd_wang2015.py) with the node mass
-   m = node_solid_mass + node_liquid_mass and the coupler's `external_force`;
+   m = node_solid_mass + node_liquid_mass and the coupler's `external_force`; the wet bonds
+   act on the inertial targets before the iterations and on the result after them
+   (`contact_adhesion` = bond force per node);
 2. collisions (collisions_bridson2002.py): proximity repulsion, continuous vertex-triangle and
    edge-edge tests against the moving colliders and the cloth itself, Coulomb friction,
    `collision.iterations` passes, then the fail-safe;
