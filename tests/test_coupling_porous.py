@@ -297,3 +297,16 @@ def test_state_dict_round_trip_continues_identically():
     np.testing.assert_array_equal(c2.node_mass.numpy(), ref_nodes)
     np.testing.assert_array_equal(liq2.active("mass"), ref_mass)
     assert c2.ledger()["error"] < 1e-9
+
+
+def test_fallback_pore_sampling_matches_prepare_scene():
+    from wick.io.sampling import sample_surface
+    from wick.solver.coupling.pore_particles import sample_pores
+
+    v, t = grid_cloth(7, 5, 0.023)
+    f1, b1 = sample_pores(v, t, 2 * R0)
+    f2, b2 = sample_surface(v, t, 2 * R0)
+    np.testing.assert_array_equal(f1, f2)
+    np.testing.assert_allclose(b1, b2, atol=1e-7)
+    area = 7 * 5 * 0.023 ** 2
+    assert abs(len(f1) - area / (2 * R0) ** 2) < 0.15 * len(f1)  # ~ one per spacing^2

@@ -30,7 +30,6 @@ import warp as wp
 
 from ..neighbors import UniformGrid
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
-from ..sph.kernels import viscosity_laplacian_np
 from . import ledger as _ledger
 from . import porous_moonkim as pm
 from .liquid_cloth_ccd import LiquidClothCCD
@@ -222,37 +221,19 @@ class Coupler:
         self.gdir = wp.vec3(*[float(a) for a in (g / gl if gl > 0 else g)])
 
         # ---- diffusion sub-steps: bound of the outflow rate at rest (seed 2.7) ----------
-        self._diffusion_rate_bound = self._estimate_diffusion_rate(bary, pnodes)
+        self._diffusion_rate_bound = self._estimate_diffusion_rate()
 
         # ---- CCD --------------------------------------------------------------------
         self.ccd = LiquidClothCCD(cloth.tri_indices, cloth.x, self.r0, d)
 
-    def _estimate_diffusion_rate(self, bary, pnodes) -> float:
-        """max_p sum_j h^2 V lapW (s-difference bound) [-] at rest, for choosing n (2.7)."""
-        x = self.pore_x.numpy().astype(np.float64)
-        vol = self.pore_volume.numpy().astype(np.float64)
-        h = self.h_pore
-        if len(x) < 2:
+    def _estimate_diffusion_rate(self) -> float:
+        """max_p sum_j h^2 V lapW at rest, neighbours at half distance (for n of 2.7)."""
+        if self.pore_count < 2:
             return 0.0
-        cell = np.floor(x / h).astype(np.int64)
-        buckets = {}
-        for i, c in enumerate(map(tuple, cell)):
-            buckets.setdefault(c, []).append(i)
-        best = 0.0
-        offs = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
-        for i in range(len(x)):
-            ci = cell[i]
-            js = []
-            for o in offs:
-                js.extend(buckets.get((ci[0] + o[0], ci[1] + o[1], ci[2] + o[2]), ()))
-            js = np.asarray([j for j in js if j != i], np.int64)
-            if len(js) == 0:
-                continue
-            r = np.linalg.norm(x[js] - x[i], axis=1)
-            # compression can bring neighbours closer: bound lapW by its value at r = 0.5 r_rest
-            lap = viscosity_laplacian_np(0.5 * r, h)
-            best = max(best, float(np.sum(h * h * 0.5 * (vol[i] + vol[js]) * lap)))
-        return best
+        out = wp.zeros(self.pore_count, dtype=wp.float32, device=self.device)
+        wp.launch(pm.diffusion_rate_bound, dim=self.pore_count, device=self.device,
+                  inputs=[self.pore_x, self.pore_volume, self.pore_grid.view, self.h_pore], outputs=[out])
+        return float(out.numpy().max())
 
     # ==================================================================================
     def _write_cloth(self):

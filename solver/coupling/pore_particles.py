@@ -56,11 +56,15 @@ def sample_pores(vertices, triangles, spacing: float):
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     n = np.maximum(1, np.rint(np.sqrt(area) / spacing)).astype(np.int64)
     faces, barys = [], []
-    for f in range(len(t)):
-        pat = _subdivision_centroids(int(n[f]))
-        faces.append(np.full(len(pat), f, np.int64))
-        barys.append(pat)
-    return np.concatenate(faces).astype(np.int32), np.concatenate(barys).astype(np.float32)
+    for order in np.unique(n):  # one vectorised pattern per subdivision order
+        idx = np.nonzero(n == order)[0]
+        pat = _subdivision_centroids(int(order))
+        faces.append(np.repeat(idx, len(pat)))
+        barys.append(np.tile(pat, (len(idx), 1)))
+    face = np.concatenate(faces)
+    bary = np.concatenate(barys)
+    o = np.argsort(face, kind="stable")  # ordered by face, then pattern
+    return face[o].astype(np.int32), bary[o].astype(np.float32)
 
 
 @wp.kernel

@@ -595,6 +595,40 @@ def diffusion_rate(
 
 
 @wp.kernel
+def diffusion_rate_bound(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_grid: GridView,
+    h: float,
+    out: wp.array(dtype=wp.float32),
+):
+    """sum_j h^2 (V_p + V_j)/2 lapW(r_pj / 2): a bound of pore p's exchange rate per unit
+    k^d and saturation difference, with neighbours twice as close as at rest (compression)."""
+    p = wp.tid()
+    xp = pore_x[p]
+    acc = float(0.0)
+    c = grid_cell(xp, pore_grid.inv_cell_size)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    j = pore_grid.sorted_index[q]
+                    if j == p:
+                        continue
+                    xj = pore_x[j]
+                    cj = grid_cell(xj, pore_grid.inv_cell_size)
+                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                        continue
+                    r = wp.length(xp - xj)
+                    if r >= h:
+                        continue
+                    acc += h * h * 0.5 * (pore_volume[p] + pore_volume[j]) * viscosity_laplacian(0.5 * r, h)
+    out[p] = acc
+
+
+@wp.kernel
 def diffusion_demand(
     pore_x: wp.array(dtype=wp.vec3),
     pore_sat: wp.array(dtype=wp.float32),
