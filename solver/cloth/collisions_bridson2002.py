@@ -22,6 +22,13 @@ impact zones): while any continuous cloth-cloth collision remains in x0 -> x1, t
 involved are put back to their (intersection-free) start positions, which removes their
 motion; after `FAILSAFE_PASSES` passes every cloth node is reverted. Vertices that still end
 inside a collider are projected out to the thickness. Pinned nodes never move.
+
+Nothing in `resolve` reads the device: the fail-safe's "while a collision remains" is a
+device flag (device_loops.run_while: a conditional graph node while a CUDA graph is being
+recorded, else FAILSAFE_PASSES + 1 passes whose kernels return at once after the loop ended),
+its counters live on the device (`failsafe_counts`, read by `stats()`), so the whole
+substep can be recorded in a CUDA graph. The averaged self-collision corrections of a pass
+are applied by the next collider pass (same arithmetic, one launch less per pass).
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import numpy as np
 import warp as wp
 
 from .constraints import unique_edges
+from .device_loops import run_while
 
 FAILSAFE_PASSES = 8
 """Revert passes before the whole cloth is reverted for the substep [count]."""
@@ -264,6 +272,33 @@ def swept_edge_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), e
     upper[e] = wp.max(wp.max(x0[a], x1[a]), wp.max(x0[b], x1[b])) + wp.vec3(pad)
 
 
+@wp.kernel
+def swept_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32),
+                edges: wp.array(dtype=wp.vec2i), tri_count: int, edge_count: int, pad: float,
+                active: wp.array(dtype=wp.int32),
+                tri_lower: wp.array(dtype=wp.vec3), tri_upper: wp.array(dtype=wp.vec3),
+                edge_lower: wp.array(dtype=wp.vec3), edge_upper: wp.array(dtype=wp.vec3)):
+    """swept_tri_boxes and swept_edge_boxes in one launch (thread k: triangle k and edge k);
+    nothing is written when active[0] == 0 (a fail-safe pass after the loop has ended)."""
+    k = wp.tid()
+    if active[0] == 0:
+        return
+    if k < tri_count:
+        lo = wp.vec3(1.0e30)
+        hi = wp.vec3(-1.0e30)
+        for j in range(3):
+            i = tri[3 * k + j]
+            lo = wp.min(lo, wp.min(x0[i], x1[i]))
+            hi = wp.max(hi, wp.max(x0[i], x1[i]))
+        tri_lower[k] = lo - wp.vec3(pad)
+        tri_upper[k] = hi + wp.vec3(pad)
+    if k < edge_count:
+        a = edges[k][0]
+        b = edges[k][1]
+        edge_lower[k] = wp.min(wp.min(x0[a], x1[a]), wp.min(x0[b], x1[b])) - wp.vec3(pad)
+        edge_upper[k] = wp.max(wp.max(x0[a], x1[a]), wp.max(x0[b], x1[b])) + wp.vec3(pad)
+
+
 @wp.func
 def friction_delta(d_rel: wp.vec3, n: wp.vec3, push: float, mu: float):
     """Change of the relative displacement that Coulomb friction allows: the tangential part
@@ -291,12 +326,21 @@ def collide_colliders(
     col_mesh: wp.uint64,
     inside_only: int,
     adhesion_push: wp.array(dtype=float),
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
 ):
     """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1.
 
+    The node's averaged self-collision corrections of the previous pass (dx / cnt, Jacobi) are
+    applied first and the buffers cleared (apply_corrections fused into this launch).
     inside_only = 1: only vertices that end inside a collider are projected out (fail-safe)."""
     i = wp.tid()
+    c_i = cnt[i]
+    if c_i > 0.0:
+        x1[i] = x1[i] + dx[i] / c_i
+        dx[i] = wp.vec3(0.0)
+        cnt[i] = 0.0
     if inv_mass_scale[i] == 0.0:
         return
     p0 = x0[i]
@@ -407,6 +451,7 @@ def self_vertex_triangle(
     ccd: int,
     respond: int,
     adhesion_push: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -415,8 +460,10 @@ def self_vertex_triangle(
     """Cloth vertex i vs cloth triangles: proximity repulsion at x1 and continuous test x0 -> x1.
 
     respond = 1: accumulate corrections into dx / cnt; respond = 0: only flag the nodes of
-    every pair still colliding continuously (fail-safe detection)."""
+    every pair still colliding continuously (fail-safe detection). Nothing when active[0] == 0."""
     i = wp.tid()
+    if active[0] == 0:
+        return
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
@@ -521,13 +568,17 @@ def self_edge_edge(
     friction: wp.array(dtype=float),
     edge_bvh: wp.uint64,
     respond: int,
+    active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
 ):
-    """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node)."""
+    """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node);
+    nothing when active[0] == 0."""
     e = wp.tid()
+    if active[0] == 0:
+        return
     ia = edges[e][0]
     ib = edges[e][1]
     p0 = x0[ia]
@@ -651,12 +702,16 @@ def static_edge_triangle(
     tri: wp.array(dtype=wp.int32),
     tri_bvh: wp.uint64,
     eps: float,
+    active: wp.array(dtype=wp.int32),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
 ):
     """Fail-safe detection at the end positions: edge-triangle pairs (no shared node) that
-    cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes."""
+    cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes
+    (nothing when active[0] == 0)."""
     e = wp.tid()
+    if active[0] == 0:
+        return
     ia = edges[e][0]
     ib = edges[e][1]
     p1 = x1[ia]
@@ -695,13 +750,46 @@ def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), c
 
 
 @wp.kernel
+def failsafe_begin(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
+                   pass_index: wp.array(dtype=wp.int32)):
+    """Fail-safe loop state at the start of a substep: running, pass 0, no hits (one thread)."""
+    active[0] = 1
+    hits[0] = 0
+    pass_index[0] = 0
+
+
+@wp.kernel
 def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), flag: wp.array(dtype=wp.int32),
-                   inv_mass_scale: wp.array(dtype=float), all_nodes: int):
-    """Fail-safe: flagged nodes (or all when all_nodes = 1) go back to their start positions."""
+                   inv_mass_scale: wp.array(dtype=float), active: wp.array(dtype=wp.int32),
+                   hits: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp.int32), last_pass: int):
+    """Fail-safe: when this pass found collisions, flagged nodes (every node in pass
+    `last_pass`) go back to their start positions. A pass without hits flags no node, and
+    neither does one after the loop ended (active[0] == 0), so there is nothing to do."""
     i = wp.tid()
-    if (flag[i] != 0 or all_nodes != 0) and inv_mass_scale[i] != 0.0:
+    if active[0] == 0 or hits[0] == 0:
+        return
+    if (flag[i] != 0 or pass_index[0] == last_pass) and inv_mass_scale[i] != 0.0:
         x1[i] = x0[i]
     flag[i] = 0
+
+
+@wp.kernel
+def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
+                     pass_index: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), last_pass: int):
+    """End of a fail-safe pass (one thread): stop when it found nothing or was the last one
+    (which reverted every node), else count the revert and go on with the hits cleared.
+    counts[0] = passes that reverted nodes, counts[1] = whole-cloth reverts (cumulative)."""
+    if active[0] == 0:
+        return
+    if hits[0] == 0:
+        active[0] = 0
+        return
+    counts[0] = counts[0] + 1
+    if pass_index[0] == last_pass:
+        counts[1] = counts[1] + 1
+        active[0] = 0
+    pass_index[0] = pass_index[0] + 1
+    hits[0] = 0
 
 
 @wp.kernel
@@ -747,16 +835,25 @@ class BridsonCollisions:
         self.hits = wp.zeros(1, dtype=wp.int32, device=d)
         """Continuous-collision hits counted since the last `stats()` read [count]."""
         self.failsafe_hits = wp.zeros(1, dtype=wp.int32, device=d)
-        self.failsafe_reverts = 0
-        """Substeps in which the fail-safe had to revert nodes (host counter) [count]."""
-        self.failsafe_full_reverts = 0
+        """Collisions found by the current fail-safe pass [count], shape [1], int32."""
+        self.failsafe_active = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 while the fail-safe loop runs (the loop condition, device_loops.py) [-], shape [1], int32."""
+        self.failsafe_pass = wp.zeros(1, dtype=wp.int32, device=d)
+        """Index of the current fail-safe pass [count], shape [1], int32."""
+        self.failsafe_counts = wp.zeros(2, dtype=wp.int32, device=d)
+        """Fail-safe passes that reverted nodes, and whole-cloth reverts, since construction
+        [count], shape [2], int32 (read by `stats()` only)."""
+        self.inside_hits = wp.zeros(1, dtype=wp.int32, device=d)
+        """Vertices the final collider pass found inside a collider, cumulative [count], shape [1], int32."""
+        self._on = wp.ones(1, dtype=wp.int32, device=d)
+        """Constant 1: the `active` flag of kernels outside the fail-safe loop, shape [1], int32."""
         self.edges = wp.array(cs.edges, dtype=wp.vec2i, device=d)
         E = len(cs.edges)
         self.tri_lower = wp.zeros(T, dtype=wp.vec3, device=d)
         self.tri_upper = wp.zeros(T, dtype=wp.vec3, device=d)
         self.edge_lower = wp.zeros(E, dtype=wp.vec3, device=d)
         self.edge_upper = wp.zeros(E, dtype=wp.vec3, device=d)
-        self._boxes(cs.x, cs.x)
+        self._boxes(cs.x, cs.x, self._on)
         self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
         self.edge_bvh = wp.Bvh(self.edge_lower, self.edge_upper)
         if self.colliders is not None:
@@ -770,15 +867,24 @@ class BridsonCollisions:
             self.col_bvh = wp.Bvh(self.col_lower, self.col_upper)
 
     # ----------------------------------------------------------------------------------
-    def _boxes(self, x0, x1):
-        d = self.device
+    @property
+    def failsafe_reverts(self) -> int:
+        """Fail-safe passes that had to revert nodes, since construction [count] (reads the device)."""
+        return int(self.failsafe_counts.numpy()[0])
+
+    @property
+    def failsafe_full_reverts(self) -> int:
+        """Substeps in which the fail-safe reverted the whole cloth [count] (reads the device)."""
+        return int(self.failsafe_counts.numpy()[1])
+
+    def _boxes(self, x0, x1, active):
         cs = self.cs
-        if cs.tri_count:
-            wp.launch(swept_tri_boxes, dim=cs.tri_count, device=d, inputs=[x0, x1, cs.tri_indices, self.pad],
-                      outputs=[self.tri_lower, self.tri_upper])
-        if self.edges.shape[0]:
-            wp.launch(swept_edge_boxes, dim=self.edges.shape[0], device=d, inputs=[x0, x1, self.edges, self.pad],
-                      outputs=[self.edge_lower, self.edge_upper])
+        E = self.edges.shape[0]
+        n = max(cs.tri_count, E)
+        if n:
+            wp.launch(swept_boxes, dim=n, device=self.device,
+                      inputs=[x0, x1, cs.tri_indices, self.edges, cs.tri_count, E, self.pad, active],
+                      outputs=[self.tri_lower, self.tri_upper, self.edge_lower, self.edge_upper])
 
     def _col_boxes(self):
         c = self.colliders
@@ -797,29 +903,47 @@ class BridsonCollisions:
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
                           self.adhesion_push],
-                  outputs=[self.failsafe_hits if inside_only else self.hits])
+                  outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits])
 
-    def _self_pass(self, x0, x1, respond: int):
+    def _self_pass(self, x0, x1, respond: int, active):
+        """One cloth-cloth pass; `active` (int32[1]) = 0 makes every launch a no-op. A responding
+        pass leaves its averaged corrections in dx / cnt when a collider pass follows (which
+        applies them first), else applies them itself."""
         cs = self.cs
         d = self.device
-        self._boxes(x0, x1)
+        E = self.edges.shape[0]
+        self._boxes(x0, x1, active)
         self.tri_bvh.refit()
         self.edge_bvh.refit()  # swept boxes (x0 -> x1) grown by the thickness >= static_eps
+        hits = self.hits if respond else self.failsafe_hits
         wp.launch(self_vertex_triangle, dim=cs.node_count, device=d,
                   inputs=[x0, x1, cs.tri_indices, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
-                          self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond, self.adhesion_push],
-                  outputs=[self.dx, self.cnt, self.flag, self.hits if respond else self.failsafe_hits])
-        if self.ccd:
-            wp.launch(self_edge_edge, dim=self.edges.shape[0], device=d,
+                          self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond, self.adhesion_push,
+                          active],
+                  outputs=[self.dx, self.cnt, self.flag, hits])
+        if self.ccd and E:
+            wp.launch(self_edge_edge, dim=E, device=d,
                       inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
-                              self.thickness, self.friction, self.edge_bvh.id, respond],
-                      outputs=[self.dx, self.cnt, self.flag, self.hits if respond else self.failsafe_hits])
-        if not respond:
-            wp.launch(static_edge_triangle, dim=self.edges.shape[0], device=d,
-                      inputs=[x0, x1, self.edges, cs.tri_indices, self.tri_bvh.id, self.static_eps],
+                              self.thickness, self.friction, self.edge_bvh.id, respond, active],
+                      outputs=[self.dx, self.cnt, self.flag, hits])
+        if not respond and E:
+            wp.launch(static_edge_triangle, dim=E, device=d,
+                      inputs=[x0, x1, self.edges, cs.tri_indices, self.tri_bvh.id, self.static_eps, active],
                       outputs=[self.flag, self.failsafe_hits])
-        if respond:
+        if respond and self.colliders is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt])
+
+    def _failsafe_pass(self, x0, x1):
+        """One fail-safe pass, entirely on the device: detect the remaining cloth-cloth
+        collisions, revert their nodes (all nodes in the last pass), update the loop state."""
+        cs = self.cs
+        self._self_pass(x0, x1, 0, self.failsafe_active)
+        wp.launch(revert_flagged, dim=cs.node_count, device=self.device,
+                  inputs=[x0, x1, self.flag, cs.node_inv_mass_scale, self.failsafe_active, self.failsafe_hits,
+                          self.failsafe_pass, FAILSAFE_PASSES])
+        wp.launch(failsafe_advance, dim=1, device=self.device,
+                  inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass, self.failsafe_counts,
+                          FAILSAFE_PASSES])
 
     def resolve(self, x0, x1, h: float):
         """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place."""
@@ -830,38 +954,34 @@ class BridsonCollisions:
             self.col_bvh.refit()
         for _ in range(self.iterations):
             if self.colliders is not None:
-                self._collider_pass(x0, x1)
+                self._collider_pass(x0, x1)  # (applies the previous self pass's corrections first)
             if self.self_collision:
-                self._self_pass(x0, x1, 1)
+                self._self_pass(x0, x1, 1, self._on)
         if self.colliders is not None:
             self._collider_pass(x0, x1)
-        # ---- fail-safe: revert nodes of remaining cloth-cloth collisions (host reads one int)
+        # ---- fail-safe: while a cloth-cloth collision remains, revert its nodes; at most
+        # FAILSAFE_PASSES + 1 passes. The loop runs on the device (a conditional graph node
+        # while capturing, else fixed passes that are no-ops once the flag is 0): no host read.
         if self.self_collision and self.ccd:
-            for k in range(FAILSAFE_PASSES + 1):
-                self.failsafe_hits.zero_()
-                self._self_pass(x0, x1, 0)
-                if int(self.failsafe_hits.numpy()[0]) == 0:
-                    break
-                self.failsafe_reverts += 1
-                last = k == FAILSAFE_PASSES
-                if last:
-                    self.failsafe_full_reverts += 1
-                wp.launch(revert_flagged, dim=cs.node_count, device=d,
-                          inputs=[x0, x1, self.flag, cs.node_inv_mass_scale, int(last)])
+            wp.launch(failsafe_begin, dim=1, device=d,
+                      inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass])
+            run_while(self.failsafe_active, self._failsafe_pass, FAILSAFE_PASSES + 1, x0=x0, x1=x1)
         if self.colliders is not None:
             # no vertex ends inside a collider: reverted nodes that a moving collider has
             # swallowed are projected out (static colliders never need this)
-            self.failsafe_hits.zero_()
             self._collider_pass(x0, x1, 1)
             wp.launch(copy_vec3, dim=self.colliders.vertex_count, device=d,
                       inputs=[self.colliders.vertices], outputs=[self.col_x0])
 
     # ----------------------------------------------------------------------------------
     def stats(self) -> dict:
+        """Host counters (reads the device; never called inside a substep)."""
+        counts = self.failsafe_counts.numpy()
         return {
             "ccd_hits": int(self.hits.numpy()[0]),
-            "failsafe_reverts": self.failsafe_reverts,
-            "failsafe_full_reverts": self.failsafe_full_reverts,
+            "failsafe_reverts": int(counts[0]),
+            "failsafe_full_reverts": int(counts[1]),
+            "collider_inside_projections": int(self.inside_hits.numpy()[0]),
         }
 
     def state_dict(self) -> dict:
