@@ -23,7 +23,8 @@ import warp as wp
 
 from ..spec import SceneSpec
 from .constraints import bending_hinges, lumped_mass, nearest_pin_paths, triangle_rest_data, unique_edges
-from .pd_wang2015 import JacobiPD, apply_averaged, limit_edge_strain, limit_tethers
+from .pd_wang2015 import JacobiPD
+from .strain_limit_provot1995 import StrainLimiter
 
 STRAIN_LIMIT_RELAX = 1.5
 """Over-relaxation of the averaged (Jacobi) strain-limiting corrections [-]."""
@@ -265,8 +266,8 @@ class ClothSolver:
         """Pin slot each node is tethered to (-1 = none), shape [N], int32."""
         self.node_tether_length = wp.array(plen * np.array([m.stretch_limit for m in mats], np.float32)[node_cloth], dtype=float, device=d)
         """Maximum distance to the tether's pin, stretch_limit x rest path length [m], shape [N], float32."""
-        self._sl_dx = wp.zeros(N, dtype=wp.vec3, device=d)
-        self._sl_cnt = wp.zeros(N, dtype=float, device=d)
+        self.strain_limiter = StrainLimiter(self, p.strain_limit_iterations, STRAIN_LIMIT_RELAX, d)
+        """Tethers + strain-limiting passes, one launch per pass (strain_limit_provot1995.py)."""
         self.collisions = None
         if scene.colliders or scene.collision.self_collision or scene.collision.ccd:
             from .collisions_bridson2002 import BridsonCollisions
@@ -305,15 +306,7 @@ class ClothSolver:
             self.adhesion.correct(self.pd.xk, dt)  # and hold against the elastic forces
         else:
             self.pd.solve(self, dt)
-        if self.tether_count and self.scene.cloth.strain_limit_iterations > 0:
-            wp.launch(limit_tethers, dim=self.node_count, device=self.device,
-                      inputs=[self.pd.xk, self.node_tether_slot, self.node_tether_length, self.pin_target])
-        for _ in range(self.scene.cloth.strain_limit_iterations):
-            wp.launch(limit_edge_strain, dim=len(self.edges), device=self.device,
-                      inputs=[self.pd.xk, self.edge_indices, self.edge_rest, self.edge_compress, self.edge_stretch,
-                              self.node_inv_mass_scale], outputs=[self._sl_dx, self._sl_cnt])
-            wp.launch(apply_averaged, dim=self.node_count, device=self.device,
-                      inputs=[self.pd.xk, self._sl_dx, self._sl_cnt, STRAIN_LIMIT_RELAX])
+        self.strain_limiter.apply(self.pd.xk)  # tethers, then the strain-limiting passes
         if self.collisions is not None:
             self.collisions.resolve(self.pd.x0, self.pd.xk, dt)
         wp.launch(_finish_step, dim=self.node_count, device=self.device,

@@ -1,0 +1,143 @@
+"""Strain limiting after the dynamics solve (Provot 1995, as in Bridson et al. 2002 sec. 8),
+one launch per pass.
+
+Every pass is one Jacobi sweep over the cloth edges: an edge longer than stretch_limit x L0
+(shorter than compress_limit x L0) is pulled back to the limit, the correction shared by
+inverse mass (pinned nodes do not move), and each node moves by the over-relaxed average of
+the corrections it received:
+
+    c_e = d (l - clamp(l, lo L0, hi L0)) / (l (w_a + w_b)),   d = x_b - x_a, l = |d|
+    x_i <- x_i + relax (sum_{e with a = i} w_a c_e - sum_{e with b = i} w_b c_e) / n_i
+
+(n_i = edges of i that corrected). This is the same update as pd_wang2015.limit_edge_strain +
+apply_averaged (scatter with atomics, then a second launch), written as a gather: node i
+visits its incident edges in increasing edge order (the order in which the scatter adds on the
+CPU, so the sums are the same there) and writes into the other of two position buffers. The
+first pass also applies the long-range attachments (Kim, Chentanez & Mueller 2012) of
+pd_wang2015.limit_tethers to every position it reads, so the tether pass needs no launch of
+its own either. `StrainLimiter.apply(x)` leaves the result in x.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+
+@wp.func
+def tethered(x: wp.array(dtype=wp.vec3), j: int, use_tethers: int, tether_slot: wp.array(dtype=wp.int32),
+             tether_len: wp.array(dtype=float), pin_target: wp.array(dtype=wp.vec3)):
+    """x_j after the tether projection (unilateral: at most tether_len_j from its pin)."""
+    xj = x[j]
+    if use_tethers == 0:
+        return xj
+    p = tether_slot[j]
+    if p < 0:
+        return xj
+    d = xj - pin_target[p]
+    l = wp.length(d)
+    lmax = tether_len[j]
+    if l > lmax:
+        return pin_target[p] + d * (lmax / l)
+    return xj
+
+
+@wp.kernel
+def limit_strain_gather(
+    x_in: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    node_edge_start: wp.array(dtype=wp.int32),
+    node_edge: wp.array(dtype=wp.int32),
+    relax: float,
+    use_tethers: int,
+    tether_slot: wp.array(dtype=wp.int32),
+    tether_len: wp.array(dtype=float),
+    pin_target: wp.array(dtype=wp.vec3),
+    x_out: wp.array(dtype=wp.vec3),
+):
+    """One averaged strain-limiting pass for node i: x_out[i] from x_in (module docstring)."""
+    i = wp.tid()
+    acc = wp.vec3(0.0)
+    n = float(0.0)
+    for k in range(node_edge_start[i], node_edge_start[i + 1]):
+        e = node_edge[k]
+        a = edges[e][0]
+        b = edges[e][1]
+        d = tethered(x_in, b, use_tethers, tether_slot, tether_len, pin_target) - tethered(
+            x_in, a, use_tethers, tether_slot, tether_len, pin_target)
+        l = wp.length(d)
+        l0 = rest[e]
+        target = wp.clamp(l, lo[e] * l0, hi[e] * l0)
+        if l < 1.0e-12 or wp.abs(target - l) <= 1.0e-7 * l0:
+            continue
+        wa = inv_mass[a]
+        wb = inv_mass[b]
+        ws = wa + wb
+        if ws <= 0.0:
+            continue
+        c = d * ((l - target) / (l * ws))
+        if a == i:
+            acc = acc + c * wa
+        else:
+            acc = acc - c * wb
+        n += 1.0
+    xi = tethered(x_in, i, use_tethers, tether_slot, tether_len, pin_target)
+    if n > 0.0:
+        xi = xi + acc * (relax / n)
+    x_out[i] = xi
+
+
+def node_edge_csr(n_nodes: int, edges: np.ndarray):
+    """(start int32[N + 1], edge int32[2E]): the edges of every node in increasing edge order."""
+    E = len(edges)
+    if E == 0:
+        return np.zeros(n_nodes + 1, np.int32), np.zeros(0, np.int32)
+    node = np.concatenate([edges[:, 0], edges[:, 1]]).astype(np.int64)
+    eid = np.concatenate([np.arange(E), np.arange(E)])
+    order = np.lexsort((eid, node))
+    start = np.zeros(n_nodes + 1, np.int64)
+    np.add.at(start, node + 1, 1)
+    return np.cumsum(start).astype(np.int32), eid[order].astype(np.int32)
+
+
+class StrainLimiter:
+    """Preallocated buffers of the strain-limiting passes of a ClothSolver (no allocation per substep).
+
+    Args:
+        cs: the ClothSolver (edges, edge_rest/compress/stretch, node_inv_mass_scale, tethers, pins).
+        iterations: passes per substep [count] (0 = off, and then no tethers either).
+        relax: over-relaxation of the averaged corrections [-].
+    """
+
+    def __init__(self, cs, iterations: int, relax: float, device):
+        self.cs = cs
+        self.iterations = int(iterations)
+        self.relax = float(relax)
+        self.device = d = device
+        start, edge = node_edge_csr(cs.node_count, cs.edges)
+        self.node_edge_start = wp.array(start, dtype=wp.int32, device=d)
+        """CSR offsets of the incident edges of each node [index], shape [N + 1], int32."""
+        self.node_edge = wp.array(edge, dtype=wp.int32, device=d)
+        """Incident edge ids, increasing per node [index], shape [2E], int32."""
+        self.x_tmp = wp.zeros(cs.node_count, dtype=wp.vec3, device=d)
+        """Second position buffer of the passes [m], shape [N], vec3."""
+
+    def apply(self, x):
+        """Tethers and `iterations` strain-limiting passes on x ([m], vec3[N], in place)."""
+        cs = self.cs
+        if self.iterations <= 0 or cs.node_count == 0:
+            return
+        bufs = (x, self.x_tmp)
+        tethers = int(cs.tether_count > 0)
+        for k in range(self.iterations):
+            wp.launch(limit_strain_gather, dim=cs.node_count, device=self.device,
+                      inputs=[bufs[k % 2], cs.edge_indices, cs.edge_rest, cs.edge_compress, cs.edge_stretch,
+                              cs.node_inv_mass_scale, self.node_edge_start, self.node_edge, self.relax,
+                              tethers if k == 0 else 0, cs.node_tether_slot, cs.node_tether_length, cs.pin_target],
+                      outputs=[bufs[(k + 1) % 2]])
+        if self.iterations % 2:
+            wp.copy(x, self.x_tmp)
