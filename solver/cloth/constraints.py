@@ -222,3 +222,99 @@ def nearest_pin_paths(n_nodes: int, edges: np.ndarray, edge_len: np.ndarray, pin
     src[np.asarray(pin_nodes, np.int64)] = -1
     dist[~np.isfinite(dist)] = 0.0
     return src.astype(np.int32), dist.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------
+# the constraint gradient gathered per node (PD local step without atomics)
+# --------------------------------------------------------------------------------------
+def node_corner_csr(n_nodes: int, elems: np.ndarray):
+    """Incidence of nodes in elements (triangles [T, 3] or hinges [H, 4]), elements in
+    increasing order per node.
+
+    Returns (start int32[N + 1], entry int32[M K]): the entries of node i are
+    entry[start[i]:start[i + 1]], each `element * K + corner`."""
+    elems = np.asarray(elems).reshape(len(elems), -1) if len(elems) else np.zeros((0, 1), np.int64)
+    M, K = elems.shape
+    node = elems.reshape(-1).astype(np.int64)
+    code = np.arange(M * K, dtype=np.int64)  # element * K + corner, increasing with the element
+    order = np.lexsort((code, node))
+    start = np.zeros(n_nodes + 1, np.int64)
+    np.add.at(start, node + 1, 1)
+    return np.cumsum(start).astype(np.int32), code[order].astype(np.int32)
+
+
+@wp.kernel
+def gather_constraint_gradient(
+    x: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+    grad: wp.array(dtype=wp.vec3),
+):
+    """grad_i = sum_i w_i S^T A^T (A S x - p) of node i (overwritten), summed over its
+    triangles then its hinges in increasing order: the same terms, in the same order, as the
+    scatter kernels pd_wang2015.accumulate_strain + accumulate_bending add on the CPU (each
+    triangle's projection is recomputed by its three nodes, each hinge's by its four)."""
+    i = wp.tid()
+    acc = wp.vec3(0.0)
+    for q in range(node_tri_start[i], node_tri_start[i + 1]):
+        code = node_tri[q]
+        t = code // 3
+        corner = code - 3 * t
+        ws = tri_w_strain[t]
+        wsh = tri_w_shear[t]
+        w = ws + wsh
+        if w <= 0.0:
+            continue
+        i0 = tri[3 * t + 0]
+        i1 = tri[3 * t + 1]
+        i2 = tri[3 * t + 2]
+        a = x[i0]
+        e1 = x[i1] - a
+        e2 = x[i2] - a
+        d = dm_inv[t]
+        # F = [e1 e2] D_m^{-1}: columns f0, f1
+        f0 = e1 * d[0, 0] + e2 * d[1, 0]
+        f1 = e1 * d[0, 1] + e2 * d[1, 1]
+        p0, p1 = project_strain(f0, f1, lo[t], hi[t], wsh, ws)
+        r0 = (f0 - p0) * w
+        r1 = (f1 - p1) * w
+        # g_1 = row 0 of D_m^{-1}, g_2 = row 1, g_0 = -(g_1 + g_2)
+        g1 = wp.vec2(d[0, 0], d[0, 1])
+        g2 = wp.vec2(d[1, 0], d[1, 1])
+        gr1 = r0 * g1[0] + r1 * g1[1]
+        gr2 = r0 * g2[0] + r1 * g2[1]
+        if corner == 1:
+            acc = acc + gr1
+        elif corner == 2:
+            acc = acc + gr2
+        else:
+            acc = acc - (gr1 + gr2)
+    for q in range(node_hinge_start[i], node_hinge_start[i + 1]):
+        code = node_hinge[q]
+        e = code // 4
+        slot = code - 4 * e
+        wb = w_bend[e]
+        if wb <= 0.0:
+            continue
+        h = hinge[e]
+        k = K[e]
+        ax = x[h[0]] * k[0] + x[h[1]] * k[1] + x[h[2]] * k[2] + x[h[3]] * k[3]
+        l = wp.length(ax)
+        p = wp.vec3(0.0)
+        if l > 1.0e-12:
+            p = ax * (rest_len[e] / l)
+        r = (ax - p) * wb
+        acc = acc + r * k[slot]
+    grad[i] = acc

@@ -26,7 +26,7 @@ import math
 
 import warp as wp
 
-from .constraints import project_strain
+from .constraints import gather_constraint_gradient, node_corner_csr, project_strain
 
 
 CHEBYSHEV_DELAY = 2
@@ -179,7 +179,8 @@ def chebyshev_omegas(iterations: int, rho: float, delay: int = CHEBYSHEV_DELAY):
 class JacobiPD:
     """Preallocated buffers and the iteration loop of one PD solve (no allocation per substep)."""
 
-    def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device):
+    def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device,
+                 tri=None, hinge=None):
         self.n = n_nodes
         self.t = n_tris
         self.e = n_hinges
@@ -197,6 +198,20 @@ class JacobiPD:
         """Iterate x^{k-1} [m], shape [N], vec3."""
         self.grad = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
         """Constraint gradient accumulator sum_i w_i S^T A^T (A S x - p) [N], shape [N], vec3."""
+        self.node_tri_start = None
+        """With the topology (host `tri` int32[T, 3], `hinge` int32[H, 4]) given: CSR offsets of
+        the triangles of each node, shape [N + 1], int32, and the local step is one gather launch
+        per iteration (constraints.gather_constraint_gradient) instead of two scatter launches."""
+        if tri is not None and hinge is not None:
+            ts, te = node_corner_csr(n_nodes, tri)
+            hs, he = node_corner_csr(n_nodes, hinge)
+            self.node_tri_start = wp.array(ts, dtype=wp.int32, device=d)
+            self.node_tri = wp.array(te, dtype=wp.int32, device=d)
+            """Triangle corners of each node, triangle * 3 + corner, shape [3T], int32."""
+            self.node_hinge_start = wp.array(hs, dtype=wp.int32, device=d)
+            """CSR offsets of the hinges of each node, shape [N + 1], int32."""
+            self.node_hinge = wp.array(he, dtype=wp.int32, device=d)
+            """Hinge slots of each node, hinge * 4 + slot, shape [4H], int32."""
 
     def solve(self, cs, h: float, pre=None):
         """Run the PD solve for ClothSolver `cs`; the result is left in self.xk.
@@ -224,11 +239,17 @@ class JacobiPD:
         dev = cs.device
         inv_h2 = 1.0 / (h * h)
         for k in range(self.iterations):
-            if self.t:
+            if self.node_tri_start is not None:
+                wp.launch(gather_constraint_gradient, dim=self.n, device=dev,
+                          inputs=[self.xk, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
+                                  cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w,
+                                  self.node_tri_start, self.node_tri, self.node_hinge_start, self.node_hinge],
+                          outputs=[self.grad])
+            elif self.t:
                 wp.launch(accumulate_strain, dim=self.t, device=dev,
                           inputs=[self.xk, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
                                   cs.tri_compress, cs.tri_stretch], outputs=[self.grad])
-            if self.e:
+            if self.e and self.node_tri_start is None:
                 wp.launch(accumulate_bending, dim=self.e, device=dev,
                           inputs=[self.xk, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w], outputs=[self.grad])
             wp.launch(jacobi_chebyshev_update, dim=self.n, device=dev,
