@@ -51,6 +51,7 @@ import numpy as np
 import warp as wp
 
 from .collisions_bridson2002 import closest_point_triangle, swept_tri_boxes
+from .device_loops import run_if
 
 ITERATIONS = 8
 """Projected Jacobi passes of eq. A4 per substep [count]."""
@@ -224,10 +225,14 @@ def count_bonds(
     col_cap: wp.array(dtype=float),
     count: wp.array(dtype=float),
     load: wp.array(dtype=float),
+    any_bond: wp.array(dtype=wp.int32),
 ):
-    """Bonds per node (mass splitting of eq. A4) and the adhesive load F_adh [N] of eq. A7."""
+    """Bonds per node (mass splitting of eq. A4) and the adhesive load F_adh [N] of eq. A7;
+    any_bond[0] = 1 when there is at least one bond (cleared before, by clear_bonds)."""
     i = wp.tid()
     f = pair_tri[i]
+    if f >= 0 or col_face[i] >= 0:
+        any_bond[0] = 1
     if f >= 0:
         w = pair_bary[i]
         c = pair_cap[i]
@@ -241,6 +246,16 @@ def count_bonds(
     if col_face[i] >= 0:
         wp.atomic_add(count, i, 1.0)
         wp.atomic_add(load, i, col_cap[i])
+
+
+@wp.kernel
+def clear_bonds(count: wp.array(dtype=float), load: wp.array(dtype=float), any_bond: wp.array(dtype=wp.int32)):
+    """count = load = 0 and any_bond = 0 before count_bonds (one launch for three clears)."""
+    i = wp.tid()
+    count[i] = 0.0
+    load[i] = 0.0
+    if i == 0:
+        any_bond[0] = 0
 
 
 @wp.kernel
@@ -279,10 +294,14 @@ def solve_bonds(
     col_rest: wp.array(dtype=float),
     col_cap: wp.array(dtype=float),
     col_lam: wp.array(dtype=float),
+    any_bond: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
 ):
-    """One projected Jacobi pass of eq. A4 over the bonds of vertex i (corrections into dx)."""
+    """One projected Jacobi pass of eq. A4 over the bonds of vertex i (corrections into dx);
+    nothing to do when there is no bond at all (any_bond[0] == 0)."""
     i = wp.tid()
+    if any_bond[0] == 0:
+        return
     mi = inv_mass(i, inv_mass_scale, m_solid, m_liquid)
     f = pair_tri[i]
     if f >= 0:
@@ -319,8 +338,10 @@ def solve_bonds(
 
 
 @wp.kernel
-def apply_dx(s: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3)):
+def apply_dx(s: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), any_bond: wp.array(dtype=wp.int32)):
     i = wp.tid()
+    if any_bond[0] == 0:
+        return  # no bond: dx is zero
     s[i] = s[i] + dx[i]
     dx[i] = wp.vec3(0.0)
 
@@ -358,6 +379,16 @@ def set_iterates(s: wp.array(dtype=wp.vec3), xk: wp.array(dtype=wp.vec3), xkm1: 
     si = s[i]
     xk[i] = si
     xkm1[i] = si
+
+
+@wp.kernel
+def bond_outputs(force: wp.array(dtype=wp.vec3), load: wp.array(dtype=float), m_solid: wp.array(dtype=float),
+                 m_liquid: wp.array(dtype=float), h2: float, out: wp.array(dtype=float), push: wp.array(dtype=float)):
+    """force_magnitude (eq. A5) and bond_load_push (eq. A7) in one launch."""
+    i = wp.tid()
+    out[i] = wp.length(force[i])
+    force[i] = wp.vec3(0.0)
+    push[i] = h2 * load[i] / wp.max(m_solid[i] + m_liquid[i], 1.0e-12)
 
 
 @wp.kernel
@@ -440,6 +471,9 @@ class WetAdhesion:
             self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
         if self.colliders is not None:
             self.col_pad = float(self.colliders.tri_thickness.numpy().max()) if self.colliders.triangle_count else 0.0
+        self.any_bond = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 when this substep has at least one bond, else 0 (then the passes of eq. A4 are
+        skipped on the device: device_loops.run_if) [-], shape [1], int32."""
         self._dummy_v = wp.zeros(1, dtype=wp.vec3, device=d)
         self._dummy_i = wp.zeros(3, dtype=wp.int32, device=d)
 
@@ -483,13 +517,16 @@ class WetAdhesion:
                               float(p.saturation_threshold)],
                       outputs=[self.active_collider, self.col_face, self.col_bary, self.col_n, self.col_rest,
                                self.col_cap, self.col_lam])
-        self.count.zero_()
-        self.load.zero_()
+        wp.launch(clear_bonds, dim=N, device=d, outputs=[self.count, self.load, self.any_bond])
         wp.launch(count_bonds, dim=N, device=d,
                   inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_cap, self.col_face, self.col_cap],
-                  outputs=[self.count, self.load])
+                  outputs=[self.count, self.load, self.any_bond])
 
     def _solve(self, x, h2: float):
+        """ITERATIONS passes of eq. A4 on x, only when a bond exists (decided on the device)."""
+        run_if(self.any_bond, self._passes, x=x, h2=h2)
+
+    def _passes(self, x, h2: float):
         cs, d = self.cs, self.device
         N = cs.node_count
         cx, ct = self._col_arrays()
@@ -499,8 +536,8 @@ class WetAdhesion:
                               cs.node_solid_mass, cs.node_liquid_mass, self.count, h2,
                               self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap, self.pair_lam,
                               cx, ct, self.col_face, self.col_bary, self.col_n, self.col_rest, self.col_cap,
-                              self.col_lam], outputs=[self.dx])
-            wp.launch(apply_dx, dim=N, device=d, inputs=[x, self.dx])
+                              self.col_lam, self.any_bond], outputs=[self.dx])
+            wp.launch(apply_dx, dim=N, device=d, inputs=[x, self.dx, self.any_bond])
 
     def apply(self, pd, h: float):
         """Eq. A4 on the PD's inertial targets pd.s (called by JacobiPD.solve between the
@@ -520,10 +557,9 @@ class WetAdhesion:
         wp.launch(bond_forces, dim=N, device=d,
                   inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_n, self.pair_lam,
                           self.col_face, self.col_n, self.col_lam], outputs=[self.force])
-        wp.launch(force_magnitude, dim=N, device=d, inputs=[self.force], outputs=[cs.contact_adhesion])
-        wp.launch(bond_load_push, dim=N, device=d,
-                  inputs=[self.load, cs.node_solid_mass, cs.node_liquid_mass, h2],
-                  outputs=[cs.collisions.adhesion_push])
+        wp.launch(bond_outputs, dim=N, device=d,
+                  inputs=[self.force, self.load, cs.node_solid_mass, cs.node_liquid_mass, h2],
+                  outputs=[cs.contact_adhesion, cs.collisions.adhesion_push])
 
     # ----------------------------------------------------------------------------------
     def stats(self) -> dict:
