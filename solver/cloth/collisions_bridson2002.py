@@ -326,16 +326,21 @@ def collide_colliders(
     col_mesh: wp.uint64,
     inside_only: int,
     adhesion_push: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
 ):
     """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1.
 
     The node's averaged self-collision corrections of the previous pass (dx / cnt, Jacobi) are
     applied first and the buffers cleared (apply_corrections fused into this launch).
-    inside_only = 1: only vertices that end inside a collider are projected out (fail-safe)."""
+    inside_only = 1: only vertices that end inside a collider are projected out (fail-safe).
+    changed[0] = 1 when the collider moved a node; nothing at all when active[0] == 0."""
     i = wp.tid()
+    if active[0] == 0:
+        return
     c_i = cnt[i]
     if c_i > 0.0:
         x1[i] = x1[i] + dx[i] / c_i
@@ -429,6 +434,8 @@ def collide_colliders(
             d_rel = (p1 - p0) - (q1 - q0)
             mu = wp.max(friction[i], col_friction[qr.face])
             p1 = p1 + push * n + friction_delta(d_rel, n, push + adhesion_push[i], mu)
+    if p1[0] != x1[i][0] or p1[1] != x1[i][1] or p1[2] != x1[i][2]:
+        changed[0] = 1
     x1[i] = p1
 
 
@@ -456,6 +463,7 @@ def self_vertex_triangle(
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
 ):
     """Cloth vertex i vs cloth triangles: proximity repulsion at x1 and continuous test x0 -> x1.
 
@@ -546,6 +554,7 @@ def self_vertex_triangle(
         d_rel = (p1 - p0) - (q1 - q0b)
         corr = c * n + friction_delta(d_rel, n, c + adhesion_push[i], friction[i])
         imp = corr / den
+        changed[0] = 1
         wp.atomic_add(dx, i, imp * wi)
         wp.atomic_add(cnt, i, 1.0)
         wp.atomic_sub(dx, ia, imp * (w[0] * wa))
@@ -573,6 +582,7 @@ def self_edge_edge(
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
 ):
     """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node);
     nothing when active[0] == 0."""
@@ -653,6 +663,7 @@ def self_edge_edge(
         d_rel = (e1 - e0) - (f1 - f0)
         corr = c * n + friction_delta(d_rel, n, c, friction[ia])
         imp = corr / den
+        changed[0] = 1
         wp.atomic_add(dx, ia, imp * (ca * wa))
         wp.atomic_add(dx, ib, imp * (cb * wb))
         wp.atomic_sub(dx, ic, imp * (cc * wc))
@@ -793,6 +804,20 @@ def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.i
 
 
 @wp.kernel
+def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp.int32),
+                    iteration: wp.array(dtype=wp.int32), iterations: int):
+    """End of a collision iteration (one thread): go on only while the iteration moved a node
+    (an iteration that moves nothing leaves the next one the same input, so it would move
+    nothing either) and fewer than `iterations` ran."""
+    if active[0] == 0:
+        return
+    iteration[0] = iteration[0] + 1
+    if changed[0] == 0 or iteration[0] >= iterations:
+        active[0] = 0
+    changed[0] = 0
+
+
+@wp.kernel
 def copy_vec3(src: wp.array(dtype=wp.vec3), dst: wp.array(dtype=wp.vec3)):
     i = wp.tid()
     dst[i] = src[i]
@@ -845,6 +870,12 @@ class BridsonCollisions:
         [count], shape [2], int32 (read by `stats()` only)."""
         self.inside_hits = wp.zeros(1, dtype=wp.int32, device=d)
         """Vertices the final collider pass found inside a collider, cumulative [count], shape [1], int32."""
+        self.resolve_active = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 while the collision iterations go on (the loop condition) [-], shape [1], int32."""
+        self.resolve_changed = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 when the current collision iteration moved a node [-], shape [1], int32."""
+        self.resolve_iteration = wp.zeros(1, dtype=wp.int32, device=d)
+        """Index of the current collision iteration [count], shape [1], int32."""
         self._on = wp.ones(1, dtype=wp.int32, device=d)
         """Constant 1: the `active` flag of kernels outside the fail-safe loop, shape [1], int32."""
         self.edges = wp.array(cs.edges, dtype=wp.vec2i, device=d)
@@ -896,14 +927,14 @@ class BridsonCollisions:
             self.colliders.update(t)
 
     # ----------------------------------------------------------------------------------
-    def _collider_pass(self, x0, x1, inside_only: int = 0):
+    def _collider_pass(self, x0, x1, inside_only: int = 0, active=None):
         c = self.colliders
         cs = self.cs
         wp.launch(collide_colliders, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
-                          self.adhesion_push],
-                  outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits])
+                          self.adhesion_push, self._on if active is None else active],
+                  outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed])
 
     def _self_pass(self, x0, x1, respond: int, active):
         """One cloth-cloth pass; `active` (int32[1]) = 0 makes every launch a no-op. A responding
@@ -920,18 +951,28 @@ class BridsonCollisions:
                   inputs=[x0, x1, cs.tri_indices, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
                           self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond, self.adhesion_push,
                           active],
-                  outputs=[self.dx, self.cnt, self.flag, hits])
+                  outputs=[self.dx, self.cnt, self.flag, hits, self.resolve_changed])
         if self.ccd and E:
             wp.launch(self_edge_edge, dim=E, device=d,
                       inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
                               self.thickness, self.friction, self.edge_bvh.id, respond, active],
-                      outputs=[self.dx, self.cnt, self.flag, hits])
+                      outputs=[self.dx, self.cnt, self.flag, hits, self.resolve_changed])
         if not respond and E:
             wp.launch(static_edge_triangle, dim=E, device=d,
                       inputs=[x0, x1, self.edges, cs.tri_indices, self.tri_bvh.id, self.static_eps, active],
                       outputs=[self.flag, self.failsafe_hits])
         if respond and self.colliders is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt])
+
+    def _resolve_iteration(self, x0, x1):
+        """One collision iteration (collider pass, cloth-cloth pass), a no-op once the loop
+        has ended; then the loop state is updated on the device."""
+        if self.colliders is not None:
+            self._collider_pass(x0, x1, 0, self.resolve_active)  # (applies the previous self pass's corrections first)
+        if self.self_collision:
+            self._self_pass(x0, x1, 1, self.resolve_active)
+        wp.launch(resolve_advance, dim=1, device=self.device,
+                  inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration, self.iterations])
 
     def _failsafe_pass(self, x0, x1):
         """One fail-safe pass, entirely on the device: detect the remaining cloth-cloth
@@ -952,11 +993,12 @@ class BridsonCollisions:
         if self.colliders is not None:
             self._col_boxes()
             self.col_bvh.refit()
-        for _ in range(self.iterations):
-            if self.colliders is not None:
-                self._collider_pass(x0, x1)  # (applies the previous self pass's corrections first)
-            if self.self_collision:
-                self._self_pass(x0, x1, 1, self._on)
+        # ---- `iterations` collision iterations, fewer when one of them moves nothing (then
+        # every later one would see the same input and move nothing either): on the device
+        if self.iterations > 0 and (self.colliders is not None or self.self_collision):
+            wp.launch(failsafe_begin, dim=1, device=d,  # (generic loop start: running, count 0, flag 0)
+                      inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration])
+            run_while(self.resolve_active, self._resolve_iteration, self.iterations, x0=x0, x1=x1)
         if self.colliders is not None:
             self._collider_pass(x0, x1)
         # ---- fail-safe: while a cloth-cloth collision remains, revert its nodes; at most
