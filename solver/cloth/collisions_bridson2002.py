@@ -990,7 +990,8 @@ class BridsonCollisions:
         """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place."""
         cs = self.cs
         d = self.device
-        if self.colliders is not None:
+        moving = self.colliders is not None and getattr(self.colliders, "animated", True)
+        if moving:  # (static colliders: col_x0 = vertices always, boxes and BVH never change)
             self._col_boxes()
             self.col_bvh.refit()
         # ---- `iterations` collision iterations, fewer when one of them moves nothing (then
@@ -1012,6 +1013,7 @@ class BridsonCollisions:
             # no vertex ends inside a collider: reverted nodes that a moving collider has
             # swallowed are projected out (static colliders never need this)
             self._collider_pass(x0, x1, 1)
+        if moving:
             wp.launch(copy_vec3, dim=self.colliders.vertex_count, device=d,
                       inputs=[self.colliders.vertices], outputs=[self.col_x0])
 
