@@ -2,7 +2,8 @@
 contact and friction for cloth animation").
 
 The PD solve proposes end-of-substep positions x1 from the (collision-free) start positions
-x0. `BridsonCollisions.resolve(x0, x1, h)` then, `collision.iterations` times:
+x0. `BridsonCollisions.resolve(x0, x1, h)` then, at most `collision.iterations` times (the
+loop stops after an iteration that moves no node: the next one would get the same input):
 
 * refits swept bounding-volume hierarchies (`wp.Bvh` over the boxes of every triangle/edge
   from x0 to x1, grown by the thickness) of the cloth and of the colliders (whose vertices
@@ -26,8 +27,9 @@ inside a collider are projected out to the thickness. Pinned nodes never move.
 Nothing in `resolve` reads the device: the fail-safe's "while a collision remains" is a
 device flag (device_loops.run_while: a conditional graph node while a CUDA graph is being
 recorded, else FAILSAFE_PASSES + 1 passes whose kernels return at once after the loop ended),
-its counters live on the device (`failsafe_counts`, read by `stats()`), so the whole
-substep can be recorded in a CUDA graph. The averaged self-collision corrections of a pass
+its counters live on the device (`failsafe_counts`, read by `stats()`); the collision
+iterations are such a device loop as well (`resolve_active`), and static colliders skip the
+per-substep box refit. So the whole substep can be recorded in a CUDA graph. The averaged self-collision corrections of a pass
 are applied by the next collider pass (same arithmetic, one launch less per pass).
 """
 
