@@ -298,7 +298,12 @@ class ClothSolver:
             self.collisions.update_control(t)
 
     def step(self, dt: float):
-        """Advance the cloth by one substep dt [s]."""
+        """Advance the cloth by one substep dt [s].
+
+        Reads nothing back from the device, synchronises nothing and allocates nothing (the
+        data-dependent loops run on the device, device_loops.py), so the substep can be
+        recorded in a CUDA graph with `wp.ScopedCapture` after one eager call; dt is baked into
+        the graph (docs/cloth.md, "GPU execution")."""
         if self.node_count == 0:
             return
         if self.adhesion is not None:
