@@ -24,7 +24,7 @@ import numpy as np
 
 from wick.solver.spec import ClothSpec, ColliderSpec, SceneSpec
 
-__all__ = ["prepare_scene", "sample_surface", "triangulate_collider", "sample_points"]
+__all__ = ["prepare_scene", "sample_surface", "sample_surface_lattice", "lattice_sample_count", "triangulate_collider", "sample_points"]
 
 
 # --------------------------------------------------------------------------------------
@@ -82,6 +82,139 @@ def sample_surface(vertices, triangles, spacing: float, seed: int = 0, jitter: f
         bary = np.clip(bary, 0.0, 1.0)
         bary /= bary.sum(axis=1, keepdims=True)
     return face.astype(np.int32), bary.astype(np.float32)
+
+
+def sample_surface_lattice(vertices, triangles, spacing: float):
+    """Sample a triangle mesh on per-triangle edge-aligned lattices (boundary particles).
+
+    Each triangle is parametrised from its vertex o with the largest angle along its two
+    edges e1 = p - o, e2 = q - o: samples at o + (i + 1/2)/n1 e1 + (j + 1/2)/n2 e2 with
+    n_k = ceil(|e_k| / spacing), kept where u + v < 1 (inside). Points exactly on the far
+    edge p-q (u + v = 1) are kept by only one of the two triangles sharing that edge (the one
+    with the lower index), so a rectangle split along its diagonal (plane patches, box faces)
+    gets exactly the n1 x n2 square lattice of its sides, with no doubled or missing row at
+    the diagonal. Spacing along every edge is <= `spacing` whatever the triangle's aspect
+    ratio (long thin triangles get no gaps). A triangle with both edges <= `spacing` gets
+    one sample at its centroid (icospheres: one per face), and every triangle gets at least
+    one sample (its centroid when the lattice misses it).
+
+    Returns (face int32[S], bary float32[S, 3]) ordered by face, rows summing to 1.
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if t.shape[0] == 0:
+        return np.zeros(0, np.int32), np.zeros((0, 3), np.float32)
+    if spacing <= 0.0:
+        raise ValueError(f"sample_surface_lattice: spacing must be > 0, got {spacing}")
+    o_loc, n1, n2, keep_far = _lattice_layout(v, t, spacing)
+    faces, barys = [], []
+    T = t.shape[0]
+    small = (n1 == 1) & (n2 == 1)
+    for (a, b) in sorted(set(zip(n1[~small].tolist(), n2[~small].tolist()))):
+        idx = np.nonzero((n1 == a) & (n2 == b) & ~small)[0]
+        i, j = np.meshgrid(np.arange(a), np.arange(b), indexing="ij")
+        i, j = i.ravel(), j.ravel()
+        # integer test of u + v <= 1 with u = (2i+1)/(2a), v = (2j+1)/(2b)
+        lhs = (2 * i + 1) * b + (2 * j + 1) * a
+        inside = lhs < 2 * a * b
+        on_far = lhs == 2 * a * b
+        u, w = (i + 0.5) / a, (j + 0.5) / b
+        for with_far in (True, False):
+            sel_face = idx[keep_far[idx] == with_far]
+            if sel_face.size == 0:
+                continue
+            m = (inside | on_far) if with_far else inside
+            if not np.any(m):
+                continue
+            uu, ww = u[m], w[m]
+            f = np.repeat(sel_face, uu.size)
+            local = np.column_stack([1.0 - uu - ww, uu, ww])  # weights of (o, p, q)
+            bl = np.tile(local, (sel_face.size, 1))
+            faces.append(f)
+            barys.append(_to_vertex_order(bl, o_loc[f]))
+    face = np.concatenate(faces) if faces else np.zeros(0, np.int64)
+    bary = np.concatenate(barys) if barys else np.zeros((0, 3))
+    # triangles without a sample (small ones, slivers the lattice misses): the centroid
+    missing = np.setdiff1d(np.arange(T), face)
+    if missing.size:
+        face = np.concatenate([face, missing])
+        bary = np.concatenate([bary, np.full((missing.size, 3), 1.0 / 3.0)])
+    order_ = np.lexsort((bary[:, 2], bary[:, 1], face))
+    face, bary = face[order_], np.clip(bary[order_], 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return face.astype(np.int32), bary.astype(np.float32)
+
+
+def lattice_sample_count(vertices, triangles, spacing: float) -> int:
+    """Number of samples `sample_surface_lattice` places (without building them)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if t.shape[0] == 0:
+        return 0
+    _, n1, n2, keep_far = _lattice_layout(v, t, spacing)
+    total = 0
+    small = (n1 == 1) & (n2 == 1)
+    total += int(small.sum())
+    for (a, b) in set(zip(n1[~small].tolist(), n2[~small].tolist())):
+        sel = (n1 == a) & (n2 == b) & ~small
+        if a * b <= 4_000_000:
+            i, j = np.meshgrid(np.arange(a), np.arange(b), indexing="ij")
+            lhs = (2 * i + 1) * b + (2 * j + 1) * a
+            n_in, n_far = int((lhs < 2 * a * b).sum()), int((lhs == 2 * a * b).sum())
+        else:  # far beyond any real mesh: the area estimate (resource checks only)
+            n_in, n_far = (a * b) // 2, 0
+        k_far = int(keep_far[sel].sum())
+        k_no = int(sel.sum()) - k_far
+        total += k_far * max(n_in + n_far, 1) + k_no * max(n_in, 1)
+    return total
+
+
+def _lattice_layout(v, t, spacing):
+    """Per triangle: local index of the largest-angle vertex o, lattice counts n1, n2 along
+    its two edges, and whether the triangle keeps the samples on its far edge."""
+    T = t.shape[0]
+    P = v[t]  # [T, 3, 3]
+    cosines = np.zeros((T, 3))
+    for k in range(3):
+        a = P[:, (k + 1) % 3] - P[:, k]
+        b = P[:, (k + 2) % 3] - P[:, k]
+        na = np.linalg.norm(a, axis=1)
+        nb = np.linalg.norm(b, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = np.einsum("ij,ij->i", a, b) / (na * nb)
+        cosines[:, k] = np.where(np.isfinite(c), c, 1.0)
+    o_loc = np.argmin(cosines, axis=1)  # largest angle
+    ar = np.arange(T)
+    o = P[ar, o_loc]
+    p = P[ar, (o_loc + 1) % 3]
+    q = P[ar, (o_loc + 2) % 3]
+    with np.errstate(invalid="ignore", over="ignore"):
+        n1 = np.ceil(np.linalg.norm(p - o, axis=1) / spacing - 1e-3)
+        n2 = np.ceil(np.linalg.norm(q - o, axis=1) / spacing - 1e-3)
+    n1 = np.where(np.isfinite(n1), np.maximum(n1, 1), 1).astype(np.int64)
+    n2 = np.where(np.isfinite(n2), np.maximum(n2, 1), 1).astype(np.int64)
+    # far edge (p, q) shared with another triangle: only the lower face index keeps it
+    gp = t[ar, (o_loc + 1) % 3]
+    gq = t[ar, (o_loc + 2) % 3]
+    ekey = np.minimum(gp, gq) * (int(t.max()) + 1) + np.maximum(gp, gq)
+    all_e = np.concatenate([np.minimum(t[:, [0, 1, 2]], t[:, [1, 2, 0]]) * (int(t.max()) + 1)
+                            + np.maximum(t[:, [0, 1, 2]], t[:, [1, 2, 0]])], axis=0).reshape(-1)
+    all_f = np.repeat(ar, 3)
+    order_ = np.lexsort((all_f, all_e))
+    e_sorted, f_sorted = all_e[order_], all_f[order_]
+    first = np.searchsorted(e_sorted, ekey, side="left")
+    keep_far = f_sorted[first] == ar  # this face is the lowest index on its far edge
+    return o_loc, n1, n2, keep_far
+
+
+def _to_vertex_order(local, o_loc):
+    """Barycentric weights of (o, p, q) -> weights of the triangle's vertices (0, 1, 2)."""
+    out = np.empty_like(local)
+    ar = np.arange(local.shape[0])
+    out[ar, o_loc] = local[:, 0]
+    out[ar, (o_loc + 1) % 3] = local[:, 1]
+    out[ar, (o_loc + 2) % 3] = local[:, 2]
+    return out
 
 
 def _subdivision_centroids(n: int) -> np.ndarray:
@@ -199,7 +332,7 @@ def prepare_scene(scene: SceneSpec, boundary_spacing: float | None = None) -> Sc
             tris = np.asarray(c.triangles, np.int32).reshape(-1, 3)
         bf, bb = c.boundary_face, c.boundary_bary
         if bf is None or bb is None:
-            bf, bb = sample_surface(verts, tris, b_spacing, seed=scene.seed + 1000 + i)
+            bf, bb = sample_surface_lattice(verts, tris, b_spacing)
         colliders.append(dataclasses.replace(
             c, vertices=verts, triangles=tris,
             boundary_face=np.asarray(bf, np.int32), boundary_bary=np.asarray(bb, np.float32)))

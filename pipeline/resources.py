@@ -120,15 +120,16 @@ def collider_sample_count(c, r0: float) -> tuple[int, int, int]:
         return int(len(c.boundary_face)), nv, nt
     kind = c.kind.lower()
     if kind == "mesh" or c.vertices is not None:
-        return (surface_sample_count(c.vertices, c.triangles, s), len(c.vertices), len(c.triangles))
+        from wick.io.sampling import lattice_sample_count  # colliders: edge-aligned lattices
+        return (lattice_sample_count(c.vertices, c.triangles, s), len(c.vertices), len(c.triangles))
     if kind == "plane":
         k = int(min(64, max(1, math.ceil(c.size / max(64.0 * r0, 1e-9)))))
-        return _as_count(_tri_count(c.size ** 2, s, 2 * k * k)), (k + 1) ** 2, 2 * k * k
+        return _as_count(k * k * _quad_count(c.size / k, c.size / k, s)), (k + 1) ** 2, 2 * k * k
     if kind == "box":
         ex, ey, ez = (2.0 * float(h) for h in c.half_extents)
         total = 0.0
         for a, b in ((ex, ey), (ey, ez), (ex, ez)):
-            total += 2 * _tri_count(a * b, s, 2)
+            total += 2 * _quad_count(a, b, s)
         return _as_count(total), 8, 12
     if kind == "sphere":
         edge0 = c.radius * 4.0 / math.sqrt(10.0 + 2.0 * math.sqrt(5.0))
@@ -136,8 +137,21 @@ def collider_sample_count(c, r0: float) -> tuple[int, int, int]:
         while edge0 / (2 ** sub) > 2.0 * r0 and sub < 7:
             sub += 1
         nt = 20 * 4 ** sub
+        if edge0 / (2 ** sub) <= 2.0 * r0:
+            return nt, nt // 2 + 2, nt  # edges <= spacing: one sample per face
         return _as_count(_tri_count(4.0 * math.pi * c.radius ** 2, s, nt)), nt // 2 + 2, nt
     return 0, 0, 0
+
+
+def _quad_count(a: float, b: float, spacing: float) -> float:
+    """Samples ``wick.io.sampling.sample_surface_lattice`` puts on an a x b rectangle split
+    along a diagonal: the n_a x n_b lattice of its sides, n = ceil(side / spacing), or one
+    per triangle when both n are 1."""
+    if not (math.isfinite(a) and math.isfinite(b) and spacing > 0.0):
+        return math.inf
+    na = max(1.0, math.ceil(a / spacing - 1e-3))
+    nb = max(1.0, math.ceil(b / spacing - 1e-3))
+    return 2.0 if na == 1.0 and nb == 1.0 else na * nb
 
 
 def source_block_count(src, r0: float) -> int:

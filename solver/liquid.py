@@ -133,6 +133,10 @@ def _zero_vec3(a: wp.array(dtype=wp.vec3)):
 class LiquidSolver:
     """DFSPH liquid with mixed radii, Akinci boundaries and sources (see module docstring)."""
 
+    MAX_ERROR_FACTOR = 10.0
+    """A solve also continues while one particle's error exceeds MAX_ERROR_FACTOR times the
+    (average) tolerance: local compression at impacts is resolved, not averaged away [-]."""
+
     MIN_DIVERGENCE_NEIGHBORS = 20
     """Particles with fewer fluid + boundary neighbours get no divergence correction (free
     surface; as in SPlisHSPlasH's DFSPH) [count]."""
@@ -214,8 +218,11 @@ class LiquidSolver:
         self.n_neighbors = wp.zeros(C, dtype=wp.int32, device=d)
         """Fluid + boundary neighbour count, int32[C]."""
         self._err = wp.zeros(1, dtype=wp.float32, device=d)
+        self._err_max = wp.zeros(1, dtype=wp.float32, device=d)
         self.residual = wp.zeros(1, dtype=wp.float32, device=d)
         """Last solver residual (average, fraction of rho0 per step), float32[1]."""
+        self.residual_max = wp.zeros(1, dtype=wp.float32, device=d)
+        """Last solver residual (largest single particle), float32[1]."""
         self.not_converged = wp.zeros(1, dtype=wp.int32, device=d)
         """1 while the running solve is above tolerance, int32[1]."""
         self._vmax = wp.zeros(1, dtype=wp.float32, device=d)
@@ -390,23 +397,31 @@ class LiquidSolver:
             kap = self.kappa
             tol, it_min, it_max = p.density_tolerance, p.min_density_iterations, p.max_density_iterations
             scale = 1.0
-        # warm start (Bender & Koschier 2017): apply last step's pressure first
-        wp.launch(dfsph.warm_start, dim=C, inputs=[self.count, kap, self._dk], device=d)
+        # warm start (Bender & Koschier 2017): apply part of last step's pressure first
+        if kind == "divergence":
+            wp.launch(dfsph.warm_start_divergence, dim=C,
+                      inputs=[F, B, N, self.rho0, dfsph.WARM_START_FACTOR, self.MIN_DIVERGENCE_NEIGHBORS,
+                              self.n_neighbors, kap, self._dk], device=d)
+        else:
+            wp.launch(dfsph.warm_start_density, dim=C,
+                      inputs=[F, B, N, self.rho0, dt, dfsph.WARM_START_FACTOR, self.drip_age,
+                              self.drip_limit_age, kap, self._dk], device=d)
         wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap], device=d)
         it = 0
         residual = 0.0
         while it < max(it_max, 1):
             if kind == "divergence":
                 wp.launch(dfsph.compute_divergence_residual, dim=C,
-                          inputs=[F, B, N, self.rho0, dt, dfsph.JACOBI_OMEGA, self.MIN_DIVERGENCE_NEIGHBORS,
-                                  self.n_neighbors, kap, self._dk, self._err], device=d)
+                          inputs=[F, B, N, self.rho0, dt, self.MIN_DIVERGENCE_NEIGHBORS,
+                                  self.n_neighbors, self._dk, self._err, self._err_max], device=d)
             else:
                 wp.launch(dfsph.compute_density_residual, dim=C,
-                          inputs=[F, B, N, self.rho0, dt, dfsph.JACOBI_OMEGA, self.drip_age, self.drip_limit_age,
-                                  kap, self._dk, self._err], device=d)
+                          inputs=[F, B, N, self.rho0, dt, self.drip_age, self.drip_limit_age,
+                                  self._dk, self._err, self._err_max], device=d)
             wp.launch(dfsph.check_convergence, dim=1,
-                      inputs=[self._err, self.count, float(scale), float(tol)],
-                      outputs=[self.residual, self.not_converged], device=d)
+                      inputs=[self._err, self._err_max, self.count, float(scale), float(tol),
+                              float(self.MAX_ERROR_FACTOR * tol)],
+                      outputs=[self.residual, self.residual_max, self.not_converged], device=d)
             # the increment is always applied (also in the last iteration), so a stale warm
             # start is corrected every step even when the average residual is already small
             wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap], device=d)
@@ -451,7 +466,8 @@ class LiquidSolver:
             wp.launch(dfsph.compute_normals, dim=C, inputs=[F, N, self.normal], device=d)
         wp.launch(dfsph.compute_non_pressure_accel, dim=C,
                   inputs=[F, B, N, self.rho0, dt, wp.vec3(*self.gravity), float(p.xsph_viscosity),
-                          float(p.surface_tension), float(p.adhesion), self.normal, self.accel],
+                          float(p.surface_tension), float(p.adhesion),
+                          self.normal, self.accel],
                   device=d)
         # 6. velocity prediction
         wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v], device=d)

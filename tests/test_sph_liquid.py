@@ -30,61 +30,74 @@ def _run(ls, t0, dt, n, callback=None):
     return t
 
 
-def _tank(L, H, r0):
-    """Box collider whose inner faces lie one particle spacing outside [0, L] x [0, H] x [0, L]."""
-    s = 2 * r0
-    return ColliderSpec("tank", "box", center=(L / 2, H / 2 + 0.05, L / 2),
-                        half_extents=(L / 2 + s / 2, H / 2 + 0.05 + s / 2, L / 2 + s / 2))
+GAP = 1.1
+"""Rest distance of a fluid lattice from an Akinci boundary (gamma = 1) [spacings]: the
+first layer of a half-space lattice has rest density at 1.1 x 2 r0 from a flat boundary
+sampled at 2 r0 (docs/liquid.md); blocks are placed there so they start at rest."""
+
+
+def _tank(W, H, r0):
+    """Open-topped box collider (closed above the liquid) of inner size W x H x W from the origin."""
+    Ht = H + 0.1
+    return ColliderSpec("tank", "box", center=(W / 2, Ht / 2, W / 2), half_extents=(W / 2, Ht / 2, W / 2))
 
 
 def test_hydrostatic_tank():
-    """10 x 10 x 16 column at rest in a box for 2 s: incompressible to < 1 %, floor carries the
-    weight, pressure follows rho g d, nothing leaves the tank."""
+    """10 x 10 x 16 column at rest in a box for 2 s: every constant-density solve converges to
+    the 0.1 % average density error tolerance, the measured density error stays < 0.3 %, the
+    floor carries the weight, pressure follows rho g d, nothing leaves the tank."""
     r0 = 0.01
+    s = 2 * r0
     nx, ny = 10, 16
-    L, H = nx * 2 * r0, ny * 2 * r0
+    L, H = nx * s, ny * s
+    g0 = GAP * s - r0  # source box corner: first lattice centres GAP spacings from the walls
+    W = (nx - 1) * s + 2 * GAP * s
     dt = 0.0025
+    tol = 0.001
     scene = prepare_scene(SceneSpec(
-        liquid=LiquidParams(particle_radius=r0, capacity=nx * nx * ny, surface_tension=0.0, adhesion=0.0),
-        sources=[BoxSource(lower=(0, 0, 0), upper=(L, H, L))],
-        colliders=[_tank(L, H, r0)]))
+        liquid=LiquidParams(particle_radius=r0, capacity=nx * nx * ny, surface_tension=0.0, adhesion=0.0,
+                            density_tolerance=tol),
+        sources=[BoxSource(lower=(g0, g0, g0), upper=(g0 + L, g0 + H, g0 + L))],
+        colliders=[_tank(W, H, r0)]))
     ls = LiquidSolver(scene, DEVICE)
-    rec = {"floor": [], "p": [], "pd": [], "rho_err": [], "solver_err": []}
-    wall_lo = -r0  # inner faces of the tank
-    wall_hi = L + r0
+    rec = {"floor": [], "p": [], "pd": [], "rho_err": [], "solver_err": [], "its": []}
 
     def cb(k, t):
-        if t < 1.5:
+        st = ls.stats()
+        rec["solver_err"].append(st["density_error"])
+        rec["its"].append(st["density_iterations"])
+        x = ls.x.numpy()[:ls.active_count()]
+        assert np.all(x >= 0.0) and np.all(x[:, [0, 2]] <= W)
+        if t < 1.0:
             return
         n = ls.active_count()
-        x = ls.x.numpy()[:n]
         rho = ls.density.numpy()[:n].astype(np.float64)
         m = ls.mass.numpy()[:n].astype(np.float64)
         kap = (ls.kappa.numpy()[:n] + ls.kappa_v.numpy()[:n]).astype(np.float64)
         rec["floor"].append(-ls.boundary_force.numpy()[:, 1].astype(np.float64).sum() / (m.sum() * G))
         # pressure p = rho0 k (rho / rho0)^2 in the core (away from walls, floor, surface)
         top = np.percentile(x[:, 1], 99.0) + r0
-        core = ((np.abs(x[:, 0] - L / 2) < L / 2 - 3 * r0) & (np.abs(x[:, 2] - L / 2) < L / 2 - 3 * r0)
+        core = ((np.abs(x[:, 0] - W / 2) < L / 2 - 3 * r0) & (np.abs(x[:, 2] - W / 2) < L / 2 - 3 * r0)
                 & (x[:, 1] > 4 * r0) & (x[:, 1] < top - 8 * r0))
         p = 1000.0 * kap * (rho / 1000.0) ** 2
         rec["p"].append(p[core].mean())
         rec["pd"].append(1000.0 * G * (top - x[core, 1]).mean())
         full = ls.n_neighbors.numpy()[:n] >= 24  # interior particles (full neighbourhoods)
         rec["rho_err"].append(np.abs(rho[full] / 1000.0 - 1.0).mean())
-        rec["solver_err"].append(ls.stats()["density_error"])
-        assert np.all(x >= wall_lo) and np.all(x[:, [0, 2]] <= wall_hi)
 
     _run(ls, 0.0, dt, int(round(2.0 / dt)), cb)
     n = ls.active_count()
     x = ls.x.numpy()[:n]
     assert n == nx * nx * ny and np.all(np.isfinite(x))
-    assert np.all(x >= wall_lo) and np.all(x[:, [0, 2]] <= wall_hi) and np.all(x[:, 1] < H + 0.1)
+    assert np.all(x[:, 1] < H + 0.1)
     floor = float(np.mean(rec["floor"]))
     p, pd = float(np.mean(rec["p"])), float(np.mean(rec["pd"]))
-    print(f"floor/weight={floor:.4f} p={p:.1f} rho*g*d={pd:.1f} rho_err={np.mean(rec['rho_err']):.4f} "
-          f"solver_err={np.mean(rec['solver_err']):.2e}")
-    assert np.mean(rec["rho_err"]) < 0.01
-    assert np.mean(rec["solver_err"]) <= 1.5 * scene.liquid.density_tolerance
+    print(f"floor/weight={floor:.4f} p={p:.1f} rho*g*d={pd:.1f} rho_err={np.mean(rec['rho_err']):.5f} "
+          f"solver_err max={np.max(rec['solver_err']):.2e} iterations max={np.max(rec['its'])}")
+    # the constant-density solve converges every step (never stopped by the iteration cap)
+    assert np.max(rec["solver_err"]) <= tol
+    assert np.max(rec["its"]) < scene.liquid.max_density_iterations
+    assert np.mean(rec["rho_err"]) < 0.003
     assert abs(floor - 1.0) < 0.05  # the boundary carries the weight (time-averaged)
     assert abs(p / pd - 1.0) < 0.05  # hydrostatic pressure at depth
 
@@ -256,8 +269,10 @@ def test_pore_particles_carry_the_weight():
     P = pore.shape[0]
     scene = prepare_scene(SceneSpec(
         liquid=LiquidParams(particle_radius=r0, capacity=200, surface_tension=0.0, adhesion=0.0),
-        sources=[BoxSource(lower=(-0.06, 0.0, -0.06), upper=(0.06, 0.08, 0.06))],
-        colliders=[ColliderSpec("tank", "box", center=(0.0, 0.02, 0.0), half_extents=(0.07, 0.08, 0.07)),
+        # block centres GAP spacings above the sheet and from the walls: it starts at rest
+        sources=[BoxSource(lower=(-0.06, -s + GAP * s - r0, -0.06), upper=(0.06, -s + GAP * s - r0 + 0.08, 0.06))],
+        colliders=[ColliderSpec("tank", "box", center=(0.0, 0.02, 0.0),
+                                half_extents=(0.05 + GAP * s, 0.08, 0.05 + GAP * s)),
                    # stand-in for the coupler's liquid-cloth CCD: a mesh at the sheet with no
                    # boundary samples of its own (the seed paper: SPH alone tunnels through cloth)
                    ColliderSpec("ccd", "plane", center=(0.0, -s, 0.0), size=0.14,

@@ -22,7 +22,7 @@ from .kernels import cubic_w
 
 __all__ = ["compute_boundary_volume", "copy_pore_particles", "BOUNDARY_GAMMA"]
 
-BOUNDARY_GAMMA = 0.7
+BOUNDARY_GAMMA = 1.0
 """Akinci 2012 volume scale gamma [-]: a fluid lattice at distance 2 r0 from a flat boundary
 sampled at spacing 2 r0 has rest density for gamma = 0.66 (1.0 over-estimates it by ~7 %,
 so fluid would rest further from walls and start compressed there); 0.7 is used."""

@@ -48,14 +48,14 @@ import warp as wp
 
 from .kernels import cubic_grad_w, cubic_w, cubic_w0
 from .surface_tension_akinci2013 import adhesion_a, cohesion_c
-from .viscosity_xsph import xsph_term
+from .viscosity_xsph import xsph_boundary_term, xsph_term
 
-JACOBI_OMEGA = 0.5
-"""Relaxation of the Jacobi pressure increments [-] (see the module docstring)."""
+WARM_START_FACTOR = 0.5
+"""Fraction of the previous step's accumulated k (and k^v) used as the initial guess [-]."""
 
-__all__ = ["JACOBI_OMEGA", "FluidView", "BoundaryView", "NeighborView", "compute_support",
+__all__ = ["WARM_START_FACTOR", "FluidView", "BoundaryView", "NeighborView", "compute_support",
            "compute_density_alpha", "compute_divergence_residual", "compute_density_residual",
-           "apply_pressure", "warm_start", "check_convergence", "compute_normals",
+           "apply_pressure", "warm_start_divergence", "warm_start_density", "check_convergence", "compute_normals",
            "compute_non_pressure_accel", "predict_velocity", "advect"]
 
 
@@ -166,55 +166,100 @@ def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
 
 @wp.kernel
 def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                                dt: float, omega: float, min_neighbors: int,
+                                dt: float, min_neighbors: int,
                                 n_neighbors: wp.array(dtype=wp.int32),
-                                kappa_v: wp.array(dtype=wp.float32),
                                 dk: wp.array(dtype=wp.float32),
-                                err_sum: wp.array(dtype=wp.float32)):
-    """Divergence-free solver: dk_i = D_i alpha_i / dt, projected so kappa_v_i + dk_i >= 0.
-    Particles with too few neighbours (free surface) get no divergence correction."""
+                                err_sum: wp.array(dtype=wp.float32),
+                                err_max: wp.array(dtype=wp.float32)):
+    """Divergence-free solve, one Jacobi step (BK17 Alg. 2, SPlisHSPlasH
+    `divergenceSolveIteration`): dk_i = max(D_i, 0) alpha_i / dt. Only compression is
+    corrected; particles with fewer than `min_neighbors` fluid + boundary neighbours
+    (free surface) get no correction. err_sum += max(D_i, 0) [1/s]."""
     i = wp.tid()
     if i >= F.count[0]:
         return
     a = F.alpha[i]
     if n_neighbors[i] < min_neighbors or a <= 0.0:
-        # gated (free surface) or isolated: release any warm-start pressure at once, so a
-        # stale k^v is never re-applied step after step
-        dk[i] = -kappa_v[i]
+        dk[i] = 0.0
         return
-    rate = density_rate(i, F, B, N, rho0)
-    inc = wp.max(rate * a / dt, -kappa_v[i])
-    dk[i] = omega * inc
-    wp.atomic_add(err_sum, 0, wp.abs(inc) * dt / a)  # projected |D_i| [1/s]
+    rate = wp.max(density_rate(i, F, B, N, rho0), 0.0)
+    dk[i] = rate * a / dt
+    wp.atomic_add(err_sum, 0, rate)
+    wp.atomic_max(err_max, 0, rate)
+
+
+@wp.func
+def predicted_density_ratio(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                            dt: float, drip_age: wp.array(dtype=wp.float32), drip_limit_age: float):
+    """rho*_i / rho0 = rho^_i + dt D_i (BK17 eq. 13). Young drips (0 <= drip_age <
+    drip_limit_age) use min(rho^_i, 1): their birth overlap is not corrected at once."""
+    rho_hat = F.density[i] / rho0
+    age = drip_age[i]
+    if age >= 0.0 and age < drip_limit_age:
+        rho_hat = wp.min(rho_hat, 1.0)
+    return rho_hat + dt * density_rate(i, F, B, N, rho0)
 
 
 @wp.kernel
 def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                             dt: float, omega: float,
+                             dt: float,
                              drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
-                             kappa: wp.array(dtype=wp.float32),
                              dk: wp.array(dtype=wp.float32),
-                             err_sum: wp.array(dtype=wp.float32)):
-    """Constant-density solver: rho*_i = rho^_i + dt D_i, dk_i = (rho*_i - 1) alpha_i / dt^2,
-    projected so kappa_i + dk_i >= 0. Young drips (0 <= drip_age < drip_limit_age) use
-    min(rho^_i, 1): their birth overlap is not corrected at once (density limit of new
-    particles, Solenthaler & Gross 2011 as read by the seed paper 2.6)."""
+                             err_sum: wp.array(dtype=wp.float32),
+                             err_max: wp.array(dtype=wp.float32)):
+    """Constant-density solve, one Jacobi step (BK17 Alg. 3, SPlisHSPlasH
+    `pressureSolveIteration` with `densityAdv = max(densityAdv, 1)`):
+    dk_i = (max(rho*_i, 1) - 1) alpha_i / dt^2. Only compression is corrected.
+    err_sum += max(rho*_i - 1, 0) [-]."""
     i = wp.tid()
     if i >= F.count[0]:
         return
     a = F.alpha[i]
     if a <= 0.0:
-        dk[i] = -kappa[i]  # isolated: no pressure
+        dk[i] = 0.0
         return
-    rho_hat = F.density[i] / rho0
-    age = drip_age[i]
-    if age >= 0.0 and age < drip_limit_age:
-        rho_hat = wp.min(rho_hat, 1.0)
-    rho_star = rho_hat + dt * density_rate(i, F, B, N, rho0)
-    inc = wp.max((rho_star - 1.0) * a / (dt * dt), -kappa[i])
-    dk[i] = omega * inc
-    if a > 0.0:
-        wp.atomic_add(err_sum, 0, wp.abs(inc) * dt * dt / a)  # projected |rho*_i - 1|
+    r = wp.max(predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age) - 1.0, 0.0)
+    dk[i] = r * a / (dt * dt)
+    wp.atomic_add(err_sum, 0, r)
+    wp.atomic_max(err_max, 0, r)
+
+
+@wp.kernel
+def warm_start_divergence(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                          factor: float, min_neighbors: int,
+                          n_neighbors: wp.array(dtype=wp.int32),
+                          kappa_v: wp.array(dtype=wp.float32),
+                          dk: wp.array(dtype=wp.float32)):
+    """Warm start of the divergence solve: dk = factor * previous k^v where the fluid is
+    still compressing (D_i > 0, enough neighbours), else 0; kappa_v = 0 (re-accumulated)."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    w = float(0.0)
+    if n_neighbors[i] >= min_neighbors and F.alpha[i] > 0.0:
+        if density_rate(i, F, B, N, rho0) > 0.0:
+            w = factor * wp.max(kappa_v[i], 0.0)
+    dk[i] = w
+    kappa_v[i] = 0.0
+
+
+@wp.kernel
+def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                       factor: float,
+                       drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
+                       kappa: wp.array(dtype=wp.float32),
+                       dk: wp.array(dtype=wp.float32)):
+    """Warm start of the constant-density solve: dk = factor * previous k where the
+    predicted density is above rest (rho*_i > 1), else 0; kappa = 0 (re-accumulated)."""
+    i = wp.tid()
+    if i >= F.count[0]:
+        return
+    w = float(0.0)
+    if F.alpha[i] > 0.0:
+        if predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age) > 1.0:
+            w = factor * wp.max(kappa[i], 0.0)
+    dk[i] = w
+    kappa[i] = 0.0
 
 
 @wp.kernel
@@ -248,29 +293,23 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
 
 
 @wp.kernel
-def warm_start(count: wp.array(dtype=wp.int32), kappa: wp.array(dtype=wp.float32),
-               dk: wp.array(dtype=wp.float32)):
-    """dk = previous step's accumulated kappa, kappa = 0 (apply_pressure re-accumulates)."""
-    i = wp.tid()
-    if i >= count[0]:
-        return
-    dk[i] = wp.max(kappa[i], 0.0)
-    kappa[i] = 0.0
-
-
-@wp.kernel
-def check_convergence(err_sum: wp.array(dtype=wp.float32), count: wp.array(dtype=wp.int32),
-                      scale: float, tol: float, residual: wp.array(dtype=wp.float32),
+def check_convergence(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
+                      count: wp.array(dtype=wp.int32), scale: float, tol: float, max_tol: float,
+                      residual: wp.array(dtype=wp.float32), residual_max: wp.array(dtype=wp.float32),
                       not_converged: wp.array(dtype=wp.int32)):
-    """residual = scale * err_sum / count; not_converged = residual > tol; err_sum = 0."""
+    """residual = scale * err_sum / count (average), residual_max = scale * err_max;
+    not_converged = residual > tol or residual_max > max_tol; err_sum = err_max = 0."""
     n = wp.max(count[0], 1)
     r = scale * err_sum[0] / float(n)
+    rm = scale * err_max[0]
     residual[0] = r
-    if r > tol:
+    residual_max[0] = rm
+    if r > tol or rm > max_tol:
         not_converged[0] = 1
     else:
         not_converged[0] = 0
     err_sum[0] = 0.0
+    err_max[0] = 0.0
 
 
 @wp.kernel
@@ -322,16 +361,20 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
                 st -= gamma * mj * cohesion_c(r, hij) * (d / r)  # cohesion / m_i
             a += kij * st
     a += (xsph / dt) * visc
-    if beta != 0.0:
+    if beta != 0.0 or xsph != 0.0:
         for k in range(N.b_count[i]):
             b = N.b_list[i * N.b_max + k]
             d = xi - B.x[b]
             r = wp.length(d)
-            if r > 1.0e-9:
-                hib = 0.5 * (hi + B.h)
+            hib = 0.5 * (hi + B.h)
+            f = wp.vec3(0.0)
+            if beta != 0.0 and r > 1.0e-9:
                 f = -beta * mi * (rho0 * B.volume[b]) * adhesion_a(r, hib) * (d / r)  # [N]
-                a += f / mi
-                wp.atomic_sub(B.force, b, f)
+            if xsph != 0.0:
+                # wall friction (Akinci 2012 Sec. 4.2 in XSPH form)
+                f += (xsph / dt) * mi * xsph_boundary_term(vi, B.v[b], B.volume[b], r, hib)
+            a += f / mi
+            wp.atomic_sub(B.force, b, f)
     accel[i] = a
 
 
