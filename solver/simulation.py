@@ -41,6 +41,10 @@ class Simulation:
         """Frames completed since the start of the shot [count]."""
         self.profiler = None
         """Optional StageProfiler (benchmarks only)."""
+        self.use_graphs = True
+        """Replay capturable stages (the cloth substep) from CUDA graphs on the GPU."""
+        self.cloth_graph_ok = True
+        self._cloth_graph = None
         with wp.ScopedDevice(self.device):
             self.liquid = LiquidSolver(scene, self.device)
             self.cloth = ClothSolver(scene, self.device)
@@ -76,13 +80,41 @@ class Simulation:
             mark("liquid_cloth_ccd")
             self.coupler.liquid_to_cloth_forces()
             mark("coupling_forces")
-            self.cloth.step(dt)
+            self._cloth_step(dt)
             mark("cloth_pd_collisions")
             self.coupler.porous_step(dt)
             mark("porous")
             self.liquid.compact()
             mark("compact")
         self.time = t + dt
+
+    def _cloth_step(self, dt: float):
+        """cloth.step(dt), replayed from a CUDA graph on the GPU.
+
+        The cloth substep has no host round trip (solver/cloth, tests/test_cloth_nosync.py), so
+        on CUDA it is recorded once (after one eager step that loads its kernels) and replayed
+        with wp.capture_launch: ~90-150 launches become one graph launch. dt is baked into the
+        graph (fixed time step); the inputs (external forces, node liquid mass, pin targets,
+        collider meshes) are updated in place by the other stages. Any capture failure (e.g. a
+        driver without conditional graph nodes) falls back to eager stepping, once, with a
+        warning.
+        """
+        if not (self.use_graphs and self.device.is_cuda and self.cloth_graph_ok):
+            self.cloth.step(dt)
+            return
+        if self._cloth_graph is None:
+            self.cloth.step(dt)  # eager: loads modules, the graph then replays the same work
+            try:
+                with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+                    self.cloth.step(dt)
+                self._cloth_graph = cap.graph
+            except Exception as e:  # pragma: no cover - depends on the driver
+                import warnings
+
+                warnings.warn(f"cloth: CUDA graph capture failed ({e}); stepping eagerly", RuntimeWarning)
+                self.cloth_graph_ok = False
+            return
+        wp.capture_launch(self._cloth_graph)
 
     def set_profiler(self, profiler):
         """Attach a StageProfiler (solver/profiler.py) to time every stage; None detaches."""
@@ -115,6 +147,7 @@ class Simulation:
         return out
 
     def load_state_dict(self, d: dict):
+        self._cloth_graph = None  # arrays may be re-bound: record the graph again
         self.time = float(d["time"])
         self.frame_index = int(d["frame_index"])
         for prefix, part in (("liquid.", self.liquid), ("cloth.", self.cloth), ("coupler.", self.coupler)):
