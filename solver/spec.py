@@ -239,6 +239,22 @@ class PorousParams:
 
 
 @dataclass
+class CouplingParams:
+    """Two-way liquid-cloth coupling (solver/coupling/added_mass.py, docs/wet_cloth.md)."""
+
+    added_mass: bool = True
+    """Added-mass stabilisation: each cloth node moves with the free liquid attached to it
+    (PD inertia = node mass + attached liquid, forces unchanged; the attached liquid shares the
+    node's velocity change). Off = the plain partitioned coupling, unstable for light cloth."""
+    attach_depth: float = 2.0
+    """Liquid within attach_depth x r0 of the cloth's pore particles is fully attached; the
+    attachment fades to zero at the edge of the kernel support (4 r0) [-]."""
+    ccd_impulse: bool = True
+    """The momentum the liquid-cloth CCD takes from a stopped particle goes to the cloth
+    (by the barycentric weights of the hit point), so the CCD conserves momentum too."""
+
+
+@dataclass
 class CollisionParams:
     self_collision: bool = True
     ccd: bool = True
@@ -313,6 +329,8 @@ class SceneSpec:
     cloth: ClothParams = field(default_factory=ClothParams)
     collision: CollisionParams = field(default_factory=CollisionParams)
     porous: PorousParams = field(default_factory=PorousParams)
+    coupling: CouplingParams = field(default_factory=CouplingParams)
+    """Two-way liquid-cloth coupling: added-mass stabilisation (solver/coupling/added_mass.py)."""
     adhesion: AdhesionParams = field(default_factory=AdhesionParams)
     """Wet cohesion: saturation-driven cloth adhesion and wet friction (solver/cloth/adhesion_lin2014.py)."""
     frame_dt: float = 1.0 / 24.0

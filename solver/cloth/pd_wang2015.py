@@ -1,9 +1,19 @@
 """Projective dynamics (Bouaziz et al. 2014) solved by Chebyshev-accelerated Jacobi (Wang 2015).
 
-One substep of length h, for nodes of mass m = m_solid + m_liquid:
+One substep of length h, for nodes of mass m = m_solid + m_liquid and the 3x3 inertia
+M' = m I + m_a n n^T (m_a = `node_added_mass`, the free liquid the node must push along its
+normal n = `node_added_normal`, written by the coupler every substep, zero without liquid
+contact; see solver/coupling/added_mass.py):
 
-    s = x_n + h v_n + h^2 M^{-1} f_ext                                   (Bouaziz 2014, eq. 7)
-    minimise  1/(2h^2) ||M^{1/2}(x - s)||^2 + sum_i w_i/2 ||A_i S_i x - p_i||^2     (eq. 8)
+    s = x_n + h v_n + h^2 M'^{-1} (m g + f_ext)                          (Bouaziz 2014, eq. 7)
+    minimise  1/(2h^2) ||M'^{1/2}(x - s)||^2 + sum_i w_i/2 ||A_i S_i x - p_i||^2    (eq. 8)
+
+Forces (gravity on the true mass m, the liquid's f_ext, the constraints) are unchanged, so
+statics do not depend on m_a; only the node's response along its normal is that of the
+compound "node + attached liquid" (the added-mass stabilisation of the liquid coupling; a sheet
+sliding in its own plane displaces no liquid, so the tangential inertia stays m).
+M'^{-1} = (I - m_a / (m + m_a) n n^T) / m and the Jacobi block (M'/h^2 + d I)^{-1} are applied
+in closed form (Sherman-Morrison).
 
 Each iteration k is one local step (projections p_i, constraints.py) and one Jacobi step of
 the global system (M/h^2 + sum_i w_i S_i^T A_i^T A_i S_i) x = M/h^2 s + sum_i w_i S_i^T A_i^T p_i,
@@ -39,6 +49,8 @@ def predict(
     v: wp.array(dtype=wp.vec3),
     m_solid: wp.array(dtype=float),
     m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
     f_ext: wp.array(dtype=wp.vec3),
     gravity: wp.vec3,
     damp: wp.array(dtype=float),
@@ -52,8 +64,14 @@ def predict(
 ):
     i = wp.tid()
     m = m_solid[i] + m_liquid[i]
+    m = wp.max(m, 1.0e-12)
+    ma = m_added[i]
+    f = gravity * m + f_ext[i]
+    if ma > 0.0:  # M'^{-1} f: the compound node + attached liquid along the normal
+        nrm = n_added[i]
+        f = f - nrm * (wp.dot(nrm, f) * ma / (m + ma))
     vi = v[i] * wp.exp(-damp[i] * h)
-    si = x[i] + h * vi + h * h * (gravity + f_ext[i] / wp.max(m, 1.0e-12))  # eq. 7
+    si = x[i] + h * vi + h * h * f / m  # eq. 7
     if pinned[i] >= 0:
         si = pin_target[pinned[i]]
     x0[i] = x[i]
@@ -134,6 +152,8 @@ def jacobi_chebyshev_update(
     s: wp.array(dtype=wp.vec3),
     m_solid: wp.array(dtype=float),
     m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
     diag_static: wp.array(dtype=float),
     pinned: wp.array(dtype=wp.int32),
     pin_target: wp.array(dtype=wp.vec3),
@@ -153,12 +173,65 @@ def jacobi_chebyshev_update(
         grad[i] = wp.vec3(0.0)
         return
     mh = (m_solid[i] + m_liquid[i]) * inv_h2
+    bh = m_added[i] * inv_h2
     xi = xk[i]
-    x_hat = xi + (mh * (s[i] - xi) - grad[i]) / (mh + diag_static[i])
+    ds = s[i] - xi
+    a = mh + diag_static[i]
+    if bh > 0.0:  # D = a I + bh n n^T (anisotropic inertia M' / h^2), D^{-1} by Sherman-Morrison
+        nrm = n_added[i]
+        r = mh * ds + nrm * (bh * wp.dot(nrm, ds)) - grad[i]
+        x_hat = xi + (r - nrm * (wp.dot(nrm, r) * bh / (a + bh))) / a
+    else:
+        x_hat = xi + (mh * ds - grad[i]) / a
     x_new = omega * (gamma * (x_hat - xi) + xi - xkm1[i]) + xkm1[i]
     xkm1[i] = xi
     xk[i] = x_new
     grad[i] = wp.vec3(0.0)  # ready for the next iteration
+
+
+@wp.kernel
+def momentum_defect(
+    x: wp.array(dtype=wp.vec3),
+    s: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
+    node_cloth: wp.array(dtype=wp.int32),
+    cloth_free: wp.array(dtype=wp.int32),
+    defect: wp.array(dtype=wp.vec3),
+    inertia: wp.array(dtype=wp.mat33),
+):
+    """Per cloth without pins: sum_k M'_k (x_k - s_k) (zero when the PD solve conserves the
+    momentum, as the converged solve does: the elastic forces sum to zero) and sum_k M'_k."""
+    i = wp.tid()
+    c = node_cloth[i]
+    if cloth_free[c] == 0:
+        return
+    nrm = n_added[i]
+    mm = wp.identity(n=3, dtype=float) * (m_solid[i] + m_liquid[i]) + wp.outer(nrm, nrm) * m_added[i]
+    wp.atomic_add(defect, c, mm * (x[i] - s[i]))
+    wp.atomic_add(inertia, c, mm)
+
+
+@wp.kernel
+def remove_momentum_defect(
+    x: wp.array(dtype=wp.vec3),
+    node_cloth: wp.array(dtype=wp.int32),
+    cloth_free: wp.array(dtype=wp.int32),
+    defect: wp.array(dtype=wp.vec3),
+    inertia: wp.array(dtype=wp.mat33),
+):
+    """x_k -= (sum M')^{-1} sum M' (x - s): the uniform shift (no change of shape) that gives
+    a free cloth exactly the momentum of its forces."""
+    i = wp.tid()
+    c = node_cloth[i]
+    if cloth_free[c] == 0:
+        return
+    m = inertia[c]
+    if wp.determinant(m) <= 0.0:
+        return
+    x[i] = x[i] - wp.inverse(m) * defect[c]
 
 
 def chebyshev_omegas(iterations: int, rho: float, delay: int = CHEBYSHEV_DELAY):
@@ -225,11 +298,12 @@ class JacobiPD:
         self.iterate(cs, h)
 
     def predict(self, cs, h: float):
-        """x0 = x_n, s = x_n + h v + h^2 (g + f_ext / m) (eq. 7), xk = xkm1 = s."""
+        """x0 = x_n, s = x_n + h v + h^2 (m g + f_ext) / M' (eq. 7), xk = xkm1 = s."""
         dev = cs.device
         wp.launch(
             predict, dim=self.n, device=dev,
-            inputs=[cs.x, cs.v, cs.node_solid_mass, cs.node_liquid_mass, cs.external_force,
+            inputs=[cs.x, cs.v, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass, cs.node_added_normal,
+                    cs.external_force,
                     wp.vec3(*cs.scene.gravity), cs.node_damping, cs.node_pin_slot, cs.pin_target, h],
             outputs=[self.x0, self.s, self.xk, self.xkm1],
         )
@@ -253,7 +327,9 @@ class JacobiPD:
                 wp.launch(accumulate_bending, dim=self.e, device=dev,
                           inputs=[self.xk, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w], outputs=[self.grad])
             wp.launch(jacobi_chebyshev_update, dim=self.n, device=dev,
-                      inputs=[self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_diag, cs.node_pin_slot,
+                      inputs=[self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass, cs.node_added_normal,
+                              cs.node_diag,
+                              cs.node_pin_slot,
                               cs.pin_target, inv_h2, self.gamma, self.omegas[k]],
                       outputs=[self.grad, self.xk, self.xkm1])
 

@@ -23,7 +23,7 @@ import warp as wp
 
 from ..spec import SceneSpec
 from .constraints import bending_hinges, lumped_mass, nearest_pin_paths, triangle_rest_data, unique_edges
-from .pd_wang2015 import JacobiPD
+from .pd_wang2015 import JacobiPD, momentum_defect, remove_momentum_defect
 from .strain_limit_provot1995 import StrainLimiter
 
 STRAIN_LIMIT_RELAX = 1.5
@@ -140,6 +140,13 @@ class ClothSolver:
         """Solid mass per node [kg], shape [N], float32 (areal density x area share)."""
         self.node_liquid_mass = wp.zeros(N, dtype=wp.float32, device=d)
         """Absorbed liquid mass per node [kg], shape [N], float32 (filled by the coupler)."""
+        self.node_added_mass = wp.zeros(N, dtype=wp.float32, device=d)
+        """Added (virtual) mass per node [kg], shape [N], float32: the free liquid in contact
+        that the node must move along with it (written by the coupler before every step; zero
+        without liquid). It enters the PD inertia along `node_added_normal` only, never the
+        weight (solver/coupling/added_mass.py)."""
+        self.node_added_normal = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Unit direction along which `node_added_mass` acts (the node's normal) [-], shape [N], vec3."""
         self.external_force = wp.zeros(N, dtype=wp.vec3, device=d)
         """External force per node [N], shape [N], vec3 (added by the coupler, cleared by step)."""
         self.node_saturation = wp.array(cat1(sats, np.float32), dtype=wp.float32, device=d)
@@ -157,6 +164,14 @@ class ClothSolver:
         tri_cloth = cat1(mats_t, np.int32)
         node_cloth = cat1(mats_n, np.int32)
         self.node_cloth = node_cloth
+        free = np.array([len(np.asarray(c.pin_indices).reshape(-1)) == 0 for c in scene.cloths], np.int32)
+        self._free_cloths = bool(free.any())
+        """Some cloth has no pins: its PD result is shifted to conserve momentum exactly
+        (pd_wang2015.momentum_defect; a fixed number of Jacobi iterations does not)."""
+        self._node_cloth = wp.array(node_cloth.astype(np.int32), dtype=wp.int32, device=d)
+        self._cloth_free = wp.array(free, dtype=wp.int32, device=d)
+        self._defect = wp.zeros(len(free), dtype=wp.vec3, device=d)
+        self._inertia = wp.zeros(len(free), dtype=wp.mat33, device=d)
         dm_inv, area = triangle_rest_data(x_host, tri_host)
         self.tri_rest_area = area
         """Rest area per triangle [m^2] (host), float32[T]."""
@@ -170,8 +185,12 @@ class ClothSolver:
         """Shear-constraint weight shear_stiffness x rest area [N m], shape [T], float32."""
         self.tri_compress = wp.array(np.array([m.compress_limit for m in mats], np.float32)[tri_cloth], dtype=float, device=d)
         """Lower singular-value limit [-], shape [T], float32."""
-        self.tri_stretch = wp.array(np.array([m.stretch_limit for m in mats], np.float32)[tri_cloth], dtype=float, device=d)
-        """Upper singular-value limit [-], shape [T], float32."""
+        self.tri_stretch = wp.array(np.ones(len(tri_cloth), np.float32), dtype=float, device=d)
+        """Upper end of the stress-free range of the singular values [-], shape [T], float32: 1,
+        so the fabric is elastic (tension = stretch_stiffness x (sigma - 1)) as soon as it is
+        longer than at rest; `stretch_limit` is the hard limit of the strain-limiting passes.
+        (Clamping at stretch_limit instead would make the cloth free up to the limit: a
+        corner-pinned sheet would then hang at the limit whatever it weighs.)"""
         hinge, K, rest, asum = bending_hinges(x_host, tri_host)
         hinge_cloth = node_cloth[hinge[:, 0]] if len(hinge) else np.zeros(0, np.int32)
         kb = np.array([m.bend_stiffness for m in mats], np.float32)[hinge_cloth] * 3.0 / np.maximum(asum, 1e-20)
@@ -313,6 +332,15 @@ class ClothSolver:
         else:
             self.pd.solve(self, dt)
         self.strain_limiter.apply(self.pd.xk)  # tethers, then the strain-limiting passes
+        if self._free_cloths:  # cloths without pins keep the momentum of their forces exactly
+            self._defect.zero_()
+            self._inertia.zero_()
+            wp.launch(momentum_defect, dim=self.node_count, device=self.device,
+                      inputs=[self.pd.xk, self.pd.s, self.node_solid_mass, self.node_liquid_mass, self.node_added_mass,
+                              self.node_added_normal, self._node_cloth, self._cloth_free],
+                      outputs=[self._defect, self._inertia])
+            wp.launch(remove_momentum_defect, dim=self.node_count, device=self.device,
+                      inputs=[self.pd.xk, self._node_cloth, self._cloth_free, self._defect, self._inertia])
         if self.collisions is not None:
             self.collisions.resolve(self.pd.x0, self.pd.xk, dt)
         wp.launch(_finish_step, dim=self.node_count, device=self.device,

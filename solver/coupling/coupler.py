@@ -31,6 +31,7 @@ import warp as wp
 from ..neighbors import UniformGrid
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
 from . import ledger as _ledger
+from . import added_mass as am
 from . import porous_moonkim as pm
 from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
@@ -224,7 +225,29 @@ class Coupler:
         self._diffusion_rate_bound = self._estimate_diffusion_rate()
 
         # ---- CCD --------------------------------------------------------------------
-        self.ccd = LiquidClothCCD(cloth.tri_indices, cloth.x, self.r0, d)
+        cp = getattr(scene, "coupling", None)
+        sub_dt = float(scene.frame_dt) / max(int(scene.substeps), 1)
+        self.ccd = LiquidClothCCD(cloth.tri_indices, cloth.x, self.r0, d,
+                                  inv_dt=(1.0 / sub_dt) if bool(getattr(cp, "ccd_impulse", True)) else 0.0)
+
+        # ---- added-mass stabilisation (added_mass.py) ----------------------------------
+        cp = getattr(scene, "coupling", None)
+        self.added_mass = bool(getattr(cp, "added_mass", True))
+        """Added-mass stabilisation on (compound node + attached liquid, added_mass.py)."""
+        self.attach_depth = float(getattr(cp, "attach_depth", 2.0))
+        """Liquid within attach_depth x r0 of the cloth is fully attached (A1) [-]."""
+        self.s_ref = am.reference_attachment(self.r0, self.h_pore, self.attach_depth, BOUNDARY_GAMMA)
+        """S_ref of (A1) [-]."""
+        self.liquid_attach = wp.zeros(C, dtype=wp.float32, device=d)
+        """att_i = phi_i / S_i of (A1) per liquid particle [-], float32[C] (0 = not attached)."""
+        self.x_attach = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Liquid positions at which the attachment weights were taken [m], vec3[C]."""
+        self.pore_added_mass = wp.zeros(P, dtype=wp.float32, device=d)
+        """Attached liquid mass m_a,p of each pore particle (A2) [kg], float32[P]."""
+        self.cloth_v_before = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Cloth node velocities before cloth.step [m/s], vec3[N] (for A3)."""
+        self._attached = False
+        self._tri_count = int(cloth.tri_indices.shape[0]) // 3
 
     def _estimate_diffusion_rate(self) -> float:
         """max_p sum_j h^2 V lapW at rest, neighbours at half distance (for n of 2.7)."""
@@ -272,6 +295,45 @@ class Coupler:
             return
         wp.launch(scatter_pore_forces, dim=self.pore_count, device=self.device,
                   inputs=[pf, self.pore_nodes, self.pore_bary], outputs=[self.cloth.external_force])
+        self._attach()
+
+    def _attach(self):
+        """(A1-A2) of added_mass.py: attached liquid per pore particle and node, written to
+        cloth.node_added_mass (PD inertia only); remembers the cloth velocities for (A3)."""
+        cl, liq, d = self.cloth, self.liquid, self.device
+        self._attached = False
+        added = getattr(cl, "node_added_mass", None)
+        if not self.added_mass or added is None or getattr(cl, "node_added_normal", None) is None:
+            return
+        self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self.pore_added_mass.zero_()
+        wp.copy(self.x_attach, liq.x)
+        wp.launch(am.attach_liquid, dim=self.capacity, device=d,
+                  inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
+                          self.pore_volume, self.h_pore, self.s_ref],
+                  outputs=[self.liquid_attach, self.pore_added_mass])
+        added.zero_()
+        wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
+                  inputs=[self.pore_added_mass, self.pore_nodes, self.pore_bary], outputs=[added])
+        nrm = cl.node_added_normal
+        nrm.zero_()
+        wp.launch(am.accumulate_normals, dim=self._tri_count, device=d, inputs=[cl.x, cl.tri_indices], outputs=[nrm])
+        wp.launch(am.normalize_normals, dim=self.node_count, device=d, inputs=[nrm])
+        wp.copy(self.cloth_v_before, cl.v)
+        self._attached = True
+
+    def share_cloth_motion(self, dt: float):
+        """(A3) of added_mass.py, after cloth.step: the attached liquid takes the velocity change
+        of the cloth it is attached to (total momentum of liquid + cloth conserved)."""
+        if not self.has_cloth or not self._attached:
+            return
+        liq, cl, d = self.liquid, self.cloth, self.device
+        wp.launch(am.share_motion, dim=self.capacity, device=d,
+                  inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view, self.pore_x,
+                          self.pore_volume, self.pore_nodes, self.pore_bary, self.h_pore, cl.v, self.cloth_v_before,
+                          cl.node_added_normal, float(dt)],
+                  outputs=[liq.x, liq.v])
+        self._attached = False
 
     def diffusion_substeps(self, dt: float) -> int:
         """n of seed 2.7: sub-steps of dt / n so that no pore gives more than half its mass."""
@@ -290,8 +352,12 @@ class Coupler:
         p = self.params
         liq, cl, d = self.liquid, self.cloth, self.device
         P, N, C = self.pore_count, self.node_count, self.capacity
+        # added mass (A3): the liquid attached to the cloth shares its velocity change; CCD pass
+        # 2 then maps each particle from where it was relative to the cloth before its step
+        wp.copy(self.x_old, liq.x)
+        self.share_cloth_motion(dt)
         # CCD pass 2: the cloth has moved, particles near it are carried along (no tunnelling)
-        self.ccd.after_cloth(liq, self.x_old, cl)
+        self.ccd.after_cloth(liq, self.x_old, cl, start_given=True)
         # pore particles at the cloth's new positions
         wp.launch(interpolate_pores, dim=P, device=d,
                   inputs=[cl.x, cl.v, self.pore_nodes, self.pore_bary], outputs=[self.pore_x, self.pore_v])

@@ -15,7 +15,9 @@ substep, so both the liquid's and the cloth's motion are covered:
 `wp.mesh_query_ray` is a watertight ray-triangle test. On a hit the particle is put back on
 its own side, at max(`offset`, half its previous normal distance) from the surface at the hit
 point (so a column of fast particles does not collapse onto one point), and its velocity
-relative to the cloth loses its component into the cloth. With this, a liquid particle
+relative to the cloth loses its component into the cloth; that momentum goes to the three
+nodes of the hit face by its barycentric weights (as `cloth.external_force` = impulse / dt),
+so the CCD conserves momentum (coupling.ccd_impulse). With this, a liquid particle
 reaches the other side of a cloth only by absorption and emission (seed 2.5-2.6).
 """
 
@@ -63,7 +65,10 @@ def ccd_liquid_cloth(
     use_map: int,
     map_distance: wp.array(dtype=wp.float32),
     offset: float,
+    liq_mass: wp.array(dtype=wp.float32),
+    inv_dt: float,
     hits: wp.array(dtype=wp.int32),
+    cloth_force: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
     if i >= liq_count[0]:
@@ -103,6 +108,13 @@ def ccd_liquid_cloth(
     vn = wp.dot(vi - vc, n)
     if vn < 0.0:
         liq_v[i] = vi - vn * n
+        if inv_dt > 0.0:
+            # the momentum taken from the particle goes to the face nodes (momentum conserved)
+            f = n * (liq_mass[i] * vn * inv_dt)
+            fc = hq.face
+            wp.atomic_add(cloth_force, tri[3 * fc], f * hq.u)
+            wp.atomic_add(cloth_force, tri[3 * fc + 1], f * hq.v)
+            wp.atomic_add(cloth_force, tri[3 * fc + 2], f * (1.0 - hq.u - hq.v))
     wp.atomic_add(hits, 0, 1)
 
 
@@ -117,8 +129,11 @@ def _max_displacement(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), 
 class LiquidClothCCD:
     """Two refit-only meshes (cloth before / after `cloth.step`) and the two CCD passes."""
 
-    def __init__(self, tri_indices: wp.array, node_x: wp.array, r0: float, device):
+    def __init__(self, tri_indices: wp.array, node_x: wp.array, r0: float, device, inv_dt: float = 0.0):
         self.device = device
+        self.inv_dt = float(inv_dt)
+        """1 / substep [1/s]: the momentum taken from stopped particles goes to the cloth as
+        `cloth.external_force` (impulse / dt; pass 2's lands in the next substep); 0 = off."""
         self.tri = tri_indices
         """Cloth triangle node indices (global), int32[3T]."""
         self.x_prev = wp.clone(node_x)
@@ -142,11 +157,16 @@ class LiquidClothCCD:
         self.mesh_prev.refit()
         self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0)
 
-    def after_cloth(self, liquid, x_tmp: wp.array, cloth):
-        """Pass 2: the cloth moved from x_prev to cloth.x; particles are carried along."""
+    def after_cloth(self, liquid, x_tmp: wp.array, cloth, start_given: bool = False):
+        """Pass 2: the cloth moved from x_prev to cloth.x; particles are carried along.
+
+        x_tmp: scratch for the segment starts; with `start_given` it already holds them (the
+        positions relative to the cloth before its step, when the coupler has moved the liquid
+        attached to the cloth since: added_mass.py), else liquid.x is copied into it."""
         wp.copy(self.x_cur, cloth.x)
         self.mesh_cur.refit()
-        wp.copy(x_tmp, liquid.x)
+        if not start_given:
+            wp.copy(x_tmp, liquid.x)
         self.map_distance.fill_(self.map_base)
         wp.launch(_max_displacement, dim=self.x_cur.shape[0], device=self.device,
                   inputs=[self.x_prev, self.x_cur, self.map_base], outputs=[self.map_distance])
@@ -156,5 +176,5 @@ class LiquidClothCCD:
         wp.launch(ccd_liquid_cloth, dim=liquid.x.shape[0], device=self.device,
                   inputs=[liquid.count, x_old, liquid.x, liquid.v, liquid.remove_flag,
                           mesh_prev.id, mesh_cur.id, self.tri, x_prev, x_cur,
-                          cloth.v, int(use_map), self.map_distance, self.offset],
-                  outputs=[self.hits])
+                          cloth.v, int(use_map), self.map_distance, self.offset, liquid.mass, self.inv_dt],
+                  outputs=[self.hits, cloth.external_force])

@@ -1,0 +1,231 @@
+"""Added-mass stabilisation of the two-way liquid-cloth coupling (wick's compound-node scheme).
+
+Why: the coupling is partitioned. DFSPH solves the liquid with the cloth's pore particles as a
+boundary that moves with the cloth's velocity at the start of the substep, and the reaction
+force F on the pore particles goes to the cloth nodes. When the cloth is much lighter than the
+liquid it stops (a 54 g hammock under a 2 kg ball of water), F accelerates the cloth nodes far
+beyond the liquid's own speed: the classic added-mass instability of partitioned
+fluid-structure coupling (Causin, Gerbeau & Nobile 2005, "Added-mass effect in the design of
+partitioned algorithms for fluid-structure problems"; Foerster, Wall & Ramm 2007). More
+substeps do not help: the ratio of liquid to cloth mass, not the step, drives it.
+
+What wick does (the Robin / added-mass idea of these papers, written for particles):
+
+1. `attach_liquid` (after liquid.step): each liquid particle i near the cloth is *attached* to
+   the pore particles p in its support with weights
+
+       c_ip = phi_i V_p W(x_i - x_p, h_ip) / S_i ,   S_i = sum_p V_p W(x_i - x_p, h_ip),
+       phi_i = min(1, S_i / S_ref)                                               (A1)
+
+   (S_ref = S at `depth` x r0 from a flat pore lattice, so the liquid within `depth` r0 of the
+   cloth is fully attached and the attachment fades to zero at the edge of the support;
+   sum_p c_ip = phi_i <= 1, no liquid mass is counted twice). The attached mass of a pore
+   particle and of a node (barycentric weights w_pk, as the forces) is
+
+       m_a,p = sum_i c_ip m_i ,    m_a,k = sum_p w_pk m_a,p .                    (A2)
+
+2. The cloth solve (pd_wang2015.py) uses the inertia M'_k = m_k I + m_a,k n_k n_k^T of the
+   compound "node + attached liquid" (n_k the node's area-weighted normal: a sheet pushing
+   liquid along its normal must move it, a sheet sliding in its own plane displaces none),
+   while every force keeps its true value (gravity m_k g, the liquid's F, the constraints):
+   statics and the wet weight are unchanged, only the response is that of the heavier
+   compound.
+
+3. `share_motion` (after cloth.step): the attached liquid takes the same normal velocity
+   change as the cloth it is attached to (and the matching displacement),
+
+       dv_i = sum_p c_ip sum_k w_pk n_k n_k.(v_k^{n+1} - v_k^n),  v_i += dv_i,  x_i += dt dv_i  (A3)
+
+   so what the compound gained along the normals is shared by mass: sum_i m_i dv_i =
+   sum_k m_a,k n_k n_k.dv_k exactly (A1-A2 use the same c_ip), i.e. the total momentum of
+   liquid + cloth is conserved, and the liquid in contact moves with the cloth instead of the
+   cloth being kicked away from it. The cloth solve itself conserves the compound
+   momentum of a cloth without pins exactly (a fixed number of Jacobi iterations alone does
+   not; pd_wang2015.py projects the result).
+
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..neighbors import GridView, grid_cell, grid_hash
+from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
+
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
+__all__ = ["attach_liquid", "pore_to_node_mass", "share_motion", "reference_attachment", "accumulate_normals",
+           "normalize_normals"]
+
+
+def reference_attachment(r0: float, h_pore: float, depth: float, gamma: float) -> float:
+    """S_ref of (A1): sum_p V_p W at normal distance depth x r0 from an infinite flat square
+    pore lattice of spacing 2 r0 whose Akinci volumes are V = gamma / sum_k W(x_p - x_k) [-]."""
+    s = 2.0 * r0
+    n = int(np.ceil(h_pore / s)) + 1
+    g = np.arange(-n, n + 1) * s
+    X, Z = np.meshgrid(g, g, indexing="ij")
+    rr = np.sqrt(X ** 2 + Z ** 2).ravel()
+    vol = gamma / float(cubic_w_np(rr, h_pore).sum())
+    d = np.sqrt(rr ** 2 + (depth * r0) ** 2)
+    h_pair = 0.5 * (h_pore + SUPPORT_PER_RADIUS * r0)
+    return float(vol * cubic_w_np(d, h_pair).sum())
+
+
+@wp.kernel
+def accumulate_normals(x: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3)):
+    """Area-weighted node normals, step 1: every triangle adds its (twice-area) normal."""
+    t = wp.tid()
+    a = tri[3 * t]
+    b = tri[3 * t + 1]
+    c = tri[3 * t + 2]
+    n = wp.cross(x[b] - x[a], x[c] - x[a])
+    wp.atomic_add(normal, a, n)
+    wp.atomic_add(normal, b, n)
+    wp.atomic_add(normal, c, n)
+
+
+@wp.kernel
+def normalize_normals(normal: wp.array(dtype=wp.vec3)):
+    """Area-weighted node normals, step 2: unit length (zero stays zero)."""
+    i = wp.tid()
+    n = normal[i]
+    ln = wp.length(n)
+    if ln > 0.0:
+        normal[i] = n / ln
+
+
+@wp.kernel
+def attach_liquid(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    s_ref: float,
+    att: wp.array(dtype=wp.float32),
+    pore_added: wp.array(dtype=wp.float32),
+):
+    """(A1) att_i = phi_i / S_i (so c_ip = att_i V_p W_ip); (A2) m_a,p += c_ip m_i."""
+    i = wp.tid()
+    if i >= liq_count[0]:
+        return
+    att[i] = 0.0
+    if remove_flag[i] != 0:
+        return
+    xi = liq_x[i]
+    hi = SUPPORT_PER_RADIUS * liq_radius[i]
+    hip = 0.5 * (hi + h_pore)
+    c = grid_cell(xi, pore_grid.inv_cell_size)
+    s = float(0.0)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    p = pore_grid.sorted_index[q]
+                    xp = pore_x[p]
+                    cp = grid_cell(xp, pore_grid.inv_cell_size)
+                    if cp[0] != cc[0] or cp[1] != cc[1] or cp[2] != cc[2]:
+                        continue
+                    s += pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
+    if s <= 1.0e-12:
+        return
+    a = wp.min(1.0, s / s_ref) / s
+    att[i] = a
+    mi = liq_mass[i]
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    p = pore_grid.sorted_index[q]
+                    xp = pore_x[p]
+                    cp = grid_cell(xp, pore_grid.inv_cell_size)
+                    if cp[0] != cc[0] or cp[1] != cc[1] or cp[2] != cc[2]:
+                        continue
+                    wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
+                    if wgt > 0.0:
+                        wp.atomic_add(pore_added, p, a * wgt * mi)
+
+
+@wp.kernel
+def pore_to_node_mass(
+    pore_added: wp.array(dtype=wp.float32),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_w: wp.array(dtype=wp.vec3),
+    node_added: wp.array(dtype=wp.float32),
+):
+    """(A2) m_a,k = sum_p w_pk m_a,p."""
+    p = wp.tid()
+    m = pore_added[p]
+    if m == 0.0:
+        return
+    n = pore_nodes[p]
+    w = pore_w[p]
+    wp.atomic_add(node_added, n[0], w[0] * m)
+    wp.atomic_add(node_added, n[1], w[1] * m)
+    wp.atomic_add(node_added, n[2], w[2] * m)
+
+
+@wp.kernel
+def share_motion(
+    liq_count: wp.array(dtype=wp.int32),
+    x_att: wp.array(dtype=wp.vec3),
+    att: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_w: wp.array(dtype=wp.vec3),
+    h_pore: float,
+    v_new: wp.array(dtype=wp.vec3),
+    v_old: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    dt: float,
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_v: wp.array(dtype=wp.vec3),
+):
+    """(A3) dv_i = sum_p c_ip sum_k w_pk n_k n_k.(v_k^{n+1} - v_k^n); v_i += dv_i, x_i += dt dv_i.
+    The weights c_ip are those of attach_liquid (same positions x_att, same att_i)."""
+    i = wp.tid()
+    if i >= liq_count[0]:
+        return
+    a = att[i]
+    if a <= 0.0:
+        return
+    xi = x_att[i]
+    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+    c = grid_cell(xi, pore_grid.inv_cell_size)
+    dv = wp.vec3(0.0)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    p = pore_grid.sorted_index[q]
+                    xp = pore_x[p]
+                    cp = grid_cell(xp, pore_grid.inv_cell_size)
+                    if cp[0] != cc[0] or cp[1] != cc[1] or cp[2] != cc[2]:
+                        continue
+                    wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
+                    if wgt > 0.0:
+                        n = pore_nodes[p]
+                        w = pore_w[p]
+                        dvp = wp.vec3(0.0)
+                        for k in range(3):
+                            nk = node_normal[n[k]]
+                            dvp += nk * (w[k] * wp.dot(nk, v_new[n[k]] - v_old[n[k]]))
+                        dv += wgt * dvp
+    dv = dv * a
+    liq_v[i] = liq_v[i] + dv
+    liq_x[i] = liq_x[i] + dv * dt
