@@ -5,14 +5,17 @@ solver can build directly:
 
 (a) analytic colliders (plane, box, sphere) are triangulated with `trimesh.creation`, filling
     `ColliderSpec.vertices` float32[V, 3] and `ColliderSpec.triangles` int32[T, 3];
-(b) every collider surface gets Akinci et al. 2012 boundary particles at spacing ~ 2 r0
-    (`ColliderSpec.boundary_face` int32[B], `ColliderSpec.boundary_bary` float32[B, 3]);
-    their positions follow the (animated) mesh through the barycentric weights;
+(b) every collider surface gets Akinci et al. 2012 boundary particles at spacing <= 2 r0
+    (`ColliderSpec.boundary_face` int32[B], `ColliderSpec.boundary_bary` float32[B, 3]) on
+    edge-aligned per-triangle lattices (`sample_surface_lattice`: no gaps along thin
+    triangles, exact square lattices on plane patches and box faces); their positions follow
+    the (animated) mesh through the barycentric weights;
 (c) every cloth gets pore particles (seed 2.1) at the liquid particle spacing 2 r0, at least
     one per triangle (`ClothSpec.pore_face` int32[P], `ClothSpec.pore_bary` float32[P, 3]).
 
-Sampling is a deterministic per-triangle lattice (see `sample_surface`), so the same scene
-always gives the same particles; `seed` only drives an optional jitter.
+Sampling is a deterministic per-triangle lattice (`sample_surface_lattice` for colliders,
+`sample_surface` for pores), so the same scene always gives the same particles; `seed` only
+drives an optional jitter of the pore sampler.
 """
 
 from __future__ import annotations

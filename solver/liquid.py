@@ -1,16 +1,20 @@
 """The liquid: DFSPH (Bender & Koschier 2017) with mixed particle radii (Adams et al. 2007),
-Akinci 2012 boundaries (colliders + the coupler's pore particles), XSPH viscosity and
-Akinci 2013 surface tension / adhesion.
+Akinci 2012 boundaries (colliders + the coupler's pore particles), XSPH viscosity and wall
+friction, Akinci 2013 surface tension / adhesion.
 
 Per step (`step(dt)`), all on the device:
   1. boundary: pore particles copied in, boundary grid + Akinci volumes (when it moved);
   2. neighbours: fluid grid (radix-sorted hash grid), fluid-fluid and fluid-boundary lists;
   3. densities and DFSPH factors alpha;
-  4. divergence-free solve (warm-started);
-  5. non-pressure forces: gravity, XSPH viscosity, cohesion + curvature, adhesion;
+  4. divergence-free solve (warm-started with half the last k^v);
+  5. non-pressure forces: gravity, XSPH viscosity (fluid and boundary neighbours: wall
+     friction), cohesion + curvature, adhesion;
   6. velocity prediction;
-  7. constant-density solve (warm-started);
+  7. constant-density solve (warm-started with half the last k);
   8. advection (collider anti-tunnelling ray test, drip speed cap, domain kill box).
+The solves are the reference scheme of SPlisHSPlasH's TimeStepDFSPH (one-sided, unrelaxed
+Jacobi; see solver/sph/dfsph_bender2017.py); each stops when the average error is below
+its tolerance and no particle exceeds MAX_ERROR_FACTOR times it (or at the iteration cap).
 Reaction forces on boundary particles go to `boundary_force`; the pore part is copied to
 `pore_force` for the coupler.
 
@@ -385,7 +389,7 @@ class LiquidSolver:
 
     def _solve(self, F, B, N, dt, kind: str):
         """Warm-started Jacobi loop of the divergence-free ('divergence') or constant-density
-        ('density') solve. Returns (iterations, final average residual)."""
+        ('density') solve (BK17 Alg. 2 / 3). Returns (iterations, final average residual)."""
         d = self.device
         C = self.capacity
         p = self.params
@@ -422,8 +426,7 @@ class LiquidSolver:
                       inputs=[self._err, self._err_max, self.count, float(scale), float(tol),
                               float(self.MAX_ERROR_FACTOR * tol)],
                       outputs=[self.residual, self.residual_max, self.not_converged], device=d)
-            # the increment is always applied (also in the last iteration), so a stale warm
-            # start is corrected every step even when the average residual is already small
+            # the increment is applied in every iteration, the last one included (BK17 Alg. 2/3)
             wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap], device=d)
             it += 1
             if it >= it_min and (it % self.check_interval == 0 or it >= it_max):

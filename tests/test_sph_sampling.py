@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from wick.io.sampling import prepare_scene, sample_points, sample_surface
+from wick.io.sampling import (lattice_sample_count, prepare_scene, sample_points, sample_surface,
+                              sample_surface_lattice, triangulate_collider)
 from wick.solver.spec import ClothSpec, ColliderSpec, LiquidParams, SceneSpec
 
 
@@ -72,3 +73,48 @@ def test_sampling_deterministic_and_spacing():
     np.fill_diagonal(d, np.inf)
     nn = d.min(1)
     assert 0.6 * 0.05 < nn.min() and nn.max() < 1.2 * 0.05
+
+
+def _nn(p):
+    p = np.asarray(p, np.float64)
+    d = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1))
+    np.fill_diagonal(d, np.inf)
+    return d.min(1)
+
+
+def test_collider_lattice_has_no_gaps_on_thin_faces():
+    """Boundary samples of colliders: a plane patch and every face of a thin box (0.4 x 0.3 x
+    0.05 m, the dam-break tank) get the exact square lattice of their sides at <= 2 r0, with no
+    doubled row at the triangle diagonals; the area-sized subdivision (pores) leaves rows
+    2.7 spacings apart along the 0.05 m faces. Counts match lattice_sample_count."""
+    r0 = 0.005
+    s = 2 * r0
+    box = ColliderSpec("tank", "box", center=(0.2, 0.15, 0.025), half_extents=(0.2, 0.15, 0.025))
+    plane = ColliderSpec("floor", "plane", center=(0, 0, 0), normal=(0, 1, 0), size=1.0)
+    for c, expected in ((box, 2 * (40 * 30 + 40 * 5 + 30 * 5)), (plane, 100 * 100)):
+        v, t = triangulate_collider(c, r0)
+        f, b = sample_surface_lattice(v, t, s)
+        assert len(f) == expected == lattice_sample_count(v, t, s)
+        assert np.allclose(b.sum(1), 1.0, atol=1e-6) and b.min() >= 0.0
+        p = sample_points(v, t, f, b).astype(np.float64)
+        assert len(np.unique(np.round(p, 6), axis=0)) == len(p)
+        nn = _nn(p) if len(p) < 4000 else _nn(p[np.linalg.norm(p[:, [0, 2]], axis=1) < 0.1])
+        assert nn.max() < 1.0001 * s  # no gaps
+        assert nn.min() > 0.7 * s  # no doubled samples (0.707 s at box edges)
+    # the floor of the thin box: rows 2 r0 apart in both directions
+    v, t = triangulate_collider(box, r0)
+    f, b = sample_surface_lattice(v, t, s)
+    p = sample_points(v, t, f, b)
+    fl = p[np.abs(p[:, 1] - 0.0) < 1e-6]
+    assert len(fl) == 40 * 5
+    assert np.allclose(np.diff(np.unique(np.round(fl[:, 0], 5))), s, atol=1e-5)
+    assert np.allclose(np.diff(np.unique(np.round(fl[:, 2], 5))), s, atol=1e-5)
+    fo, bo = sample_surface(v, t, s)  # the pore sampler on the same face, for comparison
+    po = sample_points(v, t, fo, bo)
+    old = po[np.abs(po[:, 1]) < 1e-6]
+    assert np.diff(np.unique(np.round(old[:, 0], 5))).max() > 2.5 * s
+    # small triangles (icosphere edges <= 2 r0): one sample each, at the centroid
+    ball = ColliderSpec("ball", "sphere", center=(0, 0, 0), radius=0.05)
+    v, t = triangulate_collider(ball, r0)
+    f, b = sample_surface_lattice(v, t, s)
+    assert np.array_equal(f, np.arange(len(t))) and np.allclose(b, 1.0 / 3.0)

@@ -2,7 +2,7 @@
 SPH" (ACM TOG 31(4)).
 
 Collider surfaces (and the coupler's pore particles) are sampled with boundary particles b.
-Each gets the volume (Akinci 2012, Sec. 3.1, with a scale gamma)
+Each gets the volume (Akinci 2012, Sec. 3.1; gamma = 1, see BOUNDARY_GAMMA)
 
     V_b = gamma / sum_k W(x_b - x_k, h0),
 
@@ -11,6 +11,12 @@ fluid sees b with the rest-density-scaled volume Psi_b = rho0 V_b, which compens
 for uneven sampling. wick sums over the boundary particles of *all* colliders and cloths
 together, so overlapping surfaces (a cloth lying on a floor) do not double the boundary
 density. Volumes are recomputed on the device whenever the boundary moves or deforms.
+
+Sampling matters as much as the volumes: collider surfaces are sampled on edge-aligned
+lattices of spacing <= 2 r0 (`wick.io.sampling.sample_surface_lattice`); a barycentric
+subdivision sized by triangle area leaves gaps of several spacings along the long side of
+thin triangles (a 0.4 x 0.05 m box face got 2.7 cm between rows at r0 = 5 mm) and liquid
+falls through them.
 """
 
 from __future__ import annotations
@@ -23,9 +29,14 @@ from .kernels import cubic_w
 __all__ = ["compute_boundary_volume", "copy_pore_particles", "BOUNDARY_GAMMA"]
 
 BOUNDARY_GAMMA = 1.0
-"""Akinci 2012 volume scale gamma [-]: a fluid lattice at distance 2 r0 from a flat boundary
-sampled at spacing 2 r0 has rest density for gamma = 0.66 (1.0 over-estimates it by ~7 %,
-so fluid would rest further from walls and start compressed there); 0.7 is used."""
+"""Akinci 2012 volume scale gamma [-]: 1, as in the paper and SPlisHSPlasH's
+`BoundaryModel_Akinci2012::computeBoundaryVolume` (V_b = 1 / sum_k W_bk). Measured on a
+boundary sampled at 2 r0 (kernel support 4 r0): a half-space fluid lattice has rest
+density at 1.1 x 2 r0 from the wall, a monolayer at 0.9 x 2 r0 and a lone particle at
+0.5 x 2 r0 = r0, so liquid of any thickness is held off the surface by its pressure. With
+gamma = 0.7 (tried: the bulk then rests at exactly 2 r0) a lone particle or a thinning
+puddle never reaches rest density above the wall; it sinks into the boundary layer, where
+the Akinci gradient vanishes, and glides on the advection clamp."""
 
 
 @wp.kernel

@@ -15,21 +15,35 @@ Notation (per fluid particle i; j fluid neighbours, b boundary neighbours):
   Factor (the paper's alpha_i, in volume form; exact Jacobi diagonal for mixed masses)
                        alpha_i = 1 / ( |sum_j V_j grad W_ij + sum_b V_b grad W_ib|^2
                                        + V_i sum_j V_j |grad W_ij|^2 ).
-  Divergence-free solve: k^v_i = D_i alpha_i / dt,
-                       iterate until avg(D_i) dt <= divergence_tolerance.
-  Constant-density solve: rho*_i = rho^_i + dt D_i, k_i = (rho*_i - 1) alpha_i / dt^2,
-                       iterate until avg(rho*_i - 1) <= density_tolerance.
-Both solves are warm-started with the previous step's accumulated k. The Jacobi
-updates are projected so the accumulated k_i stays >= 0 (no tension): an increment may
-undo an over-shooting warm start but never makes k_i negative. The residual summed for the
-convergence test is the projected one (what the update acts on).
+  Divergence-free solve (BK17 Alg. 2): per Jacobi iteration
+                       dk^v_i = max(D_i, 0) alpha_i / dt   (0 where i has < 20 neighbours),
+                       v updated with dk^v, k^v += dk^v, until
+                       avg(max(D_i, 0)) dt <= divergence_tolerance.
+  Constant-density solve (BK17 Alg. 3): rho*_i = rho^_i + dt D_i,
+                       dk_i = (max(rho*_i, 1) - 1) alpha_i / dt^2, v updated, k += dk, until
+                       avg(max(rho*_i - 1, 0)) <= density_tolerance.
+  Both loops also continue while a single particle's error exceeds 10x the tolerance
+  (`LiquidSolver.MAX_ERROR_FACTOR`): the average over all particles would otherwise let the
+  few particles of an impact stay compressed (10 000 particles hitting a sheet: the contact
+  layer is < 5 % of them).
 
-Relaxation (wick's choice, `JACOBI_OMEGA`): the increments are scaled by omega = 0.5. With
-two-sided (projected) updates the unrelaxed Jacobi iteration of this operator diverges in
-practice (largest eigenvalue of D^-1 A measured ~2.5 on a lattice block: omega = 0.8 stalls,
-0.7 converges); SPlisHSPlasH's DFSPH avoids that by allowing only non-negative increments,
-which converges in the compression-only error but over-pushes. omega = 0.5 (as IISPH)
-converges monotonically and gives the hydrostatic pressure p = rho g d.
+This is term by term the reference implementation, SPlisHSPlasH's `TimeStepDFSPH`
+(`computeDFSPHFactor`: the boundary enters the gradient sum of alpha but not the sum of
+squares; `computeDensityAdv` / `computeDensityChange`: densityAdv clamped to >= 1 / >= 0;
+`pressureSolveIteration` / `divergenceSolveIteration`: unrelaxed Jacobi increments that are
+never negative, neighbour-deficient particles skipped in the divergence solve;
+`computePressureAccel`: the boundary mirrors k_i with factor 1 and gets the reaction
+-m_i a_ib). Warm start as there: each solve starts with `WARM_START_FACTOR` = 0.5 times the
+previous step's accumulated k (k^v) of the particles whose predicted density (density rate)
+is still above rest, 0 elsewhere; the solver then rebuilds the rest.
+
+Why the increments are one-sided and unrelaxed (measured on the hydrostatic tank of
+tests/test_sph_liquid.py): a two-sided projected Jacobi (k_i <- max(k_i + omega alpha_i r_i,
+0)) is the exact LCP iteration but diverges for omega >= 0.8 (largest eigenvalue of D^-1 A
+~2.5) and at omega = 0.7 the tank floor carried 1.56x the weight; omega = 0.5 converged but
+left twice the density error (0.24 % vs 0.11 %) and twice the velocity noise of the
+reference scheme at the same tolerance. The one-sided iteration is monotone (k only grows
+within a step), so it cannot diverge; an over-push decays through the 0.5 warm start.
 
 The constant-density k relates to pressure by p_i = rho0 k_i rho^_i^2 [Pa] (k has units
 m^2/s^2; hydrostatics: k = g depth).
