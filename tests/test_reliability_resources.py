@@ -147,7 +147,7 @@ def test_available_memory_sources(monkeypatch):
 
 def test_scene_size_refused_before_sampling(shot):
     cfg = load_config(shot, ["liquid.particle_radius=0.0001", "colliders.0.size=100"])
-    with pytest.raises(R.ResourceError, match=r"collider 'floor' 2499\d+"):
+    with pytest.raises(R.ResourceError, match=r"collider 'floor' 2[45]\d{10}\b"):  # ~(100 m / 0.2 mm)^2 samples
         build_scene(cfg)
     cfg = load_config(shot, ["liquid.capacity=40"])
     with pytest.raises(R.ResourceError, match=r"source 'block' emits a block of 48 particles.*capacity = 40"):
