@@ -90,6 +90,11 @@ def _cmd_run(args) -> int:
     print(f"  outputs     {res.out_dir.resolve()}")
     if res.root_usd:
         print(f"  USD root    {res.root_usd.resolve()}")
+    lighting = res.out_dir / f"{cfg.shot.name}_lighting.usd"
+    if lighting.exists():
+        print(f"  lighting    {lighting.resolve()}  (cache + VDB volumes; open this in the DCC)")
+    if (res.out_dir / "vdb").is_dir():
+        print(f"  volumes     {(res.out_dir / 'vdb').resolve()}")
     return EXIT_OK
 
 
