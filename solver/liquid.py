@@ -36,6 +36,7 @@ import warnings
 import numpy as np
 import warp as wp
 
+from .cloth.device_loops import conditional_nodes
 from .colliders import ColliderSet
 from .neighbors import NeighborList, UniformGrid
 from .spec import SceneSpec
@@ -129,6 +130,18 @@ def _gather_back(count: wp.array(dtype=wp.int32), old_count: wp.array(dtype=wp.i
 
 
 @wp.kernel
+def _begin_speed_max(speed_max: wp.array(dtype=wp.float32)):
+    """Fold the last step's largest speed into the frame's, restart the step's."""
+    speed_max[1] = wp.max(speed_max[1], speed_max[0])
+    speed_max[0] = 0.0
+
+
+@wp.kernel
+def _end_frame_speed_max(speed_max: wp.array(dtype=wp.float32)):
+    speed_max[1] = 0.0
+
+
+@wp.kernel
 def _zero_vec3(a: wp.array(dtype=wp.vec3)):
     a[wp.tid()] = wp.vec3(0.0)
 
@@ -168,7 +181,8 @@ class LiquidSolver:
         if check_interval is None:
             check_interval = 1 if self.device.is_cpu else 4
         self.check_interval = int(max(1, check_interval))
-        """Solver iterations between host convergence reads [count]."""
+        """Solver iterations between host convergence reads in eager CUDA stepping [count]
+        (CPU and recorded graphs never read the device; see `_run_loop`)."""
         self.profiler = None
         """Optional StageProfiler (solver/profiler.py); set by Simulation.set_profiler."""
         d = self.device
@@ -223,13 +237,21 @@ class LiquidSolver:
         """Fluid + boundary neighbour count, int32[C]."""
         self._err = wp.zeros(1, dtype=wp.float32, device=d)
         self._err_max = wp.zeros(1, dtype=wp.float32, device=d)
-        self.residual = wp.zeros(1, dtype=wp.float32, device=d)
-        """Last solver residual (average, fraction of rho0 per step), float32[1]."""
-        self.residual_max = wp.zeros(1, dtype=wp.float32, device=d)
-        """Last solver residual (largest single particle), float32[1]."""
+        self.solve_iterations = wp.zeros(2, dtype=wp.int32, device=d)
+        """Iterations of the last divergence-free [0] and constant-density [1] solve, int32[2]
+        (device; read by `stats()`)."""
+        self.solve_residual = wp.zeros(4, dtype=wp.float32, device=d)
+        """Last residuals of the last solves, float32[4]: divergence average, divergence
+        largest, density average, density largest (fraction of rho0 per step) (device)."""
         self.not_converged = wp.zeros(1, dtype=wp.int32, device=d)
-        """1 while the running solve is above tolerance, int32[1]."""
-        self._vmax = wp.zeros(1, dtype=wp.float32, device=d)
+        """Loop flag of the running solve, int32[1]: 1 while it continues (the
+        `wp.capture_while` condition; set by `dfsph.check_convergence` from the residuals,
+        the iteration count and the min / max iteration caps)."""
+        self._live = wp.zeros(1, dtype=wp.int32, device=d)
+        self.speed_max = wp.zeros(2, dtype=wp.float32, device=d)
+        """Largest particle speed [m/s], float32[2]: [0] of the last step, [1] of the frame so
+        far (before the last step; `end_frame()` reads and resets it)."""
+        self._last_dt = 0.0
 
         # compaction scratch
         self._keep = wp.zeros(C, dtype=wp.int32, device=d)
@@ -291,8 +313,10 @@ class LiquidSolver:
         self._stats = {
             "divergence_iterations": 0, "density_iterations": 0,
             "divergence_error": 0.0, "density_error": 0.0, "max_speed": 0.0,
+            "divergence_error_max": 0.0, "density_error_max": 0.0,
             "cfl_dt": float("inf"), "neighbor_overflow": 0, "steps": 0,
         }
+        self._stats_fresh = True
 
     # ----------------------------------------------------------------------------------
     def _alloc_boundary(self):
@@ -389,18 +413,24 @@ class LiquidSolver:
 
     def _solve(self, F, B, N, dt, kind: str):
         """Warm-started Jacobi loop of the divergence-free ('divergence') or constant-density
-        ('density') solve (BK17 Alg. 2 / 3). Returns (iterations, final average residual)."""
+        ('density') solve (BK17 Alg. 2 / 3), as a device loop: the iteration count, the
+        residuals and the loop flag stay on the device (`solve_iterations`, `solve_residual`,
+        `not_converged`); see `_run_loop` for how the loop is driven."""
         d = self.device
         C = self.capacity
         p = self.params
         if kind == "divergence":
-            kap = self.kappa_v
+            slot, kap = 0, self.kappa_v
             tol, it_min, it_max = p.divergence_tolerance, p.min_divergence_iterations, p.max_divergence_iterations
             scale = dt  # average |D_i| dt: density-ratio change per step
         else:
-            kap = self.kappa
+            slot, kap = 1, self.kappa
             tol, it_min, it_max = p.density_tolerance, p.min_density_iterations, p.max_density_iterations
             scale = 1.0
+        it_cap = max(int(it_max), 1)  # at least one iteration
+        wp.launch(dfsph.begin_solve, dim=1,
+                  inputs=[slot, self.solve_iterations, self.not_converged, self._live, self._err, self._err_max],
+                  device=d)
         # warm start (Bender & Koschier 2017): apply part of last step's pressure first
         if kind == "divergence":
             wp.launch(dfsph.warm_start_divergence, dim=C,
@@ -410,30 +440,55 @@ class LiquidSolver:
             wp.launch(dfsph.warm_start_density, dim=C,
                       inputs=[F, B, N, self.rho0, dt, dfsph.WARM_START_FACTOR, self.drip_age,
                               self.drip_limit_age, kap, self._dk], device=d)
-        wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap], device=d)
-        it = 0
-        residual = 0.0
-        while it < max(it_max, 1):
+        wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._live],
+                  device=d)
+
+        def iteration():
             if kind == "divergence":
                 wp.launch(dfsph.compute_divergence_residual, dim=C,
                           inputs=[F, B, N, self.rho0, dt, self.MIN_DIVERGENCE_NEIGHBORS,
-                                  self.n_neighbors, self._dk, self._err, self._err_max], device=d)
+                                  self.n_neighbors, self._dk, self._err, self._err_max, self.not_converged],
+                          device=d)
             else:
                 wp.launch(dfsph.compute_density_residual, dim=C,
                           inputs=[F, B, N, self.rho0, dt, self.drip_age, self.drip_limit_age,
-                                  self._dk, self._err, self._err_max], device=d)
+                                  self._dk, self._err, self._err_max, self.not_converged], device=d)
             wp.launch(dfsph.check_convergence, dim=1,
                       inputs=[self._err, self._err_max, self.count, float(scale), float(tol),
-                              float(self.MAX_ERROR_FACTOR * tol)],
-                      outputs=[self.residual, self.residual_max, self.not_converged], device=d)
+                              float(self.MAX_ERROR_FACTOR * tol), int(it_min), it_cap, slot,
+                              self.solve_iterations, self.solve_residual, self.not_converged, self._live],
+                      device=d)
             # the increment is applied in every iteration, the last one included (BK17 Alg. 2/3)
-            wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap], device=d)
-            it += 1
-            if it >= it_min and (it % self.check_interval == 0 or it >= it_max):
-                if int(self.not_converged.numpy()[0]) == 0:
+            wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._live],
+                      device=d)
+
+        self._run_loop(iteration, it_cap)
+
+    def _run_loop(self, body, max_passes: int):
+        """`while not_converged[0]: body()` without a host round trip where possible:
+
+        * CPU (eager or recording a graph) and CUDA graphs with conditional nodes (CUDA 12.4+):
+          `wp.capture_while` (on the CPU, eager, it reads the flag in place: no copy, no sync;
+          in a graph it is a conditional node and the device decides);
+        * CUDA recording without conditional nodes: `max_passes` passes; the passes after the
+          stop do nothing (their kernels return at once on the flag), same result;
+        * CUDA eager: passes in groups of `check_interval`, the flag read once per group
+          (the only host read of a solve; extra passes of a group do nothing).
+        """
+        d = self.device
+        if d.is_cpu or conditional_nodes(d):
+            wp.capture_while(self.not_converged, body)
+        elif d.is_capturing:
+            for _ in range(max_passes):
+                body()
+        else:
+            done = 0
+            while done < max_passes:
+                for _ in range(min(self.check_interval, max_passes - done)):
+                    body()
+                done += self.check_interval
+                if done < max_passes and int(self.not_converged.numpy()[0]) == 0:
                     break
-        residual = float(self.residual.numpy()[0])
-        return it, residual
 
     def step(self, dt: float):
         """Advance the liquid by dt [s] (one substep)."""
@@ -461,7 +516,7 @@ class LiquidSolver:
                   device=d)
         mark("sph_density_alpha")
         # 4. divergence-free solve
-        it_div, err_div = self._solve(F, B, N, dt, "divergence")
+        self._solve(F, B, N, dt, "divergence")
         mark("sph_divergence_solve")
         # 5. non-pressure forces
         p = self.params
@@ -476,29 +531,40 @@ class LiquidSolver:
         wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v], device=d)
         mark("sph_non_pressure")
         # 7. constant-density solve
-        it_den, err_den = self._solve(F, B, N, dt, "density")
+        self._solve(F, B, N, dt, "density")
         mark("sph_density_solve")
         # 8. advection
-        self._vmax.zero_()
+        wp.launch(_begin_speed_max, dim=1, inputs=[self.speed_max], device=d)
         mesh_id = self.colliders.mesh.id if self.colliders.mesh is not None else wp.uint64(0)
         wp.launch(dfsph.advect, dim=C,
                   inputs=[self.count, dt, self.x, self.v, self.radius, self.mass, self.drip_age,
                           self.drip_limit_age, self.drip_max_speed, mesh_id,
                           1 if self._use_domain else 0, wp.vec3(*self._domain[0]), wp.vec3(*self._domain[1]),
-                          self.remove_flag, self.killed_mass, self.killed_count, self.x_old, self._vmax],
+                          self.remove_flag, self.killed_mass, self.killed_count, self.x_old, self.speed_max],
                   device=d)
         if self.pore_count > 0:
             wp.launch(copy_pore_force, dim=self.pore_count,
                       inputs=[self.boundary_force, self.collider_boundary_count], outputs=[self.pore_force],
                       device=d)
         mark("sph_advect")
-        # statistics and the CFL warning (one small host read per step)
-        vmax = float(self._vmax.numpy()[0])
+        # statistics stay on the device (iterations, residuals, speeds): `stats()` reads them,
+        # `end_frame()` checks the CFL condition once per frame
+        self._last_dt = dt
+        self._stats["steps"] += 1
+        self._stats_fresh = False
+
+    def end_frame(self):
+        """Once per frame (host read of two floats): warn once when the substep exceeds the
+        CFL estimate cfl_number 2 r0 / v_max of the fastest particle of the frame; then
+        restart the frame's speed maximum."""
+        if self._stats["steps"] == 0:
+            return
+        sm = self.speed_max.numpy()
+        vmax = float(max(sm[0], sm[1]))
+        wp.launch(_end_frame_speed_max, dim=1, inputs=[self.speed_max], device=self.device)
+        p = self.params
         cfl_dt = p.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")
-        s = self._stats
-        s.update(divergence_iterations=it_div, density_iterations=it_den,
-                 divergence_error=err_div, density_error=err_den, max_speed=vmax, cfl_dt=cfl_dt,
-                 steps=s["steps"] + 1)
+        dt = self._last_dt
         if dt > cfl_dt and not self._cfl_warned:
             self._cfl_warned = True
             warnings.warn(
@@ -586,8 +652,19 @@ class LiquidSolver:
         self._boundary_dirty = True
 
     def stats(self) -> dict:
-        """Last step's solver statistics: iterations, average residuals (fraction of rho0),
-        max speed [m/s], CFL dt [s], neighbour overflow (largest uncapped count, 0 = none)."""
+        """Last step's solver statistics: iterations, residuals (fraction of rho0: average
+        `*_error`, largest single particle `*_error_max`), max speed [m/s], CFL dt [s],
+        neighbour overflow (largest uncapped count, 0 = none). Reads the device (synchronises)."""
+        if not self._stats_fresh:
+            it = self.solve_iterations.numpy()
+            res = self.solve_residual.numpy()
+            vmax = float(self.speed_max.numpy()[0])
+            cfl_dt = self.params.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")
+            self._stats.update(divergence_iterations=int(it[0]), density_iterations=int(it[1]),
+                               divergence_error=float(res[0]), divergence_error_max=float(res[1]),
+                               density_error=float(res[2]), density_error_max=float(res[3]),
+                               max_speed=vmax, cfl_dt=cfl_dt)
+            self._stats_fresh = True
         s = dict(self._stats)
         s["neighbor_overflow"] = int(max(self.fluid_neighbors.overflow.numpy()[0],
                                          self.boundary_neighbors.overflow.numpy()[0]))

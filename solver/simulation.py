@@ -126,6 +126,7 @@ class Simulation:
             self.substep()
         self.frame_index += 1
         with wp.ScopedDevice(self.device):
+            self.liquid.end_frame()  # the CFL check, once per frame (one small host read)
             self.health.check(self.frame_index)  # raises SimulationBlowUp (issue 8)
         self.coupler.check_ledger()
 

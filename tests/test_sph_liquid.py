@@ -305,5 +305,11 @@ def test_cfl_warning_once():
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         _run(ls, 0.0, 0.001, 3)
+        steps_only = len(w)
+        for k in range(3):  # the check runs once per frame (no host read inside a step)
+            _run(ls, 0.001 * (3 + k), 0.001, 1)
+            ls.end_frame()
     msgs = [str(x.message) for x in w if issubclass(x.category, RuntimeWarning) and "CFL" in str(x.message)]
+    assert steps_only == 0
     assert len(msgs) == 1
+    assert "v_max = 50" in msgs[0]

@@ -52,8 +52,11 @@ Reaction forces: every velocity change a boundary particle b causes on fluid par
 accumulated, with the opposite sign, into `boundary_force[b]` [N] (atomic adds); for pore
 particles this is the coupling force the cloth receives.
 
-The iteration loops keep their residual on the device (`err_sum`, `residual`,
-`not_converged`), so the host loop can later become `wp.capture_while`.
+The iteration loops live on the device: `begin_solve` and `check_convergence` keep the
+iteration count, the residuals and the loop flag in device arrays, and the residual /
+apply kernels do nothing once the flag is down, so the loop is `wp.capture_while` in a graph
+(or a fixed number of passes) with the same result as a host loop that checks every
+iteration.
 """
 
 from __future__ import annotations
@@ -69,7 +72,8 @@ WARM_START_FACTOR = 0.5
 
 __all__ = ["WARM_START_FACTOR", "FluidView", "BoundaryView", "NeighborView", "compute_support",
            "compute_density_alpha", "compute_divergence_residual", "compute_density_residual",
-           "apply_pressure", "warm_start_divergence", "warm_start_density", "check_convergence", "compute_normals",
+           "apply_pressure", "warm_start_divergence", "warm_start_density", "begin_solve",
+           "check_convergence", "compute_normals",
            "compute_non_pressure_accel", "predict_velocity", "advect"]
 
 
@@ -184,13 +188,15 @@ def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, 
                                 n_neighbors: wp.array(dtype=wp.int32),
                                 dk: wp.array(dtype=wp.float32),
                                 err_sum: wp.array(dtype=wp.float32),
-                                err_max: wp.array(dtype=wp.float32)):
+                                err_max: wp.array(dtype=wp.float32),
+                                active: wp.array(dtype=wp.int32)):
     """Divergence-free solve, one Jacobi step (BK17 Alg. 2, SPlisHSPlasH
     `divergenceSolveIteration`): dk_i = max(D_i, 0) alpha_i / dt. Only compression is
     corrected; particles with fewer than `min_neighbors` fluid + boundary neighbours
-    (free surface) get no correction. err_sum += max(D_i, 0) [1/s]."""
+    (free surface) get no correction. err_sum += max(D_i, 0) [1/s].
+    Does nothing when active[0] == 0 (the solve has stopped: see `check_convergence`)."""
     i = wp.tid()
-    if i >= F.count[0]:
+    if i >= F.count[0] or active[0] == 0:
         return
     a = F.alpha[i]
     if n_neighbors[i] < min_neighbors or a <= 0.0:
@@ -220,13 +226,14 @@ def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho
                              drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
                              dk: wp.array(dtype=wp.float32),
                              err_sum: wp.array(dtype=wp.float32),
-                             err_max: wp.array(dtype=wp.float32)):
+                             err_max: wp.array(dtype=wp.float32),
+                             active: wp.array(dtype=wp.int32)):
     """Constant-density solve, one Jacobi step (BK17 Alg. 3, SPlisHSPlasH
     `pressureSolveIteration` with `densityAdv = max(densityAdv, 1)`):
     dk_i = (max(rho*_i, 1) - 1) alpha_i / dt^2. Only compression is corrected.
-    err_sum += max(rho*_i - 1, 0) [-]."""
+    err_sum += max(rho*_i - 1, 0) [-]. Does nothing when active[0] == 0."""
     i = wp.tid()
-    if i >= F.count[0]:
+    if i >= F.count[0] or active[0] == 0:
         return
     a = F.alpha[i]
     if a <= 0.0:
@@ -278,11 +285,13 @@ def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: flo
 
 @wp.kernel
 def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
-                   dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32)):
+                   dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
+                   live: wp.array(dtype=wp.int32)):
     """v_i -= dt [sum_j V_j (dk_i + dk_j) grad W_ij + sum_b V_b dk_i grad W_ib]; kappa += dk;
-    boundary reaction F_b += m_i dk_i V_b grad W_ib (the negated force on i)."""
+    boundary reaction F_b += m_i dk_i V_b grad W_ib (the negated force on i).
+    Does nothing when live[0] == 0 (an iteration after the solve stopped)."""
     i = wp.tid()
-    if i >= F.count[0]:
+    if i >= F.count[0] or live[0] == 0:
         return
     ki = dk[i]
     xi = F.x[i]
@@ -307,21 +316,47 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
 
 
 @wp.kernel
+def begin_solve(slot: int, iterations: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
+                live: wp.array(dtype=wp.int32), err_sum: wp.array(dtype=wp.float32),
+                err_max: wp.array(dtype=wp.float32)):
+    """Start of a solve loop: iterations[slot] = 0, active = live = 1 (a solve runs at least
+    one iteration), error sums cleared."""
+    iterations[slot] = 0
+    active[0] = 1
+    live[0] = 1
+    err_sum[0] = 0.0
+    err_max[0] = 0.0
+
+
+@wp.kernel
 def check_convergence(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
                       count: wp.array(dtype=wp.int32), scale: float, tol: float, max_tol: float,
-                      residual: wp.array(dtype=wp.float32), residual_max: wp.array(dtype=wp.float32),
-                      not_converged: wp.array(dtype=wp.int32)):
-    """residual = scale * err_sum / count (average), residual_max = scale * err_max;
-    not_converged = residual > tol or residual_max > max_tol; err_sum = err_max = 0."""
+                      it_min: int, it_max: int, slot: int,
+                      iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
+                      active: wp.array(dtype=wp.int32), live: wp.array(dtype=wp.int32)):
+    """The loop condition of a solve, on the device (one thread).
+
+    live = active (this iteration's pressure increment is applied iff it was computed);
+    when active: residual[2 slot] = scale * err_sum / count (average),
+    residual[2 slot + 1] = scale * err_max (largest), iterations[slot] += 1 and
+    active = (it < it_max) and (it < it_min or residual > tol or residual_max > max_tol);
+    err_sum = err_max = 0. `active` is the `wp.capture_while` condition; with a fixed number
+    of passes the residual / apply kernels of the passes after the stop do nothing."""
+    a = active[0]
+    live[0] = a
+    if a == 0:
+        return
     n = wp.max(count[0], 1)
     r = scale * err_sum[0] / float(n)
     rm = scale * err_max[0]
-    residual[0] = r
-    residual_max[0] = rm
-    if r > tol or rm > max_tol:
-        not_converged[0] = 1
-    else:
-        not_converged[0] = 0
+    residual[2 * slot] = r
+    residual[2 * slot + 1] = rm
+    it = iterations[slot] + 1
+    iterations[slot] = it
+    cont = int(0)
+    if it < it_max and (it < it_min or r > tol or rm > max_tol):
+        cont = 1
+    active[0] = cont
     err_sum[0] = 0.0
     err_max[0] = 0.0
 
