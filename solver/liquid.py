@@ -384,8 +384,8 @@ class LiquidSolver:
         B.h = self.h0
         N = dfsph.NeighborView()
         fn, bn = self.fluid_neighbors, self.boundary_neighbors
-        N.f_count, N.f_list, N.f_max = fn.count, fn.list, fn.max_neighbors
-        N.b_count, N.b_list, N.b_max = bn.count, bn.list, bn.max_neighbors
+        N.f_count, N.f_list, N.f_stride = fn.count, fn.list, fn.stride
+        N.b_count, N.b_list, N.b_stride = bn.count, bn.list, bn.stride
         return F, B, N
 
     def _update_boundary(self):

@@ -12,7 +12,8 @@ get the sentinel key (the table size) and sort to the end, so building never nee
 round trip (the sort always runs over the full capacity).
 
 `build_neighbor_list` writes explicit neighbour lists (at most `max_neighbors` per particle),
-used by every DFSPH kernel of one step. Pairs use the symmetric support
+used by every DFSPH kernel of one step, column-major (`list[k * capacity + i]`) so the
+reads of a warp of consecutive particles are coalesced. Pairs use the symmetric support
 h_ij = (h_i + h_j) / 2 (Adams et al. 2007) and are neighbours when |x_i - x_j| < h_ij.
 """
 
@@ -163,13 +164,15 @@ def build_neighbor_list(
     ph: wp.array(dtype=wp.float32),
     exclude_self: int,
     max_neighbors: int,
+    stride: int,
     out_count: wp.array(dtype=wp.int32),
     out_list: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
     """For each query point i < qcount[0]: the grid points j with |x_i - x_j| < (h_i + h_j) / 2.
 
-    Writes out_count[i] (capped at max_neighbors) and out_list[i * max_neighbors + k];
+    Writes out_count[i] (capped at max_neighbors) and out_list[k * stride + i] (k-th
+    neighbour of i; column-major so that threads i, i+1, ... touch consecutive words);
     overflow[0] receives the largest uncapped count seen (atomic max)."""
     i = wp.tid()
     if i >= qcount[0]:
@@ -178,7 +181,6 @@ def build_neighbor_list(
     hi = qh[i]
     c = grid_cell(xi, grid.inv_cell_size)
     n = int(0)
-    base = i * max_neighbors
     for dz in range(-1, 2):
         for dy in range(-1, 2):
             for dx in range(-1, 2):
@@ -195,7 +197,7 @@ def build_neighbor_list(
                     hij = 0.5 * (hi + ph[j])
                     if wp.length_sq(xi - xj) < hij * hij:
                         if n < max_neighbors:
-                            out_list[base + n] = j
+                            out_list[n * stride + i] = j
                         n += 1
     if n > max_neighbors:
         wp.atomic_max(overflow, 0, n)
@@ -212,8 +214,12 @@ class NeighborList:
         """Cap per query point [count]."""
         self.count = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
         """Neighbours of each query point, int32[capacity]."""
+        self.stride = self.capacity
+        """Distance between consecutive neighbours of one query point in `list` [count]."""
         self.list = wp.zeros(self.capacity * self.max_neighbors, dtype=wp.int32, device=self.device)
-        """Neighbour indices, int32[capacity * max_neighbors] (row i at i * max_neighbors)."""
+        """Neighbour indices, int32[max_neighbors * capacity]: the k-th neighbour of query
+        point i is list[k * stride + i] (column-major: a warp of threads i..i+31 reads one
+        contiguous segment per k)."""
         self.overflow = wp.zeros(1, dtype=wp.int32, device=self.device)
         """Largest uncapped neighbour count seen when a row overflowed (0 = none), int32[1]."""
 
@@ -221,5 +227,5 @@ class NeighborList:
         """Fill the lists: query points (qx, qh, qcount) against the grid's points (px, ph)."""
         wp.launch(build_neighbor_list, dim=self.capacity,
                   inputs=[qx, qh, qcount, grid.view, px, ph, 1 if exclude_self else 0,
-                          self.max_neighbors],
+                          self.max_neighbors, self.stride],
                   outputs=[self.count, self.list, self.overflow], device=self.device)

@@ -22,7 +22,7 @@ def _brute(x, h, qx, qh, exclude_self):
 
 def _lists(nl, n):
     cnt = nl.count.numpy()[:n]
-    lst = nl.list.numpy().reshape(-1, nl.max_neighbors)
+    lst = nl.list.numpy().reshape(nl.max_neighbors, nl.stride).T  # column-major: [k * stride + i]
     return [set(lst[i, :cnt[i]].tolist()) for i in range(n)]
 
 

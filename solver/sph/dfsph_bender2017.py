@@ -107,12 +107,15 @@ class BoundaryView:
 
 @wp.struct
 class NeighborView:
+    """Fluid-fluid (f) and fluid-boundary (b) lists of solver/neighbors.py: the k-th
+    neighbour of particle i is list[k * stride + i] (column-major: coalesced across threads)."""
+
     f_count: wp.array(dtype=wp.int32)
     f_list: wp.array(dtype=wp.int32)
-    f_max: int
+    f_stride: int
     b_count: wp.array(dtype=wp.int32)
     b_list: wp.array(dtype=wp.int32)
-    b_max: int
+    b_stride: int
 
 
 @wp.kernel
@@ -139,7 +142,7 @@ def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
     sq_sum = float(0.0)
     nf = N.f_count[i]
     for k in range(nf):
-        j = N.f_list[i * N.f_max + k]
+        j = N.f_list[k * N.f_stride + i]
         d = xi - F.x[j]
         hij = 0.5 * (hi + F.h[j])
         Vj = F.mass[j] / rho0
@@ -149,7 +152,7 @@ def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
         sq_sum += Vi * Vj * wp.dot(g, g)
     nb = N.b_count[i]
     for k in range(nb):
-        b = N.b_list[i * N.b_max + k]
+        b = N.b_list[k * N.b_stride + i]
         d = xi - B.x[b]
         hib = 0.5 * (hi + B.h)
         Vb = B.volume[b]
@@ -172,11 +175,11 @@ def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
     hi = F.h[i]
     s = float(0.0)
     for k in range(N.f_count[i]):
-        j = N.f_list[i * N.f_max + k]
+        j = N.f_list[k * N.f_stride + i]
         hij = 0.5 * (hi + F.h[j])
         s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - F.x[j], hij))
     for k in range(N.b_count[i]):
-        b = N.b_list[i * N.b_max + k]
+        b = N.b_list[k * N.b_stride + i]
         hib = 0.5 * (hi + B.h)
         s += B.volume[b] * wp.dot(vi - B.v[b], cubic_grad_w(xi - B.x[b], hib))
     return s
@@ -298,7 +301,7 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
     hi = F.h[i]
     dv = wp.vec3(0.0)
     for k in range(N.f_count[i]):
-        j = N.f_list[i * N.f_max + k]
+        j = N.f_list[k * N.f_stride + i]
         kj = dk[j]
         if ki != 0.0 or kj != 0.0:
             hij = 0.5 * (hi + F.h[j])
@@ -306,7 +309,7 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
     if ki != 0.0:
         mi = F.mass[i]
         for k in range(N.b_count[i]):
-            b = N.b_list[i * N.b_max + k]
+            b = N.b_list[k * N.b_stride + i]
             hib = 0.5 * (hi + B.h)
             g = B.volume[b] * ki * cubic_grad_w(xi - B.x[b], hib)
             dv -= g
@@ -371,7 +374,7 @@ def compute_normals(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec
     hi = F.h[i]
     n = wp.vec3(0.0)
     for k in range(N.f_count[i]):
-        j = N.f_list[i * N.f_max + k]
+        j = N.f_list[k * N.f_stride + i]
         hij = 0.5 * (hi + F.h[j])
         n += (F.mass[j] / F.density[j]) * cubic_grad_w(xi - F.x[j], hij)
     normal[i] = hi * n
@@ -396,7 +399,7 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
     a = gravity
     visc = wp.vec3(0.0)
     for k in range(N.f_count[i]):
-        j = N.f_list[i * N.f_max + k]
+        j = N.f_list[k * N.f_stride + i]
         d = xi - F.x[j]
         r = wp.length(d)
         hij = 0.5 * (hi + F.h[j])
@@ -412,7 +415,7 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
     a += (xsph / dt) * visc
     if beta != 0.0 or xsph != 0.0:
         for k in range(N.b_count[i]):
-            b = N.b_list[i * N.b_max + k]
+            b = N.b_list[k * N.b_stride + i]
             d = xi - B.x[b]
             r = wp.length(d)
             hib = 0.5 * (hi + B.h)
