@@ -491,7 +491,38 @@ class LiquidSolver:
                     break
 
     def step(self, dt: float):
-        """Advance the liquid by dt [s] (one substep)."""
+        """Advance the liquid by dt [s] (one substep).
+
+        No host read, no allocation, and the same launches whatever the solves do (their
+        loops run on the device: `_run_loop`), so the step can be recorded in a graph:
+        `capture_step` / `replay_step` (tests/test_sph_nosync.py). Host-side flags that
+        change what is launched: `_boundary_dirty` (set by `update_colliders` of animated
+        colliders and by pore particles every step) and the static parameters."""
+        self._launch_step(float(dt))
+        self._after_step(float(dt))
+
+    def capture_step(self, dt: float):
+        """Record the device work of `step(dt)` into a graph (not run) and return it
+        (`wp.Graph`). dt is baked in; the graph stays valid while the arrays are not re-bound
+        (`set_pore_particles`) and the boundary's dirty state is what it was when recorded
+        (record after `update_colliders`, as in the substep). Raises what the capture raises."""
+        with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+            self._launch_step(float(dt))
+        return cap.graph
+
+    def replay_step(self, graph, dt: float):
+        """`step(dt)` from a graph of `capture_step(dt)` (one graph launch)."""
+        wp.capture_launch(graph)
+        self._after_step(float(dt))
+
+    def _after_step(self, dt: float):
+        # statistics stay on the device (iterations, residuals, speeds): `stats()` reads them,
+        # `end_frame()` checks the CFL condition once per frame
+        self._last_dt = dt
+        self._stats["steps"] += 1
+        self._stats_fresh = False
+
+    def _launch_step(self, dt: float):
         d = self.device
         C = self.capacity
         dt = float(dt)
@@ -547,11 +578,6 @@ class LiquidSolver:
                       inputs=[self.boundary_force, self.collider_boundary_count], outputs=[self.pore_force],
                       device=d)
         mark("sph_advect")
-        # statistics stay on the device (iterations, residuals, speeds): `stats()` reads them,
-        # `end_frame()` checks the CFL condition once per frame
-        self._last_dt = dt
-        self._stats["steps"] += 1
-        self._stats_fresh = False
 
     def end_frame(self):
         """Once per frame (host read of two floats): warn once when the substep exceeds the

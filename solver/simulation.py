@@ -45,6 +45,8 @@ class Simulation:
         """Replay capturable stages (the cloth substep) from CUDA graphs on the GPU."""
         self.cloth_graph_ok = True
         self._cloth_graph = None
+        self.liquid_graph_ok = True
+        self._liquid_graph = None
         with wp.ScopedDevice(self.device):
             self.liquid = LiquidSolver(scene, self.device)
             self.cloth = ClothSolver(scene, self.device)
@@ -75,7 +77,7 @@ class Simulation:
             mark("control")
             self.coupler.update_pore_particles()
             mark("coupling_pores")
-            self.liquid.step(dt)  # marks its own stages (neighbour search, DFSPH solves, ...)
+            self._liquid_step(dt)  # marks its own stages when profiled (eager then)
             self.coupler.liquid_cloth_ccd(dt)
             mark("liquid_cloth_ccd")
             self.coupler.liquid_to_cloth_forces()
@@ -116,6 +118,38 @@ class Simulation:
             return
         wp.capture_launch(self._cloth_graph)
 
+    def _liquid_step(self, dt: float):
+        """liquid.step(dt), replayed from a CUDA graph on the GPU.
+
+        The liquid step has no host round trip (solver/liquid.py, tests/test_sph_nosync.py):
+        both DFSPH loops are `wp.capture_while` conditional nodes, so on CUDA (drivers with
+        conditional graph nodes, CUDA 12.4+) it is recorded once, after one eager step that
+        loads its kernels and clears the boundary's first build, and replayed with one graph
+        launch (~30 launches + 3 per solver iteration, and the host reads of the eager
+        loops, become one). `emit_sources` stays outside (host-scheduled), as do
+        `update_colliders` and `compact`. dt is baked in. Eager instead: `use_graphs` off, the
+        CPU, no conditional nodes (a graph would unroll every solve to its iteration cap),
+        a profiler attached (per-stage timing marks), or a failed capture (once, with a
+        warning)."""
+        liq = self.liquid
+        if not (self.use_graphs and self.device.is_cuda and self.liquid_graph_ok and self.profiler is None):
+            liq.step(dt)
+            return
+        if self._liquid_graph is None:
+            liq.step(dt)  # eager: loads modules, builds the static boundary once
+            if not wp.is_conditional_graph_supported():
+                self.liquid_graph_ok = False
+                return
+            try:
+                self._liquid_graph = liq.capture_step(dt)
+            except Exception as e:  # pragma: no cover - depends on the driver
+                import warnings
+
+                warnings.warn(f"liquid: CUDA graph capture failed ({e}); stepping eagerly", RuntimeWarning)
+                self.liquid_graph_ok = False
+            return
+        liq.replay_step(self._liquid_graph, dt)
+
     def set_profiler(self, profiler):
         """Attach a StageProfiler (solver/profiler.py) to time every stage; None detaches."""
         self.profiler = profiler
@@ -149,6 +183,7 @@ class Simulation:
 
     def load_state_dict(self, d: dict):
         self._cloth_graph = None  # arrays may be re-bound: record the graph again
+        self._liquid_graph = None
         self.time = float(d["time"])
         self.frame_index = int(d["frame_index"])
         for prefix, part in (("liquid.", self.liquid), ("cloth.", self.cloth), ("coupler.", self.coupler)):

@@ -99,22 +99,19 @@ def test_recorded_step_replays_bitwise_like_eager_launches(device):
     eager, graph = _ball_on_floor(device), _ball_on_floor(device)
     eager.step(DT)
     graph.step(DT)  # same start, kernels loaded
-    with wp.ScopedCapture(device=device) as cap:
-        graph.step(DT)  # recorded once, not run
+    g = graph.capture_step(DT)  # recorded once, not run
     its_e, its_g = [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for _ in range(40):
             eager.step(DT)
-            wp.capture_launch(cap.graph)
+            graph.replay_step(g, DT)
             for ls, its in ((eager, its_e), (graph, its_g)):
-                ls._stats["steps"] += ls is graph  # the replay bypasses the host-side counter
-                ls._stats_fresh = False
                 s = ls.stats()
                 its.append((s["divergence_iterations"], s["density_iterations"], s["divergence_error"],
                             s["density_error"], s["density_error_max"], s["max_speed"]))
                 ls.compact()
-    assert its_e == its_g
+    assert its_e == its_g and eager.stats()["steps"] == graph.stats()["steps"] == 41
     assert len({i[:2] for i in its_e}) > 1  # the loops' trip counts changed from step to step
     for name in ("x", "v", "density", "kappa", "kappa_v", "x_old", "ids", "boundary_force"):
         assert np.array_equal(getattr(eager, name).numpy(), getattr(graph, name).numpy()), name
