@@ -189,6 +189,43 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=())
     return out
 
 
+def determinism_check(path: Path, frames: int, device: str, overrides=()) -> dict:
+    """Run a scene twice on one device; report the largest run-to-run position difference.
+
+    On the CPU runs are bitwise identical (tests/test_reliability_runtime.py); on the GPU
+    float atomics (listed in docs/reliability.md) sum in a different order each run.
+    """
+    from wick.solver.simulation import Simulation
+
+    from .config import load_config
+    from .scene_builder import build_scene
+
+    cfg = load_config(path, list(overrides))
+    runs = []
+    for _ in range(2):
+        sim = Simulation(build_scene(cfg), device)
+        sim.prime()
+        per_frame = []
+        for _f in range(frames):
+            sim.step_frame()
+            st = sim.frame_state()
+            per_frame.append(st)
+        runs.append(per_frame)
+    out = {"scene": str(path), "frames": frames, "device": str(device), "max_abs_dx_liquid_m": [],
+           "max_abs_dx_cloth_m": [], "particle_count_equal": []}
+    for a, b in zip(*runs):
+        n = min(len(a["liquid_x"]), len(b["liquid_x"]))
+        out["particle_count_equal"].append(len(a["liquid_x"]) == len(b["liquid_x"]))
+        if n:
+            ia, ib = np.argsort(a["liquid_ids"][:n]), np.argsort(b["liquid_ids"][:n])
+            out["max_abs_dx_liquid_m"].append(float(np.abs(a["liquid_x"][ia] - b["liquid_x"][ib]).max()))
+        else:
+            out["max_abs_dx_liquid_m"].append(0.0)
+        dc = [float(np.abs(a[k] - b[k]).max()) for k in a if k.startswith("cloth_") and k.endswith("_points")]
+        out["max_abs_dx_cloth_m"].append(max(dc) if dc else 0.0)
+    return out
+
+
 def scaling_config(millions: float, tmp: Path) -> Path:
     """A liquid-only block of ~millions*1e6 particles in a tank (dam break)."""
     n = int(round((millions * 1e6) ** (1 / 3)))
@@ -235,7 +272,7 @@ def _cmd_bench(args) -> int:
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
     results = []
-    for name in args.scenes:
+    for name in ([] if args.determinism else args.scenes):
         res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides)
         _print(res)
         results.append(res)
@@ -245,6 +282,14 @@ def _cmd_bench(args) -> int:
                 res = bench_scene(scaling_config(m, Path(td)), args.frames, args.warmup, device)
                 _print(res)
                 results.append(res)
+    if args.determinism:
+        for name in args.scenes or ["demo"]:
+            det = determinism_check(_scene_path(name), args.determinism, device, args.overrides)
+            print(f"\n== determinism {det['scene']} on {device}: max |dx| liquid per frame "
+                  + " ".join(f"{v:.2e}" for v in det["max_abs_dx_liquid_m"])
+                  + "; cloth " + " ".join(f"{v:.2e}" for v in det["max_abs_dx_cloth_m"])
+                  + f"; equal counts {all(det['particle_count_equal'])}")
+            results.append({"determinism": det})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
@@ -258,5 +303,7 @@ def register(subparsers):
     p.add_argument("--device", default=None, help="warp device (default cuda:0 if present)")
     p.add_argument("--scaling", default="", help="liquid-only sizes in millions of particles, e.g. 0.5,1,2,4")
     p.add_argument("--json", default=None, help="write all results as JSON")
+    p.add_argument("--determinism", type=int, default=0, metavar="FRAMES",
+                   help="instead of timing: run each scene twice for FRAMES frames and report run-to-run differences")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=_cmd_bench)
