@@ -109,7 +109,7 @@ def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: 
             "pairs_per_s": 2.0 * pairs / dt}
 
 
-def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=()) -> dict:
+def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(), graphs: bool = True) -> dict:
     import warp as wp
 
     from wick.solver.profiler import StageProfiler
@@ -123,6 +123,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=())
     dev = wp.get_device(device)
     t_build = time.perf_counter()
     sim = Simulation(scene, device)
+    sim.use_graphs = graphs
     sim.prime()
     build_s = time.perf_counter() - t_build
     # warm-up (kernel compilation, first frames)
@@ -170,7 +171,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=())
         "scene": str(path), "card": dev.name if dev.is_cuda else "cpu", "device": str(dev), "commit": _commit(),
         "particles": int(n), "cloth_nodes": int(sim.cloth.x.shape[0]) if getattr(sim.cloth, "x", None) is not None else 0,
         "pore_particles": int(getattr(sim.coupler, "pore_count", 0) or 0),
-        "substeps": sub, "frames_timed": frames, "warmup_frames": warmup, "build_s": build_s,
+        "cuda_graphs": bool(graphs and dev.is_cuda), "substeps": sub, "frames_timed": frames, "warmup_frames": warmup, "build_s": build_s,
         "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
         "ms_per_substep_median": med / sub,
         "stage_ms_per_frame": stage_ms,
@@ -246,7 +247,8 @@ colliders:
 
 
 def _print(res: dict):
-    print(f"\n== {res['scene']}  on {res['card']}  (commit {res['commit']})")
+    print(f"\n== {res['scene']}  on {res['card']}  (commit {res['commit']}, "
+          f"{'CUDA graphs' if res.get('cuda_graphs') else 'eager'})")
     print(f"  particles {res['particles']}, cloth nodes {res['cloth_nodes']}, pores {res['pore_particles']}, "
           f"substeps {res['substeps']}")
     print(f"  ms/frame median {res['ms_per_frame_median']:.2f} (p10 {res['ms_per_frame_p10']:.2f}, "
@@ -273,9 +275,14 @@ def _cmd_bench(args) -> int:
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
     results = []
     for name in ([] if args.determinism else args.scenes):
-        res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides)
+        res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides, not args.eager)
         _print(res)
         results.append(res)
+        if args.compare_eager and not args.eager:
+            res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides, False)
+            print("  (same scene, eager launches, no CUDA graphs)")
+            _print(res)
+            results.append(res)
     if args.scaling:
         with tempfile.TemporaryDirectory() as td:
             for m in [float(s) for s in args.scaling.split(",")]:
@@ -303,6 +310,8 @@ def register(subparsers):
     p.add_argument("--device", default=None, help="warp device (default cuda:0 if present)")
     p.add_argument("--scaling", default="", help="liquid-only sizes in millions of particles, e.g. 0.5,1,2,4")
     p.add_argument("--json", default=None, help="write all results as JSON")
+    p.add_argument("--eager", action="store_true", help="no CUDA graphs")
+    p.add_argument("--compare-eager", action="store_true", help="also time each scene without CUDA graphs")
     p.add_argument("--determinism", type=int, default=0, metavar="FRAMES",
                    help="instead of timing: run each scene twice for FRAMES frames and report run-to-run differences")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
