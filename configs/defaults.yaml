@@ -43,6 +43,11 @@ porous:                         # seed constants
   s_max: 1.18
   cone_angle_deg: 80.0
   eta_d: 0.01
+coupling:                       # two-way liquid-cloth coupling (docs/wet_cloth.md)
+  added_mass: true              # cloth nodes move with the liquid attached to them
+  tangential: 1.0               # 1 = attached liquid follows the cloth in every direction
+  attach_depth: 2.0             # x particle_radius: fully attached liquid layer
+  ccd_impulse: true             # CCD-stopped particles push the cloth
 cloth_adhesion:                 # wet cohesion (docs/wet_cohesion.md)
   enabled: true
   max_pressure: 50.0            # Pa, soaked cloth

@@ -225,8 +225,9 @@ ColliderCfg = Annotated[
 
 class MaterialCfg(_Model):
     areal_density: float = Field(0.2, gt=0, le=100, description="Solid mass per area [kg/m^2].")
-    stretch_stiffness: float = Field(1.0e4, gt=0, description="Strain-constraint weight [N/m].")
-    shear_stiffness: float = Field(1.0e3, ge=0, description="Shear weight [N/m].")
+    stretch_stiffness: float = Field(1.0e3, gt=0, description="In-plane stiffness beyond the rest length [N/m] "
+                                     "(tension = k (stretch - 1); woven cotton ~1e3-1e5).")
+    shear_stiffness: float = Field(1.0e2, ge=0, description="Shear weight [N/m].")
     bend_stiffness: float = Field(1.0e-3, ge=0, description="Bending weight [N m].")
     damping: float = Field(0.01, ge=0, le=100, description="Velocity damping [1/s].")
     thickness: float = Field(0.002, gt=0, le=0.5, description="Collision thickness [m].")
@@ -309,6 +310,19 @@ class PorousSection(_Model):
     drip_max_speed: float = Field(2.0, gt=0, description="Speed cap of new drips [m/s].")
 
 
+class CouplingSection(_Model):
+    """Two-way liquid-cloth coupling (docs/wet_cloth.md): added-mass stabilisation."""
+
+    added_mass: bool = Field(True, description="Added-mass stabilisation: cloth nodes move with the liquid "
+                             "attached to them (needed for light cloth under heavy liquid).")
+    tangential: float = Field(1.0, ge=0, le=1, description="Part of the attached liquid that also follows the "
+                              "cloth's tangential motion [-] (1 = no-slip, 0 = along the normal only).")
+    attach_depth: float = Field(2.0, gt=0, le=4, description="Liquid within attach_depth x particle_radius of "
+                                "the cloth is fully attached [-] (fades to 0 at 4).")
+    ccd_impulse: bool = Field(True, description="Momentum of particles stopped by the liquid-cloth CCD goes to "
+                              "the cloth.")
+
+
 class ClothAdhesionSection(_Model):
     """Wet cohesion (docs/wet_cohesion.md): soaked cloth sticks to cloth and colliders."""
 
@@ -381,6 +395,7 @@ class ShotConfig(_Model):
     cloth_solver: ClothSolverSection = Field(default_factory=ClothSolverSection)
     collision: CollisionSection = Field(default_factory=CollisionSection)
     porous: PorousSection = Field(default_factory=PorousSection)
+    coupling: CouplingSection = Field(default_factory=CouplingSection)
     cloth_adhesion: ClothAdhesionSection = Field(default_factory=ClothAdhesionSection)
     output: OutputSection = Field(default_factory=OutputSection)
 

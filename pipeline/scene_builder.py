@@ -160,6 +160,8 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
                               cone_angle_deg=P.cone_angle_deg, eta_d=P.eta_d, epsilon=P.epsilon,
                               diffusion_substeps=P.diffusion_substeps, drip_limit_frames=P.drip_limit_frames,
                               drip_max_speed=P.drip_max_speed),
+        coupling=S.CouplingParams(added_mass=cfg.coupling.added_mass, tangential=cfg.coupling.tangential,
+                                  attach_depth=cfg.coupling.attach_depth, ccd_impulse=cfg.coupling.ccd_impulse),
         adhesion=S.AdhesionParams(enabled=A.enabled, max_pressure=A.max_pressure, contact_distance=A.contact_distance,
                                   release_distance=A.release_distance, saturation_threshold=A.saturation_threshold,
                                   cloth_cloth=A.cloth_cloth, cloth_collider=A.cloth_collider,

@@ -163,9 +163,11 @@ class ColliderSpec:
 class ClothMaterial:
     areal_density: float = 0.2
     """Solid mass per area [kg/m^2]."""
-    stretch_stiffness: float = 1.0e4
-    """PD strain-constraint weight per rest area [N/m]."""
-    shear_stiffness: float = 1.0e3
+    stretch_stiffness: float = 1.0e3
+    """In-plane (membrane) stiffness [N/m]: tension = stretch_stiffness x (stretch - 1) beyond the
+    rest length (PD strain constraint, weight x rest area); woven cotton/linen ~1e3-1e5 N/m. The
+    fabric is slack in compression down to compress_limit and never longer than stretch_limit."""
+    shear_stiffness: float = 1.0e2
     """Weight of the shear part of the strain constraint [N/m] (used where the model separates it)."""
     bend_stiffness: float = 1.0e-3
     """PD bending-constraint weight [N m]."""
@@ -246,6 +248,10 @@ class CouplingParams:
     """Added-mass stabilisation: each cloth node moves with the free liquid attached to it
     (PD inertia = node mass + attached liquid, forces unchanged; the attached liquid shares the
     node's velocity change). Off = the plain partitioned coupling, unstable for light cloth."""
+    tangential: float = 1.0
+    """tau in [0, 1]: the part of the attached liquid that also follows the cloth's tangential
+    motion (1: liquid in contact moves with the cloth in every direction, no-slip; 0: along the
+    cloth normal only, free slip) [-]."""
     attach_depth: float = 2.0
     """Liquid within attach_depth x r0 of the cloth's pore particles is fully attached; the
     attachment fades to zero at the edge of the kernel support (4 r0) [-]."""

@@ -34,7 +34,7 @@ def test_demo_shot_end_to_end_cpu(tmp_path):
     assert stage.GetFramesPerSecond() == 24 and stage.GetTimeCodesPerSecond() == 24
     assert stage.GetDefaultPrim().GetPath() == "/World"
     pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Liquid"))
-    first = np.asarray(pts.GetPointsAttr().Get(1001))
+    first = np.asarray(pts.GetPointsAttr().Get(1010))  # the ball appears at t = 0.25 s (frame 1007)
     last = np.asarray(pts.GetPointsAttr().Get(1048))
     assert len(last) == n_summary
     assert len(first) > 0 and not np.array_equal(first[: len(last)], last[: len(first)])  # animated
@@ -46,6 +46,7 @@ def test_demo_shot_end_to_end_cpu(tmp_path):
     wet = np.asarray(cloth.GetPrimvarsAPI().GetPrimvar("wetness").Get(1048)) if hasattr(cloth, "GetPrimvarsAPI") \
         else np.asarray(UsdGeom.PrimvarsAPI(cloth.GetPrim()).GetPrimvar("wetness").Get(1048))
     assert wet.max() > 0.0  # the demo shows absorption
+    _demo_acceptance(out)
     # the ledger balances every frame
     import csv
 
@@ -54,3 +55,38 @@ def test_demo_shot_end_to_end_cpu(tmp_path):
     for row in rows:
         err_key = "rel_error" if "rel_error" in row else "error"
         assert abs(float(row[err_key])) <= 1e-5
+
+
+def _demo_acceptance(out):
+    """Issue 4 acceptance on the demo's frame states: the 54 g hammock catches the 2.1 kg ball
+    without the coupling blowing up, soaks it up, the wet patch spreads and drips fall."""
+    import yaml
+
+    states = sorted((out / "states").glob("demo.*.npz"))
+    assert len(states) == 48
+    frames = [dict(np.load(p)) for p in states]
+    lim = yaml.safe_load(open(out / "resolved_config.yaml"))["cloths"][0]["material"]["stretch_limit"]
+    born = next(i for i, z in enumerate(frames) if len(z["liquid_x"]))
+    top0 = float(frames[born]["liquid_x"][:, 1].max())
+    p0 = frames[0]["cloth_hammock_points"]
+    g = p0.reshape(25, 25, 3)
+
+    def edges(q):
+        q = q.reshape(25, 25, 3)
+        return np.concatenate([np.linalg.norm(q[1:] - q[:-1], axis=2).ravel(),
+                               np.linalg.norm(q[:, 1:] - q[:, :-1], axis=2).ravel()])
+
+    l0 = edges(g)
+    ymax = max(float(z["liquid_x"][:, 1].max()) for z in frames[born:] if len(z["liquid_x"]))
+    assert ymax <= top0 + 0.05, (ymax, top0)  # no spray above the ball
+    stretch = max(float((edges(z["cloth_hammock_points"]) / l0).max()) for z in frames)
+    assert stretch <= 1.15 * lim, stretch
+    last = frames[-1]
+    injected = float(last["ledger_injected"])
+    assert float(last["ledger_killed"]) < 0.05 * injected  # caught, not sprayed out of the domain
+    assert float(last["ledger_absorbed"]) > 0.25 * injected  # soaked up
+    wet = [int((z["cloth_hammock_wetness"] > 0.05).sum()) for z in frames]
+    contact = next(i for i, w in enumerate(wet) if w > 0)
+    assert max(float(z["cloth_hammock_wetness"].max()) for z in frames) > 0.95  # saturated under the ball
+    assert wet[-1] > 2 * wet[contact + 2]  # the wet patch spreads
+    assert max(float(z["ledger_in_flight"]) for z in frames) > 0.0  # drips

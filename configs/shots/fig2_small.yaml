@@ -10,7 +10,7 @@ liquid:
   capacity: 20000
   domain: {min: [-1.0, -0.2, -1.0], max: [1.0, 2.0, 1.0]}
 sources:
-  - {type: sphere, name: water_ball, center: [0.0, 0.9, 0.0], radius: 0.07, start_time: 1.0}
+  - {type: sphere, name: water_ball, center: [0.0, 0.65, 0.0], radius: 0.07, start_time: 1.0}  # 13 cm above the drape: ~1.6 m/s, within the CFL limit of 10 substeps
 colliders:
   - {type: plane, name: floor, point: [0, 0, 0], normal: [0, 1, 0], size: 1.6}
   - {type: sphere, name: ball, center: [0.0, 0.25, 0.0], radius: 0.2}

@@ -1,19 +1,18 @@
 """Projective dynamics (Bouaziz et al. 2014) solved by Chebyshev-accelerated Jacobi (Wang 2015).
 
 One substep of length h, for nodes of mass m = m_solid + m_liquid and the 3x3 inertia
-M' = m I + m_a n n^T (m_a = `node_added_mass`, the free liquid the node must push along its
-normal n = `node_added_normal`, written by the coupler every substep, zero without liquid
-contact; see solver/coupling/added_mass.py):
+M' = (m + tau m_a) I + (1 - tau) m_a n n^T (m_a = `node_added_mass`, the free liquid attached
+to the node, n = `node_added_normal`, both written by the coupler every substep, zero without
+liquid contact; tau = `added_mass_tangential` in [0, 1], the part of the attached liquid that
+also follows the node's tangential motion; see solver/coupling/added_mass.py):
 
     s = x_n + h v_n + h^2 M'^{-1} (m g + f_ext)                          (Bouaziz 2014, eq. 7)
     minimise  1/(2h^2) ||M'^{1/2}(x - s)||^2 + sum_i w_i/2 ||A_i S_i x - p_i||^2    (eq. 8)
 
 Forces (gravity on the true mass m, the liquid's f_ext, the constraints) are unchanged, so
 statics do not depend on m_a; only the node's response along its normal is that of the
-compound "node + attached liquid" (the added-mass stabilisation of the liquid coupling; a sheet
-sliding in its own plane displaces no liquid, so the tangential inertia stays m).
-M'^{-1} = (I - m_a / (m + m_a) n n^T) / m and the Jacobi block (M'/h^2 + d I)^{-1} are applied
-in closed form (Sherman-Morrison).
+compound "node + attached liquid" (the added-mass stabilisation of the liquid coupling).
+M'^{-1} and the Jacobi block (M'/h^2 + d I)^{-1} are applied in closed form (Sherman-Morrison).
 
 Each iteration k is one local step (projections p_i, constraints.py) and one Jacobi step of
 the global system (M/h^2 + sum_i w_i S_i^T A_i^T A_i S_i) x = M/h^2 s + sum_i w_i S_i^T A_i^T p_i,
@@ -57,6 +56,7 @@ def predict(
     pinned: wp.array(dtype=wp.int32),
     pin_target: wp.array(dtype=wp.vec3),
     h: float,
+    tau: float,
     x0: wp.array(dtype=wp.vec3),
     s: wp.array(dtype=wp.vec3),
     xk: wp.array(dtype=wp.vec3),
@@ -67,11 +67,13 @@ def predict(
     m = wp.max(m, 1.0e-12)
     ma = m_added[i]
     f = gravity * m + f_ext[i]
-    if ma > 0.0:  # M'^{-1} f: the compound node + attached liquid along the normal
+    mt = m + tau * ma  # M' = mt I + (1 - tau) m_a n n^T
+    if ma > 0.0:  # M'^{-1} f: the compound node + attached liquid
         nrm = n_added[i]
-        f = f - nrm * (wp.dot(nrm, f) * ma / (m + ma))
+        b = (1.0 - tau) * ma
+        f = f - nrm * (wp.dot(nrm, f) * b / (mt + b))
     vi = v[i] * wp.exp(-damp[i] * h)
-    si = x[i] + h * vi + h * h * f / m  # eq. 7
+    si = x[i] + h * vi + h * h * f / mt  # eq. 7
     if pinned[i] >= 0:
         si = pin_target[pinned[i]]
     x0[i] = x[i]
@@ -158,6 +160,7 @@ def jacobi_chebyshev_update(
     pinned: wp.array(dtype=wp.int32),
     pin_target: wp.array(dtype=wp.vec3),
     inv_h2: float,
+    tau: float,
     gamma: float,
     omega: float,
     grad: wp.array(dtype=wp.vec3),
@@ -172,8 +175,8 @@ def jacobi_chebyshev_update(
         xkm1[i] = t
         grad[i] = wp.vec3(0.0)
         return
-    mh = (m_solid[i] + m_liquid[i]) * inv_h2
-    bh = m_added[i] * inv_h2
+    mh = (m_solid[i] + m_liquid[i] + tau * m_added[i]) * inv_h2
+    bh = (1.0 - tau) * m_added[i] * inv_h2
     xi = xk[i]
     ds = s[i] - xi
     a = mh + diag_static[i]
@@ -199,6 +202,7 @@ def momentum_defect(
     n_added: wp.array(dtype=wp.vec3),
     node_cloth: wp.array(dtype=wp.int32),
     cloth_free: wp.array(dtype=wp.int32),
+    tau: float,
     defect: wp.array(dtype=wp.vec3),
     inertia: wp.array(dtype=wp.mat33),
 ):
@@ -209,7 +213,8 @@ def momentum_defect(
     if cloth_free[c] == 0:
         return
     nrm = n_added[i]
-    mm = wp.identity(n=3, dtype=float) * (m_solid[i] + m_liquid[i]) + wp.outer(nrm, nrm) * m_added[i]
+    mm = wp.identity(n=3, dtype=float) * (m_solid[i] + m_liquid[i] + tau * m_added[i]) + wp.outer(nrm, nrm) * (
+        (1.0 - tau) * m_added[i])
     wp.atomic_add(defect, c, mm * (x[i] - s[i]))
     wp.atomic_add(inertia, c, mm)
 
@@ -304,7 +309,8 @@ class JacobiPD:
             predict, dim=self.n, device=dev,
             inputs=[cs.x, cs.v, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass, cs.node_added_normal,
                     cs.external_force,
-                    wp.vec3(*cs.scene.gravity), cs.node_damping, cs.node_pin_slot, cs.pin_target, h],
+                    wp.vec3(*cs.scene.gravity), cs.node_damping, cs.node_pin_slot, cs.pin_target, h,
+                    float(cs.added_mass_tangential)],
             outputs=[self.x0, self.s, self.xk, self.xkm1],
         )
 
@@ -330,7 +336,7 @@ class JacobiPD:
                       inputs=[self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass, cs.node_added_normal,
                               cs.node_diag,
                               cs.node_pin_slot,
-                              cs.pin_target, inv_h2, self.gamma, self.omegas[k]],
+                              cs.pin_target, inv_h2, float(cs.added_mass_tangential), self.gamma, self.omegas[k]],
                       outputs=[self.grad, self.xk, self.xkm1])
 
 

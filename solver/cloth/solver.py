@@ -146,7 +146,10 @@ class ClothSolver:
         without liquid). It enters the PD inertia along `node_added_normal` only, never the
         weight (solver/coupling/added_mass.py)."""
         self.node_added_normal = wp.zeros(N, dtype=wp.vec3, device=d)
-        """Unit direction along which `node_added_mass` acts (the node's normal) [-], shape [N], vec3."""
+        """Unit normal of each node for the added mass [-], shape [N], vec3."""
+        self.added_mass_tangential = float(getattr(getattr(scene, "coupling", None), "tangential", 1.0))
+        """tau in [0, 1]: the part of `node_added_mass` that also acts tangentially (1 = isotropic,
+        0 = along node_added_normal only) [-]."""
         self.external_force = wp.zeros(N, dtype=wp.vec3, device=d)
         """External force per node [N], shape [N], vec3 (added by the coupler, cleared by step)."""
         self.node_saturation = wp.array(cat1(sats, np.float32), dtype=wp.float32, device=d)
@@ -337,7 +340,8 @@ class ClothSolver:
             self._inertia.zero_()
             wp.launch(momentum_defect, dim=self.node_count, device=self.device,
                       inputs=[self.pd.xk, self.pd.s, self.node_solid_mass, self.node_liquid_mass, self.node_added_mass,
-                              self.node_added_normal, self._node_cloth, self._cloth_free],
+                              self.node_added_normal, self._node_cloth, self._cloth_free,
+                              float(self.added_mass_tangential)],
                       outputs=[self._defect, self._inertia])
             wp.launch(remove_momentum_defect, dim=self.node_count, device=self.device,
                       inputs=[self.pd.xk, self._node_cloth, self._cloth_free, self._defect, self._inertia])

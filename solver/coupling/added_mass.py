@@ -24,6 +24,11 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
 
        m_a,p = sum_i c_ip m_i ,    m_a,k = sum_p w_pk m_a,p .                    (A2)
 
+   (A4, `effective_added_mass`) DFSPH stops the liquid against the cloth as against a wall, so
+   one substep's impulse f_k dt on a node can carry the momentum of more liquid than the kernel
+   layer: m_a,k is raised to |f_k dt| / v_ref - m_k (v_ref = the fastest attached particle
+   before the step + |g| dt), and the share of (A3) is scaled by the same ratio.
+
 2. The cloth solve (pd_wang2015.py) uses the inertia M'_k = m_k I + m_a,k n_k n_k^T of the
    compound "node + attached liquid" (n_k the node's area-weighted normal: a sheet pushing
    liquid along its normal must move it, a sheet sliding in its own plane displaces none),
@@ -55,7 +60,11 @@ from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
-__all__ = ["attach_liquid", "pore_to_node_mass", "share_motion", "reference_attachment", "accumulate_normals",
+SHARE_GUARD = 2.0
+"""Last-resort guard of (A3): an attached particle's velocity change in one substep is at most
+SHARE_GUARD x v_ref (v_ref of A4) [-]."""
+
+__all__ = ["attach_liquid", "pore_to_node_mass", "effective_added_mass", "share_motion", "SHARE_GUARD", "reference_attachment", "accumulate_normals",
            "normalize_normals"]
 
 
@@ -108,10 +117,13 @@ def attach_liquid(
     pore_volume: wp.array(dtype=wp.float32),
     h_pore: float,
     s_ref: float,
+    v_before: wp.array(dtype=wp.vec3),
     att: wp.array(dtype=wp.float32),
     pore_added: wp.array(dtype=wp.float32),
+    v_attached_max: wp.array(dtype=wp.float32),
 ):
-    """(A1) att_i = phi_i / S_i (so c_ip = att_i V_p W_ip); (A2) m_a,p += c_ip m_i."""
+    """(A1) att_i = phi_i / S_i (so c_ip = att_i V_p W_ip); (A2) m_a,p += c_ip m_i; the
+    largest speed of an attached particle before the liquid step goes to v_attached_max[0]."""
     i = wp.tid()
     if i >= liq_count[0]:
         return
@@ -139,6 +151,7 @@ def attach_liquid(
         return
     a = wp.min(1.0, s / s_ref) / s
     att[i] = a
+    wp.atomic_max(v_attached_max, 0, wp.length(v_before[i]))
     mi = liq_mass[i]
     for dz in range(-1, 2):
         for dy in range(-1, 2):
@@ -176,6 +189,42 @@ def pore_to_node_mass(
 
 
 @wp.kernel
+def effective_added_mass(
+    f_ext: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    normal: wp.array(dtype=wp.vec3),
+    v_attached_max: wp.array(dtype=wp.float32),
+    g_dt: float,
+    dt: float,
+    tau: float,
+    m_added: wp.array(dtype=float),
+    ratio: wp.array(dtype=float),
+):
+    """(A4) m_a,k = max(m_a,k, |n_k.f_k| dt / v_ref - m_k), v_ref = the fastest attached liquid
+    before the step + |g| dt: DFSPH stops the liquid against the cloth as against a wall, so
+    the impulse f_k dt on a node can carry the momentum of more liquid than the kernel layer
+    (the pressure of the liquid behind it); the compound is made at least as heavy as the
+    liquid whose momentum it received, so the node is never kicked faster than the liquid that
+    pushes it. ratio_k = m_a,k(A4) / m_a,k(A2) scales the share of (A3) so the momentum stays
+    exact."""
+    k = wp.tid()
+    ma = m_added[k]
+    ratio[k] = 1.0
+    if ma <= 0.0:
+        return
+    v_ref = v_attached_max[0] + g_dt
+    fk = f_ext[k]
+    fn = wp.abs(wp.dot(normal[k], fk))
+    if tau > 0.0:
+        fn = wp.length(fk)
+    need = fn * dt / wp.max(v_ref, 1.0e-6) - (m_solid[k] + m_liquid[k])
+    if need > ma:
+        ratio[k] = need / ma
+        m_added[k] = need
+
+
+@wp.kernel
 def share_motion(
     liq_count: wp.array(dtype=wp.int32),
     x_att: wp.array(dtype=wp.vec3),
@@ -190,11 +239,18 @@ def share_motion(
     v_new: wp.array(dtype=wp.vec3),
     v_old: wp.array(dtype=wp.vec3),
     node_normal: wp.array(dtype=wp.vec3),
+    ratio: wp.array(dtype=float),
+    v_attached_max: wp.array(dtype=wp.float32),
+    g_dt: float,
+    dv_factor: float,
+    tau: float,
     dt: float,
     liq_x: wp.array(dtype=wp.vec3),
     liq_v: wp.array(dtype=wp.vec3),
+    clamped: wp.array(dtype=wp.int32),
 ):
-    """(A3) dv_i = sum_p c_ip sum_k w_pk n_k n_k.(v_k^{n+1} - v_k^n); v_i += dv_i, x_i += dt dv_i.
+    """(A3) dv_i = sum_p c_ip sum_k w_pk ratio_k n_k n_k.(v_k^{n+1} - v_k^n); v_i += dv_i,
+    x_i += dt dv_i; |dv_i| <= dv_factor (v_ref of A4) (a last-resort guard, counted in `clamped`).
     The weights c_ip are those of attach_liquid (same positions x_att, same att_i)."""
     i = wp.tid()
     if i >= liq_count[0]:
@@ -224,8 +280,14 @@ def share_motion(
                         dvp = wp.vec3(0.0)
                         for k in range(3):
                             nk = node_normal[n[k]]
-                            dvp += nk * (w[k] * wp.dot(nk, v_new[n[k]] - v_old[n[k]]))
+                            dvk = v_new[n[k]] - v_old[n[k]]
+                            dvp += (dvk * tau + nk * ((1.0 - tau) * wp.dot(nk, dvk))) * (w[k] * ratio[n[k]])
                         dv += wgt * dvp
     dv = dv * a
+    ldv = wp.length(dv)
+    dv_max = dv_factor * (v_attached_max[0] + g_dt)
+    if ldv > dv_max:  # last-resort guard (counted): never more than dv_max in one substep
+        dv = dv * (dv_max / ldv)
+        wp.atomic_add(clamped, 0, 1)
     liq_v[i] = liq_v[i] + dv
     liq_x[i] = liq_x[i] + dv * dt

@@ -227,6 +227,8 @@ class Coupler:
         # ---- CCD --------------------------------------------------------------------
         cp = getattr(scene, "coupling", None)
         sub_dt = float(scene.frame_dt) / max(int(scene.substeps), 1)
+        self.sub_dt = sub_dt
+        """Substep dt = frame_dt / substeps [s]."""
         self.ccd = LiquidClothCCD(cloth.tri_indices, cloth.x, self.r0, d,
                                   inv_dt=(1.0 / sub_dt) if bool(getattr(cp, "ccd_impulse", True)) else 0.0)
 
@@ -246,6 +248,16 @@ class Coupler:
         """Attached liquid mass m_a,p of each pore particle (A2) [kg], float32[P]."""
         self.cloth_v_before = wp.zeros(N, dtype=wp.vec3, device=d)
         """Cloth node velocities before cloth.step [m/s], vec3[N] (for A3)."""
+        self.liquid_v_before = wp.zeros(C, dtype=wp.vec3, device=d)
+        """Liquid velocities before liquid.step [m/s], vec3[C] (v_ref of A4)."""
+        self.v_attached_max = wp.zeros(1, dtype=wp.float32, device=d)
+        """Largest speed of an attached particle before the liquid step [m/s], float32[1]."""
+        self.node_share_ratio = wp.ones(N, dtype=wp.float32, device=d)
+        """m_a(A4) / m_a(A2) of each node [-], float32[N]."""
+        self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)
+        """Liquid particles whose (A3) velocity change hit the guard dv_max since the start [count]."""
+        self.g_dt = float(np.linalg.norm(np.asarray(scene.gravity, np.float64))) * sub_dt
+        """|g| dt [m/s]."""
         self._attached = False
         self._tri_count = int(cloth.tri_indices.shape[0]) // 3
 
@@ -279,6 +291,8 @@ class Coupler:
                   inputs=[self.cloth.x, self.cloth.v, self.pore_nodes, self.pore_bary],
                   outputs=[self.pore_x, self.pore_v])
         wp.copy(self.x_old, self.liquid.x)
+        if self.added_mass:
+            wp.copy(self.liquid_v_before, self.liquid.v)
 
     def liquid_cloth_ccd(self, dt: float):
         """Swept liquid segments against the moving cloth: no tunnelling (issue 4 item 8)."""
@@ -308,10 +322,11 @@ class Coupler:
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self.pore_added_mass.zero_()
         wp.copy(self.x_attach, liq.x)
+        self.v_attached_max.zero_()
         wp.launch(am.attach_liquid, dim=self.capacity, device=d,
                   inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
-                          self.pore_volume, self.h_pore, self.s_ref],
-                  outputs=[self.liquid_attach, self.pore_added_mass])
+                          self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
+                  outputs=[self.liquid_attach, self.pore_added_mass, self.v_attached_max])
         added.zero_()
         wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
                   inputs=[self.pore_added_mass, self.pore_nodes, self.pore_bary], outputs=[added])
@@ -319,6 +334,10 @@ class Coupler:
         nrm.zero_()
         wp.launch(am.accumulate_normals, dim=self._tri_count, device=d, inputs=[cl.x, cl.tri_indices], outputs=[nrm])
         wp.launch(am.normalize_normals, dim=self.node_count, device=d, inputs=[nrm])
+        wp.launch(am.effective_added_mass, dim=self.node_count, device=d,
+                  inputs=[cl.external_force, cl.node_solid_mass, cl.node_liquid_mass, nrm, self.v_attached_max,
+                          self.g_dt, self.sub_dt, float(getattr(cl, "added_mass_tangential", 1.0))],
+                  outputs=[added, self.node_share_ratio])
         wp.copy(self.cloth_v_before, cl.v)
         self._attached = True
 
@@ -331,8 +350,9 @@ class Coupler:
         wp.launch(am.share_motion, dim=self.capacity, device=d,
                   inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view, self.pore_x,
                           self.pore_volume, self.pore_nodes, self.pore_bary, self.h_pore, cl.v, self.cloth_v_before,
-                          cl.node_added_normal, float(dt)],
-                  outputs=[liq.x, liq.v])
+                          cl.node_added_normal, self.node_share_ratio, self.v_attached_max, self.g_dt, am.SHARE_GUARD,
+                          float(getattr(cl, "added_mass_tangential", 1.0)), float(dt)],
+                  outputs=[liq.x, liq.v, self.share_clamped])
         self._attached = False
 
     def diffusion_substeps(self, dt: float) -> int:

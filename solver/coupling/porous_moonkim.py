@@ -172,6 +172,12 @@ def pore_flow(
 # --------------------------------------------------------------------------------------
 # 2.5 Absorption (section eq "4" and eq 5)
 # --------------------------------------------------------------------------------------
+ABSORB_SIGN = wp.constant(-1.0)
+"""cos th_ij of the absorption term = ABSORB_SIGN (x_i - x_j).v_jf / (|x_i - x_j| |v_jf|): -1 reads
+th_ij as the angle between the particle's way into the pore (x_j - x_i) and the flow (wick's
+reading, docs/wet_cloth.md: a puddle over-saturates the cloth under it and drips through)."""
+
+
 @wp.func
 def absorption_weight(
     d: wp.vec3, r: float, hij: float, s_j: float, vf: wp.vec3, cap: float, vol: float, k_a: float, s_max: float
@@ -179,14 +185,16 @@ def absorption_weight(
     """k^a a_ij |v_jf| h_ij^2 V_j lapW_ij m_j,cap [kg/s] for SPH particle i and pore j, d = x_i - x_j.
 
     a_ij = max(0, min(s_max - s_j, s_max - s_j + (s_max - 1) cos th_ij)), th_ij the angle
-    between x_i - x_j and v_jf. The seed's term s_max - s_j + (s_max - 1) cos th fills a pore
-    to 1 from the side opposite the flow ("cannot pass"); wick caps it at s_max - s_j since
-    s_max is 'the maximum saturation that can be absorbed' (text of 2.5), and clamps it at 0
-    (absorption never gives mass back; emission does). |v_jf| = 0 means no flow (text of 2.4)."""
+    between the particle's way into the pore, x_j - x_i, and v_jf (wick's reading): liquid that
+    the flow carries into the pore (a puddle on a cloth whose flow goes down through it) fills
+    it up to s_max and so passes through (emission), liquid on the far side of the flow fills
+    it only to 1 ("cannot pass"). wick caps the term at s_max - s_j since s_max is 'the
+    maximum saturation that can be absorbed' (text of 2.5), and clamps it at 0 (absorption
+    never gives mass back; emission does). |v_jf| = 0 means no flow (text of 2.4)."""
     lv = wp.length(vf)
     if lv <= 1.0e-12 or r <= 1.0e-12 * hij:
         return 0.0
-    cos_t = wp.dot(d, vf) / (r * lv)
+    cos_t = ABSORB_SIGN * wp.dot(d, vf) / (r * lv)
     a0 = s_max - s_j
     a1 = a0 + (s_max - 1.0) * cos_t
     a = wp.max(0.0, wp.min(a0, a1))

@@ -1,0 +1,143 @@
+"""Issue 4 (items 1, 7, 10): a heavy ball of water dropped on a light corner-pinned hammock, the
+demo shot at a small size. Without stabilisation the partitioned coupling explodes (the 13 g
+cloth is kicked by the reaction of 0.27 kg of water); with the added mass (solver/coupling/
+added_mass.py) the cloth catches the ball, soaks it up, the wet patch spreads and drips fall.
+
+The run (one shot, shared by the tests of this module) records, every frame: the highest and the
+fastest liquid particle, the largest cloth edge stretch, saturations, the ledger.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coupling_stubs import DEVICE, grid_cloth
+from wick.io.sampling import prepare_scene
+from wick.solver.simulation import Simulation
+from wick.solver.spec import ClothMaterial, ClothSpec, ColliderSpec, SceneSpec, SphereSource
+
+FRAMES = 36
+SIZE = 0.36
+QUADS = 14
+Y_CLOTH = 0.3
+BALL_R = 0.04
+BALL_Y = 0.37  # bottom of the ball 3 cm above the hammock
+START = 0.2  # s: the hammock hangs still before the ball appears
+S0 = 0.6  # a damp hammock: the impact over-saturates it within the short run, so it drips
+
+
+def _scene(added_mass: bool = True) -> SceneSpec:
+    v, t = grid_cloth(QUADS, QUADS, SIZE / QUADS, origin=(-SIZE / 2, Y_CLOTH, -SIZE / 2))
+    h = SIZE / 2
+    pins = np.asarray([i for i in range(len(v)) if abs(abs(v[i, 0]) - h) < 1e-6 and abs(abs(v[i, 2]) - h) < 1e-6],
+                      np.int32)
+    scene = SceneSpec(substeps=16)
+    scene.coupling.added_mass = added_mass
+    scene.liquid.particle_radius = 0.006
+    scene.liquid.capacity = 4000
+    scene.liquid.domain_min = (-1.0, -0.2, -1.0)
+    scene.liquid.domain_max = (1.0, 1.5, 1.0)
+    scene.porous.k_a = 1.0
+    scene.porous.k_d = 0.02  # slow spreading: the centre over-saturates and drips within the short run
+    scene.sources = [SphereSource(center=(0.0, BALL_Y, 0.0), radius=BALL_R, start_time=START)]
+    scene.colliders = [ColliderSpec(name="floor", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0),
+                                    size=2.4)]
+    mat = ClothMaterial(areal_density=0.1, stretch_stiffness=1.0e3, damping=3.0, thickness=0.003, porosity=0.08)
+    scene.cloths = [ClothSpec(name="hammock", vertices=v, triangles=t, pin_indices=pins, material=mat,
+                              initial_saturation=S0)]
+    return scene
+
+
+def _run(scene: SceneSpec, frames: int):
+    sim = Simulation(prepare_scene(scene), DEVICE)
+    sim.prime()
+    cl, lq = sim.cloth, sim.liquid
+    e = cl.edges
+    x0 = cl.x.numpy()
+    L0 = np.linalg.norm(x0[e[:, 0]] - x0[e[:, 1]], axis=1)
+    rows = []
+    for _ in range(frames):
+        sim.step_frame()  # raises if the ledger drifts beyond 1e-5
+        n = lq.active_count()
+        x = lq.x.numpy()[:n]
+        v = lq.v.numpy()[:n]
+        cx = cl.x.numpy()
+        s = cl.node_saturation.numpy()
+        led = sim.ledger()
+        drip = lq.drip_age.numpy()[:n] >= 0.0 if n else np.zeros(0, bool)
+        rows.append(dict(
+            n=n, ymax=float(x[:, 1].max()) if n else -1.0, ymin=float(x[:, 1].min()) if n else 9.0,
+            vmax=float(np.linalg.norm(v, axis=1).max()) if n else 0.0,
+            stretch=float((np.linalg.norm(cx[e[:, 0]] - cx[e[:, 1]], axis=1) / L0).max()),
+            cloth_centre=float(np.median(cx[:, 1])), cloth_low=float(cx[:, 1].min()), wet=int((s > S0 + 0.05).sum()), smax=float(s.max()),
+            drips_below=int((x[drip, 1] < cx[:, 1].min()).sum()) if n else 0,
+            mass_on_cloth=float(lq.mass.numpy()[:n][x[:, 1] > 0.05].sum()) if n else 0.0,
+            mass_near=float(lq.mass.numpy()[:n][np.linalg.norm(x[:, [0, 2]], axis=1) < 2 * SIZE].sum()) if n else 0.0,
+            **led))
+    return sim, rows
+
+
+@pytest.fixture(scope="module")
+def shot():
+    sim, rows = _run(_scene(), FRAMES)
+    born = next(i for i, r in enumerate(rows) if r["n"] > 0)
+    contact = next(i for i, r in enumerate(rows) if r["n"] > 0 and r["ymin"] < r["cloth_centre"] + 0.03)
+    impact_speed = rows[contact - 1]["vmax"]  # the falling ball, the frame before it touches
+    return dict(sim=sim, rows=rows, born=born, contact=contact, impact_speed=impact_speed,
+                top0=BALL_Y + BALL_R + 0.006)
+
+
+def test_no_liquid_is_thrown_above_the_ball(shot):
+    assert max(r["ymax"] for r in shot["rows"]) <= shot["top0"] + 0.05
+
+
+def test_impact_is_not_violent(shot):
+    """The fastest liquid after contact: at most 3x the impact speed, the splash the same ball
+    makes on a rigid floor with this DFSPH (2.3-2.8x); the unstabilised coupling reaches 5-9x."""
+    rows, c = shot["rows"], shot["contact"]
+    v_imp = shot["impact_speed"]
+    assert 0.5 < v_imp < 2.0
+    assert max(r["vmax"] for r in rows[c:c + 6]) <= 3.0 * v_imp
+
+
+def test_cloth_stays_within_its_stretch_limit(shot):
+    lim = shot["sim"].scene.cloths[0].material.stretch_limit
+    assert max(r["stretch"] for r in shot["rows"]) <= 1.15 * lim
+
+
+def test_the_hammock_catches_the_liquid(shot):
+    """Nothing is sprayed away: the liquid stays on or in the cloth, or drips and runs down
+    to the floor under it (within twice the hammock's size of its centre)."""
+    rows = shot["rows"]
+    last = rows[-1]
+    assert last["killed"] < 0.02 * last["injected"]  # nothing left the domain
+    assert last["absorbed"] + last["mass_near"] > 0.95 * last["injected"]
+    assert last["absorbed"] > 0.3 * last["injected"]  # a good part soaked up
+    # until the cloth is soaked, it holds the ball
+    c = shot["contact"]
+    assert rows[c + 6]["absorbed"] + rows[c + 6]["mass_on_cloth"] > 0.8 * last["injected"]
+
+
+def test_absorption_spreading_and_dripping(shot):
+    rows, c = shot["rows"], shot["contact"]
+    assert max(r["smax"] for r in rows) > 0.9  # soaked under the impact
+    early, late = rows[c + 2]["wet"], rows[-1]["wet"]
+    assert late > 1.5 * early  # the wet patch spreads
+    # over-saturated nodes give their excess out (seed 2.6): hanging drops grow under the cloth
+    # (the demo shot, tests/test_demo_shot.py, runs long enough to see them fall as drips)
+    cp = shot["sim"].coupler
+    assert rows[-1]["smax"] >= 1.0 - 1e-3
+    assert float(cp._stats.numpy()[1]) > 0.0
+    assert float(cp.pore_pending.numpy().sum()) + max(r["in_flight"] for r in rows) > 0.0
+
+
+def test_wet_cloth_sags_more_than_dry(shot):
+    """The same hammock without the ball (dry) hangs higher than the soaked one at the end."""
+    scene = _scene()
+    scene.sources = []
+    scene.liquid.capacity = 16
+    _, dry_rows = _run(scene, 24)
+    dry = np.mean([Y_CLOTH - r["cloth_low"] for r in dry_rows[-6:]])
+    wet = np.mean([Y_CLOTH - r["cloth_low"] for r in shot["rows"][-6:]])
+    assert wet > dry + 0.01, (wet, dry)
