@@ -43,11 +43,6 @@ def shot(request, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("light") / "shot"
     if request.param == "usd_out":
-        try:
-            import wick.io.usd_out as _  # noqa: F401
-            from wick.io.usd_out import UsdCacheWriter  # noqa: F401
-        except ImportError:
-            pytest.skip("wick.io.usd_out not available")
         S.make_shot(out, root_cache=False)
         write_lead_cache(out)
     else:
