@@ -101,3 +101,71 @@ def test_cloth_folding_onto_itself_never_self_intersects(device):
     assert x[:, 1].max() < 0.1
     assert s.collisions.stats()["ccd_hits"] > 0
     assert x[:, 1].min() >= 0.0019  # and stays on top of the ground (thickness 2 mm)
+
+
+def _strip(nx, nz, length, width, y):
+    """nx x nz vertex strip along x, centred on x = z = 0, at height y (alternating diagonals)."""
+    xs = np.linspace(-0.5 * length, 0.5 * length, nx)
+    zs = np.linspace(-0.5 * width, 0.5 * width, nz)
+    X, Z = np.meshgrid(xs, zs, indexing="ij")
+    v = np.stack([X.ravel(), np.full(X.size, y), Z.ravel()], 1).astype(np.float32)
+    t = []
+    for i in range(nx - 1):
+        for j in range(nz - 1):
+            a = i * nz + j
+            b, c, d = a + 1, a + nz, a + nz + 1
+            t += [(a, b, d), (a, d, c)] if (i + j) % 2 == 0 else [(a, b, c), (b, d, c)]
+    return v, np.asarray(t, np.int32)
+
+
+def _segment_triangle_crossings(x, edges, verts, tris):
+    """(edge, triangle) pairs where the cloth segment crosses the collider triangle (float64)."""
+    e = np.asarray(edges)
+    x = np.asarray(x, np.float64)
+    w = np.asarray(verts, np.float64)
+    p, q = x[e[:, 0]][:, None], x[e[:, 1]][:, None]
+    a, b, c = w[tris[:, 0]][None], w[tris[:, 1]][None], w[tris[:, 2]][None]
+    n = np.cross(b - a, c - a)
+    dp = ((p - a) * n).sum(-1)
+    dq = ((q - a) * n).sum(-1)
+    cand = dp * dq < 0
+    tt = dp / np.where(cand, dp - dq, 1.0)
+    r = p + tt[..., None] * (q - p)
+    s1 = (np.cross(b - a, r - a) * n).sum(-1)
+    s2 = (np.cross(c - b, r - b) * n).sum(-1)
+    s3 = (np.cross(a - c, r - c) * n).sum(-1)
+    inside = ((s1 > 0) & (s2 > 0) & (s3 > 0)) | ((s1 < 0) & (s2 < 0) & (s3 < 0))
+    return int((cand & inside).sum())
+
+
+@pytest.mark.parametrize("edge_edge", [True, False])
+def test_strip_dropped_across_a_thin_bar_hangs_over_its_edges(device, monkeypatch, edge_edge):
+    """A coarse 12 x 2 strip (5 cm between vertices) falls across a 6 mm bar lying between two
+    of its vertex columns, so no cloth vertex ever meets the bar: only the cloth-edge vs
+    collider-edge test (COLLIDER_EDGE_EDGE) holds it; without it the bar cuts through."""
+    import wick.solver.cloth.collisions_bridson2002 as bridson
+
+    monkeypatch.setattr(bridson, "COLLIDER_EDGE_EDGE", edge_edge)
+    half = np.array([0.003, 0.003, 0.15])  # along z, longer than the strip is wide
+    bar = _mesh_collider(name="bar", kind="box", center=(0.0, 0.0, 0.0), half_extents=tuple(half))
+    v, t = _strip(12, 2, 0.55, 0.1, y=0.03)  # columns at x = +-0.025, +-0.075, ...: none over the bar
+    assert np.abs(v[:, 0]).min() > 5 * half[0]
+    sc = SceneSpec(cloths=[ClothSpec("c", v, t)], colliders=[bar])
+    s = ClothSolver(sc, device)
+    dt = sc.frame_dt / sc.substeps
+    bv, bt = bar.vertices, np.asarray(bar.triangles).reshape(-1, 3)
+    crossings = 0
+    for _ in range(8 * sc.substeps):  # 1/3 s
+        s.step(dt)
+        crossings += _segment_triangle_crossings(s.x.numpy(), s.edges, bv, bt)
+    x = s.x.numpy()
+    mid = np.abs(v[:, 0]) < 0.03  # the two columns next to the bar
+    if not edge_edge:
+        assert crossings > 0  # the bar passed between the vertices
+        assert x[mid, 1].max() < -half[1]  # and the strip fell past it
+        return
+    assert crossings == 0
+    assert s.collisions.stats()["collider_edge_hits"] > 0
+    # it hangs over the bar: the middle edges rest on its top edges (thickness 2 mm), the ends droop
+    assert np.all(x[mid, 1] > half[1] - 0.004) and np.all(x[mid, 1] < half[1] + 0.01)
+    assert x[:, 1].min() < -0.1

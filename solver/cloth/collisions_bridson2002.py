@@ -49,6 +49,10 @@ STATIC_EPS = 0.05
 """Tolerance of the fail-safe's static edge-triangle test, fraction of the thickness [-]."""
 CCD_TARGET = 0.5
 """Separation restored by a continuous-collision response, fraction of the thickness [-]."""
+COLLIDER_EDGE_EDGE = True
+"""Test cloth edges against collider edges (proximity + continuous, Bridson 2002 sec. 6.4 /
+7.2) so that a sharp collider edge or corner cannot pass between cloth vertices [-]. Read at
+every `resolve`; off only to show what the test prevents (tests/test_cloth_collisions.py)."""
 
 
 # --------------------------------------------------------------------------------------
@@ -444,6 +448,153 @@ def collide_colliders(
 @wp.func
 def inv_m(i: int, scale: wp.array(dtype=float), ms: wp.array(dtype=float), ml: wp.array(dtype=float)):
     return scale[i] / wp.max(ms[i] + ml[i], 1.0e-12)
+
+
+@wp.kernel
+def collide_collider_edges(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    col_x0: wp.array(dtype=wp.vec3),
+    col_x1: wp.array(dtype=wp.vec3),
+    col_edges: wp.array(dtype=wp.vec2i),
+    col_edge_thickness: wp.array(dtype=float),
+    col_edge_friction: wp.array(dtype=float),
+    col_edge_bvh: wp.uint64,
+    adhesion_push: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+    hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
+):
+    """Cloth edge e = (a, b) vs moving collider edges (kinematic): the earliest continuous
+    edge-edge hit in [0, 1] (coplanarity cubic, Bridson 2002 sec. 6.4), else proximity at x1
+    within thickness + collider thickness (sec. 7.2); the correction c n + friction (Coulomb on
+    the relative tangential displacement, as collide_colliders) moves the closest point of the
+    cloth edge, spread over a and b by weight and inverse mass, into dx / cnt (Jacobi, applied
+    by the next collider pass). Nothing when active[0] == 0."""
+    e = wp.tid()
+    if active[0] == 0:
+        return
+    ia = edges[e][0]
+    ib = edges[e][1]
+    wa = inv_m(ia, inv_mass_scale, m_solid, m_liquid)
+    wb = inv_m(ib, inv_mass_scale, m_solid, m_liquid)
+    if wa == 0.0 and wb == 0.0:
+        return
+    p0 = x0[ia]
+    p1 = x1[ia]
+    q0 = x0[ib]
+    q1 = x1[ib]
+    h = wp.max(thickness[ia], thickness[ib])
+    lo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(h)
+    hi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(h)
+    query = wp.bvh_query_aabb(col_edge_bvh, lo, hi)
+    f = int(0)
+    t_best = float(2.0)
+    f_best = int(-1)
+    # --- continuous test: earliest hit against the swept collider edges
+    while wp.bvh_query_next(query, f):
+        hh = h + col_edge_thickness[f]
+        ic = col_edges[f][0]
+        idd = col_edges[f][1]
+        t = ee_ccd(p0, p1, q0, q1, col_x0[ic], col_x1[ic], col_x0[idd], col_x1[idd], CCD_ETA * hh)
+        if t >= 0.0 and t < t_best:
+            t_best = t
+            f_best = f
+    u = float(0.0)
+    v = float(0.0)
+    n = wp.vec3(0.0)
+    fc = int(-1)
+    if f_best >= 0:
+        fc = f_best
+        ic = col_edges[fc][0]
+        idd = col_edges[fc][1]
+        r0 = col_x0[ic]
+        r1 = col_x1[ic]
+        s0 = col_x0[idd]
+        s1 = col_x1[idd]
+        tt = t_best
+        pt = p0 + tt * (p1 - p0)
+        qt = q0 + tt * (q1 - q0)
+        rt = r0 + tt * (r1 - r0)
+        st_ = s0 + tt * (s1 - s0)
+        uv = closest_segments(pt, qt, rt, st_)
+        u = uv[0]
+        v = uv[1]
+        n = wp.cross(qt - pt, st_ - rt)
+        d0 = (p0 + u * (q0 - p0)) - (r0 + v * (s0 - r0))
+        if wp.length(n) < 1.0e-20:
+            n = d0  # parallel edges: the direction between the closest points at the start
+        if wp.length(n) < 1.0e-20:
+            fc = -1
+        else:
+            n = wp.normalize(n)
+            if wp.dot(d0, n) < 0.0:  # from the collider edge towards the cloth edge, at the start
+                n = -n
+            wp.atomic_add(hits, 0, 1)
+    else:
+        # --- proximity at the end positions: the nearest collider edge within the thickness
+        query2 = wp.bvh_query_aabb(col_edge_bvh, wp.min(p1, q1) - wp.vec3(h), wp.max(p1, q1) + wp.vec3(h))
+        g = int(0)
+        best = float(1.0e30)
+        while wp.bvh_query_next(query2, g):
+            hh = h + col_edge_thickness[g]
+            ic = col_edges[g][0]
+            idd = col_edges[g][1]
+            r1 = col_x1[ic]
+            s1 = col_x1[idd]
+            uv = closest_segments(p1, q1, r1, s1)
+            d = (p1 + uv[0] * (q1 - p1)) - (r1 + uv[1] * (s1 - r1))
+            dist = wp.length(d)
+            if dist < hh and dist - hh < best and dist > 1.0e-12:
+                best = dist - hh
+                fc = g
+                u = uv[0]
+                v = uv[1]
+                n = d / dist
+        if fc >= 0:
+            ic = col_edges[fc][0]
+            idd = col_edges[fc][1]
+            d0 = (p0 + u * (q0 - p0)) - (col_x0[ic] + v * (col_x0[idd] - col_x0[ic]))
+            if wp.dot(d0, n) < 0.0:  # keep the side of the start of the substep
+                n = -n
+    if fc < 0:
+        return
+    ic = col_edges[fc][0]
+    idd = col_edges[fc][1]
+    hh = h + col_edge_thickness[fc]
+    e1 = p1 + u * (q1 - p1)
+    f1 = col_x1[ic] + v * (col_x1[idd] - col_x1[ic])
+    sep = wp.dot(e1 - f1, n)
+    c = hh - sep
+    if c <= 0.0:
+        return
+    ca = 1.0 - u
+    cb = u
+    den = ca * ca * wa + cb * cb * wb
+    if den <= 0.0:
+        return
+    e0 = p0 + u * (q0 - p0)
+    f0 = col_x0[ic] + v * (col_x0[idd] - col_x0[ic])
+    d_rel = (e1 - e0) - (f1 - f0)
+    mu = wp.max(wp.max(friction[ia], friction[ib]), col_edge_friction[fc])
+    push_adh = ca * adhesion_push[ia] + cb * adhesion_push[ib]
+    corr = c * n + friction_delta(d_rel, n, c + push_adh, mu)
+    imp = corr / den
+    changed[0] = 1
+    if wa > 0.0:
+        wp.atomic_add(dx, ia, imp * (ca * wa))
+        wp.atomic_add(cnt, ia, 1.0)
+    if wb > 0.0:
+        wp.atomic_add(dx, ib, imp * (cb * wb))
+        wp.atomic_add(cnt, ib, 1.0)
 
 
 @wp.kernel
@@ -870,6 +1021,8 @@ class BridsonCollisions:
         self.failsafe_counts = wp.zeros(2, dtype=wp.int32, device=d)
         """Fail-safe passes that reverted nodes, and whole-cloth reverts, since construction
         [count], shape [2], int32 (read by `stats()` only)."""
+        self.edge_hits = wp.zeros(1, dtype=wp.int32, device=d)
+        """Continuous cloth-edge vs collider-edge hits, cumulative [count], shape [1], int32."""
         self.inside_hits = wp.zeros(1, dtype=wp.int32, device=d)
         """Vertices the final collider pass found inside a collider, cumulative [count], shape [1], int32."""
         self.resolve_active = wp.zeros(1, dtype=wp.int32, device=d)
@@ -896,8 +1049,32 @@ class BridsonCollisions:
             CT = c.triangle_count
             self.col_lower = wp.zeros(CT, dtype=wp.vec3, device=d)
             self.col_upper = wp.zeros(CT, dtype=wp.vec3, device=d)
+            # unique collider edges, each with the largest thickness / friction of its triangles
+            ctri = c.triangles.numpy().reshape(-1, 3).astype(np.int64)
+            directed = np.concatenate([ctri[:, [0, 1]], ctri[:, [1, 2]], ctri[:, [2, 0]]])
+            directed.sort(axis=1)
+            cedges, inv = np.unique(directed, axis=0, return_inverse=True)
+            inv = inv.reshape(-1)
+            tri_of = np.tile(np.arange(CT), 3)
+            ce_thick = np.zeros(len(cedges), np.float32)
+            ce_fric = np.zeros(len(cedges), np.float32)
+            np.maximum.at(ce_thick, inv, c.tri_thickness.numpy()[tri_of])
+            np.maximum.at(ce_fric, inv, c.tri_friction.numpy()[tri_of])
+            self.col_edges = wp.array(cedges.astype(np.int32), dtype=wp.vec2i, device=d)
+            """Unique collider edges (vertex index pairs into ColliderSet.vertices), shape [Ec], vec2i."""
+            self.col_edge_thickness = wp.array(ce_thick, dtype=float, device=d)
+            """Collider thickness per collider edge (max of its triangles) [m], shape [Ec], float32."""
+            self.col_edge_friction = wp.array(ce_fric, dtype=float, device=d)
+            """Friction coefficient per collider edge (max of its triangles) [-], shape [Ec], float32."""
+            self.col_pad = float(ce_thick.max()) if len(ce_thick) else 0.0
+            """Growth of the collider boxes: the largest collider thickness [m]."""
+            self.col_edge_lower = wp.zeros(len(cedges), dtype=wp.vec3, device=d)
+            self.col_edge_upper = wp.zeros(len(cedges), dtype=wp.vec3, device=d)
             self._col_boxes()
             self.col_bvh = wp.Bvh(self.col_lower, self.col_upper)
+            self.col_edge_bvh = wp.Bvh(self.col_edge_lower, self.col_edge_upper)
+            """Swept boxes of the collider edges (previous -> current position), refit per substep
+            for animated colliders, never for static ones."""
 
     # ----------------------------------------------------------------------------------
     @property
@@ -920,9 +1097,13 @@ class BridsonCollisions:
                       outputs=[self.tri_lower, self.tri_upper, self.edge_lower, self.edge_upper])
 
     def _col_boxes(self):
+        """Swept boxes of the collider triangles and edges, grown by the collider thickness (one launch)."""
         c = self.colliders
-        wp.launch(swept_tri_boxes, dim=c.triangle_count, device=self.device,
-                  inputs=[self.col_x0, c.vertices, c.triangles, 0.0], outputs=[self.col_lower, self.col_upper])
+        CE = self.col_edges.shape[0]
+        wp.launch(swept_boxes, dim=max(c.triangle_count, CE), device=self.device,
+                  inputs=[self.col_x0, c.vertices, c.triangles, self.col_edges, c.triangle_count, CE, self.col_pad,
+                          self._on],
+                  outputs=[self.col_lower, self.col_upper, self.col_edge_lower, self.col_edge_upper])
 
     def update_control(self, t: float):
         if self.owns_colliders and self.colliders is not None:
@@ -937,6 +1118,19 @@ class BridsonCollisions:
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
                           self.adhesion_push, self._on if active is None else active],
                   outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed])
+
+    def _collider_edge_pass(self, x0, x1, active):
+        """Cloth edges vs collider edges; corrections left in dx / cnt for the next collider pass."""
+        c = self.colliders
+        cs = self.cs
+        if self.edges.shape[0] == 0 or self.col_edges.shape[0] == 0:
+            return
+        wp.launch(collide_collider_edges, dim=self.edges.shape[0], device=self.device,
+                  inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
+                          self.thickness, self.friction, self.col_x0, c.vertices, self.col_edges,
+                          self.col_edge_thickness, self.col_edge_friction, self.col_edge_bvh.id, self.adhesion_push,
+                          active],
+                  outputs=[self.dx, self.cnt, self.edge_hits, self.resolve_changed])
 
     def _self_pass(self, x0, x1, respond: int, active):
         """One cloth-cloth pass; `active` (int32[1]) = 0 makes every launch a no-op. A responding
@@ -970,7 +1164,9 @@ class BridsonCollisions:
         """One collision iteration (collider pass, cloth-cloth pass), a no-op once the loop
         has ended; then the loop state is updated on the device."""
         if self.colliders is not None:
-            self._collider_pass(x0, x1, 0, self.resolve_active)  # (applies the previous self pass's corrections first)
+            self._collider_pass(x0, x1, 0, self.resolve_active)  # (applies the previous pass's corrections first)
+            if COLLIDER_EDGE_EDGE:
+                self._collider_edge_pass(x0, x1, self.resolve_active)
         if self.self_collision:
             self._self_pass(x0, x1, 1, self.resolve_active)
         wp.launch(resolve_advance, dim=1, device=self.device,
@@ -1028,6 +1224,7 @@ class BridsonCollisions:
             "failsafe_reverts": int(counts[0]),
             "failsafe_full_reverts": int(counts[1]),
             "collider_inside_projections": int(self.inside_hits.numpy()[0]),
+            "collider_edge_hits": int(self.edge_hits.numpy()[0]),
         }
 
     def state_dict(self) -> dict:
