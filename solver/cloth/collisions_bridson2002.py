@@ -13,6 +13,10 @@ loop stops after an iteration that moves no node: the next one would get the sam
   Bridson 2002 sec. 6.4) then proximity repulsion within the thickness at the end positions
   (closest point on the collider `wp.Mesh`), with Coulomb friction on the relative tangential
   displacement (|delta_t| <= mu |delta_n|, Bridson 2002 sec. 7.2);
+* cloth edge vs collider edge (COLLIDER_EDGE_EDGE; unique collider edges in their own swept
+  BVH): earliest continuous edge-edge hit (sec. 6.4), else proximity within the thickness at
+  the end positions; the correction (with the same friction) moves only the cloth edge's two
+  nodes, so a sharp collider edge cannot pass between cloth vertices;
 * cloth vs cloth: vertex-triangle proximity (repulsion to the thickness, sec. 7.2) and
   continuous vertex-triangle and edge-edge tests (sec. 6.4) whose response is an inelastic
   impulse distributed with the barycentric weights and inverse masses (sec. 7.1-7.3), all
