@@ -201,7 +201,10 @@ def determinism_check(path: Path, frames: int, device: str, overrides=()) -> dic
     from .config import load_config
     from .scene_builder import build_scene
 
+    from .runner import apply_determinism
+
     cfg = load_config(path, list(overrides))
+    apply_determinism(cfg)
     runs = []
     for _ in range(2):
         sim = Simulation(build_scene(cfg), device)
@@ -292,7 +295,7 @@ def _cmd_bench(args) -> int:
     if args.determinism:
         for name in args.scenes or ["demo"]:
             det = determinism_check(_scene_path(name), args.determinism, device, args.overrides)
-            print(f"\n== determinism {det['scene']} on {device}: max |dx| liquid per frame "
+            print(f"\n== determinism {det['scene']} on {device} (overrides {args.overrides}): max |dx| liquid per frame "
                   + " ".join(f"{v:.2e}" for v in det["max_abs_dx_liquid_m"])
                   + "; cloth " + " ".join(f"{v:.2e}" for v in det["max_abs_dx_cloth_m"])
                   + f"; equal counts {all(det['particle_count_equal'])}")

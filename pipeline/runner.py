@@ -62,6 +62,20 @@ class RunResult:
     """Last checkpoint written by this run."""
 
 
+def apply_determinism(cfg: ShotConfig):
+    """shot.deterministic -> wp.config.deterministic (set before any kernel module loads)."""
+    import warp as wp
+
+    mode = getattr(wp.config, "DeterministicMode", None)
+    if mode is None:
+        if cfg.shot.deterministic:
+            import warnings
+
+            warnings.warn("this Warp has no deterministic mode; shot.deterministic ignored", RuntimeWarning)
+        return
+    wp.config.deterministic = mode.RUN_TO_RUN if cfg.shot.deterministic else mode.NOT_GUARANTEED
+
+
 def resolve_device(requested: str | None) -> str:
     import warp as wp
 
@@ -181,6 +195,7 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(prev_cfg, resolved)
 
+    apply_determinism(cfg)
     sim = Simulation(scene, dev)
     shot = cfg.shot.name
     cloth_topo, col_topo = _topologies(sim, scene)
