@@ -263,9 +263,8 @@ def gather_constraint_gradient(
     grad: wp.array(dtype=wp.vec3),
 ):
     """grad_i = sum_i w_i S^T A^T (A S x - p) of node i (overwritten), summed over its
-    triangles then its hinges in increasing order: the same terms, in the same order, as the
-    scatter kernels pd_wang2015.accumulate_strain + accumulate_bending add on the CPU (each
-    triangle's projection is recomputed by its three nodes, each hinge's by its four)."""
+    triangles then its hinges in increasing order (each triangle's projection is recomputed by
+    its three nodes, each hinge's by its four), so no atomics and a fixed summation order."""
     i = wp.tid()
     acc = wp.vec3(0.0)
     for q in range(node_tri_start[i], node_tri_start[i + 1]):

@@ -33,9 +33,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import warp as wp
 
-from .constraints import gather_constraint_gradient, node_corner_csr, project_strain
+from .constraints import gather_constraint_gradient, node_corner_csr
 
 
 CHEBYSHEV_DELAY = 2
@@ -80,73 +82,6 @@ def predict(
     s[i] = si
     xk[i] = si  # initial guess: the inertial prediction
     xkm1[i] = si
-
-
-@wp.kernel
-def accumulate_strain(
-    x: wp.array(dtype=wp.vec3),
-    tri: wp.array(dtype=wp.int32),
-    dm_inv: wp.array(dtype=wp.mat22),
-    tri_w_strain: wp.array(dtype=float),
-    tri_w_shear: wp.array(dtype=float),
-    lo: wp.array(dtype=float),
-    hi: wp.array(dtype=float),
-    grad: wp.array(dtype=wp.vec3),
-):
-    """grad_k += w (F - T) g_k for the strain + shear constraints of one triangle."""
-    t = wp.tid()
-    ws = tri_w_strain[t]
-    wsh = tri_w_shear[t]
-    w = ws + wsh
-    if w <= 0.0:
-        return
-    i0 = tri[3 * t + 0]
-    i1 = tri[3 * t + 1]
-    i2 = tri[3 * t + 2]
-    a = x[i0]
-    e1 = x[i1] - a
-    e2 = x[i2] - a
-    d = dm_inv[t]
-    # F = [e1 e2] D_m^{-1}: columns f0, f1
-    f0 = e1 * d[0, 0] + e2 * d[1, 0]
-    f1 = e1 * d[0, 1] + e2 * d[1, 1]
-    p0, p1 = project_strain(f0, f1, lo[t], hi[t], wsh, ws)
-    r0 = (f0 - p0) * w
-    r1 = (f1 - p1) * w
-    # g_1 = row 0 of D_m^{-1}, g_2 = row 1, g_0 = -(g_1 + g_2)
-    g1 = wp.vec2(d[0, 0], d[0, 1])
-    g2 = wp.vec2(d[1, 0], d[1, 1])
-    gr1 = r0 * g1[0] + r1 * g1[1]
-    gr2 = r0 * g2[0] + r1 * g2[1]
-    wp.atomic_add(grad, i1, gr1)
-    wp.atomic_add(grad, i2, gr2)
-    wp.atomic_sub(grad, i0, gr1 + gr2)
-
-
-@wp.kernel
-def accumulate_bending(
-    x: wp.array(dtype=wp.vec3),
-    hinge: wp.array(dtype=wp.vec4i),
-    K: wp.array(dtype=wp.vec4),
-    rest_len: wp.array(dtype=float),
-    w_bend: wp.array(dtype=float),
-    grad: wp.array(dtype=wp.vec3),
-):
-    """grad_k += w K_k (A x - p), A x = sum_k K_k x_k, p = |A x_rest| (A x)/|A x|."""
-    e = wp.tid()
-    w = w_bend[e]
-    if w <= 0.0:
-        return
-    h = hinge[e]
-    k = K[e]
-    ax = x[h[0]] * k[0] + x[h[1]] * k[1] + x[h[2]] * k[2] + x[h[3]] * k[3]
-    l = wp.length(ax)
-    p = wp.vec3(0.0)
-    if l > 1.0e-12:
-        p = ax * (rest_len[e] / l)
-    r = (ax - p) * w
-    for j in range(4):
-        wp.atomic_add(grad, h[j], r * k[j])
 
 
 @wp.kernel
@@ -258,7 +193,7 @@ class JacobiPD:
     """Preallocated buffers and the iteration loop of one PD solve (no allocation per substep)."""
 
     def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device,
-                 tri=None, hinge=None):
+                 tri, hinge):
         self.n = n_nodes
         self.t = n_tris
         self.e = n_hinges
@@ -276,20 +211,18 @@ class JacobiPD:
         """Iterate x^{k-1} [m], shape [N], vec3."""
         self.grad = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
         """Constraint gradient accumulator sum_i w_i S^T A^T (A S x - p) [N], shape [N], vec3."""
-        self.node_tri_start = None
-        """With the topology (host `tri` int32[T, 3], `hinge` int32[H, 4]) given: CSR offsets of
-        the triangles of each node, shape [N + 1], int32, and the local step is one gather launch
-        per iteration (constraints.gather_constraint_gradient) instead of two scatter launches."""
-        if tri is not None and hinge is not None:
-            ts, te = node_corner_csr(n_nodes, tri)
-            hs, he = node_corner_csr(n_nodes, hinge)
-            self.node_tri_start = wp.array(ts, dtype=wp.int32, device=d)
-            self.node_tri = wp.array(te, dtype=wp.int32, device=d)
-            """Triangle corners of each node, triangle * 3 + corner, shape [3T], int32."""
-            self.node_hinge_start = wp.array(hs, dtype=wp.int32, device=d)
-            """CSR offsets of the hinges of each node, shape [N + 1], int32."""
-            self.node_hinge = wp.array(he, dtype=wp.int32, device=d)
-            """Hinge slots of each node, hinge * 4 + slot, shape [4H], int32."""
+        # The local step is one gather launch per iteration (constraints.gather_constraint_gradient):
+        # each node sums the strain/shear/bending gradients of its own triangles and hinges.
+        ts, te = node_corner_csr(n_nodes, np.asarray(tri).reshape(-1, 3))
+        hs, he = node_corner_csr(n_nodes, np.asarray(hinge).reshape(-1, 4))
+        self.node_tri_start = wp.array(ts, dtype=wp.int32, device=d)
+        """CSR offsets of the triangles of each node (host `tri` int32[T, 3]), shape [N + 1], int32."""
+        self.node_tri = wp.array(te, dtype=wp.int32, device=d)
+        """Triangle corners of each node, triangle * 3 + corner, shape [3T], int32."""
+        self.node_hinge_start = wp.array(hs, dtype=wp.int32, device=d)
+        """CSR offsets of the hinges of each node (host `hinge` int32[H, 4]), shape [N + 1], int32."""
+        self.node_hinge = wp.array(he, dtype=wp.int32, device=d)
+        """Hinge slots of each node, hinge * 4 + slot, shape [4H], int32."""
 
     def solve(self, cs, h: float, pre=None):
         """Run the PD solve for ClothSolver `cs`; the result is left in self.xk.
@@ -319,90 +252,14 @@ class JacobiPD:
         dev = cs.device
         inv_h2 = 1.0 / (h * h)
         for k in range(self.iterations):
-            if self.node_tri_start is not None:
-                wp.launch(gather_constraint_gradient, dim=self.n, device=dev,
-                          inputs=[self.xk, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
-                                  cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w,
-                                  self.node_tri_start, self.node_tri, self.node_hinge_start, self.node_hinge],
-                          outputs=[self.grad])
-            elif self.t:
-                wp.launch(accumulate_strain, dim=self.t, device=dev,
-                          inputs=[self.xk, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
-                                  cs.tri_compress, cs.tri_stretch], outputs=[self.grad])
-            if self.e and self.node_tri_start is None:
-                wp.launch(accumulate_bending, dim=self.e, device=dev,
-                          inputs=[self.xk, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w], outputs=[self.grad])
+            wp.launch(gather_constraint_gradient, dim=self.n, device=dev,
+                      inputs=[self.xk, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
+                              cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w,
+                              self.node_tri_start, self.node_tri, self.node_hinge_start, self.node_hinge],
+                      outputs=[self.grad])
             wp.launch(jacobi_chebyshev_update, dim=self.n, device=dev,
                       inputs=[self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass, cs.node_added_normal,
                               cs.node_diag,
                               cs.node_pin_slot,
                               cs.pin_target, inv_h2, float(cs.added_mass_tangential), self.gamma, self.omegas[k]],
                       outputs=[self.grad, self.xk, self.xkm1])
-
-
-# --------------------------------------------------------------------------------------
-# Strain limiting (Provot 1995, used after the dynamics solve as in Bridson et al. 2002 sec. 8)
-# --------------------------------------------------------------------------------------
-@wp.kernel
-def limit_edge_strain(
-    x: wp.array(dtype=wp.vec3),
-    edges: wp.array(dtype=wp.vec2i),
-    rest: wp.array(dtype=float),
-    lo: wp.array(dtype=float),
-    hi: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    dx: wp.array(dtype=wp.vec3),
-    cnt: wp.array(dtype=float),
-):
-    """Edges longer than hi * L0 (shorter than lo * L0) are pulled back to the limit, the
-    correction shared by inverse mass (pinned nodes do not move)."""
-    e = wp.tid()
-    a = edges[e][0]
-    b = edges[e][1]
-    d = x[b] - x[a]
-    l = wp.length(d)
-    l0 = rest[e]
-    target = wp.clamp(l, lo[e] * l0, hi[e] * l0)
-    if l < 1.0e-12 or wp.abs(target - l) <= 1.0e-7 * l0:
-        return
-    wa = inv_mass[a]
-    wb = inv_mass[b]
-    ws = wa + wb
-    if ws <= 0.0:
-        return
-    c = d * ((l - target) / (l * ws))
-    wp.atomic_add(dx, a, c * wa)
-    wp.atomic_sub(dx, b, c * wb)
-    wp.atomic_add(cnt, a, 1.0)
-    wp.atomic_add(cnt, b, 1.0)
-
-
-@wp.kernel
-def apply_averaged(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float), relax: float):
-    """x += relax * dx / count (Jacobi averaging of the corrections), then clear the buffers."""
-    i = wp.tid()
-    c = cnt[i]
-    if c > 0.0:
-        x[i] = x[i] + dx[i] * (relax / c)
-    dx[i] = wp.vec3(0.0)
-    cnt[i] = 0.0
-
-
-@wp.kernel
-def limit_tethers(
-    x: wp.array(dtype=wp.vec3),
-    tether_slot: wp.array(dtype=wp.int32),
-    tether_len: wp.array(dtype=float),
-    pin_target: wp.array(dtype=wp.vec3),
-):
-    """Long-range attachments (Kim, Chentanez & Mueller 2012): a free node may not be farther
-    from its nearest pin than stretch_limit x the rest path length (unilateral, one pass)."""
-    i = wp.tid()
-    p = tether_slot[i]
-    if p < 0:
-        return
-    d = x[i] - pin_target[p]
-    l = wp.length(d)
-    lmax = tether_len[i]
-    if l > lmax:
-        x[i] = pin_target[p] + d * (lmax / l)

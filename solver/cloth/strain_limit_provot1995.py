@@ -9,13 +9,11 @@ the corrections it received:
     c_e = d (l - clamp(l, lo L0, hi L0)) / (l (w_a + w_b)),   d = x_b - x_a, l = |d|
     x_i <- x_i + relax (sum_{e with a = i} w_a c_e - sum_{e with b = i} w_b c_e) / n_i
 
-(n_i = edges of i that corrected). This is the same update as pd_wang2015.limit_edge_strain +
-apply_averaged (scatter with atomics, then a second launch), written as a gather: node i
-visits its incident edges in increasing edge order (the order in which the scatter adds on the
-CPU, so the sums are the same there) and writes into the other of two position buffers. The
-first pass also applies the long-range attachments (Kim, Chentanez & Mueller 2012) of
-pd_wang2015.limit_tethers to every position it reads, so the tether pass needs no launch of
-its own either. `StrainLimiter.apply(x)` leaves the result in x.
+(n_i = edges of i that corrected), written as a gather instead of a scatter with atomics:
+node i visits its incident edges in increasing edge order (a fixed order, so the sums are
+repeatable on the GPU too) and writes into the other of two position buffers. The first pass
+also applies the long-range attachments (Kim, Chentanez & Mueller 2012) to every position it
+reads, so the tether pass needs no launch of its own. `StrainLimiter.apply(x)` leaves the result in x.
 """
 
 from __future__ import annotations
