@@ -102,7 +102,7 @@ def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: 
         run_once()
     wp.synchronize_device(device)
     dt = (time.perf_counter() - t0) / repeats
-    # pairs within h on the same positions (brute-force count over a sample)
+    # the peer sees the same mean neighbour count by construction of h, so the same pair count
     pairs = float(mean_neighbors) * n
     return {"peer": "warp.examples.core.example_sph (compute_density + get_acceleration)",
             "smoothing_length_m": h, "ms_per_pass_pair": 1000 * dt, "pairs": pairs,
