@@ -112,7 +112,7 @@ def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: 
 def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(), graphs: bool = True) -> dict:
     import warp as wp
 
-    from wick.solver.profiler import StageProfiler
+    from wick.solver.profiler import SolveStatsAccumulator, StageProfiler
     from wick.solver.simulation import Simulation
 
     from .config import load_config
@@ -130,13 +130,17 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     for _ in range(warmup):
         sim.step_frame()
     wp.synchronize_device(dev)
+    solve_acc = SolveStatsAccumulator(sim.liquid)  # every timed substep, on the device
+    sim.substep_hooks.append(solve_acc.record)
     frame_ms = []
     for _ in range(frames):
         t0 = time.perf_counter()
         sim.step_frame()
         wp.synchronize_device(dev)
         frame_ms.append(1000 * (time.perf_counter() - t0))
-    # profiled frames: per-stage times, iteration counts, density errors
+    sim.substep_hooks.remove(solve_acc.record)
+    timed_solves = solve_acc.read()
+    # profiled frames: per-stage times (from per-stage graphs on the GPU), iteration counts
     prof = StageProfiler(dev)
     sim.set_profiler(prof)
     stages = {}
@@ -178,6 +182,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "divergence_iterations_mean": float(np.mean(it_div)), "density_iterations_mean": float(np.mean(it_den)),
         "density_error_mean": float(np.mean(err_den)), "density_error_max": float(np.max(err_den)),
         "divergence_error_mean": float(np.mean(err_div)),
+        "timed_frames_solves": timed_solves,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
         "us_per_particle_per_frame": 1000.0 * med / max(n, 1),
         "peak_gpu_mem_bytes": mem, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
@@ -190,11 +195,14 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     return out
 
 
-def determinism_check(path: Path, frames: int, device: str, overrides=()) -> dict:
+def determinism_check(path: Path, frames: int, device: str, overrides=(), second_eager: bool = False) -> dict:
     """Run a scene twice on one device; report the largest run-to-run position difference.
 
     On the CPU runs are bitwise identical (tests/test_reliability_runtime.py); on the GPU
-    float atomics (listed in docs/reliability.md) sum in a different order each run.
+    float atomics (listed in docs/reliability.md) sum in a different order each run, unless
+    `shot.deterministic` is on. With `second_eager` the second run launches every kernel
+    eagerly (no CUDA graphs): with deterministic atomics, identical runs show that the graph
+    records exactly the eager substep.
     """
     from wick.solver.simulation import Simulation
 
@@ -206,8 +214,9 @@ def determinism_check(path: Path, frames: int, device: str, overrides=()) -> dic
     cfg = load_config(path, list(overrides))
     apply_determinism(cfg)
     runs = []
-    for _ in range(2):
+    for k in range(2):
         sim = Simulation(build_scene(cfg), device)
+        sim.use_graphs = not (second_eager and k == 1)
         sim.prime()
         per_frame = []
         for _f in range(frames):
@@ -215,7 +224,8 @@ def determinism_check(path: Path, frames: int, device: str, overrides=()) -> dic
             st = sim.frame_state()
             per_frame.append(st)
         runs.append(per_frame)
-    out = {"scene": str(path), "frames": frames, "device": str(device), "max_abs_dx_liquid_m": [],
+    out = {"scene": str(path), "frames": frames, "device": str(device), "second_run_eager": bool(second_eager),
+           "deterministic": bool(cfg.shot.deterministic), "max_abs_dx_liquid_m": [],
            "max_abs_dx_cloth_m": [], "particle_count_equal": []}
     for a, b in zip(*runs):
         n = min(len(a["liquid_x"]), len(b["liquid_x"]))
@@ -259,6 +269,11 @@ def _print(res: dict):
     print(f"  DFSPH iterations: divergence {res['divergence_iterations_mean']:.1f}, density "
           f"{res['density_iterations_mean']:.1f}; density error mean {100 * res['density_error_mean']:.3f} % "
           f"max {100 * res['density_error_max']:.3f} %")
+    ts = res.get("timed_frames_solves")
+    if ts and ts.get("substeps"):
+        print(f"  every timed substep ({ts['substeps']}): density error mean {100 * ts['density_error_mean']:.3f} % "
+              f"max {100 * ts['density_error_max']:.3f} %; iterations div {ts['divergence_iterations_mean']:.1f} "
+              f"dens {ts['density_iterations_mean']:.1f}")
     print(f"  {res['us_per_particle_per_frame']:.3f} us/particle/frame; neighbour pairs/s "
           f"{res['neighbor_pairs_per_s']:.3e}; peak GPU mem {res['peak_gpu_mem_bytes'] / 2**20:.1f} MiB "
           f"({res['bytes_per_particle']:.0f} B/particle)")
@@ -294,8 +309,9 @@ def _cmd_bench(args) -> int:
                 results.append(res)
     if args.determinism:
         for name in args.scenes or ["demo"]:
-            det = determinism_check(_scene_path(name), args.determinism, device, args.overrides)
-            print(f"\n== determinism {det['scene']} on {device} (overrides {args.overrides}): max |dx| liquid per frame "
+            det = determinism_check(_scene_path(name), args.determinism, device, args.overrides, args.graph_vs_eager)
+            what = "graphs vs eager" if args.graph_vs_eager else "run to run"
+            print(f"\n== determinism ({what}) {det['scene']} on {device} (overrides {args.overrides}): max |dx| liquid per frame "
                   + " ".join(f"{v:.2e}" for v in det["max_abs_dx_liquid_m"])
                   + "; cloth " + " ".join(f"{v:.2e}" for v in det["max_abs_dx_cloth_m"])
                   + f"; equal counts {all(det['particle_count_equal'])}")
@@ -317,5 +333,7 @@ def register(subparsers):
     p.add_argument("--compare-eager", action="store_true", help="also time each scene without CUDA graphs")
     p.add_argument("--determinism", type=int, default=0, metavar="FRAMES",
                    help="instead of timing: run each scene twice for FRAMES frames and report run-to-run differences")
+    p.add_argument("--graph-vs-eager", action="store_true",
+                   help="with --determinism: the second run launches eagerly (no CUDA graphs)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=_cmd_bench)

@@ -579,10 +579,12 @@ class LiquidSolver:
                       device=d)
         mark("sph_advect")
 
-    def end_frame(self):
-        """Once per frame (host read of two floats): warn once when the substep exceeds the
-        CFL estimate cfl_number 2 r0 / v_max of the fastest particle of the frame; then
-        restart the frame's speed maximum."""
+    def end_frame(self, t: float = float("nan")):
+        """Once per frame (host read of two floats and two ints): raise when a source's
+        emission did not fit the capacity (sources.check_overflow; t [s] names the time in the
+        message); warn once when the substep exceeds the CFL estimate cfl_number 2 r0 / v_max
+        of the fastest particle of the frame; then restart the frame's speed maximum."""
+        self.sources.check_overflow(self.capacity, t)
         if self._stats["steps"] == 0:
             return
         sm = self.speed_max.numpy()

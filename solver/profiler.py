@@ -63,3 +63,41 @@ class StageProfiler:
                 out[name] += 1000.0 * (b - a)
         self._marks.clear()
         return dict(out)
+
+
+@wp.kernel
+def _accumulate_solve_stats(residual: wp.array(dtype=wp.float32), iterations: wp.array(dtype=wp.int32),
+                            acc: wp.array(dtype=wp.float64)):
+    """One thread: acc += this substep's solver statistics (see SolveStatsAccumulator)."""
+    acc[0] = acc[0] + wp.float64(residual[2])
+    acc[1] = wp.max(acc[1], wp.float64(residual[2]))
+    acc[2] = acc[2] + wp.float64(residual[0])
+    acc[3] = wp.max(acc[3], wp.float64(residual[0]))
+    acc[4] = acc[4] + wp.float64(iterations[0])
+    acc[5] = acc[5] + wp.float64(iterations[1])
+    acc[6] = acc[6] + wp.float64(1.0)
+    acc[7] = wp.max(acc[7], wp.float64(residual[3]))
+
+
+class SolveStatsAccumulator:
+    """DFSPH statistics of *every* substep, kept on the device (one tiny launch per substep,
+    no host read until `read()`): average density error (mean and largest over the substeps),
+    divergence error, iteration counts. Register `record` in `Simulation.substep_hooks`."""
+
+    def __init__(self, liquid):
+        self.liquid = liquid
+        self.acc = wp.zeros(8, dtype=wp.float64, device=liquid.device)
+        """[sum, max of the density error; sum, max of the divergence error; sum of the
+        divergence, density iterations; substeps; max single-particle density error] (float64[8])."""
+
+    def record(self):
+        wp.launch(_accumulate_solve_stats, dim=1, device=self.liquid.device,
+                  inputs=[self.liquid.solve_residual, self.liquid.solve_iterations, self.acc])
+
+    def read(self) -> dict:
+        a = self.acc.numpy()
+        n = max(a[6], 1.0)
+        return {"substeps": int(a[6]), "density_error_mean": a[0] / n, "density_error_max": a[1],
+                "divergence_error_mean": a[2] / n, "divergence_error_max": a[3],
+                "divergence_iterations_mean": a[4] / n, "density_iterations_mean": a[5] / n,
+                "density_error_particle_max": a[7]}

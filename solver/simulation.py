@@ -42,11 +42,16 @@ class Simulation:
         self.profiler = None
         """Optional StageProfiler (benchmarks only)."""
         self.use_graphs = True
-        """Replay capturable stages (the cloth substep) from CUDA graphs on the GPU."""
-        self.cloth_graph_ok = True
-        self._cloth_graph = None
-        self.liquid_graph_ok = True
-        self._liquid_graph = None
+        """Replay the device part of each substep from a CUDA graph on the GPU."""
+        self.graph_ok = True
+        """False once graph capture failed or is unsupported (eager from then on)."""
+        self._warm = False
+        self._graph = None
+        """CUDA graph of `_device_substep` (recorded on the second substep), or None."""
+        self._stage_graphs = None
+        """[(stage name, graph)] of a per-stage recording (profiled runs), or None."""
+        self.substep_hooks = []
+        """Callables run after every substep (benchmarks: device-side statistics launches)."""
         with wp.ScopedDevice(self.device):
             self.liquid = LiquidSolver(scene, self.device)
             self.cloth = ClothSolver(scene, self.device)
@@ -66,101 +71,120 @@ class Simulation:
             self.coupler.update_pore_particles()
 
     def substep(self):
+        """Advance one fixed substep dt: control on the host (time-dependent launches), then
+        the device part (`_device_substep`), replayed from one CUDA graph on the GPU."""
         dt = self.dt
         t = self.time
         prof = self.profiler
-        mark = prof.mark if prof is not None else (lambda name: None)
         with wp.ScopedDevice(self.device):
-            self.liquid.update_colliders(t + dt)
-            self.cloth.update_control(t + dt)
-            self.liquid.emit_sources(t, dt)
-            mark("control")
+            self._control(t, dt)
+            if prof is not None:
+                prof.mark("control")
+            if self._graph_path():
+                self._replay_substep(dt)
+            else:
+                self._device_substep(dt, prof.mark if prof is not None else None)
+            for hook in self.substep_hooks:
+                hook()
+        self.time = t + dt
+
+    def _control(self, t: float, dt: float):
+        """Step 1: animated colliders and pins at t + dt, sources due in [t, t + dt) (a few
+        launches whose arguments depend on the time; no host read)."""
+        self.liquid.update_colliders(t + dt)
+        self.cloth.update_control(t + dt)
+        self.liquid.emit_sources(t, dt)
+
+    def _device_substep(self, dt: float, mark=None):
+        """Steps 2-8 of the substep (docs/architecture.md): everything after the control.
+
+        No host read, no allocation, the same launches every substep (the data-dependent
+        loops of DFSPH and of the cloth run on the device with `wp.capture_while`), so it is
+        recorded once into a CUDA graph (`_replay_substep`). `mark(name)` ends a stage (the
+        profiler's timing events, or the segment boundaries of a per-stage recording)."""
+        mark = mark or (lambda name: None)
+        liq = self.liquid
+        liq.profiler = _MarkAdapter(mark)  # the liquid marks its own sub-stages
+        try:
             self.coupler.update_pore_particles()
             mark("coupling_pores")
-            self._liquid_step(dt)  # marks its own stages when profiled (eager then)
+            liq.step(dt)  # host bookkeeping of step() runs once, while recording
             self.coupler.liquid_cloth_ccd(dt)
             mark("liquid_cloth_ccd")
             self.coupler.liquid_to_cloth_forces()
             mark("coupling_forces")
-            self._cloth_step(dt)
+            self.cloth.step(dt)
             mark("cloth_pd_collisions")
             self.coupler.porous_step(dt)
             mark("porous")
-            self.liquid.compact()
+            liq.compact()
             mark("compact")
-        self.time = t + dt
+        finally:
+            liq.profiler = None
 
-    def _cloth_step(self, dt: float):
-        """cloth.step(dt), replayed from a CUDA graph on the GPU.
+    def _graph_path(self) -> bool:
+        return bool(self.use_graphs and self.device.is_cuda and self.graph_ok)
 
-        The cloth substep has no host round trip (solver/cloth, tests/test_cloth_nosync.py), so
-        on CUDA it is recorded once (after one eager step that loads its kernels) and replayed
-        with wp.capture_launch: ~90-150 launches become one graph launch. dt is baked into the
-        graph (fixed time step); the inputs (external forces, node liquid mass, pin targets,
-        collider meshes) are updated in place by the other stages. Any capture failure (e.g. a
-        driver without conditional graph nodes) falls back to eager stepping, once, with a
-        warning.
-        """
-        if not (self.use_graphs and self.device.is_cuda and self.cloth_graph_ok):
-            self.cloth.step(dt)
+    def _replay_substep(self, dt: float):
+        """`_device_substep(dt)` from CUDA graphs.
+
+        The first call runs the substep eagerly (loads every module, builds the static
+        boundary once), the second records it: one graph for the whole device substep (~200
+        kernels plus the conditional nodes of the solver loops), replayed with one
+        `wp.capture_launch` per substep. dt is baked in (fixed time step); the control stage
+        updates the graph's inputs in place. With a profiler attached the substep is recorded
+        as one graph per stage instead, replayed with a timing event after each, so per-stage
+        times are those of graph replay. Drivers without conditional graph nodes (CUDA < 12.4)
+        or a failed capture fall back to eager launches, once, with a warning."""
+        prof = self.profiler
+        if not self._warm:
+            self._device_substep(dt)  # eager: loads modules, builds the static boundary
+            self._warm = True
             return
-        if self._cloth_graph is None:
-            self.cloth.step(dt)  # eager: loads modules, the graph then replays the same work
-            try:
-                with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
-                    self.cloth.step(dt)
-                self._cloth_graph = cap.graph
-            except Exception as e:  # pragma: no cover - depends on the driver
-                import warnings
+        if not wp.is_conditional_graph_supported():
+            import warnings
 
-                warnings.warn(f"cloth: CUDA graph capture failed ({e}); stepping eagerly", RuntimeWarning)
-                self.cloth_graph_ok = False
+            warnings.warn("CUDA graphs: this driver has no conditional graph nodes; stepping eagerly",
+                          RuntimeWarning)
+            self.graph_ok = False
+            self._device_substep(dt)
             return
-        wp.capture_launch(self._cloth_graph)
+        try:
+            if prof is None:
+                if self._graph is None:
+                    with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+                        self._device_substep(dt)
+                    self._graph = cap.graph
+                else:
+                    self.liquid._after_step(dt)  # host bookkeeping the replay does not run
+                wp.capture_launch(self._graph)
+            else:
+                if self._stage_graphs is None:
+                    self._stage_graphs = _record_stages(self.device, lambda mark: self._device_substep(dt, mark))
+                else:
+                    self.liquid._after_step(dt)
+                for name, g in self._stage_graphs:
+                    if g is not None:
+                        wp.capture_launch(g)
+                    prof.mark(name)
+        except Exception as e:  # pragma: no cover - depends on the driver
+            import warnings
 
-    def _liquid_step(self, dt: float):
-        """liquid.step(dt), replayed from a CUDA graph on the GPU.
-
-        The liquid step has no host round trip (solver/liquid.py, tests/test_sph_nosync.py):
-        both DFSPH loops are `wp.capture_while` conditional nodes, so on CUDA (drivers with
-        conditional graph nodes, CUDA 12.4+) it is recorded once, after one eager step that
-        loads its kernels and clears the boundary's first build, and replayed with one graph
-        launch (~30 launches + 3 per solver iteration, and the host reads of the eager
-        loops, become one). `emit_sources` stays outside (host-scheduled), as do
-        `update_colliders` and `compact`. dt is baked in. Eager instead: `use_graphs` off, the
-        CPU, no conditional nodes (a graph would unroll every solve to its iteration cap),
-        a profiler attached (per-stage timing marks), or a failed capture (once, with a
-        warning)."""
-        liq = self.liquid
-        if not (self.use_graphs and self.device.is_cuda and self.liquid_graph_ok and self.profiler is None):
-            liq.step(dt)
-            return
-        if self._liquid_graph is None:
-            liq.step(dt)  # eager: loads modules, builds the static boundary once
-            if not wp.is_conditional_graph_supported():
-                self.liquid_graph_ok = False
-                return
-            try:
-                self._liquid_graph = liq.capture_step(dt)
-            except Exception as e:  # pragma: no cover - depends on the driver
-                import warnings
-
-                warnings.warn(f"liquid: CUDA graph capture failed ({e}); stepping eagerly", RuntimeWarning)
-                self.liquid_graph_ok = False
-            return
-        liq.replay_step(self._liquid_graph, dt)
+            warnings.warn(f"CUDA graph capture failed ({e}); stepping eagerly", RuntimeWarning)
+            self.graph_ok = False
+            self._graph = self._stage_graphs = None
 
     def set_profiler(self, profiler):
-        """Attach a StageProfiler (solver/profiler.py) to time every stage; None detaches."""
+        """Attach a StageProfiler (solver/profiler.py) to time every stage; None detaches.
+        On the GPU the stages are then replayed from per-stage graphs (same work)."""
         self.profiler = profiler
-        self.liquid.profiler = profiler
 
     def step_frame(self):
         for _ in range(self.scene.substeps):
             self.substep()
         self.frame_index += 1
         with wp.ScopedDevice(self.device):
-            self.liquid.end_frame()  # the CFL check, once per frame (one small host read)
+            self.liquid.end_frame(self.time)  # capacity + CFL checks, once per frame (small host reads)
             self.health.check(self.frame_index)  # raises SimulationBlowUp (issue 8)
         self.coupler.check_ledger()
 
@@ -182,13 +206,44 @@ class Simulation:
         return out
 
     def load_state_dict(self, d: dict):
-        self._cloth_graph = None  # arrays may be re-bound: record the graph again
-        self._liquid_graph = None
+        self._invalidate_graphs()  # arrays may be re-bound: record the graphs again
         self.time = float(d["time"])
         self.frame_index = int(d["frame_index"])
         for prefix, part in (("liquid.", self.liquid), ("cloth.", self.cloth), ("coupler.", self.coupler)):
             part.load_state_dict({k[len(prefix):]: v for k, v in d.items() if k.startswith(prefix)})
 
+    def _invalidate_graphs(self):
+        self._graph = None
+        self._stage_graphs = None
+        self._warm = False
+
     def ledger(self) -> dict:
         """Mass ledger [kg]: injected, free, absorbed, in_flight, error (relative)."""
         return self.coupler.ledger()
+
+
+class _MarkAdapter:
+    """Gives the liquid a `profiler.mark` that forwards to a plain mark function."""
+
+    def __init__(self, mark):
+        self.mark = mark
+
+
+def _record_stages(device, body) -> list:
+    """Record `body(mark)` as one CUDA graph per stage: each `mark(name)` ends the capture of
+    the stage that just ran and starts the next. Returns [(name, graph or None)]; work after
+    the last mark is recorded under "<tail>"."""
+    stages = []
+    wp.capture_begin(device=device, force_module_load=False)
+
+    def mark(name):
+        g = wp.capture_end(device=device)
+        stages.append((name, g))
+        wp.capture_begin(device=device, force_module_load=False)
+
+    try:
+        body(mark)
+    finally:
+        g = wp.capture_end(device=device)
+    stages.append(("<tail>", g))
+    return stages

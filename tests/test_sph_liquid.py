@@ -179,8 +179,10 @@ def test_capacity_error_is_clear():
     scene = SceneSpec(liquid=LiquidParams(particle_radius=r0, capacity=50),
                       sources=[BoxSource(lower=(0, 0, 0), upper=(0.1, 0.1, 0.1))])
     ls = LiquidSolver(scene, DEVICE)
-    with pytest.raises(RuntimeError, match=r"capacity is 50 particles.*request 125"):
-        ls.emit_sources(0.0, 0.001)
+    ls.emit_sources(0.0, 0.001)  # checked on the device: no host read while emitting
+    assert ls.active_count() == 50  # what fits is stored
+    with pytest.raises(RuntimeError, match=r"capacity is 50 particles.*requested 125 more.*at least 125"):
+        ls.end_frame()  # the frame-end check names the capacity and what the sources need
 
 
 def test_free_fall_single_particle():

@@ -16,7 +16,10 @@
 
 All particles of one emission are written with one kernel launch starting at the device
 count; a tiny single-thread kernel then advances `count`, `next_id` and the device mass
-accumulator. The only host read is the count, for the capacity check.
+accumulator. Nothing is read back: the capacity check runs on the device (particles beyond
+the capacity are not written, the request is recorded in `SourceSet.overflow`) and
+`check_overflow()` raises once per frame (from `LiquidSolver.end_frame`), so emitting
+substeps need no host synchronisation.
 """
 
 from __future__ import annotations
@@ -57,10 +60,14 @@ def emit_particles(
     kappa: wp.array(dtype=wp.float32),
     kappa_v: wp.array(dtype=wp.float32),
     rest_density: float,
+    capacity: int,
 ):
-    """Particle k -> slot count[0] + k: x = base[k % n] + shift0 + (k / n) layer_step."""
+    """Particle k -> slot count[0] + k: x = base[k % n] + shift0 + (k / n) layer_step
+    (nothing written beyond `capacity`: advance_count records the overflow)."""
     k = wp.tid()
     i = count[0] + k
+    if i >= capacity:
+        return
     layer = k / n_per_layer
     x[i] = base[k % n_per_layer] + shift0 + float(layer) * layer_step
     v[i] = velocity
@@ -76,10 +83,21 @@ def emit_particles(
 
 @wp.kernel
 def advance_count(count: wp.array(dtype=wp.int32), next_id: wp.array(dtype=wp.int32), n: int,
-                  emitted: wp.array(dtype=wp.float64), added_mass: wp.float64):
-    count[0] = count[0] + n
-    next_id[0] = next_id[0] + n
-    emitted[0] = emitted[0] + added_mass
+                  emitted: wp.array(dtype=wp.float64), particle_mass: wp.float64, capacity: int,
+                  overflow: wp.array(dtype=wp.int32)):
+    """count += the particles actually stored (at most up to `capacity`); emitted mass +=
+    their mass (float64); a request beyond the capacity is recorded in overflow = [requested
+    active total, active before] (the first one only) for the frame-end check."""
+    c = count[0]
+    stored = wp.min(n, capacity - c)
+    if stored < n and overflow[0] == 0:
+        overflow[0] = c + n
+        overflow[1] = c
+    if stored <= 0:
+        return
+    count[0] = c + stored
+    next_id[0] = next_id[0] + stored
+    emitted[0] = emitted[0] + wp.float64(stored) * particle_mass
 
 
 # --------------------------------------------------------------------------------------
@@ -223,6 +241,23 @@ class SourceSet:
         self.device = wp.get_device(device)
         self.rho0 = float(rho0)
         self.emitters = [_Emitter(s, r0, rho0, self.device) for s in sources]
+        self.overflow = wp.zeros(2, dtype=wp.int32, device=self.device)
+        """[requested active count, active count before] of the first emission that did not
+        fit the liquid capacity (0 = none), int32[2] (device; read by check_overflow)."""
+
+    def check_overflow(self, capacity: int, t: float):
+        """Raise RuntimeError when an emission since the start did not fit `capacity`
+        (one host read of two ints; called once per frame)."""
+        if not self.emitters:
+            return
+        req, active = (int(a) for a in self.overflow.numpy())
+        if req == 0:
+            return
+        names = ", ".join(e.spec.name for e in self.emitters)
+        raise RuntimeError(
+            f"liquid capacity exhausted: capacity is {capacity} particles, {active} were active and "
+            f"the sources [{names}] requested {req - active} more (before t={t:.6g} s); raise "
+            f"liquid.capacity to at least {req}")
 
     def emit(self, solver, t: float, dt: float) -> float:
         """Append the particles due in [t, t + dt) to `solver` (a LiquidSolver). Returns the
@@ -237,13 +272,6 @@ class SourceSet:
         if not plan:
             return 0.0
         cap = solver.capacity
-        active = int(solver.count.numpy()[0])
-        if active + total > cap:
-            names = ", ".join(f"{e.spec.name} ({n * e.n_per_layer})" for e, n, _, _ in plan)
-            raise RuntimeError(
-                f"liquid capacity exhausted: capacity is {cap} particles, {active} are active and "
-                f"the sources request {total} more at t={t:.6g} s [{names}]; raise "
-                f"liquid.capacity to at least {active + total}")
         added = 0.0
         for e, n, shift0, step in plan:
             n_part = n * e.n_per_layer
@@ -254,12 +282,12 @@ class SourceSet:
                               solver.count, solver.next_id,
                               solver.x, solver.v, solver.mass, solver.radius, solver.ids,
                               solver.density, solver.remove_flag, solver.drip_age,
-                              solver.kappa, solver.kappa_v, self.rho0],
+                              solver.kappa, solver.kappa_v, self.rho0, cap],
                       device=self.device)
-            mass_added = n_part * m  # float64 sum of the float32 masses actually stored
+            mass_added = n_part * m  # float64 sum of the float32 masses (all stored unless overflow)
             wp.launch(advance_count, dim=1,
                       inputs=[solver.count, solver.next_id, n_part, solver.emitted_mass,
-                              wp.float64(mass_added)], device=self.device)
+                              wp.float64(m), cap, self.overflow], device=self.device)
             e.mark(n)
             added += mass_added
         return added
