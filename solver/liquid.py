@@ -396,20 +396,31 @@ class LiquidSolver:
         wp.launch(_zero_vec3, dim=nb, inputs=[self.boundary_force], device=d)
         P = self.pore_count
         off = self.collider_boundary_count
-        if P > 0:
+        moved = self._boundary_dirty  # colliders moved (or first call)
+        if P > 0:  # pore particles follow the cloth every substep: the grid is rebuilt
             wp.launch(copy_pore_particles, dim=P, inputs=[self._pore_x, self._pore_v, off],
                       outputs=[self.boundary_x, self.boundary_v], device=d)
-            self._boundary_dirty = True
-        if self._boundary_dirty:
-            self.boundary_grid.build(self.boundary_x, self._boundary_count_dev)
+        if not (moved or P > 0):
+            return
+        self.boundary_grid.build(self.boundary_x, self._boundary_count_dev)
+        if P > 0 and self._pore_volume_from_coupler:
+            # collider volumes from the collider particles only, when they moved (static
+            # colliders: once); the pore particles' volumes are the coupler's
+            if moved and off > 0:
+                wp.launch(compute_boundary_volume, dim=off,
+                          inputs=[self.boundary_x, off, self.boundary_grid.view, self.h0, BOUNDARY_GAMMA, off],
+                          outputs=[self.boundary_volume], device=d)
+            if moved:
+                wp.launch(copy_pore_volume, dim=P, inputs=[self.boundary_volume, off, 0, self._pore_volume],
+                          device=d)
+        else:
             wp.launch(compute_boundary_volume, dim=nb,
-                      inputs=[self.boundary_x, nb, self.boundary_grid.view, self.h0, BOUNDARY_GAMMA],
+                      inputs=[self.boundary_x, nb, self.boundary_grid.view, self.h0, BOUNDARY_GAMMA, nb],
                       outputs=[self.boundary_volume], device=d)
             if P > 0:
-                wp.launch(copy_pore_volume, dim=P,
-                          inputs=[self.boundary_volume, off, 0 if self._pore_volume_from_coupler else 1,
-                                  self._pore_volume], device=d)
-            self._boundary_dirty = False
+                wp.launch(copy_pore_volume, dim=P, inputs=[self.boundary_volume, off, 1, self._pore_volume],
+                          device=d)
+        self._boundary_dirty = False
 
     def _solve(self, F, B, N, dt, kind: str):
         """Warm-started Jacobi loop of the divergence-free ('divergence') or constant-density

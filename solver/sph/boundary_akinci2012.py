@@ -46,9 +46,13 @@ def compute_boundary_volume(
     grid: GridView,
     h: float,
     gamma: float,
+    n_source: int,
     volume: wp.array(dtype=wp.float32),
 ):
-    """V_b = gamma / sum_k W_bk (Akinci 2012) [m^3]."""
+    """V_b = gamma / sum_k W_bk (Akinci 2012) [m^3] for b < n_boundary, the sum over the
+    boundary particles k < n_source of the grid (n_source = the collider particles: each
+    boundary model's volumes come from its own particles, as SPlisHSPlasH computes them per
+    boundary model; the pore particles have their own, the coupler's)."""
     b = wp.tid()
     if b >= n_boundary:
         return
@@ -62,6 +66,8 @@ def compute_boundary_volume(
                 hb = grid_hash(cc, grid.mask)
                 for s in range(grid.cell_start[hb], grid.cell_end[hb]):
                     k = grid.sorted_index[s]
+                    if k >= n_source:
+                        continue
                     xk = bx[k]
                     ck = grid_cell(xk, grid.inv_cell_size)
                     if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
