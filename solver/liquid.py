@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -144,6 +145,111 @@ def _end_frame_speed_max(speed_max: wp.array(dtype=wp.float32)):
 @wp.kernel
 def _zero_vec3(a: wp.array(dtype=wp.vec3)):
     a[wp.tid()] = wp.vec3(0.0)
+
+
+# ---- reorder-by-cell kernels (issue 7: memory coherence) -------------------------------
+@wp.kernel
+def _gather_ordered(gate: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
+                    x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), xo: wp.array(dtype=wp.vec3),
+                    mass: wp.array(dtype=wp.float32), radius: wp.array(dtype=wp.float32),
+                    density: wp.array(dtype=wp.float32), drip_age: wp.array(dtype=wp.float32),
+                    kappa: wp.array(dtype=wp.float32), kappa_v: wp.array(dtype=wp.float32),
+                    ids: wp.array(dtype=wp.int32), remove_flag: wp.array(dtype=wp.int32),
+                    tx: wp.array(dtype=wp.vec3), tv: wp.array(dtype=wp.vec3), txo: wp.array(dtype=wp.vec3),
+                    tmass: wp.array(dtype=wp.float32), tradius: wp.array(dtype=wp.float32),
+                    tdensity: wp.array(dtype=wp.float32), tdrip: wp.array(dtype=wp.float32),
+                    tkappa: wp.array(dtype=wp.float32), tkappa_v: wp.array(dtype=wp.float32),
+                    tids: wp.array(dtype=wp.int32), tflag: wp.array(dtype=wp.int32)):
+    """New slot k takes the particle of old slot order[k] (k < count: a permutation of the
+    active slots), into the scratch arrays; nothing when gate[0] == 0."""
+    k = wp.tid()
+    if gate[0] == 0 or k >= count[0]:
+        return
+    i = order[k]
+    tx[k] = x[i]
+    tv[k] = v[i]
+    txo[k] = xo[i]
+    tmass[k] = mass[i]
+    tradius[k] = radius[i]
+    tdensity[k] = density[i]
+    tdrip[k] = drip_age[i]
+    tkappa[k] = kappa[i]
+    tkappa_v[k] = kappa_v[i]
+    tids[k] = ids[i]
+    tflag[k] = remove_flag[i]
+
+
+@wp.kernel
+def _copy_back_ordered(gate: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
+                       tx: wp.array(dtype=wp.vec3), tv: wp.array(dtype=wp.vec3), txo: wp.array(dtype=wp.vec3),
+                       tmass: wp.array(dtype=wp.float32), tradius: wp.array(dtype=wp.float32),
+                       tdensity: wp.array(dtype=wp.float32), tdrip: wp.array(dtype=wp.float32),
+                       tkappa: wp.array(dtype=wp.float32), tkappa_v: wp.array(dtype=wp.float32),
+                       tids: wp.array(dtype=wp.int32), tflag: wp.array(dtype=wp.int32),
+                       x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), xo: wp.array(dtype=wp.vec3),
+                       mass: wp.array(dtype=wp.float32), radius: wp.array(dtype=wp.float32),
+                       density: wp.array(dtype=wp.float32), drip_age: wp.array(dtype=wp.float32),
+                       kappa: wp.array(dtype=wp.float32), kappa_v: wp.array(dtype=wp.float32),
+                       ids: wp.array(dtype=wp.int32), remove_flag: wp.array(dtype=wp.int32)):
+    k = wp.tid()
+    if gate[0] == 0 or k >= count[0]:
+        return
+    x[k] = tx[k]
+    v[k] = tv[k]
+    xo[k] = txo[k]
+    mass[k] = tmass[k]
+    radius[k] = tradius[k]
+    density[k] = tdensity[k]
+    drip_age[k] = tdrip[k]
+    kappa[k] = tkappa[k]
+    kappa_v[k] = tkappa_v[k]
+    ids[k] = tids[k]
+    remove_flag[k] = tflag[k]
+
+
+# generic per-slot kernels for registered arrays (`LiquidSolver.register_slot_array`)
+@wp.kernel
+def _slot_gather(gate: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
+                 src: wp.array(dtype=Any), dst: wp.array(dtype=Any)):
+    k = wp.tid()
+    if gate[0] != 0 and k < count[0]:
+        dst[k] = src[order[k]]
+
+
+@wp.kernel
+def _slot_scatter_kept(keep: wp.array(dtype=wp.int32), dst_index: wp.array(dtype=wp.int32),
+                       src: wp.array(dtype=Any), dst: wp.array(dtype=Any)):
+    i = wp.tid()
+    if keep[i] != 0:
+        dst[dst_index[i]] = src[i]
+
+
+@wp.kernel
+def _slot_copy(gate: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), src: wp.array(dtype=Any),
+               dst: wp.array(dtype=Any)):
+    k = wp.tid()
+    if gate[0] != 0 and k < count[0]:
+        dst[k] = src[k]
+
+
+@wp.kernel
+def _reorder_tick(interval: int, clock: wp.array(dtype=wp.int32), due: wp.array(dtype=wp.int32)):
+    """due = 1 on the 1st, (K+1)-th, (2K+1)-th, ... compaction (K = interval); the clock
+    counts compactions modulo K."""
+    c = clock[0] % interval
+    if c == 0:
+        due[0] = 1
+    else:
+        due[0] = 0
+    clock[0] = (c + 1) % interval
+
+
+SLOT_DTYPES = (wp.float32, wp.float64, wp.int32, wp.vec3)
+"""Element types `register_slot_array` accepts (the generic kernels' overloads)."""
+for _T in SLOT_DTYPES:
+    for _k in (_slot_gather, _slot_scatter_kept, _slot_copy):
+        wp.overload(_k, {"src": wp.array(dtype=_T), "dst": wp.array(dtype=_T)})
+del _T, _k
 
 
 # --------------------------------------------------------------------------------------
@@ -260,6 +366,19 @@ class LiquidSolver:
         self._tmp_vec = [wp.zeros(C, dtype=wp.vec3, device=d) for _ in range(3)]
         self._tmp_f = [wp.zeros(C, dtype=wp.float32, device=d) for _ in range(6)]
         self._tmp_i = wp.zeros(C, dtype=wp.int32, device=d)
+        # reorder by cell (issue 7; `reorder_by_cell`, run from `compact`)
+        self.reorder_interval = int(getattr(p, "reorder_interval", 0) or 0)
+        """Reorder the particles by cell every `reorder_interval` compactions (substeps), 0 =
+        never [count] (LiquidParams.reorder_interval)."""
+        self.reorder_clock = wp.zeros(1, dtype=wp.int32, device=d)
+        """Compactions since the last reorder, modulo `reorder_interval`, int32[1] (device: the
+        schedule also holds when `compact` is replayed from a graph; saved in `state_dict`, so a
+        resumed shot reorders at the same substeps) [count]."""
+        self._reorder_due = wp.zeros(1, dtype=wp.int32, device=d)
+        self._one = wp.ones(1, dtype=wp.int32, device=d)
+        self._slot_arrays = []
+        """Registered per-slot arrays of other modules with their scratch (`register_slot_array`)."""
+        self._slot_scratch = {wp.vec3: self._tmp_vec[0], wp.float32: self._tmp_f[0], wp.int32: self._tmp_i}
 
         # ---- colliders and boundary particles ----------------------------------------
         self.colliders = ColliderSet(scene.colliders, d)
@@ -613,7 +732,13 @@ class LiquidSolver:
 
     # ----------------------------------------------------------------------------------
     def compact(self):
-        """Remove flagged particles (stable: the survivors keep their order and ids)."""
+        """Remove flagged particles (stable: the survivors keep their order and ids); then,
+        every `reorder_interval`-th call (the 1st, (K+1)-th, ...), `reorder_by_cell()`.
+        Registered slot arrays (`register_slot_array`) are compacted with the particles.
+        Capturable: with K > 1 the schedule runs on the device (`reorder_clock`) and the
+        reorder is a `wp.capture_if` conditional node (without conditional nodes it is recorded
+        every time with its gathers gated on the device flag); eager CUDA reads the flag
+        (4 bytes) once per compaction."""
         d = self.device
         C = self.capacity
         wp.launch(_mark_keep, dim=C, inputs=[self.count, self.remove_flag], outputs=[self._keep], device=d)
@@ -626,6 +751,74 @@ class LiquidSolver:
         wp.launch(_new_count, dim=1, inputs=[self._keep, self._dst, C, self.count, self._old_count], device=d)
         wp.launch(_gather_back, dim=C,
                   inputs=[self.count, self._old_count] + arrays + [self.remove_flag] + tmps, device=d)
+        for arr, tmp in self._slot_arrays:  # registered per-slot arrays move with their particles
+            wp.launch(_slot_scatter_kept, dim=C, inputs=[self._keep, self._dst, arr, tmp], device=d)
+            wp.launch(_slot_copy, dim=C, inputs=[self._one, self.count, tmp, arr], device=d)
+        K = self.reorder_interval
+        if K == 1:
+            self._reorder(self._one)
+        elif K > 1:
+            # the schedule is decided on the device (the substep may be replayed from a graph)
+            wp.launch(_reorder_tick, dim=1, inputs=[K, self.reorder_clock, self._reorder_due], device=d)
+            if d.is_cuda and d.is_capturing and not conditional_nodes(d):
+                self._reorder(self._reorder_due)  # recorded every time, its gathers gated on the flag
+            else:  # a conditional node in a graph; eagerly the flag is read (in place on the CPU)
+                wp.capture_if(self._reorder_due, self._reorder, gate=self._one)
+
+    def register_slot_array(self, arr: wp.array):
+        """Keep another module's per-slot array (element k belongs to the particle in slot k,
+        shape [C], dtype float32, float64, int32 or vec3) aligned with the particles:
+        `compact()` and `reorder_by_cell()` move its active elements with theirs (freed slots
+        keep stale values: whoever appends a particle writes its element). Register only
+        arrays that carry information from one substep to the next (across `compact`):
+        arrays rewritten every substep before they are read need nothing. Call at build time
+        (a float64 array allocates its scratch here); each costs 2 launches per compaction
+        and per reorder."""
+        if arr.ndim != 1 or arr.shape[0] != self.capacity:
+            raise ValueError(f"register_slot_array: shape [{self.capacity}] expected, got {arr.shape}")
+        if arr.dtype not in SLOT_DTYPES:
+            raise TypeError(f"register_slot_array: dtype {arr.dtype} not in {SLOT_DTYPES}")
+        if any(a is arr for a, _ in self._slot_arrays):
+            return
+        tmp = self._slot_scratch.get(arr.dtype)
+        if tmp is None:
+            tmp = self._slot_scratch[arr.dtype] = wp.zeros(self.capacity, dtype=arr.dtype, device=self.device)
+        self._slot_arrays.append((arr, tmp))
+
+    def reorder_by_cell(self):
+        """Permute the active particles into the Z-order of their grid cells (issue 7).
+
+        Particles close in space get close slots, so the DFSPH neighbour loops (which gather
+        x, v, mass, ... of each neighbour j) read nearby memory. The order comes from a
+        fresh sort of the current positions (`UniformGrid.sort_spatial` on the fluid grid's
+        buffers: 30-bit Morton code of the cell of size h_max, stable radix sort); the
+        fluid grid is rebuilt by the next `step` anyway. Every per-particle array that
+        carries information to the next step is permuted consistently: x, v, x_old, mass,
+        radius, density, drip_age, kappa, kappa_v (warm starts), ids (ids stay with their
+        particles), remove_flag, and the registered slot arrays. The rest (support, alpha,
+        accel, normal, n_neighbors, neighbour lists) is recomputed by every step before it
+        is read. The count does not change.
+
+        Capturable: no host read, no allocation, launches over the capacity that return at
+        k >= count[0]; 4 launches (keys, radix sort, gather, copy back) + 2 per registered
+        array; about 140 bytes per active particle moved twice plus the sort's keys."""
+        self._reorder(self._one)
+
+    def _reorder(self, gate: wp.array):
+        """`reorder_by_cell`; the gathers do nothing when gate[0] == 0."""
+        d = self.device
+        C = self.capacity
+        grid = self.fluid_grid
+        grid.sort_spatial(self.x, self.count)
+        tv, tf = self._tmp_vec, self._tmp_f
+        arrays = [self.x, self.v, self.x_old, self.mass, self.radius, self.density, self.drip_age,
+                  self.kappa, self.kappa_v, self.ids, self.remove_flag]
+        tmps = [tv[0], tv[1], tv[2], tf[0], tf[1], tf[2], tf[3], tf[4], tf[5], self._tmp_i, self._keep]
+        wp.launch(_gather_ordered, dim=C, inputs=[gate, self.count, grid.sorted_index] + arrays + tmps, device=d)
+        wp.launch(_copy_back_ordered, dim=C, inputs=[gate, self.count] + tmps + arrays, device=d)
+        for arr, tmp in self._slot_arrays:
+            wp.launch(_slot_gather, dim=C, inputs=[gate, self.count, grid.sorted_index, arr, tmp], device=d)
+            wp.launch(_slot_copy, dim=C, inputs=[gate, self.count, tmp, arr], device=d)
 
     # ----------------------------------------------------------------------------------
     def active_count(self) -> int:
@@ -660,6 +853,7 @@ class LiquidSolver:
         out["killed_mass"] = self.killed_mass.numpy().astype(np.float64)
         out["killed_count"] = self.killed_count.numpy().astype(np.int64)
         out["collider_time"] = np.array([np.nan if self.colliders.time is None else self.colliders.time])
+        out["reorder_clock"] = self.reorder_clock.numpy().astype(np.int64)
         out.update(self.sources.state_dict())
         return out
 
@@ -688,6 +882,7 @@ class LiquidSolver:
         if not math.isnan(ct) and self.colliders.animated:
             self.update_colliders(ct)
         self.sources.load_state_dict(d)
+        self.reorder_clock.assign(np.asarray(d.get("reorder_clock", [0])).astype(np.int32).reshape(1))
         self._boundary_dirty = True
 
     def stats(self) -> dict:

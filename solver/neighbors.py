@@ -11,6 +11,10 @@ The active count lives on the device (`count` int32[1]): particles with index >=
 get the sentinel key (the table size) and sort to the end, so building never needs a host
 round trip (the sort always runs over the full capacity).
 
+`UniformGrid.sort_spatial` sorts the points by the Z-order (Morton) code of their cell instead
+of its hash: the order `LiquidSolver.reorder_by_cell` permutes the particles into, so that
+particles close in space sit close in memory (issue 7).
+
 `build_neighbor_list` writes explicit neighbour lists (at most `max_neighbors` per particle),
 used by every DFSPH kernel of one step, column-major (`list[k * capacity + i]`) so the
 reads of a warp of consecutive particles are coalesced. Pairs use the symmetric support
@@ -22,8 +26,12 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-__all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash",
-           "build_neighbor_list"]
+__all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "cell_morton",
+           "build_neighbor_list", "MORTON_BITS"]
+
+MORTON_BITS = 10
+"""Bits per axis of the cell Morton code (`cell_morton`): cell coordinates wrap every
+2^10 = 1024 cells, which only loosens the locality at the seams [count]."""
 
 
 @wp.struct
@@ -54,6 +62,42 @@ def grid_hash(c: wp.vec3i, mask: int):
     h = (wp.uint32(c[0]) * wp.uint32(73856093)) ^ (wp.uint32(c[1]) * wp.uint32(19349663)) ^ (
         wp.uint32(c[2]) * wp.uint32(83492791))
     return int(h & wp.uint32(mask))
+
+
+@wp.func
+def _spread_bits10(v: int):
+    """Bits 0..9 of v moved to bits 0, 3, 6, ..., 27 (the Morton interleave of one axis)."""
+    n = v & 0x3FF
+    n = (n | (n << 16)) & 0x030000FF
+    n = (n | (n << 8)) & 0x0300F00F
+    n = (n | (n << 4)) & 0x030C30C3
+    n = (n | (n << 2)) & 0x09249249
+    return n
+
+
+@wp.func
+def cell_morton(c: wp.vec3i):
+    """Z-order (Morton) code of a cell, 30 bits: the low MORTON_BITS bits of each coordinate
+    interleaved (x lowest). Cells close in space get close codes (a cube of 2^k cells is
+    one contiguous code range), unlike `grid_hash`, which scatters neighbouring cells."""
+    return _spread_bits10(c[0]) | (_spread_bits10(c[1]) << 1) | (_spread_bits10(c[2]) << 2)
+
+
+@wp.kernel
+def _compute_morton_keys(
+    x: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
+    inv_cell_size: float,
+    sentinel: int,
+    keys: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    if tid < count[0]:
+        keys[tid] = cell_morton(grid_cell(x[tid], inv_cell_size))
+    else:
+        keys[tid] = sentinel
+    values[tid] = tid
 
 
 @wp.kernel
@@ -152,6 +196,25 @@ class UniformGrid:
         wp.launch(_find_cell_bounds, dim=n,
                   inputs=[self.keys, n, self.table_size], outputs=[self.cell_start, self.cell_end],
                   device=d)
+
+    def sort_spatial(self, x: wp.array, count: wp.array):
+        """A spatially coherent order of the points, for reordering per-point data (issue 7).
+
+        Writes `sorted_index[k]`, k < count[0]: the point indices sorted by the Z-order
+        (Morton) code of their cell (`cell_morton`, cells of `cell_size`; ties keep index
+        order: the radix sort is stable), and `keys[k]` their codes; inactive points
+        (index >= count[0]) get the sentinel 2^30 and sort to the end. Two launches (keys,
+        radix sort over the capacity), no host read, no allocation: capturable.
+
+        It reuses the grid's sort buffers, so afterwards `cell_start` / `cell_end` no longer
+        match `sorted_index`: call `build` before the next query. (The hashed order of
+        `build` is not coherent across cells: neighbouring cells land in unrelated buckets.)"""
+        d = self.device
+        n = self.capacity
+        sentinel = 1 << (3 * MORTON_BITS)
+        wp.launch(_compute_morton_keys, dim=n, inputs=[x, count, 1.0 / self.cell_size, sentinel],
+                  outputs=[self.keys, self.sorted_index], device=d)
+        wp.utils.radix_sort_pairs(self.keys, self.sorted_index, n, 0, 3 * MORTON_BITS + 1)
 
 
 @wp.kernel

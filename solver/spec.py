@@ -54,6 +54,10 @@ class LiquidParams:
     """Optional kill box lower corner [m]; particles leaving it are removed (and counted)."""
     domain_max: Optional[tuple] = None
     """Optional kill box upper corner [m]."""
+    reorder_interval: int = 0
+    """Permute the particles into the spatial (Z-order of grid cells) order every this many
+    substeps, for coherent memory reads in the neighbour loops (issue 7); 0 = never
+    (recommended: 10; docs/liquid.md) [substeps]."""
 
     @property
     def nominal_mass(self) -> float:

@@ -190,6 +190,11 @@ class Coupler:
         """Liquid positions before liquid.step [m], vec3[C] (start of the CCD segments)."""
         self._touched = wp.zeros(C, dtype=wp.int32, device=d)
         self._count0 = wp.zeros(1, dtype=wp.int32, device=d)
+        # liquid.compact() compacts and reorders the particle slots (issue 7); per-slot arrays that
+        # carry information across it must be registered (liquid.register_slot_array). None of
+        # the coupler's do: x_old and liquid_v_before are rewritten by update_pore_particles,
+        # x_attach and liquid_attach by _attach before share_cloth_motion reads them in the same
+        # substep, and _touched is zero outside porous_step (resize_touched clears it).
         if getattr(liquid, "drip_age", None) is None:
             liquid.drip_age = wp.full(C, -1.0, dtype=wp.float32, device=d)
         self.liquid_grid = UniformGrid(C, self.cell_size, device=d)
