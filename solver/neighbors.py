@@ -166,8 +166,9 @@ class UniformGrid:
         self.keys = wp.zeros(2 * self.capacity, dtype=wp.int32, device=d)
         """Hash key of each sorted slot, int32[2 capacity] (radix sort scratch included)."""
         self.sorted_index = wp.zeros(2 * self.capacity, dtype=wp.int32, device=d)
-        """Point index of each sorted slot, int32[2 capacity]: the sorted order by cell (use it
-        to reorder per-particle data for memory coherence)."""
+        """Point index of each sorted slot, int32[2 capacity]: the order by cell hash after
+        `build` (one cell contiguous, neighbouring cells scattered), the Z-order of the cells
+        after `sort_spatial` (what per-particle data is reordered by)."""
         self.cell_start = wp.zeros(self.table_size, dtype=wp.int32, device=d)
         """First sorted slot of each bucket, int32[table_size]."""
         self.cell_end = wp.zeros(self.table_size, dtype=wp.int32, device=d)
