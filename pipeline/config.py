@@ -125,6 +125,7 @@ class LiquidSection(_Model):
     mass_min_ratio: float = Field(0.1, gt=0, lt=1, description="m_f,min / nominal particle mass [-].")
     mass_max_ratio: float = Field(1.0, gt=0, le=4, description="m_f,max / nominal particle mass [-].")
     cfl_number: float = Field(0.4, gt=0, le=2, description="CFL factor for the dt warning [-].")
+    reorder_interval: int = Field(0, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
 
 

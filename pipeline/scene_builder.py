@@ -75,6 +75,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         xsph_viscosity=L.viscosity, surface_tension=L.surface_tension, adhesion=L.adhesion,
         capacity=L.capacity, mass_min_ratio=L.mass_min_ratio, mass_max_ratio=L.mass_max_ratio,
         cfl_number=L.cfl_number,
+        reorder_interval=L.reorder_interval,
     )
     if L.domain is not None:
         a = np.asarray(vector_to_solver(L.domain.min, up))
