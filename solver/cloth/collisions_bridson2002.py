@@ -53,6 +53,30 @@ STATIC_EPS = 0.05
 """Tolerance of the fail-safe's static edge-triangle test, fraction of the thickness [-]."""
 CCD_TARGET = 0.5
 """Separation restored by a continuous-collision response, fraction of the thickness [-]."""
+RESOLVE_TOL = 0.01
+"""Convergence tolerance of the collision iterations, fraction of the thickness [-]: an
+iteration "moves" the cloth (and another one follows) only when a contact response asks for
+more than RESOLVE_TOL x thickness. Exact float comparison instead ("did any coordinate
+change?") never stops while the cloth touches something: re-projecting a resting contact moves
+nodes by rounding noise, and Jacobi-averaged stacked contacts converge geometrically (measured
+ratio ~0.75 per pass), so every contact ran to the cap (docs/cloth.md, "Cost under heavy
+contact"). What is left below the tolerance is taken up by the final collider pass and the next
+substep; crossings are caught by the continuous tests and the fail-safe either way."""
+CONTACT_RELAX = 1.0
+"""Over-relaxation of the averaged (Jacobi) contact corrections [-]: a node with n > 1
+corrections moves by min(CONTACT_RELAX, n) / n times their sum (never more than the sum, exactly
+the correction when n = 1), as Macklin et al. 2014 average constraint corrections with
+successive over-relaxation. Off (1.0): 1.5 halves the iterations of a loaded two-sheet stack
+(10 -> 6) but over-relaxes the tangential (friction) part of the collider-edge corrections too,
+and a soaked sheet then creeps on a sphere under a sideways push (tests/test_cloth_adhesion.py:
+1.4 % of the dry slide instead of 0.24 %)."""
+SUPPORT_SCALE = 0.1
+"""Inverse-mass factor of a cloth node that rests on a collider in the cloth-cloth responses of
+the same iteration [-] (shock propagation, Guendelman, Bridson & Fedkiw 2003 sec. 7: the
+collider carries the lower layer, so a layer pressed onto it moves the upper layer instead of
+pushing the lower one back into the collider, where the next collider pass would push it out
+again). With equal weights a floor-sheet-sheet stack halves its error per iteration at best
+(in the tests it needed 12 iterations at rest and more than 16 under load); with 0.1, ~2."""
 COLLIDER_EDGE_EDGE = True
 """Test cloth edges against collider edges (proximity + continuous, Bridson 2002 sec. 6.4 /
 7.2) so that a sharp collider edge or corner cannot pass between cloth vertices [-]. Read at
@@ -336,24 +360,32 @@ def collide_colliders(
     col_mesh: wp.uint64,
     inside_only: int,
     adhesion_push: wp.array(dtype=float),
+    tol: float,
+    relax: float,
+    support_scale: float,
     active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
+    support: wp.array(dtype=float),
 ):
     """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1.
 
-    The node's averaged self-collision corrections of the previous pass (dx / cnt, Jacobi) are
-    applied first and the buffers cleared (apply_corrections fused into this launch).
-    inside_only = 1: only vertices that end inside a collider are projected out (fail-safe).
-    changed[0] = 1 when the collider moved a node; nothing at all when active[0] == 0."""
+    The node's averaged self-collision corrections of the previous pass (dx / cnt, Jacobi,
+    over-relaxed by `relax`) are applied first and the buffers cleared (apply_corrections fused
+    into this launch). inside_only = 1: only vertices that end inside a collider are projected
+    out (fail-safe). changed[0] = 1 when the collider moved a node by more than tol x its
+    thickness; support[i] = support_scale when the node touches the collider, else 1 (the
+    cloth-cloth responses of the iteration then treat it as carried, SUPPORT_SCALE); nothing at
+    all when active[0] == 0."""
     i = wp.tid()
     if active[0] == 0:
         return
+    support[i] = 1.0
     c_i = cnt[i]
     if c_i > 0.0:
-        x1[i] = x1[i] + dx[i] / c_i
+        x1[i] = x1[i] + dx[i] * (wp.min(relax, c_i) / c_i)
         dx[i] = wp.vec3(0.0)
         cnt[i] = 0.0
     if inv_mass_scale[i] == 0.0:
@@ -409,6 +441,7 @@ def collide_colliders(
             d_rel = (p1 - p0) - (q1 - q0)
             mu = wp.max(friction[i], col_friction[f_best])
             p1 = p1 + push * n1 + friction_delta(d_rel, n1, push + adhesion_push[i], mu)
+            support[i] = support_scale
         wp.atomic_add(hits, 0, 1)
     # --- proximity (and inside) at the end positions
     qr = wp.mesh_query_point(col_mesh, p1, 1.0e6)
@@ -444,7 +477,8 @@ def collide_colliders(
             d_rel = (p1 - p0) - (q1 - q0)
             mu = wp.max(friction[i], col_friction[qr.face])
             p1 = p1 + push * n + friction_delta(d_rel, n, push + adhesion_push[i], mu)
-    if p1[0] != x1[i][0] or p1[1] != x1[i][1] or p1[2] != x1[i][2]:
+            support[i] = support_scale
+    if wp.length(p1 - x1[i]) > tol * h:
         changed[0] = 1
     x1[i] = p1
 
@@ -452,6 +486,13 @@ def collide_colliders(
 @wp.func
 def inv_m(i: int, scale: wp.array(dtype=float), ms: wp.array(dtype=float), ml: wp.array(dtype=float)):
     return scale[i] / wp.max(ms[i] + ml[i], 1.0e-12)
+
+
+@wp.func
+def inv_m_supported(i: int, scale: wp.array(dtype=float), ms: wp.array(dtype=float), ml: wp.array(dtype=float),
+                    support: wp.array(dtype=float)):
+    """Inverse mass of node i in a cloth-cloth response: x SUPPORT_SCALE while it rests on a collider."""
+    return support[i] * scale[i] / wp.max(ms[i] + ml[i], 1.0e-12)
 
 
 @wp.kernel
@@ -471,6 +512,7 @@ def collide_collider_edges(
     col_edge_friction: wp.array(dtype=float),
     col_edge_bvh: wp.uint64,
     adhesion_push: wp.array(dtype=float),
+    tol: float,
     active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
@@ -592,7 +634,8 @@ def collide_collider_edges(
     push_adh = ca * adhesion_push[ia] + cb * adhesion_push[ib]
     corr = c * n + friction_delta(d_rel, n, c + push_adh, mu)
     imp = corr / den
-    changed[0] = 1
+    if c > tol * h:
+        changed[0] = 1
     if wa > 0.0:
         wp.atomic_add(dx, ia, imp * (ca * wa))
         wp.atomic_add(cnt, ia, 1.0)
@@ -615,6 +658,8 @@ def self_vertex_triangle(
     ccd: int,
     respond: int,
     adhesion_push: wp.array(dtype=float),
+    tol: float,
+    support: wp.array(dtype=float),
     active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
@@ -636,7 +681,7 @@ def self_vertex_triangle(
     hi = wp.max(p0, p1) + wp.vec3(h)
     query = wp.bvh_query_aabb(tri_bvh, lo, hi)
     f = int(0)
-    wi = inv_m(i, inv_mass_scale, m_solid, m_liquid)
+    wi = inv_m_supported(i, inv_mass_scale, m_solid, m_liquid, support)
     while wp.bvh_query_next(query, f):
         ia = tri[3 * f]
         ib = tri[3 * f + 1]
@@ -701,9 +746,9 @@ def self_vertex_triangle(
         c = target - sep
         if c <= 0.0:
             continue
-        wa = inv_m(ia, inv_mass_scale, m_solid, m_liquid)
-        wb = inv_m(ib, inv_mass_scale, m_solid, m_liquid)
-        wc = inv_m(ic, inv_mass_scale, m_solid, m_liquid)
+        wa = inv_m_supported(ia, inv_mass_scale, m_solid, m_liquid, support)
+        wb = inv_m_supported(ib, inv_mass_scale, m_solid, m_liquid, support)
+        wc = inv_m_supported(ic, inv_mass_scale, m_solid, m_liquid, support)
         den = wi + w[0] * w[0] * wa + w[1] * w[1] * wb + w[2] * w[2] * wc
         if den <= 0.0:
             continue
@@ -711,7 +756,8 @@ def self_vertex_triangle(
         d_rel = (p1 - p0) - (q1 - q0b)
         corr = c * n + friction_delta(d_rel, n, c + adhesion_push[i], friction[i])
         imp = corr / den
-        changed[0] = 1
+        if c > tol * h:
+            changed[0] = 1
         wp.atomic_add(dx, i, imp * wi)
         wp.atomic_add(cnt, i, 1.0)
         wp.atomic_sub(dx, ia, imp * (w[0] * wa))
@@ -734,6 +780,8 @@ def self_edge_edge(
     friction: wp.array(dtype=float),
     edge_bvh: wp.uint64,
     respond: int,
+    tol: float,
+    support: wp.array(dtype=float),
     active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
@@ -804,10 +852,10 @@ def self_edge_edge(
         c = CCD_TARGET * h - sep
         if c <= 0.0:
             continue
-        wa = inv_m(ia, inv_mass_scale, m_solid, m_liquid)
-        wb = inv_m(ib, inv_mass_scale, m_solid, m_liquid)
-        wc = inv_m(ic, inv_mass_scale, m_solid, m_liquid)
-        wd = inv_m(idd, inv_mass_scale, m_solid, m_liquid)
+        wa = inv_m_supported(ia, inv_mass_scale, m_solid, m_liquid, support)
+        wb = inv_m_supported(ib, inv_mass_scale, m_solid, m_liquid, support)
+        wc = inv_m_supported(ic, inv_mass_scale, m_solid, m_liquid, support)
+        wd = inv_m_supported(idd, inv_mass_scale, m_solid, m_liquid, support)
         ca = 1.0 - u
         cb = u
         cc = 1.0 - v
@@ -820,7 +868,8 @@ def self_edge_edge(
         d_rel = (e1 - e0) - (f1 - f0)
         corr = c * n + friction_delta(d_rel, n, c, friction[ia])
         imp = corr / den
-        changed[0] = 1
+        if c > tol * h:
+            changed[0] = 1
         wp.atomic_add(dx, ia, imp * (ca * wa))
         wp.atomic_add(dx, ib, imp * (cb * wb))
         wp.atomic_sub(dx, ic, imp * (cc * wc))
@@ -907,12 +956,13 @@ def static_edge_triangle(
 
 
 @wp.kernel
-def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float)):
-    """x += dx / count (averaged Jacobi corrections), buffers cleared."""
+def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float),
+                      relax: float):
+    """x += dx min(relax, count) / count (averaged Jacobi corrections, over-relaxed), buffers cleared."""
     i = wp.tid()
     c = cnt[i]
     if c > 0.0:
-        x[i] = x[i] + dx[i] / c
+        x[i] = x[i] + dx[i] * (wp.min(relax, c) / c)
     dx[i] = wp.vec3(0.0)
     cnt[i] = 0.0
 
@@ -975,6 +1025,28 @@ def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp
 
 
 @wp.kernel
+def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass: wp.array(dtype=wp.int32),
+                  fs_last: int, use_failsafe: int, last: wp.array(dtype=wp.int32), window: wp.array(dtype=wp.int32)):
+    """End of `resolve` (one thread): the passes of this substep's device loops into
+    last = (collision iterations, fail-safe passes) and the running window = (substeps, sum and
+    max of the collision iterations, sum and max of the fail-safe passes, substeps whose
+    collision iterations reached the cap), read by `BridsonCollisions.pass_stats`."""
+    it = iteration[0]
+    fs = int(0)
+    if use_failsafe != 0:
+        fs = wp.min(fs_pass[0] + 1, fs_last + 1)  # the pass that found nothing, or the last one
+    last[0] = it
+    last[1] = fs
+    window[0] = window[0] + 1
+    window[1] = window[1] + it
+    window[2] = wp.max(window[2], it)
+    window[3] = window[3] + fs
+    window[4] = wp.max(window[4], fs)
+    if it >= iterations and iterations > 0:
+        window[5] = window[5] + 1
+
+
+@wp.kernel
 def copy_vec3(src: wp.array(dtype=wp.vec3), dst: wp.array(dtype=wp.vec3)):
     i = wp.tid()
     dst[i] = src[i]
@@ -1014,6 +1086,9 @@ class BridsonCollisions:
         self.dx = wp.zeros(N, dtype=wp.vec3, device=d)
         self.cnt = wp.zeros(N, dtype=float, device=d)
         self.flag = wp.zeros(N, dtype=wp.int32, device=d)
+        self.support = wp.ones(N, dtype=float, device=d)
+        """Inverse-mass factor of each node in the cloth-cloth responses [-], shape [N], float32:
+        SUPPORT_SCALE where the last collider pass found the node touching a collider, else 1."""
         self.hits = wp.zeros(1, dtype=wp.int32, device=d)
         """Continuous-collision hits counted since the last `stats()` read [count]."""
         self.failsafe_hits = wp.zeros(1, dtype=wp.int32, device=d)
@@ -1035,6 +1110,13 @@ class BridsonCollisions:
         """1 when the current collision iteration moved a node [-], shape [1], int32."""
         self.resolve_iteration = wp.zeros(1, dtype=wp.int32, device=d)
         """Index of the current collision iteration [count], shape [1], int32."""
+        self.pass_last = wp.zeros(2, dtype=wp.int32, device=d)
+        """Passes of the last substep: collision iterations, fail-safe passes [count], shape [2],
+        int32 (written on the device at the end of `resolve`, read by `pass_stats`)."""
+        self.pass_window = wp.zeros(6, dtype=wp.int32, device=d)
+        """Since the last `pass_stats(reset=True)`: substeps, sum and max of the collision
+        iterations, sum and max of the fail-safe passes, substeps whose collision iterations
+        reached `iterations` [count], shape [6], int32 (device; one thread adds per substep)."""
         self._on = wp.ones(1, dtype=wp.int32, device=d)
         """Constant 1: the `active` flag of kernels outside the fail-safe loop, shape [1], int32."""
         self.edges = wp.array(cs.edges, dtype=wp.vec2i, device=d)
@@ -1120,8 +1202,9 @@ class BridsonCollisions:
         wp.launch(collide_colliders, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
-                          self.adhesion_push, self._on if active is None else active],
-                  outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed])
+                          self.adhesion_push, RESOLVE_TOL, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active],
+                  outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed,
+                           self.support])
 
     def _collider_edge_pass(self, x0, x1, active):
         """Cloth edges vs collider edges; corrections left in dx / cnt for the next collider pass."""
@@ -1133,7 +1216,7 @@ class BridsonCollisions:
                   inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
                           self.thickness, self.friction, self.col_x0, c.vertices, self.col_edges,
                           self.col_edge_thickness, self.col_edge_friction, self.col_edge_bvh.id, self.adhesion_push,
-                          active],
+                          RESOLVE_TOL, active],
                   outputs=[self.dx, self.cnt, self.edge_hits, self.resolve_changed])
 
     def _self_pass(self, x0, x1, respond: int, active):
@@ -1150,19 +1233,19 @@ class BridsonCollisions:
         wp.launch(self_vertex_triangle, dim=cs.node_count, device=d,
                   inputs=[x0, x1, cs.tri_indices, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
                           self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond, self.adhesion_push,
-                          active],
+                          RESOLVE_TOL, self.support, active],
                   outputs=[self.dx, self.cnt, self.flag, hits, self.resolve_changed])
         if self.ccd and E:
             wp.launch(self_edge_edge, dim=E, device=d,
                       inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
-                              self.thickness, self.friction, self.edge_bvh.id, respond, active],
+                              self.thickness, self.friction, self.edge_bvh.id, respond, RESOLVE_TOL, self.support, active],
                       outputs=[self.dx, self.cnt, self.flag, hits, self.resolve_changed])
         if not respond and E:
             wp.launch(static_edge_triangle, dim=E, device=d,
                       inputs=[x0, x1, self.edges, cs.tri_indices, self.tri_bvh.id, self.static_eps, active],
                       outputs=[self.flag, self.failsafe_hits])
         if respond and self.colliders is None:
-            wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt])
+            wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])
 
     def _resolve_iteration(self, x0, x1):
         """One collision iteration (collider pass, cloth-cloth pass), a no-op once the loop
@@ -1218,6 +1301,35 @@ class BridsonCollisions:
         if moving:
             wp.launch(copy_vec3, dim=self.colliders.vertex_count, device=d,
                       inputs=[self.colliders.vertices], outputs=[self.col_x0])
+        use_failsafe = int(self.self_collision and self.ccd)
+        if not (self.iterations > 0 and (self.colliders is not None or self.self_collision)):
+            self.resolve_iteration.zero_()  # (no loop ran: zero iterations; a memset, capturable)
+        wp.launch(record_passes, dim=1, device=d,
+                  inputs=[self.resolve_iteration, self.iterations, self.failsafe_pass, FAILSAFE_PASSES, use_failsafe],
+                  outputs=[self.pass_last, self.pass_window])
+
+    def pass_stats(self, reset: bool = True) -> dict:
+        """Passes of the collision loops (reads the device; never inside a substep): the last
+        substep's `collision_iterations` / `failsafe_passes`, and over the substeps since the
+        previous reset `collision_substeps`, `collision_iterations_mean` / `_max`,
+        `failsafe_passes_mean` / `_max`, `collision_iterations_at_cap` (substeps that used all
+        `iterations`). reset=True starts a new window (one memset)."""
+        last = self.pass_last.numpy()
+        w = self.pass_window.numpy()
+        n = int(w[0])
+        out = {
+            "collision_iterations": int(last[0]),
+            "failsafe_passes": int(last[1]),
+            "collision_substeps": n,
+            "collision_iterations_mean": float(w[1]) / n if n else 0.0,
+            "collision_iterations_max": int(w[2]),
+            "failsafe_passes_mean": float(w[3]) / n if n else 0.0,
+            "failsafe_passes_max": int(w[4]),
+            "collision_iterations_at_cap": int(w[5]),
+        }
+        if reset:
+            self.pass_window.zero_()
+        return out
 
     # ----------------------------------------------------------------------------------
     def stats(self) -> dict:

@@ -351,6 +351,29 @@ class ClothSolver:
                   inputs=[self.pd.x0, self.pd.xk, 1.0 / dt], outputs=[self.x, self.v, self.external_force])
 
     # ----------------------------------------------------------------------------------
+    def stats(self, reset: bool = True) -> dict:
+        """Passes of the cloth substep's loops, for benchmarks (reads the device: call it once
+        per frame, never inside a substep). Fixed per substep: `pd_iterations`,
+        `strain_limit_passes`; data-dependent (device counters, collisions_bridson2002.py
+        `pass_stats`): `collision_iterations` and `failsafe_passes` of the last substep,
+        `collision_iterations_mean` / `_max`, `failsafe_passes_mean` / `_max` and
+        `collision_iterations_at_cap` over the `collision_substeps` since the previous call
+        (reset=True starts a new window); `adhesion_passes` = projected Jacobi passes of the
+        wet bonds in the last substep (0 when no bond: the branch is skipped on the device);
+        plus the cumulative collision counters (`ccd_hits`, `failsafe_reverts`,
+        `failsafe_full_reverts`, `collider_inside_projections`, `collider_edge_hits`)."""
+        if self.node_count == 0:
+            return {}
+        out = {"pd_iterations": int(self.pd.iterations), "strain_limit_passes": int(self.strain_limiter.iterations)}
+        if self.collisions is not None:
+            out.update(self.collisions.pass_stats(reset))
+            out.update(self.collisions.stats())
+        if self.adhesion is not None:
+            from .adhesion_lin2014 import ITERATIONS
+
+            out["adhesion_passes"] = 2 * ITERATIONS * int(self.adhesion.any_bond.numpy()[0])
+        return out
+
     def topology(self) -> dict:
         """name -> (faceVertexCounts int32[T], faceVertexIndices int32[3T]) of every cloth."""
         tri = self.tri_indices.numpy().reshape(-1, 3)
