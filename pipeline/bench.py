@@ -109,7 +109,54 @@ def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: 
             "pairs_per_s": 2.0 * pairs / dt}
 
 
-def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(), graphs: bool = True) -> dict:
+def kernel_timing(sim, frames: int = 1, top: int = 30) -> list:
+    """Per-kernel device time over `frames` eager frames: [(kernel, ms per frame, launches per
+    frame)], largest first. On CUDA Warp's activity timing (`wp.timing_begin`, CUDA events
+    around every launch) gives device times; on the CPU (synchronous launches) the host
+    time of each `wp.launch`."""
+    import time as _time
+    from collections import defaultdict
+
+    import warp as wp
+
+    tot, cnt = defaultdict(float), defaultdict(int)
+    graphs = sim.use_graphs
+    sim.use_graphs = False  # kernel by kernel
+    try:
+        if sim.device.is_cuda:
+            wp.synchronize_device(sim.device)
+            wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY
+                            | wp.TIMING_MEMSET)
+            for _ in range(frames):
+                sim.step_frame()
+            for r in wp.timing_end():
+                tot[r.name] += r.elapsed
+                cnt[r.name] += 1
+        else:
+            orig = wp.launch
+
+            def timed(kernel, *a, **kw):
+                t0 = _time.perf_counter()
+                out = orig(kernel, *a, **kw)
+                name = getattr(kernel, "key", str(kernel))
+                tot[name] += 1000.0 * (_time.perf_counter() - t0)
+                cnt[name] += 1
+                return out
+
+            wp.launch = timed
+            try:
+                for _ in range(frames):
+                    sim.step_frame()
+            finally:
+                wp.launch = orig
+    finally:
+        sim.use_graphs = graphs
+    rows = sorted(((k, v / frames, cnt[k] / frames) for k, v in tot.items()), key=lambda r: -r[1])
+    return rows[:top]
+
+
+def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(), graphs: bool = True,
+                kernels: int = 0) -> dict:
     import warp as wp
 
     from wick.solver.profiler import SolveStatsAccumulator, StageProfiler
@@ -187,6 +234,8 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "us_per_particle_per_frame": 1000.0 * med / max(n, 1),
         "peak_gpu_mem_bytes": mem, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
     }
+    if kernels > 0:
+        out["kernels_ms_per_frame"] = [{"kernel": k, "ms": ms, "launches": c} for k, ms, c in kernel_timing(sim, kernels)]
     if n > 0 and dev.is_cuda:
         x = sim.liquid.x.numpy()[:n]
         peer = peer_pair_throughput(x, mean_pairs / max(n, 1), dev)
@@ -280,6 +329,9 @@ def _print(res: dict):
     if "peer" in res:
         print(f"  peer {res['peer']['peer']}: {res['peer']['pairs_per_s']:.3e} pairs/s -> ratio "
               f"{res['pair_throughput_ratio_vs_peer']:.2f}x")
+    if res.get("kernels_ms_per_frame"):
+        print("  kernels (eager, ms/frame, launches/frame): " + ", ".join(
+            f"{r['kernel']} {r['ms']:.2f} ({r['launches']:.0f})" for r in res["kernels_ms_per_frame"]))
     print("  stages (ms/frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(res["stage_ms_per_frame"].items(),
                                                                               key=lambda kv: -kv[1])))
 
@@ -293,7 +345,8 @@ def _cmd_bench(args) -> int:
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
     results = []
     for name in ([] if args.determinism else args.scenes):
-        res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides, not args.eager)
+        res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides, not args.eager,
+                          args.kernels)
         _print(res)
         results.append(res)
         if args.compare_eager and not args.eager:
@@ -333,6 +386,8 @@ def register(subparsers):
     p.add_argument("--compare-eager", action="store_true", help="also time each scene without CUDA graphs")
     p.add_argument("--determinism", type=int, default=0, metavar="FRAMES",
                    help="instead of timing: run each scene twice for FRAMES frames and report run-to-run differences")
+    p.add_argument("--kernels", type=int, default=0, metavar="FRAMES",
+                   help="after the timing: per-kernel times over FRAMES eager frames (top 30)")
     p.add_argument("--graph-vs-eager", action="store_true",
                    help="with --determinism: the second run launches eagerly (no CUDA graphs)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

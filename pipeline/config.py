@@ -266,6 +266,7 @@ class PinsCfg(_Model):
     primvar: Optional[str] = Field("wick:pin", description="Vertex primvar marking pinned vertices (> 0.5).")
     indices: list[int] = Field(default_factory=list, description="Pinned vertex indices.")
     corners: list[Literal["x0y0", "x1y0", "x0y1", "x1y1"]] = Field(default_factory=list, description="Pinned corners of a grid cloth.")
+    edges: list[Literal["x0", "x1", "y0", "y1"]] = Field(default_factory=list, description="Pinned border rows/columns of a grid cloth: y0 = the first row (the top of a vertical sheet), y1 = the last row, x0 / x1 = the first / last column.")
 
 
 class ClothCfg(_Model):
@@ -282,6 +283,9 @@ class ClothCfg(_Model):
     def _one(self):
         if (self.usd is None) == (self.grid is None):
             raise ValueError("give exactly one of 'usd' or 'grid'")
+        if self.usd is not None and (self.pins.corners or self.pins.edges):
+            raise ValueError("pins.corners and pins.edges name rows of a grid cloth; a USD cloth is pinned by "
+                             "pins.primvar or pins.indices")
         return self
 
 

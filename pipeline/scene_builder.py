@@ -57,6 +57,21 @@ def grid_cloth(name: str, size, resolution, center, orientation: str, up: str):
     return verts, tris
 
 
+def _edge_indices(edges, nx, ny):
+    """Vertex indices of the named border rows (y0, y1) and columns (x0, x1) of a grid cloth."""
+    out = []
+    for e in edges:
+        if e == "y0":
+            out += list(range(nx))
+        elif e == "y1":
+            out += list(range((ny - 1) * nx, ny * nx))
+        elif e == "x0":
+            out += [j * nx for j in range(ny)]
+        elif e == "x1":
+            out += [j * nx + nx - 1 for j in range(ny)]
+    return out
+
+
 def _corner_indices(corners, nx, ny):
     table = {"x0y0": 0, "x1y0": nx - 1, "x0y1": (ny - 1) * nx, "x1y1": ny * nx - 1}
     return [table[c] for c in corners]
@@ -128,7 +143,8 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
                               compress_limit=M.compress_limit, porosity=M.porosity)
         if c.grid is not None:
             verts, tris = grid_cloth(c.name, c.grid.size, c.grid.resolution, c.grid.center, c.grid.orientation, up)
-            pins = list(c.pins.indices) + _corner_indices(c.pins.corners, *c.grid.resolution)
+            pins = sorted(set(list(c.pins.indices) + _corner_indices(c.pins.corners, *c.grid.resolution)
+                              + _edge_indices(c.pins.edges, *c.grid.resolution)))
             spec = S.ClothSpec(name=c.name, vertices=verts, triangles=tris, material=mat,
                                pin_indices=np.asarray(sorted(set(pins)), np.int32),
                                source_path=f"grid {c.grid.resolution[0]}x{c.grid.resolution[1]}")

@@ -120,3 +120,35 @@ def test_existing_output_not_overwritten_by_other_config(tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "precious"
     assert (out / "resolved_config.yaml").read_text() == "shot: {name: other}\n"
+
+
+def test_grid_edge_pins_name_the_border_rows(tmp_path):
+    """pins.edges pins whole border rows/columns of a grid cloth: y0 is the top row of a
+    vertical sheet (it hangs from it); a USD cloth refuses corners/edges with the key named."""
+    import numpy as np
+
+    from wick.pipeline.scene_builder import build_scene
+
+    p = tmp_path / "s.yaml"
+    p.write_text(textwrap.dedent("""
+        shot: {name: pins}
+        cloths:
+          - name: curtain
+            grid: {size: [0.4, 0.3], resolution: [5, 4], center: [0, 1, 0], orientation: vertical}
+            pins: {edges: [y0], corners: [x0y1]}
+    """))
+    spec = build_scene(load_config(p)).cloths[0]
+    pins = np.asarray(spec.pin_indices)
+    v = np.asarray(spec.vertices)
+    top = np.flatnonzero(np.isclose(v[:, 1], v[:, 1].max()))
+    assert sorted(pins.tolist()) == sorted(set(top.tolist()) | {15})  # the top row + corner x0y1
+    assert len(top) == 5 and np.isclose(v[:, 1].max(), 1.15)
+    p.write_text(textwrap.dedent("""
+        shot: {name: pins}
+        cloths:
+          - name: towel
+            usd: {file: towel.usda, prim: /towel}
+            pins: {edges: [y0]}
+    """))
+    with pytest.raises(ConfigError, match="cloths"):
+        load_config(p)

@@ -4,6 +4,8 @@
 # curtain; configs/shots/fig3_small.yaml uses a nozzle stream instead). Frame = 1/30 s,
 # 20 substeps (dt = 1.67 ms; CFL 0.4 at ~3.5 m/s with 1 cm spacing is 1.1 ms at the very
 # peak of the impact, which the DFSPH solve absorbs; 24 substeps if splashes get stiffer).
+# The curtain hangs from its whole top row (a rod): pinned at two corners only, 0.36 kg of
+# cloth cannot hold 405 kg of water at 3 m/s and its edges tear past 4x their rest length.
 shot:
   name: fig3_full
   fps: 30
@@ -22,5 +24,5 @@ colliders:
 cloths:
   - name: curtain
     grid: {size: [1.35, 1.35], resolution: [135, 135], center: [0.0, 1.0, 0.0], orientation: vertical}
-    pins: {corners: [x0y0, x1y0]}
+    pins: {edges: [y0]}
     material: {areal_density: 0.2, thickness: 0.004, porosity: 0.6}
