@@ -179,6 +179,9 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     wp.synchronize_device(dev)
     solve_acc = SolveStatsAccumulator(sim.liquid)  # every timed substep, on the device
     sim.substep_hooks.append(solve_acc.record)
+    cloth_stats = getattr(sim.cloth, "stats", None) if getattr(sim.cloth, "node_count", 0) else None
+    if cloth_stats is not None:
+        cloth_stats()  # starts the counters' window at the timed frames
     frame_ms = []
     for _ in range(frames):
         t0 = time.perf_counter()
@@ -187,6 +190,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         frame_ms.append(1000 * (time.perf_counter() - t0))
     sim.substep_hooks.remove(solve_acc.record)
     timed_solves = solve_acc.read()
+    timed_cloth = cloth_stats() if cloth_stats is not None else {}
     # profiled frames: per-stage times (from per-stage graphs on the GPU), iteration counts
     prof = StageProfiler(dev)
     sim.set_profiler(prof)
@@ -229,7 +233,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "divergence_iterations_mean": float(np.mean(it_div)), "density_iterations_mean": float(np.mean(it_den)),
         "density_error_mean": float(np.mean(err_den)), "density_error_max": float(np.max(err_den)),
         "divergence_error_mean": float(np.mean(err_div)),
-        "timed_frames_solves": timed_solves,
+        "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
         "us_per_particle_per_frame": 1000.0 * med / max(n, 1),
         "peak_gpu_mem_bytes": mem, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
@@ -323,6 +327,14 @@ def _print(res: dict):
         print(f"  every timed substep ({ts['substeps']}): density error mean {100 * ts['density_error_mean']:.3f} % "
               f"max {100 * ts['density_error_max']:.3f} %; iterations div {ts['divergence_iterations_mean']:.1f} "
               f"dens {ts['density_iterations_mean']:.1f}")
+    tc = res.get("timed_frames_cloth")
+    if tc:
+        print("  cloth per substep: PD {pd_iterations}, strain-limit passes {strain_limit_passes}, collision iterations "
+              "mean {collision_iterations_mean:.2f} max {collision_iterations_max} (at cap {collision_iterations_at_cap}), "
+              "fail-safe passes mean {failsafe_passes_mean:.2f} max {failsafe_passes_max}".format(
+                  **{k: tc.get(k, 0) for k in ("pd_iterations", "strain_limit_passes", "collision_iterations_mean",
+                                              "collision_iterations_max", "collision_iterations_at_cap",
+                                              "failsafe_passes_mean", "failsafe_passes_max")}))
     print(f"  {res['us_per_particle_per_frame']:.3f} us/particle/frame; neighbour pairs/s "
           f"{res['neighbor_pairs_per_s']:.3e}; peak GPU mem {res['peak_gpu_mem_bytes'] / 2**20:.1f} MiB "
           f"({res['bytes_per_particle']:.0f} B/particle)")
