@@ -125,6 +125,8 @@ class LiquidSection(_Model):
     mass_min_ratio: float = Field(0.1, gt=0, lt=1, description="m_f,min / nominal particle mass [-].")
     mass_max_ratio: float = Field(1.0, gt=0, le=4, description="m_f,max / nominal particle mass [-].")
     cfl_number: float = Field(0.4, gt=0, le=2, description="CFL factor for the dt warning [-].")
+    max_fluid_neighbors: int = Field(64, ge=8, le=1024, description="Width of the fluid neighbour lists (4 bytes x this per particle of capacity); more neighbours are dropped with a warning [count].")
+    max_boundary_neighbors: int = Field(48, ge=8, le=1024, description="Width of the collider/pore neighbour lists; as above [count].")
     reorder_interval: int = Field(0, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
 

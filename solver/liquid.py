@@ -264,12 +264,16 @@ class LiquidSolver:
     """Particles with fewer fluid + boundary neighbours get no divergence correction (free
     surface; as in SPlisHSPlasH's DFSPH) [count]."""
 
-    def __init__(self, scene: SceneSpec, device=None, max_fluid_neighbors: int = 96,
-                 max_boundary_neighbors: int = 64, check_interval: int | None = None):
+    def __init__(self, scene: SceneSpec, device=None, max_fluid_neighbors: int | None = None,
+                 max_boundary_neighbors: int | None = None, check_interval: int | None = None):
         self.scene = scene
         self.device = wp.get_device(device)
         p = scene.liquid
         self.params = p
+        if max_fluid_neighbors is None:
+            max_fluid_neighbors = int(getattr(p, "max_fluid_neighbors", 64))
+        if max_boundary_neighbors is None:
+            max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
         self.r0 = float(p.particle_radius)
         """Nominal particle radius r0 [m]."""
         self.rho0 = float(p.rest_density)
@@ -429,6 +433,7 @@ class LiquidSolver:
         self._domain = (tuple(p.domain_min) if self._use_domain else (0.0, 0.0, 0.0),
                         tuple(p.domain_max) if self._use_domain else (0.0, 0.0, 0.0))
         self._cfl_warned = False
+        self._overflow_warned = False
         self._stats = {
             "divergence_iterations": 0, "density_iterations": 0,
             "divergence_error": 0.0, "density_error": 0.0, "max_speed": 0.0,
@@ -709,12 +714,27 @@ class LiquidSolver:
                       device=d)
         mark("sph_advect")
 
+    def _check_neighbor_overflow(self, t: float):
+        """Warn once when a neighbour list dropped neighbours (two int reads per frame)."""
+        for lst, key in ((self.fluid_neighbors, "liquid.max_fluid_neighbors"),
+                         (self.boundary_neighbors, "liquid.max_boundary_neighbors")):
+            n = int(lst.overflow.numpy()[0])
+            if n > 0:
+                self._overflow_warned = True
+                warnings.warn(
+                    f"liquid: a particle had {n} neighbours but the lists keep {lst.max_neighbors} "
+                    f"(by t={t:.6g} s); the rest were dropped: raise {key} to at least {n}",
+                    RuntimeWarning, stacklevel=3)
+                return
+
     def end_frame(self, t: float = float("nan")):
         """Once per frame (host read of two floats and two ints): raise when a source's
         emission did not fit the capacity (sources.check_overflow; t [s] names the time in the
         message); warn once when the substep exceeds the CFL estimate cfl_number 2 r0 / v_max
         of the fastest particle of the frame; then restart the frame's speed maximum."""
         self.sources.check_overflow(self.capacity, t)
+        if not self._overflow_warned:
+            self._check_neighbor_overflow(t)
         if self._stats["steps"] == 0:
             return
         sm = self.speed_max.numpy()

@@ -58,6 +58,12 @@ class LiquidParams:
     """Permute the particles into the spatial (Z-order of grid cells) order every this many
     substeps, for coherent memory reads in the neighbour loops (issue 7); 0 = never
     (recommended: 10; docs/liquid.md) [substeps]."""
+    max_fluid_neighbors: int = 64
+    """Width of the fluid neighbour lists: most liquid neighbours one particle keeps (a
+    particle at rest has ~30 within h = 4 r0; the lists cost 4 bytes x this x capacity);
+    more are dropped and reported once per frame (RuntimeWarning) [count]."""
+    max_boundary_neighbors: int = 48
+    """Width of the boundary (collider + pore particle) neighbour lists [count]; as above."""
 
     @property
     def nominal_mass(self) -> float:

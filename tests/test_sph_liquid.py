@@ -315,3 +315,31 @@ def test_cfl_warning_once():
     assert steps_only == 0
     assert len(msgs) == 1
     assert "v_max = 50" in msgs[0]
+
+
+def test_neighbour_list_overflow_is_reported_with_the_key_to_raise():
+    """A block at rest has ~30 neighbours within h = 4 r0: with lists 8 wide the frame-end
+    check warns once, naming the count seen and the config key; with the default width none
+    are dropped (the largest count fits)."""
+    import warnings
+
+    r0 = 0.01
+
+    def block(width):
+        scene = SceneSpec(liquid=LiquidParams(particle_radius=r0, capacity=200, max_fluid_neighbors=width),
+                          sources=[BoxSource(lower=(0, 0, 0), upper=(0.1, 0.1, 0.1))])
+        ls = LiquidSolver(scene, DEVICE)
+        ls.emit_sources(0.0, 0.001)
+        ls.step(0.001)
+        return ls
+
+    ls = block(8)
+    with pytest.warns(RuntimeWarning, match=r"had (\d+) neighbours but the lists keep 8.*liquid.max_fluid_neighbors"):
+        ls.end_frame(0.001)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        ls.end_frame(0.002)  # once only
+        ok = block(64)
+        ok.end_frame(0.001)
+    n = ok.fluid_neighbors.count.numpy()[:ok.active_count()]
+    assert 20 <= n.max() < 64 and int(ok.fluid_neighbors.overflow.numpy()[0]) == 0
