@@ -50,7 +50,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .collisions_bridson2002 import closest_point_triangle, swept_tri_boxes
+from .collisions_bridson2002 import closest_point_triangle
 from .device_loops import run_if
 
 ITERATIONS = 8
@@ -71,17 +71,9 @@ def inv_mass(i: int, scale: wp.array(dtype=float), ms: wp.array(dtype=float), ml
     return scale[i] / wp.max(ms[i] + ml[i], 1.0e-12)
 
 
-@wp.kernel
-def wet_friction(sat: wp.array(dtype=float), mu_dry: wp.array(dtype=float), mu_wet: float,
-                 mu: wp.array(dtype=float)):
-    """Eq. A6: friction coefficient of each node from its saturation."""
-    i = wp.tid()
-    md = mu_dry[i]
-    mu[i] = md + (mu_wet - md) * wp.clamp(sat[i], 0.0, 1.0)
-
-
-@wp.kernel
-def find_cloth_pairs(
+@wp.func
+def find_cloth_pair(
+    i: int,
     x: wp.array(dtype=wp.vec3),
     tri: wp.array(dtype=wp.int32),
     tri_bvh: wp.uint64,
@@ -101,7 +93,6 @@ def find_cloth_pairs(
     pair_lam: wp.array(dtype=float),
 ):
     """Cloth vertex i vs its nearest facing cloth triangle (eqs. A1-A3)."""
-    i = wp.tid()
     p = x[i]
     h = thickness[i]
     r = contact_d
@@ -159,8 +150,9 @@ def find_cloth_pairs(
     active[i] = 1
 
 
-@wp.kernel
-def find_collider_pairs(
+@wp.func
+def find_collider_pair(
+    i: int,
     x: wp.array(dtype=wp.vec3),
     col_mesh: wp.uint64,
     col_x: wp.array(dtype=wp.vec3),
@@ -183,7 +175,6 @@ def find_collider_pairs(
     col_lam: wp.array(dtype=float),
 ):
     """Cloth vertex i vs the closest point of the colliders (eqs. A1-A3 with s = s_i)."""
-    i = wp.tid()
     p = x[i]
     h = thickness[i]
     r = contact_d
@@ -215,8 +206,9 @@ def find_collider_pairs(
     active[i] = 1
 
 
-@wp.kernel
+@wp.func
 def count_bonds(
+    i: int,
     tri: wp.array(dtype=wp.int32),
     pair_tri: wp.array(dtype=wp.int32),
     pair_bary: wp.array(dtype=wp.vec3),
@@ -228,8 +220,8 @@ def count_bonds(
     any_bond: wp.array(dtype=wp.int32),
 ):
     """Bonds per node (mass splitting of eq. A4) and the adhesive load F_adh [N] of eq. A7;
-    any_bond[0] = 1 when there is at least one bond (cleared before, by clear_bonds)."""
-    i = wp.tid()
+    any_bond[0] = 1 when there is at least one bond (cleared before, by adhesion_boxes or
+    clear_flag)."""
     f = pair_tri[i]
     if f >= 0 or col_face[i] >= 0:
         any_bond[0] = 1
@@ -249,26 +241,96 @@ def count_bonds(
 
 
 @wp.kernel
-def clear_bonds(count: wp.array(dtype=float), load: wp.array(dtype=float), any_bond: wp.array(dtype=wp.int32)):
-    """count = load = 0 and any_bond = 0 before count_bonds (one launch for three clears)."""
-    i = wp.tid()
-    count[i] = 0.0
-    load[i] = 0.0
-    if i == 0:
-        any_bond[0] = 0
+def clear_flag(flag: wp.array(dtype=wp.int32)):
+    """flag[0] = 0 (one thread)."""
+    flag[0] = 0
 
 
 @wp.kernel
-def bond_load_push(
+def adhesion_boxes(x: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32), pad: float,
+                   lower: wp.array(dtype=wp.vec3), upper: wp.array(dtype=wp.vec3), any_bond: wp.array(dtype=wp.int32)):
+    """Boxes of the cloth triangles at x grown by pad, for the pair search; any_bond[0] = 0
+    (thread 0: the flag is set again by find_bonds, the next launch)."""
+    t = wp.tid()
+    if t == 0:
+        any_bond[0] = 0
+    lo = wp.vec3(1.0e30)
+    hi = wp.vec3(-1.0e30)
+    for k in range(3):
+        xi = x[tri[3 * t + k]]
+        lo = wp.min(lo, xi)
+        hi = wp.max(hi, xi)
+    lower[t] = lo - wp.vec3(pad)
+    upper[t] = hi + wp.vec3(pad)
+
+
+@wp.kernel
+def find_bonds(
+    x: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    thickness: wp.array(dtype=float),
+    sat: wp.array(dtype=float),
+    half_area: wp.array(dtype=float),
+    contact_d: float,
+    release_d: float,
+    cos_min: float,
+    p_max: float,
+    s_thr: float,
+    friction_mode: int,
+    mu_dry: wp.array(dtype=float),
+    mu_wet: float,
+    do_cloth: int,
+    tri_bvh: wp.uint64,
+    active_cloth: wp.array(dtype=wp.int32),
+    pair_tri: wp.array(dtype=wp.int32),
+    pair_bary: wp.array(dtype=wp.vec3),
+    pair_n: wp.array(dtype=wp.vec3),
+    pair_cap: wp.array(dtype=float),
+    pair_lam: wp.array(dtype=float),
+    do_col: int,
+    col_mesh: wp.uint64,
+    col_x: wp.array(dtype=wp.vec3),
+    col_tri: wp.array(dtype=wp.int32),
+    col_thickness: wp.array(dtype=float),
+    col_pad: float,
+    active_col: wp.array(dtype=wp.int32),
+    col_face: wp.array(dtype=wp.int32),
+    col_bary: wp.array(dtype=wp.vec3),
+    col_n: wp.array(dtype=wp.vec3),
+    col_rest: wp.array(dtype=float),
+    col_cap: wp.array(dtype=float),
+    col_lam: wp.array(dtype=float),
+    mu: wp.array(dtype=float),
+    count: wp.array(dtype=float),
     load: wp.array(dtype=float),
-    m_solid: wp.array(dtype=float),
-    m_liquid: wp.array(dtype=float),
-    h2: float,
+    any_bond: wp.array(dtype=wp.int32),
+    contact_adhesion: wp.array(dtype=float),
     push: wp.array(dtype=float),
+    bonds_last: wp.array(dtype=wp.int32),
 ):
-    """Eq. A7: the adhesive load as a normal displacement h^2 F_adh / m [m] for the friction budget."""
+    """Start of a substep for node i, in one launch: wet friction (eq. A6; friction_mode 1 =
+    dry friction, 2 = eq. A6, 0 = untouched), its cloth and collider bonds (eqs. A1-A3), their
+    counts and loads (count_bonds, into `count` / `load`, which are zero here: bond_outputs
+    clears them), and the outputs of a substep without bonds (contact_adhesion = 0, no
+    friction load; bond_outputs overwrites both when a bond exists)."""
     i = wp.tid()
-    push[i] = h2 * load[i] / wp.max(m_solid[i] + m_liquid[i], 1.0e-12)
+    if i == 0:
+        bonds_last[0] = 0
+    if friction_mode == 1:
+        mu[i] = mu_dry[i]
+    elif friction_mode == 2:
+        md = mu_dry[i]
+        mu[i] = md + (mu_wet - md) * wp.clamp(sat[i], 0.0, 1.0)
+    if do_cloth != 0:
+        find_cloth_pair(i, x, tri, tri_bvh, thickness, sat, half_area, contact_d, release_d, cos_min, p_max, s_thr,
+                        active_cloth, pair_tri, pair_bary, pair_n, pair_cap, pair_lam)
+    if do_col != 0:
+        find_collider_pair(i, x, col_mesh, col_x, col_tri, col_thickness, col_pad, thickness, sat, half_area,
+                           contact_d, release_d, p_max, s_thr, active_col, col_face, col_bary, col_n, col_rest,
+                           col_cap, col_lam)
+    count_bonds(i, tri, pair_tri, pair_bary, pair_cap, col_face, col_cap, count, load, any_bond)
+    contact_adhesion[i] = 0.0
+    push[i] = 0.0
 
 
 @wp.kernel
@@ -338,12 +400,20 @@ def solve_bonds(
 
 
 @wp.kernel
-def apply_dx(s: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), any_bond: wp.array(dtype=wp.int32)):
+def apply_dx(s: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), any_bond: wp.array(dtype=wp.int32),
+             set_iterates: int, xk: wp.array(dtype=wp.vec3), xkm1: wp.array(dtype=wp.vec3)):
+    """s += dx, dx cleared; set_iterates = 1 (the last pass on the inertial targets): also
+    xk = xkm1 = s, so the PD iterations start from the bonded targets. Nothing when there is
+    no bond (any_bond[0] == 0: dx is zero, and xk = xkm1 = s already)."""
     i = wp.tid()
     if any_bond[0] == 0:
-        return  # no bond: dx is zero
-    s[i] = s[i] + dx[i]
+        return
+    si = s[i] + dx[i]
+    s[i] = si
     dx[i] = wp.vec3(0.0)
+    if set_iterates != 0:
+        xk[i] = si
+        xkm1[i] = si
 
 
 @wp.kernel
@@ -356,10 +426,13 @@ def bond_forces(
     col_face: wp.array(dtype=wp.int32),
     col_n: wp.array(dtype=wp.vec3),
     col_lam: wp.array(dtype=float),
+    any_bond: wp.array(dtype=wp.int32),
     force: wp.array(dtype=wp.vec3),
 ):
-    """Sum of the bond forces on every node [N] (eq. A5)."""
+    """Sum of the bond forces on every node [N] (eq. A5); nothing without bonds."""
     i = wp.tid()
+    if any_bond[0] == 0:
+        return
     f = pair_tri[i]
     if f >= 0:
         w = pair_bary[i]
@@ -373,30 +446,23 @@ def bond_forces(
 
 
 @wp.kernel
-def set_iterates(s: wp.array(dtype=wp.vec3), xk: wp.array(dtype=wp.vec3), xkm1: wp.array(dtype=wp.vec3)):
-    """xk = xkm1 = s: the PD iterations start from the bonded inertial targets."""
+def bond_outputs(force: wp.array(dtype=wp.vec3), m_solid: wp.array(dtype=float), m_liquid: wp.array(dtype=float),
+                 h2: float, any_bond: wp.array(dtype=wp.int32), count: wp.array(dtype=float),
+                 load: wp.array(dtype=float), out: wp.array(dtype=float), push: wp.array(dtype=float),
+                 bonds_last: wp.array(dtype=wp.int32)):
+    """contact_adhesion = |force| (eq. A5) and the friction load h^2 F_adh / m (eq. A7); force,
+    count and load cleared for the next substep; bonds_last[0] = 1. Nothing without bonds
+    (find_bonds wrote the outputs of a substep without bonds)."""
     i = wp.tid()
-    si = s[i]
-    xk[i] = si
-    xkm1[i] = si
-
-
-@wp.kernel
-def bond_outputs(force: wp.array(dtype=wp.vec3), load: wp.array(dtype=float), m_solid: wp.array(dtype=float),
-                 m_liquid: wp.array(dtype=float), h2: float, out: wp.array(dtype=float), push: wp.array(dtype=float)):
-    """force_magnitude (eq. A5) and bond_load_push (eq. A7) in one launch."""
-    i = wp.tid()
+    if any_bond[0] == 0:
+        return
+    if i == 0:
+        bonds_last[0] = 1
     out[i] = wp.length(force[i])
     force[i] = wp.vec3(0.0)
     push[i] = h2 * load[i] / wp.max(m_solid[i] + m_liquid[i], 1.0e-12)
-
-
-@wp.kernel
-def force_magnitude(force: wp.array(dtype=wp.vec3), out: wp.array(dtype=float)):
-    """contact_adhesion = |force| [N] (eq. A5), buffer cleared."""
-    i = wp.tid()
-    out[i] = wp.length(force[i])
-    force[i] = wp.vec3(0.0)
+    count[i] = 0.0
+    load[i] = 0.0
 
 
 class WetAdhesion:
@@ -462,6 +528,9 @@ class WetAdhesion:
             self.mu_dry = wp.array(mu_dry.astype(np.float32), dtype=float, device=d)
             """Dry friction coefficient per node [-], shape [N], float32."""
             self.mu_wet = float(p.friction_wet) if p.friction_wet is not None else None
+        self.any_bond = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 when this substep has at least one bond, else 0 (then the passes of eq. A4 are
+        skipped on the device: device_loops.run_if) [-], shape [1], int32."""
         if self.cloth_cloth:
             self.tri_lower = wp.zeros(cs.tri_count, dtype=wp.vec3, device=d)
             self.tri_upper = wp.zeros(cs.tri_count, dtype=wp.vec3, device=d)
@@ -471,16 +540,15 @@ class WetAdhesion:
             self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
         if self.colliders is not None:
             self.col_pad = float(self.colliders.tri_thickness.numpy().max()) if self.colliders.triangle_count else 0.0
-        self.any_bond = wp.zeros(1, dtype=wp.int32, device=d)
-        """1 when this substep has at least one bond, else 0 (then the passes of eq. A4 are
-        skipped on the device: device_loops.run_if) [-], shape [1], int32."""
+        self.bonds_last = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 when the last substep had a bond (its passes ran), else 0 [-], shape [1], int32."""
         self._dummy_v = wp.zeros(1, dtype=wp.vec3, device=d)
         self._dummy_i = wp.zeros(3, dtype=wp.int32, device=d)
 
     def _boxes(self):
         cs = self.cs
-        wp.launch(swept_tri_boxes, dim=cs.tri_count, device=self.device,
-                  inputs=[cs.x, cs.x, cs.tri_indices, self.pad], outputs=[self.tri_lower, self.tri_upper])
+        wp.launch(adhesion_boxes, dim=cs.tri_count, device=self.device,
+                  inputs=[cs.x, cs.tri_indices, self.pad], outputs=[self.tri_lower, self.tri_upper, self.any_bond])
 
     def _col_arrays(self):
         if self.colliders is not None:
@@ -490,76 +558,72 @@ class WetAdhesion:
     # ----------------------------------------------------------------------------------
     def prepare(self):
         """Start of a substep (positions cs.x, saturation cs.node_saturation, colliders at the
-        end of the substep): wet friction (eq. A6) and the bonds (eqs. A1-A3)."""
+        end of the substep): wet friction (eq. A6) and the bonds (eqs. A1-A3), in one launch
+        after the pair-search boxes (find_bonds)."""
         cs, p, d = self.cs, self.params, self.device
         N = cs.node_count
-        if self.wet_friction:
-            if self.mu_wet is None:
-                wp.copy(cs.collisions.friction, self.mu_dry)
-            else:
-                wp.launch(wet_friction, dim=N, device=d, inputs=[cs.node_saturation, self.mu_dry, self.mu_wet],
-                          outputs=[cs.collisions.friction])
         if self.cloth_cloth:
-            self._boxes()
+            self._boxes()  # (also clears any_bond)
             self.tri_bvh.refit()
-            wp.launch(find_cloth_pairs, dim=N, device=d,
-                      inputs=[cs.x, cs.tri_indices, self.tri_bvh.id, cs.collisions.thickness, cs.node_saturation,
-                              self.half_area, float(p.contact_distance), float(p.release_distance),
-                              float(p.normal_cosine), float(p.max_pressure), float(p.saturation_threshold)],
-                      outputs=[self.active_cloth, self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap,
-                               self.pair_lam])
-        if self.colliders is not None:
-            c = self.colliders
-            wp.launch(find_collider_pairs, dim=N, device=d,
-                      inputs=[cs.x, c.mesh.id, c.vertices, c.triangles, c.tri_thickness, self.col_pad,
-                              cs.collisions.thickness, cs.node_saturation, self.half_area,
-                              float(p.contact_distance), float(p.release_distance), float(p.max_pressure),
-                              float(p.saturation_threshold)],
-                      outputs=[self.active_collider, self.col_face, self.col_bary, self.col_n, self.col_rest,
-                               self.col_cap, self.col_lam])
-        wp.launch(clear_bonds, dim=N, device=d, outputs=[self.count, self.load, self.any_bond])
-        wp.launch(count_bonds, dim=N, device=d,
-                  inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_cap, self.col_face, self.col_cap],
-                  outputs=[self.count, self.load, self.any_bond])
+        else:
+            wp.launch(clear_flag, dim=1, device=d, outputs=[self.any_bond])
+        mode = 0
+        if self.wet_friction:
+            mode = 1 if self.mu_wet is None else 2
+        c = self.colliders
+        cx, ct = self._col_arrays()
+        wp.launch(find_bonds, dim=N, device=d,
+                  inputs=[cs.x, cs.tri_indices, cs.collisions.thickness, cs.node_saturation, self.half_area,
+                          float(p.contact_distance), float(p.release_distance), float(p.normal_cosine),
+                          float(p.max_pressure), float(p.saturation_threshold),
+                          mode, self.mu_dry if self.wet_friction else self.half_area,
+                          float(self.mu_wet) if (self.wet_friction and self.mu_wet is not None) else 0.0,
+                          int(self.cloth_cloth), self.tri_bvh.id if self.cloth_cloth else wp.uint64(0),
+                          self.active_cloth, self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap, self.pair_lam,
+                          int(c is not None), c.mesh.id if c is not None else wp.uint64(0), cx, ct,
+                          c.tri_thickness if c is not None else self.half_area, self.col_pad if c is not None else 0.0,
+                          self.active_collider, self.col_face, self.col_bary, self.col_n, self.col_rest,
+                          self.col_cap, self.col_lam],
+                  outputs=[cs.collisions.friction, self.count, self.load, self.any_bond, cs.contact_adhesion,
+                           cs.collisions.adhesion_push, self.bonds_last])
 
-    def _solve(self, x, h2: float):
-        """ITERATIONS passes of eq. A4 on x, only when a bond exists (decided on the device)."""
-        run_if(self.any_bond, self._passes, x=x, h2=h2)
-
-    def _passes(self, x, h2: float):
+    def _passes(self, x, h2: float, pd=None, outputs: bool = False):
+        """pd given: the last pass also sets pd.xk = pd.xkm1 = x (the bonded targets);
+        outputs: then the bond forces, contact_adhesion and the friction load (eqs. A5, A7)."""
         cs, d = self.cs, self.device
         N = cs.node_count
         cx, ct = self._col_arrays()
-        for _ in range(ITERATIONS):
+        for k in range(ITERATIONS):
             wp.launch(solve_bonds, dim=N, device=d,
                       inputs=[x, cs.tri_indices, cs.collisions.thickness, cs.node_inv_mass_scale,
                               cs.node_solid_mass, cs.node_liquid_mass, self.count, h2,
                               self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap, self.pair_lam,
                               cx, ct, self.col_face, self.col_bary, self.col_n, self.col_rest, self.col_cap,
                               self.col_lam, self.any_bond], outputs=[self.dx])
-            wp.launch(apply_dx, dim=N, device=d, inputs=[x, self.dx, self.any_bond])
+            last = pd is not None and k == ITERATIONS - 1
+            wp.launch(apply_dx, dim=N, device=d,
+                      inputs=[x, self.dx, self.any_bond, int(last), pd.xk if last else x, pd.xkm1 if last else x])
+        if outputs:
+            wp.launch(bond_forces, dim=N, device=d,
+                      inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_n, self.pair_lam,
+                              self.col_face, self.col_n, self.col_lam, self.any_bond], outputs=[self.force])
+            wp.launch(bond_outputs, dim=N, device=d,
+                      inputs=[self.force, cs.node_solid_mass, cs.node_liquid_mass, h2, self.any_bond],
+                      outputs=[self.count, self.load, cs.contact_adhesion, cs.collisions.adhesion_push,
+                               self.bonds_last])
 
     def apply(self, pd, h: float):
         """Eq. A4 on the PD's inertial targets pd.s (called by JacobiPD.solve between the
         prediction and the iterations), which then also start the iterations (xk = xkm1 = s)."""
-        self._solve(pd.s, float(h) * float(h))
-        wp.launch(set_iterates, dim=self.cs.node_count, device=self.device, inputs=[pd.s], outputs=[pd.xk, pd.xkm1])
+        run_if(self.any_bond, self._passes, x=pd.s, h2=float(h) * float(h), pd=pd)
 
     def correct(self, x, h: float):
         """After the PD iterations, before strain limiting and collisions: eq. A4 again on the
         PD result x [m] (in place), continuing the bond forces of `apply` within the same limit
         F_max (the bonds also hold against the elastic forces); then contact_adhesion (eq. A5)
-        and the friction load of eq. A7."""
-        cs, d = self.cs, self.device
-        N = cs.node_count
-        h2 = float(h) * float(h)
-        self._solve(x, h2)
-        wp.launch(bond_forces, dim=N, device=d,
-                  inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_n, self.pair_lam,
-                          self.col_face, self.col_n, self.col_lam], outputs=[self.force])
-        wp.launch(bond_outputs, dim=N, device=d,
-                  inputs=[self.force, self.load, cs.node_solid_mass, cs.node_liquid_mass, h2],
-                  outputs=[cs.contact_adhesion, cs.collisions.adhesion_push])
+        and the friction load of eq. A7. All of it only when a bond exists (find_bonds wrote the
+        outputs of a substep without bonds)."""
+        run_if(self.any_bond, self._passes, x=x, h2=float(h) * float(h), outputs=True)
 
     # ----------------------------------------------------------------------------------
     def stats(self) -> dict:

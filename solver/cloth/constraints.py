@@ -243,8 +243,9 @@ def node_corner_csr(n_nodes: int, elems: np.ndarray):
     return np.cumsum(start).astype(np.int32), code[order].astype(np.int32)
 
 
-@wp.kernel
-def gather_constraint_gradient(
+@wp.func
+def constraint_gradient(
+    i: int,
     x: wp.array(dtype=wp.vec3),
     tri: wp.array(dtype=wp.int32),
     dm_inv: wp.array(dtype=wp.mat22),
@@ -260,12 +261,10 @@ def gather_constraint_gradient(
     node_tri: wp.array(dtype=wp.int32),
     node_hinge_start: wp.array(dtype=wp.int32),
     node_hinge: wp.array(dtype=wp.int32),
-    grad: wp.array(dtype=wp.vec3),
 ):
-    """grad_i = sum_i w_i S^T A^T (A S x - p) of node i (overwritten), summed over its
-    triangles then its hinges in increasing order (each triangle's projection is recomputed by
-    its three nodes, each hinge's by its four), so no atomics and a fixed summation order."""
-    i = wp.tid()
+    """sum_i w_i S^T A^T (A S x - p) of node i, summed over its triangles then its hinges in
+    increasing order (each triangle's projection is recomputed by its three nodes, each hinge's
+    by its four), so no atomics and a fixed summation order."""
     acc = wp.vec3(0.0)
     for q in range(node_tri_start[i], node_tri_start[i + 1]):
         code = node_tri[q]
@@ -316,4 +315,30 @@ def gather_constraint_gradient(
             p = ax * (rest_len[e] / l)
         r = (ax - p) * wb
         acc = acc + r * k[slot]
-    grad[i] = acc
+    return acc
+
+
+@wp.kernel
+def gather_constraint_gradient(
+    x: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+    grad: wp.array(dtype=wp.vec3),
+):
+    """grad_i = constraint_gradient(i) (overwritten): the local step on its own, for analysis
+    (the solver fuses it into pd_wang2015.pd_iteration)."""
+    i = wp.tid()
+    grad[i] = constraint_gradient(i, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K, rest_len, w_bend,
+                                  node_tri_start, node_tri, node_hinge_start, node_hinge)

@@ -37,7 +37,7 @@ import numpy as np
 
 import warp as wp
 
-from .constraints import gather_constraint_gradient, node_corner_csr
+from .constraints import constraint_gradient, node_corner_csr
 
 
 CHEBYSHEV_DELAY = 2
@@ -85,7 +85,8 @@ def predict(
 
 
 @wp.kernel
-def jacobi_chebyshev_update(
+def pd_iteration(
+    x: wp.array(dtype=wp.vec3),
     s: wp.array(dtype=wp.vec3),
     m_solid: wp.array(dtype=float),
     m_liquid: wp.array(dtype=float),
@@ -98,33 +99,47 @@ def jacobi_chebyshev_update(
     tau: float,
     gamma: float,
     omega: float,
-    grad: wp.array(dtype=wp.vec3),
-    xk: wp.array(dtype=wp.vec3),
-    xkm1: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
 ):
-    """One Jacobi step in residual form, then the Chebyshev blend (Wang 2015 eq. 11)."""
+    """One whole PD iteration of node i in one launch: the local step gathered over its own
+    triangles and hinges (constraints.constraint_gradient, from x = x^k), the Jacobi step in
+    residual form and the Chebyshev blend (Wang 2015 eq. 11). x_prev holds x^{k-1} on entry and
+    x^{k+1} on exit: node i reads only its own x^{k-1}, so it may overwrite it, and the two
+    position buffers swap roles every iteration (no gradient buffer, no copy)."""
     i = wp.tid()
     if pinned[i] >= 0:
-        t = pin_target[pinned[i]]
-        xk[i] = t
-        xkm1[i] = t
-        grad[i] = wp.vec3(0.0)
+        x_prev[i] = pin_target[pinned[i]]
         return
+    grad = constraint_gradient(i, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K, rest_len, w_bend,
+                               node_tri_start, node_tri, node_hinge_start, node_hinge)
     mh = (m_solid[i] + m_liquid[i] + tau * m_added[i]) * inv_h2
     bh = (1.0 - tau) * m_added[i] * inv_h2
-    xi = xk[i]
+    xi = x[i]
     ds = s[i] - xi
     a = mh + diag_static[i]
+    x_hat = wp.vec3(0.0)
     if bh > 0.0:  # D = a I + bh n n^T (anisotropic inertia M' / h^2), D^{-1} by Sherman-Morrison
         nrm = n_added[i]
-        r = mh * ds + nrm * (bh * wp.dot(nrm, ds)) - grad[i]
+        r = mh * ds + nrm * (bh * wp.dot(nrm, ds)) - grad
         x_hat = xi + (r - nrm * (wp.dot(nrm, r) * bh / (a + bh))) / a
     else:
-        x_hat = xi + (mh * ds - grad[i]) / a
-    x_new = omega * (gamma * (x_hat - xi) + xi - xkm1[i]) + xkm1[i]
-    xkm1[i] = xi
-    xk[i] = x_new
-    grad[i] = wp.vec3(0.0)  # ready for the next iteration
+        x_hat = xi + (mh * ds - grad) / a
+    xp = x_prev[i]
+    x_prev[i] = omega * (gamma * (x_hat - xi) + xi - xp) + xp
 
 
 @wp.kernel
@@ -208,10 +223,8 @@ class JacobiPD:
         self.xk = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
         """Iterate x^k [m], shape [N], vec3 (the PD result after solve)."""
         self.xkm1 = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
-        """Iterate x^{k-1} [m], shape [N], vec3."""
-        self.grad = wp.zeros(n_nodes, dtype=wp.vec3, device=d)
-        """Constraint gradient accumulator sum_i w_i S^T A^T (A S x - p) [N], shape [N], vec3."""
-        # The local step is one gather launch per iteration (constraints.gather_constraint_gradient):
+        """Iterate x^{k-1} [m], shape [N], vec3 (the iterations alternate it with xk)."""
+        # The local step is gathered inside the iteration's launch (constraints.constraint_gradient):
         # each node sums the strain/shear/bending gradients of its own triangles and hinges.
         ts, te = node_corner_csr(n_nodes, np.asarray(tri).reshape(-1, 3))
         hs, he = node_corner_csr(n_nodes, np.asarray(hinge).reshape(-1, 4))
@@ -248,18 +261,19 @@ class JacobiPD:
         )
 
     def iterate(self, cs, h: float):
-        """The local/global Jacobi iterations with Chebyshev blending from xk = s."""
+        """The local/global Jacobi iterations with Chebyshev blending from xk = xkm1 = s: one
+        launch per iteration (pd_iteration). The two position buffers alternate; both start at
+        s, so the first iteration reads whichever one makes the last write land in xk."""
         dev = cs.device
         inv_h2 = 1.0 / (h * h)
+        bufs = (self.xk, self.xkm1)
+        off = self.iterations % 2
         for k in range(self.iterations):
-            wp.launch(gather_constraint_gradient, dim=self.n, device=dev,
-                      inputs=[self.xk, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
+            wp.launch(pd_iteration, dim=self.n, device=dev,
+                      inputs=[bufs[(k + off) % 2], self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
+                              cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
+                              float(cs.added_mass_tangential), self.gamma, self.omegas[k],
+                              cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
                               cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w,
                               self.node_tri_start, self.node_tri, self.node_hinge_start, self.node_hinge],
-                      outputs=[self.grad])
-            wp.launch(jacobi_chebyshev_update, dim=self.n, device=dev,
-                      inputs=[self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass, cs.node_added_normal,
-                              cs.node_diag,
-                              cs.node_pin_slot,
-                              cs.pin_target, inv_h2, float(cs.added_mass_tangential), self.gamma, self.omegas[k]],
-                      outputs=[self.grad, self.xk, self.xkm1])
+                      outputs=[bufs[(k + off + 1) % 2]])

@@ -353,8 +353,9 @@ class ClothSolver:
     # ----------------------------------------------------------------------------------
     def stats(self, reset: bool = True) -> dict:
         """Passes of the cloth substep's loops, for benchmarks (reads the device: call it once
-        per frame, never inside a substep). Fixed per substep: `pd_iterations`,
-        `strain_limit_passes`; data-dependent (device counters, collisions_bridson2002.py
+        per frame, never inside a substep). Fixed per substep: `pd_iterations`; data-dependent:
+        `strain_limit_passes` of the last substep (StrainLimiter.PREFIX, or all
+        `strain_limit_iterations` when the cloth was still off its limits after those); (device counters, collisions_bridson2002.py
         `pass_stats`): `collision_iterations` and `failsafe_passes` of the last substep,
         `collision_iterations_mean` / `_max`, `failsafe_passes_mean` / `_max` and
         `collision_iterations_at_cap` over the `collision_substeps` since the previous call
@@ -364,14 +365,15 @@ class ClothSolver:
         `failsafe_full_reverts`, `collider_inside_projections`, `collider_edge_hits`)."""
         if self.node_count == 0:
             return {}
-        out = {"pd_iterations": int(self.pd.iterations), "strain_limit_passes": int(self.strain_limiter.iterations)}
+        out = {"pd_iterations": int(self.pd.iterations),
+               "strain_limit_passes": int(self.strain_limiter.passes_last_substep())}
         if self.collisions is not None:
             out.update(self.collisions.pass_stats(reset))
             out.update(self.collisions.stats())
         if self.adhesion is not None:
             from .adhesion_lin2014 import ITERATIONS
 
-            out["adhesion_passes"] = 2 * ITERATIONS * int(self.adhesion.any_bond.numpy()[0])
+            out["adhesion_passes"] = 2 * ITERATIONS * int(self.adhesion.bonds_last.numpy()[0])
         return out
 
     def topology(self) -> dict:

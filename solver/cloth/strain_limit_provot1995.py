@@ -14,6 +14,10 @@ node i visits its incident edges in increasing edge order (a fixed order, so the
 repeatable on the GPU too) and writes into the other of two position buffers. The first pass
 also applies the long-range attachments (Kim, Chentanez & Mueller 2012) to every position it
 reads, so the tether pass needs no launch of its own. `StrainLimiter.apply(x)` leaves the result in x.
+
+Passes after the first `StrainLimiter.PREFIX` run only when the last of those still found an
+edge off its limits by more than `StrainLimiter.TOL` of its rest length (decided on the
+device): a cloth within its limits pays two passes, a loaded one all of them.
 """
 
 from __future__ import annotations
@@ -55,12 +59,26 @@ def limit_strain_gather(
     tether_slot: wp.array(dtype=wp.int32),
     tether_len: wp.array(dtype=float),
     pin_target: wp.array(dtype=wp.vec3),
+    tol: float,
+    flag_mode: int,
+    flag: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     x_out: wp.array(dtype=wp.vec3),
 ):
-    """One averaged strain-limiting pass for node i: x_out[i] from x_in (module docstring)."""
+    """One averaged strain-limiting pass for node i: x_out[i] from x_in (module docstring).
+
+    flag_mode 1: flag[0] = 0 (thread 0; the first of the passes before the check);
+    flag_mode 2: flag[0] = 1 when one of the node's edges is off its limits by more than
+    tol x its rest length (the last pass before the check, see StrainLimiter.apply); 0: no flag.
+    Nothing at all when active[0] == 0 (a skipped pass, device_loops.run_if)."""
     i = wp.tid()
+    if active[0] == 0:
+        return
+    if flag_mode == 1 and i == 0:
+        flag[0] = 0
     acc = wp.vec3(0.0)
     n = float(0.0)
+    off = int(0)
     for k in range(node_edge_start[i], node_edge_start[i + 1]):
         e = node_edge[k]
         a = edges[e][0]
@@ -72,6 +90,8 @@ def limit_strain_gather(
         target = wp.clamp(l, lo[e] * l0, hi[e] * l0)
         if l < 1.0e-12 or wp.abs(target - l) <= 1.0e-7 * l0:
             continue
+        if wp.abs(target - l) > tol * l0:
+            off = 1
         wa = inv_mass[a]
         wb = inv_mass[b]
         ws = wa + wb
@@ -87,6 +107,17 @@ def limit_strain_gather(
     if n > 0.0:
         xi = xi + acc * (relax / n)
     x_out[i] = xi
+    if flag_mode == 2 and off != 0:
+        flag[0] = 1
+
+
+@wp.kernel
+def copy_if(src: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.vec3)):
+    """dst = src unless active[0] == 0."""
+    i = wp.tid()
+    if active[0] == 0:
+        return
+    dst[i] = src[i]
 
 
 def node_edge_csr(n_nodes: int, edges: np.ndarray):
@@ -107,9 +138,22 @@ class StrainLimiter:
 
     Args:
         cs: the ClothSolver (edges, edge_rest/compress/stretch, node_inv_mass_scale, tethers, pins).
-        iterations: passes per substep [count] (0 = off, and then no tethers either).
+        iterations: most passes per substep [count] (0 = off, and then no tethers either).
         relax: over-relaxation of the averaged corrections [-].
+
+    The first PREFIX passes always run; the rest run only when the last of them still found an
+    edge off its limits by more than TOL x its rest length (a device flag and
+    device_loops.run_if, no host read). Below that every later pass would move nodes by less
+    than TOL x the rest length only (float32 rounding of the edge lengths alone is ~1e-5 of a
+    1 cm edge at 1 m from the origin), so a cloth whose edges are all within their limits
+    pays PREFIX passes instead of `iterations`.
     """
+
+    PREFIX = 2
+    """Passes before the check [count]."""
+    TOL = 1.0e-4
+    """Largest violation of an edge's limits, as a fraction of its rest length, that lets the
+    remaining passes be skipped [-]."""
 
     def __init__(self, cs, iterations: int, relax: float, device):
         self.cs = cs
@@ -123,19 +167,50 @@ class StrainLimiter:
         """Incident edge ids, increasing per node [index], shape [2E], int32."""
         self.x_tmp = wp.zeros(cs.node_count, dtype=wp.vec3, device=d)
         """Second position buffer of the passes [m], shape [N], vec3."""
+        self.more = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 when the last of the first PREFIX passes found an edge off its limits by more than
+        TOL (the remaining passes run), else 0 [-], shape [1], int32."""
+        self.prefix = min(self.PREFIX, self.iterations)
+        self._on = wp.ones(1, dtype=wp.int32, device=d)
+        """Constant 1: the `active` flag of the passes that always run, shape [1], int32."""
+        assert self.PREFIX >= 2  # the first prefix pass clears `more`, the last one sets it
 
-    def apply(self, x):
-        """Tethers and `iterations` strain-limiting passes on x ([m], vec3[N], in place)."""
+    def passes_last_substep(self) -> int:
+        """Passes run in the last substep [count] (reads the device)."""
+        if self.iterations <= self.prefix:
+            return self.iterations
+        return self.prefix + (self.iterations - self.prefix) * int(self.more.numpy()[0])
+
+    def _passes(self, x, first: int, count: int, flag_last: bool, active=None):
+        """`count` passes from x back into x (a copy when count is odd); pass `first` applies
+        the tethers; no-ops when active[0] == 0."""
         cs = self.cs
-        if self.iterations <= 0 or cs.node_count == 0:
-            return
+        active = self._on if active is None else active
         bufs = (x, self.x_tmp)
         tethers = int(cs.tether_count > 0)
-        for k in range(self.iterations):
+        for k in range(count):
+            mode = 0
+            if flag_last and k == count - 1:
+                mode = 2
+            elif flag_last and k == 0:
+                mode = 1
             wp.launch(limit_strain_gather, dim=cs.node_count, device=self.device,
                       inputs=[bufs[k % 2], cs.edge_indices, cs.edge_rest, cs.edge_compress, cs.edge_stretch,
                               cs.node_inv_mass_scale, self.node_edge_start, self.node_edge, self.relax,
-                              tethers if k == 0 else 0, cs.node_tether_slot, cs.node_tether_length, cs.pin_target],
+                              tethers if first + k == 0 else 0, cs.node_tether_slot, cs.node_tether_length,
+                              cs.pin_target, self.TOL, mode, self.more, active],
                       outputs=[bufs[(k + 1) % 2]])
-        if self.iterations % 2:
-            wp.copy(x, self.x_tmp)
+        if count % 2:
+            wp.launch(copy_if, dim=cs.node_count, device=self.device, inputs=[self.x_tmp, active], outputs=[x])
+
+    def apply(self, x):
+        """Tethers and up to `iterations` strain-limiting passes on x ([m], vec3[N], in place)."""
+        cs = self.cs
+        if self.iterations <= 0 or cs.node_count == 0:
+            return
+        rest = self.iterations - self.prefix
+        self._passes(x, 0, self.prefix, rest > 0)
+        if rest > 0:
+            from .device_loops import run_if
+
+            run_if(self.more, self._passes, x=x, first=self.prefix, count=rest, flag_last=False, active=self.more)
