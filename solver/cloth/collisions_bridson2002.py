@@ -333,6 +333,46 @@ def swept_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: w
         edge_upper[k] = wp.max(wp.max(x0[a], x1[a]), wp.max(x0[b], x1[b])) + wp.vec3(pad)
 
 
+@wp.kernel
+def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32),
+                       pad: float, active: wp.array(dtype=wp.int32), lower: wp.array(dtype=wp.vec3),
+                       upper: wp.array(dtype=wp.vec3)):
+    """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0."""
+    t = wp.tid()
+    if active[0] == 0:
+        return
+    lo = wp.vec3(1.0e30)
+    hi = wp.vec3(-1.0e30)
+    for k in range(3):
+        i = tri[3 * t + k]
+        lo = wp.min(lo, wp.min(x0[i], x1[i]))
+        hi = wp.max(hi, wp.max(x0[i], x1[i]))
+    lower[t] = lo - wp.vec3(pad)
+    upper[t] = hi + wp.vec3(pad)
+
+
+def owned_triangle_edges(tri: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """int32[T, 3]: the ids (rows of `edges`, sorted node pairs) of the edges (v0, v1),
+    (v1, v2), (v2, v0) of each triangle, -1 where an earlier triangle already owns the edge."""
+    tri = np.asarray(tri, np.int64).reshape(-1, 3)
+    out = np.full((len(tri), 3), -1, np.int32)
+    if len(tri) == 0 or len(edges) == 0:
+        return out
+    nmax = int(max(tri.max(), np.asarray(edges).max())) + 1
+    key = np.asarray(edges, np.int64)[:, 0] * nmax + np.asarray(edges, np.int64)[:, 1]
+    order = np.argsort(key)
+    seen = np.zeros(len(edges), bool)
+    for k, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
+        lo = np.minimum(tri[:, a], tri[:, b])
+        hi = np.maximum(tri[:, a], tri[:, b])
+        eid = order[np.searchsorted(key[order], lo * nmax + hi)]
+        for t in range(len(tri)):  # first triangle (in order) owns the edge
+            if not seen[eid[t]]:
+                seen[eid[t]] = True
+                out[t, k] = eid[t]
+    return out
+
+
 @wp.func
 def friction_delta(d_rel: wp.vec3, n: wp.vec3, push: float, mu: float):
     """Change of the relative displacement that Coulomb friction allows: the tangential part
@@ -495,8 +535,9 @@ def inv_m_supported(i: int, scale: wp.array(dtype=float), ms: wp.array(dtype=flo
     return support[i] * scale[i] / wp.max(ms[i] + ml[i], 1.0e-12)
 
 
-@wp.kernel
-def collide_collider_edges(
+@wp.func
+def collider_edge_contact(
+    e: int,
     x0: wp.array(dtype=wp.vec3),
     x1: wp.array(dtype=wp.vec3),
     edges: wp.array(dtype=wp.vec2i),
@@ -513,7 +554,6 @@ def collide_collider_edges(
     col_edge_bvh: wp.uint64,
     adhesion_push: wp.array(dtype=float),
     tol: float,
-    active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
@@ -524,10 +564,7 @@ def collide_collider_edges(
     within thickness + collider thickness (sec. 7.2); the correction c n + friction (Coulomb on
     the relative tangential displacement, as collide_colliders) moves the closest point of the
     cloth edge, spread over a and b by weight and inverse mass, into dx / cnt (Jacobi, applied
-    by the next collider pass). Nothing when active[0] == 0."""
-    e = wp.tid()
-    if active[0] == 0:
-        return
+    by the next collider pass)."""
     ia = edges[e][0]
     ib = edges[e][1]
     wa = inv_m(ia, inv_mass_scale, m_solid, m_liquid)
@@ -644,8 +681,9 @@ def collide_collider_edges(
         wp.atomic_add(cnt, ib, 1.0)
 
 
-@wp.kernel
-def self_vertex_triangle(
+@wp.func
+def self_vertex_contact(
+    i: int,
     x0: wp.array(dtype=wp.vec3),
     x1: wp.array(dtype=wp.vec3),
     tri: wp.array(dtype=wp.int32),
@@ -660,7 +698,6 @@ def self_vertex_triangle(
     adhesion_push: wp.array(dtype=float),
     tol: float,
     support: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -670,10 +707,7 @@ def self_vertex_triangle(
     """Cloth vertex i vs cloth triangles: proximity repulsion at x1 and continuous test x0 -> x1.
 
     respond = 1: accumulate corrections into dx / cnt; respond = 0: only flag the nodes of
-    every pair still colliding continuously (fail-safe detection). Nothing when active[0] == 0."""
-    i = wp.tid()
-    if active[0] == 0:
-        return
+    every pair still colliding continuously (fail-safe detection)."""
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
@@ -768,32 +802,133 @@ def self_vertex_triangle(
         wp.atomic_add(cnt, ic, 1.0)
 
 
-@wp.kernel
-def self_edge_edge(
+@wp.func
+def self_edge_pair(
+    e: int,
+    f: int,
     x0: wp.array(dtype=wp.vec3),
     x1: wp.array(dtype=wp.vec3),
     edges: wp.array(dtype=wp.vec2i),
     inv_mass_scale: wp.array(dtype=float),
     m_solid: wp.array(dtype=float),
     m_liquid: wp.array(dtype=float),
-    thickness: wp.array(dtype=float),
     friction: wp.array(dtype=float),
-    edge_bvh: wp.uint64,
+    h: float,
     respond: int,
     tol: float,
     support: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
-    """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node);
-    nothing when active[0] == 0."""
-    e = wp.tid()
-    if active[0] == 0:
+    """Continuous test of cloth edges e and f (f > e) and its response (self_edge_contact)."""
+    ia = edges[e][0]
+    ib = edges[e][1]
+    ic = edges[f][0]
+    idd = edges[f][1]
+    if ic == ia or ic == ib or idd == ia or idd == ib:
         return
+    p0 = x0[ia]
+    p1 = x1[ia]
+    q0 = x0[ib]
+    q1 = x1[ib]
+    r0 = x0[ic]
+    r1 = x1[ic]
+    s0 = x0[idd]
+    s1 = x1[idd]
+    t = ee_ccd(p0, p1, q0, q1, r0, r1, s0, s1, CCD_ETA * h)
+    if t < 0.0:
+        return
+    wp.atomic_add(hits, 0, 1)
+    if respond == 0:
+        flag[ia] = 1
+        flag[ib] = 1
+        flag[ic] = 1
+        flag[idd] = 1
+        return
+    pt = p0 + t * (p1 - p0)
+    qt = q0 + t * (q1 - q0)
+    rt = r0 + t * (r1 - r0)
+    st_ = s0 + t * (s1 - s0)
+    ab = closest_segments(pt, qt, rt, st_)
+    u = ab[0]
+    v = ab[1]
+    n = wp.cross(qt - pt, st_ - rt)
+    ln = wp.length(n)
+    if ln < 1.0e-20:
+        # parallel edges: use the direction between the closest points at the start
+        n = (p0 + u * (q0 - p0)) - (r0 + v * (s0 - r0))
+        ln = wp.length(n)
+        if ln < 1.0e-20:
+            return
+    n = n / ln
+    # orient n from edge f towards edge e using the start configuration
+    d0 = (p0 + u * (q0 - p0)) - (r0 + v * (s0 - r0))
+    if wp.dot(d0, n) < 0.0:
+        n = -n
+    e1 = p1 + u * (q1 - p1)
+    f1 = r1 + v * (s1 - r1)
+    sep = wp.dot(e1 - f1, n)
+    c = CCD_TARGET * h - sep
+    if c <= 0.0:
+        return
+    wa = inv_m_supported(ia, inv_mass_scale, m_solid, m_liquid, support)
+    wb = inv_m_supported(ib, inv_mass_scale, m_solid, m_liquid, support)
+    wc = inv_m_supported(ic, inv_mass_scale, m_solid, m_liquid, support)
+    wd = inv_m_supported(idd, inv_mass_scale, m_solid, m_liquid, support)
+    ca = 1.0 - u
+    cb = u
+    cc = 1.0 - v
+    cd = v
+    den = ca * ca * wa + cb * cb * wb + cc * cc * wc + cd * cd * wd
+    if den <= 0.0:
+        return
+    e0 = p0 + u * (q0 - p0)
+    f0 = r0 + v * (s0 - r0)
+    d_rel = (e1 - e0) - (f1 - f0)
+    corr = c * n + friction_delta(d_rel, n, c, friction[ia])
+    imp = corr / den
+    if c > tol * h:
+        changed[0] = 1
+    wp.atomic_add(dx, ia, imp * (ca * wa))
+    wp.atomic_add(dx, ib, imp * (cb * wb))
+    wp.atomic_sub(dx, ic, imp * (cc * wc))
+    wp.atomic_sub(dx, idd, imp * (cd * wd))
+    wp.atomic_add(cnt, ia, 1.0)
+    wp.atomic_add(cnt, ib, 1.0)
+    wp.atomic_add(cnt, ic, 1.0)
+    wp.atomic_add(cnt, idd, 1.0)
+
+
+@wp.func
+def self_edge_contact(
+    e: int,
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    tri_edges: wp.array(dtype=wp.vec3i),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    tri_bvh: wp.uint64,
+    respond: int,
+    tol: float,
+    support: wp.array(dtype=float),
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
+):
+    """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node).
+
+    The candidates come from the swept triangle BVH (the box of a triangle holds the boxes of
+    its edges): every edge f is owned by one of its triangles (tri_edges, -1 elsewhere), so
+    each pair is tested once, and no BVH of its own is refit per pass."""
     ia = edges[e][0]
     ib = edges[e][1]
     p0 = x0[ia]
@@ -803,81 +938,15 @@ def self_edge_edge(
     h = wp.max(thickness[ia], thickness[ib])
     lo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(h)
     hi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(h)
-    query = wp.bvh_query_aabb(edge_bvh, lo, hi)
-    f = int(0)
-    while wp.bvh_query_next(query, f):
-        if f <= e:
-            continue
-        ic = edges[f][0]
-        idd = edges[f][1]
-        if ic == ia or ic == ib or idd == ia or idd == ib:
-            continue
-        r0 = x0[ic]
-        r1 = x1[ic]
-        s0 = x0[idd]
-        s1 = x1[idd]
-        t = ee_ccd(p0, p1, q0, q1, r0, r1, s0, s1, CCD_ETA * h)
-        if t < 0.0:
-            continue
-        wp.atomic_add(hits, 0, 1)
-        if respond == 0:
-            flag[ia] = 1
-            flag[ib] = 1
-            flag[ic] = 1
-            flag[idd] = 1
-            continue
-        pt = p0 + t * (p1 - p0)
-        qt = q0 + t * (q1 - q0)
-        rt = r0 + t * (r1 - r0)
-        st_ = s0 + t * (s1 - s0)
-        ab = closest_segments(pt, qt, rt, st_)
-        u = ab[0]
-        v = ab[1]
-        n = wp.cross(qt - pt, st_ - rt)
-        ln = wp.length(n)
-        if ln < 1.0e-20:
-            # parallel edges: use the direction between the closest points at the start
-            n = (p0 + u * (q0 - p0)) - (r0 + v * (s0 - r0))
-            ln = wp.length(n)
-            if ln < 1.0e-20:
-                continue
-        n = n / ln
-        # orient n from edge f towards edge e using the start configuration
-        d0 = (p0 + u * (q0 - p0)) - (r0 + v * (s0 - r0))
-        if wp.dot(d0, n) < 0.0:
-            n = -n
-        e1 = p1 + u * (q1 - p1)
-        f1 = r1 + v * (s1 - r1)
-        sep = wp.dot(e1 - f1, n)
-        c = CCD_TARGET * h - sep
-        if c <= 0.0:
-            continue
-        wa = inv_m_supported(ia, inv_mass_scale, m_solid, m_liquid, support)
-        wb = inv_m_supported(ib, inv_mass_scale, m_solid, m_liquid, support)
-        wc = inv_m_supported(ic, inv_mass_scale, m_solid, m_liquid, support)
-        wd = inv_m_supported(idd, inv_mass_scale, m_solid, m_liquid, support)
-        ca = 1.0 - u
-        cb = u
-        cc = 1.0 - v
-        cd = v
-        den = ca * ca * wa + cb * cb * wb + cc * cc * wc + cd * cd * wd
-        if den <= 0.0:
-            continue
-        e0 = p0 + u * (q0 - p0)
-        f0 = r0 + v * (s0 - r0)
-        d_rel = (e1 - e0) - (f1 - f0)
-        corr = c * n + friction_delta(d_rel, n, c, friction[ia])
-        imp = corr / den
-        if c > tol * h:
-            changed[0] = 1
-        wp.atomic_add(dx, ia, imp * (ca * wa))
-        wp.atomic_add(dx, ib, imp * (cb * wb))
-        wp.atomic_sub(dx, ic, imp * (cc * wc))
-        wp.atomic_sub(dx, idd, imp * (cd * wd))
-        wp.atomic_add(cnt, ia, 1.0)
-        wp.atomic_add(cnt, ib, 1.0)
-        wp.atomic_add(cnt, ic, 1.0)
-        wp.atomic_add(cnt, idd, 1.0)
+    query = wp.bvh_query_aabb(tri_bvh, lo, hi)
+    t = int(0)
+    while wp.bvh_query_next(query, t):
+        own = tri_edges[t]
+        for k in range(3):
+            f = own[k]
+            if f > e:
+                self_edge_pair(e, f, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, friction, h, respond, tol,
+                               support, dx, cnt, flag, hits, changed)
 
 
 @wp.func
@@ -911,24 +980,20 @@ def edge_triangle_near(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec
     return False
 
 
-@wp.kernel
-def static_edge_triangle(
+@wp.func
+def static_edge_check(
+    e: int,
     x0: wp.array(dtype=wp.vec3),
     x1: wp.array(dtype=wp.vec3),
     edges: wp.array(dtype=wp.vec2i),
     tri: wp.array(dtype=wp.int32),
     tri_bvh: wp.uint64,
     eps: float,
-    active: wp.array(dtype=wp.int32),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
 ):
     """Fail-safe detection at the end positions: edge-triangle pairs (no shared node) that
-    cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes
-    (nothing when active[0] == 0)."""
-    e = wp.tid()
-    if active[0] == 0:
-        return
+    cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes."""
     ia = edges[e][0]
     ib = edges[e][1]
     p1 = x1[ia]
@@ -956,6 +1021,68 @@ def static_edge_triangle(
 
 
 @wp.kernel
+def cloth_contacts(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    node_count: int,
+    tri: wp.array(dtype=wp.int32),
+    edges: wp.array(dtype=wp.vec2i),
+    tri_edges: wp.array(dtype=wp.vec3i),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    adhesion_push: wp.array(dtype=float),
+    tri_bvh: wp.uint64,
+    self_vt: int,
+    ccd: int,
+    respond: int,
+    self_ee: int,
+    static_eps: float,
+    col_ee: int,
+    col_x0: wp.array(dtype=wp.vec3),
+    col_x1: wp.array(dtype=wp.vec3),
+    col_edges: wp.array(dtype=wp.vec2i),
+    col_edge_thickness: wp.array(dtype=float),
+    col_edge_friction: wp.array(dtype=float),
+    col_edge_bvh: wp.uint64,
+    tol: float,
+    support: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.int32),
+    edge_hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
+):
+    """Every contact test of one pass that reads x1 and writes only dx / cnt / flags, in one
+    launch: thread k < node_count is cloth vertex k (self_vt: vs cloth triangles), thread
+    node_count + e is cloth edge e (col_ee: vs collider edges; self_ee: vs cloth edges; respond
+    = 0 with self_vt: the fail-safe's static edge-triangle test, tolerance static_eps). They share no write
+    but the atomic sums, so they are independent. Nothing when active[0] == 0."""
+    k = wp.tid()
+    if active[0] == 0:
+        return
+    if k < node_count:
+        if self_vt != 0:
+            self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, tri_bvh, ccd,
+                                respond, adhesion_push, tol, support, dx, cnt, flag, hits, changed)
+        return
+    e = k - node_count
+    if col_ee != 0:
+        collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
+                              col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, dx,
+                              cnt, edge_hits, changed)
+    if self_ee != 0:
+        self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness, friction,
+                          tri_bvh, respond, tol, support, dx, cnt, flag, hits, changed)
+    if respond == 0 and self_vt != 0:
+        static_edge_check(e, x0, x1, edges, tri, tri_bvh, static_eps, flag, hits)
+
+
+@wp.kernel
 def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float),
                       relax: float):
     """x += dx min(relax, count) / count (averaged Jacobi corrections, over-relaxed), buffers cleared."""
@@ -965,15 +1092,6 @@ def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), c
         x[i] = x[i] + dx[i] * (wp.min(relax, c) / c)
     dx[i] = wp.vec3(0.0)
     cnt[i] = 0.0
-
-
-@wp.kernel
-def failsafe_begin(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
-                   pass_index: wp.array(dtype=wp.int32)):
-    """Fail-safe loop state at the start of a substep: running, pass 0, no hits (one thread)."""
-    active[0] = 1
-    hits[0] = 0
-    pass_index[0] = 0
 
 
 @wp.kernel
@@ -1026,11 +1144,14 @@ def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp
 
 @wp.kernel
 def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass: wp.array(dtype=wp.int32),
-                  fs_last: int, use_failsafe: int, last: wp.array(dtype=wp.int32), window: wp.array(dtype=wp.int32)):
+                  fs_last: int, use_failsafe: int, last: wp.array(dtype=wp.int32), window: wp.array(dtype=wp.int32),
+                  resolve_active: wp.array(dtype=wp.int32), resolve_changed: wp.array(dtype=wp.int32),
+                  fs_active: wp.array(dtype=wp.int32), fs_hits: wp.array(dtype=wp.int32)):
     """End of `resolve` (one thread): the passes of this substep's device loops into
     last = (collision iterations, fail-safe passes) and the running window = (substeps, sum and
     max of the collision iterations, sum and max of the fail-safe passes, substeps whose
-    collision iterations reached the cap), read by `BridsonCollisions.pass_stats`."""
+    collision iterations reached the cap), read by `BridsonCollisions.pass_stats`; then both
+    loops are armed for the next substep (running, pass 0, no hit)."""
     it = iteration[0]
     fs = int(0)
     if use_failsafe != 0:
@@ -1044,6 +1165,13 @@ def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass:
     window[4] = wp.max(window[4], fs)
     if it >= iterations and iterations > 0:
         window[5] = window[5] + 1
+    # arm both loops for the next substep (running, count 0, no flag): no launch of their own
+    iteration[0] = 0
+    resolve_active[0] = 1
+    resolve_changed[0] = 0
+    fs_pass[0] = 0
+    fs_active[0] = 1
+    fs_hits[0] = 0
 
 
 @wp.kernel
@@ -1093,8 +1221,9 @@ class BridsonCollisions:
         """Continuous-collision hits counted since the last `stats()` read [count]."""
         self.failsafe_hits = wp.zeros(1, dtype=wp.int32, device=d)
         """Collisions found by the current fail-safe pass [count], shape [1], int32."""
-        self.failsafe_active = wp.zeros(1, dtype=wp.int32, device=d)
-        """1 while the fail-safe loop runs (the loop condition, device_loops.py) [-], shape [1], int32."""
+        self.failsafe_active = wp.ones(1, dtype=wp.int32, device=d)
+        """1 while the fail-safe loop runs (the loop condition, device_loops.py) [-], shape [1], int32
+        (armed at construction and again by record_passes at the end of every substep)."""
         self.failsafe_pass = wp.zeros(1, dtype=wp.int32, device=d)
         """Index of the current fail-safe pass [count], shape [1], int32."""
         self.failsafe_counts = wp.zeros(2, dtype=wp.int32, device=d)
@@ -1104,8 +1233,9 @@ class BridsonCollisions:
         """Continuous cloth-edge vs collider-edge hits, cumulative [count], shape [1], int32."""
         self.inside_hits = wp.zeros(1, dtype=wp.int32, device=d)
         """Vertices the final collider pass found inside a collider, cumulative [count], shape [1], int32."""
-        self.resolve_active = wp.zeros(1, dtype=wp.int32, device=d)
-        """1 while the collision iterations go on (the loop condition) [-], shape [1], int32."""
+        self.resolve_active = wp.ones(1, dtype=wp.int32, device=d)
+        """1 while the collision iterations go on (the loop condition) [-], shape [1], int32
+        (armed like failsafe_active)."""
         self.resolve_changed = wp.zeros(1, dtype=wp.int32, device=d)
         """1 when the current collision iteration moved a node [-], shape [1], int32."""
         self.resolve_iteration = wp.zeros(1, dtype=wp.int32, device=d)
@@ -1120,14 +1250,15 @@ class BridsonCollisions:
         self._on = wp.ones(1, dtype=wp.int32, device=d)
         """Constant 1: the `active` flag of kernels outside the fail-safe loop, shape [1], int32."""
         self.edges = wp.array(cs.edges, dtype=wp.vec2i, device=d)
-        E = len(cs.edges)
+        self.tri_edges = wp.array(owned_triangle_edges(cs.tri_indices.numpy().reshape(-1, 3), cs.edges),
+                                  dtype=wp.vec3i, device=d)
+        """Edges owned by each triangle (edge ids of (v0, v1), (v1, v2), (v2, v0); -1 where the
+        edge belongs to an earlier triangle), shape [T], vec3i: the edge-edge test finds its
+        candidates in the triangle BVH, each edge once, through its owner."""
         self.tri_lower = wp.zeros(T, dtype=wp.vec3, device=d)
         self.tri_upper = wp.zeros(T, dtype=wp.vec3, device=d)
-        self.edge_lower = wp.zeros(E, dtype=wp.vec3, device=d)
-        self.edge_upper = wp.zeros(E, dtype=wp.vec3, device=d)
         self._boxes(cs.x, cs.x, self._on)
         self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
-        self.edge_bvh = wp.Bvh(self.edge_lower, self.edge_upper)
         if self.colliders is not None:
             c = self.colliders
             self.col_x0 = wp.clone(c.vertices)
@@ -1175,12 +1306,9 @@ class BridsonCollisions:
 
     def _boxes(self, x0, x1, active):
         cs = self.cs
-        E = self.edges.shape[0]
-        n = max(cs.tri_count, E)
-        if n:
-            wp.launch(swept_boxes, dim=n, device=self.device,
-                      inputs=[x0, x1, cs.tri_indices, self.edges, cs.tri_count, E, self.pad, active],
-                      outputs=[self.tri_lower, self.tri_upper, self.edge_lower, self.edge_upper])
+        if cs.tri_count:
+            wp.launch(swept_tri_boxes_if, dim=cs.tri_count, device=self.device,
+                      inputs=[x0, x1, cs.tri_indices, self.pad, active], outputs=[self.tri_lower, self.tri_upper])
 
     def _col_boxes(self):
         """Swept boxes of the collider triangles and edges, grown by the collider thickness (one launch)."""
@@ -1206,56 +1334,44 @@ class BridsonCollisions:
                   outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed,
                            self.support])
 
-    def _collider_edge_pass(self, x0, x1, active):
-        """Cloth edges vs collider edges; corrections left in dx / cnt for the next collider pass."""
-        c = self.colliders
-        cs = self.cs
-        if self.edges.shape[0] == 0 or self.col_edges.shape[0] == 0:
-            return
-        wp.launch(collide_collider_edges, dim=self.edges.shape[0], device=self.device,
-                  inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
-                          self.thickness, self.friction, self.col_x0, c.vertices, self.col_edges,
-                          self.col_edge_thickness, self.col_edge_friction, self.col_edge_bvh.id, self.adhesion_push,
-                          RESOLVE_TOL, active],
-                  outputs=[self.dx, self.cnt, self.edge_hits, self.resolve_changed])
-
-    def _self_pass(self, x0, x1, respond: int, active):
-        """One cloth-cloth pass; `active` (int32[1]) = 0 makes every launch a no-op. A responding
-        pass leaves its averaged corrections in dx / cnt when a collider pass follows (which
-        applies them first), else applies them itself."""
+    def _contacts(self, x0, x1, respond: int, active):
+        """The contact tests of one pass in one launch (cloth_contacts): respond = 1 (a
+        collision iteration): cloth edges vs collider edges (COLLIDER_EDGE_EDGE) and cloth vs
+        cloth, corrections left in dx / cnt for the next collider pass (or applied at once
+        without colliders); respond = 0 (fail-safe): the cloth-cloth detection only."""
         cs = self.cs
         d = self.device
         E = self.edges.shape[0]
-        self._boxes(x0, x1, active)
-        self.tri_bvh.refit()
-        self.edge_bvh.refit()  # swept boxes (x0 -> x1) grown by the thickness >= static_eps
+        c = self.colliders
+        col_ee = int(respond != 0 and c is not None and COLLIDER_EDGE_EDGE and E > 0 and self.col_edges.shape[0] > 0)
+        self_vt = int(self.self_collision)
+        self_ee = int(self.self_collision and self.ccd and E > 0)
+        n = cs.node_count + (E if (col_ee or self_ee or (respond == 0 and self_vt)) else 0)
+        if not (col_ee or self_vt or self_ee):
+            return
+        if self.self_collision:
+            self._boxes(x0, x1, active)
+            self.tri_bvh.refit()  # swept boxes (x0 -> x1) grown by the thickness >= static_eps
         hits = self.hits if respond else self.failsafe_hits
-        wp.launch(self_vertex_triangle, dim=cs.node_count, device=d,
-                  inputs=[x0, x1, cs.tri_indices, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
-                          self.thickness, self.friction, self.tri_bvh.id, int(self.ccd), respond, self.adhesion_push,
-                          RESOLVE_TOL, self.support, active],
-                  outputs=[self.dx, self.cnt, self.flag, hits, self.resolve_changed])
-        if self.ccd and E:
-            wp.launch(self_edge_edge, dim=E, device=d,
-                      inputs=[x0, x1, self.edges, cs.node_inv_mass_scale, cs.node_solid_mass, cs.node_liquid_mass,
-                              self.thickness, self.friction, self.edge_bvh.id, respond, RESOLVE_TOL, self.support, active],
-                      outputs=[self.dx, self.cnt, self.flag, hits, self.resolve_changed])
-        if not respond and E:
-            wp.launch(static_edge_triangle, dim=E, device=d,
-                      inputs=[x0, x1, self.edges, cs.tri_indices, self.tri_bvh.id, self.static_eps, active],
-                      outputs=[self.flag, self.failsafe_hits])
-        if respond and self.colliders is None:
+        wp.launch(cloth_contacts, dim=n, device=d,
+                  inputs=[x0, x1, cs.node_count, cs.tri_indices, self.edges, self.tri_edges, cs.node_inv_mass_scale,
+                          cs.node_solid_mass, cs.node_liquid_mass, self.thickness, self.friction, self.adhesion_push,
+                          self.tri_bvh.id, self_vt, int(self.ccd), respond, self_ee, self.static_eps, col_ee,
+                          self.col_x0 if c is not None else x0, c.vertices if c is not None else x0,
+                          self.col_edges if c is not None else self.edges,
+                          self.col_edge_thickness if c is not None else self.thickness,
+                          self.col_edge_friction if c is not None else self.thickness,
+                          self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.support, active],
+                  outputs=[self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed])
+        if respond and c is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])
 
     def _resolve_iteration(self, x0, x1):
-        """One collision iteration (collider pass, cloth-cloth pass), a no-op once the loop
-        has ended; then the loop state is updated on the device."""
+        """One collision iteration (collider pass, contact tests), a no-op once the loop has
+        ended; then the loop state is updated on the device."""
         if self.colliders is not None:
             self._collider_pass(x0, x1, 0, self.resolve_active)  # (applies the previous pass's corrections first)
-            if COLLIDER_EDGE_EDGE:
-                self._collider_edge_pass(x0, x1, self.resolve_active)
-        if self.self_collision:
-            self._self_pass(x0, x1, 1, self.resolve_active)
+        self._contacts(x0, x1, 1, self.resolve_active)
         wp.launch(resolve_advance, dim=1, device=self.device,
                   inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration, self.iterations])
 
@@ -1263,7 +1379,7 @@ class BridsonCollisions:
         """One fail-safe pass, entirely on the device: detect the remaining cloth-cloth
         collisions, revert their nodes (all nodes in the last pass), update the loop state."""
         cs = self.cs
-        self._self_pass(x0, x1, 0, self.failsafe_active)
+        self._contacts(x0, x1, 0, self.failsafe_active)
         wp.launch(revert_flagged, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, self.flag, cs.node_inv_mass_scale, self.failsafe_active, self.failsafe_hits,
                           self.failsafe_pass, FAILSAFE_PASSES])
@@ -1281,9 +1397,8 @@ class BridsonCollisions:
             self.col_bvh.refit()
         # ---- `iterations` collision iterations, fewer when one of them moves nothing (then
         # every later one would see the same input and move nothing either): on the device
+        # (the loop state was armed by the previous substep's record_passes, or at construction)
         if self.iterations > 0 and (self.colliders is not None or self.self_collision):
-            wp.launch(failsafe_begin, dim=1, device=d,  # (generic loop start: running, count 0, flag 0)
-                      inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration])
             run_while(self.resolve_active, self._resolve_iteration, self.iterations, x0=x0, x1=x1)
         if self.colliders is not None:
             self._collider_pass(x0, x1)
@@ -1291,8 +1406,6 @@ class BridsonCollisions:
         # FAILSAFE_PASSES + 1 passes. The loop runs on the device (a conditional graph node
         # while capturing, else fixed passes that are no-ops once the flag is 0): no host read.
         if self.self_collision and self.ccd:
-            wp.launch(failsafe_begin, dim=1, device=d,
-                      inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass])
             run_while(self.failsafe_active, self._failsafe_pass, FAILSAFE_PASSES + 1, x0=x0, x1=x1)
         if self.colliders is not None:
             # no vertex ends inside a collider: reverted nodes that a moving collider has
@@ -1302,11 +1415,10 @@ class BridsonCollisions:
             wp.launch(copy_vec3, dim=self.colliders.vertex_count, device=d,
                       inputs=[self.colliders.vertices], outputs=[self.col_x0])
         use_failsafe = int(self.self_collision and self.ccd)
-        if not (self.iterations > 0 and (self.colliders is not None or self.self_collision)):
-            self.resolve_iteration.zero_()  # (no loop ran: zero iterations; a memset, capturable)
         wp.launch(record_passes, dim=1, device=d,
                   inputs=[self.resolve_iteration, self.iterations, self.failsafe_pass, FAILSAFE_PASSES, use_failsafe],
-                  outputs=[self.pass_last, self.pass_window])
+                  outputs=[self.pass_last, self.pass_window, self.resolve_active, self.resolve_changed,
+                           self.failsafe_active, self.failsafe_hits])
 
     def pass_stats(self, reset: bool = True) -> dict:
         """Passes of the collision loops (reads the device; never inside a substep): the last
