@@ -333,6 +333,14 @@ def find_bonds(
     push[i] = 0.0
 
 
+@wp.func
+def bond_pos(s: wp.array(dtype=wp.vec3), d_prev: wp.array(dtype=wp.vec3), has_prev: int, j: int):
+    """Position of node j in the current bond pass: s_j (+ the previous pass's correction)."""
+    if has_prev != 0:
+        return s[j] + d_prev[j]
+    return s[j]
+
+
 @wp.kernel
 def solve_bonds(
     s: wp.array(dtype=wp.vec3),
@@ -357,13 +365,25 @@ def solve_bonds(
     col_cap: wp.array(dtype=float),
     col_lam: wp.array(dtype=float),
     any_bond: wp.array(dtype=wp.int32),
+    has_prev: int,
+    d_prev: wp.array(dtype=wp.vec3),
+    d_clear: wp.array(dtype=wp.vec3),
+    s_out: wp.array(dtype=wp.vec3),
     dx: wp.array(dtype=wp.vec3),
 ):
-    """One projected Jacobi pass of eq. A4 over the bonds of vertex i (corrections into dx);
-    nothing to do when there is no bond at all (any_bond[0] == 0)."""
+    """One projected Jacobi pass of eq. A4 over the bonds of vertex i (corrections into dx,
+    which is zero on entry); nothing to do when there is no bond at all (any_bond[0] == 0).
+
+    has_prev = 1: the positions of this pass are s + d_prev (the corrections of the previous
+    pass, applied here on the fly instead of by a launch of their own): node i also writes its
+    own s_out[i] = s[i] + d_prev[i] (s_out is another buffer than s) and clears d_clear[i] (the
+    corrections of the pass before, read by no one any more); see WetAdhesion._passes."""
     i = wp.tid()
     if any_bond[0] == 0:
         return
+    if has_prev != 0:
+        s_out[i] = s[i] + d_prev[i]
+        d_clear[i] = wp.vec3(0.0)
     mi = inv_mass(i, inv_mass_scale, m_solid, m_liquid)
     f = pair_tri[i]
     if f >= 0:
@@ -378,7 +398,8 @@ def solve_bonds(
         W = h2 * (count[i] * mi + w[0] * w[0] * count[ia] * ma + w[1] * w[1] * count[ib] * mb
                   + w[2] * w[2] * count[ic] * mc)
         if W > 0.0:
-            g = wp.dot(n, s[i] - (w[0] * s[ia] + w[1] * s[ib] + w[2] * s[ic])) - thickness[i] * (1.0 - GAP_SLACK)
+            g = wp.dot(n, bond_pos(s, d_prev, has_prev, i) - (w[0] * bond_pos(s, d_prev, has_prev, ia) + w[1] * bond_pos(
+                s, d_prev, has_prev, ib) + w[2] * bond_pos(s, d_prev, has_prev, ic))) - thickness[i] * (1.0 - GAP_SLACK)
             lam = pair_lam[i]
             lam_new = wp.clamp(lam + g / W, 0.0, pair_cap[i])
             dl = (lam_new - lam) * h2
@@ -392,7 +413,7 @@ def solve_bonds(
         w = col_bary[i]
         q = w[0] * col_x[col_tri[3 * c]] + w[1] * col_x[col_tri[3 * c + 1]] + w[2] * col_x[col_tri[3 * c + 2]]
         n = col_n[i]
-        g = wp.dot(n, s[i] - q) - col_rest[i] * (1.0 - GAP_SLACK)
+        g = wp.dot(n, bond_pos(s, d_prev, has_prev, i) - q) - col_rest[i] * (1.0 - GAP_SLACK)
         lam = col_lam[i]
         lam_new = wp.clamp(lam + g / (h2 * count[i] * mi), 0.0, col_cap[i])
         col_lam[i] = lam_new
@@ -400,20 +421,23 @@ def solve_bonds(
 
 
 @wp.kernel
-def apply_dx(s: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), any_bond: wp.array(dtype=wp.int32),
-             set_iterates: int, xk: wp.array(dtype=wp.vec3), xkm1: wp.array(dtype=wp.vec3)):
-    """s += dx, dx cleared; set_iterates = 1 (the last pass on the inertial targets): also
-    xk = xkm1 = s, so the PD iterations start from the bonded targets. Nothing when there is
-    no bond (any_bond[0] == 0: dx is zero, and xk = xkm1 = s already)."""
+def bond_finish(src: wp.array(dtype=wp.vec3), d_last: wp.array(dtype=wp.vec3), d_other: wp.array(dtype=wp.vec3),
+                any_bond: wp.array(dtype=wp.int32), set_iterates: int, x: wp.array(dtype=wp.vec3),
+                xk: wp.array(dtype=wp.vec3), xkm1: wp.array(dtype=wp.vec3)):
+    """After the last bond pass: x = src + d_last (its corrections), d_last and d_other
+    cleared (zero for the next substep); set_iterates = 1 (the passes on the inertial
+    targets): also xk = xkm1 = x, so the PD iterations start from the bonded targets. Nothing
+    when there is no bond (then the corrections are zero and xk = xkm1 = s already)."""
     i = wp.tid()
     if any_bond[0] == 0:
         return
-    si = s[i] + dx[i]
-    s[i] = si
-    dx[i] = wp.vec3(0.0)
+    xi = src[i] + d_last[i]
+    x[i] = xi
+    d_last[i] = wp.vec3(0.0)
+    d_other[i] = wp.vec3(0.0)
     if set_iterates != 0:
-        xk[i] = si
-        xkm1[i] = si
+        xk[i] = xi
+        xkm1[i] = xi
 
 
 @wp.kernel
@@ -491,8 +515,11 @@ class WetAdhesion:
         """Bonds each node takes part in (mass splitting of eq. A4) [count], shape [N], float32."""
         self.load = wp.zeros(N, dtype=float, device=d)
         """Adhesive load F_adh of eq. A7 (sum of the bond caps on the node) [N], shape [N], float32."""
-        self.dx = wp.zeros(N, dtype=wp.vec3, device=d)
-        """Scratch: bond corrections of one pass [m], shape [N], vec3."""
+        self.d_bufs = tuple(wp.zeros(N, dtype=wp.vec3, device=d) for _ in range(3))
+        """Scratch: bond corrections of three consecutive passes [m], 3 x shape [N], vec3 (zero
+        between substeps)."""
+        self.s_tmp = wp.zeros(N, dtype=wp.vec3, device=d)
+        """Scratch: second position buffer of the bond passes [m], shape [N], vec3."""
         self.force = wp.zeros(N, dtype=wp.vec3, device=d)
         """Scratch: bond force sum per node [N], shape [N], vec3."""
         self.pair_tri = wp.full(N, -1, dtype=wp.int32, device=d)
@@ -588,21 +615,33 @@ class WetAdhesion:
                            cs.collisions.adhesion_push, self.bonds_last])
 
     def _passes(self, x, h2: float, pd=None, outputs: bool = False):
-        """pd given: the last pass also sets pd.xk = pd.xkm1 = x (the bonded targets);
-        outputs: then the bond forces, contact_adhesion and the friction load (eqs. A5, A7)."""
+        """ITERATIONS projected Jacobi passes of eq. A4 on x [m] (in place) in ITERATIONS + 1
+        launches: pass k applies the corrections of pass k - 1 on the fly (solve_bonds,
+        has_prev), the positions alternating between x and `s_tmp` and the corrections
+        rotating over three buffers (pass k reads d[k-1], adds into d[k], clears d[k+1]), and
+        bond_finish applies the last one. pd given: the result also becomes pd.xk = pd.xkm1
+        (the bonded targets); outputs: then the bond forces, contact_adhesion and the friction
+        load (eqs. A5, A7)."""
         cs, d = self.cs, self.device
         N = cs.node_count
         cx, ct = self._col_arrays()
+        D = self.d_bufs
+        src = x
         for k in range(ITERATIONS):
+            dst = x if k == 0 else (self.s_tmp if k % 2 else x)
             wp.launch(solve_bonds, dim=N, device=d,
-                      inputs=[x, cs.tri_indices, cs.collisions.thickness, cs.node_inv_mass_scale,
+                      inputs=[src, cs.tri_indices, cs.collisions.thickness, cs.node_inv_mass_scale,
                               cs.node_solid_mass, cs.node_liquid_mass, self.count, h2,
                               self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap, self.pair_lam,
                               cx, ct, self.col_face, self.col_bary, self.col_n, self.col_rest, self.col_cap,
-                              self.col_lam, self.any_bond], outputs=[self.dx])
-            last = pd is not None and k == ITERATIONS - 1
-            wp.launch(apply_dx, dim=N, device=d,
-                      inputs=[x, self.dx, self.any_bond, int(last), pd.xk if last else x, pd.xkm1 if last else x])
+                              self.col_lam, self.any_bond, int(k > 0), D[(k - 1) % 3], D[(k + 1) % 3],
+                              dst if k > 0 else self.s_tmp],
+                      outputs=[D[k % 3]])
+            src = dst
+        K = ITERATIONS
+        wp.launch(bond_finish, dim=N, device=d,
+                  inputs=[src, D[(K - 1) % 3], D[(K + 1) % 3], self.any_bond, int(pd is not None), x,
+                          pd.xk if pd is not None else x, pd.xkm1 if pd is not None else x])
         if outputs:
             wp.launch(bond_forces, dim=N, device=d,
                       inputs=[cs.tri_indices, self.pair_tri, self.pair_bary, self.pair_n, self.pair_lam,

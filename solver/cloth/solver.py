@@ -75,11 +75,18 @@ def _finish_step(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     f_ext: wp.array(dtype=wp.vec3),
+    defect: wp.array(dtype=wp.vec3),
+    inertia: wp.array(dtype=wp.mat33),
 ):
+    """v = (x_{n+1} - x_n) / h, x = x_{n+1}, f_ext cleared, and the per-cloth momentum sums of
+    pd_wang2015.momentum_defect cleared for the next substep (no memsets of their own)."""
     i = wp.tid()
     v[i] = (x1[i] - x0[i]) * inv_h
     x[i] = x1[i]
     f_ext[i] = wp.vec3(0.0)
+    if i < defect.shape[0]:
+        defect[i] = wp.vec3(0.0)
+        inertia[i] = wp.mat33(0.0)
 
 
 class ClothSolver:
@@ -336,8 +343,7 @@ class ClothSolver:
             self.pd.solve(self, dt)
         self.strain_limiter.apply(self.pd.xk)  # tethers, then the strain-limiting passes
         if self._free_cloths:  # cloths without pins keep the momentum of their forces exactly
-            self._defect.zero_()
-            self._inertia.zero_()
+            # (_defect / _inertia are zero here: construction, then _finish_step clears them)
             wp.launch(momentum_defect, dim=self.node_count, device=self.device,
                       inputs=[self.pd.xk, self.pd.s, self.node_solid_mass, self.node_liquid_mass, self.node_added_mass,
                               self.node_added_normal, self._node_cloth, self._cloth_free,
@@ -348,7 +354,8 @@ class ClothSolver:
         if self.collisions is not None:
             self.collisions.resolve(self.pd.x0, self.pd.xk, dt)
         wp.launch(_finish_step, dim=self.node_count, device=self.device,
-                  inputs=[self.pd.x0, self.pd.xk, 1.0 / dt], outputs=[self.x, self.v, self.external_force])
+                  inputs=[self.pd.x0, self.pd.xk, 1.0 / dt],
+                  outputs=[self.x, self.v, self.external_force, self._defect, self._inertia])
 
     # ----------------------------------------------------------------------------------
     def stats(self, reset: bool = True) -> dict:
