@@ -1,0 +1,130 @@
+"""Launch count of one cloth substep (issue 7): in a CUDA graph every kernel node costs a few
+microseconds, so the count is the cost of a cloth with 14.6k nodes. The loops are counted as
+the GPU runs them (conditional graph nodes: the device's own trip counts), and every launch is
+accounted for by the trip counts the device reports (`ClothSolver.stats()`), so a kernel that
+creeps back into a loop body, or a loop that stops converging, fails here. docs/cloth.md
+("GPU execution") has the table."""
+
+import collections
+import contextlib
+
+import numpy as np
+import warp as wp
+
+import wick.solver.cloth.adhesion_lin2014 as adhesion
+import wick.solver.cloth.collisions_bridson2002 as bridson
+import wick.solver.cloth.device_loops as loops
+from wick.io.sampling import triangulate_collider
+from wick.solver.cloth.solver import ClothSolver
+from wick.solver.spec import ClothMaterial, ClothSpec, ColliderSpec, SceneSpec
+
+from cloth_helpers import grid
+from test_cloth_nosync import _buckling_sheet
+
+
+@contextlib.contextmanager
+def _gpu_trip_counts(monkeypatch, counts):
+    """Count wp.launch, BVH refits and conditional nodes of the substep, with the loops run as
+    the GPU's conditional nodes run them (the flag read on the host, test only)."""
+
+    def run_while(flag, body, max_passes, **kw):
+        counts["conditional"] += 2  # a kernel setting the condition + the while node
+        for _ in range(int(max_passes)):
+            if flag.numpy()[0] == 0:
+                break
+            body(**kw)
+            counts["conditional"] += 1  # the condition kernel at the end of the body
+
+    def run_if(flag, body, **kw):
+        counts["conditional"] += 2
+        if flag.numpy()[0] != 0:
+            body(**kw)
+
+    launch, refit = wp.launch, wp.Bvh.refit
+
+    def counted_launch(kernel, *a, **kw):
+        counts["launch"] += 1
+        return launch(kernel, *a, **kw)
+
+    def counted_refit(self, *a, **kw):
+        counts["refit"] += 1
+        return refit(self, *a, **kw)
+
+    monkeypatch.setattr(loops, "run_while", run_while)
+    monkeypatch.setattr(loops, "run_if", run_if)
+    monkeypatch.setattr(bridson, "run_while", run_while)
+    monkeypatch.setattr(adhesion, "run_if", run_if)
+    monkeypatch.setattr(wp, "launch", counted_launch)
+    monkeypatch.setattr(wp.Bvh, "refit", counted_refit)
+    yield
+    monkeypatch.undo()
+
+
+def _expected(st, pd, bonds, free):
+    """Launches and refits of one substep from its trip counts (pins / floor / self-collision /
+    CCD / wet cohesion on): predict; adhesion boxes + find_bonds (+ 2 x (8 bond passes + finish)
+    + forces + outputs with bonds); one launch per PD iteration; one per strain-limit pass;
+    momentum (free cloths); per collision iteration collider pass + boxes + contacts + advance;
+    the collider pass after them; per fail-safe pass boxes + contacts + revert + advance; the
+    inside-only collider pass; record_passes; finish."""
+    it, fs = st["collision_iterations"], st["failsafe_passes"]
+    launches = (1 + 2 + (20 if bonds else 0) + pd + st["strain_limit_passes"] + (2 if free else 0)
+                + 4 * it + 1 + 4 * fs + 1 + 1 + 1)
+    refits = 1 + it + fs
+    return launches, refits
+
+
+def _hammock(device):
+    n = 12
+    v, t = grid(n, 0.6, origin=(-0.3, -0.3), y=0.45)
+    floor = ColliderSpec(name="floor", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=4.0)
+    floor.vertices, floor.triangles = triangulate_collider(floor, 0.01)
+    mat = ClothMaterial(areal_density=0.15, stretch_stiffness=1000.0, damping=2.0, thickness=0.004)
+    sc = SceneSpec(cloths=[ClothSpec("h", v, t, material=mat, pin_indices=[0, n - 1, n * (n - 1), n * n - 1])],
+                   colliders=[floor])
+    return ClothSolver(sc, device), sc.frame_dt / sc.substeps
+
+
+def _count_substep(s, dt, monkeypatch):
+    counts = collections.Counter()
+    with _gpu_trip_counts(monkeypatch, counts):
+        s.step(dt)
+    return counts, s.stats()
+
+
+def test_resting_cloth_costs_at_most_60_graph_nodes(device, monkeypatch):
+    """A hanging sheet far from the floor and from itself: one collision iteration, one
+    fail-safe pass, two strain-limit passes (its edges are within their limits), no bond."""
+    s, dt = _hammock(device)
+    for _ in range(30):
+        s.step(dt)
+    counts, st = _count_substep(s, dt, monkeypatch)
+    assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
+    assert st["adhesion_passes"] == 0
+    launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False)
+    assert (counts["launch"], counts["refit"]) == (launches, refits) == (37, 3)
+    # graph nodes on the GPU: a refit is a memset + a kernel; 12 nodes of conditional overhead
+    # (2 while loops with one trip each, 3 branches)
+    nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
+    assert nodes <= 60, nodes  # 104 before issue 7's fusions (84 launches, 5 refits)
+
+
+def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch):
+    """The folding wet sheet of test_cloth_nosync (self-contact, fail-safe reverts, wet bonds,
+    no pins): every launch is accounted for by the loops' trip counts, substep after substep."""
+    s, tri, dt = _buckling_sheet(device)
+    seen = set()
+    for k in range(72):
+        if k < 48:
+            s.step(dt)
+            continue
+        counts, st = _count_substep(s, dt, monkeypatch)
+        bonds = st["adhesion_passes"] > 0
+        launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True)
+        assert (counts["launch"], counts["refit"]) == (launches, refits), (k, st)
+        seen.add((st["collision_iterations"] > 1, st["failsafe_passes"] > 1, bonds))
+    assert (True, True, True) in seen  # contacts, reverts and bonds were all exercised
+    # before issue 7 the same substep (4 iterations, 3 fail-safe passes, bonds) was 148
+    # launches + 15 refits; now 93 + 8
+    st = {"collision_iterations": 4, "failsafe_passes": 3, "strain_limit_passes": 16}
+    assert _expected(st, 20, bonds=True, free=True) == (93, 8)
