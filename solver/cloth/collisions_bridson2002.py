@@ -5,9 +5,11 @@ The PD solve proposes end-of-substep positions x1 from the (collision-free) star
 x0. `BridsonCollisions.resolve(x0, x1, h)` then, at most `collision.iterations` times (the
 loop stops after an iteration that moves no node: the next one would get the same input):
 
-* refits swept bounding-volume hierarchies (`wp.Bvh` over the boxes of every triangle/edge
-  from x0 to x1, grown by the thickness) of the cloth and of the colliders (whose vertices
-  move from their previous to their current position during the substep);
+* refits swept bounding-volume hierarchies (`wp.Bvh` over the boxes of every triangle from x0
+  to x1, grown by the thickness; the cloth edge-edge test takes its candidates from the
+  triangle BVH too, each edge through the triangle that owns it) of the cloth and of the
+  colliders (whose vertices move from their previous to their current position during the
+  substep);
 * cloth vertex vs collider triangle: continuous test (the earliest time in [0, 1] at which
   the moving vertex is coplanar with, and within eta of, the moving triangle: the cubic of
   Bridson 2002 sec. 6.4) then proximity repulsion within the thickness at the end positions
@@ -34,7 +36,10 @@ recorded, else FAILSAFE_PASSES + 1 passes whose kernels return at once after the
 its counters live on the device (`failsafe_counts`, read by `stats()`); the collision
 iterations are such a device loop as well (`resolve_active`), and static colliders skip the
 per-substep box refit. So the whole substep can be recorded in a CUDA graph. The averaged self-collision corrections of a pass
-are applied by the next collider pass (same arithmetic, one launch less per pass).
+are applied by the next collider pass (same arithmetic, one launch less per pass), and every
+contact test of a pass that only reads positions (vertex-triangle, edge-edge, edge vs collider
+edge, the fail-safe's static test) is one launch (`cloth_contacts`): a collision iteration is
+4 launches + 1 refit, a fail-safe pass too (docs/cloth.md, "Cost per substep").
 """
 
 from __future__ import annotations
