@@ -288,36 +288,12 @@ def ee_ccd(p0: wp.vec3, p1: wp.vec3, q0: wp.vec3, q1: wp.vec3, r0: wp.vec3, r1: 
 # kernels
 # --------------------------------------------------------------------------------------
 @wp.kernel
-def swept_tri_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32), pad: float,
-                    lower: wp.array(dtype=wp.vec3), upper: wp.array(dtype=wp.vec3)):
-    t = wp.tid()
-    lo = wp.vec3(1.0e30)
-    hi = wp.vec3(-1.0e30)
-    for k in range(3):
-        i = tri[3 * t + k]
-        lo = wp.min(lo, wp.min(x0[i], x1[i]))
-        hi = wp.max(hi, wp.max(x0[i], x1[i]))
-    lower[t] = lo - wp.vec3(pad)
-    upper[t] = hi + wp.vec3(pad)
-
-
-@wp.kernel
-def swept_edge_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), edges: wp.array(dtype=wp.vec2i), pad: float,
-                     lower: wp.array(dtype=wp.vec3), upper: wp.array(dtype=wp.vec3)):
-    e = wp.tid()
-    a = edges[e][0]
-    b = edges[e][1]
-    lower[e] = wp.min(wp.min(x0[a], x1[a]), wp.min(x0[b], x1[b])) - wp.vec3(pad)
-    upper[e] = wp.max(wp.max(x0[a], x1[a]), wp.max(x0[b], x1[b])) + wp.vec3(pad)
-
-
-@wp.kernel
 def swept_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32),
                 edges: wp.array(dtype=wp.vec2i), tri_count: int, edge_count: int, pad: float,
                 active: wp.array(dtype=wp.int32),
                 tri_lower: wp.array(dtype=wp.vec3), tri_upper: wp.array(dtype=wp.vec3),
                 edge_lower: wp.array(dtype=wp.vec3), edge_upper: wp.array(dtype=wp.vec3)):
-    """swept_tri_boxes and swept_edge_boxes in one launch (thread k: triangle k and edge k);
+    """Swept boxes of triangles and edges in one launch (thread k: triangle k and edge k);
     nothing is written when active[0] == 0 (a fail-safe pass after the loop has ended)."""
     k = wp.tid()
     if active[0] == 0:
