@@ -155,6 +155,39 @@ def kernel_timing(sim, frames: int = 1, top: int = 30) -> list:
     return rows[:top]
 
 
+def _time_output(sim, scene, cfg, frames: int = 3) -> dict:
+    """Output stage, timed apart from the simulation: the frame's device->host copy
+    (`sim.frame_state()`) and the USD frame layer the runner writes (`UsdCacheWriter.write_frame`,
+    into a temporary folder), median ms over `frames` further frames."""
+    import tempfile
+
+    from .runner import _topologies
+
+    state_ms, usd_ms = [], []
+    writer = None
+    with tempfile.TemporaryDirectory() as td:
+        try:
+            from wick.io.usd_out import UsdCacheWriter
+
+            cloth_topo, col_topo = _topologies(sim, scene)
+            writer = UsdCacheWriter(Path(td), cfg.shot.name, cfg.shot.fps, cfg.shot.frame_start, cfg.shot.frame_end,
+                                    cfg.world.meters_per_unit, cfg.world.up_axis, cloth_topo, col_topo)
+            writer.write_static()
+        except Exception:  # no usd-core on this host: the device->host copy only
+            writer = None
+        for k in range(frames):
+            sim.step_frame()
+            t0 = time.perf_counter()
+            state = sim.frame_state()
+            state_ms.append(1000 * (time.perf_counter() - t0))
+            if writer is not None:
+                t0 = time.perf_counter()
+                writer.write_frame(cfg.shot.frame_start + sim.frame_index, state)
+                usd_ms.append(1000 * (time.perf_counter() - t0))
+    return {"frame_state_ms": float(np.median(state_ms)) if state_ms else float("nan"),
+            "usd_frame_ms": float(np.median(usd_ms)) if usd_ms else float("nan")}
+
+
 def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(), graphs: bool = True,
                 kernels: int = 0) -> dict:
     import warp as wp
@@ -189,6 +222,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         wp.synchronize_device(dev)
         frame_ms.append(1000 * (time.perf_counter() - t0))
     sim.substep_hooks.remove(solve_acc.record)
+    output = _time_output(sim, scene, cfg, frames=min(frames, 3))
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
     # profiled frames: per-stage times (from per-stage graphs on the GPU), iteration counts
@@ -233,7 +267,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "divergence_iterations_mean": float(np.mean(it_div)), "density_iterations_mean": float(np.mean(it_den)),
         "density_error_mean": float(np.mean(err_den)), "density_error_max": float(np.max(err_den)),
         "divergence_error_mean": float(np.mean(err_div)),
-        "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth,
+        "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth, "output": output,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
         "us_per_particle_per_frame": 1000.0 * med / max(n, 1),
         "peak_gpu_mem_bytes": mem, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
@@ -327,6 +361,10 @@ def _print(res: dict):
         print(f"  every timed substep ({ts['substeps']}): density error mean {100 * ts['density_error_mean']:.3f} % "
               f"max {100 * ts['density_error_max']:.3f} %; iterations div {ts['divergence_iterations_mean']:.1f} "
               f"dens {ts['density_iterations_mean']:.1f}")
+    o = res.get("output")
+    if o:
+        print(f"  output (not in ms/frame): frame_state device->host {o['frame_state_ms']:.1f} ms, "
+              f"USD frame layer {o['usd_frame_ms']:.1f} ms")
     tc = res.get("timed_frames_cloth")
     if tc:
         print("  cloth per substep: PD {pd_iterations}, strain-limit passes {strain_limit_passes}, collision iterations "
@@ -369,7 +407,8 @@ def _cmd_bench(args) -> int:
     if args.scaling:
         with tempfile.TemporaryDirectory() as td:
             for m in [float(s) for s in args.scaling.split(",")]:
-                res = bench_scene(scaling_config(m, Path(td)), args.frames, args.warmup, device)
+                res = bench_scene(scaling_config(m, Path(td)), args.frames, args.warmup, device, args.overrides,
+                                  not args.eager, args.kernels)
                 _print(res)
                 results.append(res)
     if args.determinism:

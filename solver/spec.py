@@ -54,10 +54,10 @@ class LiquidParams:
     """Optional kill box lower corner [m]; particles leaving it are removed (and counted)."""
     domain_max: Optional[tuple] = None
     """Optional kill box upper corner [m]."""
-    reorder_interval: int = 0
+    reorder_interval: int = 10
     """Permute the particles into the spatial (Z-order of grid cells) order every this many
     substeps, for coherent memory reads in the neighbour loops (issue 7); 0 = never
-    (recommended: 10; docs/liquid.md) [substeps]."""
+    (docs/liquid.md) [substeps]."""
     max_fluid_neighbors: int = 64
     """Width of the fluid neighbour lists: most liquid neighbours one particle keeps (a
     particle at rest has ~30 within h = 4 r0; the lists cost 4 bytes x this x capacity);
