@@ -394,23 +394,32 @@ def _cmd_bench(args) -> int:
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
     results = []
-    for name in ([] if args.determinism else args.scenes):
-        res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides, not args.eager,
-                          args.kernels)
+
+    def run(path, graphs, note=""):
+        """One scene; a blow-up is reported (stage, reason, frame) and the next scene runs."""
+        from wick.solver.health import SimulationBlowUp
+
+        try:
+            res = bench_scene(path, args.frames, args.warmup, device, args.overrides, graphs, args.kernels)
+        except SimulationBlowUp as e:
+            res = {"scene": str(path), "failed": str(e), "stage": e.stage, "frame_index": e.frame_index,
+                   "cuda_graphs": bool(graphs)}
+            print(f"\n== {path}: FAILED ({'CUDA graphs' if graphs else 'eager'}): {e}")
+            results.append(res)
+            return
+        if note:
+            print(note)
         _print(res)
         results.append(res)
+
+    for name in ([] if args.determinism else args.scenes):
+        run(_scene_path(name), not args.eager)
         if args.compare_eager and not args.eager:
-            res = bench_scene(_scene_path(name), args.frames, args.warmup, device, args.overrides, False)
-            print("  (same scene, eager launches, no CUDA graphs)")
-            _print(res)
-            results.append(res)
+            run(_scene_path(name), False, "  (same scene, eager launches, no CUDA graphs)")
     if args.scaling:
         with tempfile.TemporaryDirectory() as td:
             for m in [float(s) for s in args.scaling.split(",")]:
-                res = bench_scene(scaling_config(m, Path(td)), args.frames, args.warmup, device, args.overrides,
-                                  not args.eager, args.kernels)
-                _print(res)
-                results.append(res)
+                run(scaling_config(m, Path(td)), not args.eager)
     if args.determinism:
         for name in args.scenes or ["demo"]:
             det = determinism_check(_scene_path(name), args.determinism, device, args.overrides, args.graph_vs_eager)
