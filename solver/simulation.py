@@ -104,7 +104,9 @@ class Simulation:
         profiler's timing events, or the segment boundaries of a per-stage recording)."""
         mark = mark or (lambda name: None)
         liq = self.liquid
-        liq.profiler = _MarkAdapter(mark)  # the liquid marks its own sub-stages
+        liq.profiler = _MarkAdapter(mark)  # the liquid and the coupler mark their own sub-stages
+        self.coupler.mark = mark
+        self.cloth.mark = mark
         try:
             self.coupler.update_pore_particles()
             mark("coupling_pores")
@@ -121,6 +123,8 @@ class Simulation:
             mark("compact")
         finally:
             liq.profiler = None
+            self.coupler.mark = None
+            self.cloth.mark = None
 
     def _graph_path(self) -> bool:
         return bool(self.use_graphs and self.device.is_cuda and self.graph_ok)

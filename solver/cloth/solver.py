@@ -106,6 +106,9 @@ class ClothSolver:
         self.cloth_ranges = []
         """(name, node_start, node_end, tri_start, tri_end) of every cloth."""
         self.time = 0.0
+        self.mark = None
+        """Optional `mark(stage_name)` called after PD, strain limiting and collisions
+        (benchmark profiling; set by Simulation._device_substep)."""
         xs, tris, masses, vels, sats = [], [], [], [], []
         mats_t, mats_n = [], []
         pins = []
@@ -335,13 +338,16 @@ class ClothSolver:
         the graph (docs/cloth.md, "GPU execution")."""
         if self.node_count == 0:
             return
+        mark = self.mark or (lambda name: None)
         if self.adhesion is not None:
             self.adhesion.prepare()  # wet friction, adhesion pairs at x_n (adhesion_lin2014.py)
             self.pd.solve(self, dt, self.adhesion.apply)  # bonds move the inertial targets
             self.adhesion.correct(self.pd.xk, dt)  # and hold against the elastic forces
         else:
             self.pd.solve(self, dt)
+        mark("cloth_pd")
         self.strain_limiter.apply(self.pd.xk)  # tethers, then the strain-limiting passes
+        mark("cloth_strain_limit")
         if self._free_cloths:  # cloths without pins keep the momentum of their forces exactly
             # (_defect / _inertia are zero here: construction, then _finish_step clears them)
             wp.launch(momentum_defect, dim=self.node_count, device=self.device,
@@ -353,6 +359,7 @@ class ClothSolver:
                       inputs=[self.pd.xk, self._node_cloth, self._cloth_free, self._defect, self._inertia])
         if self.collisions is not None:
             self.collisions.resolve(self.pd.x0, self.pd.xk, dt)
+        mark("cloth_collisions")
         wp.launch(_finish_step, dim=self.node_count, device=self.device,
                   inputs=[self.pd.x0, self.pd.xk, 1.0 / dt],
                   outputs=[self.x, self.v, self.external_force, self._defect, self._inertia])

@@ -62,6 +62,9 @@ class Coupler:
         self.pore_count = 0
         """Number of pore particles P [count]."""
         self.stats = {"ccd_hits": 0, "diffusion_substeps": 0, "drips": 0}
+        self.mark = None
+        """Optional `mark(stage_name)` called at the end of each sub-stage (benchmark profiling;
+        set by Simulation._device_substep)."""
         if not self.has_cloth:
             return
         with wp.ScopedDevice(self.device):
@@ -283,6 +286,10 @@ class Coupler:
         wp.launch(pm.add_pending_weight, dim=self.pore_count, device=self.device,
                   inputs=[self.pore_pending, self.pore_nodes, self.pore_bary], outputs=[self.cloth.node_liquid_mass])
 
+    def _mark(self, name: str):
+        if self.mark is not None:
+            self.mark(name)
+
     def _liquid_grid_build(self):
         self.liquid_grid.build(self.liquid.x, self.liquid.count)
 
@@ -325,6 +332,7 @@ class Coupler:
         if not self.added_mass or added is None or getattr(cl, "node_added_normal", None) is None:
             return
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self._mark("coupling_pore_grid")
         self.pore_added_mass.zero_()
         wp.copy(self.x_attach, liq.x)
         self.v_attached_max.zero_()
@@ -332,6 +340,7 @@ class Coupler:
                   inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
                           self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
                   outputs=[self.liquid_attach, self.pore_added_mass, self.v_attached_max])
+        self._mark("coupling_attach")
         added.zero_()
         wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
                   inputs=[self.pore_added_mass, self.pore_nodes, self.pore_bary], outputs=[added])
@@ -381,8 +390,10 @@ class Coupler:
         # 2 then maps each particle from where it was relative to the cloth before its step
         wp.copy(self.x_old, liq.x)
         self.share_cloth_motion(dt)
+        self._mark("porous_share_motion")
         # CCD pass 2: the cloth has moved, particles near it are carried along (no tunnelling)
         self.ccd.after_cloth(liq, self.x_old, cl, start_given=True)
+        self._mark("porous_ccd_pass2")
         # pore particles at the cloth's new positions
         wp.launch(interpolate_pores, dim=P, device=d,
                   inputs=[cl.x, cl.v, self.pore_nodes, self.pore_bary], outputs=[self.pore_x, self.pore_v])
@@ -392,6 +403,7 @@ class Coupler:
         self._liquid_grid_build()
         if not self._bnd_static:
             self.boundary_grid.build(self._bnd_x, self._bnd_count)
+        self._mark("porous_grids")
         # eqs 2-3
         wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
                   outputs=[self.node_sat, self.node_snap])
@@ -404,6 +416,7 @@ class Coupler:
                           liq.density, liq.radius, liq.remove_flag, self.boundary_grid.view, self._bnd_count,
                           self._bnd_x, self._bnd_vol, self.rho0, float(p.k_p), self.gravity, float(p.epsilon)],
                   outputs=[self.pore_pressure, self.pore_flow])
+        self._mark("porous_flow")
         # 2.5 absorption (eq 4 of the section, eq 5)
         if p.k_a > 0.0:
             wp.launch(pm.absorb_liquid, dim=C, device=d,
@@ -412,6 +425,7 @@ class Coupler:
                               self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
                               self.r0, self.m_nominal, self.m_min, float(dt)],
                       outputs=[self.node_mass, self._absorbed])
+        self._mark("porous_absorb")
         # 2.6 emission (eqs 6-7)
         wp.launch(pm.node_excess, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
                   outputs=[self.node_excess])
@@ -427,6 +441,7 @@ class Coupler:
                   outputs=[self.pore_pending, self.node_mass, self._stats])
         wp.launch(pm.resize_touched, dim=C, device=d,
                   inputs=[liq.count, liq.mass, liq.radius, self._touched, self.r0, self.m_nominal])
+        self._mark("porous_emit")
         # 2.7 diffusion (eqs 8-9) in n sub-steps of dt / n
         if p.k_d > 0.0:
             n = self.diffusion_substeps(dt)
@@ -447,6 +462,7 @@ class Coupler:
                                   self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
                                   self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
                           outputs=[self.node_mass])
+            self._mark("porous_diffusion")
         # new drips (drip_age = 0) are aged, speed-capped and density-limited for
         # drip_limit_frames by the liquid (Solenthaler & Gross 2011)
         # wet weight and saturation for the cloth (item 7)
