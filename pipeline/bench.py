@@ -222,9 +222,9 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         wp.synchronize_device(dev)
         frame_ms.append(1000 * (time.perf_counter() - t0))
     sim.substep_hooks.remove(solve_acc.record)
-    output = _time_output(sim, scene, cfg, frames=min(frames, 3))
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
+    output = _time_output(sim, scene, cfg, frames=min(frames, 3))
     # profiled frames: per-stage times (from per-stage graphs on the GPU), iteration counts
     prof = StageProfiler(dev)
     sim.set_profiler(prof)

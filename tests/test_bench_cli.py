@@ -1,0 +1,71 @@
+"""`wick bench` on the CPU (issue 7): the benchmark's bookkeeping, not its speed. Every
+timed substep's solver statistics are accumulated on the device, the stages and sub-stages
+of the substep are all timed, the output stage is timed apart, and a scene that blows up
+is reported without stopping the next one."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from wick.pipeline.cli import main
+
+
+@pytest.fixture(scope="module")
+def bench_json(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "b.json"
+    # the demo's ball appears at t = 0.25 s: 7 warm-up frames at 24 fps bring it in
+    rc = main(["bench", "demo", "--frames", "1", "--warmup", "7", "--device", "cpu", "--kernels", "1",
+               "--set", "shot.substeps=4", "--json", str(out)])
+    assert rc == 0
+    return json.loads(out.read_text())[0]
+
+
+def test_every_timed_substep_is_counted(bench_json):
+    r = bench_json
+    assert r["substeps"] == 4 and r["frames_timed"] == 1
+    ts = r["timed_frames_solves"]
+    assert ts["substeps"] == 4  # one device record per timed substep, none from warm-up or profiling
+    assert r["particles"] > 100  # the ball is in
+    assert 1.0 <= ts["divergence_iterations_mean"] and 2.0 <= ts["density_iterations_mean"]  # the solves' minimums
+    assert 0.0 <= ts["density_error_mean"] <= ts["density_error_max"] <= 0.001  # within the 0.1 % tolerance
+    assert r["timed_frames_cloth"]["collision_substeps"] == 4
+    assert r["timed_frames_cloth"]["pd_iterations"] == 20
+
+
+def test_stages_and_sub_stages_are_all_timed(bench_json):
+    st = bench_json["stage_ms_per_frame"]
+    want = {"control", "coupling_pores", "sph_neighbor_search", "sph_divergence_solve", "sph_density_solve",
+            "liquid_cloth_ccd", "coupling_pore_grid", "coupling_attach", "coupling_forces", "cloth_pd",
+            "cloth_strain_limit", "cloth_collisions", "porous_share_motion", "porous_ccd_pass2", "porous_grids",
+            "porous_flow", "porous_absorb", "porous_emit", "porous_diffusion", "compact"}
+    assert want <= set(st), want - set(st)
+    assert all(v >= 0.0 for v in st.values())
+    ks = {k["kernel"] for k in bench_json["kernels_ms_per_frame"]}
+    assert {"apply_pressure", "absorb_liquid", "diffusion_exchange"} <= ks
+    o = bench_json["output"]
+    assert o["frame_state_ms"] > 0.0 and o["usd_frame_ms"] > 0.0
+
+
+def test_a_scene_that_blows_up_is_reported_and_the_next_runs(tmp_path, monkeypatch, capsys):
+    import wick.pipeline.bench as bench
+    from wick.solver.health import SimulationBlowUp
+
+    real = bench.bench_scene
+    calls = []
+
+    def fake(path, *a, **k):
+        calls.append(path.name)
+        if path.name == "demo.yaml":
+            raise SimulationBlowUp("cloth", "cloth edge stretched 5 x its stretch limit (bound 3)", 7)
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(bench, "bench_scene", fake)
+    out = tmp_path / "b.json"
+    rc = main(["bench", "demo", "fig2_small", "--frames", "1", "--warmup", "0", "--device", "cpu",
+               "--set", "shot.substeps=2", "--json", str(out)])
+    assert rc == 0 and calls == ["demo.yaml", "fig2_small.yaml"]
+    res = json.loads(out.read_text())
+    assert res[0]["stage"] == "cloth" and res[0]["frame_index"] == 7 and "stretched" in res[0]["failed"]
+    assert res[1]["substeps"] == 2 and "FAILED" in capsys.readouterr().out
