@@ -386,7 +386,67 @@ def _print(res: dict):
                                                                               key=lambda kv: -kv[1])))
 
 
+SUITE = (
+    # (tag, scenes or scaling sizes, graphs, warmup, frames, overrides, kernels)
+    ("scene", ["fig1_full", "fig3_full"], True, 8, 12, (), 1),
+    ("scene, eager launches", ["fig1_full"], False, 8, 4, (), 0),
+    ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
+    ("dam break, reorder off", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
+)
+"""`wick bench --suite`: every measurement of docs/performance.md from one command (the
+seed's Table 2 scenes timed in contact, graphs against eager launches, the dam-break
+scaling with and without particle reordering, and the graph-vs-eager determinism check)."""
+SUITE_DETERMINISM = ("demo", 8, ("shot.deterministic=true",))
+"""(scene, frames, overrides) of the suite's graph-vs-eager determinism run."""
+
+
+def markdown_table(results: list) -> str:
+    """The benchmark table of docs/performance.md from bench results."""
+    rows = ["| run | scene | liquid particles | cloth nodes | substeps | ms/frame median (p10–p90) | ms/substep "
+            "| DFSPH iters div/dens | avg density error, every timed substep: mean / max | bytes/particle "
+            "| µs/particle/frame | pair throughput vs peer |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    stages = []
+    for r in results:
+        if "determinism" in r:
+            continue
+        name = Path(r["scene"]).stem
+        tag = r.get("tag", "")
+        if "failed" in r:
+            rows.append(f"| {tag} | {name} | – | – | – | **failed** at frame index {r['frame_index']}: {r['failed']} "
+                        "| – | – | – | – | – | – |")
+            continue
+        ts = r.get("timed_frames_solves") or {}
+        ratio = r.get("pair_throughput_ratio_vs_peer")
+        rows.append(
+            f"| {tag} | {name} | {r['particles']:,} | {r['cloth_nodes']:,} | {r['substeps']} "
+            f"| {r['ms_per_frame_median']:.1f} ({r['ms_per_frame_p10']:.1f}–{r['ms_per_frame_p90']:.1f}) "
+            f"| {r['ms_per_substep_median']:.2f} | {ts.get('divergence_iterations_mean', float('nan')):.1f} / "
+            f"{ts.get('density_iterations_mean', float('nan')):.1f} | {100 * ts.get('density_error_mean', float('nan')):.3f} % / "
+            f"{100 * ts.get('density_error_max', float('nan')):.3f} % | {r['bytes_per_particle']:.0f} "
+            f"| {r['us_per_particle_per_frame']:.2f} | {f'{ratio:.2f}x' if ratio else '–'} |")
+        if tag == "scene":
+            st = sorted(r["stage_ms_per_frame"].items(), key=lambda kv: -kv[1])
+            stages.append(f"* {name} (ms per frame, per-stage graph replay): "
+                          + ", ".join(f"{k} {v:.1f}" for k, v in st if v >= 0.05))
+            if r.get("kernels_ms_per_frame"):
+                stages.append(f"  * top kernels (eager, ms per frame / launches): " + ", ".join(
+                    f"{k['kernel']} {k['ms']:.1f} / {k['launches']:.0f}" for k in r["kernels_ms_per_frame"][:12]))
+    det = [r["determinism"] for r in results if "determinism" in r]
+    out = "\n".join(rows) + "\n"
+    if stages:
+        out += "\n" + "\n".join(stages) + "\n"
+    for d in det:
+        same = all(v == 0.0 for v in d["max_abs_dx_liquid_m"] + d["max_abs_dx_cloth_m"]) and all(d["particle_count_equal"])
+        out += (f"\n* determinism ({'graphs vs eager' if d.get('second_run_eager') else 'run to run'}, "
+                f"deterministic atomics {'on' if d.get('deterministic') else 'off'}), {Path(d['scene']).stem}, "
+                f"{d['frames']} frames: {'bitwise identical' if same else 'max |dx| liquid per frame ' + ' '.join(f'{v:.1e}' for v in d['max_abs_dx_liquid_m'])}\n")
+    return out
+
+
 def _cmd_bench(args) -> int:
+    import subprocess
+    import sys
     import tempfile
 
     import warp as wp
@@ -395,42 +455,71 @@ def _cmd_bench(args) -> int:
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
     results = []
 
-    def run(path, graphs, note=""):
+    def run(path, graphs, note="", frames=None, warmup=None, overrides=None, kernels=None, tag=""):
         """One scene; a blow-up is reported (stage, reason, frame) and the next scene runs."""
         from wick.solver.health import SimulationBlowUp
 
+        frames = args.frames if frames is None else frames
+        warmup = args.warmup if warmup is None else warmup
+        overrides = list(args.overrides) + list(overrides or ())
+        kernels = args.kernels if kernels is None else kernels
         try:
-            res = bench_scene(path, args.frames, args.warmup, device, args.overrides, graphs, args.kernels)
+            res = bench_scene(path, frames, warmup, device, overrides, graphs, kernels)
         except SimulationBlowUp as e:
             res = {"scene": str(path), "failed": str(e), "stage": e.stage, "frame_index": e.frame_index,
-                   "cuda_graphs": bool(graphs)}
+                   "cuda_graphs": bool(graphs), "tag": tag}
             print(f"\n== {path}: FAILED ({'CUDA graphs' if graphs else 'eager'}): {e}")
             results.append(res)
             return
+        res["tag"] = tag
+        res["overrides"] = overrides
         if note:
             print(note)
         _print(res)
         results.append(res)
 
-    for name in ([] if args.determinism else args.scenes):
-        run(_scene_path(name), not args.eager)
-        if args.compare_eager and not args.eager:
-            run(_scene_path(name), False, "  (same scene, eager launches, no CUDA graphs)")
-    if args.scaling:
+    if args.suite:
         with tempfile.TemporaryDirectory() as td:
-            for m in [float(s) for s in args.scaling.split(",")]:
-                run(scaling_config(m, Path(td)), not args.eager)
-    if args.determinism:
-        for name in args.scenes or ["demo"]:
-            det = determinism_check(_scene_path(name), args.determinism, device, args.overrides, args.graph_vs_eager)
-            what = "graphs vs eager" if args.graph_vs_eager else "run to run"
-            print(f"\n== determinism ({what}) {det['scene']} on {device} (overrides {args.overrides}): max |dx| liquid per frame "
-                  + " ".join(f"{v:.2e}" for v in det["max_abs_dx_liquid_m"])
-                  + "; cloth " + " ".join(f"{v:.2e}" for v in det["max_abs_dx_cloth_m"])
-                  + f"; equal counts {all(det['particle_count_equal'])}")
-            results.append({"determinism": det})
+            for tag, items, graphs, warmup, frames, overrides, kernels in SUITE:
+                for it in items:
+                    path = scaling_config(it, Path(td)) if isinstance(it, float) else _scene_path(it)
+                    run(path, graphs, f"  ({tag})", frames, warmup, overrides, kernels, tag)
+            # deterministic atomics change the generated code: a fresh process
+            det_json = Path(td) / "det.json"
+            scene, dframes, dover = SUITE_DETERMINISM
+            cmd = [sys.executable, "-m", "wick.pipeline.cli", "bench", scene, "--determinism", str(dframes),
+                   "--graph-vs-eager", "--json", str(det_json)]
+            for o in list(args.overrides) + list(dover):
+                cmd += ["--set", o]
+            if args.device:
+                cmd += ["--device", args.device]
+            subprocess.run(cmd, check=False)
+            if det_json.exists():
+                results += json.loads(det_json.read_text())
+    else:
+        for name in ([] if args.determinism else args.scenes):
+            run(_scene_path(name), not args.eager)
+            if args.compare_eager and not args.eager:
+                run(_scene_path(name), False, "  (same scene, eager launches, no CUDA graphs)")
+        if args.scaling:
+            with tempfile.TemporaryDirectory() as td:
+                for m in [float(s) for s in args.scaling.split(",")]:
+                    run(scaling_config(m, Path(td)), not args.eager)
+        if args.determinism:
+            for name in args.scenes or ["demo"]:
+                det = determinism_check(_scene_path(name), args.determinism, device, args.overrides,
+                                        args.graph_vs_eager)
+                what = "graphs vs eager" if args.graph_vs_eager else "run to run"
+                print(f"\n== determinism ({what}) {det['scene']} on {device} (overrides {args.overrides}): "
+                      "max |dx| liquid per frame " + " ".join(f"{v:.2e}" for v in det["max_abs_dx_liquid_m"])
+                      + "; cloth " + " ".join(f"{v:.2e}" for v in det["max_abs_dx_cloth_m"])
+                      + f"; equal counts {all(det['particle_count_equal'])}")
+                results.append({"determinism": det})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
+    if args.markdown:
+        Path(args.markdown).write_text(markdown_table(results))
+        print(f"\nmarkdown table: {args.markdown}")
     return 0
 
 
@@ -450,5 +539,8 @@ def register(subparsers):
                    help="after the timing: per-kernel times over FRAMES eager frames (top 30)")
     p.add_argument("--graph-vs-eager", action="store_true",
                    help="with --determinism: the second run launches eagerly (no CUDA graphs)")
+    p.add_argument("--suite", action="store_true",
+                   help="every measurement of docs/performance.md in one run (ignores SCENES, --frames, --warmup)")
+    p.add_argument("--markdown", default=None, help="also write the results as the docs' markdown table")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=_cmd_bench)

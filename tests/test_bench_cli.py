@@ -69,3 +69,30 @@ def test_a_scene_that_blows_up_is_reported_and_the_next_runs(tmp_path, monkeypat
     res = json.loads(out.read_text())
     assert res[0]["stage"] == "cloth" and res[0]["frame_index"] == 7 and "stretched" in res[0]["failed"]
     assert res[1]["substeps"] == 2 and "FAILED" in capsys.readouterr().out
+
+
+def test_suite_runs_every_measurement_and_writes_the_table(tmp_path, monkeypatch):
+    """`wick bench --suite` (here with a CPU-sized suite): every run of the suite lands in the
+    JSON and as a row of the markdown table, the dam breaks carry their override, and the
+    graph-vs-eager determinism run (a fresh process) reports bitwise identical runs on the CPU."""
+    import wick.pipeline.bench as bench
+
+    monkeypatch.setattr(bench, "SUITE", (
+        ("scene", ["demo"], True, 0, 1, ("shot.substeps=2",), 0),
+        ("dam break, reorder off", [0.0005], True, 0, 1, ("liquid.reorder_interval=0",), 0),
+    ))
+    monkeypatch.setattr(bench, "SUITE_DETERMINISM", ("demo", 2, ("shot.substeps=2",)))
+    out, md = tmp_path / "s.json", tmp_path / "s.md"
+    rc = main(["bench", "--suite", "--device", "cpu", "--json", str(out), "--markdown", str(md)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    runs = [r for r in res if "determinism" not in r]
+    assert [r["tag"] for r in runs] == ["scene", "dam break, reorder off"]
+    assert runs[1]["overrides"] == ["liquid.reorder_interval=0"] and runs[1]["cloth_nodes"] == 0
+    assert runs[1]["particles"] > 300  # ~0.0005 M: a 8^3 block
+    det = [r["determinism"] for r in res if "determinism" in r]
+    assert len(det) == 1 and det[0]["second_run_eager"] and det[0]["frames"] == 2
+    assert all(v == 0.0 for v in det[0]["max_abs_dx_cloth_m"])  # the CPU runs are identical
+    text = md.read_text()
+    assert text.count("\n| scene | demo |") == 1 and "| dam break, reorder off | scale_0.0005M |" in text
+    assert "bitwise identical" in text
