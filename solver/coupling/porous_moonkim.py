@@ -536,7 +536,8 @@ def emit_liquid(
         new_pend = pend - from_pend
         taken = given - from_pend
     pending[i] = new_pend
-    wp.atomic_add(stats, 1, given)
+    if given != wp.float64(0.0):  # (adding 0 changes nothing; skipping it spares the contended slot)
+        wp.atomic_add(stats, 1, given)
     if taken <= wp.float64(0.0) or dm <= wp.float64(0.0):
         return
     f = taken / dm
