@@ -229,23 +229,24 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     prof = StageProfiler(dev)
     sim.set_profiler(prof)
     stages = {}
-    it_div, it_den, err_den, err_div, pairs = [], [], [], [], []
+    pairs = []
+    prof_acc = SolveStatsAccumulator(sim.liquid)  # the profiled substeps' statistics, on the device
+    sim.substep_hooks.append(prof_acc.record)
     nprof = max(2, min(frames, 5))
     for _ in range(nprof):
         prof.begin_frame()
         for _s in range(cfg.shot.substeps):
-            sim.substep()
-            st = sim.liquid.stats()
-            it_div.append(st.get("divergence_iterations", 0))
-            it_den.append(st.get("density_iterations", 0))
-            err_den.append(st.get("density_error", 0.0))
-            err_div.append(st.get("divergence_error", 0.0))
+            sim.substep()  # no host read between substeps: the stages' times are undisturbed
         sim.frame_index += 1
         for k, v in prof.end_frame().items():
             stages.setdefault(k, []).append(v)
         n = sim.liquid.active_count()
         pairs.append(float(sim.liquid.n_neighbors.numpy()[:n].sum()) if n else 0.0)
+    sim.substep_hooks.remove(prof_acc.record)
     sim.set_profiler(None)
+    ps = prof_acc.read()
+    it_div, it_den = [ps["divergence_iterations_mean"]], [ps["density_iterations_mean"]]
+    err_den, err_div = [ps["density_error_mean"], ps["density_error_max"]], [ps["divergence_error_mean"]]
     n = sim.liquid.active_count()
     med = float(np.median(frame_ms))
     sub = cfg.shot.substeps
@@ -265,7 +266,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "ms_per_substep_median": med / sub,
         "stage_ms_per_frame": stage_ms,
         "divergence_iterations_mean": float(np.mean(it_div)), "density_iterations_mean": float(np.mean(it_den)),
-        "density_error_mean": float(np.mean(err_den)), "density_error_max": float(np.max(err_den)),
+        "density_error_mean": float(err_den[0]), "density_error_max": float(err_den[1]),
         "divergence_error_mean": float(np.mean(err_div)),
         "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth, "output": output,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
