@@ -389,7 +389,10 @@ def _print(res: dict):
 
 SUITE = (
     # (tag, scenes or scaling sizes, graphs, warmup, frames, overrides, kernels)
-    ("scene", ["fig1_full", "fig3_full"], True, 8, 12, (), 1),
+    # fig1_full: the water reaches the cloth at frame 6; fig3_full: the jet reaches the
+    # curtain at frame 8 and has injected all 405,602 particles by frame 28
+    ("scene", ["fig1_full"], True, 8, 12, (), 1),
+    ("scene", ["fig3_full"], True, 30, 12, (), 1),
     ("scene, eager launches", ["fig1_full"], False, 8, 4, (), 0),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
     ("dam break, reorder off", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),

@@ -57,14 +57,15 @@ def test_full_size_scenes_fit_two_kilobytes_per_liquid_particle(shot):
     cfg = load_config(Path(__file__).parents[1] / "configs" / "shots" / f"{shot}.yaml")
     sim = Simulation(build_scene(cfg), DEVICE)
     sim.prime()
-    n = sim.liquid.active_count()
+    # every particle the sources will emit (fig3_full's jet is still to come after prime)
+    n = sum(e.n_per_layer * (e.n_layers if e.kind == "nozzle" else 1) for e in sim.liquid.sources.emitters)
     arrays = device_arrays(sim)
     total = sum(b for _, b in arrays.values())
     per = total / n
     top = sorted(arrays.values(), key=lambda t: -t[1])[:5]
     print(f"\n{shot}: {n} liquid particles, {total / 2**20:.1f} MiB of arrays, {per:.0f} B/particle; "
           + ", ".join(f"{p} {b / 2**20:.1f} MiB" for p, b in top))
-    assert n == 74088 if shot == "fig1_full" else n == 405224
+    assert n == 74088 if shot == "fig1_full" else n == 278 * 1459  # 405,602
     # the neighbour lists are sized by the configured widths, not more
     L = sim.liquid
     assert L.fluid_neighbors.list.capacity == 4 * L.capacity * L.params.max_fluid_neighbors

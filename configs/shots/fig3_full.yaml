@@ -1,11 +1,14 @@
 # Seed Fig. 3 at the paper's size (Table 2): water injected from the side into a hanging cloth.
-# 135 x 135 = 18,225 cloth nodes (Table 2: 18,199, +0.14 %); 74^3 = 405,224 liquid particles
-# (Table 2's count is a cube, so the water enters as one 74^3 block thrown sideways at the
-# curtain; configs/shots/fig3_small.yaml uses a nozzle stream instead). Frame = 1/30 s,
-# 20 substeps (dt = 1.67 ms; CFL 0.4 at ~3.5 m/s with 1 cm spacing is 1.1 ms at the very
-# peak of the impact, which the DFSPH solve absorbs; 24 substeps if splashes get stiffer).
-# The curtain hangs from its whole top row (a rod): pinned at two corners only, 0.36 kg of
-# cloth cannot hold 405 kg of water at 3 m/s and its edges tear past 4x their rest length.
+# 135 x 135 = 18,225 cloth nodes (Table 2: 18,199, +0.14 %). The liquid is a jet (seed caption:
+# "injected from the side"): a nozzle of radius 0.2 m, 1,459 particles per layer at 1 cm
+# spacing, 3 m/s for 0.9267 s = 278 layers = 405,602 particles (Table 2: 405,224 = 74^3,
+# +0.09 %); the jet reaches the curtain at frame 8 and is all in by frame 28.
+# A 74^3 block thrown at the curtain instead (the first reading) is unstable at this size:
+# 405 kg arriving at once on 0.36 kg of cloth drives the partitioned coupling to liquid
+# speeds of 38 m/s, then 80 m/s, within two frames of the impact (CPU run, second session).
+# The curtain hangs from its whole top row (a rod): pinned at two corners only, its edges
+# tear past 4x their rest length. Frame = 1/30 s, 20 substeps (dt = 1.67 ms; CFL 0.4 at
+# 3 m/s with 1 cm spacing is 1.3 ms: the DFSPH solve absorbs it).
 shot:
   name: fig3_full
   fps: 30
@@ -18,7 +21,8 @@ liquid:
   capacity: 450000
   domain: {min: [-2.0, -0.3, -2.0], max: [2.0, 2.5, 2.5]}
 sources:
-  - {type: box, name: water_block, lower: [-0.37, 0.3, -1.3], upper: [0.37, 1.04, -0.56], velocity: [0.0, 0.5, 3.0]}
+  - {type: nozzle, name: jet, origin: [0.0, 0.62, -0.8], direction: [0.0, 0.17, 1.0], radius: 0.2, speed: 3.0,
+     start_time: 0.0, stop_time: 0.926667}
 colliders:
   - {type: plane, name: floor, point: [0, 0, 0], normal: [0, 1, 0], size: 4.0}
 cloths:
