@@ -10,7 +10,11 @@ One substep, in the order of docs/architecture.md:
 5. coupler.liquid_cloth_ccd: swept particle segments vs moving cloth triangles (no tunnelling).
 6. coupler.liquid_to_cloth_forces (pore forces -> nodes by w), cloth.step (PD + collisions).
 7. coupler.porous_step: seed eqs 1-9 (saturation, pore flow, absorption, emission, diffusion).
-8. liquid.compact (removed particles), coupler.ledger.
+8. liquid.compact (removed particles, and every `reorder_interval` substeps the reorder by
+   cell), coupler.ledger.
+
+Steps 2-8 (`_device_substep`) read nothing back and allocate nothing: on CUDA they are
+recorded once into one CUDA graph and replayed with one launch per substep.
 
 The solver imports only warp and numpy.
 """
@@ -177,6 +181,7 @@ class Simulation:
             warnings.warn(f"CUDA graph capture failed ({e}); stepping eagerly", RuntimeWarning)
             self.graph_ok = False
             self._graph = self._stage_graphs = None
+            self._device_substep(dt, prof.mark if prof is not None else None)  # this substep, eagerly
 
     def set_profiler(self, profiler):
         """Attach a StageProfiler (solver/profiler.py) to time every stage; None detaches.
