@@ -103,3 +103,33 @@ def test_per_stage_recording_replays_bitwise_like_eager():
     for name in ("x", "v", "density", "kappa", "kappa_v", "ids", "count"):
         assert np.array_equal(getattr(eager.liquid, name).numpy(), getattr(rec.liquid, name).numpy()), name
     assert eager.liquid.x.numpy()[: eager.liquid.active_count(), 1].min() > 0.0  # it landed on the floor
+
+
+def test_a_failed_capture_falls_back_to_eager_without_losing_the_substep(monkeypatch):
+    """If recording the substep graph fails (a driver without some graph feature), the run
+    warns once, steps eagerly from then on, and the substep being recorded is still done:
+    the result equals a run that never tried graphs."""
+    eager, sim = _drop_on_hammock(), _drop_on_hammock()
+
+    class Broken:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            raise RuntimeError("no graphs here")
+
+        def __exit__(self, *a):
+            return False
+
+    monkeypatch.setattr(sim, "_graph_path", lambda: sim.use_graphs and sim.graph_ok)
+    monkeypatch.setattr(wp, "is_conditional_graph_supported", lambda: True)
+    monkeypatch.setattr(wp, "ScopedCapture", Broken)
+    with pytest.warns(RuntimeWarning, match="capture failed.*no graphs here"):
+        for _ in range(6):
+            sim.substep()  # 1st: eager warm-up, 2nd: the capture fails -> eager, then eager
+    for _ in range(6):
+        eager.substep()
+    assert not sim.graph_ok
+    for name in ("x", "v", "mass", "count"):
+        assert np.array_equal(getattr(sim.liquid, name).numpy(), getattr(eager.liquid, name).numpy()), name
+    assert np.array_equal(sim.cloth.x.numpy(), eager.cloth.x.numpy())
