@@ -318,7 +318,12 @@ def node_excess(
     excess[n] = e
 
 
-@wp.kernel
+# Emission tops particles up to m_f,max with the value an atomic add returns (a capped
+# update), which Warp's deterministic mode cannot transform: this one kernel lives in its own
+# module with deterministic atomics off, so `shot.deterministic` compiles every shot; drips
+# (their slots, ids and top-ups) stay order dependent in that mode (docs/reliability.md).
+@wp.kernel(module="unique", enable_backward=False,
+           module_options={"enable_backward": False, "deterministic": wp.config.DeterministicMode.NOT_GUARANTEED})
 def emit_liquid(
     pore_x: wp.array(dtype=wp.vec3),
     pore_v: wp.array(dtype=wp.vec3),
