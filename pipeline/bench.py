@@ -68,17 +68,72 @@ def _mem_used(device) -> float:
         return float("nan")
 
 
+_count_within = None
+
+
+def _ensure_count_kernel():
+    """Build the neighbour-counting kernel on first use (keeps warp out of the CLI's import)."""
+    global _count_within
+    if _count_within is not None:
+        return
+    import warp as wp
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def count_within(grid: wp.uint64, x: wp.array(dtype=wp.vec3), h: float, out: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        xi = x[i]
+        c = int(0)
+        q = wp.hash_grid_query(grid, xi, h)
+        j = int(0)
+        while wp.hash_grid_query_next(q, j):
+            if j != i and wp.length(x[j] - xi) < h:
+                c += 1
+        out[i] = c
+
+    _count_within = count_within
+
+
+def _peer_mean_neighbors(grid, pts, h: float, counts, device) -> float:
+    """Mean number of other points within h of each point (what example_sph's loops see)."""
+    import warp as wp
+
+    grid.build(pts, h)
+    wp.launch(_count_within, dim=pts.shape[0], inputs=[grid.id, pts, h], outputs=[counts], device=device)
+    return float(counts.numpy().mean())
+
+
 def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: int = 20) -> dict:
-    """Time Warp's example_sph density + acceleration kernels on positions x [m]."""
+    """Time Warp's example_sph density + acceleration kernels on positions x [m], with the
+    smoothing length bisected so that the peer sees our mean neighbour count."""
     import warp as wp
     from warp.examples.core import example_sph as ex
 
+    _ensure_count_kernel()
     n = len(x)
     pts = wp.array(x.astype(np.float32), dtype=wp.vec3, device=device)
-    # smoothing length with the same mean neighbour count: n_nb = rho_n 4/3 pi h^3
+    # first guess from the bounding box: n_nb = rho_n 4/3 pi h^3; then bisect on the count
     lo, hi = x.min(axis=0), x.max(axis=0)
     vol = float(np.prod(np.maximum(hi - lo, 1e-6)))
-    h = (3.0 * mean_neighbors * vol / (4.0 * math.pi * n)) ** (1.0 / 3.0)
+    h0 = (3.0 * mean_neighbors * vol / (4.0 * math.pi * n)) ** (1.0 / 3.0)
+    grid = wp.HashGrid(128, 128, 128, device=device)
+    counts = wp.zeros(n, dtype=wp.int32, device=device)
+    a, b = 0.05 * h0, 2.0 * h0
+    while _peer_mean_neighbors(grid, pts, b, counts, device) < mean_neighbors and b < 1e3 * h0:
+        b *= 2.0
+    best = (float("inf"), b)
+    for _ in range(24):
+        h = 0.5 * (a + b)
+        m = _peer_mean_neighbors(grid, pts, h, counts, device)
+        best = min(best, (abs(m - mean_neighbors), h))
+        if abs(m - mean_neighbors) <= 0.01 * mean_neighbors:
+            break
+        if m < mean_neighbors:
+            a = h
+        else:
+            b = h
+    # on a lattice the count jumps from shell to shell: the closest one found
+    h = best[1]
+    peer_neighbors = _peer_mean_neighbors(grid, pts, h, counts, device)
     grid = wp.HashGrid(128, 128, 128, device=device)
     v = wp.zeros(n, dtype=wp.vec3, device=device)
     rho = wp.zeros(n, dtype=float, device=device)
@@ -102,11 +157,11 @@ def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: 
         run_once()
     wp.synchronize_device(device)
     dt = (time.perf_counter() - t0) / repeats
-    # the peer sees the same mean neighbour count by construction of h, so the same pair count
-    pairs = float(mean_neighbors) * n
+    # pairs the peer evaluates per pass: its own measured neighbour count (within 1 % of ours)
+    pairs = peer_neighbors * n
     return {"peer": "warp.examples.core.example_sph (compute_density + get_acceleration)",
-            "smoothing_length_m": h, "ms_per_pass_pair": 1000 * dt, "pairs": pairs,
-            "pairs_per_s": 2.0 * pairs / dt}
+            "smoothing_length_m": h, "mean_neighbors": peer_neighbors, "target_mean_neighbors": float(mean_neighbors),
+            "ms_per_pass_pair": 1000 * dt, "pairs": pairs, "pairs_per_s": 2.0 * pairs / dt}
 
 
 def kernel_timing(sim, frames: int = 1, top: int = 30) -> list:

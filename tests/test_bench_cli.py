@@ -96,3 +96,25 @@ def test_suite_runs_every_measurement_and_writes_the_table(tmp_path, monkeypatch
     text = md.read_text()
     assert text.count("\n| scene | demo |") == 1 and "| dam break, reorder off | scale_0.0005M |" in text
     assert "bitwise identical" in text
+
+
+def test_the_peer_sees_our_mean_neighbour_count_on_sparse_positions():
+    """Warp's SPH example is timed on our positions with its smoothing length bisected to our
+    mean neighbour count, also for a clumped set (a dense cloud plus a far, sparse spray)
+    where a bounding-box estimate is off by a large factor; its pair count is its own
+    measured neighbour count."""
+    import numpy as np
+
+    from wick.pipeline.bench import peer_pair_throughput
+
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(0.0, 0.12, size=(2000, 3))
+    spray = rng.uniform(-1.0, 1.0, size=(200, 3))
+    x = np.concatenate([cloud, spray]).astype(np.float32)
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    h_box = (3.0 * 30.0 * np.prod(hi - lo) / (4.0 * np.pi * len(x))) ** (1.0 / 3.0)
+    peer = peer_pair_throughput(x, 30.0, "cpu", repeats=1)
+    assert abs(peer["mean_neighbors"] - 30.0) / 30.0 < 0.02
+    assert peer["smoothing_length_m"] < 0.5 * h_box  # the bounding-box guess was far off
+    assert peer["pairs"] == pytest.approx(peer["mean_neighbors"] * len(x))
+    assert peer["pairs_per_s"] > 0.0
