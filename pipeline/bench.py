@@ -300,15 +300,13 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     sim.substep_hooks.remove(prof_acc.record)
     sim.set_profiler(None)
     ps = prof_acc.read()
-    it_div, it_den = [ps["divergence_iterations_mean"]], [ps["density_iterations_mean"]]
-    err_den, err_div = [ps["density_error_mean"], ps["density_error_max"]], [ps["divergence_error_mean"]]
     n = sim.liquid.active_count()
     med = float(np.median(frame_ms))
     sub = cfg.shot.substeps
     stage_ms = {k: float(np.mean(v)) for k, v in stages.items()}
     liquid_ms = sum(v for k, v in stage_ms.items() if k.startswith("sph_"))
     # neighbour-loop passes per substep: alpha, normals, non-pressure, (1 + 2 it) per solve
-    passes = 3 + (1 + 2 * float(np.mean(it_div))) + (1 + 2 * float(np.mean(it_den)))
+    passes = 3 + (1 + 2 * ps["divergence_iterations_mean"]) + (1 + 2 * ps["density_iterations_mean"])
     mean_pairs = float(np.mean(pairs)) if pairs else 0.0
     pairs_per_s = mean_pairs * passes * sub / (liquid_ms / 1000.0) if liquid_ms > 0 else float("nan")
     mem = _mem_used(dev)
@@ -320,9 +318,10 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
         "ms_per_substep_median": med / sub,
         "stage_ms_per_frame": stage_ms,
-        "divergence_iterations_mean": float(np.mean(it_div)), "density_iterations_mean": float(np.mean(it_den)),
-        "density_error_mean": float(err_den[0]), "density_error_max": float(err_den[1]),
-        "divergence_error_mean": float(np.mean(err_div)),
+        "divergence_iterations_mean": ps["divergence_iterations_mean"],
+        "density_iterations_mean": ps["density_iterations_mean"],
+        "density_error_mean": ps["density_error_mean"], "density_error_max": ps["density_error_max"],
+        "divergence_error_mean": ps["divergence_error_mean"],
         "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth, "output": output,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
         "us_per_particle_per_frame": 1000.0 * med / max(n, 1),

@@ -293,8 +293,9 @@ class LiquidSolver:
         self.check_interval = int(max(1, check_interval))
         """Solver iterations between host convergence reads in eager CUDA stepping [count]
         (CPU and recorded graphs never read the device; see `_run_loop`)."""
-        self.profiler = None
-        """Optional StageProfiler (solver/profiler.py); set by Simulation.set_profiler."""
+        self.mark = None
+        """Optional `mark(stage_name)` called at the end of each sub-stage of `step` (benchmark
+        profiling; set by Simulation._device_substep, like the cloth's and the coupler's)."""
         d = self.device
 
         # ---- public particle arrays ---------------------------------------------------
@@ -661,8 +662,7 @@ class LiquidSolver:
         d = self.device
         C = self.capacity
         dt = float(dt)
-        prof = self.profiler
-        mark = prof.mark if prof is not None else (lambda name: None)
+        mark = self.mark or (lambda name: None)
         # 1. boundary particles (pores copied in, grid + Akinci volumes when moved)
         self._update_boundary()
         mark("sph_boundary")

@@ -108,7 +108,7 @@ class Simulation:
         profiler's timing events, or the segment boundaries of a per-stage recording)."""
         mark = mark or (lambda name: None)
         liq = self.liquid
-        liq.profiler = _MarkAdapter(mark)  # the liquid and the coupler mark their own sub-stages
+        liq.mark = mark  # the liquid, the coupler and the cloth mark their own sub-stages
         self.coupler.mark = mark
         self.cloth.mark = mark
         try:
@@ -126,7 +126,7 @@ class Simulation:
             liq.compact()
             mark("compact")
         finally:
-            liq.profiler = None
+            liq.mark = None
             self.coupler.mark = None
             self.cloth.mark = None
 
@@ -172,8 +172,7 @@ class Simulation:
                 else:
                     self.liquid._after_step(dt)
                 for name, g in self._stage_graphs:
-                    if g is not None:
-                        wp.capture_launch(g)
+                    wp.capture_launch(g)
                     prof.mark(name)
         except Exception as e:  # pragma: no cover - depends on the driver
             import warnings
@@ -231,17 +230,10 @@ class Simulation:
         return self.coupler.ledger()
 
 
-class _MarkAdapter:
-    """Gives the liquid a `profiler.mark` that forwards to a plain mark function."""
-
-    def __init__(self, mark):
-        self.mark = mark
-
-
 def _record_stages(device, body) -> list:
     """Record `body(mark)` as one CUDA graph per stage: each `mark(name)` ends the capture of
     the stage that just ran and starts the next. Returns [(name, graph or None)]; work after
-    the last mark is recorded under "<tail>"."""
+    the last mark is recorded under "<tail>" (empty when the body ends on a mark)."""
     stages = []
     wp.capture_begin(device=device, force_module_load=False)
 
