@@ -4,11 +4,12 @@ graph (Warp's CPU capture: the fail-safe loop and the wet-bond branch become con
 nodes) replays bit for bit like the eager launches — also through fail-safe reverts and
 whole-cloth reverts."""
 
-import contextlib
 
 import numpy as np
 import pytest
 import warp as wp
+
+from nosync_helpers import _count_launches, _no_host_round_trip
 
 import wick.solver.cloth.collisions_bridson2002 as bridson
 from wick.io.sampling import triangulate_collider
@@ -28,41 +29,6 @@ def _buckling_sheet(device):
     ground.vertices, ground.triangles = triangulate_collider(ground, 0.01)
     sc = SceneSpec(cloths=[ClothSpec("c", v, t, initial_saturation=0.9)], colliders=[ground])
     return ClothSolver(sc, device), t, sc.frame_dt / sc.substeps
-
-
-@contextlib.contextmanager
-def _no_host_round_trip():
-    """Every way of reading a warp array on the host, synchronising or allocating raises."""
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("host round trip or allocation inside ClothSolver.step")
-
-    saved = []
-    for owner, name in ((wp.array, "numpy"), (wp.array, "__array__"), (wp.array, "list"),
-                        (wp.array, "__init__"), (wp, "synchronize"), (wp, "synchronize_device"),
-                        (wp, "synchronize_stream"), (wp, "synchronize_event")):
-        saved.append((owner, name, getattr(owner, name)))
-        setattr(owner, name, refuse)
-    try:
-        yield
-    finally:
-        for owner, name, f in saved:
-            setattr(owner, name, f)
-
-
-@contextlib.contextmanager
-def _count_launches(counts):
-    orig = wp.launch
-
-    def launch(*args, **kwargs):
-        counts[-1] += 1
-        return orig(*args, **kwargs)
-
-    wp.launch = launch
-    try:
-        yield
-    finally:
-        wp.launch = orig
 
 
 def test_substep_reads_nothing_back_allocates_nothing_and_launches_the_same(device):

@@ -11,7 +11,7 @@ import pytest
 import warp as wp
 
 from coupling_stubs import DEVICE, grid_cloth
-from test_sph_nosync import _no_host_round_trip
+from nosync_helpers import _no_host_round_trip
 from wick.io.sampling import prepare_scene
 from wick.solver.simulation import Simulation, _record_stages
 from wick.solver.spec import BoxSource, ClothSpec, ColliderSpec, SceneSpec, SphereSource

@@ -4,13 +4,14 @@ run on the device), and a step recorded once in a graph (Warp's CPU capture: bot
 loops become conditional nodes) replays bit for bit like the eager launches, iteration
 counts and residuals included."""
 
-import contextlib
 import os
 import warnings
 
 import numpy as np
 import pytest
 import warp as wp
+
+from nosync_helpers import _count_launches, _no_host_round_trip
 
 from wick.io.sampling import prepare_scene
 from wick.solver.liquid import LiquidSolver
@@ -30,42 +31,6 @@ def _ball_on_floor(device):
     ls = LiquidSolver(scene, device)
     ls.emit_sources(0.0, DT)
     return ls
-
-
-@contextlib.contextmanager
-def _no_host_round_trip():
-    """Every way of reading a warp array on the host, synchronising or allocating raises."""
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("host round trip or allocation inside LiquidSolver.step")
-
-    saved = []
-    for owner, name in ((wp.array, "numpy"), (wp.array, "__array__"), (wp.array, "list"),
-                        (wp.array, "__init__"), (wp, "synchronize"), (wp, "synchronize_device"),
-                        (wp, "synchronize_stream"), (wp, "synchronize_event"), (wp, "zeros"),
-                        (wp, "empty"), (wp, "full"), (wp, "clone")):
-        saved.append((owner, name, getattr(owner, name)))
-        setattr(owner, name, refuse)
-    try:
-        yield
-    finally:
-        for owner, name, f in saved:
-            setattr(owner, name, f)
-
-
-@contextlib.contextmanager
-def _count_launches(counts):
-    orig = wp.launch
-
-    def launch(*args, **kwargs):
-        counts[-1] += 1
-        return orig(*args, **kwargs)
-
-    wp.launch = launch
-    try:
-        yield
-    finally:
-        wp.launch = orig
 
 
 def test_step_reads_nothing_back_allocates_nothing_and_launches_the_same(device):

@@ -23,7 +23,7 @@ import pytest
 import warp as wp
 
 from coupling_stubs import grid_cloth
-from test_sph_nosync import _no_host_round_trip
+from nosync_helpers import _no_host_round_trip
 from wick.io.sampling import prepare_scene
 from wick.solver.liquid import LiquidSolver
 from wick.solver.neighbors import MORTON_BITS
