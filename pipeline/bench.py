@@ -528,6 +528,7 @@ def _cmd_bench(args) -> int:
                    "cuda_graphs": bool(graphs), "tag": tag}
             print(f"\n== {path}: FAILED ({'CUDA graphs' if graphs else 'eager'}): {e}")
             results.append(res)
+            save()
             return
         res["tag"] = tag
         res["overrides"] = overrides
@@ -535,14 +536,28 @@ def _cmd_bench(args) -> int:
             print(note)
         _print(res)
         results.append(res)
+        save()
+
+    def save():
+        """Results so far, written after every run: a machine lost mid-suite keeps what was measured."""
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+        if args.markdown:
+            Path(args.markdown).write_text(markdown_table(results))
 
     if args.suite:
         with tempfile.TemporaryDirectory() as td:
+            only = [t.strip() for t in (args.suite_only or "").split(",") if t.strip()]
             for tag, items, graphs, warmup, frames, overrides, kernels in SUITE:
+                if only and tag not in only:
+                    continue
                 for it in items:
                     path = scaling_config(it, Path(td)) if isinstance(it, float) else _scene_path(it)
                     run(path, graphs, f"  ({tag})", frames, warmup, overrides, kernels, tag)
             # deterministic atomics change the generated code: a fresh process
+            if only and "determinism" not in only:
+                save()
+                return 0
             det_json = Path(td) / "det.json"
             scene, dframes, dover = SUITE_DETERMINISM
             cmd = [sys.executable, "-m", "wick.pipeline.cli", "bench", scene, "--determinism", str(dframes),
@@ -573,10 +588,8 @@ def _cmd_bench(args) -> int:
                       + "; cloth " + " ".join(f"{v:.2e}" for v in det["max_abs_dx_cloth_m"])
                       + f"; equal counts {all(det['particle_count_equal'])}")
                 results.append({"determinism": det})
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+    save()
     if args.markdown:
-        Path(args.markdown).write_text(markdown_table(results))
         print(f"\nmarkdown table: {args.markdown}")
     return 0
 
@@ -599,6 +612,9 @@ def register(subparsers):
                    help="with --determinism: the second run launches eagerly (no CUDA graphs)")
     p.add_argument("--suite", action="store_true",
                    help="every measurement of docs/performance.md in one run (ignores SCENES, --frames, --warmup)")
+    p.add_argument("--suite-only", default="", metavar="TAGS",
+                   help="with --suite: only these comma-separated parts (run tags, e.g. 'scene,dam break', "
+                        "or 'determinism'), to split the suite over several sessions of a lent machine")
     p.add_argument("--markdown", default=None, help="also write the results as the docs' markdown table")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=_cmd_bench)

@@ -118,3 +118,31 @@ def test_the_peer_sees_our_mean_neighbour_count_on_sparse_positions():
     assert peer["smoothing_length_m"] < 0.5 * h_box  # the bounding-box guess was far off
     assert peer["pairs"] == pytest.approx(peer["mean_neighbors"] * len(x))
     assert peer["pairs_per_s"] > 0.0
+
+
+def test_suite_part_and_results_written_after_every_run(tmp_path, monkeypatch):
+    """`--suite-only` runs just the named parts, and the JSON holds every finished run even when
+    a later run dies (a lent machine taken back mid-suite keeps what was measured)."""
+    import wick.pipeline.bench as bench
+
+    monkeypatch.setattr(bench, "SUITE", (
+        ("scene", ["demo"], True, 0, 1, ("shot.substeps=2",), 0),
+        ("dam break", [0.0005, 0.001], True, 0, 1, (), 0),
+        ("dam break, reorder off", [0.0005], True, 0, 1, ("liquid.reorder_interval=0",), 0),
+    ))
+    real = bench.bench_scene
+    calls = []
+
+    def fake(path, *a, **k):
+        calls.append(path.name)
+        if len(calls) == 2:
+            raise RuntimeError("machine taken back")
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(bench, "bench_scene", fake)
+    out = tmp_path / "s.json"
+    rc = main(["bench", "--suite", "--suite-only", "dam break", "--device", "cpu", "--json", str(out)])
+    assert rc != 0
+    assert calls == ["scale_0.0005M.yaml", "scale_0.001M.yaml"]  # no fig scene, no reorder-off part
+    res = json.loads(out.read_text())
+    assert len(res) == 1 and res[0]["tag"] == "dam break" and res[0]["particles"] > 300
