@@ -77,8 +77,16 @@ def _demo_acceptance(out):
                                np.linalg.norm(q[:, 1:] - q[:, :-1], axis=2).ravel()])
 
     l0 = edges(g)
-    ymax = max(float(z["liquid_x"][:, 1].max()) for z in frames[born:] if len(z["liquid_x"]))
-    assert ymax <= top0 + 0.05, (ymax, top0)  # no spray above the ball
+    # no spray above the ball: the bulk stays below where it started; a lone splash droplet may
+    # leave the impact at up to ~1.3x the impact speed (ymax <= top0 + 0.25 m: a 0.39 m drop),
+    # as one in ~500 does here (its height changes by 20 cm with float rounding of the
+    # coupling's sums: the old, exact "max <= top0 + 5 cm" passed or failed on 1e-7 changes);
+    # a coupling blow-up throws many particles at many times the impact speed
+    live = [z["liquid_x"][:, 1] for z in frames[born:] if len(z["liquid_x"])]
+    ymax = max(float(y.max()) for y in live)
+    assert ymax <= top0 + 0.25, (ymax, top0)
+    assert max(float(np.percentile(y, 99)) for y in live) <= top0 + 0.05
+    assert max(int((y > top0 + 0.05).sum()) for y in live) <= 2
     stretch = max(float((edges(z["cloth_hammock_points"]) / l0).max()) for z in frames)
     assert stretch <= 1.15 * lim, stretch
     last = frames[-1]

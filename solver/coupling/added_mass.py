@@ -64,7 +64,7 @@ SHARE_GUARD = 2.0
 """Last-resort guard of (A3): an attached particle's velocity change in one substep is at most
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
-__all__ = ["attach_liquid", "pore_to_node_mass", "effective_added_mass", "share_motion", "SHARE_GUARD", "reference_attachment", "accumulate_normals",
+__all__ = ["attach_liquid", "pore_attached_mass", "pore_to_node_mass", "effective_added_mass", "share_motion", "SHARE_GUARD", "reference_attachment", "accumulate_normals",
            "normalize_normals"]
 
 
@@ -109,7 +109,6 @@ def normalize_normals(normal: wp.array(dtype=wp.vec3)):
 def attach_liquid(
     liq_count: wp.array(dtype=wp.int32),
     liq_x: wp.array(dtype=wp.vec3),
-    liq_mass: wp.array(dtype=wp.float32),
     liq_radius: wp.array(dtype=wp.float32),
     remove_flag: wp.array(dtype=wp.int32),
     pore_grid: GridView,
@@ -119,11 +118,11 @@ def attach_liquid(
     s_ref: float,
     v_before: wp.array(dtype=wp.vec3),
     att: wp.array(dtype=wp.float32),
-    pore_added: wp.array(dtype=wp.float32),
     v_attached_max: wp.array(dtype=wp.float32),
 ):
-    """(A1) att_i = phi_i / S_i (so c_ip = att_i V_p W_ip); (A2) m_a,p += c_ip m_i; the
-    largest speed of an attached particle before the liquid step goes to v_attached_max[0]."""
+    """(A1), per liquid particle (a gather over the pore grid, no atomics but one max):
+    att_i = phi_i / S_i, so c_ip = att_i V_p W_ip; the largest speed of an attached particle
+    before the liquid step goes to v_attached_max[0]. (A2) is `pore_attached_mass`."""
     i = wp.tid()
     if i >= liq_count[0]:
         return
@@ -131,8 +130,7 @@ def attach_liquid(
     if remove_flag[i] != 0:
         return
     xi = liq_x[i]
-    hi = SUPPORT_PER_RADIUS * liq_radius[i]
-    hip = 0.5 * (hi + h_pore)
+    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     s = float(0.0)
     for dz in range(-1, 2):
@@ -149,24 +147,51 @@ def attach_liquid(
                     s += pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
     if s <= 1.0e-12:
         return
-    a = wp.min(1.0, s / s_ref) / s
-    att[i] = a
+    att[i] = wp.min(1.0, s / s_ref) / s
     wp.atomic_max(v_attached_max, 0, wp.length(v_before[i]))
-    mi = liq_mass[i]
+
+
+@wp.kernel
+def pore_attached_mass(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    att: wp.array(dtype=wp.float32),
+    pore_added: wp.array(dtype=wp.float32),
+):
+    """(A2) m_a,p = sum_i c_ip m_i = V_p sum_i att_i m_i W(x_i - x_p, h_ip), per pore particle:
+    a gather over the liquid grid (built at the same positions as `attach_liquid` read). It
+    replaces a scatter of one atomic add per (particle, pore) pair, which neighbouring
+    particles (sorted by cell) issued to the same pores at once."""
+    p = wp.tid()
+    xp = pore_x[p]
+    n_liq = liq_count[0]
+    acc = float(0.0)
+    c = grid_cell(xp, liq_grid.inv_cell_size)
     for dz in range(-1, 2):
         for dy in range(-1, 2):
             for dx in range(-1, 2):
                 cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    p = pore_grid.sorted_index[q]
-                    xp = pore_x[p]
-                    cp = grid_cell(xp, pore_grid.inv_cell_size)
-                    if cp[0] != cc[0] or cp[1] != cc[1] or cp[2] != cc[2]:
+                b = grid_hash(cc, liq_grid.mask)
+                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+                    i = liq_grid.sorted_index[q]
+                    if i >= n_liq:
                         continue
-                    wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
-                    if wgt > 0.0:
-                        wp.atomic_add(pore_added, p, a * wgt * mi)
+                    a = att[i]
+                    if a <= 0.0:
+                        continue
+                    xi = liq_x[i]
+                    ci = grid_cell(xi, liq_grid.inv_cell_size)
+                    if ci[0] != cc[0] or ci[1] != cc[1] or ci[2] != cc[2]:
+                        continue
+                    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+                    acc += a * cubic_w(wp.length(xi - xp), hip) * liq_mass[i]
+    pore_added[p] = pore_volume[p] * acc
 
 
 @wp.kernel

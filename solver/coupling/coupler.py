@@ -192,6 +192,11 @@ class Coupler:
         self.x_old = wp.zeros(C, dtype=wp.vec3, device=d)
         """Liquid positions before liquid.step [m], vec3[C] (start of the CCD segments)."""
         self._touched = wp.zeros(C, dtype=wp.int32, device=d)
+        self._abs_scale = wp.zeros(C, dtype=wp.float64, device=d)
+        """Mass each liquid particle lost to absorption per unit of its pore weights, removed_i /
+        sum_j weight_ij (weights in kg/s) [s], float64[C]; 0: no absorption this substep (2.5)."""
+        self._absorbed_partial = wp.zeros((P + 255) // 256, dtype=wp.float64, device=d)
+        """Absorbed mass of this substep per block of 256 pores [kg], float64[ceil(P / 256)]."""
         self._count0 = wp.zeros(1, dtype=wp.int32, device=d)
         # liquid.compact() compacts and reorders the particle slots (issue 7); per-slot arrays that
         # carry information across it must be registered (liquid.register_slot_array). None of
@@ -332,14 +337,18 @@ class Coupler:
         if not self.added_mass or added is None or getattr(cl, "node_added_normal", None) is None:
             return
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self._liquid_grid_build()  # (A2) gathers over the liquid at these positions
         self._mark("coupling_pore_grid")
-        self.pore_added_mass.zero_()
         wp.copy(self.x_attach, liq.x)
         self.v_attached_max.zero_()
         wp.launch(am.attach_liquid, dim=self.capacity, device=d,
-                  inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
+                  inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
                           self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
-                  outputs=[self.liquid_attach, self.pore_added_mass, self.v_attached_max])
+                  outputs=[self.liquid_attach, self.v_attached_max])
+        wp.launch(am.pore_attached_mass, dim=self.pore_count, device=d,
+                  inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
+                          liq.mass, liq.radius, self.liquid_attach],
+                  outputs=[self.pore_added_mass])
         self._mark("coupling_attach")
         added.zero_()
         wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
@@ -419,12 +428,22 @@ class Coupler:
         self._mark("porous_flow")
         # 2.5 absorption (eq 4 of the section, eq 5)
         if p.k_a > 0.0:
+            # per particle: how much it loses; per pore: its share, to the nodes; the new radii
             wp.launch(pm.absorb_liquid, dim=C, device=d,
                       inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
                               self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
+                              float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
+                      outputs=[self._abs_scale])
+            wp.launch(pm.pore_absorb, dim=P, device=d,
+                      inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
                               self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
-                              self.r0, self.m_nominal, self.m_min, float(dt)],
-                      outputs=[self.node_mass, self._absorbed])
+                              self.liquid_grid.view, liq.count, liq.x, liq.radius, self._abs_scale],
+                      outputs=[self.node_mass, self._absorbed_partial])
+            wp.launch(pm.resize_absorbed, dim=C, device=d,
+                      inputs=[liq.count, liq.mass, liq.remove_flag, self._abs_scale, self.r0, self.m_nominal],
+                      outputs=[liq.radius])
+            wp.launch(pm.sum_partials, dim=1, device=d,
+                      inputs=[self._absorbed_partial, self._absorbed_partial.shape[0]], outputs=[self._absorbed])
         self._mark("porous_absorb")
         # 2.6 emission (eqs 6-7)
         wp.launch(pm.node_excess, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],

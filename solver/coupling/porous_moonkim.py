@@ -214,34 +214,30 @@ def absorb_liquid(
     pore_sat: wp.array(dtype=wp.float32),
     flow: wp.array(dtype=wp.vec3),
     pore_cap: wp.array(dtype=wp.float32),
-    pore_nodes: wp.array(dtype=wp.vec3i),
-    pore_wd: wp.array(dtype=wp.vec3d),
-    h_pore: float,
     k_a: float,
     s_max: float,
-    r0: float,
-    m_nom: float,
+    h_pore: float,
     m_min: float,
     dt: float,
-    node_mass: wp.array(dtype=wp.float64),
-    absorbed: wp.array(dtype=wp.float64),
+    abs_scale: wp.array(dtype=wp.float64),
 ):
-    """Seed 2.5: dm_i = dt sum_j k^a (s_max - s_j + (s_max - 1) cos th_ij) V_j lapW_ij (read
-    as absorption_weight); if dm_i >= m_i - m_f,min the whole particle is absorbed and flagged
-    for removal, else r_i (and h_i = 4 r_i) scale with (m_i / m_f,max)^(1/3) (NOTES decision:
-    rest density kept). dm_i is split among the pores j by their share of the sum, then goes
-    to the nodes by w (eq 5)."""
+    """Seed 2.5, per liquid particle (step 1 of 3): dm_i = dt sum_j k^a (s_max - s_j +
+    (s_max - 1) cos th_ij) V_j lapW_ij (read as absorption_weight); if dm_i >= m_i - m_f,min
+    the whole particle is absorbed and flagged for removal, else its mass drops by dm_i. The
+    mass removed is shared among the pores j by their part of the sum: abs_scale_i =
+    removed_i / sum_j weight_ij (0: no absorption), for `pore_absorb` (step 2). The radius
+    follows in `resize_absorbed` (step 3): step 2 still needs the support h_i it had here."""
     i = wp.tid()
     if i >= liq_count[0]:
         return
+    abs_scale[i] = wp.float64(0.0)
     if remove_flag[i] != 0:
         return
     m = liq_mass[i]
     if m <= 0.0:
         return
     xi = liq_x[i]
-    hi = SUPPORT * liq_radius[i]
-    hij = 0.5 * (hi + h_pore)
+    hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     total = wp.float64(0.0)
     for dz in range(-1, 2):
@@ -270,35 +266,105 @@ def absorb_liquid(
         remove_flag[i] = 1  # whole particle absorbed (2.5), removed at compaction
     else:
         new_m = wp.float32(m64 - dm)
-        liq_radius[i] = r0 * wp.pow(new_m / m_nom, 1.0 / 3.0)
     liq_mass[i] = new_m
-    removed = m64 - wp.float64(new_m)  # exact in float64
-    wp.atomic_add(absorbed, 0, removed)
-    scale = removed / total
+    abs_scale[i] = (m64 - wp.float64(new_m)) / total  # removed (exact in float64) per unit weight
+
+
+@wp.kernel
+def pore_absorb(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_sat: wp.array(dtype=wp.float32),
+    flow: wp.array(dtype=wp.vec3),
+    pore_cap: wp.array(dtype=wp.float32),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    h_pore: float,
+    k_a: float,
+    s_max: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_radius: wp.array(dtype=wp.float32),
+    abs_scale: wp.array(dtype=wp.float64),
+    node_mass: wp.array(dtype=wp.float64),
+    absorbed_partial: wp.array(dtype=wp.float64),
+):
+    """Seed 2.5 and eq 5, per pore particle (step 2 of 3): dm_j = sum_i weight_ij abs_scale_i,
+    pore j's share of what its neighbouring particles lost (the same absorption_weight as
+    step 1, so sum_j dm_j = sum_i removed_i), gathered over the liquid grid; then eq 5 hands
+    it to the face's nodes, dm_n = w_n dm_j (three atomic adds per pore instead of three per
+    (particle, pore) pair). absorbed_partial[j / 256] counts it for the running total."""
+    j = wp.tid()
+    xj = pore_x[j]
+    n_liq = liq_count[0]
+    s_j = pore_sat[j]
+    vf = flow[j]
+    cap = pore_cap[j]
+    vol = pore_volume[j]
+    dm = wp.float64(0.0)
+    c = grid_cell(xj, liq_grid.inv_cell_size)
     for dz in range(-1, 2):
         for dy in range(-1, 2):
             for dx in range(-1, 2):
                 cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    j = pore_grid.sorted_index[q]
-                    xj = pore_x[j]
-                    cj = grid_cell(xj, pore_grid.inv_cell_size)
-                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
+                b = grid_hash(cc, liq_grid.mask)
+                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+                    i = liq_grid.sorted_index[q]
+                    if i >= n_liq:
                         continue
+                    sc = abs_scale[i]
+                    if sc <= wp.float64(0.0):
+                        continue
+                    xi = liq_x[i]
+                    ci = grid_cell(xi, liq_grid.inv_cell_size)
+                    if ci[0] != cc[0] or ci[1] != cc[1] or ci[2] != cc[2]:
+                        continue
+                    hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
                     d = xi - xj
                     r = wp.length(d)
                     if r >= hij:
                         continue
-                    wj = wp.float64(absorption_weight(d, r, hij, pore_sat[j], flow[j], pore_cap[j],
-                                                      pore_volume[j], k_a, s_max))
-                    if wj <= wp.float64(0.0):
-                        continue
-                    dmj = wj * scale  # pore j's share of dm_i
-                    n = pore_nodes[j]
-                    w = pore_wd[j]
-                    for k in range(3):  # eq 5: dm_n = sum_j w_j dm_j
-                        wp.atomic_add(node_mass, n[k], w[k] * dmj)
+                    wij = wp.float64(absorption_weight(d, r, hij, s_j, vf, cap, vol, k_a, s_max))
+                    if wij > wp.float64(0.0):
+                        dm += wij * sc
+    if dm <= wp.float64(0.0):
+        return
+    n = pore_nodes[j]
+    w = pore_wd[j]
+    for k in range(3):  # eq 5: dm_n = sum_j w_j dm_j
+        wp.atomic_add(node_mass, n[k], w[k] * dm)
+    wp.atomic_add(absorbed_partial, j // 256, dm)
+
+
+@wp.kernel
+def resize_absorbed(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_mass: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    abs_scale: wp.array(dtype=wp.float64),
+    r0: float,
+    m_nom: float,
+    liq_radius: wp.array(dtype=wp.float32),
+):
+    """Seed 2.5 (step 3 of 3): a particle that lost mass but stays has r_i (and h_i = 4 r_i)
+    scaled with (m_i / m_f,max)^(1/3) (NOTES decision: rest density kept)."""
+    i = wp.tid()
+    if i >= liq_count[0]:
+        return
+    if abs_scale[i] <= wp.float64(0.0) or remove_flag[i] != 0:
+        return
+    liq_radius[i] = r0 * wp.pow(liq_mass[i] / m_nom, 1.0 / 3.0)
+
+
+@wp.kernel
+def sum_partials(partial: wp.array(dtype=wp.float64), n: int, total: wp.array(dtype=wp.float64)):
+    """total[0] += sum_k partial[k], partial cleared (one thread: n is P / 256)."""
+    s = wp.float64(0.0)
+    for k in range(n):
+        s += partial[k]
+        partial[k] = wp.float64(0.0)
+    total[0] = total[0] + s
 
 
 # --------------------------------------------------------------------------------------
