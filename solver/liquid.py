@@ -346,8 +346,10 @@ class LiquidSolver:
         """Akinci 2013 surface normals [-], vec3[C]."""
         self.n_neighbors = wp.zeros(C, dtype=wp.int32, device=d)
         """Fluid + boundary neighbour count, int32[C]."""
-        self._err = wp.zeros(1, dtype=wp.float32, device=d)
-        self._err_max = wp.zeros(1, dtype=wp.float32, device=d)
+        self._err = wp.zeros(int(dfsph.ERR_SLOTS), dtype=wp.float32, device=d)
+        """Residual sum of the running solve iteration, in ERR_SLOTS words (dfsph), float32[32]."""
+        self._err_max = wp.zeros(int(dfsph.ERR_SLOTS), dtype=wp.float32, device=d)
+        """Largest residual of the running solve iteration, in ERR_SLOTS words, float32[32]."""
         self.solve_iterations = wp.zeros(2, dtype=wp.int32, device=d)
         """Iterations of the last divergence-free [0] and constant-density [1] solve, int32[2]
         (device; read by `stats()`)."""

@@ -185,6 +185,12 @@ def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
     return s
 
 
+ERR_SLOTS = wp.constant(32)
+"""Words of the residual sums err_sum / err_max: particle i adds to word i mod ERR_SLOTS
+(the 32 lanes of a warp to 32 words of one cache line); `check_convergence` reduces them.
+With one word, every particle's atomic add went to the same address, one after another."""
+
+
 @wp.kernel
 def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                 dt: float, min_neighbors: int,
@@ -207,8 +213,9 @@ def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, 
         return
     rate = wp.max(density_rate(i, F, B, N, rho0), 0.0)
     dk[i] = rate * a / dt
-    wp.atomic_add(err_sum, 0, rate)
-    wp.atomic_max(err_max, 0, rate)
+    if rate > 0.0:  # spread over ERR_SLOTS words: one word for all particles serialised
+        wp.atomic_add(err_sum, i & (ERR_SLOTS - 1), rate)
+        wp.atomic_max(err_max, i & (ERR_SLOTS - 1), rate)
 
 
 @wp.func
@@ -244,8 +251,9 @@ def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho
         return
     r = wp.max(predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age) - 1.0, 0.0)
     dk[i] = r * a / (dt * dt)
-    wp.atomic_add(err_sum, 0, r)
-    wp.atomic_max(err_max, 0, r)
+    if r > 0.0:
+        wp.atomic_add(err_sum, i & (ERR_SLOTS - 1), r)
+        wp.atomic_max(err_max, i & (ERR_SLOTS - 1), r)
 
 
 @wp.kernel
@@ -327,8 +335,9 @@ def begin_solve(slot: int, iterations: wp.array(dtype=wp.int32), active: wp.arra
     iterations[slot] = 0
     active[0] = 1
     live[0] = 1
-    err_sum[0] = 0.0
-    err_max[0] = 0.0
+    for k in range(ERR_SLOTS):
+        err_sum[k] = 0.0
+        err_max[k] = 0.0
 
 
 @wp.kernel
@@ -343,15 +352,22 @@ def check_convergence(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dty
     when active: residual[2 slot] = scale * err_sum / count (average),
     residual[2 slot + 1] = scale * err_max (largest), iterations[slot] += 1 and
     active = (it < it_max) and (it < it_min or residual > tol or residual_max > max_tol);
-    err_sum = err_max = 0. `active` is the `wp.capture_while` condition; with a fixed number
+    err_sum = err_max = 0 (the ERR_SLOTS words of each). `active` is the `wp.capture_while` condition; with a fixed number
     of passes the residual / apply kernels of the passes after the stop do nothing."""
     a = active[0]
     live[0] = a
     if a == 0:
         return
     n = wp.max(count[0], 1)
-    r = scale * err_sum[0] / float(n)
-    rm = scale * err_max[0]
+    es = float(0.0)
+    em = float(0.0)
+    for k in range(ERR_SLOTS):
+        es += err_sum[k]
+        em = wp.max(em, err_max[k])
+        err_sum[k] = 0.0
+        err_max[k] = 0.0
+    r = scale * es / float(n)
+    rm = scale * em
     residual[2 * slot] = r
     residual[2 * slot + 1] = rm
     it = iterations[slot] + 1
@@ -360,8 +376,6 @@ def check_convergence(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dty
     if it < it_max and (it < it_min or r > tol or rm > max_tol):
         cont = 1
     active[0] = cont
-    err_sum[0] = 0.0
-    err_max[0] = 0.0
 
 
 @wp.kernel
