@@ -64,7 +64,7 @@ SHARE_GUARD = 2.0
 """Last-resort guard of (A3): an attached particle's velocity change in one substep is at most
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
-__all__ = ["attach_liquid", "pore_attached_mass", "pore_to_node_mass", "effective_added_mass", "share_motion", "SHARE_GUARD", "reference_attachment", "accumulate_normals",
+__all__ = ["attach_liquid", "pore_attached_mass", "pore_to_node_mass", "effective_added_mass", "pore_velocity_change", "share_motion", "SHARE_GUARD", "reference_attachment", "accumulate_normals",
            "normalize_normals"]
 
 
@@ -250,6 +250,31 @@ def effective_added_mass(
 
 
 @wp.kernel
+def pore_velocity_change(
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_w: wp.array(dtype=wp.vec3),
+    v_new: wp.array(dtype=wp.vec3),
+    v_old: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    ratio: wp.array(dtype=float),
+    tau: float,
+    pore_dv: wp.array(dtype=wp.vec3),
+):
+    """(A3), per pore particle: dv_p = sum_k w_pk ratio_k (tau dv_k + (1 - tau) n_k n_k.dv_k),
+    dv_k = v_k^{n+1} - v_k^n, the velocity change its attached liquid takes per unit c_ip
+    (computed once per pore instead of once per (particle, pore) pair)."""
+    p = wp.tid()
+    n = pore_nodes[p]
+    w = pore_w[p]
+    dvp = wp.vec3(0.0)
+    for k in range(3):
+        nk = node_normal[n[k]]
+        dvk = v_new[n[k]] - v_old[n[k]]
+        dvp += (dvk * tau + nk * ((1.0 - tau) * wp.dot(nk, dvk))) * (w[k] * ratio[n[k]])
+    pore_dv[p] = dvp
+
+
+@wp.kernel
 def share_motion(
     liq_count: wp.array(dtype=wp.int32),
     x_att: wp.array(dtype=wp.vec3),
@@ -258,23 +283,17 @@ def share_motion(
     pore_grid: GridView,
     pore_x: wp.array(dtype=wp.vec3),
     pore_volume: wp.array(dtype=wp.float32),
-    pore_nodes: wp.array(dtype=wp.vec3i),
-    pore_w: wp.array(dtype=wp.vec3),
+    pore_dv: wp.array(dtype=wp.vec3),
     h_pore: float,
-    v_new: wp.array(dtype=wp.vec3),
-    v_old: wp.array(dtype=wp.vec3),
-    node_normal: wp.array(dtype=wp.vec3),
-    ratio: wp.array(dtype=float),
     v_attached_max: wp.array(dtype=wp.float32),
     g_dt: float,
     dv_factor: float,
-    tau: float,
     dt: float,
     liq_x: wp.array(dtype=wp.vec3),
     liq_v: wp.array(dtype=wp.vec3),
     clamped: wp.array(dtype=wp.int32),
 ):
-    """(A3) dv_i = sum_p c_ip sum_k w_pk ratio_k n_k n_k.(v_k^{n+1} - v_k^n); v_i += dv_i,
+    """(A3) dv_i = sum_p c_ip dv_p (dv_p of `pore_velocity_change`); v_i += dv_i,
     x_i += dt dv_i; |dv_i| <= dv_factor (v_ref of A4) (a last-resort guard, counted in `clamped`).
     The weights c_ip are those of attach_liquid (same positions x_att, same att_i)."""
     i = wp.tid()
@@ -300,14 +319,7 @@ def share_motion(
                         continue
                     wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
                     if wgt > 0.0:
-                        n = pore_nodes[p]
-                        w = pore_w[p]
-                        dvp = wp.vec3(0.0)
-                        for k in range(3):
-                            nk = node_normal[n[k]]
-                            dvk = v_new[n[k]] - v_old[n[k]]
-                            dvp += (dvk * tau + nk * ((1.0 - tau) * wp.dot(nk, dvk))) * (w[k] * ratio[n[k]])
-                        dv += wgt * dvp
+                        dv += wgt * pore_dv[p]
     dv = dv * a
     ldv = wp.length(dv)
     dv_max = dv_factor * (v_attached_max[0] + g_dt)

@@ -257,6 +257,9 @@ class Coupler:
         """att_i = phi_i / S_i of (A1) per liquid particle [-], float32[C] (0 = not attached)."""
         self.x_attach = wp.zeros(C, dtype=wp.vec3, device=d)
         """Liquid positions at which the attachment weights were taken [m], vec3[C]."""
+        self.pore_dv = wp.zeros(P, dtype=wp.vec3, device=d)
+        """Velocity change (A3) the liquid attached to each pore particle takes per unit weight
+        [m/s], vec3[P]."""
         self.pore_added_mass = wp.zeros(P, dtype=wp.float32, device=d)
         """Attached liquid mass m_a,p of each pore particle (A2) [kg], float32[P]."""
         self.cloth_v_before = wp.zeros(N, dtype=wp.vec3, device=d)
@@ -370,11 +373,14 @@ class Coupler:
         if not self.has_cloth or not self._attached:
             return
         liq, cl, d = self.liquid, self.cloth, self.device
+        wp.launch(am.pore_velocity_change, dim=self.pore_count, device=d,
+                  inputs=[self.pore_nodes, self.pore_bary, cl.v, self.cloth_v_before, cl.node_added_normal,
+                          self.node_share_ratio, float(getattr(cl, "added_mass_tangential", 1.0))],
+                  outputs=[self.pore_dv])
         wp.launch(am.share_motion, dim=self.capacity, device=d,
                   inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view, self.pore_x,
-                          self.pore_volume, self.pore_nodes, self.pore_bary, self.h_pore, cl.v, self.cloth_v_before,
-                          cl.node_added_normal, self.node_share_ratio, self.v_attached_max, self.g_dt, am.SHARE_GUARD,
-                          float(getattr(cl, "added_mass_tangential", 1.0)), float(dt)],
+                          self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max, self.g_dt, am.SHARE_GUARD,
+                          float(dt)],
                   outputs=[liq.x, liq.v, self.share_clamped])
         self._attached = False
 
