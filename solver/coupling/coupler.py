@@ -195,8 +195,8 @@ class Coupler:
         self._abs_scale = wp.zeros(C, dtype=wp.float64, device=d)
         """Mass each liquid particle lost to absorption per unit of its pore weights, removed_i /
         sum_j weight_ij (weights in kg/s) [s], float64[C]; 0: no absorption this substep (2.5)."""
-        self._absorbed_partial = wp.zeros((P + 255) // 256, dtype=wp.float64, device=d)
-        """Absorbed mass of this substep per block of 256 pores [kg], float64[ceil(P / 256)]."""
+        self._absorbed_partial = wp.zeros(64, dtype=wp.float64, device=d)
+        """Absorbed mass of this substep, pore j in word j mod 64 [kg], float64[64]."""
         self._count0 = wp.zeros(1, dtype=wp.int32, device=d)
         # liquid.compact() compacts and reorders the particle slots (issue 7); per-slot arrays that
         # carry information across it must be registered (liquid.register_slot_array). None of

@@ -294,7 +294,8 @@ def pore_absorb(
     pore j's share of what its neighbouring particles lost (the same absorption_weight as
     step 1, so sum_j dm_j = sum_i removed_i), gathered over the liquid grid; then eq 5 hands
     it to the face's nodes, dm_n = w_n dm_j (three atomic adds per pore instead of three per
-    (particle, pore) pair). absorbed_partial[j / 256] counts it for the running total."""
+    (particle, pore) pair). absorbed_partial[j mod 64] counts it for the running total (the
+    lanes of a GPU warp on 32 different words)."""
     j = wp.tid()
     xj = pore_x[j]
     n_liq = liq_count[0]
@@ -334,7 +335,7 @@ def pore_absorb(
     w = pore_wd[j]
     for k in range(3):  # eq 5: dm_n = sum_j w_j dm_j
         wp.atomic_add(node_mass, n[k], w[k] * dm)
-    wp.atomic_add(absorbed_partial, j // 256, dm)
+    wp.atomic_add(absorbed_partial, j & 63, dm)
 
 
 @wp.kernel
@@ -359,7 +360,7 @@ def resize_absorbed(
 
 @wp.kernel
 def sum_partials(partial: wp.array(dtype=wp.float64), n: int, total: wp.array(dtype=wp.float64)):
-    """total[0] += sum_k partial[k], partial cleared (one thread: n is P / 256)."""
+    """total[0] += sum_k partial[k], partial cleared (one thread, n = 64 words)."""
     s = wp.float64(0.0)
     for k in range(n):
         s += partial[k]
