@@ -310,3 +310,60 @@ def test_fallback_pore_sampling_matches_prepare_scene():
     np.testing.assert_allclose(b1, b2, atol=1e-7)
     area = 7 * 5 * 0.023 ** 2
     assert 0.5 < len(f1) / (area / (2 * R0) ** 2) < 2.0  # about one per spacing^2 (rounded order)
+
+
+def test_absorption_per_node_matches_a_brute_force_reference():
+    """Seed 2.5 + eq 5 against a float64 brute force over every (particle, pore) pair: each
+    particle loses dm_i = dt sum_j k^a a_ij |v_jf| h_ij^2 V_j lapW_ij m_j,cap (capped at its
+    mass), pore j receives sum_i weight_ij dm_i / sum_j weight_ij and node n its w_n share.
+    The kernels split this into a per-particle step, a per-pore gather and a per-particle
+    resize (no per-pair atomics); the node masses must agree with the reference."""
+    from wick.solver.sph.kernels import viscosity_laplacian_np
+
+    n = 8
+    v, t = grid_cloth(n, n, 2 * R0)
+    porous = PorousParams(k_d=0.0)
+    scene = make_scene(v, t, r0=R0, porous=porous)
+    rng = np.random.default_rng(7)
+    pos = [(rng.uniform(0.02, 0.06), rng.uniform(-1.8, 1.8) * R0, rng.uniform(0.02, 0.06)) for _ in range(12)]
+    c, liq, cloth = build(scene, positions=pos)
+    c.update_pore_particles()
+    x_before = liq.active("x").astype(np.float64)
+    r_before = liq.active("radius").astype(np.float64)
+    m_before = liq.active("mass").astype(np.float64)
+    node0 = c.node_mass.numpy().copy()
+    c.porous_step(DT)
+    # the pore quantities this step used (eqs 2-5; k_d = 0 and no node above s = 1: nothing else moved them)
+    xp = c.pore_x.numpy().astype(np.float64)
+    sat = c.pore_sat.numpy().astype(np.float64)
+    flow = c.pore_flow.numpy().astype(np.float64)
+    cap = c.pore_cap.numpy().astype(np.float64)
+    vol = c.pore_volume.numpy().astype(np.float64)
+    nodes = c.pore_nodes.numpy()
+    wd = c.pore_wd.numpy()
+    p = scene.porous
+    d = x_before[:, None, :] - xp[None, :, :]
+    r = np.linalg.norm(d, axis=2)
+    hij = 0.5 * (4.0 * r_before[:, None] + c.h_pore)
+    lv = np.linalg.norm(flow, axis=1)[None, :]
+    cos_t = -np.einsum("ijk,jk->ij", d, flow) / np.maximum(r * lv, 1e-30)
+    a0 = p.s_max - sat[None, :]
+    a = np.maximum(0.0, np.minimum(a0, a0 + (p.s_max - 1.0) * cos_t))
+    w = p.k_a * a * lv * hij ** 2 * vol[None, :] * viscosity_laplacian_np(r, hij) * cap[None, :]
+    w[(r >= hij) | (r <= 1e-12 * hij)] = 0.0
+    total = w.sum(axis=1)
+    assert (total > 0).sum() >= 6  # most particles touch the cloth
+    removed = np.minimum(DT * total, m_before)
+    share = np.where(total[:, None] > 0, w * (removed / np.where(total > 0, total, 1.0))[:, None], 0.0)
+    dm_pore = share.sum(axis=0)
+    ref = np.zeros_like(node0)
+    for k in range(3):
+        np.add.at(ref, nodes[:, k], wd[:, k] * dm_pore)
+    gain = c.node_mass.numpy() - node0
+    assert np.abs(gain - ref).max() <= 1e-5 * np.abs(ref).max()
+    # mass leaves the particles exactly as it arrives at the nodes, and radii follow the mass
+    lost = m_before.sum() - liq.active("mass").astype(np.float64).sum()
+    assert gain.sum() == pytest.approx(lost, rel=1e-12)
+    assert float(c._absorbed.numpy()[0]) == pytest.approx(lost, rel=1e-12)
+    m = liq.active("mass").astype(np.float64)
+    np.testing.assert_allclose(liq.active("radius"), R0 * (m / scene.liquid.nominal_mass) ** (1 / 3), rtol=1e-5)
