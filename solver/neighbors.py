@@ -59,8 +59,21 @@ def grid_cell(x: wp.vec3, inv_cell_size: float):
 
 @wp.func
 def grid_hash(c: wp.vec3i, mask: int):
-    h = (wp.uint32(c[0]) * wp.uint32(73856093)) ^ (wp.uint32(c[1]) * wp.uint32(19349663)) ^ (
-        wp.uint32(c[2]) * wp.uint32(83492791))
+    """Bucket of cell c: the cell's primes summed (mod 2^32), then MurmurHash3's 32-bit
+    finaliser (fmix32), masked to the table.
+
+    The XOR form of Teschner et al. 2003 (x p1 ^ y p2 ^ z p3) maps distinct cells to the same
+    32-bit value: the 3,481 cells of fig1_full's flat 1.2 m sheet of pore particles gave 2,949
+    values and 2,479 buckets, so a grid walk near the cloth visited 1.8x the pores of its 27
+    cells (1.3x the particles of a liquid block). Summed and mixed, the sheet's cells take
+    3,393 buckets and the walks 1.14x / 1.04x (tests/test_neighbors_hash.py)."""
+    h = wp.uint32(c[0]) * wp.uint32(73856093) + wp.uint32(c[1]) * wp.uint32(19349663) + wp.uint32(
+        c[2]) * wp.uint32(83492791)
+    h = h ^ (h >> wp.uint32(16))
+    h = h * wp.uint32(0x85EBCA6B)
+    h = h ^ (h >> wp.uint32(13))
+    h = h * wp.uint32(0xC2B2AE35)
+    h = h ^ (h >> wp.uint32(16))
     return int(h & wp.uint32(mask))
 
 
