@@ -447,9 +447,9 @@ SUITE = (
     # curtain at frame 8 and has injected all 405,602 particles by frame 28
     ("scene", ["fig1_full"], True, 8, 12, (), 1),
     ("scene", ["fig3_full"], True, 30, 12, (), 1),
-    ("scene, eager launches", ["fig1_full"], False, 8, 4, (), 0),
+    ("scene (eager launches)", ["fig1_full"], False, 8, 4, (), 0),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
-    ("dam break, reorder off", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
+    ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )
 """`wick bench --suite`: every measurement of docs/performance.md from one command (the
 seed's Table 2 scenes timed in contact, graphs against eager launches, the dam-break

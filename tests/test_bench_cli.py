@@ -79,7 +79,7 @@ def test_suite_runs_every_measurement_and_writes_the_table(tmp_path, monkeypatch
 
     monkeypatch.setattr(bench, "SUITE", (
         ("scene", ["demo"], True, 0, 1, ("shot.substeps=2",), 0),
-        ("dam break, reorder off", [0.0005], True, 0, 1, ("liquid.reorder_interval=0",), 0),
+        ("dam break (reorder off)", [0.0005], True, 0, 1, ("liquid.reorder_interval=0",), 0),
     ))
     monkeypatch.setattr(bench, "SUITE_DETERMINISM", ("demo", 2, ("shot.substeps=2",)))
     out, md = tmp_path / "s.json", tmp_path / "s.md"
@@ -87,14 +87,14 @@ def test_suite_runs_every_measurement_and_writes_the_table(tmp_path, monkeypatch
     assert rc == 0
     res = json.loads(out.read_text())
     runs = [r for r in res if "determinism" not in r]
-    assert [r["tag"] for r in runs] == ["scene", "dam break, reorder off"]
+    assert [r["tag"] for r in runs] == ["scene", "dam break (reorder off)"]
     assert runs[1]["overrides"] == ["liquid.reorder_interval=0"] and runs[1]["cloth_nodes"] == 0
     assert runs[1]["particles"] > 300  # ~0.0005 M: a 8^3 block
     det = [r["determinism"] for r in res if "determinism" in r]
     assert len(det) == 1 and det[0]["second_run_eager"] and det[0]["frames"] == 2
     assert all(v == 0.0 for v in det[0]["max_abs_dx_cloth_m"])  # the CPU runs are identical
     text = md.read_text()
-    assert text.count("\n| scene | demo |") == 1 and "| dam break, reorder off | scale_0.0005M |" in text
+    assert text.count("\n| scene | demo |") == 1 and "| dam break (reorder off) | scale_0.0005M |" in text
     assert "bitwise identical" in text
 
 
@@ -128,7 +128,7 @@ def test_suite_part_and_results_written_after_every_run(tmp_path, monkeypatch):
     monkeypatch.setattr(bench, "SUITE", (
         ("scene", ["demo"], True, 0, 1, ("shot.substeps=2",), 0),
         ("dam break", [0.0005, 0.001], True, 0, 1, (), 0),
-        ("dam break, reorder off", [0.0005], True, 0, 1, ("liquid.reorder_interval=0",), 0),
+        ("dam break (reorder off)", [0.0005], True, 0, 1, ("liquid.reorder_interval=0",), 0),
     ))
     real = bench.bench_scene
     calls = []

@@ -24,13 +24,15 @@ sources:
   - {type: nozzle, name: jet, origin: [0.0, 0.62, -0.8], direction: [0.0, 0.17, 1.0], radius: 0.2, speed: 3.0,
      start_time: 0.0, stop_time: 0.926667}
 colliders:
-  # a pond 3 m x 3 m with 0.25 m walls keeps the 0.41 m^3 of water in the shot (4.5 cm deep once
-  # settled); on an open 4 m floor it ran off the edge and left the domain from frame ~30
+  # a pond 3 m x 3 m with 0.6 m walls keeps the 0.41 m^3 of water in the shot (4.5 cm deep once
+  # settled). On an open 4 m floor it ran off the edge and left the domain from frame ~30; over
+  # 0.25 m walls 28 % of it had left the domain by frame 31 (GPU run, b50a760): the jet runs up
+  # a wall by v^2 / 2g = 0.46 m at 3 m/s
   - {type: plane, name: floor, point: [0, 0, 0], normal: [0, 1, 0], size: 3.0}
-  - {type: box, name: wall_x0, center: [-1.52, 0.125, 0.0], half_extents: [0.02, 0.125, 1.54]}
-  - {type: box, name: wall_x1, center: [1.52, 0.125, 0.0], half_extents: [0.02, 0.125, 1.54]}
-  - {type: box, name: wall_z0, center: [0.0, 0.125, -1.52], half_extents: [1.5, 0.125, 0.02]}
-  - {type: box, name: wall_z1, center: [0.0, 0.125, 1.52], half_extents: [1.5, 0.125, 0.02]}
+  - {type: box, name: wall_x0, center: [-1.52, 0.3, 0.0], half_extents: [0.02, 0.3, 1.54]}
+  - {type: box, name: wall_x1, center: [1.52, 0.3, 0.0], half_extents: [0.02, 0.3, 1.54]}
+  - {type: box, name: wall_z0, center: [0.0, 0.3, -1.52], half_extents: [1.5, 0.3, 0.02]}
+  - {type: box, name: wall_z1, center: [0.0, 0.3, 1.52], half_extents: [1.5, 0.3, 0.02]}
 cloths:
   - name: curtain
     grid: {size: [1.35, 1.35], resolution: [135, 135], center: [0.0, 1.0, 0.0], orientation: vertical}
