@@ -19,16 +19,18 @@ shot:
 liquid:
   particle_radius: 0.005
   capacity: 450000
-  domain: {min: [-1.8, -0.3, -1.8], max: [1.8, 2.5, 1.8]}
+  domain: {min: [-1.8, -0.3, -1.8], max: [1.8, 3.5, 1.8]}
 sources:
   - {type: nozzle, name: jet, origin: [0.0, 0.62, -0.8], direction: [0.0, 0.17, 1.0], radius: 0.2, speed: 3.0,
      start_time: 0.0, stop_time: 0.926667}
 colliders:
   # a pond 3 m x 3 m with 0.6 m walls keeps the 0.41 m^3 of water in the shot (4.5 cm deep once
-  # settled). On an open 4 m floor it ran off the edge and left the domain from frame ~30; over
-  # 0.25 m walls 28 % of it had left the domain by frame 31 (GPU run, b50a760): the jet runs up
-  # a wall by v^2 / 2g = 0.46 m at 3 m/s
-  - {type: plane, name: floor, point: [0, 0, 0], normal: [0, 1, 0], size: 3.0}
+  # settled), on a floor that reaches the domain's edge so what splashes over a wall stays in
+  # the shot. On an open 4 m floor the water ran off the edge and left the domain from frame
+  # ~30; over 0.25 m walls 28 % of it had left by frame 31 (GPU run, b50a760). The impact is
+  # lively (docs/wet_cloth.md, heavy impacts): at r0 = 1 cm on the CPU, splashes reach 2.4 m
+  # and 1.3 % of the particles cross 0.6 m walls by frame 22.
+  - {type: plane, name: floor, point: [0, 0, 0], normal: [0, 1, 0], size: 3.6}
   - {type: box, name: wall_x0, center: [-1.52, 0.3, 0.0], half_extents: [0.02, 0.3, 1.54]}
   - {type: box, name: wall_x1, center: [1.52, 0.3, 0.0], half_extents: [0.02, 0.3, 1.54]}
   - {type: box, name: wall_z0, center: [0.0, 0.3, -1.52], half_extents: [1.5, 0.3, 0.02]}
