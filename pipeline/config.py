@@ -370,6 +370,8 @@ class OutputSection(_Model):
     dir: Optional[str] = Field(None, description="Output folder (relative to the working directory); default out/<shot>.")
     usd: bool = Field(True, description="Write the USD point cache.")
     states: bool = Field(True, description="Write compact per-frame states (for export-volumes and previews).")
+    overlap: bool = Field(True, description="Write each frame's files on a writer thread while the next frame "
+                                            "simulates (at most one frame in flight); false writes them in turn.")
     vdb: VdbSection = Field(default_factory=VdbSection)
     checkpoint_every: int = Field(10, ge=0, le=100000, description="Checkpoint every N frames; 0 = off [frames].")
     keep_checkpoints: int = Field(3, ge=1, le=1000, description="Checkpoints kept [count].")

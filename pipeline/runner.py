@@ -236,13 +236,15 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     written = []
     ckpt_path = None
     stopped = False
-    with GracefulStop() as stop:
+    output = _FrameOutput(out, shot, writer, cfg.output.states, cfg.output.overlap)
+    with GracefulStop() as stop, output:
         while frame <= last:
             t0 = time.perf_counter()
             if frame > cfg.shot.frame_start:
                 try:
                     sim.step_frame()
                 except SimulationBlowUp as e:
+                    output.drain()  # the frames before the blow-up are on disk before it is reported
                     last_ck = ckpt_path  # written by this run, or the one it resumed from
                     if last_ck is None and restored is not None:
                         from wick.io.checkpoint import checkpoint_path
@@ -255,27 +257,17 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
             t_sim = time.perf_counter()
             if frame in wanted:
                 if frame not in skipped:
-                    state = sim.frame_state()
-                    target = out
-                    try:
-                        if writer is not None:
-                            target = out / "usd" / "frames" / f"{shot}.{frame:04d}.usd"
-                            writer.write_frame(frame, state)
-                        if cfg.output.states:
-                            target = state_path(out, shot, frame)
-                            _write_npz(target, state)
-                    except OSError as e:  # disk full: earlier frames stay whole (atomic writes)
-                        err = _output_error(e, target, frame)
-                        _safe_status(out, "failed", frame=frame, error=str(err))
-                        raise err from e
+                    state = sim.frame_state()  # device -> host copy (the writer gets its own arrays)
+                    row = {"frame": frame, "simulate_ms": 1000 * (t_sim - t0), "output_ms": 0.0}
+                    output.submit(frame, state, row)  # raises the OutputError of the previous frame, if any
                     written.append(frame)
-                    timing_rows.append({"frame": frame, "simulate_ms": 1000 * (t_sim - t0),
-                                        "output_ms": 1000 * (time.perf_counter() - t_sim)})
+                    timing_rows.append(row)
                 led = sim.ledger()
                 ledger_rows.append({"frame": frame, "time": float(sim.time), **led})
                 sim_ms.append(1000 * (time.perf_counter() - t0))
                 prog.update(frame, int(len(state.get("liquid_x", ()))) if state else 0)
             if ckpts.due(frame, last) or (stop.requested and frame < last):
+                output.drain()  # a checkpoint never claims a frame whose files are not on disk
                 try:
                     ckpt_path = ckpts.save(sim, frame, ledger_rows=ledger_rows, timing_rows=timing_rows)
                 except OSError as e:
@@ -286,6 +278,7 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
                 stopped = True
                 break
             frame += 1
+        output.drain()
 
     _write_csv(out / "ledger.csv", ledger_rows)
     _write_csv(out / "timings.csv", timing_rows)
@@ -310,6 +303,73 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
                     resumed_from=restored[0] if restored else None, checkpoint=ckpt_path)
     res.wall_s = time.perf_counter() - t_start
     return res
+
+
+class _FrameOutput:
+    """Writes a frame's USD layer and state file, on one writer thread while the next frame
+    simulates (`output.overlap`, default on), or in turn.
+
+    At most one frame is in flight: `submit` first waits for the previous one, so its
+    OutputError (a full disk, naming the file) is raised before anything else is written and
+    the frames before it stay whole (atomic writes). `drain` waits for the frame in flight:
+    before a checkpoint, a reported blow-up, the end of the shot. The state arrays handed over
+    are the frame's own host copies (`Simulation.frame_state`), so the simulation may go on
+    while they are written. On a GPU the simulation of the next frame runs meanwhile (its
+    launches need the interpreter only briefly); on the CPU Warp's kernels release the GIL
+    (ctypes calls), so there too the two overlap."""
+
+    def __init__(self, out: Path, shot: str, writer, states: bool, overlap: bool):
+        self.out, self.shot, self.writer, self.states = out, shot, writer, states
+        self._pool = None
+        if overlap:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wick-output")
+        self._pending = None
+
+    def _write(self, frame: int, state: dict, row: dict):
+        t0 = time.perf_counter()
+        target = self.out
+        try:
+            if self.writer is not None:
+                target = self.out / "usd" / "frames" / f"{self.shot}.{frame:04d}.usd"
+                self.writer.write_frame(frame, state)
+            if self.states:
+                target = state_path(self.out, self.shot, frame)
+                _write_npz(target, state)
+        except OSError as e:  # disk full: earlier frames stay whole (atomic writes)
+            err = _output_error(e, target, frame)
+            _safe_status(self.out, "failed", frame=frame, error=str(err))
+            raise err from e
+        row["output_ms"] = 1000 * (time.perf_counter() - t0)
+
+    def submit(self, frame: int, state: dict, row: dict):
+        self.drain()
+        if self._pool is None:
+            self._write(frame, state, row)
+        else:
+            self._pending = self._pool.submit(self._write, frame, state, row)
+
+    def drain(self):
+        """Wait for the frame in flight; raise its OutputError."""
+        fut, self._pending = self._pending, None
+        if fut is not None:
+            fut.result()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            if exc_type is not None and self._pending is not None:
+                try:  # already failing: still finish the frame in flight, report the first error
+                    self.drain()
+                except Exception:
+                    pass
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+        return False
 
 
 def _safe_status(out: Path, status: str, **fields):
