@@ -502,11 +502,85 @@ def markdown_table(results: list) -> str:
     return out
 
 
+def precompile_cuda(cache_dir: Path, scenes, arch: int = 90, modules=None) -> dict:
+    """Compile every Warp module the scenes use for CUDA `arch` (sm_90 = H100 / H200) into
+    the kernel cache at cache_dir, here, without a GPU (Warp's NVRTC), and drop the CPU
+    builds from it. Carried to a GPU machine and named by `WARP_CACHE_PATH`, it spares the
+    first run there its kernel compilation (about 2 minutes of device time at fig1_full).
+
+    Runs in a fresh interpreter: the kernel cache must be chosen before `wp.init()`.
+    modules: only these module names (tests). Returns {"modules": [...], "bytes": n}."""
+    cache_dir = Path(cache_dir).resolve()
+    cmd = [sys.executable, "-m", "wick.pipeline.bench", "--precompile-cuda", str(cache_dir), "--arch", str(int(arch))]
+    for m in modules or ():
+        cmd += ["--module", m]
+    cmd += [str(_scene_path(s)) for s in scenes]
+    env = dict(os.environ, WARP_CACHE_PATH=str(cache_dir))
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"precompiling for sm_{arch} failed:\n{r.stderr[-3000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _precompile_main(argv) -> int:
+    """`python -m wick.pipeline.bench --precompile-cuda DIR --arch A [--module M ...] SCENE...`
+    (WARP_CACHE_PATH = DIR, set by precompile_cuda)."""
+    import argparse
+    import shutil
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--precompile-cuda", required=True)
+    ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--module", action="append", default=[])
+    ap.add_argument("scenes", nargs="*")
+    a = ap.parse_args(argv)
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    from wick.solver.simulation import Simulation
+
+    from .config import load_config
+    from .scene_builder import build_scene
+
+    for sc in a.scenes:  # building a scene defines (and on the CPU loads) every module it uses
+        Simulation(build_scene(load_config(Path(sc), [])), "cpu")
+    try:
+        import warp.examples.core.example_sph  # noqa: F401  (the benchmark's peer)
+    except Exception:
+        pass
+    from warp._src import context as ctx
+
+    done = []
+    for name, m in list(ctx.user_modules.items()):
+        if a.module and m.name not in a.module:
+            continue
+        try:
+            wp.compile_aot_module(m, arch=a.arch)
+            done.append(m.name)
+        except RuntimeError as e:  # modules of functions only ("no compilable kernels")
+            if "No compilable kernels" not in str(e):
+                raise
+    root = Path(wp.config.kernel_cache_dir)
+    for d in list(root.iterdir()):  # keep the CUDA builds only (the CPU ones are made where they run)
+        if d.is_dir() and not any(f.suffix in (".cubin", ".ptx") for f in d.iterdir()):
+            shutil.rmtree(d)
+    size = sum(f.stat().st_size for f in root.rglob("*") if f.is_file())
+    print(json.dumps({"modules": sorted(done), "bytes": size, "arch": a.arch, "cache": str(root)}))
+    return 0
+
+
 def _cmd_bench(args) -> int:
     import subprocess
     import sys
     import tempfile
 
+    if args.precompile_cuda:
+        scenes = args.scenes or ["fig1_full", "fig3_full", "demo"]
+        res = precompile_cuda(Path(args.precompile_cuda), scenes, args.arch)
+        print(f"wick bench: {len(res['modules'])} modules compiled for sm_{res['arch']} into {res['cache']} "
+              f"({res['bytes'] / 2**20:.1f} MiB); on the GPU machine: export WARP_CACHE_PATH={Path(args.precompile_cuda).resolve()}")
+        return 0
     import warp as wp
 
     wp.init()
@@ -615,6 +689,14 @@ def register(subparsers):
     p.add_argument("--suite-only", default="", metavar="TAGS",
                    help="with --suite: only these comma-separated parts (run tags, e.g. 'scene,dam break', "
                         "or 'determinism'), to split the suite over several sessions of a lent machine")
+    p.add_argument("--precompile-cuda", default=None, metavar="DIR",
+                   help="instead of timing: compile the scenes' kernels for CUDA (--arch) into the Warp kernel "
+                        "cache DIR, without a GPU; use it there with WARP_CACHE_PATH=DIR")
+    p.add_argument("--arch", type=int, default=90, help="with --precompile-cuda: the CUDA arch (90: H100, H200)")
     p.add_argument("--markdown", default=None, help="also write the results as the docs' markdown table")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=_cmd_bench)
+
+
+if __name__ == "__main__":
+    raise SystemExit(_precompile_main(sys.argv[1:]))

@@ -57,6 +57,11 @@ def grid_cell(x: wp.vec3, inv_cell_size: float):
                     int(wp.floor(x[2] * inv_cell_size)))
 
 
+_FMIX_C1 = wp.constant(wp.uint32(0x85EBCA6B))
+_FMIX_C2 = wp.constant(wp.uint32(0xC2B2AE35))
+"""MurmurHash3 fmix32 multipliers (above 2^31: uint32 constants, not int literals)."""
+
+
 @wp.func
 def grid_hash(c: wp.vec3i, mask: int):
     """Bucket of cell c: the cell's primes summed (mod 2^32), then MurmurHash3's 32-bit
@@ -70,9 +75,9 @@ def grid_hash(c: wp.vec3i, mask: int):
     h = wp.uint32(c[0]) * wp.uint32(73856093) + wp.uint32(c[1]) * wp.uint32(19349663) + wp.uint32(
         c[2]) * wp.uint32(83492791)
     h = h ^ (h >> wp.uint32(16))
-    h = h * wp.uint32(0x85EBCA6B)
+    h = h * _FMIX_C1
     h = h ^ (h >> wp.uint32(13))
-    h = h * wp.uint32(0xC2B2AE35)
+    h = h * _FMIX_C2
     h = h ^ (h >> wp.uint32(16))
     return int(h & wp.uint32(mask))
 

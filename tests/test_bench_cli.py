@@ -146,3 +146,21 @@ def test_suite_part_and_results_written_after_every_run(tmp_path, monkeypatch):
     assert calls == ["scale_0.0005M.yaml", "scale_0.001M.yaml"]  # no fig scene, no reorder-off part
     res = json.loads(out.read_text())
     assert len(res) == 1 and res[0]["tag"] == "dam break" and res[0]["particles"] > 300
+
+
+def test_precompile_cuda_writes_sm90_binaries_named_as_the_gpu_will_look_them_up(tmp_path):
+    """`wick bench --precompile-cuda DIR`: Warp's NVRTC builds the modules for sm_90 here,
+    without a GPU, into a kernel cache a GPU machine can use (WARP_CACHE_PATH). The binary
+    of a module sits under the identifier (name + content hash) the loader computes, and the
+    CPU builds made on the way are dropped."""
+    import warp as wp
+
+    from wick.pipeline.bench import precompile_cuda
+    from wick.solver import neighbors
+
+    res = precompile_cuda(tmp_path / "cache", ["demo"], arch=90, modules=["wick.solver.neighbors"])
+    assert res["modules"] == ["wick.solver.neighbors"] and res["bytes"] > 0
+    root = tmp_path / "cache" / wp.config.version
+    ident = wp.get_module(neighbors.__name__).get_module_identifier()
+    assert (root / ident / f"{ident}.sm90.cubin").is_file()
+    assert all(any(f.suffix in (".cubin", ".ptx") for f in d.iterdir()) for d in root.iterdir() if d.is_dir())

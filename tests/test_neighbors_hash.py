@@ -63,3 +63,24 @@ def test_liquid_block_walks_stay_close_to_ideal():
     rng = np.random.default_rng(1)
     q = block[rng.choice(len(block), 800)]
     assert _walk_ratio(block, q, 0.0206, 1 << 17) < 1.1  # the XOR hash: 1.3
+
+
+def test_bucket_is_murmur3_fmix32_of_the_summed_primes():
+    """Exact reference: the bucket of a cell, negative coordinates included, is MurmurHash3's
+    fmix32 of x p1 + y p2 + z p3 (mod 2^32), masked (Python integers)."""
+    rng = np.random.default_rng(2)
+    cells = rng.integers(-2000, 2000, size=(200, 3))
+    mask = (1 << 20) - 1
+
+    def ref(x, y, z):
+        m = 0xFFFFFFFF
+        h = (x * 73856093 + y * 19349663 + z * 83492791) & m
+        h ^= h >> 16
+        h = (h * 0x85EBCA6B) & m
+        h ^= h >> 13
+        h = (h * 0xC2B2AE35) & m
+        h ^= h >> 16
+        return h & mask
+
+    got = _buckets(cells, mask + 1)
+    assert list(got) == [ref(*map(int, c)) for c in cells]
