@@ -57,6 +57,21 @@ def grid_cell(x: wp.vec3, inv_cell_size: float):
                     int(wp.floor(x[2] * inv_cell_size)))
 
 
+@wp.func
+def neighbor_cell(c: wp.vec3i, k: int):
+    """Cell k (0..26) of the 3 x 3 x 3 block around cell c, x fastest, then y, then z (the
+    order of three nested loops over dz, dy, dx in -1..1)."""
+    return wp.vec3i(c[0] + k % 3 - 1, c[1] + (k // 3) % 3 - 1, c[2] + k // 9 - 1)
+
+
+@wp.func
+def same_cell(x: wp.vec3, cc: wp.vec3i, inv_cell_size: float):
+    """Is point x in cell cc? A hash bucket holds every cell that hashes to it: a walk keeps
+    only the points of the cell it asked for."""
+    ci = grid_cell(x, inv_cell_size)
+    return ci[0] == cc[0] and ci[1] == cc[1] and ci[2] == cc[2]
+
+
 _FMIX_C1 = wp.constant(wp.uint32(0x85EBCA6B))
 _FMIX_C2 = wp.constant(wp.uint32(0xC2B2AE35))
 """MurmurHash3 fmix32 multipliers (above 2^31: uint32 constants, not int literals)."""

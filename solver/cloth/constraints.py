@@ -316,29 +316,3 @@ def constraint_gradient(
         r = (ax - p) * wb
         acc = acc + r * k[slot]
     return acc
-
-
-@wp.kernel
-def gather_constraint_gradient(
-    x: wp.array(dtype=wp.vec3),
-    tri: wp.array(dtype=wp.int32),
-    dm_inv: wp.array(dtype=wp.mat22),
-    tri_w_strain: wp.array(dtype=float),
-    tri_w_shear: wp.array(dtype=float),
-    lo: wp.array(dtype=float),
-    hi: wp.array(dtype=float),
-    hinge: wp.array(dtype=wp.vec4i),
-    K: wp.array(dtype=wp.vec4),
-    rest_len: wp.array(dtype=float),
-    w_bend: wp.array(dtype=float),
-    node_tri_start: wp.array(dtype=wp.int32),
-    node_tri: wp.array(dtype=wp.int32),
-    node_hinge_start: wp.array(dtype=wp.int32),
-    node_hinge: wp.array(dtype=wp.int32),
-    grad: wp.array(dtype=wp.vec3),
-):
-    """grad_i = constraint_gradient(i) (overwritten): the local step on its own, for analysis
-    (the solver fuses it into pd_wang2015.pd_iteration)."""
-    i = wp.tid()
-    grad[i] = constraint_gradient(i, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K, rest_len, w_bend,
-                                  node_tri_start, node_tri, node_hinge_start, node_hinge)

@@ -55,7 +55,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..neighbors import GridView, grid_cell, grid_hash
+from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
@@ -133,18 +133,15 @@ def attach_liquid(
     hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     s = float(0.0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    p = pore_grid.sorted_index[q]
-                    xp = pore_x[p]
-                    cp = grid_cell(xp, pore_grid.inv_cell_size)
-                    if cp[0] != cc[0] or cp[1] != cc[1] or cp[2] != cc[2]:
-                        continue
-                    s += pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, pore_grid.mask)
+        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+            p = pore_grid.sorted_index[q]
+            xp = pore_x[p]
+            if not same_cell(xp, cc, pore_grid.inv_cell_size):
+                continue
+            s += pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
     if s <= 1.0e-12:
         return
     att[i] = wp.min(1.0, s / s_ref) / s
@@ -173,24 +170,21 @@ def pore_attached_mass(
     n_liq = liq_count[0]
     acc = float(0.0)
     c = grid_cell(xp, liq_grid.inv_cell_size)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, liq_grid.mask)
-                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-                    i = liq_grid.sorted_index[q]
-                    if i >= n_liq:
-                        continue
-                    a = att[i]
-                    if a <= 0.0:
-                        continue
-                    xi = liq_x[i]
-                    ci = grid_cell(xi, liq_grid.inv_cell_size)
-                    if ci[0] != cc[0] or ci[1] != cc[1] or ci[2] != cc[2]:
-                        continue
-                    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
-                    acc += a * cubic_w(wp.length(xi - xp), hip) * liq_mass[i]
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, liq_grid.mask)
+        for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+            i = liq_grid.sorted_index[q]
+            if i >= n_liq:
+                continue
+            a = att[i]
+            if a <= 0.0:
+                continue
+            xi = liq_x[i]
+            if not same_cell(xi, cc, liq_grid.inv_cell_size):
+                continue
+            hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+            acc += a * cubic_w(wp.length(xi - xp), hip) * liq_mass[i]
     pore_added[p] = pore_volume[p] * acc
 
 
@@ -306,20 +300,17 @@ def share_motion(
     hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     dv = wp.vec3(0.0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    p = pore_grid.sorted_index[q]
-                    xp = pore_x[p]
-                    cp = grid_cell(xp, pore_grid.inv_cell_size)
-                    if cp[0] != cc[0] or cp[1] != cc[1] or cp[2] != cc[2]:
-                        continue
-                    wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
-                    if wgt > 0.0:
-                        dv += wgt * pore_dv[p]
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, pore_grid.mask)
+        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+            p = pore_grid.sorted_index[q]
+            xp = pore_x[p]
+            if not same_cell(xp, cc, pore_grid.inv_cell_size):
+                continue
+            wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
+            if wgt > 0.0:
+                dv += wgt * pore_dv[p]
     dv = dv * a
     ldv = wp.length(dv)
     dv_max = dv_factor * (v_attached_max[0] + g_dt)

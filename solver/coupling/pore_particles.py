@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 
-from ..neighbors import GridView, grid_cell, grid_hash
+from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import cubic_w
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
@@ -114,16 +114,13 @@ def pore_akinci_volume(
     xp = pore_x[p]
     c = grid_cell(xp, grid.inv_cell_size)
     s = float(0.0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, grid.mask)
-                for q in range(grid.cell_start[b], grid.cell_end[b]):
-                    k = grid.sorted_index[q]
-                    xk = pore_x[k]
-                    ck = grid_cell(xk, grid.inv_cell_size)
-                    if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
-                        continue
-                    s += cubic_w(wp.length(xp - xk), h)
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, grid.mask)
+        for q in range(grid.cell_start[b], grid.cell_end[b]):
+            k = grid.sorted_index[q]
+            xk = pore_x[k]
+            if not same_cell(xk, cc, grid.inv_cell_size):
+                continue
+            s += cubic_w(wp.length(xp - xk), h)
     pore_volume[p] = gamma / wp.max(s, 1.0e-12)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import warp as wp
 
 
-from ..neighbors import GridView, grid_cell, grid_hash
+from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import cubic_grad_w, viscosity_laplacian
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
@@ -120,49 +120,43 @@ def pore_flow(
     acc = wp.vec3(0.0)
     n_liq = liq_count[0]
     c = grid_cell(xp, liq_grid.inv_cell_size)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, liq_grid.mask)
-                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-                    i = liq_grid.sorted_index[q]
-                    if i >= n_liq:
-                        continue
-                    if remove_flag[i] != 0:
-                        continue
-                    xi = liq_x[i]
-                    ci = grid_cell(xi, liq_grid.inv_cell_size)
-                    if ci[0] != cc[0] or ci[1] != cc[1] or ci[2] != cc[2]:
-                        continue
-                    hij = 0.5 * (h_pore + SUPPORT * liq_radius[i])
-                    d = xp - xi
-                    if wp.length_sq(d) >= hij * hij:
-                        continue
-                    rho = liq_density[i]
-                    if rho <= 0.0:
-                        rho = rho0
-                    acc += (liq_mass[i] / rho) * cubic_grad_w(d, hij)
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, liq_grid.mask)
+        for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+            i = liq_grid.sorted_index[q]
+            if i >= n_liq:
+                continue
+            if remove_flag[i] != 0:
+                continue
+            xi = liq_x[i]
+            if not same_cell(xi, cc, liq_grid.inv_cell_size):
+                continue
+            hij = 0.5 * (h_pore + SUPPORT * liq_radius[i])
+            d = xp - xi
+            if wp.length_sq(d) >= hij * hij:
+                continue
+            rho = liq_density[i]
+            if rho <= 0.0:
+                rho = rho0
+            acc += (liq_mass[i] / rho) * cubic_grad_w(d, hij)
     n_b = bnd_count[0]
     if n_b > 0:
         c = grid_cell(xp, bnd_grid.inv_cell_size)
-        for dz in range(-1, 2):
-            for dy in range(-1, 2):
-                for dx in range(-1, 2):
-                    cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                    b = grid_hash(cc, bnd_grid.mask)
-                    for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
-                        k = bnd_grid.sorted_index[q]
-                        if k >= n_b:
-                            continue
-                        xk = bnd_x[k]
-                        ck = grid_cell(xk, bnd_grid.inv_cell_size)
-                        if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
-                            continue
-                        d = xp - xk
-                        if wp.length_sq(d) >= h_pore * h_pore:
-                            continue
-                        acc += bnd_volume[k] * cubic_grad_w(d, h_pore)
+        for nb in range(27):
+            cc = neighbor_cell(c, nb)
+            b = grid_hash(cc, bnd_grid.mask)
+            for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
+                k = bnd_grid.sorted_index[q]
+                if k >= n_b:
+                    continue
+                xk = bnd_x[k]
+                if not same_cell(xk, cc, bnd_grid.inv_cell_size):
+                    continue
+                d = xp - xk
+                if wp.length_sq(d) >= h_pore * h_pore:
+                    continue
+                acc += bnd_volume[k] * cubic_grad_w(d, h_pore)
     pp = -k_p * acc  # eq 4 (pressure force: away from the neighbouring liquid)
     pore_pressure[p] = pp
     a = pp + gravity
@@ -240,23 +234,20 @@ def absorb_liquid(
     hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     total = wp.float64(0.0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    j = pore_grid.sorted_index[q]
-                    xj = pore_x[j]
-                    cj = grid_cell(xj, pore_grid.inv_cell_size)
-                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
-                        continue
-                    d = xi - xj
-                    r = wp.length(d)
-                    if r >= hij:
-                        continue
-                    total += wp.float64(absorption_weight(d, r, hij, pore_sat[j], flow[j], pore_cap[j],
-                                                          pore_volume[j], k_a, s_max))
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, pore_grid.mask)
+        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+            j = pore_grid.sorted_index[q]
+            xj = pore_x[j]
+            if not same_cell(xj, cc, pore_grid.inv_cell_size):
+                continue
+            d = xi - xj
+            r = wp.length(d)
+            if r >= hij:
+                continue
+            total += wp.float64(absorption_weight(d, r, hij, pore_sat[j], flow[j], pore_cap[j],
+                                                  pore_volume[j], k_a, s_max))
     if total <= wp.float64(0.0):
         return
     dm = wp.float64(dt) * total
@@ -305,30 +296,27 @@ def pore_absorb(
     vol = pore_volume[j]
     dm = wp.float64(0.0)
     c = grid_cell(xj, liq_grid.inv_cell_size)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, liq_grid.mask)
-                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-                    i = liq_grid.sorted_index[q]
-                    if i >= n_liq:
-                        continue
-                    sc = abs_scale[i]
-                    if sc <= wp.float64(0.0):
-                        continue
-                    xi = liq_x[i]
-                    ci = grid_cell(xi, liq_grid.inv_cell_size)
-                    if ci[0] != cc[0] or ci[1] != cc[1] or ci[2] != cc[2]:
-                        continue
-                    hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
-                    d = xi - xj
-                    r = wp.length(d)
-                    if r >= hij:
-                        continue
-                    wij = wp.float64(absorption_weight(d, r, hij, s_j, vf, cap, vol, k_a, s_max))
-                    if wij > wp.float64(0.0):
-                        dm += wij * sc
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, liq_grid.mask)
+        for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+            i = liq_grid.sorted_index[q]
+            if i >= n_liq:
+                continue
+            sc = abs_scale[i]
+            if sc <= wp.float64(0.0):
+                continue
+            xi = liq_x[i]
+            if not same_cell(xi, cc, liq_grid.inv_cell_size):
+                continue
+            hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
+            d = xi - xj
+            r = wp.length(d)
+            if r >= hij:
+                continue
+            wij = wp.float64(absorption_weight(d, r, hij, s_j, vf, cap, vol, k_a, s_max))
+            if wij > wp.float64(0.0):
+                dm += wij * sc
     if dm <= wp.float64(0.0):
         return
     n = pore_nodes[j]
@@ -477,47 +465,44 @@ def emit_liquid(
     n_liq = liq_count0[0]
     # (a) top up SPH particles inside the cone
     c = grid_cell(xi, liq_grid.inv_cell_size)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, liq_grid.mask)
-                for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-                    if remaining <= wp.float64(0.0):
-                        continue
-                    j = liq_grid.sorted_index[q]
-                    if j >= n_liq:
-                        continue
-                    if remove_flag[j] != 0:
-                        continue
-                    xj = liq_x[j]
-                    cj = grid_cell(xj, liq_grid.inv_cell_size)
-                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
-                        continue
-                    d = xj - xi
-                    r = wp.length(d)
-                    hij = 0.5 * (h_pore + SUPPORT * liq_radius[j])
-                    if r >= hij or r <= 1.0e-9:
-                        continue
-                    if wp.dot(d, dirf) < cos_cone * r:
-                        continue
-                    mj = liq_mass[j]
-                    room = m_max - mj
-                    if room <= 0.0:
-                        continue
-                    add = wp.float32(wp.min(wp.float64(room), remaining))
-                    add = (mj + add) - mj  # exactly representable increment (float32 bookkeeping)
-                    if add <= 0.0:
-                        continue
-                    old = wp.atomic_add(liq_mass, j, add)
-                    if old + add > m_max:  # another pore topped it up meanwhile
-                        back = wp.min(add, old + add - m_max)
-                        wp.atomic_sub(liq_mass, j, back)
-                        add = add - back
-                    if add > 0.0:
-                        touched[j] = 1
-                        given += wp.float64(add)
-                        remaining -= wp.float64(add)
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, liq_grid.mask)
+        for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+            if remaining <= wp.float64(0.0):
+                continue
+            j = liq_grid.sorted_index[q]
+            if j >= n_liq:
+                continue
+            if remove_flag[j] != 0:
+                continue
+            xj = liq_x[j]
+            if not same_cell(xj, cc, liq_grid.inv_cell_size):
+                continue
+            d = xj - xi
+            r = wp.length(d)
+            hij = 0.5 * (h_pore + SUPPORT * liq_radius[j])
+            if r >= hij or r <= 1.0e-9:
+                continue
+            if wp.dot(d, dirf) < cos_cone * r:
+                continue
+            mj = liq_mass[j]
+            room = m_max - mj
+            if room <= 0.0:
+                continue
+            add = wp.float32(wp.min(wp.float64(room), remaining))
+            add = (mj + add) - mj  # exactly representable increment (float32 bookkeeping)
+            if add <= 0.0:
+                continue
+            old = wp.atomic_add(liq_mass, j, add)
+            if old + add > m_max:  # another pore topped it up meanwhile
+                back = wp.min(add, old + add - m_max)
+                wp.atomic_sub(liq_mass, j, back)
+                add = add - back
+            if add > 0.0:
+                touched[j] = 1
+                given += wp.float64(add)
+                remaining -= wp.float64(add)
     blocked = int(0)
     if remaining > wp.float64(m_min):
         # (b) nearest boundary particle inside the cone
@@ -525,47 +510,41 @@ def emit_liquid(
         kind = int(0)
         target = int(-1)
         c = grid_cell(xi, pore_grid.inv_cell_size)
-        for dz in range(-1, 2):
-            for dy in range(-1, 2):
-                for dx in range(-1, 2):
-                    cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                    b = grid_hash(cc, pore_grid.mask)
-                    for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                        k = pore_grid.sorted_index[q]
-                        if k == i:
-                            continue
-                        xk = pore_x[k]
-                        ck = grid_cell(xk, pore_grid.inv_cell_size)
-                        if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
-                            continue
-                        d = xk - xi
-                        r = wp.length(d)
-                        if r < best and r > 1.0e-9 and wp.dot(d, dirf) >= cos_cone * r:
-                            best = r
-                            kind = 1
-                            target = k
+        for nb in range(27):
+            cc = neighbor_cell(c, nb)
+            b = grid_hash(cc, pore_grid.mask)
+            for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                k = pore_grid.sorted_index[q]
+                if k == i:
+                    continue
+                xk = pore_x[k]
+                if not same_cell(xk, cc, pore_grid.inv_cell_size):
+                    continue
+                d = xk - xi
+                r = wp.length(d)
+                if r < best and r > 1.0e-9 and wp.dot(d, dirf) >= cos_cone * r:
+                    best = r
+                    kind = 1
+                    target = k
         n_b = bnd_count[0]
         if n_b > 0:
             c = grid_cell(xi, bnd_grid.inv_cell_size)
-            for dz in range(-1, 2):
-                for dy in range(-1, 2):
-                    for dx in range(-1, 2):
-                        cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                        b = grid_hash(cc, bnd_grid.mask)
-                        for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
-                            k = bnd_grid.sorted_index[q]
-                            if k >= n_b:
-                                continue
-                            xk = bnd_x[k]
-                            ck = grid_cell(xk, bnd_grid.inv_cell_size)
-                            if ck[0] != cc[0] or ck[1] != cc[1] or ck[2] != cc[2]:
-                                continue
-                            d = xk - xi
-                            r = wp.length(d)
-                            if r < best and r > 1.0e-9 and wp.dot(d, dirf) >= cos_cone * r:
-                                best = r
-                                kind = 2
-                                target = k
+            for nb in range(27):
+                cc = neighbor_cell(c, nb)
+                b = grid_hash(cc, bnd_grid.mask)
+                for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
+                    k = bnd_grid.sorted_index[q]
+                    if k >= n_b:
+                        continue
+                    xk = bnd_x[k]
+                    if not same_cell(xk, cc, bnd_grid.inv_cell_size):
+                        continue
+                    d = xk - xi
+                    r = wp.length(d)
+                    if r < best and r > 1.0e-9 and wp.dot(d, dirf) >= cos_cone * r:
+                        best = r
+                        kind = 2
+                        target = k
         if kind == 1:
             # a porous boundary particle inside the cone receives the remainder (eq 5)
             nk = pore_nodes[target]
@@ -689,23 +668,20 @@ def diffusion_rate_bound(
     xp = pore_x[p]
     acc = float(0.0)
     c = grid_cell(xp, pore_grid.inv_cell_size)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    j = pore_grid.sorted_index[q]
-                    if j == p:
-                        continue
-                    xj = pore_x[j]
-                    cj = grid_cell(xj, pore_grid.inv_cell_size)
-                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
-                        continue
-                    r = wp.length(xp - xj)
-                    if r >= h:
-                        continue
-                    acc += h * h * 0.5 * (pore_volume[p] + pore_volume[j]) * viscosity_laplacian(0.5 * r, h)
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, pore_grid.mask)
+        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+            j = pore_grid.sorted_index[q]
+            if j == p:
+                continue
+            xj = pore_x[j]
+            if not same_cell(xj, cc, pore_grid.inv_cell_size):
+                continue
+            r = wp.length(xp - xj)
+            if r >= h:
+                continue
+            acc += h * h * 0.5 * (pore_volume[p] + pore_volume[j]) * viscosity_laplacian(0.5 * r, h)
     out[p] = acc
 
 
@@ -728,28 +704,25 @@ def diffusion_demand(
     xp = pore_x[p]
     out = wp.float64(0.0)
     c = grid_cell(xp, pore_grid.inv_cell_size)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    j = pore_grid.sorted_index[q]
-                    if j == p:
-                        continue
-                    xj = pore_x[j]
-                    cj = grid_cell(xj, pore_grid.inv_cell_size)
-                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
-                        continue
-                    lo = wp.min(p, j)
-                    hi = wp.max(p, j)
-                    g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
-                                       pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
-                    donor = lo
-                    if g > 0.0:
-                        donor = hi
-                    if donor == p:
-                        out += wp.float64(wp.abs(g)) * pore_mass[p]
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, pore_grid.mask)
+        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+            j = pore_grid.sorted_index[q]
+            if j == p:
+                continue
+            xj = pore_x[j]
+            if not same_cell(xj, cc, pore_grid.inv_cell_size):
+                continue
+            lo = wp.min(p, j)
+            hi = wp.max(p, j)
+            g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                               pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+            donor = lo
+            if g > 0.0:
+                donor = hi
+            if donor == p:
+                out += wp.float64(wp.abs(g)) * pore_mass[p]
     demand[p] = out
 
 
@@ -781,40 +754,37 @@ def diffusion_exchange(
     xp = pore_x[p]
     delta = wp.float64(0.0)
     c = grid_cell(xp, pore_grid.inv_cell_size)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, pore_grid.mask)
-                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-                    j = pore_grid.sorted_index[q]
-                    if j == p:
-                        continue
-                    xj = pore_x[j]
-                    cj = grid_cell(xj, pore_grid.inv_cell_size)
-                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
-                        continue
-                    lo = wp.min(p, j)
-                    hi = wp.max(p, j)
-                    g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
-                                       pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
-                    if g == 0.0:
-                        continue
-                    donor = lo
-                    sgn = wp.float64(-1.0)  # flow leaves lo
-                    if g > 0.0:
-                        donor = hi
-                        sgn = wp.float64(1.0)  # flow enters lo
-                    md = pore_mass[donor]
-                    lam = wp.float64(1.0)
-                    dd = demand[donor]
-                    if dd > md:
-                        lam = md / dd
-                    flux = wp.float64(wp.abs(g)) * md * lam  # eq 8, one direction of the pair
-                    if p == lo:
-                        delta += sgn * flux
-                    else:
-                        delta -= sgn * flux
+    for nb in range(27):
+        cc = neighbor_cell(c, nb)
+        b = grid_hash(cc, pore_grid.mask)
+        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+            j = pore_grid.sorted_index[q]
+            if j == p:
+                continue
+            xj = pore_x[j]
+            if not same_cell(xj, cc, pore_grid.inv_cell_size):
+                continue
+            lo = wp.min(p, j)
+            hi = wp.max(p, j)
+            g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                               pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+            if g == 0.0:
+                continue
+            donor = lo
+            sgn = wp.float64(-1.0)  # flow leaves lo
+            if g > 0.0:
+                donor = hi
+                sgn = wp.float64(1.0)  # flow enters lo
+            md = pore_mass[donor]
+            lam = wp.float64(1.0)
+            dd = demand[donor]
+            if dd > md:
+                lam = md / dd
+            flux = wp.float64(wp.abs(g)) * md * lam  # eq 8, one direction of the pair
+            if p == lo:
+                delta += sgn * flux
+            else:
+                delta -= sgn * flux
     if delta == wp.float64(0.0):
         return
     n = pore_nodes[p]
