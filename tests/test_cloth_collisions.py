@@ -169,3 +169,75 @@ def test_strip_dropped_across_a_thin_bar_hangs_over_its_edges(device, monkeypatc
     # it hangs over the bar: the middle edges rest on its top edges (thickness 2 mm), the ends droop
     assert np.all(x[mid, 1] > half[1] - 0.004) and np.all(x[mid, 1] < half[1] + 0.01)
     assert x[:, 1].min() < -0.1
+
+
+def test_ccd_distance_cull_never_drops_a_hit(device):
+    """The cull before vf_ccd / ee_ccd (start distance minus max_disp_rel, the most the
+    distance can shrink, above (1 + CCD_CULL_MARGIN) eta) only skips pairs the exact test
+    rejects: 20,000 random moving vertex-triangle and edge-edge pairs, many of them close
+    or crossing, through both the cull and the full cubic test."""
+    import warp as wp
+
+    import wick.solver.cloth.collisions_bridson2002 as br
+
+    @wp.kernel
+    def probe(pts: wp.array2d(dtype=wp.vec3), eta: float, culled: wp.array2d(dtype=wp.int32),
+              hit: wp.array2d(dtype=wp.int32)):
+        k = wp.tid()
+        p0, p1, a0, a1 = pts[k, 0], pts[k, 1], pts[k, 2], pts[k, 3]
+        b0, b1, c0, c1 = pts[k, 4], pts[k, 5], pts[k, 6], pts[k, 7]
+        # vertex p vs triangle abc
+        w = br.closest_point_triangle(p0, a0, b0, c0)
+        d = wp.length(p0 - (w[0] * a0 + w[1] * b0 + w[2] * c0))
+        culled[k, 0] = wp.where(d - br.max_disp_rel(a1 - a0, p1 - p0, b1 - b0, c1 - c0)
+                                > (1.0 + br.CCD_CULL_MARGIN) * eta, 1, 0)
+        hit[k, 0] = wp.where(br.vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, eta) >= 0.0, 1, 0)
+        # edge pa vs edge bc
+        uv = br.closest_segments(p0, a0, b0, c0)
+        d2 = wp.length((p0 + uv[0] * (a0 - p0)) - (b0 + uv[1] * (c0 - b0)))
+        culled[k, 1] = wp.where(d2 - br.max_disp_rel(p1 - p0, a1 - a0, b1 - b0, c1 - c0)
+                                > (1.0 + br.CCD_CULL_MARGIN) * eta, 1, 0)
+        hit[k, 1] = wp.where(br.ee_ccd(p0, p1, a0, a1, b0, b1, c0, c1, eta) >= 0.0, 1, 0)
+
+    rng = np.random.default_rng(7)
+    n = 20000
+    x0 = rng.uniform(-0.01, 0.01, (n, 4, 3))
+    # motions from tiny to larger than the primitives, so hits, near misses and far pairs mix
+    scale = 10.0 ** rng.uniform(-4.0, -1.8, (n, 1, 1))
+    x1 = x0 + rng.normal(0.0, 1.0, (n, 4, 3)) * scale
+    pts = np.stack([x0, x1], 2).reshape(n, 8, 3).astype(np.float32)
+    eta = 4e-4
+    culled = wp.zeros((n, 2), dtype=wp.int32, device=device)
+    hit = wp.zeros((n, 2), dtype=wp.int32, device=device)
+    wp.launch(probe, dim=n, inputs=[wp.array(pts, dtype=wp.vec3, device=device), eta], outputs=[culled, hit],
+              device=device)
+    culled, hit = culled.numpy(), hit.numpy()
+    assert ((culled == 1) & (hit == 1)).sum() == 0
+    assert hit.sum(0).min() > 200  # hits were there to drop ...
+    assert culled.mean(0).min() > 0.3  # ... and the cull does skip work
+
+
+def test_unpadded_boxes_and_the_cull_change_no_result(device):
+    """The triangle BVH without the thickness padding, and the CCD distance cull, give the
+    folding sheet (contacts, CCD hits, fail-safe reverts) exactly the old result: the same
+    positions after 60 substeps on the CPU, the same hit and revert counts."""
+    import wick.solver.cloth.collisions_bridson2002 as br
+    from test_cloth_nosync import _buckling_sheet
+
+    out = []
+    for old in (True, False):
+        s, _, dt = _buckling_sheet(device)
+        if old:  # as before issue 7's cull: boxes grown by the thickness, every pair through the cubic
+            s.collisions.pad = float(s.collisions.thickness.numpy().max())
+            s.collisions.ccd_cull = 1.0e30
+        assert (s.collisions.pad > 0) == old and s.collisions.ccd_cull == (1.0e30 if old else 1.0 + br.CCD_CULL_MARGIN)
+        for _ in range(60):
+            s.step(dt)
+        st = s.collisions.stats()
+        out.append((s.x.numpy(), st["ccd_hits"], st["failsafe_reverts"]))
+    assert out[0][1] > 0 and out[0][2] > 0
+    assert out[0][1:] == out[1][1:]
+    if device == "cpu":
+        assert np.array_equal(out[0][0], out[1][0])
+    else:
+        assert np.abs(out[0][0] - out[1][0]).max() < 1e-4

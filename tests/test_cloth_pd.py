@@ -135,3 +135,28 @@ def test_state_dict_continuation_is_identical(device):
     np.testing.assert_allclose(np.linalg.norm(fs["cloth_sheet_normals"], axis=1), 1.0, atol=1e-5)
     counts, idx = a.topology()["sheet"]
     assert counts.tolist() == [3] * len(t) and idx.tolist() == t.reshape(-1).tolist()
+
+
+def test_split_iteration_is_the_fused_one(device, monkeypatch):
+    """PD_SPLIT (each constraint projected once by pd_local, gathered per node by pd_global)
+    does the arithmetic of the fused pd_iteration in the same order: the same folding wet
+    sheet (contacts, reverts, bonds) ends bitwise the same on the CPU after 40 substeps, and
+    within float rounding on a GPU (whose compiler may contract the two kernels differently).
+    A node that dropped a triangle, a hinge or a corner sign would be off by millimetres."""
+    import wick.solver.cloth.pd_wang2015 as pdm
+    from test_cloth_nosync import _buckling_sheet
+
+    out = {}
+    for split in (False, True):
+        monkeypatch.setattr(pdm, "PD_SPLIT", split)
+        s, _, dt = _buckling_sheet(device)
+        assert s.pd.split is split
+        for _ in range(40):
+            s.step(dt)
+        out[split] = s.x.numpy()
+    moved = np.abs(out[False] - _buckling_sheet(device)[0].x.numpy()).max()
+    assert moved > 0.01  # the sheet did deform
+    if device == "cpu":
+        assert np.array_equal(out[True], out[False])
+    else:
+        assert np.abs(out[True] - out[False]).max() < 1e-4

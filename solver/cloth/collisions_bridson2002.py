@@ -6,7 +6,7 @@ x0. `BridsonCollisions.resolve(x0, x1, h)` then, at most `collision.iterations` 
 loop stops after an iteration that moves no node: the next one would get the same input):
 
 * refits swept bounding-volume hierarchies (`wp.Bvh` over the boxes of every triangle from x0
-  to x1, grown by the thickness; the cloth edge-edge test takes its candidates from the
+  to x1; each query grows its own box by the reach it needs; the cloth edge-edge test takes its candidates from the
   triangle BVH too, each edge through the triangle that owns it) of the cloth and of the
   colliders (whose vertices move from their previous to their current position during the
   substep);
@@ -284,6 +284,25 @@ def ee_ccd(p0: wp.vec3, p1: wp.vec3, q0: wp.vec3, q1: wp.vec3, r0: wp.vec3, r1: 
     return result
 
 
+@wp.func
+def max_disp_rel(d0: wp.vec3, d1: wp.vec3, d2: wp.vec3, d3: wp.vec3):
+    """How much the distance between two linearly moving primitives can shrink over the
+    substep, at most [m]. In the frame that translates with corner displacement d0, every
+    point of one primitive moves by at most |d1 - d0| and every point of the other by at
+    most max(|d2 - d0|, |d3 - d0|) (convex combinations of their corners' motion). Edge pq
+    vs edge rs: (dp, dq, dr, ds); vertex p vs triangle abc: (da, dp, db, dc)."""
+    return wp.length(d1 - d0) + wp.max(wp.length(d2 - d0), wp.length(d3 - d0))
+
+
+CCD_CULL_MARGIN = 2.0
+"""Margin of the continuous tests' distance cull, in units of their tolerance eta [-]: a pair
+whose start distance minus max_disp_rel exceeds (1 + CCD_CULL_MARGIN) eta can never come
+within eta during the substep, so vf_ccd / ee_ccd (a cubic root search, 40 bisections per
+interval) would return -1; the cull skips them. The margin covers float rounding: the culled
+pairs are the ones the exact test rejects by far (a flat sheet's coplanar neighbours, the
+common case, are 0.7 grid spacings apart and move together)."""
+
+
 # --------------------------------------------------------------------------------------
 # kernels
 # --------------------------------------------------------------------------------------
@@ -382,6 +401,7 @@ def collide_colliders(
     inside_only: int,
     adhesion_push: wp.array(dtype=float),
     tol: float,
+    cull: float,
     relax: float,
     support_scale: float,
     active: wp.array(dtype=wp.int32),
@@ -430,7 +450,18 @@ def collide_colliders(
         ib = col_tri[3 * f + 1]
         ic = col_tri[3 * f + 2]
         hh = h + col_thickness[f]
-        t = vf_ccd(p0, p1, col_x0[ia], col_x1[ia], col_x0[ib], col_x1[ib], col_x0[ic], col_x1[ic], CCD_ETA * hh)
+        ca0 = col_x0[ia]
+        cb0 = col_x0[ib]
+        cc0 = col_x0[ic]
+        ca1 = col_x1[ia]
+        cb1 = col_x1[ib]
+        cc1 = col_x1[ic]
+        eta = CCD_ETA * hh
+        wq = closest_point_triangle(p0, ca0, cb0, cc0)
+        dq = wp.length(p0 - (wq[0] * ca0 + wq[1] * cb0 + wq[2] * cc0))
+        if dq - max_disp_rel(ca1 - ca0, p1 - p0, cb1 - cb0, cc1 - cc0) > cull * eta:
+            continue  # the cull: vf_ccd would find no hit
+        t = vf_ccd(p0, p1, ca0, ca1, cb0, cb1, cc0, cc1, eta)
         if t >= 0.0 and t < t_best:
             t_best = t
             f_best = f
@@ -535,6 +566,7 @@ def collider_edge_contact(
     col_edge_bvh: wp.uint64,
     adhesion_push: wp.array(dtype=float),
     tol: float,
+    cull: float,
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
@@ -568,7 +600,16 @@ def collider_edge_contact(
         hh = h + col_edge_thickness[f]
         ic = col_edges[f][0]
         idd = col_edges[f][1]
-        t = ee_ccd(p0, p1, q0, q1, col_x0[ic], col_x1[ic], col_x0[idd], col_x1[idd], CCD_ETA * hh)
+        r0 = col_x0[ic]
+        r1 = col_x1[ic]
+        s0 = col_x0[idd]
+        s1 = col_x1[idd]
+        eta = CCD_ETA * hh
+        uv0 = closest_segments(p0, q0, r0, s0)
+        d00 = (p0 + uv0[0] * (q0 - p0)) - (r0 + uv0[1] * (s0 - r0))
+        if wp.length(d00) - max_disp_rel(p1 - p0, q1 - q0, r1 - r0, s1 - s0) > cull * eta:
+            continue  # the cull: ee_ccd would find no hit
+        t = ee_ccd(p0, p1, q0, q1, r0, r1, s0, s1, eta)
         if t >= 0.0 and t < t_best:
             t_best = t
             f_best = f
@@ -678,6 +719,7 @@ def self_vertex_contact(
     respond: int,
     adhesion_push: wp.array(dtype=float),
     tol: float,
+    cull: float,
     support: wp.array(dtype=float),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
@@ -709,9 +751,15 @@ def self_vertex_contact(
         a1 = x1[ia]
         b1 = x1[ib]
         c1 = x1[ic]
+        # side of the pair at the start of the substep (and its distance, for the cull)
+        w0 = closest_point_triangle(p0, a0, b0, c0)
+        q0 = w0[0] * a0 + w0[1] * b0 + w0[2] * c0
         hit = float(-1.0)
         if ccd != 0:
-            hit = vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, CCD_ETA * h)
+            eta = CCD_ETA * h
+            reach = max_disp_rel(a1 - a0, p1 - p0, b1 - b0, c1 - c0)
+            if wp.length(p0 - q0) - reach <= cull * eta:
+                hit = vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, eta)
         if respond == 0:
             if hit >= 0.0:
                 flag[i] = 1
@@ -720,9 +768,6 @@ def self_vertex_contact(
                 flag[ic] = 1
                 wp.atomic_add(hits, 0, 1)
             continue
-        # side of the pair at the start of the substep
-        w0 = closest_point_triangle(p0, a0, b0, c0)
-        q0 = w0[0] * a0 + w0[1] * b0 + w0[2] * c0
         n0 = wp.cross(b0 - a0, c0 - a0)
         ln0 = wp.length(n0)
         if ln0 < 1.0e-20:
@@ -797,6 +842,7 @@ def self_edge_pair(
     h: float,
     respond: int,
     tol: float,
+    cull: float,
     support: wp.array(dtype=float),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
@@ -819,7 +865,12 @@ def self_edge_pair(
     r1 = x1[ic]
     s0 = x0[idd]
     s1 = x1[idd]
-    t = ee_ccd(p0, p1, q0, q1, r0, r1, s0, s1, CCD_ETA * h)
+    eta = CCD_ETA * h
+    uv0 = closest_segments(p0, q0, r0, s0)
+    d00 = (p0 + uv0[0] * (q0 - p0)) - (r0 + uv0[1] * (s0 - r0))
+    if wp.length(d00) - max_disp_rel(p1 - p0, q1 - q0, r1 - r0, s1 - s0) > cull * eta:
+        return  # the cull: ee_ccd would find no hit
+    t = ee_ccd(p0, p1, q0, q1, r0, r1, s0, s1, eta)
     if t < 0.0:
         return
     wp.atomic_add(hits, 0, 1)
@@ -898,6 +949,7 @@ def self_edge_contact(
     tri_bvh: wp.uint64,
     respond: int,
     tol: float,
+    cull: float,
     support: wp.array(dtype=float),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
@@ -926,7 +978,7 @@ def self_edge_contact(
         for k in range(3):
             f = own[k]
             if f > e:
-                self_edge_pair(e, f, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, friction, h, respond, tol,
+                self_edge_pair(e, f, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, friction, h, respond, tol, cull,
                                support, dx, cnt, flag, hits, changed)
 
 
@@ -1029,6 +1081,7 @@ def cloth_contacts(
     col_edge_friction: wp.array(dtype=float),
     col_edge_bvh: wp.uint64,
     tol: float,
+    cull: float,
     support: wp.array(dtype=float),
     active: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
@@ -1049,16 +1102,16 @@ def cloth_contacts(
     if k < node_count:
         if self_vt != 0:
             self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, tri_bvh, ccd,
-                                respond, adhesion_push, tol, support, dx, cnt, flag, hits, changed)
+                                respond, adhesion_push, tol, cull, support, dx, cnt, flag, hits, changed)
         return
     e = k - node_count
     if col_ee != 0:
         collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
-                              col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, dx,
+                              col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull, dx,
                               cnt, edge_hits, changed)
     if self_ee != 0:
         self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness, friction,
-                          tri_bvh, respond, tol, support, dx, cnt, flag, hits, changed)
+                          tri_bvh, respond, tol, cull, support, dx, cnt, flag, hits, changed)
     if respond == 0 and self_vt != 0:
         static_edge_check(e, x0, x1, edges, tri, tri_bvh, static_eps, flag, hits)
 
@@ -1189,7 +1242,16 @@ class BridsonCollisions:
         self.adhesion_push = wp.zeros(N, dtype=float, device=d)
         """Adhesive load of wet bonds as a normal displacement h^2 F_adh / m [m], shape [N],
         float32: added to the Coulomb budget of contact responses (adhesion_lin2014.py eq. A7)."""
-        self.pad = float(cs.node_thickness.max()) if N else 0.0
+        self.pad = 0.0
+        """Growth of the cloth triangles' swept boxes [m]: none. Every query into the triangle
+        BVH grows its own box by the reach it needs (a vertex by its thickness h, the proximity
+        range; an edge by h >= the continuous tests' eta; the fail-safe's static test by
+        static_eps), which is enough for any triangle within that reach. Growing the triangle
+        boxes by the thickness as well (before issue 7) doubled the reach, and the candidates
+        beyond h, about half of them in a flat sheet, could only be rejected."""
+        self.ccd_cull = 1.0 + CCD_CULL_MARGIN
+        """Distance cull of the continuous tests, in units of their eta [-] (CCD_CULL_MARGIN; a
+        huge value turns the cull off)."""
         self.static_eps = STATIC_EPS * float(cs.node_thickness.min()) if N else 0.0
         """Tolerance of the fail-safe's static edge-triangle test [m]."""
         self.dx = wp.zeros(N, dtype=wp.vec3, device=d)
@@ -1311,7 +1373,7 @@ class BridsonCollisions:
         wp.launch(collide_colliders, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
-                          self.adhesion_push, RESOLVE_TOL, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active],
+                          self.adhesion_push, RESOLVE_TOL, self.ccd_cull, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active],
                   outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed,
                            self.support])
 
@@ -1332,7 +1394,7 @@ class BridsonCollisions:
             return
         if self.self_collision:
             self._boxes(x0, x1, active)
-            self.tri_bvh.refit()  # swept boxes (x0 -> x1) grown by the thickness >= static_eps
+            self.tri_bvh.refit()  # swept boxes (x0 -> x1); the queries grow their own boxes
         hits = self.hits if respond else self.failsafe_hits
         wp.launch(cloth_contacts, dim=n, device=d,
                   inputs=[x0, x1, cs.node_count, cs.tri_indices, self.edges, self.tri_edges, cs.node_inv_mass_scale,
@@ -1342,7 +1404,8 @@ class BridsonCollisions:
                           self.col_edges if c is not None else self.edges,
                           self.col_edge_thickness if c is not None else self.thickness,
                           self.col_edge_friction if c is not None else self.thickness,
-                          self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.support, active],
+                          self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
+                          active],
                   outputs=[self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed])
         if respond and c is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])

@@ -37,11 +37,16 @@ import numpy as np
 
 import warp as wp
 
-from .constraints import constraint_gradient, node_corner_csr
+from .constraints import constraint_gradient, node_corner_csr, project_strain
 
 
 CHEBYSHEV_DELAY = 2
 """S of Wang 2015 eq. 12: plain (under-relaxed) Jacobi for the first S iterations [count]."""
+PD_SPLIT = False
+"""How an iteration runs on the device: False, one launch (pd_iteration: every node gathers
+its constraints' projections itself, so each triangle is projected by its 3 nodes and each
+hinge by its 4); True, two launches (pd_local projects each constraint once into a residual
+buffer, pd_global gathers per node). The same arithmetic in the same order either way."""
 
 
 @wp.kernel
@@ -142,6 +147,151 @@ def pd_iteration(
     x_prev[i] = omega * (gamma * (x_hat - xi) + xi - xp) + xp
 
 
+@wp.func
+def triangle_residual(
+    t: int,
+    x: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+):
+    """w (F - p) of triangle t's strain/shear constraint (the local step, constraints.py):
+    the two columns r0, r1, zero when the triangle has no weight."""
+    ws = tri_w_strain[t]
+    wsh = tri_w_shear[t]
+    w = ws + wsh
+    r0 = wp.vec3(0.0)
+    r1 = wp.vec3(0.0)
+    if w > 0.0:
+        a = x[tri[3 * t + 0]]
+        e1 = x[tri[3 * t + 1]] - a
+        e2 = x[tri[3 * t + 2]] - a
+        d = dm_inv[t]
+        f0 = e1 * d[0, 0] + e2 * d[1, 0]  # F = [e1 e2] D_m^{-1}
+        f1 = e1 * d[0, 1] + e2 * d[1, 1]
+        p0, p1 = project_strain(f0, f1, lo[t], hi[t], wsh, ws)
+        r0 = (f0 - p0) * w
+        r1 = (f1 - p1) * w
+    return r0, r1
+
+
+@wp.kernel
+def pd_local(
+    x: wp.array(dtype=wp.vec3),
+    tri_count: int,
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+    tri_r0: wp.array(dtype=wp.vec3),
+    tri_r1: wp.array(dtype=wp.vec3),
+    hinge_r: wp.array(dtype=wp.vec3),
+):
+    """The local step of one PD iteration, once per constraint (PD_SPLIT): thread t < T
+    projects triangle t (strain + shear, one SVD), thread T + e hinge e (bending); each
+    writes its weighted residual w (A S x - p), which pd_global gathers per node."""
+    k = wp.tid()
+    if k < tri_count:
+        r0, r1 = triangle_residual(k, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi)
+        tri_r0[k] = r0
+        tri_r1[k] = r1
+        return
+    e = k - tri_count
+    wb = w_bend[e]
+    r = wp.vec3(0.0)
+    if wb > 0.0:
+        h = hinge[e]
+        kk = K[e]
+        ax = x[h[0]] * kk[0] + x[h[1]] * kk[1] + x[h[2]] * kk[2] + x[h[3]] * kk[3]
+        l = wp.length(ax)
+        p = wp.vec3(0.0)
+        if l > 1.0e-12:
+            p = ax * (rest_len[e] / l)
+        r = (ax - p) * wb
+    hinge_r[e] = r
+
+
+@wp.kernel
+def pd_global(
+    x: wp.array(dtype=wp.vec3),
+    s: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
+    diag_static: wp.array(dtype=float),
+    pinned: wp.array(dtype=wp.int32),
+    pin_target: wp.array(dtype=wp.vec3),
+    inv_h2: float,
+    tau: float,
+    gamma: float,
+    omega: float,
+    dm_inv: wp.array(dtype=wp.mat22),
+    K: wp.array(dtype=wp.vec4),
+    tri_r0: wp.array(dtype=wp.vec3),
+    tri_r1: wp.array(dtype=wp.vec3),
+    hinge_r: wp.array(dtype=wp.vec3),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+):
+    """The global (Jacobi) step and the Chebyshev blend of node i (PD_SPLIT): its gradient
+    sum_i w_i S^T A^T (A S x - p) gathered from pd_local's residuals in the fixed order of
+    constraints.constraint_gradient (triangles, then hinges, increasing), then the same
+    update as pd_iteration."""
+    i = wp.tid()
+    if pinned[i] >= 0:
+        x_prev[i] = pin_target[pinned[i]]
+        return
+    grad = wp.vec3(0.0)
+    for q in range(node_tri_start[i], node_tri_start[i + 1]):
+        code = node_tri[q]
+        t = code // 3
+        corner = code - 3 * t
+        d = dm_inv[t]
+        r0 = tri_r0[t]
+        r1 = tri_r1[t]
+        # g_1 = row 0 of D_m^{-1}, g_2 = row 1, g_0 = -(g_1 + g_2)
+        gr1 = r0 * d[0, 0] + r1 * d[0, 1]
+        gr2 = r0 * d[1, 0] + r1 * d[1, 1]
+        if corner == 1:
+            grad = grad + gr1
+        elif corner == 2:
+            grad = grad + gr2
+        else:
+            grad = grad - (gr1 + gr2)
+    for q in range(node_hinge_start[i], node_hinge_start[i + 1]):
+        code = node_hinge[q]
+        e = code // 4
+        slot = code - 4 * e
+        grad = grad + hinge_r[e] * K[e][slot]
+    mh = (m_solid[i] + m_liquid[i] + tau * m_added[i]) * inv_h2
+    bh = (1.0 - tau) * m_added[i] * inv_h2
+    xi = x[i]
+    ds = s[i] - xi
+    a = mh + diag_static[i]
+    x_hat = wp.vec3(0.0)
+    if bh > 0.0:  # D = a I + bh n n^T (anisotropic inertia M' / h^2), D^{-1} by Sherman-Morrison
+        nrm = n_added[i]
+        r = mh * ds + nrm * (bh * wp.dot(nrm, ds)) - grad
+        x_hat = xi + (r - nrm * (wp.dot(nrm, r) * bh / (a + bh))) / a
+    else:
+        x_hat = xi + (mh * ds - grad) / a
+    xp = x_prev[i]
+    x_prev[i] = omega * (gamma * (x_hat - xi) + xi - xp) + xp
+
+
 @wp.kernel
 def momentum_defect(
     x: wp.array(dtype=wp.vec3),
@@ -208,7 +358,7 @@ class JacobiPD:
     """Preallocated buffers and the iteration loop of one PD solve (no allocation per substep)."""
 
     def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device,
-                 tri, hinge):
+                 tri, hinge, split: bool | None = None):
         self.n = n_nodes
         self.t = n_tris
         self.e = n_hinges
@@ -236,6 +386,15 @@ class JacobiPD:
         """CSR offsets of the hinges of each node (host `hinge` int32[H, 4]), shape [N + 1], int32."""
         self.node_hinge = wp.array(he, dtype=wp.int32, device=d)
         """Hinge slots of each node, hinge * 4 + slot, shape [4H], int32."""
+        self.split = bool(PD_SPLIT if split is None else split)
+        """Two launches per iteration (pd_local + pd_global) instead of one (PD_SPLIT)."""
+        if self.split:
+            self.tri_r0 = wp.zeros(max(n_tris, 1), dtype=wp.vec3, device=d)
+            """Weighted strain/shear residual of each triangle, column 0 of w (F - p) [N m], shape [T], vec3."""
+            self.tri_r1 = wp.zeros(max(n_tris, 1), dtype=wp.vec3, device=d)
+            """Weighted strain/shear residual of each triangle, column 1 of w (F - p) [N m], shape [T], vec3."""
+            self.hinge_r = wp.zeros(max(n_hinges, 1), dtype=wp.vec3, device=d)
+            """Weighted bending residual of each hinge, w (A S x - p) [N], shape [H], vec3."""
 
     def solve(self, cs, h: float, pre=None):
         """Run the PD solve for ClothSolver `cs`; the result is left in self.xk.
@@ -268,6 +427,22 @@ class JacobiPD:
         inv_h2 = 1.0 / (h * h)
         bufs = (self.xk, self.xkm1)
         off = self.iterations % 2
+        if self.split:
+            for k in range(self.iterations):
+                xk = bufs[(k + off) % 2]
+                if self.t + self.e:
+                    wp.launch(pd_local, dim=self.t + self.e, device=dev,
+                              inputs=[xk, self.t, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
+                                      cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w],
+                              outputs=[self.tri_r0, self.tri_r1, self.hinge_r])
+                wp.launch(pd_global, dim=self.n, device=dev,
+                          inputs=[xk, self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
+                                  cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
+                                  float(cs.added_mass_tangential), self.gamma, self.omegas[k], cs.tri_dm_inv,
+                                  cs.hinge_K, self.tri_r0, self.tri_r1, self.hinge_r, self.node_tri_start,
+                                  self.node_tri, self.node_hinge_start, self.node_hinge],
+                          outputs=[bufs[(k + off + 1) % 2]])
+            return
         for k in range(self.iterations):
             wp.launch(pd_iteration, dim=self.n, device=dev,
                       inputs=[bufs[(k + off) % 2], self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
