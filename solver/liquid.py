@@ -40,6 +40,7 @@ import warp as wp
 from .cloth.device_loops import conditional_nodes
 from .colliders import ColliderSet
 from .neighbors import NeighborList, UniformGrid
+from .slots import SLOTS, slots_max, slots_max_np
 from .spec import SceneSpec
 from .sph import dfsph_bender2017 as dfsph
 from .sph.boundary_akinci2012 import (BOUNDARY_GAMMA, compute_boundary_volume, copy_pore_force,
@@ -132,14 +133,16 @@ def _gather_back(count: wp.array(dtype=wp.int32), old_count: wp.array(dtype=wp.i
 
 @wp.kernel
 def _begin_speed_max(speed_max: wp.array(dtype=wp.float32)):
-    """Fold the last step's largest speed into the frame's, restart the step's."""
-    speed_max[1] = wp.max(speed_max[1], speed_max[0])
-    speed_max[0] = 0.0
+    """Fold the last step's largest speed (words 1..SLOTS) into the frame's (word 0), restart
+    the step's."""
+    speed_max[0] = wp.max(speed_max[0], slots_max(speed_max, 1))
+    for k in range(SLOTS):
+        speed_max[1 + k] = 0.0
 
 
 @wp.kernel
 def _end_frame_speed_max(speed_max: wp.array(dtype=wp.float32)):
-    speed_max[1] = 0.0
+    speed_max[0] = 0.0
 
 
 @wp.kernel
@@ -361,9 +364,10 @@ class LiquidSolver:
         `wp.capture_while` condition; set by `dfsph.check_convergence` from the residuals,
         the iteration count and the min / max iteration caps)."""
         self._live = wp.zeros(1, dtype=wp.int32, device=d)
-        self.speed_max = wp.zeros(2, dtype=wp.float32, device=d)
-        """Largest particle speed [m/s], float32[2]: [0] of the last step, [1] of the frame so
-        far (before the last step; `end_frame()` reads and resets it)."""
+        self.speed_max = wp.zeros(1 + int(SLOTS), dtype=wp.float32, device=d)
+        """Largest particle speed [m/s], float32[1 + SLOTS]: [0] of the frame so far (before the
+        last step; `end_frame()` reads and resets it), [1:] of the last step, spread over SLOTS
+        words (solver/slots.py; the step's maximum is the largest of them)."""
         self._last_dt = 0.0
 
         # compaction scratch
@@ -740,7 +744,7 @@ class LiquidSolver:
         if self._stats["steps"] == 0:
             return
         sm = self.speed_max.numpy()
-        vmax = float(max(sm[0], sm[1]))
+        vmax = float(max(sm[0], slots_max_np(sm, 1)))
         wp.launch(_end_frame_speed_max, dim=1, inputs=[self.speed_max], device=self.device)
         p = self.params
         cfl_dt = p.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")
@@ -914,7 +918,7 @@ class LiquidSolver:
         if not self._stats_fresh:
             it = self.solve_iterations.numpy()
             res = self.solve_residual.numpy()
-            vmax = float(self.speed_max.numpy()[0])
+            vmax = slots_max_np(self.speed_max.numpy(), 1)
             cfl_dt = self.params.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")
             self._stats.update(divergence_iterations=int(it[0]), density_iterations=int(it[1]),
                                divergence_error=float(res[0]), divergence_error_max=float(res[1]),

@@ -343,3 +343,22 @@ def test_neighbour_list_overflow_is_reported_with_the_key_to_raise():
         ok.end_frame(0.001)
     n = ok.fluid_neighbors.count.numpy()[:ok.active_count()]
     assert 20 <= n.max() < 64 and int(ok.fluid_neighbors.overflow.numpy()[0]) == 0
+
+
+def test_step_max_speed_is_the_largest_particle_speed():
+    """The advection's speed maximum (spread over solver/slots.py's SLOTS words, so the
+    particles do not queue on one word) is exactly the largest |v| of the step: a block of
+    200 particles thrown with a spread of speeds, checked against numpy every step."""
+    scene = SceneSpec(gravity=(0.0, -9.81, 0.0), liquid=LiquidParams(particle_radius=0.01, capacity=400),
+                      sources=[BoxSource(lower=(0, 0, 0), upper=(0.1, 0.04, 0.1), velocity=(0.0, 0.0, 0.0))])
+    ls = LiquidSolver(scene, DEVICE)
+    _run(ls, 0.0, 0.001, 1)
+    n = int(ls.count.numpy()[0])
+    v = np.zeros((ls.capacity, 3), np.float32)
+    v[:n, 0] = np.random.default_rng(3).permutation(np.linspace(0.1, 2.0, n))  # the fastest anywhere
+    assert int(np.argmax(v[:n, 0])) % 32 != 0
+    ls.v.assign(v)
+    for k in range(5):
+        _run(ls, 0.001 * (1 + k), 0.001, 1)
+        vv = ls.v.numpy()[:n]
+        assert ls.stats()["max_speed"] == pytest.approx(float(np.linalg.norm(vv, axis=1).max()), rel=1e-6)

@@ -56,6 +56,7 @@ import numpy as np
 import warp as wp
 
 from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
+from ..slots import slot, slots_max
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
@@ -122,7 +123,7 @@ def attach_liquid(
 ):
     """(A1), per liquid particle (a gather over the pore grid, no atomics but one max):
     att_i = phi_i / S_i, so c_ip = att_i V_p W_ip; the largest speed of an attached particle
-    before the liquid step goes to v_attached_max[0]. (A2) is `pore_attached_mass`."""
+    before the liquid step goes to v_attached_max (SLOTS words). (A2) is `pore_attached_mass`."""
     i = wp.tid()
     if i >= liq_count[0]:
         return
@@ -145,7 +146,7 @@ def attach_liquid(
     if s <= 1.0e-12:
         return
     att[i] = wp.min(1.0, s / s_ref) / s
-    wp.atomic_max(v_attached_max, 0, wp.length(v_before[i]))
+    wp.atomic_max(v_attached_max, slot(i), wp.length(v_before[i]))  # SLOTS words (solver/slots.py)
 
 
 @wp.kernel
@@ -232,7 +233,7 @@ def effective_added_mass(
     ratio[k] = 1.0
     if ma <= 0.0:
         return
-    v_ref = v_attached_max[0] + g_dt
+    v_ref = slots_max(v_attached_max, 0) + g_dt
     fk = f_ext[k]
     fn = wp.abs(wp.dot(normal[k], fk))
     if tau > 0.0:
@@ -313,7 +314,7 @@ def share_motion(
                 dv += wgt * pore_dv[p]
     dv = dv * a
     ldv = wp.length(dv)
-    dv_max = dv_factor * (v_attached_max[0] + g_dt)
+    dv_max = dv_factor * (slots_max(v_attached_max, 0) + g_dt)
     if ldv > dv_max:  # last-resort guard (counted): never more than dv_max in one substep
         dv = dv * (dv_max / ldv)
         wp.atomic_add(clamped, 0, 1)

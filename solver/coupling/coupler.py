@@ -29,6 +29,7 @@ import numpy as np
 import warp as wp
 
 from ..neighbors import UniformGrid
+from ..slots import SLOTS
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
 from . import ledger as _ledger
 from . import added_mass as am
@@ -266,8 +267,9 @@ class Coupler:
         """Cloth node velocities before cloth.step [m/s], vec3[N] (for A3)."""
         self.liquid_v_before = wp.zeros(C, dtype=wp.vec3, device=d)
         """Liquid velocities before liquid.step [m/s], vec3[C] (v_ref of A4)."""
-        self.v_attached_max = wp.zeros(1, dtype=wp.float32, device=d)
-        """Largest speed of an attached particle before the liquid step [m/s], float32[1]."""
+        self.v_attached_max = wp.zeros(int(SLOTS), dtype=wp.float32, device=d)
+        """Largest speed of an attached particle before the liquid step [m/s], float32[SLOTS] (spread
+        over SLOTS words, solver/slots.py: the maximum is the largest of them)."""
         self.node_share_ratio = wp.ones(N, dtype=wp.float32, device=d)
         """m_a(A4) / m_a(A2) of each node [-], float32[N]."""
         self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..slots import slot
 from .kernels import cubic_grad_w, cubic_w, cubic_w0
 from .surface_tension_akinci2013 import adhesion_a, cohesion_c
 from .viscosity_xsph import xsph_boundary_term, xsph_term
@@ -528,4 +529,4 @@ def advect(count: wp.array(dtype=wp.int32), dt: float,
             remove_flag[i] = 1
             wp.atomic_add(killed_mass, 0, wp.float64(mass[i]))
             wp.atomic_add(killed_count, 0, 1)
-    wp.atomic_max(v_max, 0, wp.length(vi))
+    wp.atomic_max(v_max, 1 + slot(i), wp.length(vi))  # spread over SLOTS words (solver/slots.py)

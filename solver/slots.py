@@ -1,0 +1,36 @@
+"""Maxima over all particles without one contended word.
+
+A kernel in which every thread does `wp.atomic_max(out, 0, value)` serialises its threads
+on that one address (a float atomic max is a compare-and-swap loop on the GPU). Instead
+thread i updates word `slot(i)` of SLOTS words (neighbouring threads of a warp hit different
+words), and the readers take the largest of the SLOTS words (`slots_max`, on the device;
+`slots_max_np` on the host). The sums of the DFSPH residuals do the same
+(dfsph_bender2017.ERR_SLOTS)."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+SLOTS = wp.constant(32)
+"""Words of a spread maximum [count]; a power of two."""
+
+
+@wp.func
+def slot(i: int):
+    """The word of thread i: i mod SLOTS."""
+    return i & (SLOTS - 1)
+
+
+@wp.func
+def slots_max(a: wp.array(dtype=wp.float32), start: int):
+    """Largest of a[start : start + SLOTS]."""
+    m = a[start]
+    for k in range(1, SLOTS):
+        m = wp.max(m, a[start + k])
+    return m
+
+
+def slots_max_np(a: np.ndarray, start: int = 0) -> float:
+    """Largest of a[start : start + SLOTS] (host)."""
+    return float(np.max(np.asarray(a)[start:start + int(SLOTS)]))
