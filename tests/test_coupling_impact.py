@@ -141,3 +141,26 @@ def test_wet_cloth_sags_more_than_dry(shot):
     dry = np.mean([Y_CLOTH - r["cloth_low"] for r in dry_rows[-6:]])
     wet = np.mean([Y_CLOTH - r["cloth_low"] for r in shot["rows"][-6:]])
     assert wet > dry + 0.01, (wet, dry)
+
+
+def test_reused_pore_grid_changes_nothing():
+    """(A1) reuses the pore grid that porous_step built at the end of the last substep (the
+    cloth does not move between substeps): the ball's impact on the damp hammock (attached
+    liquid, absorption, drips) is bitwise the same with the rebuild (reuse_pore_grid off),
+    through a load of an earlier state (the cloth jumps back: the grid must be rebuilt)."""
+    out = []
+    for reuse in (False, True):
+        sim = Simulation(prepare_scene(_scene()), DEVICE)
+        sim.prime()
+        sim.coupler.reuse_pore_grid = reuse
+        for k in range(14):
+            sim.step_frame()
+            if k == 8:
+                saved = sim.state_dict()
+            if k == 10:
+                sim.load_state_dict(saved)
+        out.append((sim.liquid.x.numpy()[:sim.liquid.active_count()], sim.cloth.x.numpy(),
+                    sim.coupler.node_mass.numpy()))
+    assert out[0][0].shape[0] > 100  # the ball is there
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)

@@ -135,6 +135,15 @@ class Coupler:
         self._pore_count_arr = wp.array([P], dtype=wp.int32, device=d)
         self.pore_grid = UniformGrid(P, self.cell_size, device=d)
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self._pore_grid_current = False
+        """Host flag: the pore grid was built at the pore positions of the coming substep's
+        start (by the last porous_step: the cloth does not move between the end of one
+        substep and the start of the next, so update_pore_particles computes the same pore
+        positions), and (A1) need not build it again. False after a state load or a substep
+        without porous_step. It changes what is launched, so the substep recorded in a CUDA
+        graph is the steady one (the first substep runs eagerly, after a load too)."""
+        self.reuse_pore_grid = True
+        """Skip the rebuild that `_pore_grid_current` makes redundant (off: always rebuild)."""
         self.pore_volume = wp.zeros(P, dtype=wp.float32, device=d)
         """Akinci 2012 volume gamma / sum_k W_pk of each pore particle, at rest [m^3], float32[P]
         (gamma = the liquid's BOUNDARY_GAMMA; DFSPH uses these volumes as given)."""
@@ -341,7 +350,9 @@ class Coupler:
         added = getattr(cl, "node_added_mass", None)
         if not self.added_mass or added is None or getattr(cl, "node_added_normal", None) is None:
             return
-        self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        if not (self.reuse_pore_grid and self._pore_grid_current):
+            self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self._pore_grid_current = False  # the cloth moves next
         self._liquid_grid_build()  # (A2) gathers over the liquid at these positions
         self._mark("coupling_pore_grid")
         wp.copy(self.x_attach, liq.x)
@@ -417,6 +428,7 @@ class Coupler:
         if not p.enabled:
             return
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
+        self._pore_grid_current = True  # also where the next substep's pores start
         self._liquid_grid_build()
         if not self._bnd_static:
             self.boundary_grid.build(self._bnd_x, self._bnd_count)
@@ -537,6 +549,8 @@ class Coupler:
         return out
 
     def load_state_dict(self, d: dict):
+        if self.has_cloth:
+            self._pore_grid_current = False  # the cloth's positions are loaded too
         if "injected_initial" in d:
             self.injected_initial = float(d["injected_initial"])
         if "frame_count" in d:
