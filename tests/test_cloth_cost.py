@@ -64,12 +64,13 @@ def _expected(st, pd, bonds, free):
     """Launches and refits of one substep from its trip counts (pins / floor / self-collision /
     CCD / wet cohesion on): predict; adhesion boxes + find_bonds (+ 2 x (8 bond passes + finish)
     + forces + outputs with bonds); one launch per PD iteration; one per strain-limit pass;
-    momentum (free cloths); per collision iteration collider pass + boxes + contacts + advance;
-    the collider pass after them; per fail-safe pass boxes + contacts + revert + advance; the
+    momentum (free cloths); per collision iteration collider pass + boxes + vertex and edge
+    contacts + advance; the collider pass after them; per fail-safe pass boxes + vertex and edge
+    contacts + revert + advance; the
     inside-only collider pass; record_passes; finish."""
     it, fs = st["collision_iterations"], st["failsafe_passes"]
     launches = (1 + 2 + (20 if bonds else 0) + pd + st["strain_limit_passes"] + (2 if free else 0)
-                + 4 * it + 1 + 4 * fs + 1 + 1 + 1)
+                + 5 * it + 1 + 5 * fs + 1 + 1 + 1)
     refits = 1 + it + fs
     return launches, refits
 
@@ -102,11 +103,12 @@ def test_resting_cloth_costs_at_most_60_graph_nodes(device, monkeypatch):
     assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
     assert st["adhesion_passes"] == 0
     launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False)
-    assert (counts["launch"], counts["refit"]) == (launches, refits) == (37, 3)
+    assert (counts["launch"], counts["refit"]) == (launches, refits) == (39, 3)
     # graph nodes on the GPU: a refit is a memset + a kernel; 12 nodes of conditional overhead
     # (2 while loops with one trip each, 3 branches)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
-    assert nodes <= 60, nodes  # 104 before issue 7's fusions (84 launches, 5 refits)
+    assert nodes <= 60, nodes  # 104 before issue 7's fusions (84 launches, 5 refits); 55 before the
+    # vertex / edge contact split (one launch more per pass: 255 -> 119 and 162 registers per thread)
 
 
 def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch):
@@ -125,6 +127,6 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
         seen.add((st["collision_iterations"] > 1, st["failsafe_passes"] > 1, bonds))
     assert (True, True, True) in seen  # contacts, reverts and bonds were all exercised
     # before issue 7 the same substep (4 iterations, 3 fail-safe passes, bonds) was 148
-    # launches + 15 refits; now 93 + 8
+    # launches + 15 refits; now 100 + 8 (93 before the vertex / edge contact split)
     st = {"collision_iterations": 4, "failsafe_passes": 3, "strain_limit_passes": 16}
-    assert _expected(st, 20, bonds=True, free=True) == (93, 8)
+    assert _expected(st, 20, bonds=True, free=True) == (100, 8)

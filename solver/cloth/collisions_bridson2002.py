@@ -37,9 +37,10 @@ its counters live on the device (`failsafe_counts`, read by `stats()`); the coll
 iterations are such a device loop as well (`resolve_active`), and static colliders skip the
 per-substep box refit. So the whole substep can be recorded in a CUDA graph. The averaged self-collision corrections of a pass
 are applied by the next collider pass (same arithmetic, one launch less per pass), and every
-contact test of a pass that only reads positions (vertex-triangle, edge-edge, edge vs collider
-edge, the fail-safe's static test) is one launch (`cloth_contacts`): a collision iteration is
-4 launches + 1 refit, a fail-safe pass too (docs/cloth.md, "Cost per substep").
+contact test of a pass that only reads positions is one of two launches (`vertex_contacts`:
+vertex-triangle; `edge_contacts`: edge-edge, edge vs collider edge, the fail-safe's static
+test): a collision iteration is 5 launches + 1 refit, a fail-safe pass too (docs/cloth.md,
+"Cost per substep").
 """
 
 from __future__ import annotations
@@ -49,6 +50,12 @@ import warp as wp
 
 from .constraints import unique_edges
 from .device_loops import run_while
+
+wp.set_module_options({"max_unroll": 1})
+"""No loop of this module is unrolled: unrolled, the three root intervals of the continuous
+tests (vf_ccd, ee_ccd) and the three owned edges of a BVH hit inflated the edge tests to 255
+registers per thread with spills (162 without, as read from the sm_90 cubin); a thread
+walking a BVH needs warps to hide its memory latency more than it needs unrolled loops."""
 
 FAILSAFE_PASSES = 8
 """Revert passes before the whole cloth is reverted for the substep [count]."""
@@ -1054,7 +1061,7 @@ def static_edge_check(
 
 
 @wp.kernel
-def cloth_contacts(
+def vertex_contacts(
     x0: wp.array(dtype=wp.vec3),
     x1: wp.array(dtype=wp.vec3),
     node_count: int,
@@ -1091,24 +1098,68 @@ def cloth_contacts(
     edge_hits: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
-    """Every contact test of one pass that reads x1 and writes only dx / cnt / flags, in one
-    launch: thread k < node_count is cloth vertex k (self_vt: vs cloth triangles), thread
-    node_count + e is cloth edge e (col_ee: vs collider edges; self_ee: vs cloth edges; respond
-    = 0 with self_vt: the fail-safe's static edge-triangle test, tolerance static_eps). They share no write
-    but the atomic sums, so they are independent. Nothing when active[0] == 0."""
+    """The vertex tests of one pass (self_vt: cloth vertex k vs cloth triangles; respond = 0:
+    continuous only, the fail-safe's detection); they write only dx / cnt / flags and the
+    atomic sums. A kernel of its own: fused with the edge tests (before issue 7's split) the
+    launch needed the registers of the largest path, 255 per thread with spills, which left
+    the GPU one warp in eight to hide the BVH walks' memory latency. Nothing when
+    active[0] == 0."""
     k = wp.tid()
     if active[0] == 0:
         return
-    if k < node_count:
-        if self_vt != 0:
-            self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, tri_bvh, ccd,
-                                respond, adhesion_push, tol, cull, support, dx, cnt, flag, hits, changed)
+    self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, tri_bvh, ccd,
+                        respond, adhesion_push, tol, cull, support, dx, cnt, flag, hits, changed)
+
+
+@wp.kernel
+def edge_contacts(
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    node_count: int,
+    tri: wp.array(dtype=wp.int32),
+    edges: wp.array(dtype=wp.vec2i),
+    tri_edges: wp.array(dtype=wp.vec3i),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    thickness: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    adhesion_push: wp.array(dtype=float),
+    tri_bvh: wp.uint64,
+    self_vt: int,
+    ccd: int,
+    respond: int,
+    self_ee: int,
+    static_eps: float,
+    col_ee: int,
+    col_x0: wp.array(dtype=wp.vec3),
+    col_x1: wp.array(dtype=wp.vec3),
+    col_edges: wp.array(dtype=wp.vec2i),
+    col_edge_thickness: wp.array(dtype=float),
+    col_edge_friction: wp.array(dtype=float),
+    col_edge_bvh: wp.uint64,
+    tol: float,
+    cull: float,
+    support: wp.array(dtype=float),
+    active: wp.array(dtype=wp.int32),
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.int32),
+    edge_hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
+):
+    """The edge tests of one pass, thread e = cloth edge e: col_ee, vs collider edges;
+    self_ee, vs cloth edges; respond = 0 with self_vt, the fail-safe's static edge-triangle
+    test (tolerance static_eps). Independent of vertex_contacts (they share no write but the
+    atomic sums). Nothing when active[0] == 0."""
+    e = wp.tid()
+    if active[0] == 0:
         return
-    e = k - node_count
     if col_ee != 0:
         collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
-                              col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull, dx,
-                              cnt, edge_hits, changed)
+                              col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull,
+                              dx, cnt, edge_hits, changed)
     if self_ee != 0:
         self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness, friction,
                           tri_bvh, respond, tol, cull, support, dx, cnt, flag, hits, changed)
@@ -1378,7 +1429,7 @@ class BridsonCollisions:
                            self.support])
 
     def _contacts(self, x0, x1, respond: int, active):
-        """The contact tests of one pass in one launch (cloth_contacts): respond = 1 (a
+        """The contact tests of one pass, in two launches (vertex_contacts, edge_contacts): respond = 1 (a
         collision iteration): cloth edges vs collider edges (COLLIDER_EDGE_EDGE) and cloth vs
         cloth, corrections left in dx / cnt for the next collider pass (or applied at once
         without colliders); respond = 0 (fail-safe): the cloth-cloth detection only."""
@@ -1389,24 +1440,26 @@ class BridsonCollisions:
         col_ee = int(respond != 0 and c is not None and COLLIDER_EDGE_EDGE and E > 0 and self.col_edges.shape[0] > 0)
         self_vt = int(self.self_collision)
         self_ee = int(self.self_collision and self.ccd and E > 0)
-        n = cs.node_count + (E if (col_ee or self_ee or (respond == 0 and self_vt)) else 0)
+        edge_tests = bool(E and (col_ee or self_ee or (respond == 0 and self_vt)))
         if not (col_ee or self_vt or self_ee):
             return
         if self.self_collision:
             self._boxes(x0, x1, active)
             self.tri_bvh.refit()  # swept boxes (x0 -> x1); the queries grow their own boxes
         hits = self.hits if respond else self.failsafe_hits
-        wp.launch(cloth_contacts, dim=n, device=d,
-                  inputs=[x0, x1, cs.node_count, cs.tri_indices, self.edges, self.tri_edges, cs.node_inv_mass_scale,
-                          cs.node_solid_mass, cs.node_liquid_mass, self.thickness, self.friction, self.adhesion_push,
-                          self.tri_bvh.id, self_vt, int(self.ccd), respond, self_ee, self.static_eps, col_ee,
-                          self.col_x0 if c is not None else x0, c.vertices if c is not None else x0,
-                          self.col_edges if c is not None else self.edges,
-                          self.col_edge_thickness if c is not None else self.thickness,
-                          self.col_edge_friction if c is not None else self.thickness,
-                          self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
-                          active],
-                  outputs=[self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed])
+        args = [x0, x1, cs.node_count, cs.tri_indices, self.edges, self.tri_edges, cs.node_inv_mass_scale,
+                cs.node_solid_mass, cs.node_liquid_mass, self.thickness, self.friction, self.adhesion_push,
+                self.tri_bvh.id, self_vt, int(self.ccd), respond, self_ee, self.static_eps, col_ee,
+                self.col_x0 if c is not None else x0, c.vertices if c is not None else x0,
+                self.col_edges if c is not None else self.edges,
+                self.col_edge_thickness if c is not None else self.thickness,
+                self.col_edge_friction if c is not None else self.thickness,
+                self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
+                active, self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
+        if self_vt:
+            wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args)
+        if edge_tests:
+            wp.launch(edge_contacts, dim=E, device=d, inputs=args)
         if respond and c is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])
 
