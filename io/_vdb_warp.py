@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 
 def _quiet_if_fresh() -> None:
     """In a process that has not started Warp yet (``wick export-volumes``), skip the init

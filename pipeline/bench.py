@@ -522,6 +522,63 @@ def precompile_cuda(cache_dir: Path, scenes, arch: int = 90, modules=None) -> di
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def cubin_registers(path) -> list:
+    """Registers and stack frame per kernel of one CUDA cubin (an ELF file): the
+    EIATTR_REGCOUNT and EIATTR_FRAME_SIZE attributes of its `.nv.info` section. Returns
+    [{"kernel", "registers", "frame_bytes"}], largest register count first. A kernel's
+    registers cap how many warps an SM holds (65,536 registers per SM: 255 per thread leaves
+    8 warps, 128 leaves 16), which is what hides the memory latency of grid and BVH walks;
+    frame bytes are local memory (spills and stacks). Read without a GPU from what
+    `--precompile-cuda` built."""
+    import struct
+
+    b = Path(path).read_bytes()
+    if b[:4] != b"\x7fELF" or b[4] != 2:
+        raise ValueError(f"{path}: not a 64-bit ELF cubin")
+    shoff = struct.unpack_from("<Q", b, 0x28)[0]
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", b, 0x3A)
+    secs = [struct.unpack_from("<IIQQQQ", b, shoff + i * shentsize) for i in range(shnum)]
+    stro = secs[shstrndx][4]
+
+    def cstr(base, n):
+        return b[base + n:b.index(b"\0", base + n)].decode()
+
+    named = {cstr(stro, sh[0]): sh for sh in secs}
+    regs, frame = {}, {}
+    info = named.get(".nv.info")
+    if info is not None:
+        p, end = info[4], info[4] + info[5]
+        while p < end:
+            fmt, attr = b[p], b[p + 1]
+            if fmt == 0x04:  # EIFMT_SVAL: u16 size, then (symbol, value) for these two attributes
+                n = struct.unpack_from("<H", b, p + 2)[0]
+                if attr in (0x2F, 0x12) and n >= 8:  # EIATTR_REGCOUNT, EIATTR_FRAME_SIZE
+                    sym, val = struct.unpack_from("<II", b, p + 4)
+                    (regs if attr == 0x2F else frame)[sym] = val
+                p += 4 + n
+            else:
+                p += 4 if fmt in (0x02, 0x03) else 2
+    symtab, strtab = named[".symtab"], named[".strtab"]
+    out = []
+    for sym, r in regs.items():
+        name = cstr(strtab[4], struct.unpack_from("<I", b, symtab[4] + 24 * sym)[0])
+        for suffix in ("_cuda_kernel_forward", "_cuda_kernel_backward"):
+            if name.endswith(suffix):
+                base = name[:-len(suffix)].rsplit("_", 1)[0]  # drop Warp's hash
+                out.append({"kernel": base + ("" if suffix.endswith("forward") else " (adjoint)"), "registers": r,
+                            "frame_bytes": frame.get(sym, 0)})
+    return sorted(out, key=lambda k: (-k["registers"], k["kernel"]))
+
+
+def cache_registers(cache_dir) -> list:
+    """cubin_registers over every sm cubin of a Warp kernel cache, with the module name."""
+    rows = []
+    for f in sorted(Path(cache_dir).rglob("*.cubin")):
+        mod = f.parent.name[3:].rsplit("_", 1)[0] if f.parent.name.startswith("wp_") else f.parent.name
+        rows += [dict(r, module=mod) for r in cubin_registers(f)]
+    return sorted(rows, key=lambda k: (-k["registers"], k["module"], k["kernel"]))
+
+
 def _precompile_main(argv) -> int:
     """`python -m wick.pipeline.bench --precompile-cuda DIR --arch A [--module M ...] SCENE...`
     (WARP_CACHE_PATH = DIR, set by precompile_cuda)."""
@@ -580,6 +637,12 @@ def _cmd_bench(args) -> int:
         res = precompile_cuda(Path(args.precompile_cuda), scenes, args.arch)
         print(f"wick bench: {len(res['modules'])} modules compiled for sm_{res['arch']} into {res['cache']} "
               f"({res['bytes'] / 2**20:.1f} MiB); on the GPU machine: export WARP_CACHE_PATH={Path(args.precompile_cuda).resolve()}")
+        regs = cache_registers(res["cache"])
+        print("registers per thread (and stack frame bytes) of the heaviest kernels, from the sm cubins: " + ", ".join(
+            f"{r['kernel']} {r['registers']}" + (f" ({r['frame_bytes']} B)" if r["frame_bytes"] else "")
+            for r in regs[:16]))
+        if args.json:
+            Path(args.json).write_text(json.dumps(dict(res, registers=regs), indent=1))
         return 0
     import warp as wp
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 __all__ = ["ColliderSet", "interpolate_transform_vertices", "interpolate_point_samples",
            "eval_mesh_samples"]
 

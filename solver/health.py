@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 __all__ = ["HealthLimits", "HealthMonitor", "SimulationBlowUp", "STAGES"]
 
 STAGES = ("liquid", "cloth", "coupling")

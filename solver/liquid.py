@@ -48,6 +48,8 @@ from .sph.boundary_akinci2012 import (BOUNDARY_GAMMA, compute_boundary_volume, c
 from .sph.kernels import SUPPORT_PER_RADIUS
 from .sph.sources import SourceSet
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 __all__ = ["LiquidSolver"]
 
 

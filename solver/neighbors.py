@@ -26,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 __all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "cell_morton",
            "build_neighbor_list", "MORTON_BITS"]
 

@@ -14,6 +14,8 @@ from collections import defaultdict
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 
 class StageProfiler:
     def __init__(self, device):

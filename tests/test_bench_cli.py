@@ -164,3 +164,12 @@ def test_precompile_cuda_writes_sm90_binaries_named_as_the_gpu_will_look_them_up
     ident = wp.get_module(neighbors.__name__).get_module_identifier()
     assert (root / ident / f"{ident}.sm90.cubin").is_file()
     assert all(any(f.suffix in (".cubin", ".ptx") for f in d.iterdir()) for d in root.iterdir() if d.is_dir())
+    # the registers and frames of its kernels, read from the cubin (what decides occupancy)
+    from wick.pipeline.bench import cubin_registers
+
+    regs = {r["kernel"]: r for r in cubin_registers(root / ident / f"{ident}.sm90.cubin")}
+    assert set(wp.get_module(neighbors.__name__).kernels) == set(regs)  # every kernel, by name
+    assert all(16 <= r["registers"] <= 255 and r["frame_bytes"] >= 0 for r in regs.values())
+    assert not any(k.endswith("(adjoint)") for k in regs)  # forward-only modules (enable_backward off)
+    with pytest.raises(ValueError, match="not a 64-bit ELF"):
+        cubin_registers(root / ident / f"{ident}.meta")

@@ -53,6 +53,8 @@ import warp as wp
 from .collisions_bridson2002 import closest_point_triangle
 from .device_loops import run_if
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 ITERATIONS = 8
 """Projected Jacobi passes of eq. A4 per substep [count]."""
 GAP_SLACK = 0.01

@@ -51,7 +51,7 @@ import warp as wp
 from .constraints import unique_edges
 from .device_loops import run_while
 
-wp.set_module_options({"max_unroll": 1})
+wp.set_module_options({"max_unroll": 1, "enable_backward": False})
 """No loop of this module is unrolled: unrolled, the three root intervals of the continuous
 tests (vf_ccd, ee_ccd) and the three owned edges of a BVH hit inflated the edge tests to 255
 registers per thread with spills (162 without, as read from the sm_90 cubin); a thread

@@ -39,6 +39,8 @@ import warp as wp
 
 from .constraints import constraint_gradient, node_corner_csr, project_strain
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 
 CHEBYSHEV_DELAY = 2
 """S of Wang 2015 eq. 12: plain (under-relaxed) Jacobi for the first S iterations [count]."""

@@ -26,6 +26,8 @@ from .constraints import bending_hinges, lumped_mass, nearest_pin_paths, triangl
 from .pd_wang2015 import JacobiPD, momentum_defect, remove_momentum_defect
 from .strain_limit_provot1995 import StrainLimiter
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 STRAIN_LIMIT_RELAX = 1.5
 """Over-relaxation of the averaged (Jacobi) strain-limiting corrections [-]."""
 

@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 
 @wp.func
 def tethered(x: wp.array(dtype=wp.vec3), j: int, use_tethers: int, tether_slot: wp.array(dtype=wp.int32),

@@ -26,6 +26,8 @@ import warp as wp
 from ..neighbors import GridView, grid_cell, grid_hash
 from .kernels import cubic_w
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 __all__ = ["compute_boundary_volume", "copy_pore_particles", "BOUNDARY_GAMMA"]
 
 BOUNDARY_GAMMA = 1.0

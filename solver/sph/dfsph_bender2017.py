@@ -68,6 +68,8 @@ from .kernels import cubic_grad_w, cubic_w, cubic_w0
 from .surface_tension_akinci2013 import adhesion_a, cohesion_c
 from .viscosity_xsph import xsph_boundary_term, xsph_term
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 WARM_START_FACTOR = 0.5
 """Fraction of the previous step's accumulated k (and k^v) used as the initial guess [-]."""
 

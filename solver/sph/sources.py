@@ -31,6 +31,8 @@ import warp as wp
 
 from ..spec import BoxSource, NozzleSource, SphereSource
 
+wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+
 __all__ = ["SourceSet", "emit_particles", "advance_count", "box_lattice", "sphere_lattice",
            "hex_disc"]
 
