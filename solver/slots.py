@@ -24,10 +24,13 @@ def slot(i: int):
 
 @wp.func
 def slots_max(a: wp.array(dtype=wp.float32), start: int):
-    """Largest of a[start : start + SLOTS]."""
+    """Largest of a[start : start + SLOTS] (a's words from `start` on: the spread words are
+    the last SLOTS of the array). The loop bound is read from the array's shape, not the
+    constant: with a constant trip count the CUDA compiler unrolls the loop and holds all
+    SLOTS loads in registers (share_motion went from 32 to 94 registers per thread)."""
     m = a[start]
-    for k in range(1, SLOTS):
-        m = wp.max(m, a[start + k])
+    for k in range(start + 1, a.shape[0]):
+        m = wp.max(m, a[k])
     return m
 
 
