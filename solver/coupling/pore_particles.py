@@ -25,7 +25,11 @@ import warp as wp
 from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import cubic_w
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options({"enable_backward": False, "max_unroll": 27})
+# forward-only kernels (compile time); the 27-cell grid walks (`for nb in range(27)`) unrolled,
+# as the nested 3 x 3 x 3 loops they replaced were (the code b50a760 was timed with): their
+# hash lookups are independent, and over a 28.8k-pore cloth (7 warps per SM) a walk's time is
+# the length of its dependent chain
 
 __all__ = ["sample_pores", "interpolate_pores", "scatter_pore_forces", "pore_akinci_volume"]
 

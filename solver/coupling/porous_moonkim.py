@@ -26,7 +26,11 @@ import warp as wp
 from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import cubic_grad_w, viscosity_laplacian
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options({"enable_backward": False, "max_unroll": 27})
+# forward-only kernels (compile time); the 27-cell grid walks (`for nb in range(27)`) unrolled,
+# as the nested 3 x 3 x 3 loops they replaced were (the code b50a760 was timed with): their
+# hash lookups are independent, and over a 28.8k-pore cloth (7 warps per SM) a walk's time is
+# the length of its dependent chain
 
 SUPPORT = wp.constant(4.0)
 """Support radius per particle radius h = 4 r [-] (same as solver.sph.kernels)."""
