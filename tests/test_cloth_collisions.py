@@ -218,9 +218,10 @@ def test_ccd_distance_cull_never_drops_a_hit(device):
 
 
 def test_unpadded_boxes_and_the_cull_change_no_result(device):
-    """The triangle BVH without the thickness padding, and the CCD distance cull, give the
-    folding sheet (contacts, CCD hits, fail-safe reverts) exactly the old result: the same
-    positions after 60 substeps on the CPU, the same hit and revert counts."""
+    """The triangle BVHs without the padding (collisions: the thickness; wet bonds: thickness
+    + release distance), and the CCD distance cull, give the folding wet sheet (contacts, CCD
+    hits, fail-safe reverts, wet bonds) exactly the old result: the same positions after 60
+    substeps on the CPU, the same hit and revert counts."""
     import wick.solver.cloth.collisions_bridson2002 as br
     from test_cloth_nosync import _buckling_sheet
 
@@ -230,12 +231,13 @@ def test_unpadded_boxes_and_the_cull_change_no_result(device):
         if old:  # as before issue 7's cull: boxes grown by the thickness, every pair through the cubic
             s.collisions.pad = float(s.collisions.thickness.numpy().max())
             s.collisions.ccd_cull = 1.0e30
+            s.adhesion.pad = s.collisions.pad + float(s.scene.adhesion.release_distance)  # the wet bonds' search
         assert (s.collisions.pad > 0) == old and s.collisions.ccd_cull == (1.0e30 if old else 1.0 + br.CCD_CULL_MARGIN)
         for _ in range(60):
             s.step(dt)
         st = s.collisions.stats()
-        out.append((s.x.numpy(), st["ccd_hits"], st["failsafe_reverts"]))
-    assert out[0][1] > 0 and out[0][2] > 0
+        out.append((s.x.numpy(), st["ccd_hits"], st["failsafe_reverts"], s.stats()["adhesion_passes"] > 0))
+    assert out[0][1] > 0 and out[0][2] > 0 and out[0][3]
     assert out[0][1:] == out[1][1:]
     if device == "cpu":
         assert np.array_equal(out[0][0], out[1][0])

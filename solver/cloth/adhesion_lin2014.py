@@ -563,8 +563,12 @@ class WetAdhesion:
         if self.cloth_cloth:
             self.tri_lower = wp.zeros(cs.tri_count, dtype=wp.vec3, device=d)
             self.tri_upper = wp.zeros(cs.tri_count, dtype=wp.vec3, device=d)
-            self.pad = float(cs.node_thickness.max()) + float(p.release_distance)
-            """Box growth of the pair search [m]."""
+            self.pad = 0.0
+            """Box growth of the pair search's triangle boxes [m]: none. The query of a vertex
+            grows its own box by its reach (thickness + contact or release distance), which
+            finds every triangle within that reach; growing the triangle boxes by the largest
+            reach as well (before issue 7) doubled it and, in a flat sheet, quadrupled the
+            candidates that could only be rejected."""
             self._boxes()
             self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
         if self.colliders is not None:
