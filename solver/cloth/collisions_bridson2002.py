@@ -6,10 +6,12 @@ x0. `BridsonCollisions.resolve(x0, x1, h)` then, at most `collision.iterations` 
 loop stops after an iteration that moves no node: the next one would get the same input):
 
 * refits swept bounding-volume hierarchies (`wp.Bvh` over the boxes of every triangle from x0
-  to x1; each query grows its own box by the reach it needs; the cloth edge-edge test takes its candidates from the
-  triangle BVH too, each edge through the triangle that owns it) of the cloth and of the
-  colliders (whose vertices move from their previous to their current position during the
-  substep);
+  to x1; each query grows its own box by the reach it needs; the cloth edge-edge test takes
+  its candidates from the triangle BVH too, each edge through the triangle that owns it) of
+  the cloth and of the colliders (whose vertices move from their previous to their current
+  position during the substep);
+* before every continuous test, a distance cull (CCD_CULL_MARGIN: pairs that cannot meet in
+  the substep skip the cubic);
 * cloth vertex vs collider triangle: continuous test (the earliest time in [0, 1] at which
   the moving vertex is coplanar with, and within eta of, the moving triangle: the cubic of
   Bridson 2002 sec. 6.4) then proximity repulsion within the thickness at the end positions
