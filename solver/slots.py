@@ -4,7 +4,7 @@ A kernel in which every thread does `wp.atomic_max(out, 0, value)` serialises it
 on that one address (a float atomic max is a compare-and-swap loop on the GPU). Instead
 thread i updates word `slot(i)` of SLOTS words (neighbouring threads of a warp hit different
 words), and the readers take the largest of the SLOTS words (`slots_max`, on the device;
-`slots_max_np` on the host). The sums of the DFSPH residuals do the same
+`slots_max_np` on the host). The sums and maxima of the DFSPH residuals use the same words
 (dfsph_bender2017.ERR_SLOTS)."""
 
 from __future__ import annotations

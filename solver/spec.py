@@ -289,9 +289,9 @@ class ClothParams:
     strain_limit_iterations: int = 16
     """Edge strain-limiting passes after the PD solve (Provot 1995) keeping edge lengths within
     [compress_limit, stretch_limit] x rest length; 0 = off [count]."""
-    pd_split: bool | None = None
+    pd_split: bool = False
     """Each PD iteration as two launches (pd_local per constraint + pd_global per node) instead
-    of one (pd_iteration); None = pd_wang2015.PD_SPLIT. The same arithmetic either way."""
+    of one (pd_iteration). The same arithmetic either way."""
 
 
 @dataclass

@@ -19,7 +19,7 @@ from wick.solver.spec import ClothSpec, ColliderSpec, SceneSpec
 from cloth_helpers import edge_triangle_intersections, grid
 
 
-def _buckling_sheet(device):
+def _buckling_sheet(device, pd_split: bool = False):
     """The wavy vertical sheet of test_cloth_collisions that folds onto itself on the ground:
     self-collision, CCD, fail-safe reverts, a collider, and wet bonds (saturation 0.9)."""
     n = 12
@@ -28,6 +28,7 @@ def _buckling_sheet(device):
     ground = ColliderSpec(name="ground", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=2.0)
     ground.vertices, ground.triangles = triangulate_collider(ground, 0.01)
     sc = SceneSpec(cloths=[ClothSpec("c", v, t, initial_saturation=0.9)], colliders=[ground])
+    sc.cloth.pd_split = pd_split
     return ClothSolver(sc, device), t, sc.frame_dt / sc.substeps
 
 

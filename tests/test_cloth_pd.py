@@ -137,19 +137,17 @@ def test_state_dict_continuation_is_identical(device):
     assert counts.tolist() == [3] * len(t) and idx.tolist() == t.reshape(-1).tolist()
 
 
-def test_split_iteration_is_the_fused_one(device, monkeypatch):
-    """PD_SPLIT (each constraint projected once by pd_local, gathered per node by pd_global)
+def test_split_iteration_is_the_fused_one(device):
+    """cloth_solver.pd_split (each constraint projected once by pd_local, gathered per node by pd_global)
     does the arithmetic of the fused pd_iteration in the same order: the same folding wet
     sheet (contacts, reverts, bonds) ends bitwise the same on the CPU after 40 substeps, and
     within float rounding on a GPU (whose compiler may contract the two kernels differently).
     A node that dropped a triangle, a hinge or a corner sign would be off by millimetres."""
-    import wick.solver.cloth.pd_wang2015 as pdm
     from test_cloth_nosync import _buckling_sheet
 
     out = {}
     for split in (False, True):
-        monkeypatch.setattr(pdm, "PD_SPLIT", split)
-        s, _, dt = _buckling_sheet(device)
+        s, _, dt = _buckling_sheet(device, pd_split=split)
         assert s.pd.split is split
         for _ in range(40):
             s.step(dt)

@@ -244,6 +244,75 @@ def node_corner_csr(n_nodes: int, elems: np.ndarray):
 
 
 @wp.func
+def triangle_residual(
+    t: int,
+    x: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+):
+    """w (F - p) of triangle t's strain + shear constraint, F = [e1 e2] D_m^{-1}: its two
+    columns (r0, r1) [N m], zero for a triangle without weight."""
+    ws = tri_w_strain[t]
+    wsh = tri_w_shear[t]
+    w = ws + wsh
+    r0 = wp.vec3(0.0)
+    r1 = wp.vec3(0.0)
+    if w > 0.0:
+        a = x[tri[3 * t + 0]]
+        e1 = x[tri[3 * t + 1]] - a
+        e2 = x[tri[3 * t + 2]] - a
+        d = dm_inv[t]
+        f0 = e1 * d[0, 0] + e2 * d[1, 0]
+        f1 = e1 * d[0, 1] + e2 * d[1, 1]
+        p0, p1 = project_strain(f0, f1, lo[t], hi[t], wsh, ws)
+        r0 = (f0 - p0) * w
+        r1 = (f1 - p1) * w
+    return r0, r1
+
+
+@wp.func
+def triangle_corner_gradient(r0: wp.vec3, r1: wp.vec3, d: wp.mat22, corner: int):
+    """The gradient w S^T A^T (A S x - p) of one triangle at one corner [N], from its residual
+    columns: g_1 = row 0 of D_m^{-1}, g_2 = row 1, g_0 = -(g_1 + g_2)."""
+    gr1 = r0 * d[0, 0] + r1 * d[0, 1]
+    gr2 = r0 * d[1, 0] + r1 * d[1, 1]
+    if corner == 1:
+        return gr1
+    if corner == 2:
+        return gr2
+    return -(gr1 + gr2)
+
+
+@wp.func
+def hinge_residual(
+    e: int,
+    x: wp.array(dtype=wp.vec3),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+):
+    """w (A x - p) of hinge e's bending constraint [N], zero for a hinge without weight; its
+    node in slot k gets residual * K[e][k]."""
+    wb = w_bend[e]
+    r = wp.vec3(0.0)
+    if wb > 0.0:
+        h = hinge[e]
+        k = K[e]
+        ax = x[h[0]] * k[0] + x[h[1]] * k[1] + x[h[2]] * k[2] + x[h[3]] * k[3]
+        l = wp.length(ax)
+        p = wp.vec3(0.0)
+        if l > 1.0e-12:
+            p = ax * (rest_len[e] / l)
+        r = (ax - p) * wb
+    return r
+
+
+@wp.func
 def constraint_gradient(
     i: int,
     x: wp.array(dtype=wp.vec3),
@@ -269,50 +338,14 @@ def constraint_gradient(
     for q in range(node_tri_start[i], node_tri_start[i + 1]):
         code = node_tri[q]
         t = code // 3
-        corner = code - 3 * t
-        ws = tri_w_strain[t]
-        wsh = tri_w_shear[t]
-        w = ws + wsh
-        if w <= 0.0:
+        if tri_w_strain[t] + tri_w_shear[t] <= 0.0:
             continue
-        i0 = tri[3 * t + 0]
-        i1 = tri[3 * t + 1]
-        i2 = tri[3 * t + 2]
-        a = x[i0]
-        e1 = x[i1] - a
-        e2 = x[i2] - a
-        d = dm_inv[t]
-        # F = [e1 e2] D_m^{-1}: columns f0, f1
-        f0 = e1 * d[0, 0] + e2 * d[1, 0]
-        f1 = e1 * d[0, 1] + e2 * d[1, 1]
-        p0, p1 = project_strain(f0, f1, lo[t], hi[t], wsh, ws)
-        r0 = (f0 - p0) * w
-        r1 = (f1 - p1) * w
-        # g_1 = row 0 of D_m^{-1}, g_2 = row 1, g_0 = -(g_1 + g_2)
-        g1 = wp.vec2(d[0, 0], d[0, 1])
-        g2 = wp.vec2(d[1, 0], d[1, 1])
-        gr1 = r0 * g1[0] + r1 * g1[1]
-        gr2 = r0 * g2[0] + r1 * g2[1]
-        if corner == 1:
-            acc = acc + gr1
-        elif corner == 2:
-            acc = acc + gr2
-        else:
-            acc = acc - (gr1 + gr2)
+        r0, r1 = triangle_residual(t, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi)
+        acc = acc + triangle_corner_gradient(r0, r1, dm_inv[t], code - 3 * t)
     for q in range(node_hinge_start[i], node_hinge_start[i + 1]):
         code = node_hinge[q]
         e = code // 4
-        slot = code - 4 * e
-        wb = w_bend[e]
-        if wb <= 0.0:
+        if w_bend[e] <= 0.0:
             continue
-        h = hinge[e]
-        k = K[e]
-        ax = x[h[0]] * k[0] + x[h[1]] * k[1] + x[h[2]] * k[2] + x[h[3]] * k[3]
-        l = wp.length(ax)
-        p = wp.vec3(0.0)
-        if l > 1.0e-12:
-            p = ax * (rest_len[e] / l)
-        r = (ax - p) * wb
-        acc = acc + r * k[slot]
+        acc = acc + hinge_residual(e, x, hinge, K, rest_len, w_bend) * K[e][code - 4 * e]
     return acc

@@ -37,18 +37,14 @@ import numpy as np
 
 import warp as wp
 
-from .constraints import constraint_gradient, node_corner_csr, project_strain
+from .constraints import (constraint_gradient, hinge_residual, node_corner_csr, triangle_corner_gradient,
+                          triangle_residual)
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
 
 CHEBYSHEV_DELAY = 2
 """S of Wang 2015 eq. 12: plain (under-relaxed) Jacobi for the first S iterations [count]."""
-PD_SPLIT = False
-"""How an iteration runs on the device: False, one launch (pd_iteration: every node gathers
-its constraints' projections itself, so each triangle is projected by its 3 nodes and each
-hinge by its 4); True, two launches (pd_local projects each constraint once into a residual
-buffer, pd_global gathers per node). The same arithmetic in the same order either way."""
 
 
 @wp.kernel
@@ -89,6 +85,41 @@ def predict(
     s[i] = si
     xk[i] = si  # initial guess: the inertial prediction
     xkm1[i] = si
+
+
+@wp.func
+def jacobi_chebyshev_step(
+    i: int,
+    grad: wp.vec3,
+    x: wp.array(dtype=wp.vec3),
+    s: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
+    diag_static: wp.array(dtype=float),
+    inv_h2: float,
+    tau: float,
+    gamma: float,
+    omega: float,
+    x_prev: wp.array(dtype=wp.vec3),
+):
+    """The Jacobi step of node i in residual form from its constraint gradient `grad`, then
+    the Chebyshev blend (Wang 2015 eq. 11): x_prev[i] (x^{k-1} on entry) becomes x^{k+1}."""
+    mh = (m_solid[i] + m_liquid[i] + tau * m_added[i]) * inv_h2
+    bh = (1.0 - tau) * m_added[i] * inv_h2
+    xi = x[i]
+    ds = s[i] - xi
+    a = mh + diag_static[i]
+    x_hat = wp.vec3(0.0)
+    if bh > 0.0:  # D = a I + bh n n^T (anisotropic inertia M' / h^2), D^{-1} by Sherman-Morrison
+        nrm = n_added[i]
+        r = mh * ds + nrm * (bh * wp.dot(nrm, ds)) - grad
+        x_hat = xi + (r - nrm * (wp.dot(nrm, r) * bh / (a + bh))) / a
+    else:
+        x_hat = xi + (mh * ds - grad) / a
+    xp = x_prev[i]
+    x_prev[i] = omega * (gamma * (x_hat - xi) + xi - xp) + xp
 
 
 @wp.kernel
@@ -133,51 +164,8 @@ def pd_iteration(
         return
     grad = constraint_gradient(i, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K, rest_len, w_bend,
                                node_tri_start, node_tri, node_hinge_start, node_hinge)
-    mh = (m_solid[i] + m_liquid[i] + tau * m_added[i]) * inv_h2
-    bh = (1.0 - tau) * m_added[i] * inv_h2
-    xi = x[i]
-    ds = s[i] - xi
-    a = mh + diag_static[i]
-    x_hat = wp.vec3(0.0)
-    if bh > 0.0:  # D = a I + bh n n^T (anisotropic inertia M' / h^2), D^{-1} by Sherman-Morrison
-        nrm = n_added[i]
-        r = mh * ds + nrm * (bh * wp.dot(nrm, ds)) - grad
-        x_hat = xi + (r - nrm * (wp.dot(nrm, r) * bh / (a + bh))) / a
-    else:
-        x_hat = xi + (mh * ds - grad) / a
-    xp = x_prev[i]
-    x_prev[i] = omega * (gamma * (x_hat - xi) + xi - xp) + xp
-
-
-@wp.func
-def triangle_residual(
-    t: int,
-    x: wp.array(dtype=wp.vec3),
-    tri: wp.array(dtype=wp.int32),
-    dm_inv: wp.array(dtype=wp.mat22),
-    tri_w_strain: wp.array(dtype=float),
-    tri_w_shear: wp.array(dtype=float),
-    lo: wp.array(dtype=float),
-    hi: wp.array(dtype=float),
-):
-    """w (F - p) of triangle t's strain/shear constraint (the local step, constraints.py):
-    the two columns r0, r1, zero when the triangle has no weight."""
-    ws = tri_w_strain[t]
-    wsh = tri_w_shear[t]
-    w = ws + wsh
-    r0 = wp.vec3(0.0)
-    r1 = wp.vec3(0.0)
-    if w > 0.0:
-        a = x[tri[3 * t + 0]]
-        e1 = x[tri[3 * t + 1]] - a
-        e2 = x[tri[3 * t + 2]] - a
-        d = dm_inv[t]
-        f0 = e1 * d[0, 0] + e2 * d[1, 0]  # F = [e1 e2] D_m^{-1}
-        f1 = e1 * d[0, 1] + e2 * d[1, 1]
-        p0, p1 = project_strain(f0, f1, lo[t], hi[t], wsh, ws)
-        r0 = (f0 - p0) * w
-        r1 = (f1 - p1) * w
-    return r0, r1
+    jacobi_chebyshev_step(i, grad, x, s, m_solid, m_liquid, m_added, n_added, diag_static, inv_h2, tau, gamma, omega,
+                          x_prev)
 
 
 @wp.kernel
@@ -198,7 +186,7 @@ def pd_local(
     tri_r1: wp.array(dtype=wp.vec3),
     hinge_r: wp.array(dtype=wp.vec3),
 ):
-    """The local step of one PD iteration, once per constraint (PD_SPLIT): thread t < T
+    """The local step of one PD iteration, once per constraint (`split`): thread t < T
     projects triangle t (strain + shear, one SVD), thread T + e hinge e (bending); each
     writes its weighted residual w (A S x - p), which pd_global gathers per node."""
     k = wp.tid()
@@ -208,18 +196,7 @@ def pd_local(
         tri_r1[k] = r1
         return
     e = k - tri_count
-    wb = w_bend[e]
-    r = wp.vec3(0.0)
-    if wb > 0.0:
-        h = hinge[e]
-        kk = K[e]
-        ax = x[h[0]] * kk[0] + x[h[1]] * kk[1] + x[h[2]] * kk[2] + x[h[3]] * kk[3]
-        l = wp.length(ax)
-        p = wp.vec3(0.0)
-        if l > 1.0e-12:
-            p = ax * (rest_len[e] / l)
-        r = (ax - p) * wb
-    hinge_r[e] = r
+    hinge_r[e] = hinge_residual(e, x, hinge, K, rest_len, w_bend)
 
 
 @wp.kernel
@@ -248,7 +225,7 @@ def pd_global(
     node_hinge: wp.array(dtype=wp.int32),
     x_prev: wp.array(dtype=wp.vec3),
 ):
-    """The global (Jacobi) step and the Chebyshev blend of node i (PD_SPLIT): its gradient
+    """The global (Jacobi) step and the Chebyshev blend of node i (`split`): its gradient
     sum_i w_i S^T A^T (A S x - p) gathered from pd_local's residuals in the fixed order of
     constraints.constraint_gradient (triangles, then hinges, increasing), then the same
     update as pd_iteration."""
@@ -260,38 +237,13 @@ def pd_global(
     for q in range(node_tri_start[i], node_tri_start[i + 1]):
         code = node_tri[q]
         t = code // 3
-        corner = code - 3 * t
-        d = dm_inv[t]
-        r0 = tri_r0[t]
-        r1 = tri_r1[t]
-        # g_1 = row 0 of D_m^{-1}, g_2 = row 1, g_0 = -(g_1 + g_2)
-        gr1 = r0 * d[0, 0] + r1 * d[0, 1]
-        gr2 = r0 * d[1, 0] + r1 * d[1, 1]
-        if corner == 1:
-            grad = grad + gr1
-        elif corner == 2:
-            grad = grad + gr2
-        else:
-            grad = grad - (gr1 + gr2)
+        grad = grad + triangle_corner_gradient(tri_r0[t], tri_r1[t], dm_inv[t], code - 3 * t)
     for q in range(node_hinge_start[i], node_hinge_start[i + 1]):
         code = node_hinge[q]
         e = code // 4
-        slot = code - 4 * e
-        grad = grad + hinge_r[e] * K[e][slot]
-    mh = (m_solid[i] + m_liquid[i] + tau * m_added[i]) * inv_h2
-    bh = (1.0 - tau) * m_added[i] * inv_h2
-    xi = x[i]
-    ds = s[i] - xi
-    a = mh + diag_static[i]
-    x_hat = wp.vec3(0.0)
-    if bh > 0.0:  # D = a I + bh n n^T (anisotropic inertia M' / h^2), D^{-1} by Sherman-Morrison
-        nrm = n_added[i]
-        r = mh * ds + nrm * (bh * wp.dot(nrm, ds)) - grad
-        x_hat = xi + (r - nrm * (wp.dot(nrm, r) * bh / (a + bh))) / a
-    else:
-        x_hat = xi + (mh * ds - grad) / a
-    xp = x_prev[i]
-    x_prev[i] = omega * (gamma * (x_hat - xi) + xi - xp) + xp
+        grad = grad + hinge_r[e] * K[e][code - 4 * e]
+    jacobi_chebyshev_step(i, grad, x, s, m_solid, m_liquid, m_added, n_added, diag_static, inv_h2, tau, gamma, omega,
+                          x_prev)
 
 
 @wp.kernel
@@ -360,7 +312,7 @@ class JacobiPD:
     """Preallocated buffers and the iteration loop of one PD solve (no allocation per substep)."""
 
     def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device,
-                 tri, hinge, split: bool | None = None):
+                 tri, hinge, split: bool = False):
         self.n = n_nodes
         self.t = n_tris
         self.e = n_hinges
@@ -388,8 +340,11 @@ class JacobiPD:
         """CSR offsets of the hinges of each node (host `hinge` int32[H, 4]), shape [N + 1], int32."""
         self.node_hinge = wp.array(he, dtype=wp.int32, device=d)
         """Hinge slots of each node, hinge * 4 + slot, shape [4H], int32."""
-        self.split = bool(PD_SPLIT if split is None else split)
-        """Two launches per iteration (pd_local + pd_global) instead of one (PD_SPLIT)."""
+        self.split = bool(split)
+        """Each iteration as two launches (pd_local projects every constraint once into a
+        residual buffer, pd_global gathers per node) instead of one (pd_iteration: every node
+        projects its own triangles and hinges, so each triangle 3 times, each hinge 4). The
+        same arithmetic in the same order either way (cloth_solver.pd_split)."""
         if self.split:
             self.tri_r0 = wp.zeros(max(n_tris, 1), dtype=wp.vec3, device=d)
             """Weighted strain/shear residual of each triangle, column 0 of w (F - p) [N m], shape [T], vec3."""

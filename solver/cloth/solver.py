@@ -281,7 +281,7 @@ class ClothSolver:
         # ---- solvers ----------------------------------------------------------------------
         p = scene.cloth
         self.pd = JacobiPD(N, T, len(hinge), p.pd_iterations, p.chebyshev_rho, p.jacobi_omega, d,
-                           tri=tri_host, hinge=hinge, split=p.pd_split)  # pd_wang2015.PD_SPLIT
+                           tri=tri_host, hinge=hinge, split=p.pd_split)
         self.edges = unique_edges(tri_host)
         """Unique cloth edges (host), int32[E, 2]."""
         ecl = node_cloth[self.edges[:, 0]]

@@ -63,7 +63,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from ..slots import slot
+from ..slots import SLOTS, slot
 from .kernels import cubic_grad_w, cubic_w, cubic_w0
 from .surface_tension_akinci2013 import adhesion_a, cohesion_c
 from .viscosity_xsph import xsph_boundary_term, xsph_term
@@ -188,10 +188,11 @@ def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
     return s
 
 
-ERR_SLOTS = wp.constant(32)
-"""Words of the residual sums err_sum / err_max: particle i adds to word i mod ERR_SLOTS
-(the 32 lanes of a warp to 32 words of one cache line); `check_convergence` reduces them.
-With one word, every particle's atomic add went to the same address, one after another."""
+ERR_SLOTS = SLOTS
+"""Words of the residual sums err_sum / err_max: particle i adds to word slot(i) = i mod
+ERR_SLOTS (solver/slots.py: the 32 lanes of a warp to 32 words of one cache line);
+`check_convergence` reduces them. With one word, every particle's atomic add went to the
+same address, one after another."""
 
 
 @wp.kernel
@@ -217,8 +218,8 @@ def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, 
     rate = wp.max(density_rate(i, F, B, N, rho0), 0.0)
     dk[i] = rate * a / dt
     if rate > 0.0:  # spread over ERR_SLOTS words: one word for all particles serialised
-        wp.atomic_add(err_sum, i & (ERR_SLOTS - 1), rate)
-        wp.atomic_max(err_max, i & (ERR_SLOTS - 1), rate)
+        wp.atomic_add(err_sum, slot(i), rate)
+        wp.atomic_max(err_max, slot(i), rate)
 
 
 @wp.func
@@ -255,8 +256,8 @@ def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho
     r = wp.max(predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age) - 1.0, 0.0)
     dk[i] = r * a / (dt * dt)
     if r > 0.0:
-        wp.atomic_add(err_sum, i & (ERR_SLOTS - 1), r)
-        wp.atomic_max(err_max, i & (ERR_SLOTS - 1), r)
+        wp.atomic_add(err_sum, slot(i), r)
+        wp.atomic_max(err_max, slot(i), r)
 
 
 @wp.kernel
