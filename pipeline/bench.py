@@ -448,8 +448,8 @@ SUITE = (
     ("scene", ["fig1_full"], True, 8, 12, (), 1),
     ("scene", ["fig3_full"], True, 30, 12, (), 1),
     ("scene (eager launches)", ["fig1_full"], False, 8, 4, (), 0),
-    # the PD iteration as two launches (cloth_solver.pd_split), against the first run
-    ("scene (PD split)", ["fig1_full"], True, 8, 12, ("cloth_solver.pd_split=true",), 0),
+    # the PD iteration as one fused launch (cloth_solver.pd_split off), against the first run
+    ("scene (PD fused)", ["fig1_full"], True, 8, 12, ("cloth_solver.pd_split=false",), 0),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )

@@ -296,8 +296,9 @@ class ClothSolverSection(_Model):
     chebyshev_rho: float = Field(0.9, ge=0, lt=1, description="Chebyshev spectral radius estimate [-].")
     jacobi_omega: float = Field(0.66, gt=0, le=1, description="Jacobi under-relaxation [-].")
     strain_limit_iterations: int = Field(16, ge=0, le=1000, description="Edge strain-limiting passes per substep after PD [count].")
-    pd_split: bool = Field(False, description="Run each PD iteration as two launches (each constraint projected once, "
-                           "then gathered per node) instead of one fused launch; the same result, a GPU speed choice.")
+    pd_split: bool = Field(True, description="Run each PD iteration as two launches (each constraint projected once, "
+                           "then gathered per node) instead of one fused launch; the same result, a GPU speed choice "
+                           "(fig1_full on an H100: cloth PD 14.5 -> 8.7 ms per frame).")
 
 
 class CollisionSection(_Model):

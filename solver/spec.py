@@ -289,9 +289,10 @@ class ClothParams:
     strain_limit_iterations: int = 16
     """Edge strain-limiting passes after the PD solve (Provot 1995) keeping edge lengths within
     [compress_limit, stretch_limit] x rest length; 0 = off [count]."""
-    pd_split: bool = False
+    pd_split: bool = True
     """Each PD iteration as two launches (pd_local per constraint + pd_global per node) instead
-    of one (pd_iteration). The same arithmetic either way."""
+    of one (pd_iteration). The same arithmetic either way; the split is faster on the GPU
+    (fig1_full on an H100: cloth PD 14.5 -> 8.7 ms per frame, docs/performance.md)."""
 
 
 @dataclass

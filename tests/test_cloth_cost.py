@@ -9,6 +9,7 @@ import collections
 import contextlib
 
 import numpy as np
+import pytest
 import warp as wp
 
 import wick.solver.cloth.adhesion_lin2014 as adhesion
@@ -60,22 +61,23 @@ def _gpu_trip_counts(monkeypatch, counts):
     monkeypatch.undo()
 
 
-def _expected(st, pd, bonds, free):
+def _expected(st, pd, bonds, free, split=False):
     """Launches and refits of one substep from its trip counts (pins / floor / self-collision /
     CCD / wet cohesion on): predict; adhesion boxes + find_bonds (+ 2 x (8 bond passes + finish)
-    + forces + outputs with bonds); one launch per PD iteration; one per strain-limit pass;
+    + forces + outputs with bonds); one launch per PD iteration (two with cloth_solver.pd_split:
+    pd_local + pd_global); one per strain-limit pass;
     momentum (free cloths); per collision iteration collider pass + boxes + vertex and edge
     contacts + advance; the collider pass after them; per fail-safe pass boxes + vertex and edge
     contacts + revert + advance; the
     inside-only collider pass; record_passes; finish."""
     it, fs = st["collision_iterations"], st["failsafe_passes"]
-    launches = (1 + 2 + (20 if bonds else 0) + pd + st["strain_limit_passes"] + (2 if free else 0)
+    launches = (1 + 2 + (20 if bonds else 0) + pd * (2 if split else 1) + st["strain_limit_passes"] + (2 if free else 0)
                 + 5 * it + 1 + 5 * fs + 1 + 1 + 1)
     refits = 1 + it + fs
     return launches, refits
 
 
-def _hammock(device):
+def _hammock(device, pd_split):
     n = 12
     v, t = grid(n, 0.6, origin=(-0.3, -0.3), y=0.45)
     floor = ColliderSpec(name="floor", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=4.0)
@@ -83,6 +85,7 @@ def _hammock(device):
     mat = ClothMaterial(areal_density=0.15, stretch_stiffness=1000.0, damping=2.0, thickness=0.004)
     sc = SceneSpec(cloths=[ClothSpec("h", v, t, material=mat, pin_indices=[0, n - 1, n * (n - 1), n * n - 1])],
                    colliders=[floor])
+    sc.cloth.pd_split = pd_split
     return ClothSolver(sc, device), sc.frame_dt / sc.substeps
 
 
@@ -93,22 +96,28 @@ def _count_substep(s, dt, monkeypatch):
     return counts, s.stats()
 
 
-def test_resting_cloth_costs_at_most_60_graph_nodes(device, monkeypatch):
+@pytest.mark.parametrize("pd_split", [False, True], ids=["fused", "split"])
+def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
     """A hanging sheet far from the floor and from itself: one collision iteration, one
-    fail-safe pass, two strain-limit passes (its edges are within their limits), no bond."""
-    s, dt = _hammock(device)
+    fail-safe pass, two strain-limit passes (its edges are within their limits), no bond.
+    At most 60 graph nodes with the fused PD iteration; the split (the default) adds exactly
+    one launch per PD iteration, and is still faster on the GPU (pd_local / pd_global: 40
+    registers each, one thread per constraint; docs/performance.md)."""
+    s, dt = _hammock(device, pd_split)
+    assert s.pd.split is pd_split
     for _ in range(30):
         s.step(dt)
     counts, st = _count_substep(s, dt, monkeypatch)
     assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
     assert st["adhesion_passes"] == 0
-    launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False)
-    assert (counts["launch"], counts["refit"]) == (launches, refits) == (39, 3)
+    launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=pd_split)
+    assert (counts["launch"], counts["refit"]) == (launches, refits) == ((59 if pd_split else 39), 3)
     # graph nodes on the GPU: a refit is a memset + a kernel; 12 nodes of conditional overhead
     # (2 while loops with one trip each, 3 branches)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
-    assert nodes <= 60, nodes  # 104 before issue 7's fusions (84 launches, 5 refits); 55 before the
-    # vertex / edge contact split (one launch more per pass: 255 -> 119 and 162 registers per thread)
+    assert nodes <= (60 + s.pd.iterations if pd_split else 60), nodes  # 104 before issue 7's fusions
+    # (84 launches, 5 refits); 55 before the vertex / edge contact split (one launch more per
+    # pass: 255 -> 119 and 162 registers per thread)
 
 
 def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch):
@@ -122,7 +131,7 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
             continue
         counts, st = _count_substep(s, dt, monkeypatch)
         bonds = st["adhesion_passes"] > 0
-        launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True)
+        launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True, split=s.pd.split)
         assert (counts["launch"], counts["refit"]) == (launches, refits), (k, st)
         seen.add((st["collision_iterations"] > 1, st["failsafe_passes"] > 1, bonds))
     assert (True, True, True) in seen  # contacts, reverts and bonds were all exercised

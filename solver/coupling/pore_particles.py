@@ -25,11 +25,11 @@ import warp as wp
 from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import cubic_w
 
-wp.set_module_options({"enable_backward": False, "max_unroll": 27})
-# forward-only kernels (compile time); the 27-cell grid walks (`for nb in range(27)`) unrolled,
-# as the nested 3 x 3 x 3 loops they replaced were (the code b50a760 was timed with): their
-# hash lookups are independent, and over a 28.8k-pore cloth (7 warps per SM) a walk's time is
-# the length of its dependent chain
+wp.set_module_options({"enable_backward": False})
+# forward-only kernels (compile time); the 27-cell grid walks (`for nb in range(27)`) stay
+# rolled (Warp unrolls constant trip counts up to 16 only). Unrolled (max_unroll 27) they were
+# slower on an H100 (fig1_full, same card, same run): coupling_attach 4.98 -> 8.20 and
+# porous_absorb 5.01 -> 5.72 ms per frame (docs/performance.md, fifth session)
 
 __all__ = ["sample_pores", "interpolate_pores", "scatter_pore_forces", "pore_akinci_volume"]
 
