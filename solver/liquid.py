@@ -428,6 +428,8 @@ class LiquidSolver:
         """Fluid-fluid neighbour lists (self excluded)."""
         self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d)
         """Fluid-boundary neighbour lists."""
+        self._side_stream = wp.Stream(d) if (d.is_cuda and getattr(p, "concurrent_lists", False)) else None
+        """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""
 
         # ---- sources ------------------------------------------------------------------
         self.sources = SourceSet(scene.sources, self.r0, self.rho0, d)
@@ -677,10 +679,19 @@ class LiquidSolver:
         # 2. neighbours
         wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS],
                   outputs=[self.support], device=d)
+        side = self._side_stream if self.boundary_count > 0 else None
+        if side is not None:  # fork: the boundary lists need only the supports and the boundary grid
+            main = wp.get_stream(d)
+            side.wait_stream(main)
+            with wp.ScopedStream(side, sync_enter=False):
+                self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid,
+                                              self.boundary_x, self.boundary_support, exclude_self=False)
         self.fluid_grid.build(self.x, self.count)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
                                    self.x, self.support, exclude_self=True)
-        if self.boundary_count > 0:
+        if side is not None:
+            main.wait_stream(side)  # join
+        elif self.boundary_count > 0:
             self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid,
                                           self.boundary_x, self.boundary_support, exclude_self=False)
         F, B, N = self._views()

@@ -64,6 +64,10 @@ class LiquidParams:
     more are dropped and reported once per frame (RuntimeWarning) [count]."""
     max_boundary_neighbors: int = 48
     """Width of the boundary (collider + pore particle) neighbour lists [count]; as above."""
+    concurrent_lists: bool = False
+    """CUDA only: build the fluid-boundary neighbour lists on a second stream while the fluid
+    grid and the fluid-fluid lists are built (a fork and a join inside the substep's graph;
+    the same lists either way). A GPU speed choice (docs/performance.md)."""
 
     @property
     def nominal_mass(self) -> float:
