@@ -266,6 +266,8 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         sim.step_frame()
     wp.synchronize_device(dev)
     solve_acc = SolveStatsAccumulator(sim.liquid)  # every timed substep, on the device
+    if dev.is_cuda:  # its kernel's module is loaded now, not in the first timed frame
+        wp.load_module(sys.modules[SolveStatsAccumulator.__module__], device=dev)
     sim.substep_hooks.append(solve_acc.record)
     cloth_stats = getattr(sim.cloth, "stats", None) if getattr(sim.cloth, "node_count", 0) else None
     if cloth_stats is not None:
@@ -316,6 +318,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "pore_particles": int(getattr(sim.coupler, "pore_count", 0) or 0),
         "cuda_graphs": bool(graphs and dev.is_cuda), "substeps": sub, "frames_timed": frames, "warmup_frames": warmup, "build_s": build_s,
         "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
+        "ms_per_frame": [float(v) for v in frame_ms],
         "ms_per_substep_median": med / sub,
         "stage_ms_per_frame": stage_ms,
         "divergence_iterations_mean": ps["divergence_iterations_mean"],
@@ -408,6 +411,8 @@ def _print(res: dict):
           f"substeps {res['substeps']}")
     print(f"  ms/frame median {res['ms_per_frame_median']:.2f} (p10 {res['ms_per_frame_p10']:.2f}, "
           f"p90 {res['ms_per_frame_p90']:.2f}); ms/substep {res['ms_per_substep_median']:.3f}")
+    if res.get("ms_per_frame"):
+        print("  each timed frame (ms): " + " ".join(f"{v:.1f}" for v in res["ms_per_frame"]))
     print(f"  DFSPH iterations: divergence {res['divergence_iterations_mean']:.1f}, density "
           f"{res['density_iterations_mean']:.1f}; density error mean {100 * res['density_error_mean']:.3f} % "
           f"max {100 * res['density_error_max']:.3f} %")
