@@ -281,6 +281,17 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     sim.substep_hooks.remove(solve_acc.record)
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
+    # the same whole-substep graphs without the per-frame host checks (end_frame, health,
+    # ledger): what those cost is the difference to the timed frames
+    bare_ms = []
+    for _ in range(min(frames, 3)):
+        wp.synchronize_device(dev)
+        t0 = time.perf_counter()
+        for _s in range(cfg.shot.substeps):
+            sim.substep()
+        wp.synchronize_device(dev)
+        bare_ms.append(1000 * (time.perf_counter() - t0))
+        sim.frame_index += 1
     output = _time_output(sim, scene, cfg, frames=min(frames, 3))
     # profiled frames: per-stage times (from per-stage graphs on the GPU), iteration counts
     prof = StageProfiler(dev)
@@ -290,13 +301,17 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     prof_acc = SolveStatsAccumulator(sim.liquid)  # the profiled substeps' statistics, on the device
     sim.substep_hooks.append(prof_acc.record)
     nprof = max(2, min(frames, 5))
+    prof_wall_ms = []
     for _ in range(nprof):
+        wp.synchronize_device(dev)
+        t0 = time.perf_counter()
         prof.begin_frame()
         for _s in range(cfg.shot.substeps):
             sim.substep()  # no host read between substeps: the stages' times are undisturbed
         sim.frame_index += 1
         for k, v in prof.end_frame().items():
             stages.setdefault(k, []).append(v)
+        prof_wall_ms.append(1000 * (time.perf_counter() - t0))  # end_frame synchronised
         n = sim.liquid.active_count()
         pairs.append(float(sim.liquid.n_neighbors.numpy()[:n].sum()) if n else 0.0)
     sim.substep_hooks.remove(prof_acc.record)
@@ -319,6 +334,9 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "cuda_graphs": bool(graphs and dev.is_cuda), "substeps": sub, "frames_timed": frames, "warmup_frames": warmup, "build_s": build_s,
         "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
         "ms_per_frame": [float(v) for v in frame_ms],
+        "profiled_frame_ms_median": float(np.median(prof_wall_ms)),
+        "bare_frame_ms_median": float(np.median(bare_ms)),
+        "stage_sum_ms_per_frame": float(sum(stage_ms.values())),
         "ms_per_substep_median": med / sub,
         "stage_ms_per_frame": stage_ms,
         "divergence_iterations_mean": ps["divergence_iterations_mean"],
@@ -413,6 +431,9 @@ def _print(res: dict):
           f"p90 {res['ms_per_frame_p90']:.2f}); ms/substep {res['ms_per_substep_median']:.3f}")
     if res.get("ms_per_frame"):
         print("  each timed frame (ms): " + " ".join(f"{v:.1f}" for v in res["ms_per_frame"]))
+    if res.get("profiled_frame_ms_median") is not None:
+        print(f"  without the per-frame checks: {res['bare_frame_ms_median']:.2f} ms/frame; profiled (one graph per "
+              f"stage): wall {res['profiled_frame_ms_median']:.2f} ms/frame, stages sum {res['stage_sum_ms_per_frame']:.2f}")
     print(f"  DFSPH iterations: divergence {res['divergence_iterations_mean']:.1f}, density "
           f"{res['density_iterations_mean']:.1f}; density error mean {100 * res['density_error_mean']:.3f} % "
           f"max {100 * res['density_error_max']:.3f} %")
