@@ -333,6 +333,9 @@ class CouplingSection(_Model):
                                 "the cloth is fully attached [-] (fades to 0 at 4).")
     ccd_impulse: bool = Field(True, description="Momentum of particles stopped by the liquid-cloth CCD goes to "
                               "the cloth.")
+    cooperative_walks: bool = Field(False, description="GPU speed choice: the coupler's heaviest grid walks run "
+                                    "with 32 lanes per particle or pore (the same sums in a fixed order; bitwise the "
+                                    "same on the CPU).")
 
 
 class ClothAdhesionSection(_Model):

@@ -272,6 +272,11 @@ class CouplingParams:
     ccd_impulse: bool = True
     """The momentum the liquid-cloth CCD takes from a stopped particle goes to the cloth
     (by the barycentric weights of the hit point), so the CCD conserves momentum too."""
+    cooperative_walks: bool = False
+    """GPU speed choice: the coupler's heaviest grid walks (attach, attached mass, share motion,
+    diffusion demand and exchange) run with one block of 32 lanes per particle or pore, each
+    lane walking some of the 27 cells, the lanes' sums added in a fixed order (wp.tile_sum).
+    On the CPU the block is one lane: bitwise the same as off. Off until timed on a GPU."""
 
 
 @dataclass

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 from coupling_stubs import DEVICE, grid_cloth
 from wick.io.sampling import prepare_scene
@@ -162,5 +163,39 @@ def test_reused_pore_grid_changes_nothing():
         out.append((sim.liquid.x.numpy()[:sim.liquid.active_count()], sim.cloth.x.numpy(),
                     sim.coupler.node_mass.numpy()))
     assert out[0][0].shape[0] > 100  # the ball is there
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_cooperative_walks_are_the_same_sums(monkeypatch):
+    """coupling.cooperative_walks: attach, attached mass, share motion and the diffusion demand
+    and exchange walk the 27 cells with a block of lanes per query and add the lanes' sums with
+    wp.tile_sum. On the CPU a block is one lane, so the ball's impact on the damp hammock
+    (attached liquid, absorption, diffusion, drips) is bitwise the same as with one thread per
+    query, and the cooperative kernels did run (launch_tiled, 5 kernels per substep)."""
+    tiled = []
+    launch_tiled = wp.launch_tiled
+
+    def spy(kernel, *a, **kw):
+        tiled.append(kernel.key)
+        return launch_tiled(kernel, *a, **kw)
+
+    monkeypatch.setattr(wp, "launch_tiled", spy)
+    out = []
+    for coop in (False, True):
+        sc = _scene()
+        sc.coupling.cooperative_walks = coop
+        sim = Simulation(prepare_scene(sc), DEVICE)
+        sim.prime()
+        assert sim.coupler.coop is coop
+        for _ in range(12):
+            sim.step_frame()
+        out.append((sim.liquid.x.numpy()[:sim.liquid.active_count()], sim.liquid.v.numpy()[:sim.liquid.active_count()],
+                    sim.cloth.x.numpy(), sim.coupler.node_mass.numpy()))
+        assert sim.ledger()["error"] < 1e-5
+    assert out[0][0].shape[0] > 100  # the ball is there
+    assert float(out[0][3].sum()) > 0.0  # the hammock took up liquid
+    assert {"attach_liquid_coop", "pore_attached_mass_coop", "share_motion_coop", "diffusion_demand_coop",
+            "diffusion_exchange_coop"} <= set(tiled), sorted(set(tiled))
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)

@@ -110,6 +110,28 @@ def normalize_normals(normal: wp.array(dtype=wp.vec3)):
         normal[i] = n / ln
 
 
+@wp.func
+def _attach_cell(xi: wp.vec3, hip: float, cc: wp.vec3i, pore_grid: GridView, pore_x: wp.array(dtype=wp.vec3),
+                 pore_volume: wp.array(dtype=wp.float32), s: float):
+    """(A1) of one grid cell: s + sum_p V_p W(x_i - x_p, h_ip) over the pore particles of cell cc."""
+    b = grid_hash(cc, pore_grid.mask)
+    for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+        p = pore_grid.sorted_index[q]
+        xp = pore_x[p]
+        if not same_cell(xp, cc, pore_grid.inv_cell_size):
+            continue
+        s += pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
+    return s
+
+
+@wp.func
+def _attach_finish(i: int, s: float, s_ref: float, v_before: wp.array(dtype=wp.vec3), att: wp.array(dtype=wp.float32),
+                   v_attached_max: wp.array(dtype=wp.float32)):
+    if s > 1.0e-12:
+        att[i] = wp.min(1.0, s / s_ref) / s
+        wp.atomic_max(v_attached_max, slot(i), wp.length(v_before[i]))  # SLOTS words (solver/slots.py)
+
+
 @wp.kernel
 def attach_liquid(
     liq_count: wp.array(dtype=wp.int32),
@@ -127,7 +149,8 @@ def attach_liquid(
 ):
     """(A1), per liquid particle (a gather over the pore grid, no atomics but one max):
     att_i = phi_i / S_i, so c_ip = att_i V_p W_ip; the largest speed of an attached particle
-    before the liquid step goes to v_attached_max (SLOTS words). (A2) is `pore_attached_mass`."""
+    before the liquid step goes to v_attached_max (SLOTS words). (A2) is `pore_attached_mass`.
+    `attach_liquid_coop` is the same with the 27 cells shared by a block of lanes."""
     i = wp.tid()
     if i >= liq_count[0]:
         return
@@ -139,18 +162,68 @@ def attach_liquid(
     c = grid_cell(xi, pore_grid.inv_cell_size)
     s = float(0.0)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, pore_grid.mask)
-        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-            p = pore_grid.sorted_index[q]
-            xp = pore_x[p]
-            if not same_cell(xp, cc, pore_grid.inv_cell_size):
-                continue
-            s += pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
-    if s <= 1.0e-12:
+        s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
+    _attach_finish(i, s, s_ref, v_before, att, v_attached_max)
+
+
+@wp.kernel
+def attach_liquid_coop(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    s_ref: float,
+    v_before: wp.array(dtype=wp.vec3),
+    att: wp.array(dtype=wp.float32),
+    v_attached_max: wp.array(dtype=wp.float32),
+):
+    """`attach_liquid` with one block of lanes per particle (wp.launch_tiled): lane l walks
+    cells l, l + B, ... of the 27 (B = block_dim: 32 on the GPU, 1 on the CPU, where the sum
+    is the same as attach_liquid's bit for bit), then the block sums the lanes' partial sums
+    (wp.tile_sum, a fixed order). The early returns depend on the particle only, so a block
+    leaves together."""
+    i, lane = wp.tid()
+    if i >= liq_count[0]:
         return
-    att[i] = wp.min(1.0, s / s_ref) / s
-    wp.atomic_max(v_attached_max, slot(i), wp.length(v_before[i]))  # SLOTS words (solver/slots.py)
+    if remove_flag[i] != 0:
+        if lane == 0:
+            att[i] = 0.0
+        return
+    xi = liq_x[i]
+    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+    c = grid_cell(xi, pore_grid.inv_cell_size)
+    s = float(0.0)
+    for nb in range(lane, 27, wp.block_dim()):
+        s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
+    total = wp.tile_sum(wp.tile(s))
+    if lane == 0:
+        att[i] = 0.0
+        _attach_finish(i, total[0], s_ref, v_before, att, v_attached_max)
+
+
+@wp.func
+def _attached_mass_cell(xp: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView, n_liq: int,
+                        liq_x: wp.array(dtype=wp.vec3), liq_mass: wp.array(dtype=wp.float32),
+                        liq_radius: wp.array(dtype=wp.float32), att: wp.array(dtype=wp.float32), acc: float):
+    """(A2) of one grid cell: acc + sum_i att_i W(x_i - x_p, h_ip) m_i over the particles of cell cc."""
+    b = grid_hash(cc, liq_grid.mask)
+    for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+        i = liq_grid.sorted_index[q]
+        if i >= n_liq:
+            continue
+        a = att[i]
+        if a <= 0.0:
+            continue
+        xi = liq_x[i]
+        if not same_cell(xi, cc, liq_grid.inv_cell_size):
+            continue
+        hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+        acc += a * cubic_w(wp.length(xi - xp), hip) * liq_mass[i]
+    return acc
 
 
 @wp.kernel
@@ -169,28 +242,44 @@ def pore_attached_mass(
     """(A2) m_a,p = sum_i c_ip m_i = V_p sum_i att_i m_i W(x_i - x_p, h_ip), per pore particle:
     a gather over the liquid grid (built at the same positions as `attach_liquid` read). It
     replaces a scatter of one atomic add per (particle, pore) pair, which neighbouring
-    particles (sorted by cell) issued to the same pores at once."""
+    particles (sorted by cell) issued to the same pores at once. `pore_attached_mass_coop`:
+    the same with a block of lanes per pore."""
     p = wp.tid()
     xp = pore_x[p]
     n_liq = liq_count[0]
     acc = float(0.0)
     c = grid_cell(xp, liq_grid.inv_cell_size)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, liq_grid.mask)
-        for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-            i = liq_grid.sorted_index[q]
-            if i >= n_liq:
-                continue
-            a = att[i]
-            if a <= 0.0:
-                continue
-            xi = liq_x[i]
-            if not same_cell(xi, cc, liq_grid.inv_cell_size):
-                continue
-            hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
-            acc += a * cubic_w(wp.length(xi - xp), hip) * liq_mass[i]
+        acc = _attached_mass_cell(xp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_mass, liq_radius,
+                                  att, acc)
     pore_added[p] = pore_volume[p] * acc
+
+
+@wp.kernel
+def pore_attached_mass_coop(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    att: wp.array(dtype=wp.float32),
+    pore_added: wp.array(dtype=wp.float32),
+):
+    """`pore_attached_mass` with one block of lanes per pore (as attach_liquid_coop)."""
+    p, lane = wp.tid()
+    xp = pore_x[p]
+    n_liq = liq_count[0]
+    acc = float(0.0)
+    c = grid_cell(xp, liq_grid.inv_cell_size)
+    for nb in range(lane, 27, wp.block_dim()):
+        acc = _attached_mass_cell(xp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_mass, liq_radius,
+                                  att, acc)
+    total = wp.tile_sum(wp.tile(acc))
+    if lane == 0:
+        pore_added[p] = pore_volume[p] * total[0]
 
 
 @wp.kernel
@@ -273,6 +362,36 @@ def pore_velocity_change(
     pore_dv[p] = dvp
 
 
+@wp.func
+def _share_cell(xi: wp.vec3, hip: float, cc: wp.vec3i, pore_grid: GridView, pore_x: wp.array(dtype=wp.vec3),
+                pore_volume: wp.array(dtype=wp.float32), pore_dv: wp.array(dtype=wp.vec3), dv: wp.vec3):
+    """(A3) of one grid cell: dv + sum_p V_p W(x_i - x_p, h_ip) dv_p over the pores of cell cc."""
+    b = grid_hash(cc, pore_grid.mask)
+    for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+        p = pore_grid.sorted_index[q]
+        xp = pore_x[p]
+        if not same_cell(xp, cc, pore_grid.inv_cell_size):
+            continue
+        wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
+        if wgt > 0.0:
+            dv += wgt * pore_dv[p]
+    return dv
+
+
+@wp.func
+def _share_finish(i: int, dv: wp.vec3, a: float, v_attached_max: wp.array(dtype=wp.float32), g_dt: float,
+                  dv_factor: float, dt: float, liq_x: wp.array(dtype=wp.vec3), liq_v: wp.array(dtype=wp.vec3),
+                  clamped: wp.array(dtype=wp.int32)):
+    dv = dv * a
+    ldv = wp.length(dv)
+    dv_max = dv_factor * (slots_max(v_attached_max, 0) + g_dt)
+    if ldv > dv_max:  # last-resort guard (counted): never more than dv_max in one substep
+        dv = dv * (dv_max / ldv)
+        wp.atomic_add(clamped, 0, 1)
+    liq_v[i] = liq_v[i] + dv
+    liq_x[i] = liq_x[i] + dv * dt
+
+
 @wp.kernel
 def share_motion(
     liq_count: wp.array(dtype=wp.int32),
@@ -294,7 +413,8 @@ def share_motion(
 ):
     """(A3) dv_i = sum_p c_ip dv_p (dv_p of `pore_velocity_change`); v_i += dv_i,
     x_i += dt dv_i; |dv_i| <= dv_factor (v_ref of A4) (a last-resort guard, counted in `clamped`).
-    The weights c_ip are those of attach_liquid (same positions x_att, same att_i)."""
+    The weights c_ip are those of attach_liquid (same positions x_att, same att_i).
+    `share_motion_coop`: the same with a block of lanes per particle."""
     i = wp.tid()
     if i >= liq_count[0]:
         return
@@ -306,21 +426,42 @@ def share_motion(
     c = grid_cell(xi, pore_grid.inv_cell_size)
     dv = wp.vec3(0.0)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, pore_grid.mask)
-        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-            p = pore_grid.sorted_index[q]
-            xp = pore_x[p]
-            if not same_cell(xp, cc, pore_grid.inv_cell_size):
-                continue
-            wgt = pore_volume[p] * cubic_w(wp.length(xi - xp), hip)
-            if wgt > 0.0:
-                dv += wgt * pore_dv[p]
-    dv = dv * a
-    ldv = wp.length(dv)
-    dv_max = dv_factor * (slots_max(v_attached_max, 0) + g_dt)
-    if ldv > dv_max:  # last-resort guard (counted): never more than dv_max in one substep
-        dv = dv * (dv_max / ldv)
-        wp.atomic_add(clamped, 0, 1)
-    liq_v[i] = liq_v[i] + dv
-    liq_x[i] = liq_x[i] + dv * dt
+        dv = _share_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_dv, dv)
+    _share_finish(i, dv, a, v_attached_max, g_dt, dv_factor, dt, liq_x, liq_v, clamped)
+
+
+@wp.kernel
+def share_motion_coop(
+    liq_count: wp.array(dtype=wp.int32),
+    x_att: wp.array(dtype=wp.vec3),
+    att: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_dv: wp.array(dtype=wp.vec3),
+    h_pore: float,
+    v_attached_max: wp.array(dtype=wp.float32),
+    g_dt: float,
+    dv_factor: float,
+    dt: float,
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_v: wp.array(dtype=wp.vec3),
+    clamped: wp.array(dtype=wp.int32),
+):
+    """`share_motion` with one block of lanes per particle (as attach_liquid_coop)."""
+    i, lane = wp.tid()
+    if i >= liq_count[0]:
+        return
+    a = att[i]
+    if a <= 0.0:
+        return
+    xi = x_att[i]
+    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+    c = grid_cell(xi, pore_grid.inv_cell_size)
+    dv = wp.vec3(0.0)
+    for nb in range(lane, 27, wp.block_dim()):
+        dv = _share_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_dv, dv)
+    total = wp.tile_sum(wp.tile(dv, preserve_type=True))
+    if lane == 0:
+        _share_finish(i, total[0], a, v_attached_max, g_dt, dv_factor, dt, liq_x, liq_v, clamped)

@@ -40,6 +40,10 @@ from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores,
 __all__ = ["Coupler"]
 
 
+WALK_LANES = 32
+"""Lanes (threads) per query of the cooperative grid walks (one warp; CouplingParams.cooperative_walks)."""
+
+
 class Coupler:
     """Pore particles, porous model (seed eqs 1-9), liquid-cloth CCD and the mass ledger."""
 
@@ -259,6 +263,8 @@ class Coupler:
         cp = getattr(scene, "coupling", None)
         self.added_mass = bool(getattr(cp, "added_mass", True))
         """Added-mass stabilisation on (compound node + attached liquid, added_mass.py)."""
+        self.coop = bool(getattr(cp, "cooperative_walks", False))
+        """CouplingParams.cooperative_walks: the *_coop kernels, WALK_LANES lanes per query."""
         self.attach_depth = float(getattr(cp, "attach_depth", 2.0))
         """Liquid within attach_depth x r0 of the cloth is fully attached (A1) [-]."""
         self.s_ref = am.reference_attachment(self.r0, self.h_pore, self.attach_depth, BOUNDARY_GAMMA)
@@ -304,6 +310,15 @@ class Coupler:
                   outputs=[self.cloth.node_liquid_mass, self.cloth.node_saturation])
         wp.launch(pm.add_pending_weight, dim=self.pore_count, device=self.device,
                   inputs=[self.pore_pending, self.pore_nodes, self.pore_bary], outputs=[self.cloth.node_liquid_mass])
+
+    def _walk(self, kernel, coop_kernel, dim: int, inputs, outputs=()):
+        """Launch a grid walk: one thread per query, or (cooperative_walks) one block of
+        WALK_LANES lanes per query (wp.launch_tiled; the CPU runs blocks of one lane)."""
+        if self.coop:
+            wp.launch_tiled(coop_kernel, dim=[dim], inputs=list(inputs) + list(outputs), block_dim=WALK_LANES,
+                            device=self.device)
+        else:
+            wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self.device)
 
     def _mark(self, name: str):
         if self.mark is not None:
@@ -357,14 +372,14 @@ class Coupler:
         self._mark("coupling_pore_grid")
         wp.copy(self.x_attach, liq.x)
         self.v_attached_max.zero_()
-        wp.launch(am.attach_liquid, dim=self.capacity, device=d,
-                  inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
-                          self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
-                  outputs=[self.liquid_attach, self.v_attached_max])
-        wp.launch(am.pore_attached_mass, dim=self.pore_count, device=d,
-                  inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
-                          liq.mass, liq.radius, self.liquid_attach],
-                  outputs=[self.pore_added_mass])
+        self._walk(am.attach_liquid, am.attach_liquid_coop, self.capacity,
+                   inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
+                           self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
+                   outputs=[self.liquid_attach, self.v_attached_max])
+        self._walk(am.pore_attached_mass, am.pore_attached_mass_coop, self.pore_count,
+                   inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
+                           liq.mass, liq.radius, self.liquid_attach],
+                   outputs=[self.pore_added_mass])
         self._mark("coupling_attach")
         added.zero_()
         wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
@@ -390,11 +405,11 @@ class Coupler:
                   inputs=[self.pore_nodes, self.pore_bary, cl.v, self.cloth_v_before, cl.node_added_normal,
                           self.node_share_ratio, float(getattr(cl, "added_mass_tangential", 1.0))],
                   outputs=[self.pore_dv])
-        wp.launch(am.share_motion, dim=self.capacity, device=d,
-                  inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view, self.pore_x,
-                          self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max, self.g_dt, am.SHARE_GUARD,
-                          float(dt)],
-                  outputs=[liq.x, liq.v, self.share_clamped])
+        self._walk(am.share_motion, am.share_motion_coop, self.capacity,
+                   inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view, self.pore_x,
+                           self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max, self.g_dt,
+                           am.SHARE_GUARD, float(dt)],
+                   outputs=[liq.x, liq.v, self.share_clamped])
         self._attached = False
 
     def diffusion_substeps(self, dt: float) -> int:
@@ -492,15 +507,15 @@ class Coupler:
                 wp.launch(pm.pore_saturation, dim=P, device=d,
                           inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                           outputs=[self.pore_sat, self.pore_mass])
-                wp.launch(pm.diffusion_demand, dim=P, device=d,
-                          inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
-                                  self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
-                          outputs=[self._demand])
-                wp.launch(pm.diffusion_exchange, dim=P, device=d,
-                          inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
-                                  self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
-                                  self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
-                          outputs=[self.node_mass])
+                self._walk(pm.diffusion_demand, pm.diffusion_demand_coop, P,
+                           inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                                   self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
+                           outputs=[self._demand])
+                self._walk(pm.diffusion_exchange, pm.diffusion_exchange_coop, P,
+                           inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                                   self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
+                                   self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
+                           outputs=[self.node_mass])
             self._mark("porous_diffusion")
         # new drips (drip_age = 0) are aged, speed-capped and density-limited for
         # drip_limit_frames by the liquid (Solenthaler & Gross 2011)

@@ -689,6 +689,31 @@ def diffusion_rate_bound(
     out[p] = acc
 
 
+@wp.func
+def _demand_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
+                 pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64), pore_grid: GridView,
+                 h: float, k_d: float, eta: float, gdir: wp.vec3, dt: float, out: wp.float64):
+    """`diffusion_demand` over the pores of one grid cell cc: out + what p gives them."""
+    b = grid_hash(cc, pore_grid.mask)
+    for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+        j = pore_grid.sorted_index[q]
+        if j == p:
+            continue
+        xj = pore_x[j]
+        if not same_cell(xj, cc, pore_grid.inv_cell_size):
+            continue
+        lo = wp.min(p, j)
+        hi = wp.max(p, j)
+        g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                           pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+        donor = lo
+        if g > 0.0:
+            donor = hi
+        if donor == p:
+            out += wp.float64(wp.abs(g)) * pore_mass[p]
+    return out
+
+
 @wp.kernel
 def diffusion_demand(
     pore_x: wp.array(dtype=wp.vec3),
@@ -703,31 +728,102 @@ def diffusion_demand(
     dt: float,
     demand: wp.array(dtype=wp.float64),
 ):
-    """Total mass pore p would give away in this sub-step (for the no-negative limiter)."""
+    """Total mass pore p would give away in this sub-step (for the no-negative limiter).
+    `diffusion_demand_coop`: the same with a block of lanes per pore."""
     p = wp.tid()
-    xp = pore_x[p]
     out = wp.float64(0.0)
-    c = grid_cell(xp, pore_grid.inv_cell_size)
+    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, pore_grid.mask)
-        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-            j = pore_grid.sorted_index[q]
-            if j == p:
-                continue
-            xj = pore_x[j]
-            if not same_cell(xj, cc, pore_grid.inv_cell_size):
-                continue
-            lo = wp.min(p, j)
-            hi = wp.max(p, j)
-            g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
-                               pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
-            donor = lo
-            if g > 0.0:
-                donor = hi
-            if donor == p:
-                out += wp.float64(wp.abs(g)) * pore_mass[p]
+        out = _demand_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d,
+                           eta, gdir, dt, out)
     demand[p] = out
+
+
+@wp.kernel
+def diffusion_demand_coop(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    demand: wp.array(dtype=wp.float64),
+):
+    """`diffusion_demand` with one block of lanes per pore (wp.launch_tiled): lane l walks
+    cells l, l + B, ... of the 27 (B = block_dim: 32 on the GPU, 1 on the CPU, where the sum is
+    diffusion_demand's bit for bit), then the block sums the lanes (wp.tile_sum, fixed order)."""
+    p, lane = wp.tid()
+    out = wp.float64(0.0)
+    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+    for nb in range(lane, 27, wp.block_dim()):
+        out = _demand_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d,
+                           eta, gdir, dt, out)
+    total = wp.tile_sum(wp.tile(out))
+    if lane == 0:
+        demand[p] = total[0]
+
+
+@wp.func
+def _exchange_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
+                   pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64),
+                   demand: wp.array(dtype=wp.float64), pore_grid: GridView, h: float, k_d: float, eta: float,
+                   gdir: wp.vec3, dt: float, delta: wp.float64):
+    """`diffusion_exchange` over the pores of one grid cell cc: delta + p's net inflow from them."""
+    b = grid_hash(cc, pore_grid.mask)
+    for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+        j = pore_grid.sorted_index[q]
+        if j == p:
+            continue
+        xj = pore_x[j]
+        if not same_cell(xj, cc, pore_grid.inv_cell_size):
+            continue
+        lo = wp.min(p, j)
+        hi = wp.max(p, j)
+        g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                           pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+        if g == 0.0:
+            continue
+        donor = lo
+        sgn = wp.float64(-1.0)  # flow leaves lo
+        if g > 0.0:
+            donor = hi
+            sgn = wp.float64(1.0)  # flow enters lo
+        md = pore_mass[donor]
+        lam = wp.float64(1.0)
+        dd = demand[donor]
+        if dd > md:
+            lam = md / dd
+        flux = wp.float64(wp.abs(g)) * md * lam  # eq 8, one direction of the pair
+        if p == lo:
+            delta += sgn * flux
+        else:
+            delta -= sgn * flux
+    return delta
+
+
+@wp.func
+def _exchange_to_nodes(p: int, delta: wp.float64, pore_mass: wp.array(dtype=wp.float64),
+                       pore_nodes: wp.array(dtype=wp.vec3i), pore_wd: wp.array(dtype=wp.vec3d),
+                       node_snap: wp.array(dtype=wp.float64), node_wsum: wp.array(dtype=wp.float64),
+                       node_mass: wp.array(dtype=wp.float64)):
+    """Gains to the nodes by w (eq 5); losses charged in proportion to what they lent (eq 7 split)."""
+    if delta == wp.float64(0.0):
+        return
+    n = pore_nodes[p]
+    w = pore_wd[p]
+    mp = pore_mass[p]
+    if delta > wp.float64(0.0) or mp <= wp.float64(0.0):
+        for k in range(3):
+            wp.atomic_add(node_mass, n[k], w[k] * delta)  # eq 5
+    else:
+        for k in range(3):
+            ws = node_wsum[n[k]]
+            if ws > wp.float64(0.0):
+                wp.atomic_add(node_mass, n[k], delta * (w[k] * node_snap[n[k]] / ws) / mp)
 
 
 @wp.kernel
@@ -753,55 +849,46 @@ def diffusion_exchange(
     (lower index, higher index) order by both pores so dm_j = -dm_i bit for bit; the donor's
     flows are scaled by min(1, m_donor / demand_donor) so no pore (hence no node) goes
     negative. Gains go to the nodes by w (eq 5); losses are charged to the nodes in proportion
-    to what they lent the pore (eq 7 split)."""
+    to what they lent the pore (eq 7 split). `diffusion_exchange_coop`: the same with a block
+    of lanes per pore."""
     p = wp.tid()
-    xp = pore_x[p]
     delta = wp.float64(0.0)
-    c = grid_cell(xp, pore_grid.inv_cell_size)
+    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, pore_grid.mask)
-        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-            j = pore_grid.sorted_index[q]
-            if j == p:
-                continue
-            xj = pore_x[j]
-            if not same_cell(xj, cc, pore_grid.inv_cell_size):
-                continue
-            lo = wp.min(p, j)
-            hi = wp.max(p, j)
-            g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
-                               pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
-            if g == 0.0:
-                continue
-            donor = lo
-            sgn = wp.float64(-1.0)  # flow leaves lo
-            if g > 0.0:
-                donor = hi
-                sgn = wp.float64(1.0)  # flow enters lo
-            md = pore_mass[donor]
-            lam = wp.float64(1.0)
-            dd = demand[donor]
-            if dd > md:
-                lam = md / dd
-            flux = wp.float64(wp.abs(g)) * md * lam  # eq 8, one direction of the pair
-            if p == lo:
-                delta += sgn * flux
-            else:
-                delta -= sgn * flux
-    if delta == wp.float64(0.0):
-        return
-    n = pore_nodes[p]
-    w = pore_wd[p]
-    mp = pore_mass[p]
-    if delta > wp.float64(0.0) or mp <= wp.float64(0.0):
-        for k in range(3):
-            wp.atomic_add(node_mass, n[k], w[k] * delta)  # eq 5
-    else:
-        for k in range(3):
-            ws = node_wsum[n[k]]
-            if ws > wp.float64(0.0):
-                wp.atomic_add(node_mass, n[k], delta * (w[k] * node_snap[n[k]] / ws) / mp)
+        delta = _exchange_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid,
+                               h, k_d, eta, gdir, dt, delta)
+    _exchange_to_nodes(p, delta, pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
+
+
+@wp.kernel
+def diffusion_exchange_coop(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    demand: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    node_snap: wp.array(dtype=wp.float64),
+    node_wsum: wp.array(dtype=wp.float64),
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    node_mass: wp.array(dtype=wp.float64),
+):
+    """`diffusion_exchange` with one block of lanes per pore (as diffusion_demand_coop)."""
+    p, lane = wp.tid()
+    delta = wp.float64(0.0)
+    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+    for nb in range(lane, 27, wp.block_dim()):
+        delta = _exchange_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid,
+                               h, k_d, eta, gdir, dt, delta)
+    total = wp.tile_sum(wp.tile(delta))
+    if lane == 0:
+        _exchange_to_nodes(p, total[0], pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
 
 
 # --------------------------------------------------------------------------------------
