@@ -646,6 +646,15 @@ def _precompile_main(argv) -> int:
         except RuntimeError as e:  # modules of functions only ("no compilable kernels")
             if "No compilable kernels" not in str(e):
                 raise
+            continue
+        if any(k.endswith("_coop") for k in m.kernels):
+            # the cooperative walks launch with block_dim = WALK_LANES: a build of its own
+            from wick.solver.coupling.coupler import WALK_LANES
+
+            try:
+                m._compile(None, output_arch=a.arch, options=m.resolve_options(wp.config, block_dim=WALK_LANES))
+            except Exception as e:  # private Warp API: without it the GPU compiles this variant itself
+                print(f"wick bench: {m.name} not precompiled for block_dim {WALK_LANES} ({e})", file=sys.stderr)
     root = Path(wp.config.kernel_cache_dir)
     for d in list(root.iterdir()):  # keep the CUDA builds only (the CPU ones are made where they run)
         if d.is_dir() and not any(f.suffix in (".cubin", ".ptx") for f in d.iterdir()):
