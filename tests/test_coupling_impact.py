@@ -168,11 +168,11 @@ def test_reused_pore_grid_changes_nothing():
 
 
 def test_cooperative_walks_are_the_same_sums(monkeypatch):
-    """coupling.cooperative_walks: attach, attached mass, share motion and the diffusion demand
-    and exchange walk the 27 cells with a block of lanes per query and add the lanes' sums with
-    wp.tile_sum. On the CPU a block is one lane, so the ball's impact on the damp hammock
-    (attached liquid, absorption, diffusion, drips) is bitwise the same as with one thread per
-    query, and the cooperative kernels did run (launch_tiled, 5 kernels per substep)."""
+    """coupling.cooperative_walks: attach, attached mass, share motion, pore flow, absorption (both
+    steps) and the diffusion demand and exchange walk the 27 cells with a block of lanes per
+    query and add the lanes' sums with wp.tile_sum. On the CPU a block is one lane, so the
+    ball's impact on the damp hammock (attached liquid, absorption, diffusion, drips) is
+    bitwise the same as with one thread per query, and the cooperative kernels did run."""
     tiled = []
     launch_tiled = wp.launch_tiled
 
@@ -196,6 +196,7 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
     assert out[0][0].shape[0] > 100  # the ball is there
     assert float(out[0][3].sum()) > 0.0  # the hammock took up liquid
     assert {"attach_liquid_coop", "pore_attached_mass_coop", "share_motion_coop", "diffusion_demand_coop",
-            "diffusion_exchange_coop"} <= set(tiled), sorted(set(tiled))
+            "diffusion_exchange_coop", "pore_flow_coop", "absorb_liquid_coop", "pore_absorb_coop"} <= set(tiled), \
+        sorted(set(tiled))
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)

@@ -455,25 +455,25 @@ class Coupler:
                   inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                   outputs=[self.pore_sat, self.pore_mass])
         # eqs 4-5
-        wp.launch(pm.pore_flow, dim=P, device=d,
-                  inputs=[self.pore_x, self.h_pore, self.liquid_grid.view, liq.count, liq.x, liq.mass,
-                          liq.density, liq.radius, liq.remove_flag, self.boundary_grid.view, self._bnd_count,
-                          self._bnd_x, self._bnd_vol, self.rho0, float(p.k_p), self.gravity, float(p.epsilon)],
-                  outputs=[self.pore_pressure, self.pore_flow])
+        self._walk(pm.pore_flow, pm.pore_flow_coop, P,
+                   inputs=[self.pore_x, self.h_pore, self.liquid_grid.view, liq.count, liq.x, liq.mass,
+                           liq.density, liq.radius, liq.remove_flag, self.boundary_grid.view, self._bnd_count,
+                           self._bnd_x, self._bnd_vol, self.rho0, float(p.k_p), self.gravity, float(p.epsilon)],
+                   outputs=[self.pore_pressure, self.pore_flow])
         self._mark("porous_flow")
         # 2.5 absorption (eq 4 of the section, eq 5)
         if p.k_a > 0.0:
             # per particle: how much it loses; per pore: its share, to the nodes; the new radii
-            wp.launch(pm.absorb_liquid, dim=C, device=d,
-                      inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
-                              self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
-                              float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
-                      outputs=[self._abs_scale])
-            wp.launch(pm.pore_absorb, dim=P, device=d,
-                      inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
-                              self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
-                              self.liquid_grid.view, liq.count, liq.x, liq.radius, self._abs_scale],
-                      outputs=[self.node_mass, self._absorbed_partial])
+            self._walk(pm.absorb_liquid, pm.absorb_liquid_coop, C,
+                       inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
+                               self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
+                               float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
+                       outputs=[self._abs_scale])
+            self._walk(pm.pore_absorb, pm.pore_absorb_coop, P,
+                       inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
+                               self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
+                               self.liquid_grid.view, liq.count, liq.x, liq.radius, self._abs_scale],
+                       outputs=[self.node_mass, self._absorbed_partial])
             wp.launch(pm.resize_absorbed, dim=C, device=d,
                       inputs=[liq.count, liq.mass, liq.remove_flag, self._abs_scale, self.r0, self.m_nominal],
                       outputs=[liq.radius])

@@ -87,6 +87,61 @@ def pore_saturation(
 # --------------------------------------------------------------------------------------
 # 2.4 Pore flow (eqs 4-5)
 # --------------------------------------------------------------------------------------
+@wp.func
+def _flow_liquid_cell(xp: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView, n_liq: int,
+                      liq_x: wp.array(dtype=wp.vec3), liq_mass: wp.array(dtype=wp.float32),
+                      liq_density: wp.array(dtype=wp.float32), liq_radius: wp.array(dtype=wp.float32),
+                      remove_flag: wp.array(dtype=wp.int32), rho0: float, acc: wp.vec3):
+    """Eq 4 over the SPH particles of one grid cell cc: acc + sum_i V_i grad_p W(x_p - x_i)."""
+    b = grid_hash(cc, liq_grid.mask)
+    for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+        i = liq_grid.sorted_index[q]
+        if i >= n_liq:
+            continue
+        if remove_flag[i] != 0:
+            continue
+        xi = liq_x[i]
+        if not same_cell(xi, cc, liq_grid.inv_cell_size):
+            continue
+        hij = 0.5 * (h_pore + SUPPORT * liq_radius[i])
+        d = xp - xi
+        if wp.length_sq(d) >= hij * hij:
+            continue
+        rho = liq_density[i]
+        if rho <= 0.0:
+            rho = rho0
+        acc += (liq_mass[i] / rho) * cubic_grad_w(d, hij)
+    return acc
+
+
+@wp.func
+def _flow_boundary_cell(xp: wp.vec3, h_pore: float, cc: wp.vec3i, bnd_grid: GridView, n_b: int,
+                        bnd_x: wp.array(dtype=wp.vec3), bnd_volume: wp.array(dtype=wp.float32), acc: wp.vec3):
+    """Eq 4 over the non-pore boundary particles of one grid cell cc (Akinci volumes)."""
+    b = grid_hash(cc, bnd_grid.mask)
+    for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
+        k = bnd_grid.sorted_index[q]
+        if k >= n_b:
+            continue
+        xk = bnd_x[k]
+        if not same_cell(xk, cc, bnd_grid.inv_cell_size):
+            continue
+        d = xp - xk
+        if wp.length_sq(d) >= h_pore * h_pore:
+            continue
+        acc += bnd_volume[k] * cubic_grad_w(d, h_pore)
+    return acc
+
+
+@wp.func
+def _flow_finish(p: int, acc: wp.vec3, k_p: float, gravity: wp.vec3, eps: float,
+                 pore_pressure: wp.array(dtype=wp.vec3), flow: wp.array(dtype=wp.vec3)):
+    pp = -k_p * acc  # eq 4 (pressure force: away from the neighbouring liquid)
+    pore_pressure[p] = pp
+    a = pp + gravity
+    flow[p] = a / (wp.length(a) + eps)  # eq 5
+
+
 @wp.kernel
 def pore_flow(
     pore_x: wp.array(dtype=wp.vec3),
@@ -118,53 +173,65 @@ def pore_flow(
     v ~ -grad P + rho g, which pushes liquid away from where liquid is: P' = -k^p sum_i V_i
     grad_p W(x_p - x_i) = k^p sum_i V_i grad_i W(x_i - x_p) points from the neighbouring liquid
     toward (and through) the pore. A pore under a puddle flows down through the cloth, a pore
-    with no liquid around flows along gravity (dripping)."""
+    with no liquid around flows along gravity (dripping).
+    `pore_flow_coop`: the same with a block of lanes per pore."""
     p = wp.tid()
     xp = pore_x[p]
     acc = wp.vec3(0.0)
     n_liq = liq_count[0]
     c = grid_cell(xp, liq_grid.inv_cell_size)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, liq_grid.mask)
-        for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-            i = liq_grid.sorted_index[q]
-            if i >= n_liq:
-                continue
-            if remove_flag[i] != 0:
-                continue
-            xi = liq_x[i]
-            if not same_cell(xi, cc, liq_grid.inv_cell_size):
-                continue
-            hij = 0.5 * (h_pore + SUPPORT * liq_radius[i])
-            d = xp - xi
-            if wp.length_sq(d) >= hij * hij:
-                continue
-            rho = liq_density[i]
-            if rho <= 0.0:
-                rho = rho0
-            acc += (liq_mass[i] / rho) * cubic_grad_w(d, hij)
+        acc = _flow_liquid_cell(xp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_mass, liq_density,
+                                liq_radius, remove_flag, rho0, acc)
     n_b = bnd_count[0]
     if n_b > 0:
         c = grid_cell(xp, bnd_grid.inv_cell_size)
         for nb in range(27):
-            cc = neighbor_cell(c, nb)
-            b = grid_hash(cc, bnd_grid.mask)
-            for q in range(bnd_grid.cell_start[b], bnd_grid.cell_end[b]):
-                k = bnd_grid.sorted_index[q]
-                if k >= n_b:
-                    continue
-                xk = bnd_x[k]
-                if not same_cell(xk, cc, bnd_grid.inv_cell_size):
-                    continue
-                d = xp - xk
-                if wp.length_sq(d) >= h_pore * h_pore:
-                    continue
-                acc += bnd_volume[k] * cubic_grad_w(d, h_pore)
-    pp = -k_p * acc  # eq 4 (pressure force: away from the neighbouring liquid)
-    pore_pressure[p] = pp
-    a = pp + gravity
-    flow[p] = a / (wp.length(a) + eps)  # eq 5
+            acc = _flow_boundary_cell(xp, h_pore, neighbor_cell(c, nb), bnd_grid, n_b, bnd_x, bnd_volume, acc)
+    _flow_finish(p, acc, k_p, gravity, eps, pore_pressure, flow)
+
+
+@wp.kernel
+def pore_flow_coop(
+    pore_x: wp.array(dtype=wp.vec3),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_density: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    bnd_grid: GridView,
+    bnd_count: wp.array(dtype=wp.int32),
+    bnd_x: wp.array(dtype=wp.vec3),
+    bnd_volume: wp.array(dtype=wp.float32),
+    rho0: float,
+    k_p: float,
+    gravity: wp.vec3,
+    eps: float,
+    pore_pressure: wp.array(dtype=wp.vec3),
+    flow: wp.array(dtype=wp.vec3),
+):
+    """`pore_flow` with one block of lanes per pore (wp.launch_tiled): lane l walks cells l,
+    l + B, ... of the 27 of each grid (B = block_dim: 32 on the GPU, 1 on the CPU, where the
+    sum is pore_flow's bit for bit), then the block sums the lanes (wp.tile_sum, fixed order)."""
+    p, lane = wp.tid()
+    xp = pore_x[p]
+    acc = wp.vec3(0.0)
+    n_liq = liq_count[0]
+    c = grid_cell(xp, liq_grid.inv_cell_size)
+    for nb in range(lane, 27, wp.block_dim()):
+        acc = _flow_liquid_cell(xp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_mass, liq_density,
+                                liq_radius, remove_flag, rho0, acc)
+    n_b = bnd_count[0]
+    if n_b > 0:
+        c = grid_cell(xp, bnd_grid.inv_cell_size)
+        for nb in range(lane, 27, wp.block_dim()):
+            acc = _flow_boundary_cell(xp, h_pore, neighbor_cell(c, nb), bnd_grid, n_b, bnd_x, bnd_volume, acc)
+    total = wp.tile_sum(wp.tile(acc, preserve_type=True))
+    if lane == 0:
+        _flow_finish(p, total[0], k_p, gravity, eps, pore_pressure, flow)
 
 
 # --------------------------------------------------------------------------------------
@@ -199,6 +266,43 @@ def absorption_weight(
     return k_a * a * lv * hij * hij * vol * viscosity_laplacian(r, hij) * cap
 
 
+@wp.func
+def _absorb_cell(xi: wp.vec3, hij: float, cc: wp.vec3i, pore_grid: GridView, pore_x: wp.array(dtype=wp.vec3),
+                 pore_volume: wp.array(dtype=wp.float32), pore_sat: wp.array(dtype=wp.float32),
+                 flow: wp.array(dtype=wp.vec3), pore_cap: wp.array(dtype=wp.float32), k_a: float, s_max: float,
+                 total: wp.float64):
+    """Seed 2.5 step 1 over the pores of one grid cell cc: total + sum_j absorption_weight_ij."""
+    b = grid_hash(cc, pore_grid.mask)
+    for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+        j = pore_grid.sorted_index[q]
+        xj = pore_x[j]
+        if not same_cell(xj, cc, pore_grid.inv_cell_size):
+            continue
+        d = xi - xj
+        r = wp.length(d)
+        if r >= hij:
+            continue
+        total += wp.float64(absorption_weight(d, r, hij, pore_sat[j], flow[j], pore_cap[j],
+                                              pore_volume[j], k_a, s_max))
+    return total
+
+
+@wp.func
+def _absorb_finish(i: int, m: float, total: wp.float64, m_min: float, dt: float, remove_flag: wp.array(dtype=wp.int32),
+                   liq_mass: wp.array(dtype=wp.float32), abs_scale: wp.array(dtype=wp.float64)):
+    if total <= wp.float64(0.0):
+        return
+    dm = wp.float64(dt) * total
+    m64 = wp.float64(m)
+    new_m = float(0.0)
+    if dm >= m64 - wp.float64(m_min):
+        remove_flag[i] = 1  # whole particle absorbed (2.5), removed at compaction
+    else:
+        new_m = wp.float32(m64 - dm)
+    liq_mass[i] = new_m
+    abs_scale[i] = (m64 - wp.float64(new_m)) / total  # removed (exact in float64) per unit weight
+
+
 @wp.kernel
 def absorb_liquid(
     liq_count: wp.array(dtype=wp.int32),
@@ -224,7 +328,8 @@ def absorb_liquid(
     the whole particle is absorbed and flagged for removal, else its mass drops by dm_i. The
     mass removed is shared among the pores j by their part of the sum: abs_scale_i =
     removed_i / sum_j weight_ij (0: no absorption), for `pore_absorb` (step 2). The radius
-    follows in `resize_absorbed` (step 3): step 2 still needs the support h_i it had here."""
+    follows in `resize_absorbed` (step 3): step 2 still needs the support h_i it had here.
+    `absorb_liquid_coop`: the same with a block of lanes per particle."""
     i = wp.tid()
     if i >= liq_count[0]:
         return
@@ -239,30 +344,92 @@ def absorb_liquid(
     c = grid_cell(xi, pore_grid.inv_cell_size)
     total = wp.float64(0.0)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, pore_grid.mask)
-        for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
-            j = pore_grid.sorted_index[q]
-            xj = pore_x[j]
-            if not same_cell(xj, cc, pore_grid.inv_cell_size):
-                continue
-            d = xi - xj
-            r = wp.length(d)
-            if r >= hij:
-                continue
-            total += wp.float64(absorption_weight(d, r, hij, pore_sat[j], flow[j], pore_cap[j],
-                                                  pore_volume[j], k_a, s_max))
-    if total <= wp.float64(0.0):
+        total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow, pore_cap,
+                             k_a, s_max, total)
+    _absorb_finish(i, m, total, m_min, dt, remove_flag, liq_mass, abs_scale)
+
+
+@wp.kernel
+def absorb_liquid_coop(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_sat: wp.array(dtype=wp.float32),
+    flow: wp.array(dtype=wp.vec3),
+    pore_cap: wp.array(dtype=wp.float32),
+    k_a: float,
+    s_max: float,
+    h_pore: float,
+    m_min: float,
+    dt: float,
+    abs_scale: wp.array(dtype=wp.float64),
+):
+    """`absorb_liquid` with one block of lanes per particle (as pore_flow_coop); the early
+    returns depend on the particle only, so a block leaves together."""
+    i, lane = wp.tid()
+    if i >= liq_count[0]:
         return
-    dm = wp.float64(dt) * total
-    m64 = wp.float64(m)
-    new_m = float(0.0)
-    if dm >= m64 - wp.float64(m_min):
-        remove_flag[i] = 1  # whole particle absorbed (2.5), removed at compaction
-    else:
-        new_m = wp.float32(m64 - dm)
-    liq_mass[i] = new_m
-    abs_scale[i] = (m64 - wp.float64(new_m)) / total  # removed (exact in float64) per unit weight
+    m = liq_mass[i]
+    if remove_flag[i] != 0 or m <= 0.0:
+        if lane == 0:
+            abs_scale[i] = wp.float64(0.0)
+        return
+    xi = liq_x[i]
+    hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
+    c = grid_cell(xi, pore_grid.inv_cell_size)
+    total = wp.float64(0.0)
+    for nb in range(lane, 27, wp.block_dim()):
+        total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow, pore_cap,
+                             k_a, s_max, total)
+    t = wp.tile_sum(wp.tile(total))
+    if lane == 0:
+        abs_scale[i] = wp.float64(0.0)
+        _absorb_finish(i, m, t[0], m_min, dt, remove_flag, liq_mass, abs_scale)
+
+
+@wp.func
+def _pore_absorb_cell(xj: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView, n_liq: int,
+                      liq_x: wp.array(dtype=wp.vec3), liq_radius: wp.array(dtype=wp.float32),
+                      abs_scale: wp.array(dtype=wp.float64), s_j: float, vf: wp.vec3, cap: float, vol: float,
+                      k_a: float, s_max: float, dm: wp.float64):
+    """Seed 2.5 step 2 over the SPH particles of one grid cell cc: dm + sum_i weight_ij abs_scale_i."""
+    b = grid_hash(cc, liq_grid.mask)
+    for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+        i = liq_grid.sorted_index[q]
+        if i >= n_liq:
+            continue
+        sc = abs_scale[i]
+        if sc <= wp.float64(0.0):
+            continue
+        xi = liq_x[i]
+        if not same_cell(xi, cc, liq_grid.inv_cell_size):
+            continue
+        hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
+        d = xi - xj
+        r = wp.length(d)
+        if r >= hij:
+            continue
+        wij = wp.float64(absorption_weight(d, r, hij, s_j, vf, cap, vol, k_a, s_max))
+        if wij > wp.float64(0.0):
+            dm += wij * sc
+    return dm
+
+
+@wp.func
+def _pore_absorb_finish(j: int, dm: wp.float64, pore_nodes: wp.array(dtype=wp.vec3i), pore_wd: wp.array(dtype=wp.vec3d),
+                        node_mass: wp.array(dtype=wp.float64), absorbed_partial: wp.array(dtype=wp.float64)):
+    if dm <= wp.float64(0.0):
+        return
+    n = pore_nodes[j]
+    w = pore_wd[j]
+    for k in range(3):  # eq 5: dm_n = sum_j w_j dm_j
+        wp.atomic_add(node_mass, n[k], w[k] * dm)
+    wp.atomic_add(absorbed_partial, j & 63, dm)
 
 
 @wp.kernel
@@ -290,44 +457,51 @@ def pore_absorb(
     step 1, so sum_j dm_j = sum_i removed_i), gathered over the liquid grid; then eq 5 hands
     it to the face's nodes, dm_n = w_n dm_j (three atomic adds per pore instead of three per
     (particle, pore) pair). absorbed_partial[j mod 64] counts it for the running total (the
-    lanes of a GPU warp on 32 different words)."""
+    lanes of a GPU warp on 32 different words).
+    `pore_absorb_coop`: the same with a block of lanes per pore."""
     j = wp.tid()
     xj = pore_x[j]
     n_liq = liq_count[0]
-    s_j = pore_sat[j]
-    vf = flow[j]
-    cap = pore_cap[j]
-    vol = pore_volume[j]
     dm = wp.float64(0.0)
     c = grid_cell(xj, liq_grid.inv_cell_size)
     for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        b = grid_hash(cc, liq_grid.mask)
-        for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-            i = liq_grid.sorted_index[q]
-            if i >= n_liq:
-                continue
-            sc = abs_scale[i]
-            if sc <= wp.float64(0.0):
-                continue
-            xi = liq_x[i]
-            if not same_cell(xi, cc, liq_grid.inv_cell_size):
-                continue
-            hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
-            d = xi - xj
-            r = wp.length(d)
-            if r >= hij:
-                continue
-            wij = wp.float64(absorption_weight(d, r, hij, s_j, vf, cap, vol, k_a, s_max))
-            if wij > wp.float64(0.0):
-                dm += wij * sc
-    if dm <= wp.float64(0.0):
-        return
-    n = pore_nodes[j]
-    w = pore_wd[j]
-    for k in range(3):  # eq 5: dm_n = sum_j w_j dm_j
-        wp.atomic_add(node_mass, n[k], w[k] * dm)
-    wp.atomic_add(absorbed_partial, j & 63, dm)
+        dm = _pore_absorb_cell(xj, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_radius, abs_scale,
+                               pore_sat[j], flow[j], pore_cap[j], pore_volume[j], k_a, s_max, dm)
+    _pore_absorb_finish(j, dm, pore_nodes, pore_wd, node_mass, absorbed_partial)
+
+
+@wp.kernel
+def pore_absorb_coop(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_sat: wp.array(dtype=wp.float32),
+    flow: wp.array(dtype=wp.vec3),
+    pore_cap: wp.array(dtype=wp.float32),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    h_pore: float,
+    k_a: float,
+    s_max: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_radius: wp.array(dtype=wp.float32),
+    abs_scale: wp.array(dtype=wp.float64),
+    node_mass: wp.array(dtype=wp.float64),
+    absorbed_partial: wp.array(dtype=wp.float64),
+):
+    """`pore_absorb` with one block of lanes per pore (as pore_flow_coop)."""
+    j, lane = wp.tid()
+    xj = pore_x[j]
+    n_liq = liq_count[0]
+    dm = wp.float64(0.0)
+    c = grid_cell(xj, liq_grid.inv_cell_size)
+    for nb in range(lane, 27, wp.block_dim()):
+        dm = _pore_absorb_cell(xj, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_radius, abs_scale,
+                               pore_sat[j], flow[j], pore_cap[j], pore_volume[j], k_a, s_max, dm)
+    t = wp.tile_sum(wp.tile(dm))
+    if lane == 0:
+        _pore_absorb_finish(j, t[0], pore_nodes, pore_wd, node_mass, absorbed_partial)
 
 
 @wp.kernel
