@@ -476,6 +476,14 @@ SUITE = (
     ("scene (eager launches)", ["fig1_full"], False, 8, 4, (), 0),
     # the PD iteration as one fused launch (cloth_solver.pd_split off), against the first run
     ("scene (PD fused)", ["fig1_full"], True, 8, 12, ("cloth_solver.pd_split=false",), 0),
+    # the GPU speed switches that are off by default until timed, one at a time on fig1_full,
+    # all together on fig3_full
+    ("scene (cooperative walks)", ["fig1_full"], True, 8, 12, ("coupling.cooperative_walks=true",), 0),
+    ("scene (cooperative lists)", ["fig1_full"], True, 8, 12, ("liquid.cooperative_lists=true",), 0),
+    ("scene (concurrent lists)", ["fig1_full"], True, 8, 12, ("liquid.concurrent_lists=true",), 0),
+    ("scene (all switches)", ["fig3_full"], True, 30, 12, ("coupling.cooperative_walks=true",
+                                                           "liquid.cooperative_lists=true",
+                                                           "liquid.concurrent_lists=true"), 0),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )

@@ -128,6 +128,7 @@ class LiquidSection(_Model):
     max_fluid_neighbors: int = Field(64, ge=8, le=1024, description="Width of the fluid neighbour lists (4 bytes x this per particle of capacity); more neighbours are dropped with a warning [count].")
     max_boundary_neighbors: int = Field(48, ge=8, le=1024, description="Width of the collider/pore neighbour lists; as above [count].")
     reorder_interval: int = Field(10, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
+    cooperative_lists: bool = Field(False, description="GPU speed choice: build the neighbour lists with 32 lanes per particle, one grid cell each (the same lists in the same order).")
     concurrent_lists: bool = Field(False, description="CUDA only: build the liquid-boundary neighbour lists on a second stream, beside the liquid-liquid lists (the same lists; a GPU speed choice).")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
 

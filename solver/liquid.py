@@ -424,9 +424,10 @@ class LiquidSolver:
         # ---- neighbour search ---------------------------------------------------------
         self.fluid_grid = UniformGrid(C, self.h_max, d)
         """Grid over the liquid particles (cell = largest support)."""
-        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d)
+        coop = bool(getattr(p, "cooperative_lists", False))
+        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d, cooperative=coop)
         """Fluid-fluid neighbour lists (self excluded)."""
-        self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d)
+        self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d, cooperative=coop)
         """Fluid-boundary neighbour lists."""
         self._side_stream = wp.Stream(d) if (d.is_cuda and getattr(p, "concurrent_lists", False)) else None
         """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""

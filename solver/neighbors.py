@@ -253,6 +253,29 @@ class UniformGrid:
         wp.utils.radix_sort_pairs(self.keys, self.sorted_index, n, 0, 3 * MORTON_BITS + 1)
 
 
+@wp.func
+def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
+               ph: wp.array(dtype=wp.float32), exclude_self: int, write: int, n: int, max_neighbors: int,
+               stride: int, out_list: wp.array(dtype=wp.int32)):
+    """The grid points of cell cc within (h_i + h_j) / 2 of x_i: returns n + their number;
+    with write != 0 the k-th of them goes to out_list[(n + k) * stride + i] while n + k <
+    max_neighbors."""
+    b = grid_hash(cc, grid.mask)
+    for s in range(grid.cell_start[b], grid.cell_end[b]):
+        j = grid.sorted_index[s]
+        if exclude_self != 0 and j == i:
+            continue
+        xj = px[j]
+        if not same_cell(xj, cc, grid.inv_cell_size):
+            continue  # another cell sharing this hash bucket
+        hij = 0.5 * (hi + ph[j])
+        if wp.length_sq(xi - xj) < hij * hij:
+            if write != 0 and n < max_neighbors:
+                out_list[n * stride + i] = j
+            n += 1
+    return n
+
+
 @wp.kernel
 def build_neighbor_list(
     qx: wp.array(dtype=wp.vec3),
@@ -271,8 +294,10 @@ def build_neighbor_list(
     """For each query point i < qcount[0]: the grid points j with |x_i - x_j| < (h_i + h_j) / 2.
 
     Writes out_count[i] (capped at max_neighbors) and out_list[k * stride + i] (k-th
-    neighbour of i; column-major so that threads i, i+1, ... touch consecutive words);
-    overflow[0] receives the largest uncapped count seen (atomic max)."""
+    neighbour of i, in the order of the 27 cells (x fastest) and of the points in each cell;
+    column-major so that threads i, i+1, ... touch consecutive words); overflow[0] receives the
+    largest uncapped count seen (atomic max). `build_neighbor_list_coop` builds the same lists
+    with a block of lanes per query point."""
     i = wp.tid()
     if i >= qcount[0]:
         return
@@ -280,34 +305,70 @@ def build_neighbor_list(
     hi = qh[i]
     c = grid_cell(xi, grid.inv_cell_size)
     n = int(0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
-                b = grid_hash(cc, grid.mask)
-                for s in range(grid.cell_start[b], grid.cell_end[b]):
-                    j = grid.sorted_index[s]
-                    if exclude_self != 0 and j == i:
-                        continue
-                    xj = px[j]
-                    cj = grid_cell(xj, grid.inv_cell_size)
-                    if cj[0] != cc[0] or cj[1] != cc[1] or cj[2] != cc[2]:
-                        continue  # another cell sharing this hash bucket
-                    hij = 0.5 * (hi + ph[j])
-                    if wp.length_sq(xi - xj) < hij * hij:
-                        if n < max_neighbors:
-                            out_list[n * stride + i] = j
-                        n += 1
+    for nb in range(27):
+        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, exclude_self, 1, n, max_neighbors, stride,
+                       out_list)
     if n > max_neighbors:
         wp.atomic_max(overflow, 0, n)
     out_count[i] = wp.min(n, max_neighbors)
 
 
+@wp.kernel
+def build_neighbor_list_coop(
+    qx: wp.array(dtype=wp.vec3),
+    qh: wp.array(dtype=wp.float32),
+    qcount: wp.array(dtype=wp.int32),
+    grid: GridView,
+    px: wp.array(dtype=wp.vec3),
+    ph: wp.array(dtype=wp.float32),
+    exclude_self: int,
+    max_neighbors: int,
+    stride: int,
+    out_count: wp.array(dtype=wp.int32),
+    out_list: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """`build_neighbor_list` with one block of lanes per query point (wp.launch_tiled): lane l
+    counts the neighbours in cells l, l + B, ... (B = block_dim), an exclusive scan over the
+    lanes (wp.tile_scan_exclusive) gives each lane where its neighbours start, and a second
+    walk of the same cells writes them there. The lists are the same, in the same order, as
+    build_neighbor_list's (lane l of 32 holds cell l alone; on the CPU B = 1 and one lane
+    walks all 27). Two walks of one cell each instead of one walk of 27."""
+    i, lane = wp.tid()
+    if i >= qcount[0]:
+        return
+    xi = qx[i]
+    hi = qh[i]
+    c = grid_cell(xi, grid.inv_cell_size)
+    cnt = int(0)
+    for nb in range(lane, 27, wp.block_dim()):
+        cnt = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, exclude_self, 0, cnt, max_neighbors, stride,
+                         out_list)
+    t = wp.tile(cnt)
+    n = wp.untile(wp.tile_scan_exclusive(t))
+    total = wp.tile_sum(t)
+    for nb in range(lane, 27, wp.block_dim()):
+        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, exclude_self, 1, n, max_neighbors, stride,
+                       out_list)
+    if lane == 0:
+        m = total[0]
+        if m > max_neighbors:
+            wp.atomic_max(overflow, 0, m)
+        out_count[i] = wp.min(m, max_neighbors)
+
+
+COOP_LANES = 32
+"""Lanes per query point of `build_neighbor_list_coop` (one warp)."""
+
+
 class NeighborList:
     """Capped neighbour lists of `capacity` query points against one `UniformGrid`."""
 
-    def __init__(self, capacity: int, max_neighbors: int, device=None):
+    def __init__(self, capacity: int, max_neighbors: int, device=None, cooperative: bool = False):
         self.device = wp.get_device(device)
+        self.cooperative = bool(cooperative)
+        """Build with `build_neighbor_list_coop` (a block of COOP_LANES lanes per query point;
+        the same lists) instead of one thread per query point."""
         self.capacity = int(max(1, capacity))
         self.max_neighbors = int(max_neighbors)
         """Cap per query point [count]."""
@@ -324,7 +385,10 @@ class NeighborList:
 
     def build(self, qx, qh, qcount, grid: UniformGrid, px, ph, exclude_self: bool):
         """Fill the lists: query points (qx, qh, qcount) against the grid's points (px, ph)."""
-        wp.launch(build_neighbor_list, dim=self.capacity,
-                  inputs=[qx, qh, qcount, grid.view, px, ph, 1 if exclude_self else 0,
-                          self.max_neighbors, self.stride],
-                  outputs=[self.count, self.list, self.overflow], device=self.device)
+        inputs = [qx, qh, qcount, grid.view, px, ph, 1 if exclude_self else 0, self.max_neighbors, self.stride,
+                  self.count, self.list, self.overflow]
+        if self.cooperative:
+            wp.launch_tiled(build_neighbor_list_coop, dim=[self.capacity], inputs=inputs, block_dim=COOP_LANES,
+                            device=self.device)
+        else:
+            wp.launch(build_neighbor_list, dim=self.capacity, inputs=inputs, device=self.device)

@@ -64,6 +64,10 @@ class LiquidParams:
     more are dropped and reported once per frame (RuntimeWarning) [count]."""
     max_boundary_neighbors: int = 48
     """Width of the boundary (collider + pore particle) neighbour lists [count]; as above."""
+    cooperative_lists: bool = False
+    """GPU speed choice: build the neighbour lists with one block of 32 lanes per particle (lane
+    l walks grid cell l; a scan over the lanes places their neighbours), the same lists in the
+    same order (solver/neighbors.py build_neighbor_list_coop). Off until timed."""
     concurrent_lists: bool = False
     """CUDA only: build the fluid-boundary neighbour lists on a second stream while the fluid
     grid and the fluid-fluid lists are built (a fork and a join inside the substep's graph;

@@ -26,8 +26,9 @@ def _lists(nl, n):
     return [set(lst[i, :cnt[i]].tolist()) for i in range(n)]
 
 
+@pytest.mark.parametrize("cooperative", [False, True], ids=["thread", "coop"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_grid_matches_brute_force_mixed_radii(seed):
+def test_grid_matches_brute_force_mixed_radii(seed, cooperative):
     rng = np.random.default_rng(seed)
     cap = 700
     n_active = 523  # fewer than capacity: the count lives on the device
@@ -40,7 +41,7 @@ def test_grid_matches_brute_force_mixed_radii(seed):
     # small table -> many hash collisions, which must not duplicate neighbours
     grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=64)
     grid.build(xd, cnt)
-    nl = NeighborList(cap, 256, device=d)
+    nl = NeighborList(cap, 256, device=d, cooperative=cooperative)
     nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
     got = _lists(nl, n_active)
     ref = _brute(x[:n_active], h[:n_active], x[:n_active], h[:n_active], True)
@@ -96,3 +97,31 @@ def test_grid_other_set_and_hashgrid():
     ref_hg = [set(o[i, :c[i]].tolist()) for i in range(nq)]
     assert got == ref_hg
     assert sum(len(s) for s in got) > 5 * nq  # the test is not vacuous
+
+
+def test_cooperative_lists_are_the_same_lists_in_the_same_order():
+    """build_neighbor_list_coop (a block of lanes per query point, a scan over the lanes) writes
+    exactly what build_neighbor_list writes: the same neighbours in the same order, the same
+    counts, the same overflow, also when rows overflow their cap."""
+    rng = np.random.default_rng(7)
+    cap, n = 900, 800
+    x = rng.uniform(0.0, 0.3, size=(cap, 3)).astype(np.float32)
+    h = rng.uniform(0.05, 0.09, size=cap).astype(np.float32)
+    d = wp.get_device(DEVICE)
+    xd = wp.array(x, dtype=wp.vec3, device=d)
+    hd = wp.array(h, dtype=wp.float32, device=d)
+    cnt = wp.array([n], dtype=wp.int32, device=d)
+    grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=256)
+    grid.build(xd, cnt)
+    out = []
+    for coop in (False, True):
+        for width in (256, 24):  # 24: many rows overflow
+            nl = NeighborList(cap, width, device=d, cooperative=coop)
+            nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
+            c = nl.count.numpy()[:n]
+            lst = nl.list.numpy().reshape(width, nl.stride).T[:n]
+            rows = [lst[i, :c[i]].tolist() for i in range(n)]
+            out.append((c.tolist(), rows, int(nl.overflow.numpy()[0])))
+    assert out[0] == out[2] and out[1] == out[3]
+    assert out[1][2] > 24 and out[0][2] == 0  # the narrow lists overflowed, the wide ones did not
+    assert min(out[0][0]) > 0 and sum(out[0][0]) > 20 * n  # not vacuous
