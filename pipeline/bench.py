@@ -481,9 +481,11 @@ SUITE = (
     ("scene (cooperative walks)", ["fig1_full"], True, 8, 12, ("coupling.cooperative_walks=true",), 0),
     ("scene (cooperative lists)", ["fig1_full"], True, 8, 12, ("liquid.cooperative_lists=true",), 0),
     ("scene (concurrent lists)", ["fig1_full"], True, 8, 12, ("liquid.concurrent_lists=true",), 0),
+    ("scene (concurrent contacts)", ["fig1_full"], True, 8, 12, ("collision.concurrent_contacts=true",), 0),
     ("scene (all switches)", ["fig3_full"], True, 30, 12, ("coupling.cooperative_walks=true",
                                                            "liquid.cooperative_lists=true",
-                                                           "liquid.concurrent_lists=true"), 0),
+                                                           "liquid.concurrent_lists=true",
+                                                           "collision.concurrent_contacts=true"), 0),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )

@@ -289,6 +289,10 @@ class CollisionParams:
     ccd: bool = True
     iterations: int = 4
     """Collision/CCD resolve passes per substep [count]."""
+    concurrent_contacts: bool = False
+    """CUDA only, a GPU speed choice: in each contact pass the vertex and the edge tests
+    (vertex_contacts, edge_contacts: independent, they share only atomic sums) run on two
+    streams at once (a fork and a join inside the pass's graph). Off until timed."""
 
 
 @dataclass

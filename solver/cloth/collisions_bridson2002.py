@@ -1279,6 +1279,8 @@ class BridsonCollisions:
         self.iterations = int(p.iterations)
         self.self_collision = bool(p.self_collision)
         self.ccd = bool(p.ccd)
+        self._side = wp.Stream(d) if (d.is_cuda and getattr(p, "concurrent_contacts", False)) else None
+        """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         N, T = cs.node_count, cs.tri_count
         self.owns_colliders = False
         if colliders is None and scene.colliders:
@@ -1458,9 +1460,17 @@ class BridsonCollisions:
                 self.col_edge_friction if c is not None else self.thickness,
                 self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
                 active, self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
+        side = self._side if (self_vt and edge_tests) else None
+        if side is not None:  # fork: the edge tests beside the vertex tests (no shared write but atomic sums)
+            main = wp.get_stream(d)
+            side.wait_stream(main)
+            with wp.ScopedStream(side, sync_enter=False):
+                wp.launch(edge_contacts, dim=E, device=d, inputs=args)
         if self_vt:
             wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args)
-        if edge_tests:
+        if side is not None:
+            main.wait_stream(side)  # join
+        elif edge_tests:
             wp.launch(edge_contacts, dim=E, device=d, inputs=args)
         if respond and c is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])

@@ -1,0 +1,72 @@
+"""The GPU speed switches on a CUDA device (skipped without one, as in CI): each must give the
+result of the default path. On the CPU they are bitwise no-ops (test_neighbors.py,
+test_coupling_impact.py); here the lanes, tile reductions and side streams really run.
+
+Run on a GPU machine: WICK_TEST_DEVICE=cuda:0 pytest tests/test_gpu_switches.py"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from wick.io.sampling import prepare_scene
+from wick.solver.neighbors import NeighborList, UniformGrid
+from wick.solver.simulation import Simulation
+
+cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+
+
+@cuda
+def test_cooperative_lists_on_cuda_are_the_thread_lists():
+    """32 lanes per query point, a tile scan: the same lists in the same order (exact)."""
+    rng = np.random.default_rng(11)
+    cap, n = 20000, 18000
+    x = rng.uniform(0.0, 0.6, size=(cap, 3)).astype(np.float32)
+    h = rng.uniform(0.04, 0.06, size=cap).astype(np.float32)
+    d = wp.get_device("cuda:0")
+    xd, hd = wp.array(x, dtype=wp.vec3, device=d), wp.array(h, dtype=wp.float32, device=d)
+    cnt = wp.array([n], dtype=wp.int32, device=d)
+    grid = UniformGrid(cap, cell_size=float(h.max()), device=d)
+    grid.build(xd, cnt)
+    out = []
+    for coop in (False, True):
+        nl = NeighborList(cap, 48, device=d, cooperative=coop)
+        nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
+        c = nl.count.numpy()[:n]
+        lst = nl.list.numpy().reshape(48, nl.stride).T[:n]
+        out.append((c, np.where(np.arange(48)[None, :] < c[:, None], lst, -1), int(nl.overflow.numpy()[0])))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    assert out[0][2] == out[1][2]
+    assert out[0][0].sum() > 5 * n
+
+
+@cuda
+def test_switches_on_cuda_give_the_default_impact():
+    """The ball on the damp hammock (test_coupling_impact) on CUDA, every switch off and on:
+    cooperative walks and lists, concurrent lists and contacts. Tile sums add in another order
+    and float atomics are unordered, so not bitwise: the same to round-off, the ledger exact."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_coupling_impact import _scene
+
+    out = []
+    for on in (False, True):
+        sc = _scene()
+        sc.coupling.cooperative_walks = on
+        sc.liquid.cooperative_lists = on
+        sc.liquid.concurrent_lists = on
+        sc.collision.concurrent_contacts = on
+        sim = Simulation(prepare_scene(sc), "cuda:0")
+        sim.prime()
+        for _ in range(14):
+            sim.step_frame()
+        assert sim.graph_ok  # the fork / join and the tiled launches were captured
+        led = sim.ledger()
+        assert led["error"] < 1e-5
+        out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"]))
+    (n0, x0, a0), (n1, x1, a1) = out
+    assert abs(n0 - n1) <= max(3, n0 // 50)
+    assert np.abs(x0 - x1).max() < 5e-3  # [m]
+    assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
