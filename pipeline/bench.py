@@ -482,10 +482,12 @@ SUITE = (
     ("scene (cooperative lists)", ["fig1_full"], True, 8, 12, ("liquid.cooperative_lists=true",), 0),
     ("scene (concurrent lists)", ["fig1_full"], True, 8, 12, ("liquid.concurrent_lists=true",), 0),
     ("scene (concurrent contacts)", ["fig1_full"], True, 8, 12, ("collision.concurrent_contacts=true",), 0),
+    ("scene (edge blocks of 128)", ["fig1_full"], True, 8, 12, ("collision.edge_block_dim=128",), 0),
     ("scene (all switches)", ["fig3_full"], True, 30, 12, ("coupling.cooperative_walks=true",
                                                            "liquid.cooperative_lists=true",
                                                            "liquid.concurrent_lists=true",
-                                                           "collision.concurrent_contacts=true"), 0),
+                                                           "collision.concurrent_contacts=true",
+                                                           "collision.edge_block_dim=128"), 0),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )
@@ -657,14 +659,13 @@ def _precompile_main(argv) -> int:
             if "No compilable kernels" not in str(e):
                 raise
             continue
-        if any(k.endswith("_coop") for k in m.kernels):
-            # the cooperative walks launch with block_dim = WALK_LANES: a build of its own
-            from wick.solver.coupling.coupler import WALK_LANES
-
+        # kernels launched with other block sizes (the cooperative walks, the edge contact tests)
+        # need builds of their own: the module's LAUNCH_BLOCK_DIMS
+        for bd in getattr(sys.modules.get(m.name), "LAUNCH_BLOCK_DIMS", ()):
             try:
-                m._compile(None, output_arch=a.arch, options=m.resolve_options(wp.config, block_dim=WALK_LANES))
+                m._compile(None, output_arch=a.arch, options=m.resolve_options(wp.config, block_dim=int(bd)))
             except Exception as e:  # private Warp API: without it the GPU compiles this variant itself
-                print(f"wick bench: {m.name} not precompiled for block_dim {WALK_LANES} ({e})", file=sys.stderr)
+                print(f"wick bench: {m.name} not precompiled for block_dim {bd} ({e})", file=sys.stderr)
     root = Path(wp.config.kernel_cache_dir)
     for d in list(root.iterdir()):  # keep the CUDA builds only (the CPU ones are made where they run)
         if d.is_dir() and not any(f.suffix in (".cubin", ".ptx") for f in d.iterdir()):

@@ -307,6 +307,9 @@ class CollisionSection(_Model):
     self_collision: bool = Field(True, description="Cloth-cloth collisions.")
     ccd: bool = Field(True, description="Continuous collision detection.")
     iterations: int = Field(4, ge=1, le=100, description="Collision resolve passes per substep [count].")
+    edge_block_dim: Literal[64, 128, 256] = Field(256, description="GPU speed choice: threads per block of the edge "
+                                                  "contact tests (fewer per block, more blocks per SM at 162 registers "
+                                                  "per thread; the same result).")
     concurrent_contacts: bool = Field(False, description="CUDA only: the vertex and edge contact tests of each pass run "
                                       "on two streams at once (the same result; a GPU speed choice).")
 

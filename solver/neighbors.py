@@ -28,6 +28,11 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
+LAUNCH_BLOCK_DIMS = (32,)
+"""Block sizes other than Warp's 256 that kernels of this module are launched with:
+build_neighbor_list_coop (COOP_LANES lanes per query point); `wick bench --precompile-cuda`
+builds these variants too."""
+
 __all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "cell_morton",
            "build_neighbor_list", "MORTON_BITS"]
 

@@ -289,6 +289,10 @@ class CollisionParams:
     ccd: bool = True
     iterations: int = 4
     """Collision/CCD resolve passes per substep [count]."""
+    edge_block_dim: int = 256
+    """GPU speed choice: threads per block of the edge contact tests (256, 128 or 64). The
+    kernel takes 162 registers per thread: with 256-thread blocks one block (8 warps) fits an
+    SM, with 128 three (12 warps). The same result; only occupancy differs."""
     concurrent_contacts: bool = False
     """CUDA only, a GPU speed choice: in each contact pass the vertex and the edge tests
     (vertex_contacts, edge_contacts: independent, they share only atomic sums) run on two

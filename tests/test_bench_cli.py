@@ -164,6 +164,10 @@ def test_precompile_cuda_writes_sm90_binaries_named_as_the_gpu_will_look_them_up
     ident = wp.get_module(neighbors.__name__).get_module_identifier()
     assert (root / ident / f"{ident}.sm90.cubin").is_file()
     assert all(any(f.suffix in (".cubin", ".ptx") for f in d.iterdir()) for d in root.iterdir() if d.is_dir())
+    # and the variant for the block size its cooperative kernel is launched with (LAUNCH_BLOCK_DIMS)
+    assert neighbors.LAUNCH_BLOCK_DIMS == (neighbors.COOP_LANES,)
+    ident32 = wp.get_module(neighbors.__name__).get_module_identifier(block_dim=neighbors.COOP_LANES)
+    assert ident32 != ident and (root / ident32 / f"{ident32}.sm90.cubin").is_file()
     # the registers and frames of its kernels, read from the cubin (what decides occupancy)
     from wick.pipeline.bench import cubin_registers
 

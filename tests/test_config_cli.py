@@ -41,6 +41,7 @@ def test_layers_defaults_shot_overrides(tmp_path):
     ("sources:\n  - type: sphere\n    center: [0, 1, 0]\n", "sources.0.radius", 2),
     ("shot:\n  name: x\n  frobnicate: 3\n", "shot.frobnicate", 3),
     ("colliders:\n  - type: sphere\n    center: [0, 0, 0]\n    radius: -1\n", "colliders.0.radius", 4),
+    ("collision:\n  edge_block_dim: 100\n", "collision.edge_block_dim", 2),
 ])
 def test_errors_name_file_key_line(tmp_path, body, key, line):
     p = write(tmp_path, body)

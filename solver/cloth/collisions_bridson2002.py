@@ -59,6 +59,10 @@ tests (vf_ccd, ee_ccd) and the three owned edges of a BVH hit inflated the edge 
 registers per thread with spills (162 without, as read from the sm_90 cubin); a thread
 walking a BVH needs warps to hide its memory latency more than it needs unrolled loops."""
 
+LAUNCH_BLOCK_DIMS = (64, 128)
+"""Block sizes other than Warp's 256 that `edge_contacts` may be launched with
+(CollisionParams.edge_block_dim; `wick bench --precompile-cuda` builds these variants too)."""
+
 FAILSAFE_PASSES = 8
 """Revert passes before the whole cloth is reverted for the substep [count]."""
 CCD_ETA = 0.1
@@ -1280,6 +1284,10 @@ class BridsonCollisions:
         self.self_collision = bool(p.self_collision)
         self.ccd = bool(p.ccd)
         self._side = wp.Stream(d) if (d.is_cuda and getattr(p, "concurrent_contacts", False)) else None
+        self.edge_block_dim = int(getattr(p, "edge_block_dim", 256))
+        """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
+        if self.edge_block_dim not in (256,) + LAUNCH_BLOCK_DIMS:
+            raise ValueError(f"collision.edge_block_dim must be one of 64, 128, 256, got {self.edge_block_dim}")
         """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         N, T = cs.node_count, cs.tri_count
         self.owns_colliders = False
@@ -1465,13 +1473,13 @@ class BridsonCollisions:
             main = wp.get_stream(d)
             side.wait_stream(main)
             with wp.ScopedStream(side, sync_enter=False):
-                wp.launch(edge_contacts, dim=E, device=d, inputs=args)
+                wp.launch(edge_contacts, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
         if self_vt:
             wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args)
         if side is not None:
             main.wait_stream(side)  # join
         elif edge_tests:
-            wp.launch(edge_contacts, dim=E, device=d, inputs=args)
+            wp.launch(edge_contacts, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
         if respond and c is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])
 

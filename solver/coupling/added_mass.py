@@ -65,6 +65,11 @@ wp.set_module_options({"enable_backward": False})
 # slower on an H100 (fig1_full, same card, same run): coupling_attach 4.98 -> 8.20 and
 # porous_absorb 5.01 -> 5.72 ms per frame (docs/performance.md, fifth session)
 
+LAUNCH_BLOCK_DIMS = (32,)
+"""Block sizes other than Warp's 256 that kernels of this module are launched with: the
+*_coop kernels (coupler.WALK_LANES lanes per query); `wick bench --precompile-cuda` builds
+these variants too."""
+
 SHARE_GUARD = 2.0
 """Last-resort guard of (A3): an attached particle's velocity change in one substep is at most
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
