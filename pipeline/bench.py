@@ -686,9 +686,14 @@ def _cmd_bench(args) -> int:
         print(f"wick bench: {len(res['modules'])} modules compiled for sm_{res['arch']} into {res['cache']} "
               f"({res['bytes'] / 2**20:.1f} MiB); on the GPU machine: export WARP_CACHE_PATH={Path(args.precompile_cuda).resolve()}")
         regs = cache_registers(res["cache"])
+        top, seen = [], set()
+        for r in regs:  # a module built for several block sizes lists its kernels once per build
+            if (r["module"], r["kernel"]) not in seen:
+                seen.add((r["module"], r["kernel"]))
+                top.append(r)
         print("registers per thread (and stack frame bytes) of the heaviest kernels, from the sm cubins: " + ", ".join(
             f"{r['kernel']} {r['registers']}" + (f" ({r['frame_bytes']} B)" if r["frame_bytes"] else "")
-            for r in regs[:16]))
+            for r in top[:16]))
         if args.json:
             Path(args.json).write_text(json.dumps(dict(res, registers=regs), indent=1))
         return 0
