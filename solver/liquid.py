@@ -47,6 +47,7 @@ from .sph.boundary_akinci2012 import (BOUNDARY_GAMMA, compute_boundary_volume, c
                                       copy_pore_particles, copy_pore_volume)
 from .sph.kernels import SUPPORT_PER_RADIUS
 from .sph.sources import SourceSet
+from .streams import run_beside, side_stream
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
@@ -429,7 +430,7 @@ class LiquidSolver:
         """Fluid-fluid neighbour lists (self excluded)."""
         self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d, cooperative=coop)
         """Fluid-boundary neighbour lists."""
-        self._side_stream = wp.Stream(d) if (d.is_cuda and getattr(p, "concurrent_lists", False)) else None
+        self._side_stream = side_stream(d, bool(getattr(p, "concurrent_lists", False)))
         """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""
 
         # ---- sources ------------------------------------------------------------------
@@ -680,21 +681,16 @@ class LiquidSolver:
         # 2. neighbours
         wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS],
                   outputs=[self.support], device=d)
-        side = self._side_stream if self.boundary_count > 0 else None
-        if side is not None:  # fork: the boundary lists need only the supports and the boundary grid
-            main = wp.get_stream(d)
-            side.wait_stream(main)
-            with wp.ScopedStream(side, sync_enter=False):
-                self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid,
-                                              self.boundary_x, self.boundary_support, exclude_self=False)
+        join = None
+        if self.boundary_count > 0:  # needs only the supports and the boundary grid (step 1)
+            join = run_beside(self._side_stream, d, lambda: self.boundary_neighbors.build(
+                self.x, self.support, self.count, self.boundary_grid, self.boundary_x, self.boundary_support,
+                exclude_self=False))
         self.fluid_grid.build(self.x, self.count)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
                                    self.x, self.support, exclude_self=True)
-        if side is not None:
-            main.wait_stream(side)  # join
-        elif self.boundary_count > 0:
-            self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid,
-                                          self.boundary_x, self.boundary_support, exclude_self=False)
+        if join is not None:
+            join()
         F, B, N = self._views()
         mark("sph_neighbor_search")
         # 3. densities and factors alpha

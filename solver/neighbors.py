@@ -28,10 +28,13 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
-LAUNCH_BLOCK_DIMS = (32,)
+COOP_LANES = 32
+"""Lanes (threads, one warp) per query of the cooperative grid walks: `build_neighbor_list_coop`
+here and the coupler's `*_coop` kernels (`launch_walk`)."""
+
+LAUNCH_BLOCK_DIMS = (COOP_LANES,)
 """Block sizes other than Warp's 256 that kernels of this module are launched with:
-build_neighbor_list_coop (COOP_LANES lanes per query point); `wick bench --precompile-cuda`
-builds these variants too."""
+build_neighbor_list_coop; `wick bench --precompile-cuda` builds these variants too."""
 
 __all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "cell_morton",
            "build_neighbor_list", "MORTON_BITS"]
@@ -362,8 +365,14 @@ def build_neighbor_list_coop(
         out_count[i] = wp.min(m, max_neighbors)
 
 
-COOP_LANES = 32
-"""Lanes per query point of `build_neighbor_list_coop` (one warp)."""
+def launch_walk(kernel, coop_kernel, dim: int, inputs, cooperative: bool, device):
+    """Launch a grid walk over `dim` queries: `kernel`, one thread per query, or with
+    `cooperative` its `*_coop` twin, one block of COOP_LANES lanes per query
+    (wp.launch_tiled; on the CPU a block is one lane, and the two give the same bits)."""
+    if cooperative:
+        wp.launch_tiled(coop_kernel, dim=[dim], inputs=list(inputs), block_dim=COOP_LANES, device=device)
+    else:
+        wp.launch(kernel, dim=dim, inputs=list(inputs), device=device)
 
 
 class NeighborList:
@@ -392,8 +401,5 @@ class NeighborList:
         """Fill the lists: query points (qx, qh, qcount) against the grid's points (px, ph)."""
         inputs = [qx, qh, qcount, grid.view, px, ph, 1 if exclude_self else 0, self.max_neighbors, self.stride,
                   self.count, self.list, self.overflow]
-        if self.cooperative:
-            wp.launch_tiled(build_neighbor_list_coop, dim=[self.capacity], inputs=inputs, block_dim=COOP_LANES,
-                            device=self.device)
-        else:
-            wp.launch(build_neighbor_list, dim=self.capacity, inputs=inputs, device=self.device)
+        launch_walk(build_neighbor_list, build_neighbor_list_coop, self.capacity, inputs, self.cooperative,
+                    self.device)

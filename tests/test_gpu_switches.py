@@ -12,6 +12,8 @@ from wick.io.sampling import prepare_scene
 from wick.solver.neighbors import NeighborList, UniformGrid
 from wick.solver.simulation import Simulation
 
+from test_coupling_impact import _scene
+
 cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
 
 
@@ -45,12 +47,6 @@ def test_switches_on_cuda_give_the_default_impact():
     """The ball on the damp hammock (test_coupling_impact) on CUDA, every switch off and on:
     cooperative walks and lists, concurrent lists and contacts, 128-thread edge blocks. Tile sums add in another order
     and float atomics are unordered, so not bitwise: the same to round-off, the ledger exact."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_coupling_impact import _scene
-
     out = []
     for on in (False, True):
         sc = _scene()

@@ -50,6 +50,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..streams import run_beside, side_stream
 from .constraints import unique_edges
 from .device_loops import run_while
 
@@ -1283,7 +1284,7 @@ class BridsonCollisions:
         self.iterations = int(p.iterations)
         self.self_collision = bool(p.self_collision)
         self.ccd = bool(p.ccd)
-        self._side = wp.Stream(d) if (d.is_cuda and getattr(p, "concurrent_contacts", False)) else None
+        self._side = side_stream(d, bool(getattr(p, "concurrent_contacts", False)))
         self.edge_block_dim = int(getattr(p, "edge_block_dim", 256))
         """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
         if self.edge_block_dim not in (256,) + LAUNCH_BLOCK_DIMS:
@@ -1468,18 +1469,14 @@ class BridsonCollisions:
                 self.col_edge_friction if c is not None else self.thickness,
                 self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
                 active, self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
-        side = self._side if (self_vt and edge_tests) else None
-        if side is not None:  # fork: the edge tests beside the vertex tests (no shared write but atomic sums)
-            main = wp.get_stream(d)
-            side.wait_stream(main)
-            with wp.ScopedStream(side, sync_enter=False):
-                wp.launch(edge_contacts, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
-        if self_vt:
-            wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args)
-        if side is not None:
-            main.wait_stream(side)  # join
-        elif edge_tests:
+        join = None
+        if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
+            join = run_beside(self._side if edge_tests else None, d,
+                              lambda: wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args))
+        if edge_tests:
             wp.launch(edge_contacts, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
+        if join is not None:
+            join()
         if respond and c is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])
 

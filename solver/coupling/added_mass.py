@@ -55,7 +55,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
+from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..slots import slot, slots_max
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
 
@@ -65,10 +65,10 @@ wp.set_module_options({"enable_backward": False})
 # slower on an H100 (fig1_full, same card, same run): coupling_attach 4.98 -> 8.20 and
 # porous_absorb 5.01 -> 5.72 ms per frame (docs/performance.md, fifth session)
 
-LAUNCH_BLOCK_DIMS = (32,)
+LAUNCH_BLOCK_DIMS = (COOP_LANES,)
 """Block sizes other than Warp's 256 that kernels of this module are launched with: the
-*_coop kernels (coupler.WALK_LANES lanes per query); `wick bench --precompile-cuda` builds
-these variants too."""
+*_coop kernels (neighbors.launch_walk); `wick bench --precompile-cuda` builds these variants
+too."""
 
 SHARE_GUARD = 2.0
 """Last-resort guard of (A3): an attached particle's velocity change in one substep is at most

@@ -28,7 +28,7 @@ import math
 import numpy as np
 import warp as wp
 
-from ..neighbors import UniformGrid
+from ..neighbors import UniformGrid, launch_walk
 from ..slots import SLOTS
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
 from . import ledger as _ledger
@@ -38,10 +38,6 @@ from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
 
 __all__ = ["Coupler"]
-
-
-WALK_LANES = 32
-"""Lanes (threads) per query of the cooperative grid walks (one warp; CouplingParams.cooperative_walks)."""
 
 
 class Coupler:
@@ -264,7 +260,7 @@ class Coupler:
         self.added_mass = bool(getattr(cp, "added_mass", True))
         """Added-mass stabilisation on (compound node + attached liquid, added_mass.py)."""
         self.coop = bool(getattr(cp, "cooperative_walks", False))
-        """CouplingParams.cooperative_walks: the *_coop kernels, WALK_LANES lanes per query."""
+        """CouplingParams.cooperative_walks: the *_coop kernels (neighbors.launch_walk)."""
         self.attach_depth = float(getattr(cp, "attach_depth", 2.0))
         """Liquid within attach_depth x r0 of the cloth is fully attached (A1) [-]."""
         self.s_ref = am.reference_attachment(self.r0, self.h_pore, self.attach_depth, BOUNDARY_GAMMA)
@@ -312,13 +308,8 @@ class Coupler:
                   inputs=[self.pore_pending, self.pore_nodes, self.pore_bary], outputs=[self.cloth.node_liquid_mass])
 
     def _walk(self, kernel, coop_kernel, dim: int, inputs, outputs=()):
-        """Launch a grid walk: one thread per query, or (cooperative_walks) one block of
-        WALK_LANES lanes per query (wp.launch_tiled; the CPU runs blocks of one lane)."""
-        if self.coop:
-            wp.launch_tiled(coop_kernel, dim=[dim], inputs=list(inputs) + list(outputs), block_dim=WALK_LANES,
-                            device=self.device)
-        else:
-            wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self.device)
+        """A grid walk, cooperative with coupling.cooperative_walks (neighbors.launch_walk)."""
+        launch_walk(kernel, coop_kernel, dim, list(inputs) + list(outputs), self.coop, self.device)
 
     def _mark(self, name: str):
         if self.mark is not None:

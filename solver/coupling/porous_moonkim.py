@@ -23,7 +23,7 @@ from __future__ import annotations
 import warp as wp
 
 
-from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
+from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import cubic_grad_w, viscosity_laplacian
 
 wp.set_module_options({"enable_backward": False})
@@ -32,10 +32,10 @@ wp.set_module_options({"enable_backward": False})
 # slower on an H100 (fig1_full, same card, same run): coupling_attach 4.98 -> 8.20 and
 # porous_absorb 5.01 -> 5.72 ms per frame (docs/performance.md, fifth session)
 
-LAUNCH_BLOCK_DIMS = (32,)
+LAUNCH_BLOCK_DIMS = (COOP_LANES,)
 """Block sizes other than Warp's 256 that kernels of this module are launched with: the
-*_coop kernels (coupler.WALK_LANES lanes per query); `wick bench --precompile-cuda` builds
-these variants too."""
+*_coop kernels (neighbors.launch_walk); `wick bench --precompile-cuda` builds these variants
+too."""
 
 SUPPORT = wp.constant(4.0)
 """Support radius per particle radius h = 4 r [-] (same as solver.sph.kernels)."""
