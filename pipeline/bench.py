@@ -188,22 +188,24 @@ def kernel_timing(sim, frames: int = 1, top: int = 30) -> list:
                 tot[r.name] += r.elapsed
                 cnt[r.name] += 1
         else:
-            orig = wp.launch
+            orig, orig_tiled = wp.launch, wp.launch_tiled
 
-            def timed(kernel, *a, **kw):
-                t0 = _time.perf_counter()
-                out = orig(kernel, *a, **kw)
-                name = getattr(kernel, "key", str(kernel))
-                tot[name] += 1000.0 * (_time.perf_counter() - t0)
-                cnt[name] += 1
-                return out
+            def wrap(launch):
+                def timed(kernel, *a, **kw):
+                    t0 = _time.perf_counter()
+                    out = launch(kernel, *a, **kw)
+                    name = getattr(kernel, "key", str(kernel))
+                    tot[name] += 1000.0 * (_time.perf_counter() - t0)
+                    cnt[name] += 1
+                    return out
+                return timed
 
-            wp.launch = timed
+            wp.launch, wp.launch_tiled = wrap(orig), wrap(orig_tiled)  # (the cooperative walks are tiled)
             try:
                 for _ in range(frames):
                     sim.step_frame()
             finally:
-                wp.launch = orig
+                wp.launch, wp.launch_tiled = orig, orig_tiled
     finally:
         sim.use_graphs = graphs
     rows = sorted(((k, v / frames, cnt[k] / frames) for k, v in tot.items()), key=lambda r: -r[1])
@@ -273,25 +275,20 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     if cloth_stats is not None:
         cloth_stats()  # starts the counters' window at the timed frames
     frame_ms = []
+    check_ms = []  # the per-frame host checks (end_frame, health, ledger) of each timed frame
     for _ in range(frames):
         t0 = time.perf_counter()
-        sim.step_frame()
+        sim.advance_frame()
         wp.synchronize_device(dev)
-        frame_ms.append(1000 * (time.perf_counter() - t0))
+        t1 = time.perf_counter()
+        sim.end_frame_checks()  # = sim.step_frame(), with the substeps' end marked
+        wp.synchronize_device(dev)
+        t2 = time.perf_counter()
+        frame_ms.append(1000 * (t2 - t0))
+        check_ms.append(1000 * (t2 - t1))
     sim.substep_hooks.remove(solve_acc.record)
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
-    # the same whole-substep graphs without the per-frame host checks (end_frame, health,
-    # ledger): what those cost is the difference to the timed frames
-    bare_ms = []
-    for _ in range(min(frames, 3)):
-        wp.synchronize_device(dev)
-        t0 = time.perf_counter()
-        for _s in range(cfg.shot.substeps):
-            sim.substep()
-        wp.synchronize_device(dev)
-        bare_ms.append(1000 * (time.perf_counter() - t0))
-        sim.frame_index += 1
     output = _time_output(sim, scene, cfg, frames=min(frames, 3))
     # profiled frames: per-stage times (from per-stage graphs on the GPU), iteration counts
     prof = StageProfiler(dev)
@@ -335,7 +332,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
         "ms_per_frame": [float(v) for v in frame_ms],
         "profiled_frame_ms_median": float(np.median(prof_wall_ms)),
-        "bare_frame_ms_median": float(np.median(bare_ms)),
+        "check_ms_per_frame_median": float(np.median(check_ms)),
         "stage_sum_ms_per_frame": float(sum(stage_ms.values())),
         "ms_per_substep_median": med / sub,
         "stage_ms_per_frame": stage_ms,
@@ -403,19 +400,37 @@ def determinism_check(path: Path, frames: int, device: str, overrides=(), second
     return out
 
 
+SCALING_LAYERS = 15
+"""Height of the dam-break block in particle layers (0.15 m at r0 = 5 mm) at every size [count]."""
+SCALING_SUBSTEPS = 30
+"""Substeps per 1/30 s frame of the dam breaks [count], dt = 1.11 ms. The front of a dam break
+of height H runs at 2 sqrt(g H) (Ritter) = 2.4 m/s for H = 0.15 m; CFL 0.4 at 1 cm spacing
+allows 3.6 m/s at this dt. A thin jet at the toe of the collapse reaches ~5.5 m/s in the
+first frames (measured on the CPU at 30k particles), CFL 0.6 there: the liquid's CFL warning
+fires for it, the solve stays within its 0.1 % density error."""
+
+
 def scaling_config(millions: float, tmp: Path) -> Path:
-    """A liquid-only block of ~millions*1e6 particles in a tank (dam break)."""
-    n = int(round((millions * 1e6) ** (1 / 3)))
+    """A liquid-only dam break of ~millions*1e6 particles: a block SCALING_LAYERS particles
+    high (0.15 m), square in plan, at one end of a tank twice its length. Every size has the
+    same height, so the same speeds and the same CFL-safe substep count (SCALING_SUBSTEPS): the
+    time per frame can be compared across sizes. (Until the sixth session the block was a
+    cube at 10 substeps: the 4 M cube, 1.6 m high, fell at up to 5 m/s, four times past the
+    CFL estimate, and blew up at its 11th frame.)"""
     r0 = 0.005
+    layers = SCALING_LAYERS
+    n = max(1, int(round((millions * 1e6 / layers) ** 0.5)))
     side = n * 2 * r0
+    height = layers * 2 * r0
+    count = n * n * layers
     text = f"""
-shot: {{name: scale_{millions:g}M, fps: 30, frame_start: 1001, frame_end: 1100, substeps: 10}}
-liquid: {{particle_radius: {r0}, capacity: {int(n ** 3 * 1.05) + 16}}}
+shot: {{name: scale_{millions:g}M, fps: 30, frame_start: 1001, frame_end: 1100, substeps: {SCALING_SUBSTEPS}}}
+liquid: {{particle_radius: {r0}, capacity: {int(count * 1.05) + 16}}}
 sources:
-  - {{type: box, name: block, lower: [0.0, 0.0, 0.0], upper: [{side:.6f}, {side:.6f}, {side:.6f}]}}
+  - {{type: box, name: block, lower: [0.0, 0.0, 0.0], upper: [{side:.6f}, {height:.6f}, {side:.6f}]}}
 colliders:
-  - {{type: box, name: tank, center: [{side:.6f}, {side * 0.75:.6f}, {side / 2:.6f}],
-     half_extents: [{side + 4 * r0:.6f}, {side * 0.75 + 4 * r0:.6f}, {side / 2 + 4 * r0:.6f}], inside: true}}
+  - {{type: box, name: tank, center: [{side:.6f}, {1.5 * height:.6f}, {side / 2:.6f}],
+     half_extents: [{side + 4 * r0:.6f}, {1.5 * height + 4 * r0:.6f}, {side / 2 + 4 * r0:.6f}], inside: true}}
 """
     p = tmp / f"scale_{millions:g}M.yaml"
     p.write_text(text)
@@ -432,8 +447,9 @@ def _print(res: dict):
     if res.get("ms_per_frame"):
         print("  each timed frame (ms): " + " ".join(f"{v:.1f}" for v in res["ms_per_frame"]))
     if res.get("profiled_frame_ms_median") is not None:
-        print(f"  without the per-frame checks: {res['bare_frame_ms_median']:.2f} ms/frame; profiled (one graph per "
-              f"stage): wall {res['profiled_frame_ms_median']:.2f} ms/frame, stages sum {res['stage_sum_ms_per_frame']:.2f}")
+        print(f"  of which the per-frame host checks: {res['check_ms_per_frame_median']:.2f} ms/frame; later profiled "
+              f"frames (one graph per stage): wall {res['profiled_frame_ms_median']:.2f} ms/frame, stages sum "
+              f"{res['stage_sum_ms_per_frame']:.2f}")
     print(f"  DFSPH iterations: divergence {res['divergence_iterations_mean']:.1f}, density "
           f"{res['density_iterations_mean']:.1f}; density error mean {100 * res['density_error_mean']:.3f} % "
           f"max {100 * res['density_error_max']:.3f} %")
@@ -467,6 +483,9 @@ def _print(res: dict):
                                                                               key=lambda kv: -kv[1])))
 
 
+FIFTH_SESSION = ("coupling.cooperative_walks=false", "liquid.concurrent_lists=false", "collision.edge_block_dim=256")
+"""The three GPU switches made defaults in the sixth session, back at their old values."""
+
 SUITE = (
     # (tag, scenes or scaling sizes, graphs, warmup, frames, overrides, kernels)
     # fig1_full: the water reaches the cloth at frame 6; fig3_full: the jet reaches the
@@ -476,18 +495,19 @@ SUITE = (
     ("scene (eager launches)", ["fig1_full"], False, 8, 4, (), 0),
     # the PD iteration as one fused launch (cloth_solver.pd_split off), against the first run
     ("scene (PD fused)", ["fig1_full"], True, 8, 12, ("cloth_solver.pd_split=false",), 0),
-    # the GPU speed switches that are off by default until timed, one at a time on fig1_full,
-    # all together on fig3_full
-    ("scene (cooperative walks)", ["fig1_full"], True, 8, 12, ("coupling.cooperative_walks=true",), 0),
+    # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
+    # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
+    # 128 were faster and are the defaults; docs/performance.md)
+    ("scene (walks one thread each)", ["fig1_full"], True, 8, 12, ("coupling.cooperative_walks=false",), 0),
+    ("scene (all walks cooperative)", ["fig1_full"], True, 8, 12, ("coupling.cooperative_walks=true",), 0),
+    ("scene (all walks cooperative)", ["fig3_full"], True, 30, 12, ("coupling.cooperative_walks=true",), 0),
     ("scene (cooperative lists)", ["fig1_full"], True, 8, 12, ("liquid.cooperative_lists=true",), 0),
-    ("scene (concurrent lists)", ["fig1_full"], True, 8, 12, ("liquid.concurrent_lists=true",), 0),
+    ("scene (lists in series)", ["fig1_full"], True, 8, 12, ("liquid.concurrent_lists=false",), 0),
     ("scene (concurrent contacts)", ["fig1_full"], True, 8, 12, ("collision.concurrent_contacts=true",), 0),
-    ("scene (edge blocks of 128)", ["fig1_full"], True, 8, 12, ("collision.edge_block_dim=128",), 0),
-    ("scene (all switches)", ["fig3_full"], True, 30, 12, ("coupling.cooperative_walks=true",
-                                                           "liquid.cooperative_lists=true",
-                                                           "liquid.concurrent_lists=true",
-                                                           "collision.concurrent_contacts=true",
-                                                           "collision.edge_block_dim=128"), 0),
+    ("scene (edge blocks of 256)", ["fig1_full"], True, 8, 12, ("collision.edge_block_dim=256",), 0),
+    # all three defaults of the sixth session back at their fifth-session values
+    ("scene (fifth-session switches)", ["fig1_full"], True, 8, 12, FIFTH_SESSION, 0),
+    ("scene (fifth-session switches)", ["fig3_full"], True, 30, 12, FIFTH_SESSION, 0),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )

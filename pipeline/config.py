@@ -129,7 +129,7 @@ class LiquidSection(_Model):
     max_boundary_neighbors: int = Field(48, ge=8, le=1024, description="Width of the collider/pore neighbour lists; as above [count].")
     reorder_interval: int = Field(10, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
     cooperative_lists: bool = Field(False, description="GPU speed choice: build the neighbour lists with 32 lanes per particle, one grid cell each (the same lists in the same order).")
-    concurrent_lists: bool = Field(False, description="CUDA only: build the liquid-boundary neighbour lists on a second stream, beside the liquid-liquid lists (the same lists; a GPU speed choice).")
+    concurrent_lists: bool = Field(True, description="CUDA only: build the liquid-boundary neighbour lists on a second stream, beside the liquid-liquid lists (the same lists; a GPU speed choice).")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
 
 
@@ -307,7 +307,7 @@ class CollisionSection(_Model):
     self_collision: bool = Field(True, description="Cloth-cloth collisions.")
     ccd: bool = Field(True, description="Continuous collision detection.")
     iterations: int = Field(4, ge=1, le=100, description="Collision resolve passes per substep [count].")
-    edge_block_dim: Literal[64, 128, 256] = Field(256, description="GPU speed choice: threads per block of the edge "
+    edge_block_dim: Literal[64, 128, 256] = Field(128, description="GPU speed choice: threads per block of the edge "
                                                   "contact tests (fewer per block, more blocks per SM at 162 registers "
                                                   "per thread; the same result).")
     concurrent_contacts: bool = Field(False, description="CUDA only: the vertex and edge contact tests of each pass run "
@@ -339,9 +339,10 @@ class CouplingSection(_Model):
                                 "the cloth is fully attached [-] (fades to 0 at 4).")
     ccd_impulse: bool = Field(True, description="Momentum of particles stopped by the liquid-cloth CCD goes to "
                               "the cloth.")
-    cooperative_walks: bool = Field(False, description="GPU speed choice: the coupler's heaviest grid walks run "
-                                    "with 32 lanes per particle or pore (the same sums in a fixed order; bitwise the "
-                                    "same on the CPU).")
+    cooperative_walks: Union[bool, Literal["auto"]] = Field(
+        "auto", description="GPU speed choice: the coupler's grid walks run with 32 lanes per particle or pore (the "
+        "same sums in a fixed order; bitwise the same on the CPU). auto: the per-pore walks always, the per-liquid-"
+        "particle walks where the liquid capacity is at most 8 x the pore count; true: all; false: none.")
 
 
 class ClothAdhesionSection(_Model):

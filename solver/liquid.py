@@ -430,7 +430,7 @@ class LiquidSolver:
         """Fluid-fluid neighbour lists (self excluded)."""
         self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d, cooperative=coop)
         """Fluid-boundary neighbour lists."""
-        self._side_stream = side_stream(d, bool(getattr(p, "concurrent_lists", False)))
+        self._side_stream = side_stream(d, bool(getattr(p, "concurrent_lists", True)))
         """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""
 
         # ---- sources ------------------------------------------------------------------

@@ -188,12 +188,23 @@ class Simulation:
         self.profiler = profiler
 
     def step_frame(self):
+        """One frame: `scene.substeps` substeps, then the frame's checks (`end_frame_checks`)."""
+        self.advance_frame()
+        self.end_frame_checks()
+
+    def advance_frame(self):
+        """The frame's substeps only (queued on the device; nothing read back)."""
         for _ in range(self.scene.substeps):
             self.substep()
         self.frame_index += 1
+
+    def end_frame_checks(self):
+        """Once per frame, after `advance_frame`: the liquid's capacity and CFL checks, the
+        blow-up checks (raises SimulationBlowUp, issue 8) and the mass ledger (raises on
+        drift). Small host reads: they wait for the frame's substeps to finish."""
         with wp.ScopedDevice(self.device):
-            self.liquid.end_frame(self.time)  # capacity + CFL checks, once per frame (small host reads)
-            self.health.check(self.frame_index)  # raises SimulationBlowUp (issue 8)
+            self.liquid.end_frame(self.time)
+            self.health.check(self.frame_index)
         self.coupler.check_ledger()
 
     # ----------------------------------------------------------------------------------

@@ -67,11 +67,13 @@ class LiquidParams:
     cooperative_lists: bool = False
     """GPU speed choice: build the neighbour lists with one block of 32 lanes per particle (lane
     l walks grid cell l; a scan over the lanes places their neighbours), the same lists in the
-    same order (solver/neighbors.py build_neighbor_list_coop). Off until timed."""
-    concurrent_lists: bool = False
+    same order (solver/neighbors.py build_neighbor_list_coop). Off: timed slower on an H100
+    (docs/performance.md, sixth session: the neighbour search 5.9 -> 8.0 ms per frame, fig1_full)."""
+    concurrent_lists: bool = True
     """CUDA only: build the fluid-boundary neighbour lists on a second stream while the fluid
     grid and the fluid-fluid lists are built (a fork and a join inside the substep's graph;
-    the same lists either way). A GPU speed choice (docs/performance.md)."""
+    the same lists either way). A GPU speed choice, on: timed faster on an H100 (the neighbour
+    search 5.9 -> 4.4 ms per frame, fig1_full; docs/performance.md)."""
 
     @property
     def nominal_mass(self) -> float:
@@ -276,11 +278,14 @@ class CouplingParams:
     ccd_impulse: bool = True
     """The momentum the liquid-cloth CCD takes from a stopped particle goes to the cloth
     (by the barycentric weights of the hit point), so the CCD conserves momentum too."""
-    cooperative_walks: bool = False
-    """GPU speed choice: the coupler's heaviest grid walks (attach, attached mass, share motion,
-    diffusion demand and exchange) run with one block of 32 lanes per particle or pore, each
-    lane walking some of the 27 cells, the lanes' sums added in a fixed order (wp.tile_sum).
-    On the CPU the block is one lane: bitwise the same as off. Off until timed on a GPU."""
+    cooperative_walks: bool | str = "auto"
+    """GPU speed choice: the coupler's grid walks (attach, attached mass, share motion, pore
+    flow, both absorption steps, diffusion demand and exchange) run with one block of 32 lanes
+    per particle or pore, each lane walking some of the 27 cells, the lanes' sums added in a
+    fixed order (wp.tile_sum). On the CPU the block is one lane: bitwise the same as off.
+    "auto" (default): the per-pore walks always, the per-liquid-particle walks (attach, share
+    motion, absorption) where the liquid capacity is at most coupler.COOP_LIQUID_RATIO x the
+    pore count; True: all; False: none. Timed on an H100 (docs/performance.md)."""
 
 
 @dataclass
@@ -289,14 +294,17 @@ class CollisionParams:
     ccd: bool = True
     iterations: int = 4
     """Collision/CCD resolve passes per substep [count]."""
-    edge_block_dim: int = 256
+    edge_block_dim: int = 128
     """GPU speed choice: threads per block of the edge contact tests (256, 128 or 64). The
     kernel takes 162 registers per thread: with 256-thread blocks one block (8 warps) fits an
-    SM, with 128 three (12 warps). The same result; only occupancy differs."""
+    SM, with 128 three (12 warps). The same result; only occupancy differs. 128: timed faster
+    on an H100 (cloth collisions 16.9 -> 13.8 ms per frame, fig1_full; docs/performance.md)."""
     concurrent_contacts: bool = False
     """CUDA only, a GPU speed choice: in each contact pass the vertex and the edge tests
     (vertex_contacts, edge_contacts: independent, they share only atomic sums) run on two
-    streams at once (a fork and a join inside the pass's graph). Off until timed."""
+    streams at once (a fork and a join inside the pass's graph). Off: on an H100 it saved
+    2.3 ms per frame of cloth collisions alone, but nothing measurable on top of
+    edge_block_dim 128 (docs/performance.md, sixth session)."""
 
 
 @dataclass

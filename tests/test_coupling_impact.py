@@ -167,12 +167,21 @@ def test_reused_pore_grid_changes_nothing():
         np.testing.assert_array_equal(a, b)
 
 
+PORE_WALKS = {"pore_attached_mass_coop", "diffusion_demand_coop", "diffusion_exchange_coop", "pore_flow_coop",
+              "pore_absorb_coop"}
+LIQUID_WALKS = {"attach_liquid_coop", "share_motion_coop", "absorb_liquid_coop"}
+
+
 def test_cooperative_walks_are_the_same_sums(monkeypatch):
     """coupling.cooperative_walks: attach, attached mass, share motion, pore flow, absorption (both
     steps) and the diffusion demand and exchange walk the 27 cells with a block of lanes per
     query and add the lanes' sums with wp.tile_sum. On the CPU a block is one lane, so the
     ball's impact on the damp hammock (attached liquid, absorption, diffusion, drips) is
-    bitwise the same as with one thread per query, and the cooperative kernels did run."""
+    bitwise the same as with one thread per query, with every walk cooperative (true) and with
+    `auto` (the pore walks cooperative, the liquid walks by the capacity / pore ratio); and
+    the cooperative kernels that each setting names are the ones that ran."""
+    from wick.solver.coupling.coupler import COOP_LIQUID_RATIO
+
     tiled = []
     launch_tiled = wp.launch_tiled
 
@@ -182,21 +191,32 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
 
     monkeypatch.setattr(wp, "launch_tiled", spy)
     out = []
-    for coop in (False, True):
+    for coop in (False, True, "auto"):
+        tiled.clear()
         sc = _scene()
         sc.coupling.cooperative_walks = coop
         sim = Simulation(prepare_scene(sc), DEVICE)
         sim.prime()
-        assert sim.coupler.coop is coop
+        c = sim.coupler
+        liquid_coop = coop is True or (coop == "auto" and c.capacity <= COOP_LIQUID_RATIO * c.pore_count)
+        assert (c.coop_pores, c.coop_liquid) == (coop is not False, liquid_coop)
         for _ in range(12):
             sim.step_frame()
+        walks = set(tiled) & (PORE_WALKS | LIQUID_WALKS)
+        assert walks == (PORE_WALKS if coop is not False else set()) | (LIQUID_WALKS if liquid_coop else set()), \
+            (coop, sorted(walks))
         out.append((sim.liquid.x.numpy()[:sim.liquid.active_count()], sim.liquid.v.numpy()[:sim.liquid.active_count()],
                     sim.cloth.x.numpy(), sim.coupler.node_mass.numpy()))
         assert sim.ledger()["error"] < 1e-5
     assert out[0][0].shape[0] > 100  # the ball is there
     assert float(out[0][3].sum()) > 0.0  # the hammock took up liquid
-    assert {"attach_liquid_coop", "pore_attached_mass_coop", "share_motion_coop", "diffusion_demand_coop",
-            "diffusion_exchange_coop", "pore_flow_coop", "absorb_liquid_coop", "pore_absorb_coop"} <= set(tiled), \
-        sorted(set(tiled))
-    for a, b in zip(*out):
-        np.testing.assert_array_equal(a, b)
+    for other in out[1:]:
+        for a, b in zip(out[0], other):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_cooperative_walks_value_is_checked():
+    sc = _scene()
+    sc.coupling.cooperative_walks = "sometimes"
+    with pytest.raises(ValueError, match="coupling.cooperative_walks"):
+        Simulation(prepare_scene(sc), DEVICE)

@@ -1285,7 +1285,7 @@ class BridsonCollisions:
         self.self_collision = bool(p.self_collision)
         self.ccd = bool(p.ccd)
         self._side = side_stream(d, bool(getattr(p, "concurrent_contacts", False)))
-        self.edge_block_dim = int(getattr(p, "edge_block_dim", 256))
+        self.edge_block_dim = int(getattr(p, "edge_block_dim", 128))
         """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
         if self.edge_block_dim not in (256,) + LAUNCH_BLOCK_DIMS:
             raise ValueError(f"collision.edge_block_dim must be one of 64, 128, 256, got {self.edge_block_dim}")

@@ -37,6 +37,15 @@ from . import porous_moonkim as pm
 from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
 
+COOP_AUTO = "auto"
+"""CouplingParams.cooperative_walks value: the per-pore walks cooperative, the per-liquid-particle
+walks only where the liquid capacity is at most COOP_LIQUID_RATIO x the pore count."""
+COOP_LIQUID_RATIO = 8.0
+"""Liquid capacity per pore particle up to which `auto` runs the per-liquid-particle walks
+cooperatively [-]. Timed on an H100 (docs/performance.md, sixth session): fig1_full (120k
+capacity, 28.8k pores: 4.2) gains 2.5 ms per frame from them; fig3_full (~12 per pore) loses
+7 ms, its 32 lanes per particle mostly walking empty cells far from the cloth."""
+
 __all__ = ["Coupler"]
 
 
@@ -259,8 +268,17 @@ class Coupler:
         cp = getattr(scene, "coupling", None)
         self.added_mass = bool(getattr(cp, "added_mass", True))
         """Added-mass stabilisation on (compound node + attached liquid, added_mass.py)."""
-        self.coop = bool(getattr(cp, "cooperative_walks", False))
-        """CouplingParams.cooperative_walks: the *_coop kernels (neighbors.launch_walk)."""
+        coop = getattr(cp, "cooperative_walks", COOP_AUTO)
+        if not (isinstance(coop, bool) or coop == COOP_AUTO):
+            raise ValueError(f"coupling.cooperative_walks must be true, false or 'auto', got {coop!r}")
+        self.coop_pores = coop is True or coop == COOP_AUTO
+        """The per-pore walks (attached mass, pore flow, pore absorption, diffusion demand and
+        exchange) run as *_coop kernels (CouplingParams.cooperative_walks; neighbors.launch_walk)."""
+        self.coop_liquid = coop is True or (coop == COOP_AUTO and C <= COOP_LIQUID_RATIO * max(P, 1))
+        """The per-liquid-particle walks (attach, share motion, absorption) run as *_coop kernels:
+        with `true`, or with `auto` when the liquid capacity is at most COOP_LIQUID_RATIO x the
+        pore count (a block of 32 lanes per particle pays only where most particles are near
+        the cloth; docs/performance.md, sixth session)."""
         self.attach_depth = float(getattr(cp, "attach_depth", 2.0))
         """Liquid within attach_depth x r0 of the cloth is fully attached (A1) [-]."""
         self.s_ref = am.reference_attachment(self.r0, self.h_pore, self.attach_depth, BOUNDARY_GAMMA)
@@ -308,8 +326,10 @@ class Coupler:
                   inputs=[self.pore_pending, self.pore_nodes, self.pore_bary], outputs=[self.cloth.node_liquid_mass])
 
     def _walk(self, kernel, coop_kernel, dim: int, inputs, outputs=()):
-        """A grid walk, cooperative with coupling.cooperative_walks (neighbors.launch_walk)."""
-        launch_walk(kernel, coop_kernel, dim, list(inputs) + list(outputs), self.coop, self.device)
+        """A grid walk over liquid particles (dim = the liquid capacity) or pores (any other dim),
+        cooperative as coupling.cooperative_walks decides for that kind (neighbors.launch_walk)."""
+        coop = self.coop_liquid if dim == self.capacity else self.coop_pores
+        launch_walk(kernel, coop_kernel, dim, list(inputs) + list(outputs), coop, self.device)
 
     def _mark(self, name: str):
         if self.mark is not None:
