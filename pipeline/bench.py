@@ -505,6 +505,9 @@ SUITE = (
     ("scene (lists in series)", ["fig1_full"], True, 8, 12, ("liquid.concurrent_lists=false",), 0),
     ("scene (concurrent contacts)", ["fig1_full"], True, 8, 12, ("collision.concurrent_contacts=true",), 0),
     ("scene (edge blocks of 256)", ["fig1_full"], True, 8, 12, ("collision.edge_block_dim=256",), 0),
+    # cloth node and constraint launches in smaller blocks (cloth_solver.node_block_dim, off until timed)
+    ("scene (node blocks of 64)", ["fig1_full"], True, 8, 12, ("cloth_solver.node_block_dim=64",), 0),
+    ("scene (node blocks of 128)", ["fig1_full"], True, 8, 12, ("cloth_solver.node_block_dim=128",), 0),
     # all three defaults of the sixth session back at their fifth-session values
     ("scene (fifth-session switches)", ["fig1_full"], True, 8, 12, FIFTH_SESSION, 0),
     ("scene (fifth-session switches)", ["fig3_full"], True, 30, 12, FIFTH_SESSION, 0),

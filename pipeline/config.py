@@ -301,6 +301,9 @@ class ClothSolverSection(_Model):
     pd_split: bool = Field(True, description="Run each PD iteration as two launches (each constraint projected once, "
                            "then gathered per node) instead of one fused launch; the same result, a GPU speed choice "
                            "(fig1_full on an H100: cloth PD 14.5 -> 8.7 ms per frame).")
+    node_block_dim: Literal[64, 128, 256] = Field(256, description="GPU speed choice: threads per block of the launches "
+                                                  "over cloth nodes and constraints (PD, strain limiting, wet bonds, vertex "
+                                                  "and collider contacts); the same result.")
 
 
 class CollisionSection(_Model):
@@ -339,10 +342,17 @@ class CouplingSection(_Model):
                                 "the cloth is fully attached [-] (fades to 0 at 4).")
     ccd_impulse: bool = Field(True, description="Momentum of particles stopped by the liquid-cloth CCD goes to "
                               "the cloth.")
-    cooperative_walks: Union[bool, Literal["auto"]] = Field(
+    cooperative_walks: Any = Field(
         "auto", description="GPU speed choice: the coupler's grid walks run with 32 lanes per particle or pore (the "
         "same sums in a fixed order; bitwise the same on the CPU). auto: the per-pore walks always, the per-liquid-"
         "particle walks where the liquid capacity is at most 8 x the pore count; true: all; false: none.")
+
+    @field_validator("cooperative_walks", mode="before")
+    @classmethod
+    def _coop_value(cls, v):
+        if isinstance(v, bool) or v == "auto":
+            return v
+        raise ValueError(f"must be true, false or auto, got {v!r}")
 
 
 class ClothAdhesionSection(_Model):

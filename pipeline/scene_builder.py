@@ -174,7 +174,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         cloth=S.ClothParams(pd_iterations=cfg.cloth_solver.pd_iterations, chebyshev_rho=cfg.cloth_solver.chebyshev_rho,
                             jacobi_omega=cfg.cloth_solver.jacobi_omega,
                             strain_limit_iterations=cfg.cloth_solver.strain_limit_iterations,
-                            pd_split=cfg.cloth_solver.pd_split),
+                            pd_split=cfg.cloth_solver.pd_split, node_block_dim=cfg.cloth_solver.node_block_dim),
         collision=S.CollisionParams(cfg.collision.self_collision, cfg.collision.ccd, cfg.collision.iterations,
                                     concurrent_contacts=cfg.collision.concurrent_contacts,
                                     edge_block_dim=cfg.collision.edge_block_dim),

@@ -322,6 +322,12 @@ class ClothParams:
     """Each PD iteration as two launches (pd_local per constraint + pd_global per node) instead
     of one (pd_iteration). The same arithmetic either way; the split is faster on the GPU
     (fig1_full on an H100: cloth PD 14.5 -> 8.7 ms per frame, docs/performance.md)."""
+    node_block_dim: int = 256
+    """GPU speed choice: threads per block (256, 128 or 64) of the launches over cloth nodes and
+    constraints: pd_local, pd_global (pd_iteration), limit_strain_gather, find_bonds,
+    solve_bonds, vertex_contacts, collide_colliders. A 14.6k-node cloth in blocks of 256 is 57
+    blocks, less than one per SM of an H100 (132); in blocks of 64 it is 229, on every SM. The
+    same result; only the scheduling differs."""
 
 
 @dataclass

@@ -42,6 +42,8 @@ def test_layers_defaults_shot_overrides(tmp_path):
     ("shot:\n  name: x\n  frobnicate: 3\n", "shot.frobnicate", 3),
     ("colliders:\n  - type: sphere\n    center: [0, 0, 0]\n    radius: -1\n", "colliders.0.radius", 4),
     ("collision:\n  edge_block_dim: 100\n", "collision.edge_block_dim", 2),
+    ("cloth_solver:\n  node_block_dim: 32\n", "cloth_solver.node_block_dim", 2),
+    ("coupling:\n  cooperative_walks: sometimes\n", "coupling.cooperative_walks", 2),
 ])
 def test_errors_name_file_key_line(tmp_path, body, key, line):
     p = write(tmp_path, body)

@@ -53,6 +53,10 @@ import warp as wp
 from .collisions_bridson2002 import closest_point_triangle
 from .device_loops import run_if
 
+LAUNCH_BLOCK_DIMS = (64, 128)
+"""Block sizes other than Warp's 256 that this module's node and constraint launches may use
+(ClothParams.node_block_dim; `wick bench --precompile-cuda` builds these variants too)."""
+
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
 ITERATIONS = 8
@@ -605,7 +609,7 @@ class WetAdhesion:
             mode = 1 if self.mu_wet is None else 2
         c = self.colliders
         cx, ct = self._col_arrays()
-        wp.launch(find_bonds, dim=N, device=d,
+        wp.launch(find_bonds, dim=N, device=d, block_dim=cs.node_block_dim,
                   inputs=[cs.x, cs.tri_indices, cs.collisions.thickness, cs.node_saturation, self.half_area,
                           float(p.contact_distance), float(p.release_distance), float(p.normal_cosine),
                           float(p.max_pressure), float(p.saturation_threshold),
@@ -635,7 +639,7 @@ class WetAdhesion:
         src = x
         for k in range(ITERATIONS):
             dst = x if k == 0 else (self.s_tmp if k % 2 else x)
-            wp.launch(solve_bonds, dim=N, device=d,
+            wp.launch(solve_bonds, dim=N, device=d, block_dim=cs.node_block_dim,
                       inputs=[src, cs.tri_indices, cs.collisions.thickness, cs.node_inv_mass_scale,
                               cs.node_solid_mass, cs.node_liquid_mass, self.count, h2,
                               self.pair_tri, self.pair_bary, self.pair_n, self.pair_cap, self.pair_lam,

@@ -1434,7 +1434,7 @@ class BridsonCollisions:
     def _collider_pass(self, x0, x1, inside_only: int = 0, active=None):
         c = self.colliders
         cs = self.cs
-        wp.launch(collide_colliders, dim=cs.node_count, device=self.device,
+        wp.launch(collide_colliders, dim=cs.node_count, device=self.device, block_dim=cs.node_block_dim,
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
                           self.adhesion_push, RESOLVE_TOL, self.ccd_cull, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active],
@@ -1472,7 +1472,8 @@ class BridsonCollisions:
         join = None
         if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
             join = run_beside(self._side if edge_tests else None, d,
-                              lambda: wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args))
+                              lambda: wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args,
+                                                block_dim=cs.node_block_dim))
         if edge_tests:
             wp.launch(edge_contacts, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
         if join is not None:

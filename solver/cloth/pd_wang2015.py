@@ -40,6 +40,10 @@ import warp as wp
 from .constraints import (constraint_gradient, hinge_residual, node_corner_csr, triangle_corner_gradient,
                           triangle_residual)
 
+LAUNCH_BLOCK_DIMS = (64, 128)
+"""Block sizes other than Warp's 256 that this module's node and constraint launches may use
+(ClothParams.node_block_dim; `wick bench --precompile-cuda` builds these variants too)."""
+
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
 
@@ -388,11 +392,11 @@ class JacobiPD:
             for k in range(self.iterations):
                 xk = bufs[(k + off) % 2]
                 if self.t + self.e:
-                    wp.launch(pd_local, dim=self.t + self.e, device=dev,
+                    wp.launch(pd_local, dim=self.t + self.e, device=dev, block_dim=cs.node_block_dim,
                               inputs=[xk, self.t, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
                                       cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w],
                               outputs=[self.tri_r0, self.tri_r1, self.hinge_r])
-                wp.launch(pd_global, dim=self.n, device=dev,
+                wp.launch(pd_global, dim=self.n, device=dev, block_dim=cs.node_block_dim,
                           inputs=[xk, self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
                                   cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
                                   float(cs.added_mass_tangential), self.gamma, self.omegas[k], cs.tri_dm_inv,
@@ -401,7 +405,7 @@ class JacobiPD:
                           outputs=[bufs[(k + off + 1) % 2]])
             return
         for k in range(self.iterations):
-            wp.launch(pd_iteration, dim=self.n, device=dev,
+            wp.launch(pd_iteration, dim=self.n, device=dev, block_dim=cs.node_block_dim,
                       inputs=[bufs[(k + off) % 2], self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
                               cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
                               float(cs.added_mass_tangential), self.gamma, self.omegas[k],

@@ -280,6 +280,10 @@ class ClothSolver:
 
         # ---- solvers ----------------------------------------------------------------------
         p = scene.cloth
+        self.node_block_dim = int(getattr(p, "node_block_dim", 256))
+        """Threads per block of the launches over nodes and constraints (ClothParams.node_block_dim)."""
+        if self.node_block_dim not in (64, 128, 256):
+            raise ValueError(f"cloth_solver.node_block_dim must be one of 64, 128, 256, got {self.node_block_dim}")
         self.pd = JacobiPD(N, T, len(hinge), p.pd_iterations, p.chebyshev_rho, p.jacobi_omega, d,
                            tri=tri_host, hinge=hinge, split=p.pd_split)
         self.edges = unique_edges(tri_host)

@@ -27,6 +27,10 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 
+LAUNCH_BLOCK_DIMS = (64, 128)
+"""Block sizes other than Warp's 256 that this module's node and constraint launches may use
+(ClothParams.node_block_dim; `wick bench --precompile-cuda` builds these variants too)."""
+
 
 @wp.func
 def tethered(x: wp.array(dtype=wp.vec3), j: int, use_tethers: int, tether_slot: wp.array(dtype=wp.int32),
@@ -196,7 +200,7 @@ class StrainLimiter:
                 mode = 2
             elif flag_last and k == 0:
                 mode = 1
-            wp.launch(limit_strain_gather, dim=cs.node_count, device=self.device,
+            wp.launch(limit_strain_gather, dim=cs.node_count, device=self.device, block_dim=cs.node_block_dim,
                       inputs=[bufs[k % 2], cs.edge_indices, cs.edge_rest, cs.edge_compress, cs.edge_stretch,
                               cs.node_inv_mass_scale, self.node_edge_start, self.node_edge, self.relax,
                               tethers if first + k == 0 else 0, cs.node_tether_slot, cs.node_tether_length,
