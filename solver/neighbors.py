@@ -36,7 +36,7 @@ LAUNCH_BLOCK_DIMS = (COOP_LANES,)
 """Block sizes other than Warp's 256 that kernels of this module are launched with:
 build_neighbor_list_coop; `wick bench --precompile-cuda` builds these variants too."""
 
-__all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "cell_morton",
+__all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "grid_near", "cell_morton",
            "build_neighbor_list", "MORTON_BITS"]
 
 MORTON_BITS = 10
@@ -58,6 +58,9 @@ class GridView:
     """1 / cell size [1/m]."""
     mask: int
     """table_size - 1 (table size is a power of two)."""
+    near: wp.array(dtype=wp.int32)
+    """With `UniformGrid(dilate=True)`: near[b] = 1 where some point lies within one cell (the
+    27 around) of a cell of bucket b, int32[table_size]; else one element, 1 (`grid_near`)."""
 
 
 @wp.func
@@ -72,6 +75,17 @@ def neighbor_cell(c: wp.vec3i, k: int):
     """Cell k (0..26) of the 3 x 3 x 3 block around cell c, x fastest, then y, then z (the
     order of three nested loops over dz, dy, dx in -1..1)."""
     return wp.vec3i(c[0] + k % 3 - 1, c[1] + (k // 3) % 3 - 1, c[2] + k // 9 - 1)
+
+
+@wp.func
+def grid_near(grid: GridView, c: wp.vec3i):
+    """May a grid point lie in one of the 27 cells around cell c? False only where none does
+    (exact: a walk over those cells would find nothing), true also where another cell of the
+    same hash bucket has points near it; always true for a grid built without `dilate`. A
+    walk from a query far from every point then reads one word instead of 27 buckets."""
+    if grid.near.shape[0] <= 1:
+        return True
+    return grid.near[grid_hash(c, grid.mask)] != 0
 
 
 @wp.func
@@ -162,6 +176,18 @@ def _compute_keys(
 
 
 @wp.kernel
+def _mark_near(x: wp.array(dtype=wp.vec3), count: wp.array(dtype=wp.int32), inv_cell_size: float, mask: int,
+               near: wp.array(dtype=wp.int32)):
+    """near[bucket] = 1 for the 27 cells around each active point's cell (UniformGrid dilate)."""
+    tid = wp.tid()
+    if tid >= count[0]:
+        return
+    c = grid_cell(x[tid], inv_cell_size)
+    for nb in range(27):
+        near[grid_hash(neighbor_cell(c, nb), mask)] = 1
+
+
+@wp.kernel
 def _clear_cells(cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32)):
     tid = wp.tid()
     cell_start[tid] = 0
@@ -193,7 +219,8 @@ def _find_cell_bounds(
 class UniformGrid:
     """Hashed uniform grid over up to `capacity` points (active ones: index < count[0])."""
 
-    def __init__(self, capacity: int, cell_size: float, device=None, table_size: int | None = None):
+    def __init__(self, capacity: int, cell_size: float, device=None, table_size: int | None = None,
+                 dilate: bool = False):
         self.device = wp.get_device(device)
         self.capacity = int(max(1, capacity))
         """Maximum number of points [count]."""
@@ -217,6 +244,13 @@ class UniformGrid:
         self.cell_end = wp.zeros(self.table_size, dtype=wp.int32, device=d)
         """One past the last sorted slot of each bucket, int32[table_size]."""
         self._end_bit = int(np.ceil(np.log2(self.table_size + 1))) + 1
+        self.dilate = bool(dilate)
+        """`build` also marks the buckets near the points (`near`, `grid_near`)."""
+        self.near = wp.zeros(self.table_size if self.dilate else 1, dtype=wp.int32, device=d)
+        """Buckets with a point within one cell of one of their cells, int32[table_size] with
+        `dilate`; one element (1: every bucket may be near) without."""
+        if not self.dilate:
+            self.near.fill_(1)
 
     @property
     def view(self) -> GridView:
@@ -226,6 +260,7 @@ class UniformGrid:
         g.sorted_index = self.sorted_index
         g.inv_cell_size = 1.0 / self.cell_size
         g.mask = self.table_size - 1
+        g.near = self.near
         return g
 
     def build(self, x: wp.array, count: wp.array):
@@ -240,6 +275,10 @@ class UniformGrid:
         wp.launch(_find_cell_bounds, dim=n,
                   inputs=[self.keys, n, self.table_size], outputs=[self.cell_start, self.cell_end],
                   device=d)
+        if self.dilate:
+            self.near.zero_()
+            wp.launch(_mark_near, dim=n, inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1],
+                      outputs=[self.near], device=d)
 
     def sort_spatial(self, x: wp.array, count: wp.array):
         """A spatially coherent order of the points, for reordering per-point data (issue 7).

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from wick.solver.neighbors import NeighborList, UniformGrid
+from wick.solver.neighbors import GridView, NeighborList, UniformGrid, grid_cell, grid_near
 
 DEVICE = os.environ.get("WICK_TEST_DEVICE", "cpu")
 
@@ -125,3 +125,43 @@ def test_cooperative_lists_are_the_same_lists_in_the_same_order():
     assert out[0] == out[2] and out[1] == out[3]
     assert out[1][2] > 24 and out[0][2] == 0  # the narrow lists overflowed, the wide ones did not
     assert min(out[0][0]) > 0 and sum(out[0][0]) > 20 * n  # not vacuous
+
+
+@wp.kernel
+def _near_of(q: wp.array(dtype=wp.vec3), grid: GridView, out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    out[i] = wp.where(grid_near(grid, grid_cell(q[i], grid.inv_cell_size)), 1, 0)
+
+
+def test_dilated_grid_near_flags_never_miss_a_point_and_skip_far_queries():
+    """UniformGrid(dilate=True): grid_near(c) is true wherever a point lies in one of the 27
+    cells around c (brute force over the cells, so a walk it skips would have found nothing),
+    and false for most queries far from every point (a sheet of points, queries in a box)."""
+    rng = np.random.default_rng(5)
+    cs = 0.05
+    n = 3000
+    pts = np.column_stack([rng.uniform(0, 1, n), 0.5 + rng.uniform(-0.01, 0.01, n), rng.uniform(0, 1, n)])
+    q = rng.uniform(-0.1, 1.1, size=(20000, 3))
+    d = wp.get_device(DEVICE)
+    px = wp.array(pts.astype(np.float32), dtype=wp.vec3, device=d)
+    grid = UniformGrid(n, cell_size=cs, device=d, dilate=True)
+    grid.build(px, wp.array([n], dtype=wp.int32, device=d))
+    qd = wp.array(q.astype(np.float32), dtype=wp.vec3, device=d)
+    out = wp.zeros(len(q), dtype=wp.int32, device=d)
+    wp.launch(_near_of, dim=len(q), inputs=[qd, grid.view], outputs=[out], device=d)
+    near = out.numpy().astype(bool)
+    pc = np.floor(pts.astype(np.float32) * np.float32(1.0 / cs)).astype(np.int64)
+    qc = np.floor(q.astype(np.float32) * np.float32(1.0 / cs)).astype(np.int64)
+    occupied = {tuple(c) for c in pc}
+    truth = np.array([any((c[0] + dx, c[1] + dy, c[2] + dz) in occupied
+                          for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)) for c in qc])
+    assert truth.sum() > 500  # some queries are near the sheet
+    assert not np.any(truth & ~near)  # never a miss
+    # most far queries are skipped: the rest share a bucket with a near cell (here ~1,300
+    # marked cells in 8,192 buckets, so ~16 % of the far queries still walk)
+    assert (~near).sum() > 0.7 * (~truth).sum()
+    # without dilate every bucket may be near
+    plain = UniformGrid(n, cell_size=cs, device=d)
+    plain.build(px, wp.array([n], dtype=wp.int32, device=d))
+    wp.launch(_near_of, dim=len(q), inputs=[qd, plain.view], outputs=[out], device=d)
+    assert out.numpy().all()

@@ -55,7 +55,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, neighbor_cell, same_cell
+from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, grid_near, neighbor_cell, same_cell
 from ..slots import slot, slots_max
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
 
@@ -166,8 +166,9 @@ def attach_liquid(
     hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     s = float(0.0)
-    for nb in range(27):
-        s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
+    if grid_near(pore_grid, c):  # (far from every pore: the 27 cells are empty, s stays 0)
+        for nb in range(27):
+            s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
     _attach_finish(i, s, s_ref, v_before, att, v_attached_max)
 
 
@@ -202,8 +203,9 @@ def attach_liquid_coop(
     hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     s = float(0.0)
-    for nb in range(lane, 27, wp.block_dim()):
-        s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
+    if grid_near(pore_grid, c):
+        for nb in range(lane, 27, wp.block_dim()):
+            s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
     total = wp.tile_sum(wp.tile(s))
     if lane == 0:
         att[i] = 0.0

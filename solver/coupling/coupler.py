@@ -142,7 +142,9 @@ class Coupler:
         wp.launch(interpolate_pores, dim=P, inputs=[cloth.x, cloth.v, self.pore_nodes, self.pore_bary],
                   outputs=[self.pore_x, self.pore_v], device=d)
         self._pore_count_arr = wp.array([P], dtype=wp.int32, device=d)
-        self.pore_grid = UniformGrid(P, self.cell_size, device=d)
+        self.pore_grid = UniformGrid(P, self.cell_size, device=d, dilate=True)
+        """Pore particles by cell; `dilate`: the walks from liquid particles (attach, absorption)
+        skip the 27 cells where no pore is near (neighbors.grid_near; the same sums)."""
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self._pore_grid_current = False
         """Host flag: the pore grid was built at the pore positions of the coming substep's

@@ -23,7 +23,7 @@ from __future__ import annotations
 import warp as wp
 
 
-from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, neighbor_cell, same_cell
+from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, grid_near, neighbor_cell, same_cell
 from ..sph.kernels import cubic_grad_w, viscosity_laplacian
 
 wp.set_module_options({"enable_backward": False})
@@ -348,9 +348,10 @@ def absorb_liquid(
     hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     total = wp.float64(0.0)
-    for nb in range(27):
-        total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow, pore_cap,
-                             k_a, s_max, total)
+    if grid_near(pore_grid, c):  # (far from every pore: the 27 cells are empty, total stays 0)
+        for nb in range(27):
+            total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow,
+                                 pore_cap, k_a, s_max, total)
     _absorb_finish(i, m, total, m_min, dt, remove_flag, liq_mass, abs_scale)
 
 
@@ -388,9 +389,10 @@ def absorb_liquid_coop(
     hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
     c = grid_cell(xi, pore_grid.inv_cell_size)
     total = wp.float64(0.0)
-    for nb in range(lane, 27, wp.block_dim()):
-        total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow, pore_cap,
-                             k_a, s_max, total)
+    if grid_near(pore_grid, c):
+        for nb in range(lane, 27, wp.block_dim()):
+            total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow,
+                                 pore_cap, k_a, s_max, total)
     t = wp.tile_sum(wp.tile(total))
     if lane == 0:
         abs_scale[i] = wp.float64(0.0)
