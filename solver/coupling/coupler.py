@@ -327,11 +327,15 @@ class Coupler:
         wp.launch(pm.add_pending_weight, dim=self.pore_count, device=self.device,
                   inputs=[self.pore_pending, self.pore_nodes, self.pore_bary], outputs=[self.cloth.node_liquid_mass])
 
-    def _walk(self, kernel, coop_kernel, dim: int, inputs, outputs=()):
-        """A grid walk over liquid particles (dim = the liquid capacity) or pores (any other dim),
-        cooperative as coupling.cooperative_walks decides for that kind (neighbors.launch_walk)."""
-        coop = self.coop_liquid if dim == self.capacity else self.coop_pores
-        launch_walk(kernel, coop_kernel, dim, list(inputs) + list(outputs), coop, self.device)
+    def _liquid_walk(self, kernel, coop_kernel, inputs, outputs=()):
+        """A grid walk over the liquid particles (dim = capacity), cooperative as
+        coupling.cooperative_walks decides for them (`coop_liquid`; neighbors.launch_walk)."""
+        launch_walk(kernel, coop_kernel, self.capacity, list(inputs) + list(outputs), self.coop_liquid, self.device)
+
+    def _pore_walk(self, kernel, coop_kernel, inputs, outputs=()):
+        """A grid walk over the pore particles (dim = pore count), cooperative as
+        coupling.cooperative_walks decides for them (`coop_pores`; neighbors.launch_walk)."""
+        launch_walk(kernel, coop_kernel, self.pore_count, list(inputs) + list(outputs), self.coop_pores, self.device)
 
     def _mark(self, name: str):
         if self.mark is not None:
@@ -385,14 +389,14 @@ class Coupler:
         self._mark("coupling_pore_grid")
         wp.copy(self.x_attach, liq.x)
         self.v_attached_max.zero_()
-        self._walk(am.attach_liquid, am.attach_liquid_coop, self.capacity,
-                   inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
-                           self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
-                   outputs=[self.liquid_attach, self.v_attached_max])
-        self._walk(am.pore_attached_mass, am.pore_attached_mass_coop, self.pore_count,
-                   inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
-                           liq.mass, liq.radius, self.liquid_attach],
-                   outputs=[self.pore_added_mass])
+        self._liquid_walk(am.attach_liquid, am.attach_liquid_coop,
+                          inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
+                                  self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
+                          outputs=[self.liquid_attach, self.v_attached_max])
+        self._pore_walk(am.pore_attached_mass, am.pore_attached_mass_coop,
+                        inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
+                                liq.mass, liq.radius, self.liquid_attach],
+                        outputs=[self.pore_added_mass])
         self._mark("coupling_attach")
         added.zero_()
         wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
@@ -418,11 +422,11 @@ class Coupler:
                   inputs=[self.pore_nodes, self.pore_bary, cl.v, self.cloth_v_before, cl.node_added_normal,
                           self.node_share_ratio, float(getattr(cl, "added_mass_tangential", 1.0))],
                   outputs=[self.pore_dv])
-        self._walk(am.share_motion, am.share_motion_coop, self.capacity,
-                   inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view, self.pore_x,
-                           self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max, self.g_dt,
-                           am.SHARE_GUARD, float(dt)],
-                   outputs=[liq.x, liq.v, self.share_clamped])
+        self._liquid_walk(am.share_motion, am.share_motion_coop,
+                          inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view,
+                                  self.pore_x, self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max,
+                                  self.g_dt, am.SHARE_GUARD, float(dt)],
+                          outputs=[liq.x, liq.v, self.share_clamped])
         self._attached = False
 
     def diffusion_substeps(self, dt: float) -> int:
@@ -468,25 +472,25 @@ class Coupler:
                   inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                   outputs=[self.pore_sat, self.pore_mass])
         # eqs 4-5
-        self._walk(pm.pore_flow, pm.pore_flow_coop, P,
-                   inputs=[self.pore_x, self.h_pore, self.liquid_grid.view, liq.count, liq.x, liq.mass,
-                           liq.density, liq.radius, liq.remove_flag, self.boundary_grid.view, self._bnd_count,
-                           self._bnd_x, self._bnd_vol, self.rho0, float(p.k_p), self.gravity, float(p.epsilon)],
-                   outputs=[self.pore_pressure, self.pore_flow])
+        self._pore_walk(pm.pore_flow, pm.pore_flow_coop,
+                        inputs=[self.pore_x, self.h_pore, self.liquid_grid.view, liq.count, liq.x, liq.mass,
+                                liq.density, liq.radius, liq.remove_flag, self.boundary_grid.view, self._bnd_count,
+                                self._bnd_x, self._bnd_vol, self.rho0, float(p.k_p), self.gravity, float(p.epsilon)],
+                        outputs=[self.pore_pressure, self.pore_flow])
         self._mark("porous_flow")
         # 2.5 absorption (eq 4 of the section, eq 5)
         if p.k_a > 0.0:
             # per particle: how much it loses; per pore: its share, to the nodes; the new radii
-            self._walk(pm.absorb_liquid, pm.absorb_liquid_coop, C,
-                       inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
-                               self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
-                               float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
-                       outputs=[self._abs_scale])
-            self._walk(pm.pore_absorb, pm.pore_absorb_coop, P,
-                       inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
-                               self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
-                               self.liquid_grid.view, liq.count, liq.x, liq.radius, self._abs_scale],
-                       outputs=[self.node_mass, self._absorbed_partial])
+            self._liquid_walk(pm.absorb_liquid, pm.absorb_liquid_coop,
+                              inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
+                                      self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
+                                      float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
+                              outputs=[self._abs_scale])
+            self._pore_walk(pm.pore_absorb, pm.pore_absorb_coop,
+                            inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
+                                    self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
+                                    self.liquid_grid.view, liq.count, liq.x, liq.radius, self._abs_scale],
+                            outputs=[self.node_mass, self._absorbed_partial])
             wp.launch(pm.resize_absorbed, dim=C, device=d,
                       inputs=[liq.count, liq.mass, liq.remove_flag, self._abs_scale, self.r0, self.m_nominal],
                       outputs=[liq.radius])
@@ -520,15 +524,15 @@ class Coupler:
                 wp.launch(pm.pore_saturation, dim=P, device=d,
                           inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                           outputs=[self.pore_sat, self.pore_mass])
-                self._walk(pm.diffusion_demand, pm.diffusion_demand_coop, P,
-                           inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
-                                   self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
-                           outputs=[self._demand])
-                self._walk(pm.diffusion_exchange, pm.diffusion_exchange_coop, P,
-                           inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
-                                   self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
-                                   self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
-                           outputs=[self.node_mass])
+                self._pore_walk(pm.diffusion_demand, pm.diffusion_demand_coop,
+                                inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                                        self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
+                                outputs=[self._demand])
+                self._pore_walk(pm.diffusion_exchange, pm.diffusion_exchange_coop,
+                                inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                                        self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
+                                        self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
+                                outputs=[self.node_mass])
             self._mark("porous_diffusion")
         # new drips (drip_age = 0) are aged, speed-capped and density-limited for
         # drip_limit_frames by the liquid (Solenthaler & Gross 2011)
