@@ -51,11 +51,10 @@ import numpy as np
 import warp as wp
 
 from .collisions_bridson2002 import closest_point_triangle
-from .device_loops import run_if
+from .device_loops import BLOCK_DIMS, run_if
 
-LAUNCH_BLOCK_DIMS = (64, 128)
-"""Block sizes other than Warp's 256 that this module's node and constraint launches may use
-(ClothParams.node_block_dim; `wick bench --precompile-cuda` builds these variants too)."""
+LAUNCH_BLOCK_DIMS = BLOCK_DIMS
+"""Block sizes besides 256 of this module's node and constraint launches (device_loops.BLOCK_DIMS)."""
 
 wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
 

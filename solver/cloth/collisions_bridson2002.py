@@ -52,7 +52,7 @@ import warp as wp
 
 from ..streams import run_beside, side_stream
 from .constraints import unique_edges
-from .device_loops import run_while
+from .device_loops import BLOCK_DIMS, check_block_dim, run_while
 
 wp.set_module_options({"max_unroll": 1, "enable_backward": False})
 """No loop of this module is unrolled: unrolled, the three root intervals of the continuous
@@ -60,9 +60,9 @@ tests (vf_ccd, ee_ccd) and the three owned edges of a BVH hit inflated the edge 
 registers per thread with spills (162 without, as read from the sm_90 cubin); a thread
 walking a BVH needs warps to hide its memory latency more than it needs unrolled loops."""
 
-LAUNCH_BLOCK_DIMS = (64, 128)
-"""Block sizes other than Warp's 256 that `edge_contacts` may be launched with
-(CollisionParams.edge_block_dim; `wick bench --precompile-cuda` builds these variants too)."""
+LAUNCH_BLOCK_DIMS = BLOCK_DIMS
+"""Block sizes besides 256 of `edge_contacts` (CollisionParams.edge_block_dim) and of the vertex
+and collider tests (ClothParams.node_block_dim): device_loops.BLOCK_DIMS."""
 
 FAILSAFE_PASSES = 8
 """Revert passes before the whole cloth is reverted for the substep [count]."""
@@ -1285,10 +1285,8 @@ class BridsonCollisions:
         self.self_collision = bool(p.self_collision)
         self.ccd = bool(p.ccd)
         self._side = side_stream(d, bool(getattr(p, "concurrent_contacts", False)))
-        self.edge_block_dim = int(getattr(p, "edge_block_dim", 128))
+        self.edge_block_dim = check_block_dim(getattr(p, "edge_block_dim", 128), "collision.edge_block_dim")
         """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
-        if self.edge_block_dim not in (256,) + LAUNCH_BLOCK_DIMS:
-            raise ValueError(f"collision.edge_block_dim must be one of 64, 128, 256, got {self.edge_block_dim}")
         """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         N, T = cs.node_count, cs.tri_count
         self.owns_colliders = False

@@ -20,6 +20,20 @@ from __future__ import annotations
 
 import warp as wp
 
+BLOCK_DIMS = (64, 128)
+"""Block sizes other than Warp's 256 that the cloth's node, constraint and edge launches may
+use (ClothParams.node_block_dim, CollisionParams.edge_block_dim). Each module launching them
+exposes this tuple as its LAUNCH_BLOCK_DIMS, so `wick bench --precompile-cuda` builds those
+variants too."""
+
+
+def check_block_dim(value: int, key: str) -> int:
+    """`value` as a block size of BLOCK_DIMS or 256; ValueError naming the config `key` else."""
+    v = int(value)
+    if v not in (256,) + BLOCK_DIMS:
+        raise ValueError(f"{key} must be one of {', '.join(str(b) for b in BLOCK_DIMS + (256,))}, got {value}")
+    return v
+
 
 def conditional_nodes(device) -> bool:
     """True when `device` is recording a graph that can hold conditional nodes."""

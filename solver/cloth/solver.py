@@ -23,6 +23,7 @@ import warp as wp
 
 from ..spec import SceneSpec
 from .constraints import bending_hinges, lumped_mass, nearest_pin_paths, triangle_rest_data, unique_edges
+from .device_loops import check_block_dim
 from .pd_wang2015 import JacobiPD, momentum_defect, remove_momentum_defect
 from .strain_limit_provot1995 import StrainLimiter
 
@@ -280,10 +281,8 @@ class ClothSolver:
 
         # ---- solvers ----------------------------------------------------------------------
         p = scene.cloth
-        self.node_block_dim = int(getattr(p, "node_block_dim", 256))
+        self.node_block_dim = check_block_dim(getattr(p, "node_block_dim", 256), "cloth_solver.node_block_dim")
         """Threads per block of the launches over nodes and constraints (ClothParams.node_block_dim)."""
-        if self.node_block_dim not in (64, 128, 256):
-            raise ValueError(f"cloth_solver.node_block_dim must be one of 64, 128, 256, got {self.node_block_dim}")
         self.pd = JacobiPD(N, T, len(hinge), p.pd_iterations, p.chebyshev_rho, p.jacobi_omega, d,
                            tri=tri_host, hinge=hinge, split=p.pd_split)
         self.edges = unique_edges(tri_host)
