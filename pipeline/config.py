@@ -313,6 +313,9 @@ class CollisionSection(_Model):
     edge_block_dim: Literal[64, 128, 256] = Field(128, description="GPU speed choice: threads per block of the edge "
                                                   "contact tests (fewer per block, more blocks per SM at 162 registers "
                                                   "per thread; the same result).")
+    incremental: bool = Field(True, description="After the first contact pass of a substep, test only the pairs with "
+                              "a node that moved or took part in a hit since the last pass (the same result, fewer "
+                              "tests; off: every pass tests every pair).")
     concurrent_contacts: bool = Field(False, description="CUDA only: the vertex and edge contact tests of each pass run "
                                       "on two streams at once (the same result; a GPU speed choice).")
 

@@ -299,6 +299,13 @@ class CollisionParams:
     kernel takes 162 registers per thread: with 256-thread blocks one block (8 warps) fits an
     SM, with 128 three (12 warps). The same result; only occupancy differs. 128: timed faster
     on an H100 (cloth collisions 16.9 -> 13.8 ms per frame, fig1_full; docs/performance.md)."""
+    incremental: bool = True
+    """After the substep's first contact pass, test only the pairs with a dirty node: one
+    whose end position changed since the last pass, or that was in a pair with a hit or a
+    correction there (collisions_bridson2002.mark_dirty). A pair of clean nodes would repeat
+    its last test bit for bit, which found nothing, so the result is exactly the same as
+    testing everything (tests/test_cloth_collisions.py); the later collision iterations and
+    the fail-safe passes only test where the cloth still moves. Off: every pass tests every pair."""
     concurrent_contacts: bool = False
     """CUDA only, a GPU speed choice: in each contact pass the vertex and the edge tests
     (vertex_contacts, edge_contacts: independent, they share only atomic sums) run on two

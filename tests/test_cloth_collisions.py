@@ -243,3 +243,38 @@ def test_unpadded_boxes_and_the_cull_change_no_result(device):
         assert np.array_equal(out[0][0], out[1][0])
     else:
         assert np.abs(out[0][0] - out[1][0]).max() < 1e-4
+
+
+def test_incremental_passes_give_exactly_the_full_result(device):
+    """CollisionParams.incremental: after a substep's first contact pass only the pairs with a
+    dirty node are tested (mark_dirty). The folding wet sheet (self contacts, CCD hits,
+    fail-safe reverts, wet bonds, the ground) ends exactly where testing every pair in every
+    pass puts it, with the same passes and reverts, while most of the later passes' nodes are
+    clean."""
+    from test_cloth_nosync import _buckling_sheet
+
+    out = []
+    clean = []
+    for inc in (False, True):
+        s, _, dt = _buckling_sheet(device, incremental=inc)
+        assert s.collisions.incremental == inc
+        passes = []
+        for k in range(90):
+            s.step(dt)
+            if inc and k >= 30:
+                clean.append(1.0 - float(s.collisions.dirty.numpy().mean()))
+            passes.append(s.collisions.pass_stats())
+        st = s.collisions.stats()
+        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"],
+                    [(p["collision_iterations"], p["failsafe_passes"]) for p in passes], st["ccd_hits"]))
+    full, inc = out
+    assert full[1] > 0 and full[4] > 0  # reverts and hits happened
+    assert inc[1:4] == full[1:4]
+    assert 0 < inc[4] <= full[4]  # (a clean node's repeated collider hit is not counted again)
+    assert max(p[0] for p in full[3]) > 1  # later iterations ran
+    if device == "cpu":
+        assert np.array_equal(inc[0], full[0])
+    else:
+        assert np.abs(inc[0] - full[0]).max() < 1e-4
+    assert np.mean(clean) > 0.3
+

@@ -52,7 +52,7 @@ import warp as wp
 
 from ..streams import run_beside, side_stream
 from .constraints import unique_edges
-from .device_loops import BLOCK_DIMS, check_block_dim, run_while
+from .device_loops import BLOCK_DIMS, check_block_dim, run_if, run_while
 
 wp.set_module_options({"max_unroll": 1, "enable_backward": False})
 """No loop of this module is unrolled: unrolled, the three root intervals of the continuous
@@ -349,20 +349,58 @@ def swept_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: w
 
 @wp.kernel
 def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32),
-                       pad: float, active: wp.array(dtype=wp.int32), lower: wp.array(dtype=wp.vec3),
-                       upper: wp.array(dtype=wp.vec3)):
-    """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0."""
+                       pad: float, active: wp.array(dtype=wp.int32), incremental: int,
+                       dirty: wp.array(dtype=wp.int32), lower: wp.array(dtype=wp.vec3),
+                       upper: wp.array(dtype=wp.vec3), dirty_lower: wp.array(dtype=wp.vec3),
+                       dirty_upper: wp.array(dtype=wp.vec3)):
+    """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0.
+    incremental != 0: also the boxes of the dirty triangles (a node with dirty[i] = 1, see
+    mark_dirty) in dirty_lower / dirty_upper, an empty box (lower > upper, which no query
+    overlaps) for the others: the dirty-triangle BVH."""
     t = wp.tid()
     if active[0] == 0:
         return
     lo = wp.vec3(1.0e30)
     hi = wp.vec3(-1.0e30)
+    d = int(0)
     for k in range(3):
         i = tri[3 * t + k]
         lo = wp.min(lo, wp.min(x0[i], x1[i]))
         hi = wp.max(hi, wp.max(x0[i], x1[i]))
+        if incremental != 0:
+            d = d | dirty[i]
     lower[t] = lo - wp.vec3(pad)
     upper[t] = hi + wp.vec3(pad)
+    if incremental != 0:
+        if d != 0:
+            dirty_lower[t] = lo - wp.vec3(pad)
+            dirty_upper[t] = hi + wp.vec3(pad)
+        else:
+            dirty_lower[t] = wp.vec3(1.0e30)
+            dirty_upper[t] = wp.vec3(-1.0e30)
+
+
+@wp.kernel
+def mark_dirty(x1: wp.array(dtype=wp.vec3), ref: wp.array(dtype=wp.vec3), mark: wp.array(dtype=wp.int32),
+               fresh: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32), dirty: wp.array(dtype=wp.int32)):
+    """Start of a contact pass with incremental passes (CollisionParams.incremental): node i is
+    dirty when this is the substep's first pass (fresh[0] = 1), when its end position moved
+    since the last pass (any bit of x1[i] differs from ref[i]), or when the last pass found a
+    hit or made a correction on a pair of it (mark[i], set by the tests). Only the pairs with
+    a dirty node are tested: a pair of clean nodes would see bit for bit the positions of its
+    last test, which found no hit and asked no correction, so it would find and ask nothing
+    again. ref = x1, mark cleared; nothing when active[0] == 0."""
+    i = wp.tid()
+    if active[0] == 0:
+        return
+    p = x1[i]
+    r = ref[i]
+    d = int(0)
+    if fresh[0] != 0 or mark[i] != 0 or p[0] != r[0] or p[1] != r[1] or p[2] != r[2]:
+        d = 1
+    dirty[i] = d
+    ref[i] = p
+    mark[i] = 0
 
 
 def owned_triangle_edges(tri: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -419,6 +457,9 @@ def collide_colliders(
     relax: float,
     support_scale: float,
     active: wp.array(dtype=wp.int32),
+    incremental: int,
+    fresh: wp.array(dtype=wp.int32),
+    col_moved: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
@@ -426,6 +467,13 @@ def collide_colliders(
     support: wp.array(dtype=float),
 ):
     """Cloth vertex vs moving collider triangles: CCD (earliest hit) then proximity at x1.
+
+    incremental != 0 (the collision iterations and the pass after them, with
+    CollisionParams.incremental; not the inside-only pass): after the substep's first pass
+    (fresh[0] = 0) a node that got no correction now and that its own last test here left
+    where it was (col_moved[i] = 0) is not tested again: the same input, bit for bit, against
+    the same collider positions gives the same output, so x1 and support stay as they are.
+    col_moved[i] = 1 when this test changed x1[i].
 
     The node's averaged self-collision corrections of the previous pass (dx / cnt, Jacobi,
     over-relaxed by `relax`) are applied first and the buffers cleared (apply_corrections fused
@@ -437,12 +485,16 @@ def collide_colliders(
     i = wp.tid()
     if active[0] == 0:
         return
-    support[i] = 1.0
     c_i = cnt[i]
     if c_i > 0.0:
         x1[i] = x1[i] + dx[i] * (wp.min(relax, c_i) / c_i)
         dx[i] = wp.vec3(0.0)
         cnt[i] = 0.0
+    elif incremental != 0:
+        if fresh[0] == 0:
+            if col_moved[i] == 0:
+                return
+    support[i] = 1.0
     if inv_mass_scale[i] == 0.0:
         return
     p0 = x0[i]
@@ -544,8 +596,14 @@ def collide_colliders(
             mu = wp.max(friction[i], col_friction[qr.face])
             p1 = p1 + push * n + friction_delta(d_rel, n, push + adhesion_push[i], mu)
             support[i] = support_scale
-    if wp.length(p1 - x1[i]) > tol * h:
+    pa = x1[i]
+    if wp.length(p1 - pa) > tol * h:
         changed[0] = 1
+    if incremental != 0:
+        if p1[0] != pa[0] or p1[1] != pa[1] or p1[2] != pa[2]:
+            col_moved[i] = 1
+        else:
+            col_moved[i] = 0
     x1[i] = p1
 
 
@@ -581,6 +639,8 @@ def collider_edge_contact(
     adhesion_push: wp.array(dtype=float),
     tol: float,
     cull: float,
+    marking: int,
+    mark: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
@@ -709,6 +769,9 @@ def collider_edge_contact(
     imp = corr / den
     if c > tol * h:
         changed[0] = 1
+    if marking != 0:
+        mark[ia] = 1
+        mark[ib] = 1
     if wa > 0.0:
         wp.atomic_add(dx, ia, imp * (ca * wa))
         wp.atomic_add(cnt, ia, 1.0)
@@ -735,6 +798,10 @@ def self_vertex_contact(
     tol: float,
     cull: float,
     support: wp.array(dtype=float),
+    only_dirty: int,
+    dirty: wp.array(dtype=wp.int32),
+    marking: int,
+    mark: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -744,7 +811,9 @@ def self_vertex_contact(
     """Cloth vertex i vs cloth triangles: proximity repulsion at x1 and continuous test x0 -> x1.
 
     respond = 1: accumulate corrections into dx / cnt; respond = 0: only flag the nodes of
-    every pair still colliding continuously (fail-safe detection)."""
+    every pair still colliding continuously (fail-safe detection). only_dirty = 1 (vertex i
+    clean, `tri_bvh` then the dirty-triangle BVH): only triangles with a dirty node (mark_dirty).
+    marking = 1: the four nodes of a pair with a continuous hit or a correction get mark = 1."""
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
@@ -759,6 +828,9 @@ def self_vertex_contact(
         ic = tri[3 * f + 2]
         if ia == i or ib == i or ic == i:
             continue
+        if only_dirty != 0:
+            if dirty[ia] == 0 and dirty[ib] == 0 and dirty[ic] == 0:
+                continue
         a0 = x0[ia]
         b0 = x0[ib]
         c0 = x0[ic]
@@ -774,6 +846,11 @@ def self_vertex_contact(
             reach = max_disp_rel(a1 - a0, p1 - p0, b1 - b0, c1 - c0)
             if wp.length(p0 - q0) - reach <= cull * eta:
                 hit = vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, eta)
+        if marking != 0 and hit >= 0.0:
+            mark[i] = 1
+            mark[ia] = 1
+            mark[ib] = 1
+            mark[ic] = 1
         if respond == 0:
             if hit >= 0.0:
                 flag[i] = 1
@@ -832,6 +909,11 @@ def self_vertex_contact(
         imp = corr / den
         if c > tol * h:
             changed[0] = 1
+        if marking != 0:
+            mark[i] = 1
+            mark[ia] = 1
+            mark[ib] = 1
+            mark[ic] = 1
         wp.atomic_add(dx, i, imp * wi)
         wp.atomic_add(cnt, i, 1.0)
         wp.atomic_sub(dx, ia, imp * (w[0] * wa))
@@ -858,13 +940,16 @@ def self_edge_pair(
     tol: float,
     cull: float,
     support: wp.array(dtype=float),
+    marking: int,
+    mark: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
-    """Continuous test of cloth edges e and f (f > e) and its response (self_edge_contact)."""
+    """Continuous test of cloth edges e and f (f > e) and its response (self_edge_contact);
+    marking = 1: a hit marks the four nodes (mark_dirty)."""
     ia = edges[e][0]
     ib = edges[e][1]
     ic = edges[f][0]
@@ -888,6 +973,11 @@ def self_edge_pair(
     if t < 0.0:
         return
     wp.atomic_add(hits, 0, 1)
+    if marking != 0:
+        mark[ia] = 1
+        mark[ib] = 1
+        mark[ic] = 1
+        mark[idd] = 1
     if respond == 0:
         flag[ia] = 1
         flag[ib] = 1
@@ -965,13 +1055,19 @@ def self_edge_contact(
     tol: float,
     cull: float,
     support: wp.array(dtype=float),
+    only_dirty: int,
+    dirty: wp.array(dtype=wp.int32),
+    marking: int,
+    mark: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
-    """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node).
+    """Continuous edge-edge test of cloth edge e against cloth edges f > e (no shared node);
+    only_dirty = 1 (edge e clean, `tri_bvh` then the dirty-triangle BVH, which holds the
+    owner of every dirty edge): only edges f with a dirty node.
 
     The candidates come from the swept triangle BVH (the box of a triangle holds the boxes of
     its edges): every edge f is owned by one of its triangles (tri_edges, -1 elsewhere), so
@@ -992,8 +1088,11 @@ def self_edge_contact(
         for k in range(3):
             f = own[k]
             if f > e:
+                if only_dirty != 0:
+                    if dirty[edges[f][0]] == 0 and dirty[edges[f][1]] == 0:
+                        continue
                 self_edge_pair(e, f, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, friction, h, respond, tol, cull,
-                               support, dx, cnt, flag, hits, changed)
+                               support, marking, mark, dx, cnt, flag, hits, changed)
 
 
 @wp.func
@@ -1036,11 +1135,15 @@ def static_edge_check(
     tri: wp.array(dtype=wp.int32),
     tri_bvh: wp.uint64,
     eps: float,
+    only_dirty: int,
+    dirty: wp.array(dtype=wp.int32),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
 ):
     """Fail-safe detection at the end positions: edge-triangle pairs (no shared node) that
-    cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes."""
+    cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes;
+    only_dirty = 1 (edge e clean, `tri_bvh` the dirty-triangle BVH): only triangles with a
+    dirty node."""
     ia = edges[e][0]
     ib = edges[e][1]
     p1 = x1[ia]
@@ -1055,6 +1158,9 @@ def static_edge_check(
         c = tri[3 * f + 2]
         if a == ia or a == ib or b == ia or b == ib or c == ia or c == ib:
             continue
+        if only_dirty != 0:
+            if dirty[a] == 0 and dirty[b] == 0 and dirty[c] == 0:
+                continue
         if not edge_triangle_near(p1, q1, x1[a], x1[b], x1[c], eps):
             continue
         if edge_triangle_near(x0[ia], x0[ib], x0[a], x0[b], x0[c], eps):
@@ -1098,6 +1204,11 @@ def vertex_contacts(
     cull: float,
     support: wp.array(dtype=float),
     active: wp.array(dtype=wp.int32),
+    incremental: int,
+    dirty: wp.array(dtype=wp.int32),
+    dirty_bvh: wp.uint64,
+    mark: wp.array(dtype=wp.int32),
+    fs_pass: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1114,8 +1225,15 @@ def vertex_contacts(
     k = wp.tid()
     if active[0] == 0:
         return
-    self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, tri_bvh, ccd,
-                        respond, adhesion_push, tol, cull, support, dx, cnt, flag, hits, changed)
+    bvh = tri_bvh
+    only = int(0)
+    if incremental != 0:
+        if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node (mark_dirty)
+            bvh = dirty_bvh
+            only = 1
+    self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
+                        respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, mark, dx, cnt,
+                        flag, hits, changed)
 
 
 @wp.kernel
@@ -1149,6 +1267,11 @@ def edge_contacts(
     cull: float,
     support: wp.array(dtype=float),
     active: wp.array(dtype=wp.int32),
+    incremental: int,
+    dirty: wp.array(dtype=wp.int32),
+    dirty_bvh: wp.uint64,
+    mark: wp.array(dtype=wp.int32),
+    fs_pass: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1163,15 +1286,29 @@ def edge_contacts(
     e = wp.tid()
     if active[0] == 0:
         return
-    if col_ee != 0:
+    clean = int(0)
+    if incremental != 0:
+        if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
+            clean = 1
+    mk = incremental * respond
+    if col_ee != 0 and clean == 0:  # (a clean edge: the same input as its last test, which corrected nothing)
         collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
                               col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull,
-                              dx, cnt, edge_hits, changed)
+                              mk, mark, dx, cnt, edge_hits, changed)
     if self_ee != 0:
+        bvh = tri_bvh
+        if clean != 0:
+            bvh = dirty_bvh
         self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness, friction,
-                          tri_bvh, respond, tol, cull, support, dx, cnt, flag, hits, changed)
+                          bvh, respond, tol, cull, support, clean, dirty, mk, mark, dx, cnt, flag, hits, changed)
     if respond == 0 and self_vt != 0:
-        static_edge_check(e, x0, x1, edges, tri, tri_bvh, static_eps, flag, hits)
+        # the static test has no earlier run in the substep's first fail-safe pass: all of it there
+        sc = int(0)
+        bvh2 = tri_bvh
+        if clean != 0 and fs_pass[0] > 0:
+            sc = 1
+            bvh2 = dirty_bvh
+        static_edge_check(e, x0, x1, edges, tri, bvh2, static_eps, sc, dirty, flag, hits)
 
 
 @wp.kernel
@@ -1189,7 +1326,8 @@ def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), c
 @wp.kernel
 def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), flag: wp.array(dtype=wp.int32),
                    inv_mass_scale: wp.array(dtype=float), active: wp.array(dtype=wp.int32),
-                   hits: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp.int32), last_pass: int):
+                   hits: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp.int32), last_pass: int,
+                   mark: wp.array(dtype=wp.int32)):
     """Fail-safe: when this pass found collisions, flagged nodes (every node in pass
     `last_pass`) go back to their start positions. A pass without hits flags no node, and
     neither does one after the loop ended (active[0] == 0), so there is nothing to do."""
@@ -1198,17 +1336,23 @@ def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), fla
         return
     if (flag[i] != 0 or pass_index[0] == last_pass) and inv_mass_scale[i] != 0.0:
         x1[i] = x0[i]
+    if flag[i] != 0:
+        mark[i] = 1  # (incremental passes: a node of a pair that still collides is tested again)
     flag[i] = 0
 
 
 @wp.kernel
 def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
-                     pass_index: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), last_pass: int):
+                     pass_index: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), last_pass: int,
+                     fresh: wp.array(dtype=wp.int32), later: wp.array(dtype=wp.int32)):
     """End of a fail-safe pass (one thread): stop when it found nothing or was the last one
     (which reverted every node), else count the revert and go on with the hits cleared.
-    counts[0] = passes that reverted nodes, counts[1] = whole-cloth reverts (cumulative)."""
+    counts[0] = passes that reverted nodes, counts[1] = whole-cloth reverts (cumulative).
+    fresh = 0, later = 1: the next contact pass is not the substep's first (mark_dirty)."""
     if active[0] == 0:
         return
+    fresh[0] = 0
+    later[0] = 1
     if hits[0] == 0:
         active[0] = 0
         return
@@ -1222,12 +1366,16 @@ def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.i
 
 @wp.kernel
 def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp.int32),
-                    iteration: wp.array(dtype=wp.int32), iterations: int):
+                    iteration: wp.array(dtype=wp.int32), iterations: int, fresh: wp.array(dtype=wp.int32),
+                    later: wp.array(dtype=wp.int32)):
     """End of a collision iteration (one thread): go on only while the iteration moved a node
     (an iteration that moves nothing leaves the next one the same input, so it would move
-    nothing either) and fewer than `iterations` ran."""
+    nothing either) and fewer than `iterations` ran. fresh = 0, later = 1: the next pass is
+    not the substep's first (mark_dirty, collide_colliders)."""
     if active[0] == 0:
         return
+    fresh[0] = 0
+    later[0] = 1
     iteration[0] = iteration[0] + 1
     if changed[0] == 0 or iteration[0] >= iterations:
         active[0] = 0
@@ -1238,7 +1386,8 @@ def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp
 def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass: wp.array(dtype=wp.int32),
                   fs_last: int, use_failsafe: int, last: wp.array(dtype=wp.int32), window: wp.array(dtype=wp.int32),
                   resolve_active: wp.array(dtype=wp.int32), resolve_changed: wp.array(dtype=wp.int32),
-                  fs_active: wp.array(dtype=wp.int32), fs_hits: wp.array(dtype=wp.int32)):
+                  fs_active: wp.array(dtype=wp.int32), fs_hits: wp.array(dtype=wp.int32),
+                  fresh: wp.array(dtype=wp.int32), later: wp.array(dtype=wp.int32)):
     """End of `resolve` (one thread): the passes of this substep's device loops into
     last = (collision iterations, fail-safe passes) and the running window = (substeps, sum and
     max of the collision iterations, sum and max of the fail-safe passes, substeps whose
@@ -1264,6 +1413,8 @@ def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass:
     fs_pass[0] = 0
     fs_active[0] = 1
     fs_hits[0] = 0
+    fresh[0] = 1
+    later[0] = 0
 
 
 @wp.kernel
@@ -1286,6 +1437,9 @@ class BridsonCollisions:
         self.ccd = bool(p.ccd)
         self._side = side_stream(d, bool(getattr(p, "concurrent_contacts", False)))
         self.edge_block_dim = check_block_dim(getattr(p, "edge_block_dim", 128), "collision.edge_block_dim")
+        self.incremental = bool(getattr(p, "incremental", True))
+        """Test only the pairs with a dirty node after the substep's first pass
+        (CollisionParams.incremental; mark_dirty): the same result, fewer tests."""
         """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
         """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         N, T = cs.node_count, cs.tri_count
@@ -1362,8 +1516,34 @@ class BridsonCollisions:
         candidates in the triangle BVH, each edge once, through its owner."""
         self.tri_lower = wp.zeros(T, dtype=wp.vec3, device=d)
         self.tri_upper = wp.zeros(T, dtype=wp.vec3, device=d)
+        # ---- incremental passes (mark_dirty); tiny placeholders when off
+        ni = N if self.incremental else 1
+        self.dirty = wp.ones(ni, dtype=wp.int32, device=d)
+        """1 where node i takes part in this pass's tests [-], shape [N], int32 (mark_dirty)."""
+        self.ref = wp.zeros(ni, dtype=wp.vec3, device=d)
+        """End position of node i at the last contact pass [m], shape [N], vec3 (mark_dirty)."""
+        self.mark = wp.zeros(ni, dtype=wp.int32, device=d)
+        """1 where the last contact pass found a hit or made a correction on a pair of node i
+        [-], shape [N], int32 (set by the tests and revert_flagged, read by mark_dirty)."""
+        self.col_moved = wp.ones(ni, dtype=wp.int32, device=d)
+        """1 where node i's last collider test changed its end position [-], shape [N], int32."""
+        self.fresh = wp.ones(1, dtype=wp.int32, device=d)
+        """1 until the substep's first contact pass has run [-], shape [1], int32 (armed by
+        record_passes, cleared by resolve_advance / failsafe_advance)."""
+        self.later = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 - fresh: the condition of the dirty-triangle BVH refit [-], shape [1], int32."""
+        self.dirty_lower = wp.zeros(T if self.incremental else 1, dtype=wp.vec3, device=d)
+        self.dirty_upper = wp.zeros(T if self.incremental else 1, dtype=wp.vec3, device=d)
+        """Swept boxes of the triangles with a dirty node, empty boxes elsewhere [m], shape [T], vec3."""
         self._boxes(cs.x, cs.x, self._on)
         self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
+        self.dirty_bvh = None
+        """BVH over dirty_lower / dirty_upper (the topology of tri_bvh: built from the same
+        boxes, then refit): the candidates of a clean vertex or edge."""
+        if self.incremental and T:
+            wp.copy(self.dirty_lower, self.tri_lower)
+            wp.copy(self.dirty_upper, self.tri_upper)
+            self.dirty_bvh = wp.Bvh(self.dirty_lower, self.dirty_upper)
         if self.colliders is not None:
             c = self.colliders
             self.col_x0 = wp.clone(c.vertices)
@@ -1413,7 +1593,8 @@ class BridsonCollisions:
         cs = self.cs
         if cs.tri_count:
             wp.launch(swept_tri_boxes_if, dim=cs.tri_count, device=self.device,
-                      inputs=[x0, x1, cs.tri_indices, self.pad, active], outputs=[self.tri_lower, self.tri_upper])
+                      inputs=[x0, x1, cs.tri_indices, self.pad, active, int(self.incremental), self.dirty],
+                      outputs=[self.tri_lower, self.tri_upper, self.dirty_lower, self.dirty_upper])
 
     def _col_boxes(self):
         """Swept boxes of the collider triangles and edges, grown by the collider thickness (one launch)."""
@@ -1435,7 +1616,8 @@ class BridsonCollisions:
         wp.launch(collide_colliders, dim=cs.node_count, device=self.device, block_dim=cs.node_block_dim,
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
-                          self.adhesion_push, RESOLVE_TOL, self.ccd_cull, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active],
+                          self.adhesion_push, RESOLVE_TOL, self.ccd_cull, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active,
+                          int(self.incremental and not inside_only), self.fresh, self.col_moved],
                   outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed,
                            self.support])
 
@@ -1454,9 +1636,16 @@ class BridsonCollisions:
         edge_tests = bool(E and (col_ee or self_ee or (respond == 0 and self_vt)))
         if not (col_ee or self_vt or self_ee):
             return
+        inc = int(self.incremental)
+        if inc:
+            wp.launch(mark_dirty, dim=cs.node_count, device=d, block_dim=cs.node_block_dim,
+                      inputs=[x1, self.ref, self.mark, self.fresh, active], outputs=[self.dirty])
         if self.self_collision:
             self._boxes(x0, x1, active)
             self.tri_bvh.refit()  # swept boxes (x0 -> x1); the queries grow their own boxes
+            if inc and self.dirty_bvh is not None:
+                # (every node is dirty in the substep's first pass: nothing queries this BVH there)
+                run_if(self.later, self.dirty_bvh.refit)
         hits = self.hits if respond else self.failsafe_hits
         args = [x0, x1, cs.node_count, cs.tri_indices, self.edges, self.tri_edges, cs.node_inv_mass_scale,
                 cs.node_solid_mass, cs.node_liquid_mass, self.thickness, self.friction, self.adhesion_push,
@@ -1466,7 +1655,9 @@ class BridsonCollisions:
                 self.col_edge_thickness if c is not None else self.thickness,
                 self.col_edge_friction if c is not None else self.thickness,
                 self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
-                active, self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
+                active, inc, self.dirty, self.dirty_bvh.id if self.dirty_bvh is not None else self.tri_bvh.id,
+                self.mark, self.failsafe_pass,
+                self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
         join = None
         if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
             join = run_beside(self._side if edge_tests else None, d,
@@ -1486,7 +1677,8 @@ class BridsonCollisions:
             self._collider_pass(x0, x1, 0, self.resolve_active)  # (applies the previous pass's corrections first)
         self._contacts(x0, x1, 1, self.resolve_active)
         wp.launch(resolve_advance, dim=1, device=self.device,
-                  inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration, self.iterations])
+                  inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration, self.iterations,
+                          self.fresh, self.later])
 
     def _failsafe_pass(self, x0, x1):
         """One fail-safe pass, entirely on the device: detect the remaining cloth-cloth
@@ -1495,10 +1687,10 @@ class BridsonCollisions:
         self._contacts(x0, x1, 0, self.failsafe_active)
         wp.launch(revert_flagged, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, self.flag, cs.node_inv_mass_scale, self.failsafe_active, self.failsafe_hits,
-                          self.failsafe_pass, FAILSAFE_PASSES])
+                          self.failsafe_pass, FAILSAFE_PASSES, self.mark if self.incremental else self.flag])
         wp.launch(failsafe_advance, dim=1, device=self.device,
                   inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass, self.failsafe_counts,
-                          FAILSAFE_PASSES])
+                          FAILSAFE_PASSES, self.fresh, self.later])
 
     def resolve(self, x0, x1, h: float):
         """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place."""
@@ -1531,7 +1723,7 @@ class BridsonCollisions:
         wp.launch(record_passes, dim=1, device=d,
                   inputs=[self.resolve_iteration, self.iterations, self.failsafe_pass, FAILSAFE_PASSES, use_failsafe],
                   outputs=[self.pass_last, self.pass_window, self.resolve_active, self.resolve_changed,
-                           self.failsafe_active, self.failsafe_hits])
+                           self.failsafe_active, self.failsafe_hits, self.fresh, self.later])
 
     def pass_stats(self, reset: bool = True) -> dict:
         """Passes of the collision loops (reads the device; never inside a substep): the last
