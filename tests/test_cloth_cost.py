@@ -54,6 +54,7 @@ def _gpu_trip_counts(monkeypatch, counts):
     monkeypatch.setattr(loops, "run_while", run_while)
     monkeypatch.setattr(loops, "run_if", run_if)
     monkeypatch.setattr(bridson, "run_while", run_while)
+    monkeypatch.setattr(bridson, "run_if", run_if)
     monkeypatch.setattr(adhesion, "run_if", run_if)
     monkeypatch.setattr(wp, "launch", counted_launch)
     monkeypatch.setattr(wp.Bvh, "refit", counted_refit)
@@ -61,7 +62,7 @@ def _gpu_trip_counts(monkeypatch, counts):
     monkeypatch.undo()
 
 
-def _expected(st, pd, bonds, free, split=False):
+def _expected(st, pd, bonds, free, split=False, incremental=True):
     """Launches and refits of one substep from its trip counts (pins / floor / self-collision /
     CCD / wet cohesion on): predict; adhesion boxes + find_bonds (+ 2 x (8 bond passes + finish)
     + forces + outputs with bonds); one launch per PD iteration (two with cloth_solver.pd_split:
@@ -69,11 +70,13 @@ def _expected(st, pd, bonds, free, split=False):
     momentum (free cloths); per collision iteration collider pass + boxes + vertex and edge
     contacts + advance; the collider pass after them; per fail-safe pass boxes + vertex and edge
     contacts + revert + advance; the
-    inside-only collider pass; record_passes; finish."""
+    inside-only collider pass; record_passes; finish. Refits: the wet bonds' boxes, one per
+    contact pass, and with collision.incremental one more per pass after the substep's first
+    (the dirty-triangle BVH, behind a branch: no launch of its own)."""
     it, fs = st["collision_iterations"], st["failsafe_passes"]
     launches = (1 + 2 + (20 if bonds else 0) + pd * (2 if split else 1) + st["strain_limit_passes"] + (2 if free else 0)
                 + 5 * it + 1 + 5 * fs + 1 + 1 + 1)
-    refits = 1 + it + fs
+    refits = 1 + it + fs + ((it + fs - 1) if incremental else 0)
     return launches, refits
 
 
@@ -111,11 +114,12 @@ def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
     assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
     assert st["adhesion_passes"] == 0
     launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=pd_split)
-    assert (counts["launch"], counts["refit"]) == (launches, refits) == ((59 if pd_split else 39), 3)
-    # graph nodes on the GPU: a refit is a memset + a kernel; 12 nodes of conditional overhead
-    # (2 while loops with one trip each, 3 branches)
+    assert (counts["launch"], counts["refit"]) == (launches, refits) == ((59 if pd_split else 39), 4)
+    # graph nodes on the GPU: a refit is a memset + a kernel; 16 nodes of conditional overhead
+    # (2 while loops with one trip each, 5 branches: 2 of them the dirty-BVH refits of the
+    # incremental contact passes, one taken)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
-    assert nodes <= (60 + s.pd.iterations if pd_split else 60), nodes  # 104 before issue 7's fusions
+    assert nodes <= (66 + s.pd.iterations if pd_split else 66), nodes  # 104 before issue 7's fusions
     # (84 launches, 5 refits); 55 before the vertex / edge contact split (one launch more per
     # pass: 255 -> 119 and 162 registers per thread)
 
@@ -138,4 +142,5 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
     # before issue 7 the same substep (4 iterations, 3 fail-safe passes, bonds) was 148
     # launches + 15 refits; now 100 + 8 (93 before the vertex / edge contact split)
     st = {"collision_iterations": 4, "failsafe_passes": 3, "strain_limit_passes": 16}
-    assert _expected(st, 20, bonds=True, free=True) == (100, 8)
+    assert _expected(st, 20, bonds=True, free=True, incremental=False) == (100, 8)
+    assert _expected(st, 20, bonds=True, free=True) == (100, 14)

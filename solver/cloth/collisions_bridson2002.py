@@ -355,8 +355,8 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
                        dirty_upper: wp.array(dtype=wp.vec3)):
     """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0.
     incremental != 0: also the boxes of the dirty triangles (a node with dirty[i] = 1, see
-    mark_dirty) in dirty_lower / dirty_upper, an empty box (lower > upper, which no query
-    overlaps) for the others: the dirty-triangle BVH."""
+    BridsonCollisions.dirty) in dirty_lower / dirty_upper, an empty box (lower > upper, which
+    no query overlaps) for the others: the dirty-triangle BVH."""
     t = wp.tid()
     if active[0] == 0:
         return
@@ -378,29 +378,6 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
         else:
             dirty_lower[t] = wp.vec3(1.0e30)
             dirty_upper[t] = wp.vec3(-1.0e30)
-
-
-@wp.kernel
-def mark_dirty(x1: wp.array(dtype=wp.vec3), ref: wp.array(dtype=wp.vec3), mark: wp.array(dtype=wp.int32),
-               fresh: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32), dirty: wp.array(dtype=wp.int32)):
-    """Start of a contact pass with incremental passes (CollisionParams.incremental): node i is
-    dirty when this is the substep's first pass (fresh[0] = 1), when its end position moved
-    since the last pass (any bit of x1[i] differs from ref[i]), or when the last pass found a
-    hit or made a correction on a pair of it (mark[i], set by the tests). Only the pairs with
-    a dirty node are tested: a pair of clean nodes would see bit for bit the positions of its
-    last test, which found no hit and asked no correction, so it would find and ask nothing
-    again. ref = x1, mark cleared; nothing when active[0] == 0."""
-    i = wp.tid()
-    if active[0] == 0:
-        return
-    p = x1[i]
-    r = ref[i]
-    d = int(0)
-    if fresh[0] != 0 or mark[i] != 0 or p[0] != r[0] or p[1] != r[1] or p[2] != r[2]:
-        d = 1
-    dirty[i] = d
-    ref[i] = p
-    mark[i] = 0
 
 
 def owned_triangle_edges(tri: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -460,6 +437,8 @@ def collide_colliders(
     incremental: int,
     fresh: wp.array(dtype=wp.int32),
     col_moved: wp.array(dtype=wp.int32),
+    mark: wp.array(dtype=wp.int32),
+    dirty: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
@@ -473,7 +452,10 @@ def collide_colliders(
     (fresh[0] = 0) a node that got no correction now and that its own last test here left
     where it was (col_moved[i] = 0) is not tested again: the same input, bit for bit, against
     the same collider positions gives the same output, so x1 and support stay as they are.
-    col_moved[i] = 1 when this test changed x1[i].
+    col_moved[i] = 1 when this test changed x1[i]. This pass is the last to touch x1 before
+    the next contact pass, so it also writes the next pass's dirty[i]: 1 when x1[i] changed
+    here (a correction applied, or a collider response) or mark[i] (a hit or correction of
+    the last contact pass on a pair of i); mark cleared.
 
     The node's averaged self-collision corrections of the previous pass (dx / cnt, Jacobi,
     over-relaxed by `relax`) are applied first and the buffers cleared (apply_corrections fused
@@ -486,16 +468,24 @@ def collide_colliders(
     if active[0] == 0:
         return
     c_i = cnt[i]
+    dn = int(0)
+    if incremental != 0:
+        dn = mark[i]
+        mark[i] = 0
     if c_i > 0.0:
         x1[i] = x1[i] + dx[i] * (wp.min(relax, c_i) / c_i)
         dx[i] = wp.vec3(0.0)
         cnt[i] = 0.0
+        dn = 1
     elif incremental != 0:
         if fresh[0] == 0:
             if col_moved[i] == 0:
+                dirty[i] = dn
                 return
     support[i] = 1.0
     if inv_mass_scale[i] == 0.0:
+        if incremental != 0:
+            dirty[i] = dn
         return
     p0 = x0[i]
     p1 = x1[i]
@@ -602,8 +592,10 @@ def collide_colliders(
     if incremental != 0:
         if p1[0] != pa[0] or p1[1] != pa[1] or p1[2] != pa[2]:
             col_moved[i] = 1
+            dn = 1
         else:
             col_moved[i] = 0
+        dirty[i] = dn
     x1[i] = p1
 
 
@@ -1209,6 +1201,7 @@ def vertex_contacts(
     dirty_bvh: wp.uint64,
     mark: wp.array(dtype=wp.int32),
     fs_pass: wp.array(dtype=wp.int32),
+    fresh: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1228,9 +1221,10 @@ def vertex_contacts(
     bvh = tri_bvh
     only = int(0)
     if incremental != 0:
-        if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node (mark_dirty)
-            bvh = dirty_bvh
-            only = 1
+        if fresh[0] == 0:  # (the substep's first pass tests everything)
+            if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node
+                bvh = dirty_bvh
+                only = 1
     self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
                         respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, mark, dx, cnt,
                         flag, hits, changed)
@@ -1272,6 +1266,7 @@ def edge_contacts(
     dirty_bvh: wp.uint64,
     mark: wp.array(dtype=wp.int32),
     fs_pass: wp.array(dtype=wp.int32),
+    fresh: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1288,8 +1283,9 @@ def edge_contacts(
         return
     clean = int(0)
     if incremental != 0:
-        if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
-            clean = 1
+        if fresh[0] == 0:  # (the substep's first pass tests everything)
+            if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
+                clean = 1
     mk = incremental * respond
     if col_ee != 0 and clean == 0:  # (a clean edge: the same input as its last test, which corrected nothing)
         collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
@@ -1313,10 +1309,22 @@ def edge_contacts(
 
 @wp.kernel
 def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float),
-                      relax: float):
-    """x += dx min(relax, count) / count (averaged Jacobi corrections, over-relaxed), buffers cleared."""
+                      relax: float, incremental: int, active: wp.array(dtype=wp.int32),
+                      mark: wp.array(dtype=wp.int32), dirty: wp.array(dtype=wp.int32)):
+    """x += dx min(relax, count) / count (averaged Jacobi corrections, over-relaxed), buffers
+    cleared (a scene without colliders). incremental != 0: nothing once the loop has ended
+    (active[0] == 0), and the next contact pass's dirty[i] = a correction applied or mark[i]
+    (nothing else moves x between the passes); mark cleared."""
     i = wp.tid()
     c = cnt[i]
+    if incremental != 0:
+        if active[0] == 0:
+            return
+        d = mark[i]
+        if c > 0.0:
+            d = 1
+        dirty[i] = d
+        mark[i] = 0
     if c > 0.0:
         x[i] = x[i] + dx[i] * (wp.min(relax, c) / c)
     dx[i] = wp.vec3(0.0)
@@ -1327,17 +1335,22 @@ def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), c
 def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), flag: wp.array(dtype=wp.int32),
                    inv_mass_scale: wp.array(dtype=float), active: wp.array(dtype=wp.int32),
                    hits: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp.int32), last_pass: int,
-                   mark: wp.array(dtype=wp.int32)):
+                   incremental: int, dirty: wp.array(dtype=wp.int32)):
     """Fail-safe: when this pass found collisions, flagged nodes (every node in pass
     `last_pass`) go back to their start positions. A pass without hits flags no node, and
-    neither does one after the loop ended (active[0] == 0), so there is nothing to do."""
+    neither does one after the loop ended (active[0] == 0), so there is nothing to do.
+    incremental != 0: the next pass's dirty[i] = flagged (reverted, or pinned in a colliding
+    pair), every node after the last pass; nothing else moved."""
     i = wp.tid()
     if active[0] == 0 or hits[0] == 0:
         return
     if (flag[i] != 0 or pass_index[0] == last_pass) and inv_mass_scale[i] != 0.0:
         x1[i] = x0[i]
-    if flag[i] != 0:
-        mark[i] = 1  # (incremental passes: a node of a pair that still collides is tested again)
+    if incremental != 0:
+        if flag[i] != 0 or pass_index[0] == last_pass:
+            dirty[i] = 1
+        else:
+            dirty[i] = 0
     flag[i] = 0
 
 
@@ -1348,7 +1361,7 @@ def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.i
     """End of a fail-safe pass (one thread): stop when it found nothing or was the last one
     (which reverted every node), else count the revert and go on with the hits cleared.
     counts[0] = passes that reverted nodes, counts[1] = whole-cloth reverts (cumulative).
-    fresh = 0, later = 1: the next contact pass is not the substep's first (mark_dirty)."""
+    fresh = 0, later = 1: the next contact pass is not the substep's first."""
     if active[0] == 0:
         return
     fresh[0] = 0
@@ -1371,7 +1384,7 @@ def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp
     """End of a collision iteration (one thread): go on only while the iteration moved a node
     (an iteration that moves nothing leaves the next one the same input, so it would move
     nothing either) and fewer than `iterations` ran. fresh = 0, later = 1: the next pass is
-    not the substep's first (mark_dirty, collide_colliders)."""
+    not the substep's first."""
     if active[0] == 0:
         return
     fresh[0] = 0
@@ -1439,7 +1452,7 @@ class BridsonCollisions:
         self.edge_block_dim = check_block_dim(getattr(p, "edge_block_dim", 128), "collision.edge_block_dim")
         self.incremental = bool(getattr(p, "incremental", True))
         """Test only the pairs with a dirty node after the substep's first pass
-        (CollisionParams.incremental; mark_dirty): the same result, fewer tests."""
+        (CollisionParams.incremental): the same result, fewer tests."""
         """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
         """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         N, T = cs.node_count, cs.tri_count
@@ -1516,15 +1529,18 @@ class BridsonCollisions:
         candidates in the triangle BVH, each edge once, through its owner."""
         self.tri_lower = wp.zeros(T, dtype=wp.vec3, device=d)
         self.tri_upper = wp.zeros(T, dtype=wp.vec3, device=d)
-        # ---- incremental passes (mark_dirty); tiny placeholders when off
+        # ---- incremental passes (CollisionParams.incremental); tiny placeholders when off
         ni = N if self.incremental else 1
         self.dirty = wp.ones(ni, dtype=wp.int32, device=d)
-        """1 where node i takes part in this pass's tests [-], shape [N], int32 (mark_dirty)."""
-        self.ref = wp.zeros(ni, dtype=wp.vec3, device=d)
-        """End position of node i at the last contact pass [m], shape [N], vec3 (mark_dirty)."""
+        """1 where node i is dirty in this contact pass [-], shape [N], int32: its end position
+        changed since the last contact pass, or a pair of it had a hit or a correction there.
+        Only the pairs with a dirty node are tested after the substep's first pass (which tests
+        all): a pair of clean nodes would repeat its last test bit for bit, and that test found
+        no hit and asked no correction. Written by the per-node kernel that runs last before
+        each pass (collide_colliders, apply_corrections without colliders, revert_flagged)."""
         self.mark = wp.zeros(ni, dtype=wp.int32, device=d)
         """1 where the last contact pass found a hit or made a correction on a pair of node i
-        [-], shape [N], int32 (set by the tests and revert_flagged, read by mark_dirty)."""
+        [-], shape [N], int32 (set by the tests, folded into `dirty` and cleared)."""
         self.col_moved = wp.ones(ni, dtype=wp.int32, device=d)
         """1 where node i's last collider test changed its end position [-], shape [N], int32."""
         self.fresh = wp.ones(1, dtype=wp.int32, device=d)
@@ -1617,7 +1633,8 @@ class BridsonCollisions:
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
                           self.adhesion_push, RESOLVE_TOL, self.ccd_cull, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active,
-                          int(self.incremental and not inside_only), self.fresh, self.col_moved],
+                          int(self.incremental and not inside_only), self.fresh, self.col_moved, self.mark,
+                          self.dirty],
                   outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed,
                            self.support])
 
@@ -1637,9 +1654,6 @@ class BridsonCollisions:
         if not (col_ee or self_vt or self_ee):
             return
         inc = int(self.incremental)
-        if inc:
-            wp.launch(mark_dirty, dim=cs.node_count, device=d, block_dim=cs.node_block_dim,
-                      inputs=[x1, self.ref, self.mark, self.fresh, active], outputs=[self.dirty])
         if self.self_collision:
             self._boxes(x0, x1, active)
             self.tri_bvh.refit()  # swept boxes (x0 -> x1); the queries grow their own boxes
@@ -1656,7 +1670,7 @@ class BridsonCollisions:
                 self.col_edge_friction if c is not None else self.thickness,
                 self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
                 active, inc, self.dirty, self.dirty_bvh.id if self.dirty_bvh is not None else self.tri_bvh.id,
-                self.mark, self.failsafe_pass,
+                self.mark, self.failsafe_pass, self.fresh,
                 self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
         join = None
         if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
@@ -1668,7 +1682,8 @@ class BridsonCollisions:
         if join is not None:
             join()
         if respond and c is None:
-            wp.launch(apply_corrections, dim=cs.node_count, device=d, inputs=[x1, self.dx, self.cnt, CONTACT_RELAX])
+            wp.launch(apply_corrections, dim=cs.node_count, device=d,
+                      inputs=[x1, self.dx, self.cnt, CONTACT_RELAX, inc, active, self.mark, self.dirty])
 
     def _resolve_iteration(self, x0, x1):
         """One collision iteration (collider pass, contact tests), a no-op once the loop has
@@ -1687,7 +1702,7 @@ class BridsonCollisions:
         self._contacts(x0, x1, 0, self.failsafe_active)
         wp.launch(revert_flagged, dim=cs.node_count, device=self.device,
                   inputs=[x0, x1, self.flag, cs.node_inv_mass_scale, self.failsafe_active, self.failsafe_hits,
-                          self.failsafe_pass, FAILSAFE_PASSES, self.mark if self.incremental else self.flag])
+                          self.failsafe_pass, FAILSAFE_PASSES, int(self.incremental), self.dirty])
         wp.launch(failsafe_advance, dim=1, device=self.device,
                   inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass, self.failsafe_counts,
                           FAILSAFE_PASSES, self.fresh, self.later])
