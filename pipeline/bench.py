@@ -508,10 +508,14 @@ SUITE = (
     # cloth node and constraint launches in smaller blocks (cloth_solver.node_block_dim, off until timed)
     ("scene (node blocks of 64)", ["fig1_full"], True, 8, 12, ("cloth_solver.node_block_dim=64",), 0),
     ("scene (node blocks of 128)", ["fig1_full"], True, 8, 12, ("cloth_solver.node_block_dim=128",), 0),
+    # every contact pass tests every pair (collision.incremental off; timed on an H100 in the
+    # seventh session: the incremental passes are the default)
+    ("scene (full contact passes)", ["fig1_full"], True, 8, 12, ("collision.incremental=false",), 0),
+    ("scene (full contact passes)", ["fig3_full"], True, 30, 12, ("collision.incremental=false",), 0),
     # all three defaults of the sixth session back at their fifth-session values
     ("scene (fifth-session switches)", ["fig1_full"], True, 8, 12, FIFTH_SESSION, 0),
     ("scene (fifth-session switches)", ["fig3_full"], True, 30, 12, FIFTH_SESSION, 0),
-    ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 3, (), 0),
+    ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 6, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )
 """`wick bench --suite`: every measurement of docs/performance.md from one command (the
