@@ -308,6 +308,18 @@ def max_disp_rel(d0: wp.vec3, d1: wp.vec3, d2: wp.vec3, d3: wp.vec3):
     return wp.length(d1 - d0) + wp.max(wp.length(d2 - d0), wp.length(d3 - d0))
 
 
+@wp.func
+def reach_ccd(h: float, cull: float):
+    """Growth of a query box for the continuous tests alone [m]: cull x eta = cull CCD_ETA h,
+    at most h. A candidate outside it is farther than that from the query's swept box
+    during the whole substep, more than eta (a third of the reach at the default cull), so
+    vf_ccd / ee_ccd could never report it (they need the primitives within eta at the
+    coplanar time): leaving it out changes no result. The thickness h (the reach before the
+    seventh session) brought in the whole neighbouring layer of a folded cloth, which rests
+    about h away, only for the cull to reject it pair by pair."""
+    return h * wp.min(cull * CCD_ETA, 1.0)
+
+
 CCD_CULL_MARGIN = 2.0
 """Margin of the continuous tests' distance cull, in units of their tolerance eta [-]: a pair
 whose start distance minus max_disp_rel exceeds (1 + CCD_CULL_MARGIN) eta can never come
@@ -809,8 +821,15 @@ def self_vertex_contact(
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
-    lo = wp.min(p0, p1) - wp.vec3(h)
-    hi = wp.max(p0, p1) + wp.vec3(h)
+    # reach of the query: the swept vertex grown by what the continuous test's cull keeps
+    # (reach_ccd), and with respond = 1 the end position grown by h for the proximity test
+    # (a triangle outside both is farther than h from x1 and than eta from the sweep)
+    g = reach_ccd(h, cull)
+    lo = wp.min(p0, p1) - wp.vec3(g)
+    hi = wp.max(p0, p1) + wp.vec3(g)
+    if respond != 0:
+        lo = wp.min(lo, p1 - wp.vec3(h))
+        hi = wp.max(hi, p1 + wp.vec3(h))
     query = wp.bvh_query_aabb(tri_bvh, lo, hi)
     f = int(0)
     wi = inv_m_supported(i, inv_mass_scale, m_solid, m_liquid, support)
@@ -1071,8 +1090,9 @@ def self_edge_contact(
     q0 = x0[ib]
     q1 = x1[ib]
     h = wp.max(thickness[ia], thickness[ib])
-    lo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(h)
-    hi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(h)
+    g = reach_ccd(h, cull)  # (edge-edge pairs have no proximity test)
+    lo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(g)
+    hi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(g)
     query = wp.bvh_query_aabb(tri_bvh, lo, hi)
     t = int(0)
     while wp.bvh_query_next(query, t):
