@@ -821,15 +821,12 @@ def self_vertex_contact(
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
-    # reach of the query: the swept vertex grown by what the continuous test's cull keeps
-    # (reach_ccd), and with respond = 1 the end position grown by h for the proximity test
-    # (a triangle outside both is farther than h from x1 and than eta from the sweep)
-    g = reach_ccd(h, cull)
-    lo = wp.min(p0, p1) - wp.vec3(g)
-    hi = wp.max(p0, p1) + wp.vec3(g)
-    if respond != 0:
-        lo = wp.min(lo, p1 - wp.vec3(h))
-        hi = wp.max(hi, p1 + wp.vec3(h))
+    # reach of the query: the sweep grown by h (the proximity test at x1 needs h). The tighter
+    # box of the continuous test alone (reach_ccd, as the edge tests use) would be exact too,
+    # but every form of it tried took this kernel from 126 to 135-146 registers per thread,
+    # past the 128 that let two 256-thread blocks share an SM (sm_90 cubin, seventh session)
+    lo = wp.min(p0, p1) - wp.vec3(h)
+    hi = wp.max(p0, p1) + wp.vec3(h)
     query = wp.bvh_query_aabb(tri_bvh, lo, hi)
     f = int(0)
     wi = inv_m_supported(i, inv_mass_scale, m_solid, m_liquid, support)
