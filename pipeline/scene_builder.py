@@ -178,6 +178,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         collision=S.CollisionParams(cfg.collision.self_collision, cfg.collision.ccd, cfg.collision.iterations,
                                     concurrent_contacts=cfg.collision.concurrent_contacts,
                                     incremental=cfg.collision.incremental,
+                                    edge_max_registers=cfg.collision.edge_max_registers,
                                     edge_block_dim=cfg.collision.edge_block_dim),
         porous=S.PorousParams(enabled=P.enabled, k_p=P.k_p, k_a=P.k_a, k_d=P.k_d, s_max=P.s_max,
                               cone_angle_deg=P.cone_angle_deg, eta_d=P.eta_d, epsilon=P.epsilon,

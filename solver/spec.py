@@ -299,6 +299,10 @@ class CollisionParams:
     kernel takes 162 registers per thread: with 256-thread blocks one block (8 warps) fits an
     SM, with 128 three (12 warps). The same result; only occupancy differs. 128: timed faster
     on an H100 (cloth collisions 16.9 -> 13.8 ms per frame, fig1_full; docs/performance.md)."""
+    edge_max_registers: int = 0
+    """GPU speed choice: 0 (the compiler's choice, 165 registers per thread) or 128, a cap on
+    the edge contact kernel's registers (CUDA __maxnreg__, spills to shared memory) for 16
+    warps per SM instead of 12. The same code and results; untimed, off."""
     incremental: bool = True
     """After the substep's first contact pass, test only the pairs with a dirty node: one
     whose end position changed since the last pass, or that was in a pair with a hit or a

@@ -1324,6 +1324,15 @@ def edge_contacts(
         static_edge_check(e, x0, x1, edges, tri, bvh2, static_eps, sc, dirty, flag, hits)
 
 
+EDGE_MAX_REGISTERS = 128
+"""Register cap of `edge_contacts_capped` (CollisionParams.edge_max_registers) [count]."""
+edge_contacts_capped = wp.kernel(edge_contacts.func, name="edge_contacts_capped", cuda_max_registers=EDGE_MAX_REGISTERS,
+                                 enable_cuda_smem_spilling=True)
+"""`edge_contacts` compiled with at most EDGE_MAX_REGISTERS registers per thread (CUDA
+__maxnreg__; spills may go to shared memory): the same code and results, a GPU speed choice
+(165 registers uncapped: 12 warps per SM in 128-thread blocks; capped, 16)."""
+
+
 @wp.kernel
 def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float),
                       relax: float, incremental: int, active: wp.array(dtype=wp.int32),
@@ -1467,6 +1476,11 @@ class BridsonCollisions:
         self.ccd = bool(p.ccd)
         self._side = side_stream(d, bool(getattr(p, "concurrent_contacts", False)))
         self.edge_block_dim = check_block_dim(getattr(p, "edge_block_dim", 128), "collision.edge_block_dim")
+        cap = int(getattr(p, "edge_max_registers", 0))
+        if cap not in (0, EDGE_MAX_REGISTERS):
+            raise ValueError(f"collision.edge_max_registers must be 0 or {EDGE_MAX_REGISTERS}, got {cap}")
+        self._edge_kernel = edge_contacts_capped if cap else edge_contacts
+        """The edge-test kernel: register-capped or not (CollisionParams.edge_max_registers)."""
         self.incremental = bool(getattr(p, "incremental", True))
         """Test only the pairs with a dirty node after the substep's first pass
         (CollisionParams.incremental): the same result, fewer tests."""
@@ -1695,7 +1709,7 @@ class BridsonCollisions:
                               lambda: wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args,
                                                 block_dim=cs.node_block_dim))
         if edge_tests:
-            wp.launch(edge_contacts, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
+            wp.launch(self._edge_kernel, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
         if join is not None:
             join()
         if respond and c is None:
