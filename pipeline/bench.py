@@ -512,6 +512,8 @@ SUITE = (
     # seventh session: the incremental passes are the default)
     ("scene (full contact passes)", ["fig1_full"], True, 8, 12, ("collision.incremental=false",), 0),
     ("scene (full contact passes)", ["fig3_full"], True, 30, 12, ("collision.incremental=false",), 0),
+    # the edge contact tests capped at 128 registers per thread (timed: no change; off)
+    ("scene (edge tests at 128 registers)", ["fig1_full"], True, 8, 12, ("collision.edge_max_registers=128",), 0),
     # all three defaults of the sixth session back at their fifth-session values
     ("scene (fifth-session switches)", ["fig1_full"], True, 8, 12, FIFTH_SESSION, 0),
     ("scene (fifth-session switches)", ["fig3_full"], True, 30, 12, FIFTH_SESSION, 0),

@@ -302,7 +302,8 @@ class CollisionParams:
     edge_max_registers: int = 0
     """GPU speed choice: 0 (the compiler's choice, 165 registers per thread) or 128, a cap on
     the edge contact kernel's registers (CUDA __maxnreg__, spills to shared memory) for 16
-    warps per SM instead of 12. The same code and results; untimed, off."""
+    warps per SM instead of 12. The same code and results; timed on an H100 (seventh session):
+    no measurable change, so off (docs/performance.md)."""
     incremental: bool = True
     """After the substep's first contact pass, test only the pairs with a dirty node: one
     whose end position changed since the last pass, or that was in a pair with a hit or a
