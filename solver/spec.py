@@ -307,7 +307,7 @@ class CollisionParams:
     incremental: bool = True
     """After the substep's first contact pass, test only the pairs with a dirty node: one
     whose end position changed since the last pass, or that was in a pair with a hit or a
-    correction there (collisions_bridson2002.mark_dirty). A pair of clean nodes would repeat
+    correction there (BridsonCollisions.dirty). A pair of clean nodes would repeat
     its last test bit for bit, which found nothing, so the result is exactly the same as
     testing everything (tests/test_cloth_collisions.py); the later collision iterations and
     the fail-safe passes only test where the cloth still moves. Off: every pass tests every pair."""

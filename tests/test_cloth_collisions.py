@@ -247,7 +247,7 @@ def test_unpadded_boxes_and_the_cull_change_no_result(device):
 
 def test_incremental_passes_give_exactly_the_full_result(device):
     """CollisionParams.incremental: after a substep's first contact pass only the pairs with a
-    dirty node are tested (mark_dirty). The folding wet sheet (self contacts, CCD hits,
+    dirty node are tested (BridsonCollisions.dirty). The folding wet sheet (self contacts, CCD hits,
     fail-safe reverts, wet bonds, the ground) ends exactly where testing every pair in every
     pass puts it, with the same passes and reverts, while most of the later passes' nodes are
     clean."""

@@ -43,6 +43,13 @@ contact test of a pass that only reads positions is one of two launches (`vertex
 vertex-triangle; `edge_contacts`: edge-edge, edge vs collider edge, the fail-safe's static
 test): a collision iteration is 5 launches + 1 refit, a fail-safe pass too (docs/cloth.md,
 "Cost per substep").
+
+Incremental passes (CollisionParams.incremental, the default): after the substep's first
+contact pass only the pairs with a dirty node are tested (`BridsonCollisions.dirty`: the end
+position changed since the last pass, or a pair of it had a hit or a correction there),
+through a second BVH of the dirty triangles for the clean queries. A pair of clean nodes
+would repeat its last test bit for bit, which found nothing, so the result is exactly the
+full one (docs/cloth.md, "Incremental contact passes").
 """
 
 from __future__ import annotations
@@ -816,7 +823,7 @@ def self_vertex_contact(
 
     respond = 1: accumulate corrections into dx / cnt; respond = 0: only flag the nodes of
     every pair still colliding continuously (fail-safe detection). only_dirty = 1 (vertex i
-    clean, `tri_bvh` then the dirty-triangle BVH): only triangles with a dirty node (mark_dirty).
+    clean, `tri_bvh` then the dirty-triangle BVH): only triangles with a dirty node (BridsonCollisions.dirty).
     marking = 1: the four nodes of a pair with a continuous hit or a correction get mark = 1."""
     p0 = x0[i]
     p1 = x1[i]
@@ -957,7 +964,7 @@ def self_edge_pair(
     changed: wp.array(dtype=wp.int32),
 ):
     """Continuous test of cloth edges e and f (f > e) and its response (self_edge_contact);
-    marking = 1: a hit marks the four nodes (mark_dirty)."""
+    marking = 1: a hit marks the four nodes (BridsonCollisions.mark)."""
     ia = edges[e][0]
     ib = edges[e][1]
     ic = edges[f][0]
