@@ -315,7 +315,7 @@ class CollisionSection(_Model):
                                                   "per thread; the same result).")
     edge_max_registers: Literal[0, 128] = Field(0, description="GPU speed choice: a cap on the registers per thread of "
                                                 "the edge contact tests (0: the compiler's choice, 165; 128: more warps "
-                                                "per SM, spills to shared memory; the same result).")
+                                                "per SM, spills to local memory; the same result).")
     incremental: bool = Field(True, description="After the first contact pass of a substep, test only the pairs with "
                               "a node that moved or took part in a hit since the last pass (the same result, fewer "
                               "tests; off: every pass tests every pair).")

@@ -301,7 +301,7 @@ class CollisionParams:
     on an H100 (cloth collisions 16.9 -> 13.8 ms per frame, fig1_full; docs/performance.md)."""
     edge_max_registers: int = 0
     """GPU speed choice: 0 (the compiler's choice, 165 registers per thread) or 128, a cap on
-    the edge contact kernel's registers (CUDA __maxnreg__, spills to shared memory) for 16
+    the edge contact kernel's registers (CUDA __maxnreg__, spills to local memory) for 16
     warps per SM instead of 12. The same code and results; timed on an H100 (seventh session):
     no measurable change, so off (docs/performance.md)."""
     incremental: bool = True

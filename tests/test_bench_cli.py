@@ -180,3 +180,29 @@ def test_precompile_cuda_writes_sm90_binaries_named_as_the_gpu_will_look_them_up
     assert not any(k.endswith("(adjoint)") for k in regs)  # forward-only modules (enable_backward off)
     with pytest.raises(ValueError, match="not a 64-bit ELF"):
         cubin_registers(root / ident / f"{ident}.meta")
+
+
+def test_collision_module_builds_for_sm90_in_deterministic_mode(tmp_path):
+    """The cloth collision module (with the register-capped edge kernel) builds for sm_90 with
+    Warp's deterministic atomics, which `shot.deterministic` and the benchmark's determinism
+    check turn on: with shared-memory spilling asked for the capped kernel, ptxas refused the
+    module there ("Smem spilling should not be enabled when functions use abi", C7800) and the
+    determinism check failed on an H100. A fresh process: the mode must be set before any
+    module loads."""
+    import subprocess
+    import sys
+
+    code = (
+        "import warp as wp\n"
+        f"wp.config.kernel_cache_dir = {str(tmp_path)!r}\n"  # a fresh cache: really built here
+        "wp.config.quiet = True\n"
+        "wp.config.deterministic = wp.config.DeterministicMode.RUN_TO_RUN\n"
+        "wp.init()\n"
+        "import wick.solver.cloth.collisions_bridson2002 as m\n"
+        "mod = wp.get_module(m.__name__)\n"
+        "mod._compile(None, output_arch=90, options=mod.resolve_options(wp.config, block_dim=128))\n"
+        "print('built', sorted(k for k in mod.kernels if k.startswith('edge_contacts')))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "built ['edge_contacts', 'edge_contacts_capped']" in r.stdout

@@ -1333,11 +1333,13 @@ def edge_contacts(
 
 EDGE_MAX_REGISTERS = 128
 """Register cap of `edge_contacts_capped` (CollisionParams.edge_max_registers) [count]."""
-edge_contacts_capped = wp.kernel(edge_contacts.func, name="edge_contacts_capped", cuda_max_registers=EDGE_MAX_REGISTERS,
-                                 enable_cuda_smem_spilling=True)
+edge_contacts_capped = wp.kernel(edge_contacts.func, name="edge_contacts_capped", cuda_max_registers=EDGE_MAX_REGISTERS)
 """`edge_contacts` compiled with at most EDGE_MAX_REGISTERS registers per thread (CUDA
-__maxnreg__; spills may go to shared memory): the same code and results, a GPU speed choice
-(165 registers uncapped: 12 warps per SM in 128-thread blocks; capped, 16)."""
+__maxnreg__, spills to local memory): the same code and results, a GPU speed choice (165
+registers uncapped: 12 warps per SM in 128-thread blocks; capped, 16). Not with
+`enable_cuda_smem_spilling`: ptxas refuses shared-memory spills in a module whose functions
+use the ABI (C7800), which Warp's deterministic mode (shot.deterministic) produces, so the
+module failed to build for the determinism check on an H100 (seventh session)."""
 
 
 @wp.kernel
