@@ -14,6 +14,10 @@ shot:
 liquid:
   particle_radius: 0.005
   capacity: 120000
+  # collider and pore neighbours per particle: at most 25 in frames 10-22 (the impact and the
+  # pool forming in the hammock; CPU run, seventh session), so 32 instead of the default 48:
+  # 7.7 MB (4 B x 16 x capacity) less GPU memory; a particle with more warns, naming this key
+  max_boundary_neighbors: 32
   domain: {min: [-1.5, -0.3, -1.5], max: [1.5, 2.0, 1.5]}
 sources:
   - {type: box, name: water_block, lower: [-0.21, 0.75, -0.21], upper: [0.21, 1.17, 0.21]}
