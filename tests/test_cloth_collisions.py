@@ -311,3 +311,18 @@ def test_incremental_passes_without_colliders_give_exactly_the_full_result(devic
     else:
         assert np.abs(x0 - x1).max() < 1e-2
     assert x1[n * n:, 1].min() > x0[: n * n, 1].min()  # the small sheet rests on the pinned one
+
+
+def test_edge_register_cap_is_checked(device):
+    """A SceneSpec built in code gets the same check as the config: 0 or 128, naming the key."""
+    n = 6
+    g, t = grid(n, 0.2)
+    v = np.stack([g[:, 0], 0.3 + 0.0 * g[:, 0], g[:, 2]], 1).astype(np.float32)
+    sc = SceneSpec(cloths=[ClothSpec("c", v, t)], colliders=[])
+    sc.collision.edge_max_registers = 100
+    with pytest.raises(ValueError, match="collision.edge_max_registers"):
+        ClothSolver(sc, device)
+    sc.collision.edge_max_registers = 128
+    import wick.solver.cloth.collisions_bridson2002 as br
+
+    assert ClothSolver(sc, device).collisions._edge_kernel is br.edge_contacts_capped

@@ -44,6 +44,8 @@ def test_layers_defaults_shot_overrides(tmp_path):
     ("collision:\n  edge_block_dim: 100\n", "collision.edge_block_dim", 2),
     ("cloth_solver:\n  node_block_dim: 32\n", "cloth_solver.node_block_dim", 2),
     ("coupling:\n  cooperative_walks: sometimes\n", "coupling.cooperative_walks", 2),
+    ("collision:\n  iterations: 4\n  edge_max_registers: 96\n", "collision.edge_max_registers", 3),
+    ("collision:\n  incremental: maybe\n", "collision.incremental", 2),
 ])
 def test_errors_name_file_key_line(tmp_path, body, key, line):
     p = write(tmp_path, body)
