@@ -276,6 +276,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         cloth_stats()  # starts the counters' window at the timed frames
     frame_ms = []
     check_ms = []  # the per-frame host checks (end_frame, health, ledger) of each timed frame
+    timed_counts = []  # liquid particles at the end of each timed frame (read after its timing)
     for _ in range(frames):
         t0 = time.perf_counter()
         sim.advance_frame()
@@ -286,6 +287,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         t2 = time.perf_counter()
         frame_ms.append(1000 * (t2 - t0))
         check_ms.append(1000 * (t2 - t1))
+        timed_counts.append(int(sim.liquid.active_count()))
     sim.substep_hooks.remove(solve_acc.record)
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
@@ -299,6 +301,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     sim.substep_hooks.append(prof_acc.record)
     nprof = max(2, min(frames, 5))
     prof_wall_ms = []
+    prof_counts = []  # liquid particles of each profiled frame
     for _ in range(nprof):
         wp.synchronize_device(dev)
         t0 = time.perf_counter()
@@ -311,10 +314,14 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         prof_wall_ms.append(1000 * (time.perf_counter() - t0))  # end_frame synchronised
         n = sim.liquid.active_count()
         pairs.append(float(sim.liquid.n_neighbors.numpy()[:n].sum()) if n else 0.0)
+        prof_counts.append(int(n))
     sim.substep_hooks.remove(prof_acc.record)
     sim.set_profiler(None)
     ps = prof_acc.read()
-    n = sim.liquid.active_count()
+    n_end = int(sim.liquid.active_count())
+    # the per-particle figures refer to the particles the timed frames simulated (the median of
+    # their counts), not to what is left after the output and profiled frames that follow them
+    n = int(np.median(timed_counts)) if timed_counts else n_end
     med = float(np.median(frame_ms))
     sub = cfg.shot.substeps
     stage_ms = {k: float(np.mean(v)) for k, v in stages.items()}
@@ -326,7 +333,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     mem = _mem_used(dev)
     out = {
         "scene": str(path), "card": dev.name if dev.is_cuda else "cpu", "device": str(dev), "commit": _commit(),
-        "particles": int(n), "cloth_nodes": int(sim.cloth.x.shape[0]) if getattr(sim.cloth, "x", None) is not None else 0,
+        "particles": int(n), "particles_timed": timed_counts, "particles_end": n_end, "cloth_nodes": int(sim.cloth.x.shape[0]) if getattr(sim.cloth, "x", None) is not None else 0,
         "pore_particles": int(getattr(sim.coupler, "pore_count", 0) or 0),
         "cuda_graphs": bool(graphs and dev.is_cuda), "substeps": sub, "frames_timed": frames, "warmup_frames": warmup, "build_s": build_s,
         "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
@@ -344,12 +351,16 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
         "us_per_particle_per_frame": 1000.0 * med / max(n, 1),
         "peak_gpu_mem_bytes": mem, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
+        "bytes_per_particle_end": mem / max(n_end, 1) if math.isfinite(mem) else float("nan"),
     }
     if kernels > 0:
         out["kernels_ms_per_frame"] = [{"kernel": k, "ms": ms, "launches": c} for k, ms, c in kernel_timing(sim, kernels)]
-    if n > 0 and dev.is_cuda:
-        x = sim.liquid.x.numpy()[:n]
-        peer = peer_pair_throughput(x, mean_pairs / max(n, 1), dev)
+    n_now = int(sim.liquid.active_count())  # (after the eager kernel frames, if any)
+    if n_now > 0 and dev.is_cuda:
+        x = sim.liquid.x.numpy()[:n_now]
+        # the peer's neighbour count: ours per particle, over the profiled frames
+        nb_mean = float(np.mean([p / c for p, c in zip(pairs, prof_counts) if c > 0])) if pairs else 0.0
+        peer = peer_pair_throughput(x, nb_mean, dev)
         out["peer"] = peer
         out["pair_throughput_ratio_vs_peer"] = pairs_per_s / peer["pairs_per_s"]
     return out

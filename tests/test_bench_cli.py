@@ -28,6 +28,10 @@ def test_every_timed_substep_is_counted(bench_json):
     ts = r["timed_frames_solves"]
     assert ts["substeps"] == 4  # one device record per timed substep, none from warm-up or profiling
     assert r["particles"] > 100  # the ball is in
+    # the per-particle figures use the particles of the timed frames, not those left at the end
+    assert len(r["particles_timed"]) == 1 and r["particles"] == r["particles_timed"][0]
+    assert r["particles_end"] > 0
+    assert abs(r["us_per_particle_per_frame"] - 1000.0 * r["ms_per_frame_median"] / r["particles"]) < 1e-9
     assert 1.0 <= ts["divergence_iterations_mean"] and 2.0 <= ts["density_iterations_mean"]  # the solves' minimums
     assert 0.0 <= ts["density_error_mean"] <= ts["density_error_max"] <= 0.001  # within the 0.1 % tolerance
     assert r["timed_frames_cloth"]["collision_substeps"] == 4
