@@ -497,37 +497,47 @@ def _print(res: dict):
 FIFTH_SESSION = ("coupling.cooperative_walks=false", "liquid.concurrent_lists=false", "collision.edge_block_dim=256")
 """The three GPU switches made defaults in the sixth session, back at their old values."""
 
+CONTACT_WARMUP = {"fig1_full": 8, "fig3_full": 30}
+"""Warm-up frames that bring a Table 2 scene into contact: fig1_full's water reaches the cloth
+at frame 6, fig3_full's jet has injected all 405,602 particles by frame 28."""
+
+
+def _in_contact(tag: str, scene: str, *overrides: str) -> tuple:
+    """A suite row timing `scene` in contact with config `overrides`: CUDA graphs, 12 frames,
+    no eager kernel table."""
+    return (tag, [scene], True, CONTACT_WARMUP[scene], 12, tuple(overrides), 0)
+
+
 SUITE = (
     # (tag, scenes or scaling sizes, graphs, warmup, frames, overrides, kernels)
-    # fig1_full: the water reaches the cloth at frame 6; fig3_full: the jet reaches the
-    # curtain at frame 8 and has injected all 405,602 particles by frame 28
-    ("scene", ["fig1_full"], True, 8, 12, (), 1),
-    ("scene", ["fig3_full"], True, 30, 12, (), 1),
-    ("scene (eager launches)", ["fig1_full"], False, 8, 4, (), 0),
+    ("scene", ["fig1_full"], True, CONTACT_WARMUP["fig1_full"], 12, (), 1),
+    ("scene", ["fig3_full"], True, CONTACT_WARMUP["fig3_full"], 12, (), 1),
+    ("scene (eager launches)", ["fig1_full"], False, CONTACT_WARMUP["fig1_full"], 4, (), 0),
     # the PD iteration as one fused launch (cloth_solver.pd_split off), against the first run
-    ("scene (PD fused)", ["fig1_full"], True, 8, 12, ("cloth_solver.pd_split=false",), 0),
+    _in_contact("scene (PD fused)", "fig1_full", "cloth_solver.pd_split=false"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)
-    ("scene (walks one thread each)", ["fig1_full"], True, 8, 12, ("coupling.cooperative_walks=false",), 0),
-    ("scene (all walks cooperative)", ["fig1_full"], True, 8, 12, ("coupling.cooperative_walks=true",), 0),
-    ("scene (all walks cooperative)", ["fig3_full"], True, 30, 12, ("coupling.cooperative_walks=true",), 0),
-    ("scene (cooperative lists)", ["fig1_full"], True, 8, 12, ("liquid.cooperative_lists=true",), 0),
-    ("scene (lists in series)", ["fig1_full"], True, 8, 12, ("liquid.concurrent_lists=false",), 0),
-    ("scene (concurrent contacts)", ["fig1_full"], True, 8, 12, ("collision.concurrent_contacts=true",), 0),
-    ("scene (edge blocks of 256)", ["fig1_full"], True, 8, 12, ("collision.edge_block_dim=256",), 0),
-    # cloth node and constraint launches in smaller blocks (cloth_solver.node_block_dim, off until timed)
-    ("scene (node blocks of 64)", ["fig1_full"], True, 8, 12, ("cloth_solver.node_block_dim=64",), 0),
-    ("scene (node blocks of 128)", ["fig1_full"], True, 8, 12, ("cloth_solver.node_block_dim=128",), 0),
+    _in_contact("scene (walks one thread each)", "fig1_full", "coupling.cooperative_walks=false"),
+    _in_contact("scene (all walks cooperative)", "fig1_full", "coupling.cooperative_walks=true"),
+    _in_contact("scene (all walks cooperative)", "fig3_full", "coupling.cooperative_walks=true"),
+    _in_contact("scene (cooperative lists)", "fig1_full", "liquid.cooperative_lists=true"),
+    _in_contact("scene (lists in series)", "fig1_full", "liquid.concurrent_lists=false"),
+    _in_contact("scene (concurrent contacts)", "fig1_full", "collision.concurrent_contacts=true"),
+    _in_contact("scene (edge blocks of 256)", "fig1_full", "collision.edge_block_dim=256"),
+    # cloth node and constraint launches in smaller blocks (cloth_solver.node_block_dim; timed
+    # on an H200 in the seventh session: no change, 256 stays)
+    _in_contact("scene (node blocks of 64)", "fig1_full", "cloth_solver.node_block_dim=64"),
+    _in_contact("scene (node blocks of 128)", "fig1_full", "cloth_solver.node_block_dim=128"),
     # every contact pass tests every pair (collision.incremental off; timed on an H100 in the
     # seventh session: the incremental passes are the default)
-    ("scene (full contact passes)", ["fig1_full"], True, 8, 12, ("collision.incremental=false",), 0),
-    ("scene (full contact passes)", ["fig3_full"], True, 30, 12, ("collision.incremental=false",), 0),
+    _in_contact("scene (full contact passes)", "fig1_full", "collision.incremental=false"),
+    _in_contact("scene (full contact passes)", "fig3_full", "collision.incremental=false"),
     # the edge contact tests capped at 128 registers per thread (timed: no change; off)
-    ("scene (edge tests at 128 registers)", ["fig1_full"], True, 8, 12, ("collision.edge_max_registers=128",), 0),
+    _in_contact("scene (edge tests at 128 registers)", "fig1_full", "collision.edge_max_registers=128"),
     # all three defaults of the sixth session back at their fifth-session values
-    ("scene (fifth-session switches)", ["fig1_full"], True, 8, 12, FIFTH_SESSION, 0),
-    ("scene (fifth-session switches)", ["fig3_full"], True, 30, 12, FIFTH_SESSION, 0),
+    _in_contact("scene (fifth-session switches)", "fig1_full", *FIFTH_SESSION),
+    _in_contact("scene (fifth-session switches)", "fig3_full", *FIFTH_SESSION),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 6, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )

@@ -454,9 +454,9 @@ def collide_colliders(
     support_scale: float,
     active: wp.array(dtype=wp.int32),
     incremental: int,
-    fresh: wp.array(dtype=wp.int32),
+    later: wp.array(dtype=wp.int32),
     col_moved: wp.array(dtype=wp.int32),
-    mark: wp.array(dtype=wp.int32),
+    flag: wp.array(dtype=wp.int32),
     dirty: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
@@ -468,13 +468,13 @@ def collide_colliders(
 
     incremental != 0 (the collision iterations and the pass after them, with
     CollisionParams.incremental; not the inside-only pass): after the substep's first pass
-    (fresh[0] = 0) a node that got no correction now and that its own last test here left
+    (later[0] = 1) a node that got no correction now and that its own last test here left
     where it was (col_moved[i] = 0) is not tested again: the same input, bit for bit, against
     the same collider positions gives the same output, so x1 and support stay as they are.
     col_moved[i] = 1 when this test changed x1[i]. This pass is the last to touch x1 before
     the next contact pass, so it also writes the next pass's dirty[i]: 1 when x1[i] changed
-    here (a correction applied, or a collider response) or mark[i] (a hit or correction of
-    the last contact pass on a pair of i); mark cleared.
+    here (a correction applied, or a collider response) or flag[i] (a hit or correction of
+    the last contact pass on a pair of i, BridsonCollisions.flag); flag cleared.
 
     The node's averaged self-collision corrections of the previous pass (dx / cnt, Jacobi,
     over-relaxed by `relax`) are applied first and the buffers cleared (apply_corrections fused
@@ -489,15 +489,15 @@ def collide_colliders(
     c_i = cnt[i]
     dn = int(0)
     if incremental != 0:
-        dn = mark[i]
-        mark[i] = 0
+        dn = flag[i]
+        flag[i] = 0
     if c_i > 0.0:
         x1[i] = x1[i] + dx[i] * (wp.min(relax, c_i) / c_i)
         dx[i] = wp.vec3(0.0)
         cnt[i] = 0.0
         dn = 1
     elif incremental != 0:
-        if fresh[0] == 0:
+        if later[0] != 0:
             if col_moved[i] == 0:
                 dirty[i] = dn
                 return
@@ -651,7 +651,7 @@ def collider_edge_contact(
     tol: float,
     cull: float,
     marking: int,
-    mark: wp.array(dtype=wp.int32),
+    flag: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     hits: wp.array(dtype=wp.int32),
@@ -781,8 +781,8 @@ def collider_edge_contact(
     if c > tol * h:
         changed[0] = 1
     if marking != 0:
-        mark[ia] = 1
-        mark[ib] = 1
+        flag[ia] = 1
+        flag[ib] = 1
     if wa > 0.0:
         wp.atomic_add(dx, ia, imp * (ca * wa))
         wp.atomic_add(cnt, ia, 1.0)
@@ -812,7 +812,6 @@ def self_vertex_contact(
     only_dirty: int,
     dirty: wp.array(dtype=wp.int32),
     marking: int,
-    mark: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -824,7 +823,8 @@ def self_vertex_contact(
     respond = 1: accumulate corrections into dx / cnt; respond = 0: only flag the nodes of
     every pair still colliding continuously (fail-safe detection). only_dirty = 1 (vertex i
     clean, `tri_bvh` then the dirty-triangle BVH): only triangles with a dirty node (BridsonCollisions.dirty).
-    marking = 1: the four nodes of a pair with a continuous hit or a correction get mark = 1."""
+    marking = 1 (a collision iteration with incremental passes): the four nodes of a pair with a
+    continuous hit or a correction get flag = 1, for the next pass's dirty flags."""
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
@@ -862,10 +862,10 @@ def self_vertex_contact(
             if wp.length(p0 - q0) - reach <= cull * eta:
                 hit = vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, eta)
         if marking != 0 and hit >= 0.0:
-            mark[i] = 1
-            mark[ia] = 1
-            mark[ib] = 1
-            mark[ic] = 1
+            flag[i] = 1
+            flag[ia] = 1
+            flag[ib] = 1
+            flag[ic] = 1
         if respond == 0:
             if hit >= 0.0:
                 flag[i] = 1
@@ -925,10 +925,10 @@ def self_vertex_contact(
         if c > tol * h:
             changed[0] = 1
         if marking != 0:
-            mark[i] = 1
-            mark[ia] = 1
-            mark[ib] = 1
-            mark[ic] = 1
+            flag[i] = 1
+            flag[ia] = 1
+            flag[ib] = 1
+            flag[ic] = 1
         wp.atomic_add(dx, i, imp * wi)
         wp.atomic_add(cnt, i, 1.0)
         wp.atomic_sub(dx, ia, imp * (w[0] * wa))
@@ -956,7 +956,6 @@ def self_edge_pair(
     cull: float,
     support: wp.array(dtype=float),
     marking: int,
-    mark: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -964,7 +963,7 @@ def self_edge_pair(
     changed: wp.array(dtype=wp.int32),
 ):
     """Continuous test of cloth edges e and f (f > e) and its response (self_edge_contact);
-    marking = 1: a hit marks the four nodes (BridsonCollisions.mark)."""
+    marking = 1: a hit flags the four nodes (for the next pass's dirty flags)."""
     ia = edges[e][0]
     ib = edges[e][1]
     ic = edges[f][0]
@@ -989,10 +988,10 @@ def self_edge_pair(
         return
     wp.atomic_add(hits, 0, 1)
     if marking != 0:
-        mark[ia] = 1
-        mark[ib] = 1
-        mark[ic] = 1
-        mark[idd] = 1
+        flag[ia] = 1
+        flag[ib] = 1
+        flag[ic] = 1
+        flag[idd] = 1
     if respond == 0:
         flag[ia] = 1
         flag[ib] = 1
@@ -1073,7 +1072,6 @@ def self_edge_contact(
     only_dirty: int,
     dirty: wp.array(dtype=wp.int32),
     marking: int,
-    mark: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1108,7 +1106,7 @@ def self_edge_contact(
                     if dirty[edges[f][0]] == 0 and dirty[edges[f][1]] == 0:
                         continue
                 self_edge_pair(e, f, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, friction, h, respond, tol, cull,
-                               support, marking, mark, dx, cnt, flag, hits, changed)
+                               support, marking, dx, cnt, flag, hits, changed)
 
 
 @wp.func
@@ -1223,9 +1221,8 @@ def vertex_contacts(
     incremental: int,
     dirty: wp.array(dtype=wp.int32),
     dirty_bvh: wp.uint64,
-    mark: wp.array(dtype=wp.int32),
     fs_pass: wp.array(dtype=wp.int32),
-    fresh: wp.array(dtype=wp.int32),
+    later: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1245,13 +1242,13 @@ def vertex_contacts(
     bvh = tri_bvh
     only = int(0)
     if incremental != 0:
-        if fresh[0] == 0:  # (the substep's first pass tests everything)
+        if later[0] != 0:  # (the substep's first pass tests everything)
             if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node
                 bvh = dirty_bvh
                 only = 1
     self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
-                        respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, mark, dx, cnt,
-                        flag, hits, changed)
+                        respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, dx, cnt, flag,
+                        hits, changed)
 
 
 @wp.kernel
@@ -1288,9 +1285,8 @@ def edge_contacts(
     incremental: int,
     dirty: wp.array(dtype=wp.int32),
     dirty_bvh: wp.uint64,
-    mark: wp.array(dtype=wp.int32),
     fs_pass: wp.array(dtype=wp.int32),
-    fresh: wp.array(dtype=wp.int32),
+    later: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1307,20 +1303,20 @@ def edge_contacts(
         return
     clean = int(0)
     if incremental != 0:
-        if fresh[0] == 0:  # (the substep's first pass tests everything)
+        if later[0] != 0:  # (the substep's first pass tests everything)
             if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
                 clean = 1
     mk = incremental * respond
     if col_ee != 0 and clean == 0:  # (a clean edge: the same input as its last test, which corrected nothing)
         collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
                               col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull,
-                              mk, mark, dx, cnt, edge_hits, changed)
+                              mk, flag, dx, cnt, edge_hits, changed)
     if self_ee != 0:
         bvh = tri_bvh
         if clean != 0:
             bvh = dirty_bvh
         self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness, friction,
-                          bvh, respond, tol, cull, support, clean, dirty, mk, mark, dx, cnt, flag, hits, changed)
+                          bvh, respond, tol, cull, support, clean, dirty, mk, dx, cnt, flag, hits, changed)
     if respond == 0 and self_vt != 0:
         # the static test has no earlier run in the substep's first fail-safe pass: all of it there
         sc = int(0)
@@ -1345,21 +1341,21 @@ module failed to build for the determinism check on an H100 (seventh session).""
 @wp.kernel
 def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float),
                       relax: float, incremental: int, active: wp.array(dtype=wp.int32),
-                      mark: wp.array(dtype=wp.int32), dirty: wp.array(dtype=wp.int32)):
+                      flag: wp.array(dtype=wp.int32), dirty: wp.array(dtype=wp.int32)):
     """x += dx min(relax, count) / count (averaged Jacobi corrections, over-relaxed), buffers
     cleared (a scene without colliders). incremental != 0: nothing once the loop has ended
-    (active[0] == 0), and the next contact pass's dirty[i] = a correction applied or mark[i]
-    (nothing else moves x between the passes); mark cleared."""
+    (active[0] == 0), and the next contact pass's dirty[i] = a correction applied or flag[i]
+    (nothing else moves x between the passes); flag cleared."""
     i = wp.tid()
     c = cnt[i]
     if incremental != 0:
         if active[0] == 0:
             return
-        d = mark[i]
+        d = flag[i]
         if c > 0.0:
             d = 1
         dirty[i] = d
-        mark[i] = 0
+        flag[i] = 0
     if c > 0.0:
         x[i] = x[i] + dx[i] * (wp.min(relax, c) / c)
     dx[i] = wp.vec3(0.0)
@@ -1392,14 +1388,13 @@ def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), fla
 @wp.kernel
 def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
                      pass_index: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), last_pass: int,
-                     fresh: wp.array(dtype=wp.int32), later: wp.array(dtype=wp.int32)):
+                     later: wp.array(dtype=wp.int32)):
     """End of a fail-safe pass (one thread): stop when it found nothing or was the last one
     (which reverted every node), else count the revert and go on with the hits cleared.
     counts[0] = passes that reverted nodes, counts[1] = whole-cloth reverts (cumulative).
-    fresh = 0, later = 1: the next contact pass is not the substep's first."""
+    later = 1: the next contact pass is not the substep's first."""
     if active[0] == 0:
         return
-    fresh[0] = 0
     later[0] = 1
     if hits[0] == 0:
         active[0] = 0
@@ -1414,15 +1409,13 @@ def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.i
 
 @wp.kernel
 def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp.int32),
-                    iteration: wp.array(dtype=wp.int32), iterations: int, fresh: wp.array(dtype=wp.int32),
-                    later: wp.array(dtype=wp.int32)):
+                    iteration: wp.array(dtype=wp.int32), iterations: int, later: wp.array(dtype=wp.int32)):
     """End of a collision iteration (one thread): go on only while the iteration moved a node
     (an iteration that moves nothing leaves the next one the same input, so it would move
-    nothing either) and fewer than `iterations` ran. fresh = 0, later = 1: the next pass is
+    nothing either) and fewer than `iterations` ran. later = 1: the next pass is
     not the substep's first."""
     if active[0] == 0:
         return
-    fresh[0] = 0
     later[0] = 1
     iteration[0] = iteration[0] + 1
     if changed[0] == 0 or iteration[0] >= iterations:
@@ -1435,7 +1428,7 @@ def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass:
                   fs_last: int, use_failsafe: int, last: wp.array(dtype=wp.int32), window: wp.array(dtype=wp.int32),
                   resolve_active: wp.array(dtype=wp.int32), resolve_changed: wp.array(dtype=wp.int32),
                   fs_active: wp.array(dtype=wp.int32), fs_hits: wp.array(dtype=wp.int32),
-                  fresh: wp.array(dtype=wp.int32), later: wp.array(dtype=wp.int32)):
+                  later: wp.array(dtype=wp.int32)):
     """End of `resolve` (one thread): the passes of this substep's device loops into
     last = (collision iterations, fail-safe passes) and the running window = (substeps, sum and
     max of the collision iterations, sum and max of the fail-safe passes, substeps whose
@@ -1461,7 +1454,6 @@ def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass:
     fs_pass[0] = 0
     fs_active[0] = 1
     fs_hits[0] = 0
-    fresh[0] = 1
     later[0] = 0
 
 
@@ -1484,7 +1476,9 @@ class BridsonCollisions:
         self.self_collision = bool(p.self_collision)
         self.ccd = bool(p.ccd)
         self._side = side_stream(d, bool(getattr(p, "concurrent_contacts", False)))
+        """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         self.edge_block_dim = check_block_dim(getattr(p, "edge_block_dim", 128), "collision.edge_block_dim")
+        """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
         cap = int(getattr(p, "edge_max_registers", 0))
         if cap not in (0, EDGE_MAX_REGISTERS):
             raise ValueError(f"collision.edge_max_registers must be 0 or {EDGE_MAX_REGISTERS}, got {cap}")
@@ -1493,8 +1487,6 @@ class BridsonCollisions:
         self.incremental = bool(getattr(p, "incremental", True))
         """Test only the pairs with a dirty node after the substep's first pass
         (CollisionParams.incremental): the same result, fewer tests."""
-        """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
-        """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         N, T = cs.node_count, cs.tri_count
         self.owns_colliders = False
         if colliders is None and scene.colliders:
@@ -1526,6 +1518,10 @@ class BridsonCollisions:
         self.dx = wp.zeros(N, dtype=wp.vec3, device=d)
         self.cnt = wp.zeros(N, dtype=float, device=d)
         self.flag = wp.zeros(N, dtype=wp.int32, device=d)
+        """1 where a pair of node i was found colliding in the current pass [-], shape [N], int32:
+        in a fail-safe pass the nodes to revert (cleared by revert_flagged); in a collision
+        iteration with incremental passes the nodes of a pair with a hit or a correction,
+        folded into the next pass's `dirty` and cleared by the per-node kernel that writes it."""
         self.support = wp.ones(N, dtype=float, device=d)
         """Inverse-mass factor of each node in the cloth-cloth responses [-], shape [N], float32:
         SUPPORT_SCALE where the last collider pass found the node touching a collider, else 1."""
@@ -1578,16 +1574,12 @@ class BridsonCollisions:
         all): a pair of clean nodes would repeat its last test bit for bit, and that test found
         no hit and asked no correction. Written by the per-node kernel that runs last before
         each pass (collide_colliders, apply_corrections without colliders, revert_flagged)."""
-        self.mark = wp.zeros(ni, dtype=wp.int32, device=d)
-        """1 where the last contact pass found a hit or made a correction on a pair of node i
-        [-], shape [N], int32 (set by the tests, folded into `dirty` and cleared)."""
         self.col_moved = wp.ones(ni, dtype=wp.int32, device=d)
         """1 where node i's last collider test changed its end position [-], shape [N], int32."""
-        self.fresh = wp.ones(1, dtype=wp.int32, device=d)
-        """1 until the substep's first contact pass has run [-], shape [1], int32 (armed by
-        record_passes, cleared by resolve_advance / failsafe_advance)."""
         self.later = wp.zeros(1, dtype=wp.int32, device=d)
-        """1 - fresh: the condition of the dirty-triangle BVH refit [-], shape [1], int32."""
+        """1 once the substep's first contact pass has run [-], shape [1], int32 (set by
+        resolve_advance / failsafe_advance, cleared by record_passes): the first pass tests
+        everything, and this is the condition of the dirty-triangle BVH refit."""
         self.dirty_lower = wp.zeros(T if self.incremental else 1, dtype=wp.vec3, device=d)
         self.dirty_upper = wp.zeros(T if self.incremental else 1, dtype=wp.vec3, device=d)
         """Swept boxes of the triangles with a dirty node, empty boxes elsewhere [m], shape [T], vec3."""
@@ -1673,7 +1665,7 @@ class BridsonCollisions:
                   inputs=[x0, x1, cs.node_inv_mass_scale, self.thickness, self.friction, self.col_x0, c.vertices,
                           c.triangles, c.tri_thickness, c.tri_friction, self.col_bvh.id, c.mesh.id, inside_only,
                           self.adhesion_push, RESOLVE_TOL, self.ccd_cull, CONTACT_RELAX, SUPPORT_SCALE, self._on if active is None else active,
-                          int(self.incremental and not inside_only), self.fresh, self.col_moved, self.mark,
+                          int(self.incremental and not inside_only), self.later, self.col_moved, self.flag,
                           self.dirty],
                   outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed,
                            self.support])
@@ -1710,7 +1702,7 @@ class BridsonCollisions:
                 self.col_edge_friction if c is not None else self.thickness,
                 self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
                 active, inc, self.dirty, self.dirty_bvh.id if self.dirty_bvh is not None else self.tri_bvh.id,
-                self.mark, self.failsafe_pass, self.fresh,
+                self.failsafe_pass, self.later,
                 self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
         join = None
         if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
@@ -1723,7 +1715,7 @@ class BridsonCollisions:
             join()
         if respond and c is None:
             wp.launch(apply_corrections, dim=cs.node_count, device=d,
-                      inputs=[x1, self.dx, self.cnt, CONTACT_RELAX, inc, active, self.mark, self.dirty])
+                      inputs=[x1, self.dx, self.cnt, CONTACT_RELAX, inc, active, self.flag, self.dirty])
 
     def _resolve_iteration(self, x0, x1):
         """One collision iteration (collider pass, contact tests), a no-op once the loop has
@@ -1733,7 +1725,7 @@ class BridsonCollisions:
         self._contacts(x0, x1, 1, self.resolve_active)
         wp.launch(resolve_advance, dim=1, device=self.device,
                   inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration, self.iterations,
-                          self.fresh, self.later])
+                          self.later])
 
     def _failsafe_pass(self, x0, x1):
         """One fail-safe pass, entirely on the device: detect the remaining cloth-cloth
@@ -1745,7 +1737,7 @@ class BridsonCollisions:
                           self.failsafe_pass, FAILSAFE_PASSES, int(self.incremental), self.dirty])
         wp.launch(failsafe_advance, dim=1, device=self.device,
                   inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass, self.failsafe_counts,
-                          FAILSAFE_PASSES, self.fresh, self.later])
+                          FAILSAFE_PASSES, self.later])
 
     def resolve(self, x0, x1, h: float):
         """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place."""
@@ -1778,7 +1770,7 @@ class BridsonCollisions:
         wp.launch(record_passes, dim=1, device=d,
                   inputs=[self.resolve_iteration, self.iterations, self.failsafe_pass, FAILSAFE_PASSES, use_failsafe],
                   outputs=[self.pass_last, self.pass_window, self.resolve_active, self.resolve_changed,
-                           self.failsafe_active, self.failsafe_hits, self.fresh, self.later])
+                           self.failsafe_active, self.failsafe_hits, self.later])
 
     def pass_stats(self, reset: bool = True) -> dict:
         """Passes of the collision loops (reads the device; never inside a substep): the last
