@@ -317,6 +317,21 @@ class CollisionParams:
     streams at once (a fork and a join inside the pass's graph). Off: on an H100 it saved
     2.3 ms per frame of cloth collisions alone, but nothing measurable on top of
     edge_block_dim 128 (docs/performance.md, sixth session)."""
+    candidate_lists: bool = False
+    """Candidate lists: the substep's first contact pass keeps the candidates its BVH walks
+    find (grown by 2 x list_margin) for every cloth vertex and edge, and the later passes (the
+    collision iterations after the first, the fail-safe passes) read them instead of walking
+    the BVH again, without refitting it, as long as no end position has moved more than
+    list_margin beyond its sweep at the build (else that pass builds them again). The same
+    pairs in the same order, so the same result (tests/test_cloth_collisions.py); costs
+    4 x list_capacity bytes per cloth vertex and per cloth edge."""
+    list_capacity: int = 64
+    """Candidates kept per cloth vertex and per cloth edge [count]. A query with more makes
+    the next pass build the lists again (the same result, slower: `list_overflows` in the
+    cloth statistics)."""
+    list_margin: float = 0.5
+    """Move allowed beyond the sweep at the lists' build before they are built again, as a
+    fraction of the largest collision thickness [-]."""
 
 
 @dataclass

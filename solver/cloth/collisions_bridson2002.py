@@ -371,23 +371,39 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
                        pad: float, active: wp.array(dtype=wp.int32), incremental: int,
                        dirty: wp.array(dtype=wp.int32), lower: wp.array(dtype=wp.vec3),
                        upper: wp.array(dtype=wp.vec3), dirty_lower: wp.array(dtype=wp.vec3),
-                       dirty_upper: wp.array(dtype=wp.vec3)):
+                       dirty_upper: wp.array(dtype=wp.vec3), lists: int, margin: float,
+                       later: wp.array(dtype=wp.int32), x_ref: wp.array(dtype=wp.vec3),
+                       list_need: wp.array(dtype=wp.int32)):
     """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0.
     incremental != 0: also the boxes of the dirty triangles (a node with dirty[i] = 1, see
     BridsonCollisions.dirty) in dirty_lower / dirty_upper, an empty box (lower > upper, which
-    no query overlaps) for the others: the dirty-triangle BVH."""
+    no query overlaps) for the others: the dirty-triangle BVH.
+    lists != 0 (CollisionParams.candidate_lists): list_need[0] = 1 when the candidate lists
+    must be built in this pass: the substep's first pass, or a node whose end position left
+    the box of its sweep at the last build (x0 -> x_ref) grown by `margin`."""
     t = wp.tid()
     if active[0] == 0:
         return
     lo = wp.vec3(1.0e30)
     hi = wp.vec3(-1.0e30)
     d = int(0)
+    first = int(0)
+    if lists != 0:
+        first = wp.where(later[0] == 0, 1, 0)
+        if first != 0 and t == 0:
+            list_need[0] = 1
     for k in range(3):
         i = tri[3 * t + k]
-        lo = wp.min(lo, wp.min(x0[i], x1[i]))
-        hi = wp.max(hi, wp.max(x0[i], x1[i]))
+        a = x0[i]
+        b = x1[i]
+        lo = wp.min(lo, wp.min(a, b))
+        hi = wp.max(hi, wp.max(a, b))
         if incremental != 0:
             d = d | dirty[i]
+        if lists != 0 and first == 0:
+            r = x_ref[i]
+            if not boxes_overlap(b, b, wp.min(a, r) - wp.vec3(margin), wp.max(a, r) + wp.vec3(margin)):
+                list_need[0] = 1
     lower[t] = lo - wp.vec3(pad)
     upper[t] = hi + wp.vec3(pad)
     if incremental != 0:
@@ -792,6 +808,143 @@ def collider_edge_contact(
 
 
 @wp.func
+def boxes_overlap(lo: wp.vec3, hi: wp.vec3, b_lo: wp.vec3, b_hi: wp.vec3):
+    """The BVH's own overlap test of two boxes (closed: touching boxes overlap)."""
+    return not (lo[0] > b_hi[0] or lo[1] > b_hi[1] or lo[2] > b_hi[2] or hi[0] < b_lo[0] or hi[1] < b_lo[1]
+                or hi[2] < b_lo[2])
+
+
+@wp.func
+def vertex_pair(
+    i: int,
+    f: int,
+    ia: int,
+    ib: int,
+    ic: int,
+    p0: wp.vec3,
+    p1: wp.vec3,
+    h: float,
+    wi: float,
+    x0: wp.array(dtype=wp.vec3),
+    x1: wp.array(dtype=wp.vec3),
+    inv_mass_scale: wp.array(dtype=float),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    friction: wp.array(dtype=float),
+    ccd: int,
+    respond: int,
+    adhesion_push: wp.array(dtype=float),
+    tol: float,
+    cull: float,
+    support: wp.array(dtype=float),
+    only_dirty: int,
+    dirty: wp.array(dtype=wp.int32),
+    marking: int,
+    dx: wp.array(dtype=wp.vec3),
+    cnt: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    hits: wp.array(dtype=wp.int32),
+    changed: wp.array(dtype=wp.int32),
+):
+    """Cloth vertex i (start p0, end p1, thickness h, inverse mass wi) vs cloth triangle f =
+    (ia, ib, ic), no shared node: the tests and the response of self_vertex_contact."""
+    if only_dirty != 0:
+        if dirty[ia] == 0 and dirty[ib] == 0 and dirty[ic] == 0:
+            return
+    a0 = x0[ia]
+    b0 = x0[ib]
+    c0 = x0[ic]
+    a1 = x1[ia]
+    b1 = x1[ib]
+    c1 = x1[ic]
+    # side of the pair at the start of the substep (and its distance, for the cull)
+    w0 = closest_point_triangle(p0, a0, b0, c0)
+    q0 = w0[0] * a0 + w0[1] * b0 + w0[2] * c0
+    hit = float(-1.0)
+    if ccd != 0:
+        eta = CCD_ETA * h
+        reach = max_disp_rel(a1 - a0, p1 - p0, b1 - b0, c1 - c0)
+        if wp.length(p0 - q0) - reach <= cull * eta:
+            hit = vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, eta)
+    if marking != 0 and hit >= 0.0:
+        flag[i] = 1
+        flag[ia] = 1
+        flag[ib] = 1
+        flag[ic] = 1
+    if respond == 0:
+        if hit >= 0.0:
+            flag[i] = 1
+            flag[ia] = 1
+            flag[ib] = 1
+            flag[ic] = 1
+            wp.atomic_add(hits, 0, 1)
+        return
+    n0 = wp.cross(b0 - a0, c0 - a0)
+    ln0 = wp.length(n0)
+    if ln0 < 1.0e-20:
+        return
+    n0 = n0 / ln0
+    side = wp.sign(wp.dot(p0 - q0, n0))
+    if side == 0.0:
+        side = 1.0
+    w = wp.vec3(0.0)
+    n = wp.vec3(0.0)
+    target = float(0.0)
+    if hit >= 0.0:
+        pt = p0 + hit * (p1 - p0)
+        at = a0 + hit * (a1 - a0)
+        bt = b0 + hit * (b1 - b0)
+        ct = c0 + hit * (c1 - c0)
+        w = closest_point_triangle(pt, at, bt, ct)
+        n = wp.normalize(wp.cross(bt - at, ct - at)) * side
+        target = CCD_TARGET * h
+        wp.atomic_add(hits, 0, 1)
+    else:
+        # proximity at the end positions, only for a pair that stays on its side
+        w = closest_point_triangle(p1, a1, b1, c1)
+        q1 = w[0] * a1 + w[1] * b1 + w[2] * c1
+        d = p1 - q1
+        dist = wp.length(d)
+        if dist >= h or dist < 1.0e-12:
+            return
+        n = d / dist
+        n1 = wp.cross(b1 - a1, c1 - a1)
+        if wp.dot(n1, n0) <= 0.0 or wp.dot(n, n0) * side <= 0.0:
+            return
+        target = h
+    q1 = w[0] * a1 + w[1] * b1 + w[2] * c1
+    sep = wp.dot(p1 - q1, n)
+    c = target - sep
+    if c <= 0.0:
+        return
+    wa = inv_m_supported(ia, inv_mass_scale, m_solid, m_liquid, support)
+    wb = inv_m_supported(ib, inv_mass_scale, m_solid, m_liquid, support)
+    wc = inv_m_supported(ic, inv_mass_scale, m_solid, m_liquid, support)
+    den = wi + w[0] * w[0] * wa + w[1] * w[1] * wb + w[2] * w[2] * wc
+    if den <= 0.0:
+        return
+    q0b = w[0] * a0 + w[1] * b0 + w[2] * c0
+    d_rel = (p1 - p0) - (q1 - q0b)
+    corr = c * n + friction_delta(d_rel, n, c + adhesion_push[i], friction[i])
+    imp = corr / den
+    if c > tol * h:
+        changed[0] = 1
+    if marking != 0:
+        flag[i] = 1
+        flag[ia] = 1
+        flag[ib] = 1
+        flag[ic] = 1
+    wp.atomic_add(dx, i, imp * wi)
+    wp.atomic_add(cnt, i, 1.0)
+    wp.atomic_sub(dx, ia, imp * (w[0] * wa))
+    wp.atomic_sub(dx, ib, imp * (w[1] * wb))
+    wp.atomic_sub(dx, ic, imp * (w[2] * wc))
+    wp.atomic_add(cnt, ia, 1.0)
+    wp.atomic_add(cnt, ib, 1.0)
+    wp.atomic_add(cnt, ic, 1.0)
+
+
+@wp.func
 def self_vertex_contact(
     i: int,
     x0: wp.array(dtype=wp.vec3),
@@ -812,6 +965,16 @@ def self_vertex_contact(
     only_dirty: int,
     dirty: wp.array(dtype=wp.int32),
     marking: int,
+    lists: int,
+    build: int,
+    cap: int,
+    grow: float,
+    tri_lower: wp.array(dtype=wp.vec3),
+    tri_upper: wp.array(dtype=wp.vec3),
+    vt_list: wp.array(dtype=wp.int32),
+    vt_count: wp.array(dtype=wp.int32),
+    x_ref: wp.array(dtype=wp.vec3),
+    overflow: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -824,7 +987,12 @@ def self_vertex_contact(
     every pair still colliding continuously (fail-safe detection). only_dirty = 1 (vertex i
     clean, `tri_bvh` then the dirty-triangle BVH): only triangles with a dirty node (BridsonCollisions.dirty).
     marking = 1 (a collision iteration with incremental passes): the four nodes of a pair with a
-    continuous hit or a correction get flag = 1, for the next pass's dirty flags."""
+    continuous hit or a correction get flag = 1, for the next pass's dirty flags.
+    lists = 1 (CollisionParams.candidate_lists): build = 1, the query box grown by `grow` is
+    walked in `tri_bvh` and its candidates are kept in vt_list[i cap ...] (x_ref[i] = x1[i];
+    overflow[0] = 1 past `cap`); build = 0, the kept candidates are read instead of walking
+    the BVH. Either way only the candidates whose box (tri_lower / tri_upper) overlaps the
+    query box are tested: the very set, in the very order, of the BVH walk without lists."""
     p0 = x0[i]
     p1 = x1[i]
     h = thickness[i]
@@ -834,109 +1002,54 @@ def self_vertex_contact(
     # past the 128 that let two 256-thread blocks share an SM (sm_90 cubin, seventh session)
     lo = wp.min(p0, p1) - wp.vec3(h)
     hi = wp.max(p0, p1) + wp.vec3(h)
-    query = wp.bvh_query_aabb(tri_bvh, lo, hi)
-    f = int(0)
-    wi = inv_m_supported(i, inv_mass_scale, m_solid, m_liquid, support)
-    while wp.bvh_query_next(query, f):
-        ia = tri[3 * f]
-        ib = tri[3 * f + 1]
-        ic = tri[3 * f + 2]
-        if ia == i or ib == i or ic == i:
-            continue
-        if only_dirty != 0:
-            if dirty[ia] == 0 and dirty[ib] == 0 and dirty[ic] == 0:
-                continue
-        a0 = x0[ia]
-        b0 = x0[ib]
-        c0 = x0[ic]
-        a1 = x1[ia]
-        b1 = x1[ib]
-        c1 = x1[ic]
-        # side of the pair at the start of the substep (and its distance, for the cull)
-        w0 = closest_point_triangle(p0, a0, b0, c0)
-        q0 = w0[0] * a0 + w0[1] * b0 + w0[2] * c0
-        hit = float(-1.0)
-        if ccd != 0:
-            eta = CCD_ETA * h
-            reach = max_disp_rel(a1 - a0, p1 - p0, b1 - b0, c1 - c0)
-            if wp.length(p0 - q0) - reach <= cull * eta:
-                hit = vf_ccd(p0, p1, a0, a1, b0, b1, c0, c1, eta)
-        if marking != 0 and hit >= 0.0:
-            flag[i] = 1
-            flag[ia] = 1
-            flag[ib] = 1
-            flag[ic] = 1
-        if respond == 0:
-            if hit >= 0.0:
-                flag[i] = 1
-                flag[ia] = 1
-                flag[ib] = 1
-                flag[ic] = 1
-                wp.atomic_add(hits, 0, 1)
-            continue
-        n0 = wp.cross(b0 - a0, c0 - a0)
-        ln0 = wp.length(n0)
-        if ln0 < 1.0e-20:
-            continue
-        n0 = n0 / ln0
-        side = wp.sign(wp.dot(p0 - q0, n0))
-        if side == 0.0:
-            side = 1.0
-        w = wp.vec3(0.0)
-        n = wp.vec3(0.0)
-        target = float(0.0)
-        if hit >= 0.0:
-            pt = p0 + hit * (p1 - p0)
-            at = a0 + hit * (a1 - a0)
-            bt = b0 + hit * (b1 - b0)
-            ct = c0 + hit * (c1 - c0)
-            w = closest_point_triangle(pt, at, bt, ct)
-            n = wp.normalize(wp.cross(bt - at, ct - at)) * side
-            target = CCD_TARGET * h
-            wp.atomic_add(hits, 0, 1)
+    read = int(0)  # 1: the candidates come from the list kept at its last build
+    qlo = lo
+    qhi = hi
+    if lists != 0:
+        if build != 0:
+            qlo = lo - wp.vec3(grow)
+            qhi = hi + wp.vec3(grow)
         else:
-            # proximity at the end positions, only for a pair that stays on its side
-            w = closest_point_triangle(p1, a1, b1, c1)
-            q1 = w[0] * a1 + w[1] * b1 + w[2] * c1
-            d = p1 - q1
-            dist = wp.length(d)
-            if dist >= h or dist < 1.0e-12:
+            read = 1
+            qlo = wp.vec3(1.0e30)  # (an empty box: the walk is not used)
+            qhi = wp.vec3(-1.0e30)
+    query = wp.bvh_query_aabb(tri_bvh, qlo, qhi)
+    f = int(0)
+    base = i * cap
+    n_kept = int(0)
+    if read != 0:
+        n_kept = vt_count[i]
+    wi = inv_m_supported(i, inv_mass_scale, m_solid, m_liquid, support)
+    j = int(0)
+    if read != 0:
+        for jj in range(n_kept):
+            f = vt_list[base + jj]
+            if not boxes_overlap(lo, hi, tri_lower[f], tri_upper[f]):
                 continue
-            n = d / dist
-            n1 = wp.cross(b1 - a1, c1 - a1)
-            if wp.dot(n1, n0) <= 0.0 or wp.dot(n, n0) * side <= 0.0:
+            vertex_pair(i, f, tri[3 * f], tri[3 * f + 1], tri[3 * f + 2], p0, p1, h, wi, x0, x1, inv_mass_scale,
+                        m_solid, m_liquid, friction, ccd, respond, adhesion_push, tol, cull, support, only_dirty,
+                        dirty, marking, dx, cnt, flag, hits, changed)
+    else:
+        while wp.bvh_query_next(query, f):
+            ia = tri[3 * f]
+            ib = tri[3 * f + 1]
+            ic = tri[3 * f + 2]
+            if ia == i or ib == i or ic == i:
                 continue
-            target = h
-        q1 = w[0] * a1 + w[1] * b1 + w[2] * c1
-        sep = wp.dot(p1 - q1, n)
-        c = target - sep
-        if c <= 0.0:
-            continue
-        wa = inv_m_supported(ia, inv_mass_scale, m_solid, m_liquid, support)
-        wb = inv_m_supported(ib, inv_mass_scale, m_solid, m_liquid, support)
-        wc = inv_m_supported(ic, inv_mass_scale, m_solid, m_liquid, support)
-        den = wi + w[0] * w[0] * wa + w[1] * w[1] * wb + w[2] * w[2] * wc
-        if den <= 0.0:
-            continue
-        q0b = w[0] * a0 + w[1] * b0 + w[2] * c0
-        d_rel = (p1 - p0) - (q1 - q0b)
-        corr = c * n + friction_delta(d_rel, n, c + adhesion_push[i], friction[i])
-        imp = corr / den
-        if c > tol * h:
-            changed[0] = 1
-        if marking != 0:
-            flag[i] = 1
-            flag[ia] = 1
-            flag[ib] = 1
-            flag[ic] = 1
-        wp.atomic_add(dx, i, imp * wi)
-        wp.atomic_add(cnt, i, 1.0)
-        wp.atomic_sub(dx, ia, imp * (w[0] * wa))
-        wp.atomic_sub(dx, ib, imp * (w[1] * wb))
-        wp.atomic_sub(dx, ic, imp * (w[2] * wc))
-        wp.atomic_add(cnt, ia, 1.0)
-        wp.atomic_add(cnt, ib, 1.0)
-        wp.atomic_add(cnt, ic, 1.0)
+            if lists != 0:  # (a build: keep every candidate of the grown box)
+                if j < cap:
+                    vt_list[base + j] = f
+                j += 1
+                if not boxes_overlap(lo, hi, tri_lower[f], tri_upper[f]):
+                    continue
+            vertex_pair(i, f, ia, ib, ic, p0, p1, h, wi, x0, x1, inv_mass_scale, m_solid, m_liquid, friction, ccd,
+                        respond, adhesion_push, tol, cull, support, only_dirty, dirty, marking, dx, cnt, flag, hits,
+                        changed)
+    if lists != 0 and build != 0:
+        vt_count[i] = wp.min(j, cap)
+        x_ref[i] = p1
+        if j > cap:
+            overflow[0] = 1
 
 
 @wp.func
@@ -1072,6 +1185,16 @@ def self_edge_contact(
     only_dirty: int,
     dirty: wp.array(dtype=wp.int32),
     marking: int,
+    lists: int,
+    build: int,
+    cap: int,
+    grow: float,
+    static_eps: float,
+    tri_lower: wp.array(dtype=wp.vec3),
+    tri_upper: wp.array(dtype=wp.vec3),
+    ee_list: wp.array(dtype=wp.int32),
+    ee_count: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1084,7 +1207,11 @@ def self_edge_contact(
 
     The candidates come from the swept triangle BVH (the box of a triangle holds the boxes of
     its edges): every edge f is owned by one of its triangles (tri_edges, -1 elsewhere), so
-    each pair is tested once, and no BVH of its own is refit per pass."""
+    each pair is tested once, and no BVH of its own is refit per pass.
+    lists = 1 (CollisionParams.candidate_lists): as in self_vertex_contact, with the triangles
+    of a box that also holds the fail-safe's static query (static_eps around the edge at x1),
+    so that static_edge_check reads the same list (ee_list[e cap ...]). Returns 1 when that
+    list holds every candidate of this pass (lists on, no overflow), else 0."""
     ia = edges[e][0]
     ib = edges[e][1]
     p0 = x0[ia]
@@ -1095,9 +1222,40 @@ def self_edge_contact(
     g = reach_ccd(h, cull)  # (edge-edge pairs have no proximity test)
     lo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(g)
     hi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(g)
-    query = wp.bvh_query_aabb(tri_bvh, lo, hi)
+    read = int(0)
+    qlo = lo
+    qhi = hi
+    if lists != 0:
+        if build != 0:
+            gb = wp.max(g, static_eps) + grow
+            qlo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(gb)
+            qhi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(gb)
+        else:
+            read = 1
+            qlo = wp.vec3(1.0e30)
+            qhi = wp.vec3(-1.0e30)
+    query = wp.bvh_query_aabb(tri_bvh, qlo, qhi)
     t = int(0)
-    while wp.bvh_query_next(query, t):
+    base = e * cap
+    n = int(0)
+    if read != 0:
+        n = ee_count[e]
+    j = int(0)
+    while j >= 0:
+        if read != 0:
+            if j >= n:
+                break
+            t = ee_list[base + j]
+            j += 1
+        elif not wp.bvh_query_next(query, t):
+            break
+        if lists != 0:
+            if build != 0:
+                if j < cap:
+                    ee_list[base + j] = t
+                j += 1
+            if not boxes_overlap(lo, hi, tri_lower[t], tri_upper[t]):
+                continue
         own = tri_edges[t]
         for k in range(3):
             f = own[k]
@@ -1107,6 +1265,15 @@ def self_edge_contact(
                         continue
                 self_edge_pair(e, f, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, friction, h, respond, tol, cull,
                                support, marking, dx, cnt, flag, hits, changed)
+    complete = int(0)  # 1: ee_list holds every candidate of this pass
+    if lists != 0:
+        complete = 1
+        if build != 0:
+            ee_count[e] = wp.min(j, cap)
+            if j > cap:
+                overflow[0] = 1
+                complete = 0
+    return complete
 
 
 @wp.func
@@ -1151,22 +1318,46 @@ def static_edge_check(
     eps: float,
     only_dirty: int,
     dirty: wp.array(dtype=wp.int32),
+    read: int,
+    cap: int,
+    tri_lower: wp.array(dtype=wp.vec3),
+    tri_upper: wp.array(dtype=wp.vec3),
+    ee_list: wp.array(dtype=wp.int32),
+    ee_count: wp.array(dtype=wp.int32),
     flag: wp.array(dtype=wp.int32),
     hits: wp.array(dtype=wp.int32),
 ):
     """Fail-safe detection at the end positions: edge-triangle pairs (no shared node) that
     cross or nearly cross (within eps) at x1 but did not at x0 flag their five nodes;
     only_dirty = 1 (edge e clean, `tri_bvh` the dirty-triangle BVH): only triangles with a
-    dirty node."""
+    dirty node. read = 1 (CollisionParams.candidate_lists): the candidates are edge e's list
+    of this pass (self_edge_contact), those whose box overlaps the query box."""
     ia = edges[e][0]
     ib = edges[e][1]
     p1 = x1[ia]
     q1 = x1[ib]
     lo = wp.min(p1, q1) - wp.vec3(eps)
     hi = wp.max(p1, q1) + wp.vec3(eps)
-    query = wp.bvh_query_aabb(tri_bvh, lo, hi)
+    qlo = lo
+    qhi = hi
+    n = int(0)
+    if read != 0:
+        n = ee_count[e]
+        qlo = wp.vec3(1.0e30)
+        qhi = wp.vec3(-1.0e30)
+    query = wp.bvh_query_aabb(tri_bvh, qlo, qhi)
     f = int(0)
-    while wp.bvh_query_next(query, f):
+    j = int(0)
+    while j >= 0:
+        if read != 0:
+            if j >= n:
+                break
+            f = ee_list[e * cap + j]
+            j += 1
+            if not boxes_overlap(lo, hi, tri_lower[f], tri_upper[f]):
+                continue
+        elif not wp.bvh_query_next(query, f):
+            break
         a = tri[3 * f]
         b = tri[3 * f + 1]
         c = tri[3 * f + 2]
@@ -1187,149 +1378,203 @@ def static_edge_check(
         wp.atomic_add(hits, 0, 1)
 
 
-@wp.kernel
-def vertex_contacts(
-    x0: wp.array(dtype=wp.vec3),
-    x1: wp.array(dtype=wp.vec3),
-    node_count: int,
-    tri: wp.array(dtype=wp.int32),
-    edges: wp.array(dtype=wp.vec2i),
-    tri_edges: wp.array(dtype=wp.vec3i),
-    inv_mass_scale: wp.array(dtype=float),
-    m_solid: wp.array(dtype=float),
-    m_liquid: wp.array(dtype=float),
-    thickness: wp.array(dtype=float),
-    friction: wp.array(dtype=float),
-    adhesion_push: wp.array(dtype=float),
-    tri_bvh: wp.uint64,
-    self_vt: int,
-    ccd: int,
-    respond: int,
-    self_ee: int,
-    static_eps: float,
-    col_ee: int,
-    col_x0: wp.array(dtype=wp.vec3),
-    col_x1: wp.array(dtype=wp.vec3),
-    col_edges: wp.array(dtype=wp.vec2i),
-    col_edge_thickness: wp.array(dtype=float),
-    col_edge_friction: wp.array(dtype=float),
-    col_edge_bvh: wp.uint64,
-    tol: float,
-    cull: float,
-    support: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    incremental: int,
-    dirty: wp.array(dtype=wp.int32),
-    dirty_bvh: wp.uint64,
-    fs_pass: wp.array(dtype=wp.int32),
-    later: wp.array(dtype=wp.int32),
-    dx: wp.array(dtype=wp.vec3),
-    cnt: wp.array(dtype=float),
-    flag: wp.array(dtype=wp.int32),
-    hits: wp.array(dtype=wp.int32),
-    edge_hits: wp.array(dtype=wp.int32),
-    changed: wp.array(dtype=wp.int32),
-):
-    """The vertex tests of one pass (self_vt: cloth vertex k vs cloth triangles; respond = 0:
-    continuous only, the fail-safe's detection); they write only dx / cnt / flags and the
-    atomic sums. A kernel of its own: fused with the edge tests (before issue 7's split) the
-    launch needed the registers of the largest path, 255 per thread with spills, which left
-    the GPU one warp in eight to hide the BVH walks' memory latency. Nothing when
-    active[0] == 0."""
-    k = wp.tid()
-    if active[0] == 0:
-        return
-    bvh = tri_bvh
-    only = int(0)
-    if incremental != 0:
-        if later[0] != 0:  # (the substep's first pass tests everything)
-            if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node
-                bvh = dirty_bvh
-                only = 1
-    self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
-                        respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, dx, cnt, flag,
-                        hits, changed)
+def _vertex_contacts_kernel(LISTS: int):
+    """`vertex_contacts` with the candidate lists compiled in (LISTS = 1,
+    CollisionParams.candidate_lists) or out (0): a compile-time constant, so the kernel
+    without them keeps its registers (124 against 154 per thread as a runtime flag, sm_90)."""
 
-
-@wp.kernel
-def edge_contacts(
-    x0: wp.array(dtype=wp.vec3),
-    x1: wp.array(dtype=wp.vec3),
-    node_count: int,
-    tri: wp.array(dtype=wp.int32),
-    edges: wp.array(dtype=wp.vec2i),
-    tri_edges: wp.array(dtype=wp.vec3i),
-    inv_mass_scale: wp.array(dtype=float),
-    m_solid: wp.array(dtype=float),
-    m_liquid: wp.array(dtype=float),
-    thickness: wp.array(dtype=float),
-    friction: wp.array(dtype=float),
-    adhesion_push: wp.array(dtype=float),
-    tri_bvh: wp.uint64,
-    self_vt: int,
-    ccd: int,
-    respond: int,
-    self_ee: int,
-    static_eps: float,
-    col_ee: int,
-    col_x0: wp.array(dtype=wp.vec3),
-    col_x1: wp.array(dtype=wp.vec3),
-    col_edges: wp.array(dtype=wp.vec2i),
-    col_edge_thickness: wp.array(dtype=float),
-    col_edge_friction: wp.array(dtype=float),
-    col_edge_bvh: wp.uint64,
-    tol: float,
-    cull: float,
-    support: wp.array(dtype=float),
-    active: wp.array(dtype=wp.int32),
-    incremental: int,
-    dirty: wp.array(dtype=wp.int32),
-    dirty_bvh: wp.uint64,
-    fs_pass: wp.array(dtype=wp.int32),
-    later: wp.array(dtype=wp.int32),
-    dx: wp.array(dtype=wp.vec3),
-    cnt: wp.array(dtype=float),
-    flag: wp.array(dtype=wp.int32),
-    hits: wp.array(dtype=wp.int32),
-    edge_hits: wp.array(dtype=wp.int32),
-    changed: wp.array(dtype=wp.int32),
-):
-    """The edge tests of one pass, thread e = cloth edge e: col_ee, vs collider edges;
-    self_ee, vs cloth edges; respond = 0 with self_vt, the fail-safe's static edge-triangle
-    test (tolerance static_eps). Independent of vertex_contacts (they share no write but the
-    atomic sums). Nothing when active[0] == 0."""
-    e = wp.tid()
-    if active[0] == 0:
-        return
-    clean = int(0)
-    if incremental != 0:
-        if later[0] != 0:  # (the substep's first pass tests everything)
-            if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
-                clean = 1
-    mk = incremental * respond
-    if col_ee != 0 and clean == 0:  # (a clean edge: the same input as its last test, which corrected nothing)
-        collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
-                              col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull,
-                              mk, flag, dx, cnt, edge_hits, changed)
-    if self_ee != 0:
+    def vertex_contacts(
+        x0: wp.array(dtype=wp.vec3),
+        x1: wp.array(dtype=wp.vec3),
+        node_count: int,
+        tri: wp.array(dtype=wp.int32),
+        edges: wp.array(dtype=wp.vec2i),
+        tri_edges: wp.array(dtype=wp.vec3i),
+        inv_mass_scale: wp.array(dtype=float),
+        m_solid: wp.array(dtype=float),
+        m_liquid: wp.array(dtype=float),
+        thickness: wp.array(dtype=float),
+        friction: wp.array(dtype=float),
+        adhesion_push: wp.array(dtype=float),
+        tri_bvh: wp.uint64,
+        self_vt: int,
+        ccd: int,
+        respond: int,
+        self_ee: int,
+        static_eps: float,
+        col_ee: int,
+        col_x0: wp.array(dtype=wp.vec3),
+        col_x1: wp.array(dtype=wp.vec3),
+        col_edges: wp.array(dtype=wp.vec2i),
+        col_edge_thickness: wp.array(dtype=float),
+        col_edge_friction: wp.array(dtype=float),
+        col_edge_bvh: wp.uint64,
+        tol: float,
+        cull: float,
+        support: wp.array(dtype=float),
+        active: wp.array(dtype=wp.int32),
+        incremental: int,
+        dirty: wp.array(dtype=wp.int32),
+        dirty_bvh: wp.uint64,
+        fs_pass: wp.array(dtype=wp.int32),
+        later: wp.array(dtype=wp.int32),
+        dx: wp.array(dtype=wp.vec3),
+        cnt: wp.array(dtype=float),
+        flag: wp.array(dtype=wp.int32),
+        hits: wp.array(dtype=wp.int32),
+        edge_hits: wp.array(dtype=wp.int32),
+        changed: wp.array(dtype=wp.int32),
+        cap: int,
+        grow: float,
+        tri_lower: wp.array(dtype=wp.vec3),
+        tri_upper: wp.array(dtype=wp.vec3),
+        vt_list: wp.array(dtype=wp.int32),
+        vt_count: wp.array(dtype=wp.int32),
+        ee_list: wp.array(dtype=wp.int32),
+        ee_count: wp.array(dtype=wp.int32),
+        x_ref: wp.array(dtype=wp.vec3),
+        list_need: wp.array(dtype=wp.int32),
+        list_overflow: wp.array(dtype=wp.int32),
+    ):
+        """The vertex tests of one pass (self_vt: cloth vertex k vs cloth triangles; respond = 0:
+        continuous only, the fail-safe's detection); they write only dx / cnt / flags and the
+        atomic sums. A kernel of its own: fused with the edge tests (before issue 7's split) the
+        launch needed the registers of the largest path, 255 per thread with spills, which left
+        the GPU one warp in eight to hide the BVH walks' memory latency. Nothing when
+        active[0] == 0."""
+        k = wp.tid()
+        if active[0] == 0:
+            return
         bvh = tri_bvh
-        if clean != 0:
-            bvh = dirty_bvh
-        self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness, friction,
-                          bvh, respond, tol, cull, support, clean, dirty, mk, dx, cnt, flag, hits, changed)
-    if respond == 0 and self_vt != 0:
-        # the static test has no earlier run in the substep's first fail-safe pass: all of it there
-        sc = int(0)
-        bvh2 = tri_bvh
-        if clean != 0 and fs_pass[0] > 0:
-            sc = 1
-            bvh2 = dirty_bvh
-        static_edge_check(e, x0, x1, edges, tri, bvh2, static_eps, sc, dirty, flag, hits)
+        only = int(0)
+        if incremental != 0:
+            if later[0] != 0:  # (the substep's first pass tests everything)
+                if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node
+                    bvh = dirty_bvh
+                    only = 1
+        build = int(0)
+        if LISTS != 0:
+            bvh = tri_bvh  # (the lists hold every candidate; a clean vertex filters them)
+            build = list_need[0]
+        self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
+                            respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, LISTS, build,
+                            cap, grow, tri_lower, tri_upper, vt_list, vt_count, x_ref, list_overflow, dx, cnt, flag,
+                            hits, changed)
+
+    return wp.kernel(vertex_contacts, name="vertex_contacts_listed" if LISTS else "vertex_contacts")
+
+
+
+def _edge_contacts_kernel(LISTS: int):
+    """`edge_contacts` with the candidate lists compiled in (LISTS = 1) or out (0), as
+    _vertex_contacts_kernel (165 against 188 registers per thread as a runtime flag, sm_90)."""
+
+    def edge_contacts(
+        x0: wp.array(dtype=wp.vec3),
+        x1: wp.array(dtype=wp.vec3),
+        node_count: int,
+        tri: wp.array(dtype=wp.int32),
+        edges: wp.array(dtype=wp.vec2i),
+        tri_edges: wp.array(dtype=wp.vec3i),
+        inv_mass_scale: wp.array(dtype=float),
+        m_solid: wp.array(dtype=float),
+        m_liquid: wp.array(dtype=float),
+        thickness: wp.array(dtype=float),
+        friction: wp.array(dtype=float),
+        adhesion_push: wp.array(dtype=float),
+        tri_bvh: wp.uint64,
+        self_vt: int,
+        ccd: int,
+        respond: int,
+        self_ee: int,
+        static_eps: float,
+        col_ee: int,
+        col_x0: wp.array(dtype=wp.vec3),
+        col_x1: wp.array(dtype=wp.vec3),
+        col_edges: wp.array(dtype=wp.vec2i),
+        col_edge_thickness: wp.array(dtype=float),
+        col_edge_friction: wp.array(dtype=float),
+        col_edge_bvh: wp.uint64,
+        tol: float,
+        cull: float,
+        support: wp.array(dtype=float),
+        active: wp.array(dtype=wp.int32),
+        incremental: int,
+        dirty: wp.array(dtype=wp.int32),
+        dirty_bvh: wp.uint64,
+        fs_pass: wp.array(dtype=wp.int32),
+        later: wp.array(dtype=wp.int32),
+        dx: wp.array(dtype=wp.vec3),
+        cnt: wp.array(dtype=float),
+        flag: wp.array(dtype=wp.int32),
+        hits: wp.array(dtype=wp.int32),
+        edge_hits: wp.array(dtype=wp.int32),
+        changed: wp.array(dtype=wp.int32),
+        cap: int,
+        grow: float,
+        tri_lower: wp.array(dtype=wp.vec3),
+        tri_upper: wp.array(dtype=wp.vec3),
+        vt_list: wp.array(dtype=wp.int32),
+        vt_count: wp.array(dtype=wp.int32),
+        ee_list: wp.array(dtype=wp.int32),
+        ee_count: wp.array(dtype=wp.int32),
+        x_ref: wp.array(dtype=wp.vec3),
+        list_need: wp.array(dtype=wp.int32),
+        list_overflow: wp.array(dtype=wp.int32),
+    ):
+        """The edge tests of one pass, thread e = cloth edge e: col_ee, vs collider edges;
+        self_ee, vs cloth edges; respond = 0 with self_vt, the fail-safe's static edge-triangle
+        test (tolerance static_eps). Independent of vertex_contacts (they share no write but the
+        atomic sums). Nothing when active[0] == 0."""
+        e = wp.tid()
+        if active[0] == 0:
+            return
+        clean = int(0)
+        if incremental != 0:
+            if later[0] != 0:  # (the substep's first pass tests everything)
+                if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
+                    clean = 1
+        mk = incremental * respond
+        if col_ee != 0 and clean == 0:  # (a clean edge: the same input as its last test, which corrected nothing)
+            collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
+                                  col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull,
+                                  mk, flag, dx, cnt, edge_hits, changed)
+        build = int(0)
+        if LISTS != 0:
+            build = list_need[0]
+        listed = int(0)  # 1: edge e's list holds every candidate of this pass
+        if self_ee != 0:
+            bvh = tri_bvh
+            if clean != 0 and LISTS == 0:
+                bvh = dirty_bvh
+            listed = self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness,
+                                       friction, bvh, respond, tol, cull, support, clean, dirty, mk, LISTS, build, cap,
+                                       grow, static_eps, tri_lower, tri_upper, ee_list, ee_count, list_overflow, dx, cnt,
+                                       flag, hits, changed)
+        if respond == 0 and self_vt != 0:
+            # the static test has no earlier run in the substep's first fail-safe pass: all of it there
+            sc = int(0)
+            bvh2 = tri_bvh
+            if clean != 0 and fs_pass[0] > 0:
+                sc = 1
+                if LISTS == 0:
+                    bvh2 = dirty_bvh
+            static_edge_check(e, x0, x1, edges, tri, bvh2, static_eps, sc, dirty, listed, cap, tri_lower, tri_upper,
+                              ee_list, ee_count, flag, hits)
+
+    return wp.kernel(edge_contacts, name="edge_contacts_listed" if LISTS else "edge_contacts")
+
 
 
 EDGE_MAX_REGISTERS = 128
 """Register cap of `edge_contacts_capped` (CollisionParams.edge_max_registers) [count]."""
+vertex_contacts = _vertex_contacts_kernel(0)
+vertex_contacts_listed = _vertex_contacts_kernel(1)
+edge_contacts = _edge_contacts_kernel(0)
+edge_contacts_listed = _edge_contacts_kernel(1)
 edge_contacts_capped = wp.kernel(edge_contacts.func, name="edge_contacts_capped", cuda_max_registers=EDGE_MAX_REGISTERS)
+edge_contacts_listed_capped = wp.kernel(edge_contacts_listed.func, name="edge_contacts_listed_capped",
+                                        cuda_max_registers=EDGE_MAX_REGISTERS)
 """`edge_contacts` compiled with at most EDGE_MAX_REGISTERS registers per thread (CUDA
 __maxnreg__, spills to local memory): the same code and results, a GPU speed choice (165
 registers uncapped: 12 warps per SM in 128-thread blocks; capped, 16). Not with
@@ -1388,14 +1633,17 @@ def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), fla
 @wp.kernel
 def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
                      pass_index: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), last_pass: int,
-                     later: wp.array(dtype=wp.int32)):
+                     later: wp.array(dtype=wp.int32), lists: int, list_need: wp.array(dtype=wp.int32),
+                     list_overflow: wp.array(dtype=wp.int32), list_counts: wp.array(dtype=wp.int32)):
     """End of a fail-safe pass (one thread): stop when it found nothing or was the last one
     (which reverted every node), else count the revert and go on with the hits cleared.
     counts[0] = passes that reverted nodes, counts[1] = whole-cloth reverts (cumulative).
-    later = 1: the next contact pass is not the substep's first."""
+    later = 1: the next contact pass is not the substep's first. lists != 0: lists_advance."""
     if active[0] == 0:
         return
     later[0] = 1
+    if lists != 0:
+        lists_advance(list_need, list_overflow, list_counts)
     if hits[0] == 0:
         active[0] = 0
         return
@@ -1407,16 +1655,37 @@ def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.i
     hits[0] = 0
 
 
+@wp.func
+def lists_advance(list_need: wp.array(dtype=wp.int32), list_overflow: wp.array(dtype=wp.int32),
+                  list_counts: wp.array(dtype=wp.int32)):
+    """End of a contact pass with candidate lists: count it (list_counts = passes that built
+    the lists, passes that read them, passes whose build overflowed a list), and the next
+    pass builds them again only after an overflow (or when swept_tri_boxes_if finds a node
+    beyond its margin)."""
+    if list_need[0] != 0:
+        list_counts[0] = list_counts[0] + 1
+    else:
+        list_counts[1] = list_counts[1] + 1
+    if list_overflow[0] != 0:
+        list_counts[2] = list_counts[2] + 1
+    list_need[0] = list_overflow[0]
+    list_overflow[0] = 0
+
+
 @wp.kernel
 def resolve_advance(active: wp.array(dtype=wp.int32), changed: wp.array(dtype=wp.int32),
-                    iteration: wp.array(dtype=wp.int32), iterations: int, later: wp.array(dtype=wp.int32)):
+                    iteration: wp.array(dtype=wp.int32), iterations: int, later: wp.array(dtype=wp.int32),
+                    lists: int, list_need: wp.array(dtype=wp.int32), list_overflow: wp.array(dtype=wp.int32),
+                    list_counts: wp.array(dtype=wp.int32)):
     """End of a collision iteration (one thread): go on only while the iteration moved a node
     (an iteration that moves nothing leaves the next one the same input, so it would move
     nothing either) and fewer than `iterations` ran. later = 1: the next pass is
-    not the substep's first."""
+    not the substep's first. lists != 0: lists_advance."""
     if active[0] == 0:
         return
     later[0] = 1
+    if lists != 0:
+        lists_advance(list_need, list_overflow, list_counts)
     iteration[0] = iteration[0] + 1
     if changed[0] == 0 or iteration[0] >= iterations:
         active[0] = 0
@@ -1479,11 +1748,9 @@ class BridsonCollisions:
         """Second CUDA stream for the edge tests of a pass (CollisionParams.concurrent_contacts), or None."""
         self.edge_block_dim = check_block_dim(getattr(p, "edge_block_dim", 128), "collision.edge_block_dim")
         """Threads per block of the edge_contacts launches (CollisionParams.edge_block_dim)."""
-        cap = int(getattr(p, "edge_max_registers", 0))
-        if cap not in (0, EDGE_MAX_REGISTERS):
-            raise ValueError(f"collision.edge_max_registers must be 0 or {EDGE_MAX_REGISTERS}, got {cap}")
-        self._edge_kernel = edge_contacts_capped if cap else edge_contacts
-        """The edge-test kernel: register-capped or not (CollisionParams.edge_max_registers)."""
+        reg_cap = int(getattr(p, "edge_max_registers", 0))
+        if reg_cap not in (0, EDGE_MAX_REGISTERS):
+            raise ValueError(f"collision.edge_max_registers must be 0 or {EDGE_MAX_REGISTERS}, got {reg_cap}")
         self.incremental = bool(getattr(p, "incremental", True))
         """Test only the pairs with a dirty node after the substep's first pass
         (CollisionParams.incremental): the same result, fewer tests."""
@@ -1580,15 +1847,60 @@ class BridsonCollisions:
         """1 once the substep's first contact pass has run [-], shape [1], int32 (set by
         resolve_advance / failsafe_advance, cleared by record_passes): the first pass tests
         everything, and this is the condition of the dirty-triangle BVH refit."""
-        self.dirty_lower = wp.zeros(T if self.incremental else 1, dtype=wp.vec3, device=d)
-        self.dirty_upper = wp.zeros(T if self.incremental else 1, dtype=wp.vec3, device=d)
+        # ---- candidate lists (CollisionParams.candidate_lists); tiny placeholders when off
+        E = int(cs.edges.shape[0])
+        in_tri = np.zeros(N, bool)
+        if T:
+            in_tri[cs.tri_indices.numpy()] = True
+        self.lists = bool(getattr(p, "candidate_lists", False) and self.self_collision and T and E and in_tri.all())
+        """Keep each query's candidates from the BVH walk of the substep's first contact pass and
+        read them in the later passes (CollisionParams.candidate_lists): the same pairs, no walk
+        and no refit while every node stays within `list_margin` of where the lists were
+        built. Off where some node is in no triangle (its moves would go unseen)."""
+        self.list_capacity = int(getattr(p, "list_capacity", 64))
+        """Candidates kept per cloth vertex and per cloth edge [count]; a query with more
+        makes the next pass walk the BVH again (`list_counts`[2])."""
+        th_max = float(cs.node_thickness.max()) if N else 0.0
+        self.list_margin = float(getattr(p, "list_margin", 0.5)) * th_max
+        """How far [m] an end position may move beyond its sweep at the lists' build before
+        they are built again: the lists' query boxes are grown by twice this."""
+        lcap = self.list_capacity if self.lists else 1
+        self.vt_list = wp.zeros(N * lcap if self.lists else 1, dtype=wp.int32, device=d)
+        """Candidate triangles of each cloth vertex from the last build, shape [N x capacity], int32."""
+        self.vt_count = wp.zeros(N if self.lists else 1, dtype=wp.int32, device=d)
+        """Candidates kept per vertex [count], shape [N], int32."""
+        self.ee_list = wp.zeros(E * lcap if self.lists else 1, dtype=wp.int32, device=d)
+        """Candidate triangles of each cloth edge (their owned edges for the edge-edge tests,
+        themselves for the fail-safe's static test), shape [E x capacity], int32."""
+        self.ee_count = wp.zeros(E if self.lists else 1, dtype=wp.int32, device=d)
+        """Candidates kept per edge [count], shape [E], int32."""
+        self.x_ref = wp.zeros(N if self.lists else 1, dtype=wp.vec3, device=d)
+        """End positions at the lists' build [m], shape [N], vec3."""
+        self.list_need = wp.ones(1, dtype=wp.int32, device=d)
+        """1 when the current contact pass builds the lists (walks the BVH) [-], shape [1], int32:
+        the condition of the triangle BVH's refit with lists."""
+        self.list_overflow = wp.zeros(1, dtype=wp.int32, device=d)
+        """1 when a list of the current pass's build overflowed [-], shape [1], int32."""
+        self.list_counts = wp.zeros(3, dtype=wp.int32, device=d)
+        """Contact passes that built the lists, that read them, whose build overflowed one,
+        cumulative [count], shape [3], int32 (read by `stats()`)."""
+        dirty_boxes = self.incremental and not self.lists
+        self._vertex_kernel = vertex_contacts_listed if self.lists else vertex_contacts
+        """The vertex-test kernel, with or without the candidate lists compiled in."""
+        self._edge_kernel = ((edge_contacts_listed_capped if reg_cap else edge_contacts_listed) if self.lists
+                             else (edge_contacts_capped if reg_cap else edge_contacts))
+        """The edge-test kernel: with or without the lists, register-capped or not
+        (CollisionParams.edge_max_registers)."""
+        self.dirty_lower = wp.zeros(T if dirty_boxes else 1, dtype=wp.vec3, device=d)
+        self.dirty_upper = wp.zeros(T if dirty_boxes else 1, dtype=wp.vec3, device=d)
         """Swept boxes of the triangles with a dirty node, empty boxes elsewhere [m], shape [T], vec3."""
         self._boxes(cs.x, cs.x, self._on)
         self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
         self.dirty_bvh = None
         """BVH over dirty_lower / dirty_upper (the topology of tri_bvh: built from the same
-        boxes, then refit): the candidates of a clean vertex or edge."""
-        if self.incremental and T:
+        boxes, then refit): the candidates of a clean vertex or edge (none with candidate
+        lists: a clean query filters its list)."""
+        if dirty_boxes and T:
             wp.copy(self.dirty_lower, self.tri_lower)
             wp.copy(self.dirty_upper, self.tri_upper)
             self.dirty_bvh = wp.Bvh(self.dirty_lower, self.dirty_upper)
@@ -1641,8 +1953,9 @@ class BridsonCollisions:
         cs = self.cs
         if cs.tri_count:
             wp.launch(swept_tri_boxes_if, dim=cs.tri_count, device=self.device,
-                      inputs=[x0, x1, cs.tri_indices, self.pad, active, int(self.incremental), self.dirty],
-                      outputs=[self.tri_lower, self.tri_upper, self.dirty_lower, self.dirty_upper])
+                      inputs=[x0, x1, cs.tri_indices, self.pad, active, int(self.incremental and not self.lists),
+                              self.dirty, self.tri_lower, self.tri_upper, self.dirty_lower, self.dirty_upper,
+                              int(self.lists), self.list_margin, self.later, self.x_ref, self.list_need])
 
     def _col_boxes(self):
         """Swept boxes of the collider triangles and edges, grown by the collider thickness (one launch)."""
@@ -1688,7 +2001,10 @@ class BridsonCollisions:
         inc = int(self.incremental)
         if self.self_collision:
             self._boxes(x0, x1, active)
-            self.tri_bvh.refit()  # swept boxes (x0 -> x1); the queries grow their own boxes
+            if self.lists:  # (only a pass that builds the lists walks the BVH)
+                run_if(self.list_need, self.tri_bvh.refit)
+            else:
+                self.tri_bvh.refit()  # swept boxes (x0 -> x1); the queries grow their own boxes
             if inc and self.dirty_bvh is not None:
                 # (every node is dirty in the substep's first pass: nothing queries this BVH there)
                 run_if(self.later, self.dirty_bvh.refit)
@@ -1703,11 +2019,14 @@ class BridsonCollisions:
                 self.col_edge_bvh.id if c is not None else wp.uint64(0), RESOLVE_TOL, self.ccd_cull, self.support,
                 active, inc, self.dirty, self.dirty_bvh.id if self.dirty_bvh is not None else self.tri_bvh.id,
                 self.failsafe_pass, self.later,
-                self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed]
+                self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed,
+                self.list_capacity, 2.0 * self.list_margin, self.tri_lower, self.tri_upper,
+                self.vt_list, self.vt_count, self.ee_list, self.ee_count, self.x_ref, self.list_need,
+                self.list_overflow]
         join = None
         if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
             join = run_beside(self._side if edge_tests else None, d,
-                              lambda: wp.launch(vertex_contacts, dim=cs.node_count, device=d, inputs=args,
+                              lambda: wp.launch(self._vertex_kernel, dim=cs.node_count, device=d, inputs=args,
                                                 block_dim=cs.node_block_dim))
         if edge_tests:
             wp.launch(self._edge_kernel, dim=E, device=d, inputs=args, block_dim=self.edge_block_dim)
@@ -1725,7 +2044,7 @@ class BridsonCollisions:
         self._contacts(x0, x1, 1, self.resolve_active)
         wp.launch(resolve_advance, dim=1, device=self.device,
                   inputs=[self.resolve_active, self.resolve_changed, self.resolve_iteration, self.iterations,
-                          self.later])
+                          self.later, int(self.lists), self.list_need, self.list_overflow, self.list_counts])
 
     def _failsafe_pass(self, x0, x1):
         """One fail-safe pass, entirely on the device: detect the remaining cloth-cloth
@@ -1737,7 +2056,8 @@ class BridsonCollisions:
                           self.failsafe_pass, FAILSAFE_PASSES, int(self.incremental), self.dirty])
         wp.launch(failsafe_advance, dim=1, device=self.device,
                   inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass, self.failsafe_counts,
-                          FAILSAFE_PASSES, self.later])
+                          FAILSAFE_PASSES, self.later, int(self.lists), self.list_need, self.list_overflow,
+                          self.list_counts])
 
     def resolve(self, x0, x1, h: float):
         """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place."""
@@ -1799,12 +2119,15 @@ class BridsonCollisions:
     def stats(self) -> dict:
         """Host counters (reads the device; never called inside a substep)."""
         counts = self.failsafe_counts.numpy()
+        lc = self.list_counts.numpy()
         return {
             "ccd_hits": int(self.hits.numpy()[0]),
             "failsafe_reverts": int(counts[0]),
             "failsafe_full_reverts": int(counts[1]),
             "collider_inside_projections": int(self.inside_hits.numpy()[0]),
             "collider_edge_hits": int(self.edge_hits.numpy()[0]),
+            **({"list_builds": int(lc[0]), "list_reads": int(lc[1]), "list_overflows": int(lc[2])}
+               if self.lists else {}),
         }
 
     def state_dict(self) -> dict:
