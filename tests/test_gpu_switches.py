@@ -46,7 +46,8 @@ def test_cooperative_lists_on_cuda_are_the_thread_lists():
 def test_switches_on_cuda_give_the_default_impact():
     """The ball on the damp hammock (test_coupling_impact) on CUDA, every switch off and on:
     cooperative walks and lists, concurrent lists and contacts, 128-thread edge blocks (256 off),
-    64-thread node blocks, incremental contact passes, the edge tests capped at 128 registers. Tile sums add in another order
+    64-thread node blocks, incremental contact passes, the edge tests capped at 128 registers,
+    candidate lists. Tile sums add in another order
     and float atomics are unordered, so not bitwise: the same to round-off, the ledger exact."""
     out = []
     for on in (False, True):
@@ -59,6 +60,7 @@ def test_switches_on_cuda_give_the_default_impact():
         sc.cloth.node_block_dim = 64 if on else 256
         sc.collision.incremental = on  # (under graph capture: the conditional refit of the dirty BVH)
         sc.collision.edge_max_registers = 128 if on else 0
+        sc.collision.candidate_lists = on  # (under graph capture: the conditional refit of the lists' builds)
         sim = Simulation(prepare_scene(sc), "cuda:0")
         sim.prime()
         for _ in range(14):
