@@ -326,3 +326,79 @@ def test_edge_register_cap_is_checked(device):
     import wick.solver.cloth.collisions_bridson2002 as br
 
     assert ClothSolver(sc, device).collisions._edge_kernel is br.edge_contacts_capped
+
+
+@pytest.mark.parametrize("capacity", [64, 12], ids=["kept", "overflowing"])
+def test_candidate_lists_give_exactly_the_bvh_result(device, capacity):
+    """CollisionParams.candidate_lists: the later contact passes of a substep read the
+    candidates kept by its first pass instead of walking the BVH. The folding wet sheet
+    (self contacts, CCD hits, fail-safe reverts, wet bonds, the ground) ends where the BVH
+    walks put it, bit for bit on the CPU, with the same hits, reverts and passes; most later
+    passes read the lists. A capacity too small for the folded sheet overflows lists: those
+    passes walk the BVH again, with the same result."""
+    from test_cloth_nosync import _buckling_sheet
+    from wick.solver.cloth.solver import ClothSolver
+
+    out = []
+    for lists in (False, True):
+        s, _, dt = _buckling_sheet(device)
+        s.scene.collision.candidate_lists = lists
+        s.scene.collision.list_capacity = capacity
+        s = ClothSolver(s.scene, device)
+        assert s.collisions.lists == lists and (s.collisions.dirty_bvh is None) == lists
+        passes = []
+        for _ in range(90):
+            s.step(dt)
+            passes.append(s.collisions.pass_stats())
+        st = s.collisions.stats()
+        out.append((s.x.numpy(), st["failsafe_reverts"], st["ccd_hits"],
+                    [(p["collision_iterations"], p["failsafe_passes"]) for p in passes], st))
+    walk, kept = out
+    assert walk[1] > 0 and walk[2] > 0 and max(p[0] for p in walk[3]) > 1
+    st = kept[4]
+    total = sum(a + b for a, b in kept[3])
+    assert st["list_builds"] + st["list_reads"] == total  # every contact pass counted once
+    assert st["list_builds"] >= 90  # (the first pass of every substep builds)
+    if capacity == 64:
+        assert st["list_overflows"] == 0
+        assert st["list_reads"] > 2 * (st["list_builds"] - 90)  # few rebuilds past the first passes
+    else:
+        assert st["list_overflows"] > 0 and st["list_reads"] < total - 90
+    if device == "cpu":  # (on a GPU float atomics are unordered: not bitwise, nor the counts)
+        assert kept[1:4] == walk[1:4]
+        assert np.array_equal(kept[0], walk[0])
+    else:
+        assert np.abs(kept[0] - walk[0]).max() < 1e-2
+
+
+def test_candidate_lists_are_rebuilt_when_a_node_leaves_its_margin(device):
+    """A node moved past list_margin beyond its sweep at the lists' build makes the next pass
+    walk the BVH again: a sheet dropped onto a pinned one, with a margin of a thousandth of
+    the thickness (rebuilt often) and of five thicknesses (rarely), both give the BVH's
+    result."""
+    n = 12
+    g, t = grid(n, 0.4)
+    lo = np.stack([g[:, 0] - 0.2, 0.5 + 0.0 * g[:, 0], g[:, 2] - 0.2], 1).astype(np.float32)
+    g2, t2 = grid(8, 0.2)
+    up = np.stack([g2[:, 0] - 0.1, 0.53 + 0.0 * g2[:, 0], g2[:, 2] - 0.1], 1).astype(np.float32)
+    out = []
+    for lists, margin in ((False, 0.5), (True, 0.001), (True, 5.0)):
+        sc = SceneSpec(cloths=[ClothSpec("low", lo.copy(), t, pin_indices=[0, n - 1, n * (n - 1), n * n - 1]),
+                               ClothSpec("up", up.copy(), t2)], colliders=[])
+        sc.collision.candidate_lists = lists
+        sc.collision.list_margin = margin
+        s = ClothSolver(sc, device)
+        dt = sc.frame_dt / sc.substeps
+        for _ in range(120):
+            s.step(dt)
+        out.append((s.x.numpy(), s.collisions.stats()))
+    (x0, s0), (x1, s1), (x2, s2) = out
+    assert s0["ccd_hits"] > 0
+    rebuilt1 = s1["list_builds"] - 120
+    rebuilt2 = s2["list_builds"] - 120
+    assert rebuilt1 > 2 * max(rebuilt2, 1) and s1["list_overflows"] == s2["list_overflows"] == 0
+    if device == "cpu":
+        assert np.array_equal(x0, x1) and np.array_equal(x0, x2)
+        assert s1["ccd_hits"] == s2["ccd_hits"] == s0["ccd_hits"]
+    else:
+        assert np.abs(x0 - x1).max() < 1e-2 and np.abs(x0 - x2).max() < 1e-2
