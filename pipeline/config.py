@@ -321,10 +321,10 @@ class CollisionSection(_Model):
                               "tests; off: every pass tests every pair).")
     concurrent_contacts: bool = Field(False, description="CUDA only: the vertex and edge contact tests of each pass run "
                                       "on two streams at once (the same result; a GPU speed choice).")
-    candidate_lists: bool = Field(False, description="Keep the candidate pairs of each substep's first contact pass "
-                                  "and read them in its later passes instead of walking the BVH again, while no node "
-                                  "moves more than list_margin beyond its sweep (the same result; 4 x list_capacity "
-                                  "bytes per cloth vertex and per cloth edge).")
+    candidate_lists: bool = Field(False, description="Keep the candidate pairs a contact pass finds in the BVH and "
+                                  "read them in the later passes (also of later substeps) instead of walking it again, "
+                                  "while no node moves more than list_margin beyond its sweep at the build (the same "
+                                  "result; 4 x list_capacity bytes per cloth vertex and per cloth edge).")
     list_capacity: int = Field(64, ge=1, le=1024, description="Candidates kept per cloth vertex and per cloth edge with "
                                "candidate_lists [count]; a query with more makes the next pass walk the BVH again.")
     list_margin: float = Field(0.5, gt=0, le=10, description="Move allowed beyond the sweep at the lists' build before "

@@ -318,11 +318,12 @@ class CollisionParams:
     2.3 ms per frame of cloth collisions alone, but nothing measurable on top of
     edge_block_dim 128 (docs/performance.md, sixth session)."""
     candidate_lists: bool = False
-    """Candidate lists: the substep's first contact pass keeps the candidates its BVH walks
-    find (grown by 2 x list_margin) for every cloth vertex and edge, and the later passes (the
-    collision iterations after the first, the fail-safe passes) read them instead of walking
-    the BVH again, without refitting it, as long as no end position has moved more than
-    list_margin beyond its sweep at the build (else that pass builds them again). The same
+    """Candidate lists: a contact pass keeps the candidates its BVH walks find (grown by
+    2 x list_margin) for every cloth vertex and edge, and the later passes (the collision
+    iterations after it, the fail-safe passes, the passes of the next substeps) read them
+    instead of walking the BVH again, without refitting it, as long as no node's start or end
+    position is more than list_margin beyond its sweep at the build (else that pass builds
+    them again). The same
     pairs in the same order, so the same result (tests/test_cloth_collisions.py); costs
     4 x list_capacity bytes per cloth vertex and per cloth edge."""
     list_capacity: int = 64

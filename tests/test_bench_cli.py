@@ -209,4 +209,4 @@ def test_collision_module_builds_for_sm90_in_deterministic_mode(tmp_path):
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "built ['edge_contacts', 'edge_contacts_capped']" in r.stdout
+    assert "built ['edge_contacts', 'edge_contacts_capped', 'edge_contacts_listed', 'edge_contacts_listed_capped']" in r.stdout

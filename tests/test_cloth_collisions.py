@@ -334,8 +334,8 @@ def test_candidate_lists_give_exactly_the_bvh_result(device, capacity):
     candidates kept by its first pass instead of walking the BVH. The folding wet sheet
     (self contacts, CCD hits, fail-safe reverts, wet bonds, the ground) ends where the BVH
     walks put it, bit for bit on the CPU, with the same hits, reverts and passes; most later
-    passes read the lists. A capacity too small for the folded sheet overflows lists: those
-    passes walk the BVH again, with the same result."""
+    passes read the lists, kept across passes and substeps. A capacity too small for the
+    folded sheet overflows lists: those passes walk the BVH again, with the same result."""
     from test_cloth_nosync import _buckling_sheet
     from wick.solver.cloth.solver import ClothSolver
 
@@ -358,12 +358,11 @@ def test_candidate_lists_give_exactly_the_bvh_result(device, capacity):
     st = kept[4]
     total = sum(a + b for a, b in kept[3])
     assert st["list_builds"] + st["list_reads"] == total  # every contact pass counted once
-    assert st["list_builds"] >= 90  # (the first pass of every substep builds)
     if capacity == 64:
         assert st["list_overflows"] == 0
-        assert st["list_reads"] > 2 * (st["list_builds"] - 90)  # few rebuilds past the first passes
+        assert st["list_reads"] > 3 * st["list_builds"]  # (lists kept across passes and substeps)
     else:
-        assert st["list_overflows"] > 0 and st["list_reads"] < total - 90
+        assert st["list_overflows"] > 0 and st["list_reads"] < 2 * st["list_builds"]
     if device == "cpu":  # (on a GPU float atomics are unordered: not bitwise, nor the counts)
         assert kept[1:4] == walk[1:4]
         assert np.array_equal(kept[0], walk[0])
@@ -373,9 +372,9 @@ def test_candidate_lists_give_exactly_the_bvh_result(device, capacity):
 
 def test_candidate_lists_are_rebuilt_when_a_node_leaves_its_margin(device):
     """A node moved past list_margin beyond its sweep at the lists' build makes the next pass
-    walk the BVH again: a sheet dropped onto a pinned one, with a margin of a thousandth of
-    the thickness (rebuilt often) and of five thicknesses (rarely), both give the BVH's
-    result."""
+    walk the BVH again, within a substep or in a later one: a sheet dropped onto a pinned
+    one, with a margin of a thousandth of the thickness (rebuilt in most passes) and of five
+    thicknesses (kept over many substeps), both give the BVH's result."""
     n = 12
     g, t = grid(n, 0.4)
     lo = np.stack([g[:, 0] - 0.2, 0.5 + 0.0 * g[:, 0], g[:, 2] - 0.2], 1).astype(np.float32)
@@ -394,9 +393,8 @@ def test_candidate_lists_are_rebuilt_when_a_node_leaves_its_margin(device):
         out.append((s.x.numpy(), s.collisions.stats()))
     (x0, s0), (x1, s1), (x2, s2) = out
     assert s0["ccd_hits"] > 0
-    rebuilt1 = s1["list_builds"] - 120
-    rebuilt2 = s2["list_builds"] - 120
-    assert rebuilt1 > 2 * max(rebuilt2, 1) and s1["list_overflows"] == s2["list_overflows"] == 0
+    assert s1["list_builds"] > 10 * s2["list_builds"] > 0 and s1["list_overflows"] == s2["list_overflows"] == 0
+    assert s1["list_builds"] + s1["list_reads"] == s2["list_builds"] + s2["list_reads"]
     if device == "cpu":
         assert np.array_equal(x0, x1) and np.array_equal(x0, x2)
         assert s1["ccd_hits"] == s2["ccd_hits"] == s0["ccd_hits"]

@@ -372,26 +372,21 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
                        dirty: wp.array(dtype=wp.int32), lower: wp.array(dtype=wp.vec3),
                        upper: wp.array(dtype=wp.vec3), dirty_lower: wp.array(dtype=wp.vec3),
                        dirty_upper: wp.array(dtype=wp.vec3), lists: int, margin: float,
-                       later: wp.array(dtype=wp.int32), x_ref: wp.array(dtype=wp.vec3),
+                       x0_ref: wp.array(dtype=wp.vec3), x_ref: wp.array(dtype=wp.vec3),
                        list_need: wp.array(dtype=wp.int32)):
     """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0.
     incremental != 0: also the boxes of the dirty triangles (a node with dirty[i] = 1, see
     BridsonCollisions.dirty) in dirty_lower / dirty_upper, an empty box (lower > upper, which
     no query overlaps) for the others: the dirty-triangle BVH.
     lists != 0 (CollisionParams.candidate_lists): list_need[0] = 1 when the candidate lists
-    must be built in this pass: the substep's first pass, or a node whose end position left
-    the box of its sweep at the last build (x0 -> x_ref) grown by `margin`."""
+    must be built in this pass: a node whose start or end position is outside the box of its
+    sweep at the last build (x0_ref -> x_ref) grown by `margin`, in this substep or an earlier one."""
     t = wp.tid()
     if active[0] == 0:
         return
     lo = wp.vec3(1.0e30)
     hi = wp.vec3(-1.0e30)
     d = int(0)
-    first = int(0)
-    if lists != 0:
-        first = wp.where(later[0] == 0, 1, 0)
-        if first != 0 and t == 0:
-            list_need[0] = 1
     for k in range(3):
         i = tri[3 * t + k]
         a = x0[i]
@@ -400,9 +395,12 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
         hi = wp.max(hi, wp.max(a, b))
         if incremental != 0:
             d = d | dirty[i]
-        if lists != 0 and first == 0:
-            r = x_ref[i]
-            if not boxes_overlap(b, b, wp.min(a, r) - wp.vec3(margin), wp.max(a, r) + wp.vec3(margin)):
+        if lists != 0:
+            r0 = x0_ref[i]
+            r1 = x_ref[i]
+            rlo = wp.min(r0, r1) - wp.vec3(margin)
+            rhi = wp.max(r0, r1) + wp.vec3(margin)
+            if not (boxes_overlap(a, a, rlo, rhi) and boxes_overlap(b, b, rlo, rhi)):
                 list_need[0] = 1
     lower[t] = lo - wp.vec3(pad)
     upper[t] = hi + wp.vec3(pad)
@@ -973,6 +971,7 @@ def self_vertex_contact(
     tri_upper: wp.array(dtype=wp.vec3),
     vt_list: wp.array(dtype=wp.int32),
     vt_count: wp.array(dtype=wp.int32),
+    x0_ref: wp.array(dtype=wp.vec3),
     x_ref: wp.array(dtype=wp.vec3),
     overflow: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
@@ -989,7 +988,7 @@ def self_vertex_contact(
     marking = 1 (a collision iteration with incremental passes): the four nodes of a pair with a
     continuous hit or a correction get flag = 1, for the next pass's dirty flags.
     lists = 1 (CollisionParams.candidate_lists): build = 1, the query box grown by `grow` is
-    walked in `tri_bvh` and its candidates are kept in vt_list[i cap ...] (x_ref[i] = x1[i];
+    walked in `tri_bvh` and its candidates are kept in vt_list[i cap ...] (x0_ref[i], x_ref[i] = p0, p1;
     overflow[0] = 1 past `cap`); build = 0, the kept candidates are read instead of walking
     the BVH. Either way only the candidates whose box (tri_lower / tri_upper) overlaps the
     query box are tested: the very set, in the very order, of the BVH walk without lists."""
@@ -1047,6 +1046,7 @@ def self_vertex_contact(
                         changed)
     if lists != 0 and build != 0:
         vt_count[i] = wp.min(j, cap)
+        x0_ref[i] = p0
         x_ref[i] = p1
         if j > cap:
             overflow[0] = 1
@@ -1432,6 +1432,7 @@ def _vertex_contacts_kernel(LISTS: int):
         vt_count: wp.array(dtype=wp.int32),
         ee_list: wp.array(dtype=wp.int32),
         ee_count: wp.array(dtype=wp.int32),
+        x0_ref: wp.array(dtype=wp.vec3),
         x_ref: wp.array(dtype=wp.vec3),
         list_need: wp.array(dtype=wp.int32),
         list_overflow: wp.array(dtype=wp.int32),
@@ -1458,7 +1459,8 @@ def _vertex_contacts_kernel(LISTS: int):
             build = list_need[0]
         self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
                             respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, LISTS, build,
-                            cap, grow, tri_lower, tri_upper, vt_list, vt_count, x_ref, list_overflow, dx, cnt, flag,
+                            cap, grow, tri_lower, tri_upper, vt_list, vt_count, x0_ref, x_ref, list_overflow, dx, cnt,
+                        flag,
                             hits, changed)
 
     return wp.kernel(vertex_contacts, name="vertex_contacts_listed" if LISTS else "vertex_contacts")
@@ -1518,6 +1520,7 @@ def _edge_contacts_kernel(LISTS: int):
         vt_count: wp.array(dtype=wp.int32),
         ee_list: wp.array(dtype=wp.int32),
         ee_count: wp.array(dtype=wp.int32),
+        x0_ref: wp.array(dtype=wp.vec3),
         x_ref: wp.array(dtype=wp.vec3),
         list_need: wp.array(dtype=wp.int32),
         list_overflow: wp.array(dtype=wp.int32),
@@ -1874,6 +1877,8 @@ class BridsonCollisions:
         themselves for the fail-safe's static test), shape [E x capacity], int32."""
         self.ee_count = wp.zeros(E if self.lists else 1, dtype=wp.int32, device=d)
         """Candidates kept per edge [count], shape [E], int32."""
+        self.x0_ref = wp.zeros(N if self.lists else 1, dtype=wp.vec3, device=d)
+        """Start positions of the substep of the lists' build [m], shape [N], vec3."""
         self.x_ref = wp.zeros(N if self.lists else 1, dtype=wp.vec3, device=d)
         """End positions at the lists' build [m], shape [N], vec3."""
         self.list_need = wp.ones(1, dtype=wp.int32, device=d)
@@ -1955,7 +1960,7 @@ class BridsonCollisions:
             wp.launch(swept_tri_boxes_if, dim=cs.tri_count, device=self.device,
                       inputs=[x0, x1, cs.tri_indices, self.pad, active, int(self.incremental and not self.lists),
                               self.dirty, self.tri_lower, self.tri_upper, self.dirty_lower, self.dirty_upper,
-                              int(self.lists), self.list_margin, self.later, self.x_ref, self.list_need])
+                              int(self.lists), self.list_margin, self.x0_ref, self.x_ref, self.list_need])
 
     def _col_boxes(self):
         """Swept boxes of the collider triangles and edges, grown by the collider thickness (one launch)."""
@@ -2021,7 +2026,7 @@ class BridsonCollisions:
                 self.failsafe_pass, self.later,
                 self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed,
                 self.list_capacity, 2.0 * self.list_margin, self.tri_lower, self.tri_upper,
-                self.vt_list, self.vt_count, self.ee_list, self.ee_count, self.x_ref, self.list_need,
+                self.vt_list, self.vt_count, self.ee_list, self.ee_count, self.x0_ref, self.x_ref, self.list_need,
                 self.list_overflow]
         join = None
         if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
