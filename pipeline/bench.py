@@ -533,6 +533,10 @@ SUITE = (
     # seventh session: the incremental passes are the default)
     _in_contact("scene (full contact passes)", "fig1_full", "collision.incremental=false"),
     _in_contact("scene (full contact passes)", "fig3_full", "collision.incremental=false"),
+    # the contact passes read candidate lists kept from the pass that built them
+    # (collision.candidate_lists, eighth session)
+    _in_contact("scene (candidate lists)", "fig1_full", "collision.candidate_lists=true"),
+    _in_contact("scene (candidate lists)", "fig3_full", "collision.candidate_lists=true"),
     # the edge contact tests capped at 128 registers per thread (timed: no change; off)
     _in_contact("scene (edge tests at 128 registers)", "fig1_full", "collision.edge_max_registers=128"),
     # all three defaults of the sixth session back at their fifth-session values
