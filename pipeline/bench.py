@@ -272,8 +272,9 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         wp.load_module(sys.modules[SolveStatsAccumulator.__module__], device=dev)
     sim.substep_hooks.append(solve_acc.record)
     cloth_stats = getattr(sim.cloth, "stats", None) if getattr(sim.cloth, "node_count", 0) else None
+    cloth_before = {}
     if cloth_stats is not None:
-        cloth_stats()  # starts the counters' window at the timed frames
+        cloth_before = cloth_stats()  # starts the counters' window at the timed frames
     frame_ms = []
     check_ms = []  # the per-frame host checks (end_frame, health, ledger) of each timed frame
     timed_counts = []  # liquid particles at the end of each timed frame (read after its timing)
@@ -291,6 +292,9 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     sim.substep_hooks.remove(solve_acc.record)
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
+    for k in ("list_builds", "list_reads", "list_overflows"):  # (cumulative counters: the timed frames' share)
+        if k in timed_cloth:
+            timed_cloth[k] -= cloth_before.get(k, 0)
     output = _time_output(sim, scene, cfg, frames=min(frames, 3))
     # profiled frames: per-stage times (from per-stage graphs on the GPU), iteration counts
     prof = StageProfiler(dev)
@@ -481,6 +485,9 @@ def _print(res: dict):
                   **{k: tc.get(k, 0) for k in ("pd_iterations", "strain_limit_passes", "collision_iterations_mean",
                                               "collision_iterations_max", "collision_iterations_at_cap",
                                               "failsafe_passes_mean", "failsafe_passes_max")}))
+        if "list_builds" in tc:
+            print(f"  candidate lists, contact passes of the timed frames: {tc['list_builds']} built them, "
+                  f"{tc['list_reads']} read them, {tc['list_overflows']} overflowed one")
     print(f"  {res['us_per_particle_per_frame']:.3f} us/particle/frame; neighbour pairs/s "
           f"{res['neighbor_pairs_per_s']:.3e}; peak GPU mem {res['peak_gpu_mem_bytes'] / 2**20:.1f} MiB "
           f"({res['bytes_per_particle']:.0f} B/particle)")
