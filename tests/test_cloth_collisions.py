@@ -2,6 +2,7 @@
 box, self-folding with no edge-triangle intersection."""
 
 import numpy as np
+import warp as wp
 import pytest
 
 from wick.io.sampling import triangulate_collider
@@ -400,3 +401,51 @@ def test_candidate_lists_are_rebuilt_when_a_node_leaves_its_margin(device):
         assert s1["ccd_hits"] == s2["ccd_hits"] == s0["ccd_hits"]
     else:
         assert np.abs(x0 - x1).max() < 1e-2 and np.abs(x0 - x2).max() < 1e-2
+
+
+def test_bisection_ending_early_gives_the_root_of_all_40_halvings(device):
+    """cubic_root_in stops once its bracket is two adjacent floats: on random cubics with
+    roots from 1e-7 to 1 (and none), the result is bitwise that of 40 halvings."""
+    import wick.solver.cloth.collisions_bridson2002 as br
+
+    @wp.func
+    def root40(k: wp.vec4, t0: float, t1: float):
+        f0 = br.cubic_eval(k, t0)
+        f1 = br.cubic_eval(k, t1)
+        if f0 == 0.0:
+            return t0
+        if (f0 > 0.0 and f1 > 0.0) or (f0 < 0.0 and f1 < 0.0):
+            return -1.0
+        a = t0
+        b = t1
+        fa = f0
+        for _ in range(40):
+            m = 0.5 * (a + b)
+            fm = br.cubic_eval(k, m)
+            if (fa <= 0.0 and fm >= 0.0) or (fa >= 0.0 and fm <= 0.0):
+                b = m
+            else:
+                a = m
+                fa = fm
+        return b
+
+    @wp.kernel
+    def both(k: wp.array(dtype=wp.vec4), iv: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec2)):
+        i = wp.tid()
+        out[i] = wp.vec2(br.cubic_root_in(k[i], iv[i][0], iv[i][1]), root40(k[i], iv[i][0], iv[i][1]))
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    r = 10.0 ** rng.uniform(-7.0, 0.0, (n, 3))  # roots of (t - r1)(t - r2)(t - r3) x scale
+    sc = 10.0 ** rng.uniform(-12.0, 0.0, n) * rng.choice([-1.0, 1.0], n)
+    k = np.stack([sc, -sc * r.sum(1), sc * (r[:, 0] * r[:, 1] + r[:, 1] * r[:, 2] + r[:, 0] * r[:, 2]),
+                  -sc * r.prod(1)], 1).astype(np.float32)
+    lo = rng.uniform(0.0, 0.5, n) * (rng.random(n) < 0.5)
+    iv = np.stack([lo, np.maximum(lo, rng.uniform(0.0, 1.0, n))], 1).astype(np.float32)
+    out = wp.zeros(n, dtype=wp.vec2, device=device)
+    wp.launch(both, dim=n, inputs=[wp.array(k, dtype=wp.vec4, device=device), wp.array(iv, dtype=wp.vec2, device=device)],
+              outputs=[out], device=device)
+    o = out.numpy()
+    assert (o[:, 1] >= 0.0).sum() > n // 4  # roots were found ...
+    assert (o[:, 1] < 0.0).sum() > n // 10  # ... and brackets without one rejected
+    assert np.array_equal(o[:, 0], o[:, 1])

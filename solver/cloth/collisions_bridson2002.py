@@ -199,7 +199,9 @@ def cubic_eval(k: wp.vec4, t: float):
 
 @wp.func
 def cubic_root_in(k: wp.vec4, t0: float, t1: float):
-    """A root of the cubic in [t0, t1] by bisection when the signs at the ends differ, else -1."""
+    """A root of the cubic in [t0, t1] by bisection when the signs at the ends differ, else -1:
+    at most 40 halvings, ending once the bracket cannot shrink in float32 (about 24 halvings
+    for a root of order 1; the same result as all 40, tests/test_cloth_collisions.py)."""
     f0 = cubic_eval(k, t0)
     f1 = cubic_eval(k, t1)
     if f0 == 0.0:
@@ -211,6 +213,11 @@ def cubic_root_in(k: wp.vec4, t0: float, t1: float):
     fa = f0
     for _ in range(40):
         m = 0.5 * (a + b)
+        if m == a or m == b:
+            # the bracket is two adjacent floats: every later step would leave a, b and fa as
+            # they are (fa is never 0 here: f0 = 0 returned t0, and a moves only to a point of
+            # the same strict sign), so this ends with the b of all 40 steps, in fewer
+            break
         fm = cubic_eval(k, m)
         if (fa <= 0.0 and fm >= 0.0) or (fa >= 0.0 and fm <= 0.0):
             b = m
