@@ -256,6 +256,9 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     from .scene_builder import build_scene
 
     cfg = load_config(path, list(overrides))
+    from .runner import apply_determinism
+
+    apply_determinism(cfg)  # (shot.deterministic: bitwise repeatable runs, for A/B timings of exact switches)
     scene = build_scene(cfg)
     dev = wp.get_device(device)
     t_build = time.perf_counter()
