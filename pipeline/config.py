@@ -327,6 +327,9 @@ class CollisionSection(_Model):
                                   "result; 4 x list_capacity bytes per cloth vertex and per cloth edge).")
     list_capacity: int = Field(64, ge=1, le=1024, description="Candidates kept per cloth vertex and per cloth edge with "
                                "candidate_lists [count]; a query with more makes the next pass walk the BVH again.")
+    bvh_constructor: Literal["auto", "sah", "median", "lbvh"] = Field("auto", description="GPU speed choice: how the "
+                                  "cloth triangle BVH is built once from the rest shape (auto: Warp's default, SAH on "
+                                  "the CPU, LBVH on CUDA); the same pairs.")
     list_margin: float = Field(0.5, gt=0, le=10, description="Move allowed beyond the sweep at the lists' build before "
                                "they are built again, as a fraction of the largest collision thickness [-].")
 

@@ -330,6 +330,11 @@ class CollisionParams:
     """Candidates kept per cloth vertex and per cloth edge [count]. A query with more makes
     the next pass build the lists again (the same result, slower: `list_overflows` in the
     cloth statistics)."""
+    bvh_constructor: str = "auto"
+    """GPU speed choice: how the cloth triangle BVH is built, once, from the rest shape (it is
+    refit after): "auto" (Warp's default: SAH on the CPU, LBVH on CUDA), "sah", "median" or
+    "lbvh". The same candidate pairs; on a GPU their order, and so the rounding of the
+    averaged corrections, differs."""
     list_margin: float = 0.5
     """Move allowed beyond the sweep at the lists' build before they are built again, as a
     fraction of the largest collision thickness [-]."""

@@ -449,3 +449,26 @@ def test_bisection_ending_early_gives_the_root_of_all_40_halvings(device):
     assert (o[:, 1] >= 0.0).sum() > n // 4  # roots were found ...
     assert (o[:, 1] < 0.0).sum() > n // 10  # ... and brackets without one rejected
     assert np.array_equal(o[:, 0], o[:, 1])
+
+
+def test_bvh_constructor_is_checked_and_changes_no_pair(device):
+    """collision.bvh_constructor: a SceneSpec built in code gets the config's check (naming the
+    key); a median-split tree finds the same contacts as the default one: the hanging sheet
+    folding onto the ground ends where it does with the default tree, to round-off (the pairs
+    come in another order, so the averaged corrections round differently)."""
+    from test_cloth_nosync import _buckling_sheet
+
+    s, _, dt = _buckling_sheet(device)
+    s.scene.collision.bvh_constructor = "octree"
+    with pytest.raises(ValueError, match="collision.bvh_constructor"):
+        ClothSolver(s.scene, device)
+    out = []
+    for ctor in ("auto", "median"):
+        s.scene.collision.bvh_constructor = ctor
+        c = ClothSolver(s.scene, device)
+        assert c.collisions.bvh_constructor == (None if ctor == "auto" else ctor)
+        for _ in range(60):
+            c.step(dt)
+        out.append((c.x.numpy(), c.collisions.stats()["ccd_hits"]))
+    assert out[0][1] > 0
+    assert np.abs(out[0][0] - out[1][0]).max() < 1e-3

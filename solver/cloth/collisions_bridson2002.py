@@ -1907,7 +1907,13 @@ class BridsonCollisions:
         self.dirty_upper = wp.zeros(T if dirty_boxes else 1, dtype=wp.vec3, device=d)
         """Swept boxes of the triangles with a dirty node, empty boxes elsewhere [m], shape [T], vec3."""
         self._boxes(cs.x, cs.x, self._on)
-        self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper)
+        ctor = str(getattr(p, "bvh_constructor", "auto"))
+        if ctor not in ("auto", "sah", "median", "lbvh"):
+            raise ValueError(f"collision.bvh_constructor must be auto, sah, median or lbvh, got {ctor!r}")
+        self.bvh_constructor = None if ctor == "auto" else ctor
+        """Construction of the cloth triangle BVHs (CollisionParams.bvh_constructor; None: Warp's
+        default, SAH on the CPU, LBVH on CUDA). Built once from the rest boxes, then refit."""
+        self.tri_bvh = wp.Bvh(self.tri_lower, self.tri_upper, constructor=self.bvh_constructor)
         self.dirty_bvh = None
         """BVH over dirty_lower / dirty_upper (the topology of tri_bvh: built from the same
         boxes, then refit): the candidates of a clean vertex or edge (none with candidate
@@ -1915,7 +1921,7 @@ class BridsonCollisions:
         if dirty_boxes and T:
             wp.copy(self.dirty_lower, self.tri_lower)
             wp.copy(self.dirty_upper, self.tri_upper)
-            self.dirty_bvh = wp.Bvh(self.dirty_lower, self.dirty_upper)
+            self.dirty_bvh = wp.Bvh(self.dirty_lower, self.dirty_upper, constructor=self.bvh_constructor)
         if self.colliders is not None:
             c = self.colliders
             self.col_x0 = wp.clone(c.vertices)
