@@ -334,7 +334,8 @@ class CollisionParams:
     """GPU speed choice: how the cloth triangle BVH is built, once, from the rest shape (it is
     refit after): "auto" (Warp's default: SAH on the CPU, LBVH on CUDA), "sah", "median" or
     "lbvh". The same candidate pairs; on a GPU their order, and so the rounding of the
-    averaged corrections, differs."""
+    averaged corrections, differs. Timed on an H100 (eighth session): SAH +0.3 ms per frame
+    of fig1_full's collisions, -12 % per contact pass in fig3_full; auto stays."""
     list_margin: float = 0.5
     """Move allowed beyond the sweep at the lists' build before they are built again, as a
     fraction of the largest collision thickness [-]."""
