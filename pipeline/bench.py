@@ -249,16 +249,18 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
                 kernels: int = 0) -> dict:
     import warp as wp
 
-    from wick.solver.profiler import SolveStatsAccumulator, StageProfiler
-    from wick.solver.simulation import Simulation
-
     from .config import load_config
+    from .runner import apply_determinism
     from .scene_builder import build_scene
 
     cfg = load_config(path, list(overrides))
-    from .runner import apply_determinism
+    # shot.deterministic (bitwise repeatable runs, for A/B timings of exact switches): Warp
+    # takes the mode when a kernel module is created, so before the solver's modules are
+    # imported; a process that already imported them keeps their mode (one run per process)
+    apply_determinism(cfg)
+    from wick.solver.profiler import SolveStatsAccumulator, StageProfiler
+    from wick.solver.simulation import Simulation
 
-    apply_determinism(cfg)  # (shot.deterministic: bitwise repeatable runs, for A/B timings of exact switches)
     scene = build_scene(cfg)
     dev = wp.get_device(device)
     t_build = time.perf_counter()

@@ -81,7 +81,7 @@ class ShotSection(_Model):
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$",
                         description="Warp device: auto (cuda if present, else cpu), cpu, cuda or cuda:N.")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Random seed for particle sampling [-].")
-    deterministic: bool = Field(False, description="GPU: Warp's run-to-run deterministic atomics (bitwise repeatable on one GPU architecture, slower); CPU runs are always bitwise repeatable.")
+    deterministic: bool = Field(False, description="GPU: Warp's run-to-run deterministic atomics (bitwise repeatable on one GPU architecture, slower); CPU runs are always bitwise repeatable. Verified on light scenes only: in heavy contact Warp may drop atomic records silently inside CUDA graphs (docs/reliability.md).")
 
     @model_validator(mode="after")
     def _range(self):
