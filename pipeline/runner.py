@@ -63,7 +63,9 @@ class RunResult:
 
 
 def apply_determinism(cfg: ShotConfig):
-    """shot.deterministic -> wp.config.deterministic (set before any kernel module loads)."""
+    """shot.deterministic -> wp.config.deterministic, shot.deterministic_max_records ->
+    wp.config.deterministic_max_records (set before any kernel module is created: Warp takes
+    both from the config when it creates a module)."""
     import warp as wp
 
     mode = getattr(wp.config, "DeterministicMode", None)
@@ -74,6 +76,9 @@ def apply_determinism(cfg: ShotConfig):
             warnings.warn("this Warp has no deterministic mode; shot.deterministic ignored", RuntimeWarning)
         return
     wp.config.deterministic = mode.RUN_TO_RUN if cfg.shot.deterministic else mode.NOT_GUARANTEED
+    if hasattr(wp.config, "deterministic_max_records"):
+        # the floor of every deterministic atomic buffer (docs/reliability.md): only with the mode on
+        wp.config.deterministic_max_records = int(cfg.shot.deterministic_max_records) if cfg.shot.deterministic else 0
 
 
 def resolve_device(requested: str | None) -> str:

@@ -36,3 +36,28 @@ def test_deterministic_mode_runs_a_wet_cloth_shot_and_repeats_it(tmp_path):
     assert det["deterministic"] is True
     assert det["particle_count_equal"] == [True] * 3
     assert det["max_abs_dx_liquid_m"] == [0.0] * 3 and det["max_abs_dx_cloth_m"] == [0.0] * 3
+
+
+def test_deterministic_record_floor_reaches_the_solver_modules():
+    """shot.deterministic_max_records is Warp's deterministic_max_records (the floor of every
+    deterministic atomic buffer, docs/reliability.md): set with the mode, before the solver's
+    modules are created, it is in their resolved options, so the cloth contact kernels get
+    buffers of at least that many records per thread; without the mode it is 0. In a fresh
+    process, as a shot runs."""
+    code = (
+        "import warp as wp\n"
+        "from wick.pipeline.config import ShotConfig\n"
+        "from wick.pipeline.runner import apply_determinism\n"
+        "for det in (False, True):\n"
+        "    cfg = ShotConfig.model_validate({'shot': {'name': 'd', 'deterministic': det,\n"
+        "                                              'deterministic_max_records': 48}})\n"
+        "    apply_determinism(cfg)\n"
+        "    print('floor', det, wp.config.deterministic_max_records)\n"
+        "import wick.solver.cloth.collisions_bridson2002 as m\n"
+        "o = wp.get_module(m.__name__).resolve_options(wp.config)\n"
+        "print('module', o['deterministic'], o['deterministic_max_records'])\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "floor False 0" in p.stdout and "floor True 48" in p.stdout
+    assert "module 1 48" in p.stdout, p.stdout  # (RUN_TO_RUN = 1)
