@@ -1385,12 +1385,26 @@ def static_edge_check(
         wp.atomic_add(hits, 0, 1)
 
 
-def _vertex_contacts_kernel(LISTS: int):
-    """`vertex_contacts` with the candidate lists compiled in (LISTS = 1,
-    CollisionParams.candidate_lists) or out (0): a compile-time constant, so the kernel
-    without them keeps its registers (124 against 154 per thread as a runtime flag, sm_90)."""
+def _contacts_kernel(EDGES: int, LISTS: int):
+    """The contact tests of one pass, one kernel per kind (both take the same arguments, one
+    list of them in BridsonCollisions._contacts), with two compile-time constants:
 
-    def vertex_contacts(
+    * EDGES = 0, `vertex_contacts`: thread k = cloth vertex k vs cloth triangles (self_vt;
+      respond = 0: continuous only, the fail-safe's detection). EDGES = 1, `edge_contacts`:
+      thread e = cloth edge e; col_ee, vs collider edges; self_ee, vs cloth edges; respond = 0
+      with self_vt, the fail-safe's static edge-triangle test (tolerance static_eps). The two
+      are independent (they share no write but the atomic sums) and separate kernels: fused
+      (before issue 7's split) the launch needed the registers of the largest path, 255 per
+      thread with spills, which left the GPU one warp in eight to hide the BVH walks' memory
+      latency.
+    * LISTS: the candidate lists (CollisionParams.candidate_lists) compiled in or out, so the
+      kernels without them keep their registers (vertex 124 against 154, edge 165 against 188
+      per thread as a runtime flag, sm_90).
+
+    They write only dx / cnt / flags, the lists and the atomic sums; nothing when
+    active[0] == 0."""
+
+    def contacts(
         x0: wp.array(dtype=wp.vec3),
         x1: wp.array(dtype=wp.vec3),
         node_count: int,
@@ -1444,144 +1458,70 @@ def _vertex_contacts_kernel(LISTS: int):
         list_need: wp.array(dtype=wp.int32),
         list_overflow: wp.array(dtype=wp.int32),
     ):
-        """The vertex tests of one pass (self_vt: cloth vertex k vs cloth triangles; respond = 0:
-        continuous only, the fail-safe's detection); they write only dx / cnt / flags and the
-        atomic sums. A kernel of its own: fused with the edge tests (before issue 7's split) the
-        launch needed the registers of the largest path, 255 per thread with spills, which left
-        the GPU one warp in eight to hide the BVH walks' memory latency. Nothing when
-        active[0] == 0."""
-        k = wp.tid()
         if active[0] == 0:
             return
-        bvh = tri_bvh
-        only = int(0)
-        if incremental != 0:
-            if later[0] != 0:  # (the substep's first pass tests everything)
-                if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node
-                    bvh = dirty_bvh
-                    only = 1
-        build = int(0)
-        if LISTS != 0:
-            bvh = tri_bvh  # (the lists hold every candidate; a clean vertex filters them)
-            build = list_need[0]
-        self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
-                            respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, LISTS, build,
-                            cap, grow, tri_lower, tri_upper, vt_list, vt_count, x0_ref, x_ref, list_overflow, dx, cnt,
-                        flag,
-                            hits, changed)
-
-    return wp.kernel(vertex_contacts, name="vertex_contacts_listed" if LISTS else "vertex_contacts")
-
-
-
-def _edge_contacts_kernel(LISTS: int):
-    """`edge_contacts` with the candidate lists compiled in (LISTS = 1) or out (0), as
-    _vertex_contacts_kernel (165 against 188 registers per thread as a runtime flag, sm_90)."""
-
-    def edge_contacts(
-        x0: wp.array(dtype=wp.vec3),
-        x1: wp.array(dtype=wp.vec3),
-        node_count: int,
-        tri: wp.array(dtype=wp.int32),
-        edges: wp.array(dtype=wp.vec2i),
-        tri_edges: wp.array(dtype=wp.vec3i),
-        inv_mass_scale: wp.array(dtype=float),
-        m_solid: wp.array(dtype=float),
-        m_liquid: wp.array(dtype=float),
-        thickness: wp.array(dtype=float),
-        friction: wp.array(dtype=float),
-        adhesion_push: wp.array(dtype=float),
-        tri_bvh: wp.uint64,
-        self_vt: int,
-        ccd: int,
-        respond: int,
-        self_ee: int,
-        static_eps: float,
-        col_ee: int,
-        col_x0: wp.array(dtype=wp.vec3),
-        col_x1: wp.array(dtype=wp.vec3),
-        col_edges: wp.array(dtype=wp.vec2i),
-        col_edge_thickness: wp.array(dtype=float),
-        col_edge_friction: wp.array(dtype=float),
-        col_edge_bvh: wp.uint64,
-        tol: float,
-        cull: float,
-        support: wp.array(dtype=float),
-        active: wp.array(dtype=wp.int32),
-        incremental: int,
-        dirty: wp.array(dtype=wp.int32),
-        dirty_bvh: wp.uint64,
-        fs_pass: wp.array(dtype=wp.int32),
-        later: wp.array(dtype=wp.int32),
-        dx: wp.array(dtype=wp.vec3),
-        cnt: wp.array(dtype=float),
-        flag: wp.array(dtype=wp.int32),
-        hits: wp.array(dtype=wp.int32),
-        edge_hits: wp.array(dtype=wp.int32),
-        changed: wp.array(dtype=wp.int32),
-        cap: int,
-        grow: float,
-        tri_lower: wp.array(dtype=wp.vec3),
-        tri_upper: wp.array(dtype=wp.vec3),
-        vt_list: wp.array(dtype=wp.int32),
-        vt_count: wp.array(dtype=wp.int32),
-        ee_list: wp.array(dtype=wp.int32),
-        ee_count: wp.array(dtype=wp.int32),
-        x0_ref: wp.array(dtype=wp.vec3),
-        x_ref: wp.array(dtype=wp.vec3),
-        list_need: wp.array(dtype=wp.int32),
-        list_overflow: wp.array(dtype=wp.int32),
-    ):
-        """The edge tests of one pass, thread e = cloth edge e: col_ee, vs collider edges;
-        self_ee, vs cloth edges; respond = 0 with self_vt, the fail-safe's static edge-triangle
-        test (tolerance static_eps). Independent of vertex_contacts (they share no write but the
-        atomic sums). Nothing when active[0] == 0."""
-        e = wp.tid()
-        if active[0] == 0:
-            return
-        clean = int(0)
-        if incremental != 0:
-            if later[0] != 0:  # (the substep's first pass tests everything)
-                if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
-                    clean = 1
-        mk = incremental * respond
-        if col_ee != 0 and clean == 0:  # (a clean edge: the same input as its last test, which corrected nothing)
-            collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction, col_x0, col_x1,
-                                  col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh, adhesion_push, tol, cull,
-                                  mk, flag, dx, cnt, edge_hits, changed)
-        build = int(0)
-        if LISTS != 0:
-            build = list_need[0]
-        listed = int(0)  # 1: edge e's list holds every candidate of this pass
-        if self_ee != 0:
+        if EDGES == 0:
+            k = wp.tid()
             bvh = tri_bvh
-            if clean != 0 and LISTS == 0:
-                bvh = dirty_bvh
-            listed = self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness,
-                                       friction, bvh, respond, tol, cull, support, clean, dirty, mk, LISTS, build, cap,
-                                       grow, static_eps, tri_lower, tri_upper, ee_list, ee_count, list_overflow, dx, cnt,
-                                       flag, hits, changed)
-        if respond == 0 and self_vt != 0:
-            # the static test has no earlier run in the substep's first fail-safe pass: all of it there
-            sc = int(0)
-            bvh2 = tri_bvh
-            if clean != 0 and fs_pass[0] > 0:
-                sc = 1
-                if LISTS == 0:
-                    bvh2 = dirty_bvh
-            static_edge_check(e, x0, x1, edges, tri, bvh2, static_eps, sc, dirty, listed, cap, tri_lower, tri_upper,
-                              ee_list, ee_count, flag, hits)
+            only = int(0)
+            if incremental != 0:
+                if later[0] != 0:  # (the substep's first pass tests everything)
+                    if dirty[k] == 0:  # a clean vertex: only the triangles with a dirty node
+                        only = 1
+                        if LISTS == 0:  # (the lists hold every candidate; a clean vertex filters them)
+                            bvh = dirty_bvh
+            build = int(0)
+            if LISTS != 0:
+                build = list_need[0]
+            self_vertex_contact(k, x0, x1, tri, inv_mass_scale, m_solid, m_liquid, thickness, friction, bvh, ccd,
+                                respond, adhesion_push, tol, cull, support, only, dirty, incremental * respond, LISTS,
+                                build, cap, grow, tri_lower, tri_upper, vt_list, vt_count, x0_ref, x_ref, list_overflow,
+                                dx, cnt, flag, hits, changed)
+        else:
+            e = wp.tid()
+            clean = int(0)
+            if incremental != 0:
+                if later[0] != 0:  # (the substep's first pass tests everything)
+                    if dirty[edges[e][0]] == 0 and dirty[edges[e][1]] == 0:
+                        clean = 1
+            mk = incremental * respond
+            if col_ee != 0 and clean == 0:  # (a clean edge: the same input as its last test, which corrected nothing)
+                collider_edge_contact(e, x0, x1, edges, inv_mass_scale, m_solid, m_liquid, thickness, friction,
+                                      col_x0, col_x1, col_edges, col_edge_thickness, col_edge_friction, col_edge_bvh,
+                                      adhesion_push, tol, cull, mk, flag, dx, cnt, edge_hits, changed)
+            build = int(0)
+            if LISTS != 0:
+                build = list_need[0]
+            listed = int(0)  # 1: edge e's list holds every candidate of this pass
+            if self_ee != 0:
+                bvh = tri_bvh
+                if clean != 0 and LISTS == 0:
+                    bvh = dirty_bvh
+                listed = self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness,
+                                           friction, bvh, respond, tol, cull, support, clean, dirty, mk, LISTS, build,
+                                           cap, grow, static_eps, tri_lower, tri_upper, ee_list, ee_count,
+                                           list_overflow, dx, cnt, flag, hits, changed)
+            if respond == 0 and self_vt != 0:
+                # the static test has no earlier run in the substep's first fail-safe pass: all of it there
+                sc = int(0)
+                bvh2 = tri_bvh
+                if clean != 0 and fs_pass[0] > 0:
+                    sc = 1
+                    if LISTS == 0:
+                        bvh2 = dirty_bvh
+                static_edge_check(e, x0, x1, edges, tri, bvh2, static_eps, sc, dirty, listed, cap, tri_lower,
+                                  tri_upper, ee_list, ee_count, flag, hits)
 
-    return wp.kernel(edge_contacts, name="edge_contacts_listed" if LISTS else "edge_contacts")
-
+    name = "edge_contacts" if EDGES else "vertex_contacts"
+    return wp.kernel(contacts, name=(name + "_listed") if LISTS else name)
 
 
 EDGE_MAX_REGISTERS = 128
 """Register cap of `edge_contacts_capped` (CollisionParams.edge_max_registers) [count]."""
-vertex_contacts = _vertex_contacts_kernel(0)
-vertex_contacts_listed = _vertex_contacts_kernel(1)
-edge_contacts = _edge_contacts_kernel(0)
-edge_contacts_listed = _edge_contacts_kernel(1)
+vertex_contacts = _contacts_kernel(0, 0)
+vertex_contacts_listed = _contacts_kernel(0, 1)
+edge_contacts = _contacts_kernel(1, 0)
+edge_contacts_listed = _contacts_kernel(1, 1)
 edge_contacts_capped = wp.kernel(edge_contacts.func, name="edge_contacts_capped", cuda_max_registers=EDGE_MAX_REGISTERS)
 edge_contacts_listed_capped = wp.kernel(edge_contacts_listed.func, name="edge_contacts_listed_capped",
                                         cuda_max_registers=EDGE_MAX_REGISTERS)
@@ -2137,7 +2077,7 @@ class BridsonCollisions:
     def stats(self) -> dict:
         """Host counters (reads the device; never called inside a substep)."""
         counts = self.failsafe_counts.numpy()
-        lc = self.list_counts.numpy()
+        lc = self.list_counts.numpy() if self.lists else None
         return {
             "ccd_hits": int(self.hits.numpy()[0]),
             "failsafe_reverts": int(counts[0]),
