@@ -42,6 +42,7 @@ from .colliders import ColliderSet
 from .neighbors import NeighborList, UniformGrid
 from .slots import SLOTS, slots_max, slots_max_np
 from .spec import SceneSpec
+from .determinism import raise_record_bound
 from .sph import dfsph_bender2017 as dfsph
 from .sph.boundary_akinci2012 import (BOUNDARY_GAMMA, compute_boundary_volume, copy_pore_force,
                                       copy_pore_particles, copy_pore_volume)
@@ -280,6 +281,10 @@ class LiquidSolver:
             max_fluid_neighbors = int(getattr(p, "max_fluid_neighbors", 64))
         if max_boundary_neighbors is None:
             max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
+        # deterministic mode: the boundary reaction of these two kernels records once per
+        # boundary neighbour (solver/determinism.py); a no-op otherwise
+        for k in (dfsph.apply_pressure, dfsph.compute_non_pressure_accel):
+            raise_record_bound(k, max_boundary_neighbors)
         self.r0 = float(p.particle_radius)
         """Nominal particle radius r0 [m]."""
         self.rho0 = float(p.rest_density)

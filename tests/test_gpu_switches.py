@@ -73,3 +73,17 @@ def test_switches_on_cuda_give_the_default_impact():
     assert abs(n0 - n1) <= max(3, n0 // 50)
     assert np.abs(x0 - x1).max() < 5e-3  # [m]
     assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
+
+
+@cuda
+def test_deterministic_records_fit_in_heavy_boundary_contact(tmp_path):
+    """shot.deterministic on CUDA, eager launches (where Warp checks its record buffers): a slab
+    of water on a floor records tens of boundary reactions per liquid slot. Without the bounds
+    of solver/determinism.py Warp refuses the launch (inside a CUDA graph it would drop the
+    records silently); with them, two frames run."""
+    from test_reliability_deterministic import _pool_run
+
+    bad = _pool_run(tmp_path, True, "cuda:0", "unbounded", 2)
+    assert "raised" in bad and "WarpDeterminismError" in bad["raised"][0], bad
+    good = _pool_run(tmp_path, True, "cuda:0", "bounded", 2)
+    assert "ran" in good and int(good["ran"][0]) > 1000, good

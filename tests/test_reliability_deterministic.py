@@ -61,3 +61,74 @@ def test_deterministic_record_floor_reaches_the_solver_modules():
     assert p.returncode == 0, p.stderr[-2000:]
     assert "floor False 0" in p.stdout and "floor True 48" in p.stdout
     assert "module 1 48" in p.stdout, p.stdout  # (RUN_TO_RUN = 1)
+
+
+POOL = """
+shot: {name: pool, fps: 24, frame_start: 1, frame_end: 3, substeps: 8, deterministic: %s, device: %s}
+liquid: {particle_radius: 0.01, capacity: 1300, max_boundary_neighbors: 40}
+sources:
+  - {type: box, name: slab, lower: [-0.2, 0.0, -0.2], upper: [0.2, 0.06, 0.2]}
+colliders:
+  - {type: plane, name: floor, point: [0, 0, 0], normal: [0, 1, 0], size: 1.0}
+cloths:
+  - name: sheet
+    grid: {size: [0.3, 0.3], resolution: [7, 7], center: [0.0, 0.3, 0.0]}
+    pins: {corners: [x0y0, x1y0, x0y1, x1y1]}
+"""
+"""A slab of water resting on a floor, a small sheet above it: every liquid slot of the bottom
+layer has tens of boundary neighbours, so the boundary reaction records far more than one
+record per slot (Warp's static count) in deterministic mode."""
+
+_BOUNDS = """
+import sys, warp as wp
+wp.config.quiet = True
+from wick.pipeline.config import load_config
+from wick.pipeline.runner import apply_determinism
+cfg = load_config(sys.argv[1])
+apply_determinism(cfg)
+import wick.solver.liquid as L
+import wick.solver.cloth.collisions_bridson2002 as CB
+import wick.solver.sph.dfsph_bender2017 as D
+if sys.argv[2] == 'unbounded':  # the negative control: the bounds of solver/determinism.py not applied
+    L.raise_record_bound = CB.raise_record_bound = lambda kernel, records: 0
+from wick.pipeline.scene_builder import build_scene
+from wick.solver.simulation import Simulation
+sim = Simulation(build_scene(cfg), cfg.shot.device if cfg.shot.device != 'auto' else 'cpu')
+opt = lambda k: int(k.module.resolve_options(wp.config).get('deterministic_max_records', 0))
+print('bounds', opt(D.apply_pressure), opt(D.compute_non_pressure_accel), opt(D.advect),
+      opt(sim.cloth.collisions._vertex_kernel), opt(sim.cloth.collisions._edge_kernel))
+sim.use_graphs = False  # eager: Warp checks its record buffers after every launch
+try:
+    for _ in range(int(sys.argv[3])):
+        sim.step_frame()
+    print('ran', int(sim.liquid.active_count()))
+except Exception as e:
+    print('raised', type(e).__name__, str(e)[:300])
+"""
+
+
+def _pool_run(tmp_path, deterministic: bool, device: str, mode: str, frames: int):
+    cfg = tmp_path / f"pool_{deterministic}_{mode}.yaml"
+    cfg.write_text(POOL % ("true" if deterministic else "false", device))
+    p = subprocess.run([sys.executable, "-c", _BOUNDS, str(cfg), mode, str(frames)], capture_output=True,
+                       text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    lines = {ln.split()[0]: ln.split()[1:] for ln in p.stdout.splitlines() if ln.split()}
+    return lines
+
+
+def test_deterministic_record_bounds_follow_the_list_widths(tmp_path):
+    """In deterministic mode the kernels with an atomic in a loop over neighbours get record
+    buffers sized by what the loops can visit (solver/determinism.py): the boundary reaction
+    of apply_pressure / compute_non_pressure_accel by liquid.max_boundary_neighbors (40 here),
+    the cloth contact corrections by CONTACT_RECORDS; every other kernel keeps Warp's own
+    count (advect, in the DFSPH module, stays 0: the bound is per kernel, not per module).
+    Without the mode nothing is bounded. CPU, fresh processes (the mode is set before the
+    solver's modules are created); on the CPU the records are not buffered, so it also runs."""
+    from wick.solver.determinism import CONTACT_RECORDS
+
+    on = _pool_run(tmp_path, True, "cpu", "bounded", 1)
+    assert on["bounds"] == ["40", "40", "0", str(CONTACT_RECORDS), str(CONTACT_RECORDS)], on
+    assert on["ran"][0] != "0"
+    off = _pool_run(tmp_path, False, "cpu", "bounded", 1)
+    assert off["bounds"] == ["0"] * 5, off

@@ -57,6 +57,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..determinism import CONTACT_RECORDS, raise_record_bound
 from ..streams import run_beside, side_stream
 from .constraints import unique_edges
 from .device_loops import BLOCK_DIMS, check_block_dim, run_if, run_while
@@ -1843,6 +1844,10 @@ class BridsonCollisions:
                              else (edge_contacts_capped if reg_cap else edge_contacts))
         """The edge-test kernel: with or without the lists, register-capped or not
         (CollisionParams.edge_max_registers)."""
+        # deterministic mode: the contact corrections record 4 times per responding pair, in
+        # loops over candidates (solver/determinism.py); a no-op otherwise
+        for k in (self._vertex_kernel, self._edge_kernel):
+            raise_record_bound(k, CONTACT_RECORDS)
         self.dirty_lower = wp.zeros(T if dirty_boxes else 1, dtype=wp.vec3, device=d)
         self.dirty_upper = wp.zeros(T if dirty_boxes else 1, dtype=wp.vec3, device=d)
         """Swept boxes of the triangles with a dirty node, empty boxes elsewhere [m], shape [T], vec3."""

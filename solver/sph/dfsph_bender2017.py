@@ -298,7 +298,11 @@ def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: flo
     kappa[i] = 0.0
 
 
-@wp.kernel
+# The two kernels with an atomic inside a loop over boundary neighbours (the reaction force
+# on collider and pore particles, B.force) live in modules of their own, so that the liquid
+# solver can bound their deterministic atomic records by the boundary list width
+# (solver/determinism.py) without enlarging the buffers of every kernel of this module.
+@wp.kernel(module="unique", enable_backward=False, module_options={"enable_backward": False})
 def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
                    dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
                    live: wp.array(dtype=wp.int32)):
@@ -398,7 +402,11 @@ def compute_normals(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec
     normal[i] = hi * n
 
 
-@wp.kernel
+# The two kernels with an atomic inside a loop over boundary neighbours (the reaction force
+# on collider and pore particles, B.force) live in modules of their own, so that the liquid
+# solver can bound their deterministic atomic records by the boundary list width
+# (solver/determinism.py) without enlarging the buffers of every kernel of this module.
+@wp.kernel(module="unique", enable_backward=False, module_options={"enable_backward": False})
 def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                dt: float, gravity: wp.vec3, xsph: float, gamma: float,
                                beta: float, normal: wp.array(dtype=wp.vec3),

@@ -1,0 +1,56 @@
+"""Record bounds of Warp's deterministic atomics (`shot.deterministic`, docs/reliability.md).
+
+In deterministic mode Warp rewrites each float atomic add into a record (destination, value)
+in a temporary buffer, then sorts the records and adds them in thread order. One buffer per
+atomic target and launch holds `launch size x records per thread` records (at least 1024),
+the records per thread being the larger of the module option `deterministic_max_records` and
+Warp's static count of the kernel's atomic sites. The buffer is shared by all the threads of
+the launch (one counter), so it overflows only when the launch as a whole records more than
+that. A record past the buffer is dropped; Warp checks for this after an eager launch and
+raises, but never inside a CUDA graph, where the drop is silent and which records go depends
+on the order the threads took their slots in.
+
+An atomic site inside a loop over neighbours records once per neighbour, which the static
+count does not see. The solvers bound those kernels here, from the widths of the lists the
+loops walk:
+
+* DFSPH's boundary reaction `B.force` (apply_pressure, compute_non_pressure_accel): one
+  record per boundary neighbour, at most `max_boundary_neighbors` per liquid slot: exact.
+* the cloth contact corrections `dx` / `cnt` (vertex_contacts, edge_contacts): 4 records per
+  responding pair and target; the candidates come from a BVH walk with no cap, so the bound is
+  an average over the launch (`CONTACT_RECORDS`).
+
+Without deterministic mode nothing changes (the option is not read).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+CONTACT_RECORDS = 32
+"""Records per thread and target of the cloth contact kernels in deterministic mode [count]:
+8 responding pairs per node or edge on average over the whole launch (4 records each), where
+Warp's static count (14) allows 3.5. The buffers cost 32 B x 32 per node and per edge of
+each contact launch (about 60 MB per contact launch at fig3_full's 54,000 edges)."""
+
+
+def _deterministic(module) -> bool:
+    mode = getattr(wp.config, "DeterministicMode", None)
+    if mode is None:
+        return False
+    return module.options.get("deterministic", mode.NOT_GUARANTEED) != mode.NOT_GUARANTEED
+
+
+def raise_record_bound(kernel, records: int) -> int:
+    """Make the deterministic atomic buffers of `kernel`'s module (a `wp.Kernel` or a Warp
+    `Module`) hold at least `records` records per thread and target; a no-op unless the
+    module is deterministic. Call before the module is loaded (a loaded one is rebuilt at its
+    next launch). Returns the module's bound (0 when not deterministic)."""
+    module = getattr(kernel, "module", kernel)
+    if not _deterministic(module):
+        return 0
+    have = int(module.options.get("deterministic_max_records", 0) or 0)
+    if int(records) > have:
+        wp.set_module_options({"deterministic_max_records": int(records)}, module=module)
+        have = int(records)
+    return have
