@@ -608,18 +608,23 @@ def markdown_table(results: list) -> str:
     return out
 
 
-def precompile_cuda(cache_dir: Path, scenes, arch: int = 90, modules=None) -> dict:
+def precompile_cuda(cache_dir: Path, scenes, arch: int = 90, modules=None, overrides=()) -> dict:
     """Compile every Warp module the scenes use for CUDA `arch` (sm_90 = H100 / H200) into
     the kernel cache at cache_dir, here, without a GPU (Warp's NVRTC), and drop the CPU
     builds from it. Carried to a GPU machine and named by `WARP_CACHE_PATH`, it spares the
     first run there its kernel compilation (about 2 minutes of device time at fig1_full).
 
     Runs in a fresh interpreter: the kernel cache must be chosen before `wp.init()`.
-    modules: only these module names (tests). Returns {"modules": [...], "bytes": n}."""
+    modules: only these module names (tests). overrides: `--set KEY=VALUE` for every scene
+    (`shot.deterministic=true` builds the deterministic-mode kernels, which are other
+    modules; run it a second time into the same DIR to have both). Returns {"modules": [...],
+    "bytes": n}."""
     cache_dir = Path(cache_dir).resolve()
     cmd = [sys.executable, "-m", "wick.pipeline.bench", "--precompile-cuda", str(cache_dir), "--arch", str(int(arch))]
     for m in modules or ():
         cmd += ["--module", m]
+    for o in overrides or ():
+        cmd += ["--set", o]
     cmd += [str(_scene_path(s)) for s in scenes]
     env = dict(os.environ, WARP_CACHE_PATH=str(cache_dir))
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -695,19 +700,28 @@ def _precompile_main(argv) -> int:
     ap.add_argument("--precompile-cuda", required=True)
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--module", action="append", default=[])
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("scenes", nargs="*")
     a = ap.parse_args(argv)
     import warp as wp
 
     wp.config.quiet = True
     wp.init()
-    from wick.solver.simulation import Simulation
-
     from .config import load_config
+    from .runner import apply_determinism
     from .scene_builder import build_scene
 
-    for sc in a.scenes:  # building a scene defines (and on the CPU loads) every module it uses
-        Simulation(build_scene(load_config(Path(sc), [])), "cpu")
+    cfgs = [load_config(Path(sc), list(a.overrides)) for sc in a.scenes]
+    modes = {bool(c.shot.deterministic) for c in cfgs}
+    if len(modes) > 1:
+        raise SystemExit("wick bench --precompile-cuda: the scenes mix shot.deterministic on and off; "
+                         "precompile each mode in a run of its own")
+    if cfgs:  # the mode is taken when a kernel module is created: before the solver is imported
+        apply_determinism(cfgs[0])
+    from wick.solver.simulation import Simulation
+
+    for cfg in cfgs:  # building a scene defines (and on the CPU loads) every module it uses
+        Simulation(build_scene(cfg), "cpu")
     try:
         import warp.examples.core.example_sph  # noqa: F401  (the benchmark's peer)
     except Exception:
@@ -748,7 +762,7 @@ def _cmd_bench(args) -> int:
 
     if args.precompile_cuda:
         scenes = args.scenes or ["fig1_full", "fig3_full", "demo"]
-        res = precompile_cuda(Path(args.precompile_cuda), scenes, args.arch)
+        res = precompile_cuda(Path(args.precompile_cuda), scenes, args.arch, overrides=args.overrides)
         print(f"wick bench: {len(res['modules'])} modules compiled for sm_{res['arch']} into {res['cache']} "
               f"({res['bytes'] / 2**20:.1f} MiB); on the GPU machine: export WARP_CACHE_PATH={Path(args.precompile_cuda).resolve()}")
         regs = cache_registers(res["cache"])
