@@ -81,7 +81,7 @@ class ShotSection(_Model):
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$",
                         description="Warp device: auto (cuda if present, else cpu), cpu, cuda or cuda:N.")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Random seed for particle sampling [-].")
-    deterministic: bool = Field(False, description="GPU: Warp's run-to-run deterministic atomics (bitwise repeatable on one GPU architecture, slower); CPU runs are always bitwise repeatable. The kernels that add up in loops over neighbours get atomic record buffers sized by the neighbour-list widths, costing GPU memory in this mode only (docs/reliability.md, 'Atomic records in heavy contact').")
+    deterministic: bool = Field(False, description="GPU: Warp's run-to-run deterministic atomics (bitwise repeatable on one GPU architecture, slower); CPU runs are always bitwise repeatable. In this mode the liquid's boundary reactions add up in int64 fixed point and the cloth contact kernels get larger atomic record buffers, so dense contact drops no records (docs/reliability.md, 'Atomic records in heavy contact').")
     deterministic_max_records: int = Field(0, ge=0, le=4096, description="With deterministic: Warp's deterministic_max_records, the atomic records per thread and per target its buffers hold at least (0: Warp's own count of atomic sites). Each buffer costs this x launch size x (8 B + value size) of GPU memory.")
 
     @model_validator(mode="after")

@@ -11,16 +11,21 @@ raises, but never inside a CUDA graph, where the drop is silent and which record
 on the order the threads took their slots in.
 
 An atomic site inside a loop over neighbours records once per neighbour, which the static
-count does not see. The solvers bound those kernels here, from the widths of the lists the
-loops walk:
+count does not see. Two kernels of the solvers have such sites:
 
 * DFSPH's boundary reaction `B.force` (apply_pressure, compute_non_pressure_accel): one
-  record per boundary neighbour, at most `max_boundary_neighbors` per liquid slot: exact.
+  record per boundary neighbour, up to `max_boundary_neighbors` per liquid slot, where the
+  buffer holds one. A bound of that many records per slot was tried first (ninth session):
+  correct, but in a CUDA graph Warp sorts the whole buffer after every launch (it cannot know
+  the count there), 21.6 M records per pressure iteration at fig3_full's 450,000 slots:
+  5.0 s per frame and 17.3 GB of GPU memory (H200). In deterministic mode the reactions add up
+  in int64 fixed point instead (`dfsph.add_boundary_force`): integer atomics are exact in any
+  order, so Warp leaves them alone (no records, no sort).
 * the cloth contact corrections `dx` / `cnt` (vertex_contacts, edge_contacts): 4 records per
-  responding pair and target; the candidates come from a BVH walk with no cap, so the bound is
-  an average over the launch (`CONTACT_RECORDS`).
+  responding pair and target; the candidates come from a BVH walk with no cap, so their bound
+  here is an average over the launch (`CONTACT_RECORDS`), through `raise_record_bound`.
 
-Without deterministic mode nothing changes (the option is not read).
+Without deterministic mode nothing changes (the option is not read, the reactions stay float).
 """
 
 from __future__ import annotations
@@ -39,6 +44,11 @@ def _deterministic(module) -> bool:
     if mode is None:
         return False
     return module.options.get("deterministic", mode.NOT_GUARANTEED) != mode.NOT_GUARANTEED
+
+
+def is_deterministic(kernel) -> bool:
+    """Is `kernel` (a `wp.Kernel`, or a Warp `Module`) compiled with deterministic atomics?"""
+    return _deterministic(getattr(kernel, "module", kernel))
 
 
 def raise_record_bound(kernel, records: int) -> int:

@@ -42,7 +42,7 @@ from .colliders import ColliderSet
 from .neighbors import NeighborList, UniformGrid
 from .slots import SLOTS, slots_max, slots_max_np
 from .spec import SceneSpec
-from .determinism import raise_record_bound
+from .determinism import is_deterministic
 from .sph import dfsph_bender2017 as dfsph
 from .sph.boundary_akinci2012 import (BOUNDARY_GAMMA, compute_boundary_volume, copy_pore_force,
                                       copy_pore_particles, copy_pore_volume)
@@ -281,10 +281,11 @@ class LiquidSolver:
             max_fluid_neighbors = int(getattr(p, "max_fluid_neighbors", 64))
         if max_boundary_neighbors is None:
             max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
-        # deterministic mode: the boundary reaction of these two kernels records once per
-        # boundary neighbour (solver/determinism.py); a no-op otherwise
-        for k in (dfsph.apply_pressure, dfsph.compute_non_pressure_accel):
-            raise_record_bound(k, max_boundary_neighbors)
+        self.fixed_reactions = is_deterministic(dfsph.apply_pressure) and is_deterministic(
+            dfsph.compute_non_pressure_accel)
+        """The boundary reactions add up in fixed point (dfsph.add_boundary_force): in Warp's
+        deterministic mode, whose float atomic records a loop over boundary neighbours
+        overflows (solver/determinism.py)."""
         self.r0 = float(p.particle_radius)
         """Nominal particle radius r0 [m]."""
         self.rho0 = float(p.rest_density)
@@ -474,6 +475,9 @@ class LiquidSolver:
         """Akinci 2012 volumes V_b [m^3], float32[B]."""
         self.boundary_force = wp.zeros(n, dtype=wp.vec3, device=d)
         """Reaction force of the liquid on each boundary particle over the last step [N], vec3[B]."""
+        self.boundary_force_fixed = wp.zeros(3 * n if self.fixed_reactions else 1, dtype=wp.int64, device=d)
+        """The same being summed in fixed point (dfsph.FORCE_FIXED_SCALE per N) with
+        `fixed_reactions`, int64[3 B]; else one element."""
         self.boundary_support = wp.full(max(n, 1), self.h0, dtype=wp.float32, device=d)
         self._boundary_count_dev = wp.array([n], dtype=wp.int32, device=d)
         self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d)
@@ -523,6 +527,7 @@ class LiquidSolver:
         F.density, F.alpha, F.count = self.density, self.alpha, self.count
         B = dfsph.BoundaryView()
         B.x, B.v, B.volume, B.force = self.boundary_x, self.boundary_v, self.boundary_volume, self.boundary_force
+        B.force_fixed, B.fixed = self.boundary_force_fixed, 1 if self.fixed_reactions else 0
         B.h = self.h0
         N = dfsph.NeighborView()
         fn, bn = self.fluid_neighbors, self.boundary_neighbors
@@ -536,6 +541,8 @@ class LiquidSolver:
         if nb == 0:
             return
         wp.launch(_zero_vec3, dim=nb, inputs=[self.boundary_force], device=d)
+        if self.fixed_reactions:
+            self.boundary_force_fixed.zero_()
         P = self.pore_count
         off = self.collider_boundary_count
         moved = self._boundary_dirty  # colliders moved (or first call)
@@ -729,6 +736,9 @@ class LiquidSolver:
                           1 if self._use_domain else 0, wp.vec3(*self._domain[0]), wp.vec3(*self._domain[1]),
                           self.remove_flag, self.killed_mass, self.killed_count, self.x_old, self.speed_max],
                   device=d)
+        if self.fixed_reactions and self.boundary_count > 0:  # (the step's reactions are all in)
+            wp.launch(dfsph.boundary_force_from_fixed, dim=self.boundary_count,
+                      inputs=[self.boundary_force_fixed], outputs=[self.boundary_force], device=d)
         if self.pore_count > 0:
             wp.launch(copy_pore_force, dim=self.pore_count,
                       inputs=[self.boundary_force, self.collider_boundary_count], outputs=[self.pore_force],

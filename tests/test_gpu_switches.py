@@ -78,9 +78,9 @@ def test_switches_on_cuda_give_the_default_impact():
 @cuda
 def test_deterministic_records_fit_in_heavy_boundary_contact(tmp_path):
     """shot.deterministic on CUDA, eager launches (where Warp checks its record buffers): a slab
-    of water on a floor records tens of boundary reactions per liquid slot. Without the bounds
-    of solver/determinism.py Warp refuses the launch (inside a CUDA graph it would drop the
-    records silently); with them, two frames run."""
+    of water on a floor has about 3 boundary reactions per liquid slot. As float atomics
+    (Warp's one record per slot) Warp refuses the launch (inside a CUDA graph it would drop the
+    records silently); in fixed point (solver/determinism.py) two frames run."""
     from test_reliability_deterministic import _pool_run
 
     bad = _pool_run(tmp_path, True, "cuda:0", "unbounded", 2)

@@ -80,7 +80,7 @@ layer has tens of boundary neighbours, so the boundary reaction records far more
 record per slot (Warp's static count) in deterministic mode."""
 
 _BOUNDS = """
-import sys, warp as wp
+import sys, numpy as np, warp as wp
 wp.config.quiet = True
 from wick.pipeline.config import load_config
 from wick.pipeline.runner import apply_determinism
@@ -89,21 +89,25 @@ apply_determinism(cfg)
 import wick.solver.liquid as L
 import wick.solver.cloth.collisions_bridson2002 as CB
 import wick.solver.sph.dfsph_bender2017 as D
-if sys.argv[2] == 'unbounded':  # the negative control: the bounds of solver/determinism.py not applied
-    L.raise_record_bound = CB.raise_record_bound = lambda kernel, records: 0
+if sys.argv[2] == 'unbounded':  # the negative control: float reactions, Warp's own record counts
+    L.is_deterministic = lambda kernel: False
+    CB.raise_record_bound = lambda kernel, records: 0
 from wick.pipeline.scene_builder import build_scene
 from wick.solver.simulation import Simulation
 sim = Simulation(build_scene(cfg), cfg.shot.device if cfg.shot.device != 'auto' else 'cpu')
 opt = lambda k: int(k.module.resolve_options(wp.config).get('deterministic_max_records', 0))
-print('bounds', opt(D.apply_pressure), opt(D.compute_non_pressure_accel), opt(D.advect),
-      opt(sim.cloth.collisions._vertex_kernel), opt(sim.cloth.collisions._edge_kernel))
+print('bounds', opt(D.apply_pressure), opt(sim.cloth.collisions._vertex_kernel), opt(sim.cloth.collisions._edge_kernel))
+print('fixed', int(sim.liquid.fixed_reactions))
 sim.use_graphs = False  # eager: Warp checks its record buffers after every launch
 try:
+    sim.substep()
+    f = sim.liquid.boundary_force.numpy()
+    print('reaction', *[repr(float(v)) for v in f.astype(np.float64).sum(axis=0)], repr(float(np.abs(f).max())))
     for _ in range(int(sys.argv[3])):
         sim.step_frame()
     print('ran', int(sim.liquid.active_count()))
 except Exception as e:
-    print('raised', type(e).__name__, str(e)[:300])
+    print('raised', type(e).__name__, str(e)[:300].replace(chr(10), ' '))
 """
 
 
@@ -117,18 +121,24 @@ def _pool_run(tmp_path, deterministic: bool, device: str, mode: str, frames: int
     return lines
 
 
-def test_deterministic_record_bounds_follow_the_list_widths(tmp_path):
-    """In deterministic mode the kernels with an atomic in a loop over neighbours get record
-    buffers sized by what the loops can visit (solver/determinism.py): the boundary reaction
-    of apply_pressure / compute_non_pressure_accel by liquid.max_boundary_neighbors (40 here),
-    the cloth contact corrections by CONTACT_RECORDS; every other kernel keeps Warp's own
-    count (advect, in the DFSPH module, stays 0: the bound is per kernel, not per module).
-    Without the mode nothing is bounded. CPU, fresh processes (the mode is set before the
-    solver's modules are created); on the CPU the records are not buffered, so it also runs."""
+def test_deterministic_mode_sums_boundary_reactions_in_fixed_point(tmp_path):
+    """In deterministic mode the boundary reactions (the liquid's force on floor and pore
+    particles) add up in int64 fixed point (dfsph.add_boundary_force: exact in any order, no
+    record buffers that dense contact could overflow), and the cloth contact kernels get
+    record buffers of CONTACT_RECORDS per thread (solver/determinism.py). Without the mode the
+    reactions stay float atomics and nothing is bounded. The slab's reaction after one
+    substep (its weight on the floor, mostly) is the same in both to float32 precision. CPU,
+    fresh processes (the mode is set before the solver's modules are created)."""
     from wick.solver.determinism import CONTACT_RECORDS
 
     on = _pool_run(tmp_path, True, "cpu", "bounded", 1)
-    assert on["bounds"] == ["40", "40", "0", str(CONTACT_RECORDS), str(CONTACT_RECORDS)], on
-    assert on["ran"][0] != "0"
+    assert on["bounds"] == ["0", str(CONTACT_RECORDS), str(CONTACT_RECORDS)], on
+    assert on["fixed"] == ["1"] and on["ran"][0] != "0", on
     off = _pool_run(tmp_path, False, "cpu", "bounded", 1)
-    assert off["bounds"] == ["0"] * 5, off
+    assert off["bounds"] == ["0"] * 3 and off["fixed"] == ["0"], off
+    r_on = [float(v) for v in on["reaction"]]
+    r_off = [float(v) for v in off["reaction"]]
+    assert r_off[3] > 0.0 and abs(r_off[1]) > 1e-3  # the slab presses on the floor: a real force
+    for a, b in zip(r_on[:3], r_off[:3]):  # (measured: 3e-8 of the total)
+        assert abs(a - b) <= 1e-6 * abs(r_off[1]), (r_on, r_off)
+    assert abs(r_on[3] - r_off[3]) <= 1e-6 * r_off[3], (r_on, r_off)

@@ -104,8 +104,49 @@ class BoundaryView:
     v: wp.array(dtype=wp.vec3)
     volume: wp.array(dtype=wp.float32)
     force: wp.array(dtype=wp.vec3)
+    """Reaction force of the liquid on each boundary particle [N], vec3[B] (float atomics)."""
+    force_fixed: wp.array(dtype=wp.int64)
+    """The same in fixed point, FORCE_FIXED_SCALE units per newton, int64[3 B]; used instead
+    of `force` when `fixed` != 0 (deterministic mode), else one element."""
+    fixed: int
+    """1: the reactions add up in `force_fixed` (integer atomics, exact in any order)."""
     h: float
     """Support of boundary particles h0 [m]."""
+
+
+FORCE_FIXED_SCALE = wp.constant(4294967296.0)
+"""2^32 fixed-point units per newton of `BoundaryView.force_fixed` [1/N]: a resolution of
+2.3e-10 N (a cloth node of fig1_full weighs 2e-4 N) and a range of +-2.1e9 N per boundary
+particle. A float32 force of 2^-8 N or more times 2^32 is an integer already, so the
+conversion loses nothing beyond float32's own rounding there."""
+
+
+@wp.func
+def add_boundary_force(B: BoundaryView, b: int, f: wp.vec3):
+    """B.force[b] += f: a float atomic add, or with B.fixed three int64 atomic adds.
+
+    Warp's deterministic mode makes a float atomic add a record that is sorted and summed
+    after the kernel, in a buffer of one record per liquid slot for a site in a loop over the
+    boundary neighbours, which dense boundary contact overflows (dropped records, silently
+    inside a CUDA graph; docs/reliability.md). Integer additions give the same sum in any
+    order, so the liquid solver switches to them in that mode: exact, no buffers, no sort."""
+    if B.fixed != 0:
+        for k in range(3):
+            wp.atomic_add(B.force_fixed, 3 * b + k, wp.int64(f[k] * FORCE_FIXED_SCALE))
+    else:
+        wp.atomic_add(B.force, b, f)
+
+
+@wp.kernel
+def boundary_force_from_fixed(force_fixed: wp.array(dtype=wp.int64), force: wp.array(dtype=wp.vec3)):
+    """force[b] = force_fixed[3 b .. 3 b + 2] / FORCE_FIXED_SCALE, after the reactions of a
+    step are in and before anything reads them (the liquid solver clears both at the start of
+    the step)."""
+    b = wp.tid()
+    inv = wp.float64(1.0) / wp.float64(FORCE_FIXED_SCALE)
+    force[b] = wp.vec3(wp.float32(wp.float64(force_fixed[3 * b]) * inv),
+                       wp.float32(wp.float64(force_fixed[3 * b + 1]) * inv),
+                       wp.float32(wp.float64(force_fixed[3 * b + 2]) * inv))
 
 
 @wp.struct
@@ -298,11 +339,7 @@ def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: flo
     kappa[i] = 0.0
 
 
-# The two kernels with an atomic inside a loop over boundary neighbours (the reaction force
-# on collider and pore particles, B.force) live in modules of their own, so that the liquid
-# solver can bound their deterministic atomic records by the boundary list width
-# (solver/determinism.py) without enlarging the buffers of every kernel of this module.
-@wp.kernel(module="unique", enable_backward=False, module_options={"enable_backward": False})
+@wp.kernel
 def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
                    dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
                    live: wp.array(dtype=wp.int32)):
@@ -329,7 +366,7 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
             hib = 0.5 * (hi + B.h)
             g = B.volume[b] * ki * cubic_grad_w(xi - B.x[b], hib)
             dv -= g
-            wp.atomic_add(B.force, b, mi * g)
+            add_boundary_force(B, b, mi * g)
     F.v[i] = F.v[i] + dt * dv
     kappa[i] = kappa[i] + ki
 
@@ -402,11 +439,7 @@ def compute_normals(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec
     normal[i] = hi * n
 
 
-# The two kernels with an atomic inside a loop over boundary neighbours (the reaction force
-# on collider and pore particles, B.force) live in modules of their own, so that the liquid
-# solver can bound their deterministic atomic records by the boundary list width
-# (solver/determinism.py) without enlarging the buffers of every kernel of this module.
-@wp.kernel(module="unique", enable_backward=False, module_options={"enable_backward": False})
+@wp.kernel
 def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                dt: float, gravity: wp.vec3, xsph: float, gamma: float,
                                beta: float, normal: wp.array(dtype=wp.vec3),
@@ -452,7 +485,7 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
                 # wall friction (Akinci 2012 Sec. 4.2 in XSPH form)
                 f += (xsph / dt) * mi * xsph_boundary_term(vi, B.v[b], B.volume[b], r, hib)
             a += f / mi
-            wp.atomic_sub(B.force, b, f)
+            add_boundary_force(B, b, -f)
     accel[i] = a
 
 
