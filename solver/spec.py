@@ -286,6 +286,18 @@ class CouplingParams:
     "auto" (default): the per-pore walks always, the per-liquid-particle walks (attach, share
     motion, absorption) where the liquid capacity is at most coupler.COOP_LIQUID_RATIO x the
     pore count; True: all; False: none. Timed on an H100 (docs/performance.md)."""
+    pore_pair_lists: bool = False
+    """GPU speed choice: the diffusion (eqs 8-9) reads each pore's partners from a list of the
+    pores within h (1 + pore_pair_skin), rebuilt only once some pore has moved more than
+    pore_pair_skin h / 2 (Verlet lists), instead of walking the grid twice per diffusion
+    sub-step. The partners are summed in ascending index order (the grid walk sums them in
+    cell order): the same physics to float64 round-off, and a resumed shot repeats a
+    continuous one bit for bit."""
+    pore_pair_skin: float = 0.25
+    """Skin of the pore pair lists, a fraction of the pore support h [-]."""
+    max_pore_pairs: int = 64
+    """Partners per pore in the pair lists [count]; a pore with more is walked on the grid
+    (exact), and `stats['pore_pair_overflow']` reports the largest count seen."""
 
 
 @dataclass

@@ -61,6 +61,7 @@ def test_switches_on_cuda_give_the_default_impact():
         sc.collision.incremental = on  # (under graph capture: the conditional refit of the dirty BVH)
         sc.collision.edge_max_registers = 128 if on else 0
         sc.collision.candidate_lists = on  # (under graph capture: the conditional refit of the lists' builds)
+        sc.coupling.pore_pair_lists = on  # (under graph capture: the conditional rebuild of the pore pair lists)
         sim = Simulation(prepare_scene(sc), "cuda:0")
         sim.prime()
         for _ in range(14):

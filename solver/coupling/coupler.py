@@ -28,6 +28,7 @@ import math
 import numpy as np
 import warp as wp
 
+from ..cloth.device_loops import run_if
 from ..neighbors import UniformGrid, launch_walk
 from ..slots import SLOTS
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
@@ -281,6 +282,33 @@ class Coupler:
         with `true`, or with `auto` when the liquid capacity is at most COOP_LIQUID_RATIO x the
         pore count (a block of 32 lanes per particle pays only where most particles are near
         the cloth; docs/performance.md, sixth session)."""
+        # ---- pore pair lists of the diffusion (CouplingParams.pore_pair_lists) -----------
+        self.pair_lists = bool(getattr(cp, "pore_pair_lists", False)) and P > 1
+        """The diffusion reads the pore pair lists (Verlet lists) instead of walking the grid."""
+        skin = float(getattr(cp, "pore_pair_skin", 0.25))
+        if not skin > 0.0:
+            raise ValueError(f"coupling.pore_pair_skin must be > 0, got {skin}")
+        self.pair_radius = self.h_pore * (1.0 + skin)
+        """Pores closer than this are listed, h (1 + skin) [m]."""
+        self.pair_half_skin = 0.5 * skin * self.h_pore
+        """A pore that moved farther than this since the build makes the lists stale [m]."""
+        self.pair_reach = int(math.ceil(self.pair_radius / self.cell_size - 1.0e-6))
+        """Grid cells walked on each side by the build [count]."""
+        self.pair_cap = int(getattr(cp, "max_pore_pairs", 64))
+        """Partners per pore in the lists [count] (coupling.max_pore_pairs)."""
+        n_list = P if self.pair_lists else 1
+        self.pair_count = wp.zeros(n_list, dtype=wp.int32, device=d)
+        """Uncapped number of listed partners of each pore at the last build [count], int32[P]."""
+        self.pairs = wp.zeros(n_list * (self.pair_cap if self.pair_lists else 1), dtype=wp.int32, device=d)
+        """Listed partners, ascending: the k-th of pore p is pairs[k * P + p], int32[cap P]."""
+        self.pair_x_ref = wp.zeros(n_list, dtype=wp.vec3, device=d)
+        """Pore positions at the last build [m], vec3[P]."""
+        self.pair_need = wp.ones(1, dtype=wp.int32, device=d)
+        """1: the lists must be rebuilt before the next diffusion (device flag), int32[1]."""
+        self.pair_builds = wp.zeros(1, dtype=wp.int32, device=d)
+        """Builds of the lists since the start [count], int32[1]."""
+        self.pair_overflow = wp.zeros(1, dtype=wp.int32, device=d)
+        """Largest partner count of a pore whose list overflowed (0: none) [count], int32[1]."""
         self.attach_depth = float(getattr(cp, "attach_depth", 2.0))
         """Liquid within attach_depth x r0 of the cloth is fully attached (A1) [-]."""
         self.s_ref = am.reference_attachment(self.r0, self.h_pore, self.attach_depth, BOUNDARY_GAMMA)
@@ -336,6 +364,24 @@ class Coupler:
         """A grid walk over the pore particles (dim = pore count), cooperative as
         coupling.cooperative_walks decides for them (`coop_pores`; neighbors.launch_walk)."""
         launch_walk(kernel, coop_kernel, self.pore_count, list(inputs) + list(outputs), self.coop_pores, self.device)
+
+    def _build_pairs(self):
+        """Rebuild the pore pair lists where pair_need[0] != 0 (kernels that return at once
+        otherwise: the body of a device-side branch, device_loops.run_if), then clear it."""
+        d = self.device
+        wp.launch(pm.build_pore_pairs, dim=self.pore_count, device=d,
+                  inputs=[self.pore_x, self.pore_grid.view, self.pair_radius, self.pair_reach, self.pair_cap,
+                          self.pore_count, self.pair_need],
+                  outputs=[self.pair_count, self.pairs, self.pair_x_ref, self.pair_overflow])
+        wp.launch(pm.pore_pairs_built, dim=1, device=d, inputs=[self.pair_need, self.pair_builds])
+
+    def pair_stats(self) -> dict:
+        """Builds of the pore pair lists since the start and the largest overflowing partner
+        count (reads the device; never inside a substep); {} without the lists."""
+        if not getattr(self, "pair_lists", False):  # (a scene without cloth has no pores)
+            return {}
+        return {"pore_pair_builds": int(self.pair_builds.numpy()[0]),
+                "pore_pair_overflow": int(self.pair_overflow.numpy()[0])}
 
     def _mark(self, name: str):
         if self.mark is not None:
@@ -518,12 +564,29 @@ class Coupler:
             n = self.diffusion_substeps(dt)
             self.stats["diffusion_substeps"] = n
             dts = float(dt) / n
+            if self.pair_lists:  # Verlet lists: rebuilt on the device once a pore moved half the skin
+                wp.launch(pm.pore_pairs_check, dim=P, device=d,
+                          inputs=[self.pore_x, self.pair_x_ref, self.pair_half_skin ** 2], outputs=[self.pair_need])
+                run_if(self.pair_need, self._build_pairs)
             for _ in range(n):
                 wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
                           outputs=[self.node_sat, self.node_snap])
                 wp.launch(pm.pore_saturation, dim=P, device=d,
                           inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                           outputs=[self.pore_sat, self.pore_mass])
+                if self.pair_lists:
+                    wp.launch(pm.diffusion_demand_listed, dim=P, device=d,
+                              inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                                      self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap, self.h_pore,
+                                      float(p.k_d), float(p.eta_d), self.gdir, dts],
+                              outputs=[self._demand])
+                    wp.launch(pm.diffusion_exchange_listed, dim=P, device=d,
+                              inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                                      self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap,
+                                      self.pore_nodes, self.pore_wd, self.node_snap, self.node_wsum, self.h_pore,
+                                      float(p.k_d), float(p.eta_d), self.gdir, dts],
+                              outputs=[self.node_mass])
+                    continue
                 self._pore_walk(pm.diffusion_demand, pm.diffusion_demand_coop,
                                 inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
                                         self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
@@ -583,6 +646,7 @@ class Coupler:
     def load_state_dict(self, d: dict):
         if self.has_cloth:
             self._pore_grid_current = False  # the cloth's positions are loaded too
+            self.pair_need.fill_(1)  # (and the pore pair lists rebuilt from them)
         if "injected_initial" in d:
             self.injected_initial = float(d["injected_initial"])
         if "frame_count" in d:

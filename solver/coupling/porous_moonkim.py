@@ -871,6 +871,23 @@ def diffusion_rate_bound(
 
 
 @wp.func
+def _demand_pair(p: int, j: int, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
+                 pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64),
+                 h: float, k_d: float, eta: float, gdir: wp.vec3, dt: float, out: wp.float64):
+    """out + what pore p gives pore j in this sub-step (eq 8 on the pair (lo, hi))."""
+    lo = wp.min(p, j)
+    hi = wp.max(p, j)
+    g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                       pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+    donor = lo
+    if g > 0.0:
+        donor = hi
+    if donor == p:
+        out += wp.float64(wp.abs(g)) * pore_mass[p]
+    return out
+
+
+@wp.func
 def _demand_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
                  pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64), pore_grid: GridView,
                  h: float, k_d: float, eta: float, gdir: wp.vec3, dt: float, out: wp.float64):
@@ -883,15 +900,7 @@ def _demand_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_sat
         xj = pore_x[j]
         if not same_cell(xj, cc, pore_grid.inv_cell_size):
             continue
-        lo = wp.min(p, j)
-        hi = wp.max(p, j)
-        g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
-                           pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
-        donor = lo
-        if g > 0.0:
-            donor = hi
-        if donor == p:
-            out += wp.float64(wp.abs(g)) * pore_mass[p]
+        out = _demand_pair(p, j, pore_x, pore_sat, pore_volume, pore_mass, h, k_d, eta, gdir, dt, out)
     return out
 
 
@@ -949,6 +958,38 @@ def diffusion_demand_coop(
 
 
 @wp.func
+def _exchange_pair(p: int, j: int, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
+                   pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64),
+                   demand: wp.array(dtype=wp.float64), h: float, k_d: float, eta: float, gdir: wp.vec3, dt: float,
+                   delta: wp.float64):
+    """delta + pore p's net inflow from pore j (eq 9: both pores evaluate the pair as (lo, hi),
+    so the flux is the same number with opposite signs; the donor's flows scaled by
+    min(1, m_donor / demand_donor))."""
+    lo = wp.min(p, j)
+    hi = wp.max(p, j)
+    g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
+                       pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
+    if g == 0.0:
+        return delta
+    donor = lo
+    sgn = wp.float64(-1.0)  # flow leaves lo
+    if g > 0.0:
+        donor = hi
+        sgn = wp.float64(1.0)  # flow enters lo
+    md = pore_mass[donor]
+    lam = wp.float64(1.0)
+    dd = demand[donor]
+    if dd > md:
+        lam = md / dd
+    flux = wp.float64(wp.abs(g)) * md * lam  # eq 8, one direction of the pair
+    if p == lo:
+        delta += sgn * flux
+    else:
+        delta -= sgn * flux
+    return delta
+
+
+@wp.func
 def _exchange_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
                    pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64),
                    demand: wp.array(dtype=wp.float64), pore_grid: GridView, h: float, k_d: float, eta: float,
@@ -962,27 +1003,7 @@ def _exchange_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_s
         xj = pore_x[j]
         if not same_cell(xj, cc, pore_grid.inv_cell_size):
             continue
-        lo = wp.min(p, j)
-        hi = wp.max(p, j)
-        g = diffusion_rate(pore_x[lo], pore_x[hi], pore_sat[lo], pore_sat[hi],
-                           pore_volume[lo], pore_volume[hi], h, k_d, eta, gdir, dt)
-        if g == 0.0:
-            continue
-        donor = lo
-        sgn = wp.float64(-1.0)  # flow leaves lo
-        if g > 0.0:
-            donor = hi
-            sgn = wp.float64(1.0)  # flow enters lo
-        md = pore_mass[donor]
-        lam = wp.float64(1.0)
-        dd = demand[donor]
-        if dd > md:
-            lam = md / dd
-        flux = wp.float64(wp.abs(g)) * md * lam  # eq 8, one direction of the pair
-        if p == lo:
-            delta += sgn * flux
-        else:
-            delta -= sgn * flux
+        delta = _exchange_pair(p, j, pore_x, pore_sat, pore_volume, pore_mass, demand, h, k_d, eta, gdir, dt, delta)
     return delta
 
 
@@ -1070,6 +1091,161 @@ def diffusion_exchange_coop(
     total = wp.tile_sum(wp.tile(delta))
     if lane == 0:
         _exchange_to_nodes(p, total[0], pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
+
+
+# --------------------------------------------------------------------------------------
+# Pore pair lists for the diffusion (CouplingParams.pore_pair_lists): the pairs within
+# h (1 + skin), kept while no pore has moved more than skin h / 2 since they were listed
+# (Verlet lists), each pore's partners in ascending index order
+# --------------------------------------------------------------------------------------
+@wp.kernel
+def pore_pairs_check(pore_x: wp.array(dtype=wp.vec3), x_ref: wp.array(dtype=wp.vec3), half_skin_sq: float,
+                     need: wp.array(dtype=wp.int32)):
+    """need[0] = 1 when some pore moved more than half the skin since the lists were built:
+    two pores that were farther apart than h (1 + skin) may now be closer than h."""
+    p = wp.tid()
+    if wp.length_sq(pore_x[p] - x_ref[p]) > half_skin_sq:
+        need[0] = 1
+
+
+@wp.kernel
+def build_pore_pairs(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_grid: GridView,
+    radius: float,
+    reach: int,
+    cap: int,
+    stride: int,
+    need: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    pairs: wp.array(dtype=wp.int32),
+    x_ref: wp.array(dtype=wp.vec3),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """Where need[0] != 0: the pores j != p with |x_p - x_j| < radius (= h (1 + skin)), over
+    the (2 reach + 1)^3 grid cells around p (reach = ceil(radius / cell)), kept in ascending
+    index order in pairs[k * stride + p], k < min(count, cap); count[p] is the uncapped
+    number (a pore with more than cap partners is walked on the grid instead), x_ref[p]
+    the position they were listed at. The ascending order makes the sums of a pore the same
+    whenever its lists were built (a resumed shot repeats a continuous one bit for bit)."""
+    p = wp.tid()
+    if need[0] == 0:
+        return
+    xp = pore_x[p]
+    c = grid_cell(xp, pore_grid.inv_cell_size)
+    n = int(0)
+    r2 = radius * radius
+    for dz in range(-reach, reach + 1):
+        for dy in range(-reach, reach + 1):
+            for dx in range(-reach, reach + 1):
+                cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
+                b = grid_hash(cc, pore_grid.mask)
+                for q in range(pore_grid.cell_start[b], pore_grid.cell_end[b]):
+                    j = pore_grid.sorted_index[q]
+                    if j == p:
+                        continue
+                    xj = pore_x[j]
+                    if not same_cell(xj, cc, pore_grid.inv_cell_size):
+                        continue
+                    if wp.length_sq(xp - xj) >= r2:
+                        continue
+                    if n < cap:  # insertion into the ascending list
+                        k = n
+                        while k > 0:
+                            prev = pairs[(k - 1) * stride + p]
+                            if prev < j:
+                                break
+                            pairs[k * stride + p] = prev
+                            k -= 1
+                        pairs[k * stride + p] = j
+                    n += 1
+    count[p] = n
+    if n > cap:
+        wp.atomic_max(overflow, 0, n)
+    x_ref[p] = xp
+
+
+@wp.kernel
+def pore_pairs_built(need: wp.array(dtype=wp.int32), builds: wp.array(dtype=wp.int32)):
+    """After a rebuild (one thread): clear the flag, count the build."""
+    if need[0] != 0:
+        builds[0] = builds[0] + 1
+    need[0] = 0
+
+
+@wp.kernel
+def diffusion_demand_listed(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    pair_count: wp.array(dtype=wp.int32),
+    pairs: wp.array(dtype=wp.int32),
+    stride: int,
+    cap: int,
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    demand: wp.array(dtype=wp.float64),
+):
+    """`diffusion_demand` over pore p's listed partners (a superset of those within h: the
+    others have G = 0 and add nothing), in ascending index order; a pore whose list
+    overflowed walks the grid."""
+    p = wp.tid()
+    out = wp.float64(0.0)
+    n = pair_count[p]
+    if n <= cap:
+        for k in range(n):
+            out = _demand_pair(p, pairs[k * stride + p], pore_x, pore_sat, pore_volume, pore_mass, h, k_d, eta,
+                               gdir, dt, out)
+    else:
+        c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+        for nb in range(27):
+            out = _demand_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h,
+                               k_d, eta, gdir, dt, out)
+    demand[p] = out
+
+
+@wp.kernel
+def diffusion_exchange_listed(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    demand: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    pair_count: wp.array(dtype=wp.int32),
+    pairs: wp.array(dtype=wp.int32),
+    stride: int,
+    cap: int,
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    node_snap: wp.array(dtype=wp.float64),
+    node_wsum: wp.array(dtype=wp.float64),
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    node_mass: wp.array(dtype=wp.float64),
+):
+    """`diffusion_exchange` over pore p's listed partners (as diffusion_demand_listed)."""
+    p = wp.tid()
+    delta = wp.float64(0.0)
+    n = pair_count[p]
+    if n <= cap:
+        for k in range(n):
+            delta = _exchange_pair(p, pairs[k * stride + p], pore_x, pore_sat, pore_volume, pore_mass, demand, h,
+                                   k_d, eta, gdir, dt, delta)
+    else:
+        c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+        for nb in range(27):
+            delta = _exchange_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, demand,
+                                   pore_grid, h, k_d, eta, gdir, dt, delta)
+    _exchange_to_nodes(p, delta, pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
 
 
 # --------------------------------------------------------------------------------------
