@@ -368,7 +368,7 @@ class CouplingSection(_Model):
     pore_pair_lists: bool = Field(False, description="GPU speed choice: the diffusion reads each pore's partners "
                                   "from Verlet lists (pores within h (1 + pore_pair_skin), rebuilt once a pore has "
                                   "moved more than half the skin) instead of walking the grid twice per sub-step; the "
-                                  "same physics to float64 round-off.")
+                                  "same physics to float64 round-off. Measured slower on both Table 2 scenes (docs/performance.md): leave it off.")
     pore_pair_skin: float = Field(0.25, gt=0, le=2, description="Skin of the pore pair lists, as a fraction of the "
                                   "pore support h = 4 particle_radius [-].")
     max_pore_pairs: int = Field(64, ge=4, le=1024, description="Partners per pore in the pore pair lists [count]; a "

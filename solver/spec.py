@@ -292,7 +292,9 @@ class CouplingParams:
     pore_pair_skin h / 2 (Verlet lists), instead of walking the grid twice per diffusion
     sub-step. The partners are summed in ascending index order (the grid walk sums them in
     cell order): the same physics to float64 round-off, and a resumed shot repeats a
-    continuous one bit for bit."""
+    continuous one bit for bit. Measured slower than the cooperative walks on both Table 2
+    scenes (H100, ninth session: the lists rebuilt in most substeps of fig1_full, overflowing
+    in fig3_full's folded curtain; docs/performance.md), so off."""
     pore_pair_skin: float = 0.25
     """Skin of the pore pair lists, a fraction of the pore support h [-]."""
     max_pore_pairs: int = 64
