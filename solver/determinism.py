@@ -39,16 +39,13 @@ Warp's static count (14) allows 3.5. The buffers cost 32 B x 32 per node and per
 each contact launch (about 60 MB per contact launch at fig3_full's 54,000 edges)."""
 
 
-def _deterministic(module) -> bool:
+def is_deterministic(kernel) -> bool:
+    """Is `kernel` (a `wp.Kernel`, or a Warp `Module`) compiled with deterministic atomics?"""
     mode = getattr(wp.config, "DeterministicMode", None)
     if mode is None:
         return False
+    module = getattr(kernel, "module", kernel)
     return module.options.get("deterministic", mode.NOT_GUARANTEED) != mode.NOT_GUARANTEED
-
-
-def is_deterministic(kernel) -> bool:
-    """Is `kernel` (a `wp.Kernel`, or a Warp `Module`) compiled with deterministic atomics?"""
-    return _deterministic(getattr(kernel, "module", kernel))
 
 
 def raise_record_bound(kernel, records: int) -> int:
@@ -57,7 +54,7 @@ def raise_record_bound(kernel, records: int) -> int:
     module is deterministic. Call before the module is loaded (a loaded one is rebuilt at its
     next launch). Returns the module's bound (0 when not deterministic)."""
     module = getattr(kernel, "module", kernel)
-    if not _deterministic(module):
+    if not is_deterministic(module):
         return 0
     have = int(module.options.get("deterministic_max_records", 0) or 0)
     if int(records) > have:

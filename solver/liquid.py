@@ -281,11 +281,10 @@ class LiquidSolver:
             max_fluid_neighbors = int(getattr(p, "max_fluid_neighbors", 64))
         if max_boundary_neighbors is None:
             max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
-        self.fixed_reactions = is_deterministic(dfsph.apply_pressure) and is_deterministic(
-            dfsph.compute_non_pressure_accel)
+        self.fixed_reactions = is_deterministic(dfsph.apply_pressure)
         """The boundary reactions add up in fixed point (dfsph.add_boundary_force): in Warp's
-        deterministic mode, whose float atomic records a loop over boundary neighbours
-        overflows (solver/determinism.py)."""
+        deterministic mode (the DFSPH module's, which holds both reaction kernels), whose float
+        atomic records a loop over boundary neighbours overflows (solver/determinism.py)."""
         self.r0 = float(p.particle_radius)
         """Nominal particle radius r0 [m]."""
         self.rho0 = float(p.rest_density)
@@ -540,9 +539,10 @@ class LiquidSolver:
         nb = self.boundary_count
         if nb == 0:
             return
-        wp.launch(_zero_vec3, dim=nb, inputs=[self.boundary_force], device=d)
-        if self.fixed_reactions:
+        if self.fixed_reactions:  # (boundary_force is then written whole from it after the step)
             self.boundary_force_fixed.zero_()
+        else:
+            wp.launch(_zero_vec3, dim=nb, inputs=[self.boundary_force], device=d)
         P = self.pore_count
         off = self.collider_boundary_count
         moved = self._boundary_dirty  # colliders moved (or first call)

@@ -72,6 +72,9 @@ class Coupler:
         """False when the scene has no cloth: every method is then a no-op."""
         self.pore_count = 0
         """Number of pore particles P [count]."""
+        self.pair_lists = False
+        """The diffusion reads the pore pair lists (Verlet lists) instead of walking the grid
+        (CouplingParams.pore_pair_lists; set by _build for a scene with cloth)."""
         self.stats = {"ccd_hits": 0, "diffusion_substeps": 0, "drips": 0}
         self.mark = None
         """Optional `mark(stage_name)` called at the end of each sub-stage (benchmark profiling;
@@ -284,7 +287,6 @@ class Coupler:
         the cloth; docs/performance.md, sixth session)."""
         # ---- pore pair lists of the diffusion (CouplingParams.pore_pair_lists) -----------
         self.pair_lists = bool(getattr(cp, "pore_pair_lists", False)) and P > 1
-        """The diffusion reads the pore pair lists (Verlet lists) instead of walking the grid."""
         skin = float(getattr(cp, "pore_pair_skin", 0.25))
         if not skin > 0.0:
             raise ValueError(f"coupling.pore_pair_skin must be > 0, got {skin}")
@@ -378,7 +380,7 @@ class Coupler:
     def pair_stats(self) -> dict:
         """Builds of the pore pair lists since the start and the largest overflowing partner
         count (reads the device; never inside a substep); {} without the lists."""
-        if not getattr(self, "pair_lists", False):  # (a scene without cloth has no pores)
+        if not self.pair_lists:
             return {}
         return {"pore_pair_builds": int(self.pair_builds.numpy()[0]),
                 "pore_pair_overflow": int(self.pair_overflow.numpy()[0])}
@@ -586,16 +588,17 @@ class Coupler:
                                       self.pore_nodes, self.pore_wd, self.node_snap, self.node_wsum, self.h_pore,
                                       float(p.k_d), float(p.eta_d), self.gdir, dts],
                               outputs=[self.node_mass])
-                    continue
-                self._pore_walk(pm.diffusion_demand, pm.diffusion_demand_coop,
-                                inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
-                                        self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
-                                outputs=[self._demand])
-                self._pore_walk(pm.diffusion_exchange, pm.diffusion_exchange_coop,
-                                inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
-                                        self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
-                                        self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
-                                outputs=[self.node_mass])
+                else:
+                    self._pore_walk(pm.diffusion_demand, pm.diffusion_demand_coop,
+                                    inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                                            self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir,
+                                            dts],
+                                    outputs=[self._demand])
+                    self._pore_walk(pm.diffusion_exchange, pm.diffusion_exchange_coop,
+                                    inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                                            self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
+                                            self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
+                                    outputs=[self.node_mass])
             self._mark("porous_diffusion")
         # new drips (drip_age = 0) are aged, speed-capped and density-limited for
         # drip_limit_frames by the liquid (Solenthaler & Gross 2011)

@@ -904,6 +904,19 @@ def _demand_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_sat
     return out
 
 
+@wp.func
+def _demand_walk(p: int, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
+                 pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64), pore_grid: GridView,
+                 h: float, k_d: float, eta: float, gdir: wp.vec3, dt: float):
+    """What pore p gives away in this sub-step, over the 27 grid cells around it in order."""
+    out = wp.float64(0.0)
+    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+    for nb in range(27):
+        out = _demand_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d,
+                           eta, gdir, dt, out)
+    return out
+
+
 @wp.kernel
 def diffusion_demand(
     pore_x: wp.array(dtype=wp.vec3),
@@ -921,12 +934,7 @@ def diffusion_demand(
     """Total mass pore p would give away in this sub-step (for the no-negative limiter).
     `diffusion_demand_coop`: the same with a block of lanes per pore."""
     p = wp.tid()
-    out = wp.float64(0.0)
-    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
-    for nb in range(27):
-        out = _demand_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d,
-                           eta, gdir, dt, out)
-    demand[p] = out
+    demand[p] = _demand_walk(p, pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d, eta, gdir, dt)
 
 
 @wp.kernel
@@ -1008,6 +1016,20 @@ def _exchange_cell(p: int, cc: wp.vec3i, pore_x: wp.array(dtype=wp.vec3), pore_s
 
 
 @wp.func
+def _exchange_walk(p: int, pore_x: wp.array(dtype=wp.vec3), pore_sat: wp.array(dtype=wp.float32),
+                   pore_volume: wp.array(dtype=wp.float32), pore_mass: wp.array(dtype=wp.float64),
+                   demand: wp.array(dtype=wp.float64), pore_grid: GridView, h: float, k_d: float, eta: float,
+                   gdir: wp.vec3, dt: float):
+    """Pore p's net inflow in this sub-step, over the 27 grid cells around it in order."""
+    delta = wp.float64(0.0)
+    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+    for nb in range(27):
+        delta = _exchange_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid,
+                               h, k_d, eta, gdir, dt, delta)
+    return delta
+
+
+@wp.func
 def _exchange_to_nodes(p: int, delta: wp.float64, pore_mass: wp.array(dtype=wp.float64),
                        pore_nodes: wp.array(dtype=wp.vec3i), pore_wd: wp.array(dtype=wp.vec3d),
                        node_snap: wp.array(dtype=wp.float64), node_wsum: wp.array(dtype=wp.float64),
@@ -1054,11 +1076,7 @@ def diffusion_exchange(
     to what they lent the pore (eq 7 split). `diffusion_exchange_coop`: the same with a block
     of lanes per pore."""
     p = wp.tid()
-    delta = wp.float64(0.0)
-    c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
-    for nb in range(27):
-        delta = _exchange_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid,
-                               h, k_d, eta, gdir, dt, delta)
+    delta = _exchange_walk(p, pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid, h, k_d, eta, gdir, dt)
     _exchange_to_nodes(p, delta, pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
 
 
@@ -1195,17 +1213,14 @@ def diffusion_demand_listed(
     others have G = 0 and add nothing), in ascending index order; a pore whose list
     overflowed walks the grid."""
     p = wp.tid()
-    out = wp.float64(0.0)
     n = pair_count[p]
-    if n <= cap:
-        for k in range(n):
-            out = _demand_pair(p, pairs[k * stride + p], pore_x, pore_sat, pore_volume, pore_mass, h, k_d, eta,
-                               gdir, dt, out)
-    else:
-        c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
-        for nb in range(27):
-            out = _demand_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h,
-                               k_d, eta, gdir, dt, out)
+    if n > cap:
+        demand[p] = _demand_walk(p, pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d, eta, gdir, dt)
+        return
+    out = wp.float64(0.0)
+    for k in range(n):
+        out = _demand_pair(p, pairs[k * stride + p], pore_x, pore_sat, pore_volume, pore_mass, h, k_d, eta, gdir,
+                           dt, out)
     demand[p] = out
 
 
@@ -1234,17 +1249,14 @@ def diffusion_exchange_listed(
 ):
     """`diffusion_exchange` over pore p's listed partners (as diffusion_demand_listed)."""
     p = wp.tid()
-    delta = wp.float64(0.0)
     n = pair_count[p]
-    if n <= cap:
+    if n > cap:
+        delta = _exchange_walk(p, pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid, h, k_d, eta, gdir, dt)
+    else:
+        delta = wp.float64(0.0)
         for k in range(n):
             delta = _exchange_pair(p, pairs[k * stride + p], pore_x, pore_sat, pore_volume, pore_mass, demand, h,
                                    k_d, eta, gdir, dt, delta)
-    else:
-        c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
-        for nb in range(27):
-            delta = _exchange_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, demand,
-                                   pore_grid, h, k_d, eta, gdir, dt, delta)
     _exchange_to_nodes(p, delta, pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
 
 
