@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from .build_options import module_options
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("ccd"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 __all__ = ["ColliderSet", "interpolate_transform_vertices", "interpolate_point_samples",
            "eval_mesh_samples"]

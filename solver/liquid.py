@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 import warp as wp
+from .build_options import module_options
 
 from .cloth.device_loops import conditional_nodes
 from .colliders import ColliderSet
@@ -50,7 +51,7 @@ from .sph.kernels import SUPPORT_PER_RADIUS
 from .sph.sources import SourceSet
 from .streams import run_beside, side_stream
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 __all__ = ["LiquidSolver"]
 

@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from .build_options import module_options
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 COOP_LANES = 32
 """Lanes (threads, one warp) per query of the cooperative grid walks: `build_neighbor_list_coop`

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from ..build_options import module_options
 
 from .collisions_bridson2002 import closest_point_triangle
 from .device_loops import BLOCK_DIMS, run_if
@@ -56,7 +57,7 @@ from .device_loops import BLOCK_DIMS, run_if
 LAUNCH_BLOCK_DIMS = BLOCK_DIMS
 """Block sizes besides 256 of this module's node and constraint launches (device_loops.BLOCK_DIMS)."""
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 ITERATIONS = 8
 """Projected Jacobi passes of eq. A4 per substep [count]."""

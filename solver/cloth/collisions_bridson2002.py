@@ -56,13 +56,14 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from ..build_options import module_options
 
 from ..determinism import CONTACT_RECORDS, raise_record_bound
 from ..streams import run_beside, side_stream
 from .constraints import unique_edges
 from .device_loops import BLOCK_DIMS, check_block_dim, run_if, run_while
 
-wp.set_module_options({"max_unroll": 1, "enable_backward": False})
+wp.set_module_options(module_options("ccd", max_unroll=1))  # forward-only kernels; fast math per WICK_FAST_MATH
 """No loop of this module is unrolled: unrolled, the three root intervals of the continuous
 tests (vf_ccd, ee_ccd) and the three owned edges of a BVH hit inflated the edge tests to 255
 registers per thread with spills (162 without, as read from the sm_90 cubin); a thread

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from ..build_options import module_options
 
 from ..spec import SceneSpec
 from .constraints import bending_hinges, lumped_mass, nearest_pin_paths, triangle_rest_data, unique_edges
@@ -27,7 +28,7 @@ from .device_loops import check_block_dim
 from .pd_wang2015 import JacobiPD, momentum_defect, remove_momentum_defect
 from .strain_limit_provot1995 import StrainLimiter
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 STRAIN_LIMIT_RELAX = 1.5
 """Over-relaxation of the averaged (Jacobi) strain-limiting corrections [-]."""

@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from ..build_options import module_options
 
 from .device_loops import BLOCK_DIMS
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 LAUNCH_BLOCK_DIMS = BLOCK_DIMS
 """Block sizes besides 256 of this module's node and constraint launches (device_loops.BLOCK_DIMS)."""

@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from ..build_options import module_options
 
 
 from ..neighbors import GridView, grid_cell, grid_hash, neighbor_cell, same_cell
 from ..sph.kernels import cubic_w
 
-wp.set_module_options({"enable_backward": False})
+wp.set_module_options(module_options("coupling"))  # forward-only kernels; fast math per WICK_FAST_MATH
 # forward-only kernels (compile time); the 27-cell grid walks (`for nb in range(27)`) stay
 # rolled (Warp unrolls constant trip counts up to 16 only). Unrolled (max_unroll 27) they were
 # slower on an H100 (fig1_full, same card, same run): coupling_attach 4.98 -> 8.20 and

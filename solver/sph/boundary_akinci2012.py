@@ -22,11 +22,12 @@ falls through them.
 from __future__ import annotations
 
 import warp as wp
+from ..build_options import module_options
 
 from ..neighbors import GridView, grid_cell, grid_hash
 from .kernels import cubic_w
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 __all__ = ["compute_boundary_volume", "copy_pore_particles", "BOUNDARY_GAMMA"]
 

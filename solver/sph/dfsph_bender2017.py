@@ -62,13 +62,14 @@ iteration.
 from __future__ import annotations
 
 import warp as wp
+from ..build_options import module_options
 
 from ..slots import SLOTS, slot
 from .kernels import cubic_grad_w, cubic_w, cubic_w0
 from .surface_tension_akinci2013 import adhesion_a, cohesion_c
 from .viscosity_xsph import xsph_boundary_term, xsph_term
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 WARM_START_FACTOR = 0.5
 """Fraction of the previous step's accumulated k (and k^v) used as the initial guess [-]."""

@@ -28,10 +28,11 @@ import math
 
 import numpy as np
 import warp as wp
+from ..build_options import module_options
 
 from ..spec import BoxSource, NozzleSource, SphereSource
 
-wp.set_module_options({"enable_backward": False})  # forward-only kernels (compile time)
+wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 __all__ = ["SourceSet", "emit_particles", "advance_count", "box_lattice", "sphere_lattice",
            "hex_disc"]
