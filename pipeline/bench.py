@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from wick.solver.build_options import fast_math_groups
+
 
 def _scene_path(name: str) -> Path:
     p = Path(name)
@@ -280,6 +282,13 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     cloth_before = {}
     if cloth_stats is not None:
         cloth_before = cloth_stats()  # starts the counters' window at the timed frames
+    crossings = None  # cloth self-intersections after each timed frame (read after its timing)
+    if getattr(sim.cloth, "node_count", 0) and getattr(sim.cloth, "tri_count", 0):
+        from wick.solver.cloth.intersections import SelfIntersectionCounter
+
+        crossings = SelfIntersectionCounter(sim.cloth.tri_indices, sim.cloth.edges, sim.cloth.node_count, dev)
+        crossings.count(sim.cloth.x)  # (its BVH is built here, before the timed frames)
+    timed_crossings = []
     frame_ms = []
     check_ms = []  # the per-frame host checks (end_frame, health, ledger) of each timed frame
     timed_counts = []  # liquid particles at the end of each timed frame (read after its timing)
@@ -294,6 +303,8 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         frame_ms.append(1000 * (t2 - t0))
         check_ms.append(1000 * (t2 - t1))
         timed_counts.append(int(sim.liquid.active_count()))
+        if crossings is not None:
+            timed_crossings.append(crossings.count(sim.cloth.x))
     sim.substep_hooks.remove(solve_acc.record)
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
@@ -357,6 +368,8 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "density_error_mean": ps["density_error_mean"], "density_error_max": ps["density_error_max"],
         "divergence_error_mean": ps["divergence_error_mean"],
         "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth,
+        "cloth_self_intersections": timed_crossings,
+        "fast_math": sorted(fast_math_groups()),
         "coupling_pair_lists": sim.coupler.pair_stats(),
         "output": output,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
@@ -484,6 +497,11 @@ def _print(res: dict):
     if o:
         print(f"  output (not in ms/frame): frame_state device->host {o['frame_state_ms']:.1f} ms, "
               f"USD frame layer {o['usd_frame_ms']:.1f} ms")
+    if res.get("cloth_self_intersections"):
+        print("  cloth self-intersections (crossing edge-triangle pairs) after each timed frame: "
+              + " ".join(str(v) for v in res["cloth_self_intersections"]))
+    if res.get("fast_math") is not None:
+        print(f"  CUDA fast math (WICK_FAST_MATH): {', '.join(res['fast_math']) or 'off'}")
     tc = res.get("timed_frames_cloth")
     if tc:
         print("  cloth per substep: PD {pd_iterations}, strain-limit passes {strain_limit_passes}, collision iterations "

@@ -1,14 +1,20 @@
 """Compile options of the solver's Warp modules (one place for all of them).
 
 Every solver module is forward-only (`enable_backward` off: no adjoint kernels, half the
-compile time). `fast_math` (NVRTC's --use_fast_math on CUDA: approximate division, square
-root and reciprocal, denormals flushed to zero; clang's -ffast-math on the CPU) is off unless
-the environment variable ``WICK_FAST_MATH`` names the module's group, read once at import:
-a comma-separated list of ``sph`` (DFSPH, neighbour search, sources, boundary), ``coupling``
-(pore particles, porous flow, added mass), ``cloth`` (PD, strain limiting, wet adhesion),
-``ccd`` (cloth and liquid-cloth collisions, colliders) or ``all``. It is a build choice for
-benchmarks (docs/performance.md): the kernels are other binaries (other module hashes), so a
-precompiled cache must be built with the same setting as the run that loads it.
+compile time). CUDA builds use fast math (NVRTC's --use_fast_math: division, reciprocal and
+square root by the hardware's approximations, about 2 ulp, and denormals flushed to zero)
+in the module groups that the environment variable ``WICK_FAST_MATH`` names, read once at
+import: a comma-separated list of ``sph`` (DFSPH, neighbour search, sources, boundary),
+``coupling`` (pore particles, porous flow, added mass), ``cloth`` (PD, strain limiting, wet
+adhesion), ``ccd`` (cloth and liquid-cloth collisions, colliders, the self-intersection
+count), ``all`` (the default when the variable is unset) or ``none``. Warp's CPU builds ignore
+the option: CPU runs are the same either way.
+
+Measured on an H100 (docs/performance.md, tenth session): fig1_full 80.3 -> 73.8 ms per frame,
+the DFSPH solves 17 % and a collision iteration of fig3_full 45 % faster; what it changes in
+the results is float rounding (docs/reliability.md, "Fast math on the GPU"). The fast kernels
+are other binaries (other module hashes): a precompiled kernel cache must be built with the
+setting of the run that loads it.
 """
 
 from __future__ import annotations
@@ -19,16 +25,23 @@ GROUPS = ("sph", "coupling", "cloth", "ccd")
 """Module groups `WICK_FAST_MATH` can name."""
 
 
+DEFAULT = "all"
+"""`WICK_FAST_MATH` when unset."""
+
+
 def fast_math_groups() -> frozenset:
-    """The groups `WICK_FAST_MATH` turns fast math on for (ValueError for an unknown name)."""
-    raw = os.environ.get("WICK_FAST_MATH", "").strip()
-    names = {s.strip().lower() for s in raw.split(",") if s.strip()}
+    """The groups `WICK_FAST_MATH` turns CUDA fast math on for (ValueError naming the variable
+    for an unknown group)."""
+    raw = os.environ.get("WICK_FAST_MATH", DEFAULT).strip().lower()
+    names = {s.strip() for s in raw.split(",") if s.strip()}
+    if not names or names <= {"none", "off"}:
+        return frozenset()
     if "all" in names:
         return frozenset(GROUPS)
     bad = sorted(names - set(GROUPS))
     if bad:
-        raise ValueError(f"WICK_FAST_MATH: unknown group(s) {bad}; use a comma-separated list of "
-                         f"{', '.join(GROUPS)} or all")
+        raise ValueError(f"WICK_FAST_MATH={raw!r}: unknown group(s) {bad}; use a comma-separated list of "
+                         f"{', '.join(GROUPS)}, or all, or none")
     return frozenset(names)
 
 

@@ -1,0 +1,51 @@
+"""CUDA fast math per module group (solver/build_options.py): what WICK_FAST_MATH selects, and
+that the solver's modules carry it (Warp's CPU builds ignore the option)."""
+
+import importlib
+
+import pytest
+import warp as wp
+
+from wick.solver import build_options as bo
+
+
+@pytest.mark.parametrize("value, groups", [
+    (None, set(bo.GROUPS)), ("all", set(bo.GROUPS)), ("none", set()), ("off", set()), ("", set()),
+    ("sph", {"sph"}), ("SPH, coupling", {"sph", "coupling"}), ("ccd,cloth", {"ccd", "cloth"}),
+])
+def test_groups_of_the_variable(monkeypatch, value, groups):
+    if value is None:
+        monkeypatch.delenv("WICK_FAST_MATH", raising=False)
+    else:
+        monkeypatch.setenv("WICK_FAST_MATH", value)
+    assert set(bo.fast_math_groups()) == groups
+    for g in bo.GROUPS:
+        opts = bo.module_options(g)
+        assert opts["enable_backward"] is False
+        assert opts.get("fast_math", False) is (g in groups)
+
+
+def test_unknown_group_names_the_variable(monkeypatch):
+    monkeypatch.setenv("WICK_FAST_MATH", "sph,colisions")
+    with pytest.raises(ValueError, match="WICK_FAST_MATH.*colisions"):
+        bo.fast_math_groups()
+    with pytest.raises(ValueError, match="unknown module group"):
+        bo.module_options("liquid")
+
+
+def test_solver_modules_carry_the_setting():
+    """Each module group's modules were imported with the setting of this process (the
+    default, all groups, unless the variable says otherwise), and keep the extra options."""
+    want = bo.fast_math_groups()
+    mods = {"sph": ["wick.solver.sph.dfsph_bender2017", "wick.solver.neighbors", "wick.solver.liquid"],
+            "coupling": ["wick.solver.coupling.porous_moonkim", "wick.solver.coupling.added_mass"],
+            "cloth": ["wick.solver.cloth.pd_wang2015", "wick.solver.cloth.strain_limit_provot1995"],
+            "ccd": ["wick.solver.cloth.collisions_bridson2002", "wick.solver.coupling.liquid_cloth_ccd",
+                    "wick.solver.cloth.intersections"]}
+    for g, names in mods.items():
+        for name in names:
+            importlib.import_module(name)
+            opts = wp.get_module(name).options
+            assert opts["fast_math"] is (g in want), name
+            assert opts["enable_backward"] is False
+    assert wp.get_module("wick.solver.cloth.collisions_bridson2002").options["max_unroll"] == 1
