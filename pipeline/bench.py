@@ -742,6 +742,7 @@ def _precompile_main(argv) -> int:
 
     for cfg in cfgs:  # building a scene defines (and on the CPU loads) every module it uses
         Simulation(build_scene(cfg), "cpu")
+    import wick.solver.cloth.intersections  # noqa: F401  (the bench's self-intersection count)
     try:
         import warp.examples.core.example_sph  # noqa: F401  (the benchmark's peer)
     except Exception:
