@@ -60,7 +60,9 @@ def test_10k_particles_at_10_m_per_s_never_cross_a_sheet():
     assert int(c.ccd.hits.numpy()[0]) >= n
     assert (x[:, 1] >= c.ccd.offset - 1e-6).all()
     assert (x[:, 1] <= np.maximum(pos[:, 1], c.ccd.offset) + 1e-6).all()
-    assert (vv[:, 1] >= -1e-6).all()
+    # (4 ulp of the 10 m/s approach speed, 3.8e-6 m/s: the normal part is removed from float32
+    # velocities of that size; CUDA fast math leaves -1.5e-6 m/s, tenth session)
+    assert (vv[:, 1] >= -4.0 * np.spacing(np.float32(10.0))).all()
     np.testing.assert_allclose(vv[:, 0], vel[:, 0], atol=1e-5)
     np.testing.assert_allclose(vv[:, 2], vel[:, 2], atol=1e-5)
 

@@ -149,6 +149,8 @@ def test_reused_pore_grid_changes_nothing():
     cloth does not move between substeps): the ball's impact on the damp hammock (attached
     liquid, absorption, drips) is bitwise the same with the rebuild (reuse_pore_grid off),
     through a load of an earlier state (the cloth jumps back: the grid must be rebuilt)."""
+    if DEVICE != "cpu":
+        pytest.skip("bitwise comparison: CPU only (on a GPU float atomics add in another order each run)")
     out = []
     for reuse in (False, True):
         sim = Simulation(prepare_scene(_scene()), DEVICE)
@@ -180,6 +182,8 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
     bitwise the same as with one thread per query, with every walk cooperative (true) and with
     `auto` (the pore walks cooperative, the liquid walks by the capacity / pore ratio); and
     the cooperative kernels that each setting names are the ones that ran."""
+    if DEVICE != "cpu":
+        pytest.skip("bitwise comparison: CPU only (on a GPU float atomics add in another order each run)")
     from wick.solver.coupling.coupler import COOP_LIQUID_RATIO
 
     tiled = []
