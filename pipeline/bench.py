@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wick.solver.build_options import fast_math_groups
+from wick.solver.build_options import fast_math_groups, lean_launch
 
 
 def _scene_path(name: str) -> Path:
@@ -369,7 +369,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "divergence_error_mean": ps["divergence_error_mean"],
         "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth,
         "cloth_self_intersections": timed_crossings,
-        "fast_math": sorted(fast_math_groups()),
+        "fast_math": sorted(fast_math_groups()), "lean_launch": lean_launch(),
         "coupling_pair_lists": sim.coupler.pair_stats(),
         "output": output,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
@@ -501,7 +501,8 @@ def _print(res: dict):
         print("  cloth self-intersections (crossing edge-triangle pairs) after each timed frame: "
               + " ".join(str(v) for v in res["cloth_self_intersections"]))
     if res.get("fast_math") is not None:
-        print(f"  CUDA fast math (WICK_FAST_MATH): {', '.join(res['fast_math']) or 'off'}")
+        print(f"  CUDA fast math (WICK_FAST_MATH): {', '.join(res['fast_math']) or 'off'}; lean launches "
+              f"(WICK_LEAN_LAUNCH): {'on' if res.get('lean_launch') else 'off'}")
     tc = res.get("timed_frames_cloth")
     if tc:
         print("  cloth per substep: PD {pd_iterations}, strain-limit passes {strain_limit_passes}, collision iterations "

@@ -45,6 +45,17 @@ def fast_math_groups() -> frozenset:
     return frozenset(names)
 
 
+def lean_launch() -> bool:
+    """`WICK_LEAN_LAUNCH=1`: the modules' CUDA kernels without Warp's grid-stride loop (the
+    `default_grid_stride` module option off: one thread per index and an early return, fewer
+    registers and instructions per thread; no launch of the solver caps its block count).
+    Off (Warp's grid-stride loop) unless set, pending a timed comparison."""
+    raw = os.environ.get("WICK_LEAN_LAUNCH", "0").strip().lower()
+    if raw not in ("0", "1", "off", "on", "false", "true", ""):
+        raise ValueError(f"WICK_LEAN_LAUNCH={raw!r}: use 1 or 0")
+    return raw in ("1", "on", "true")
+
+
 def module_options(group: str, **extra) -> dict:
     """Options for `wp.set_module_options` in a module of `group` (called by the module
     itself: Warp takes the module from the caller's frame)."""
@@ -53,5 +64,7 @@ def module_options(group: str, **extra) -> dict:
     opts = {"enable_backward": False}
     if group in fast_math_groups():
         opts["fast_math"] = True
+    if lean_launch():
+        opts["default_grid_stride"] = False
     opts.update(extra)
     return opts

@@ -49,3 +49,18 @@ def test_solver_modules_carry_the_setting():
             assert opts["fast_math"] is (g in want), name
             assert opts["enable_backward"] is False
     assert wp.get_module("wick.solver.cloth.collisions_bridson2002").options["max_unroll"] == 1
+
+
+@pytest.mark.parametrize("value, lean", [(None, False), ("0", False), ("1", True), ("on", True)])
+def test_lean_launch_of_the_variable(monkeypatch, value, lean):
+    if value is None:
+        monkeypatch.delenv("WICK_LEAN_LAUNCH", raising=False)
+    else:
+        monkeypatch.setenv("WICK_LEAN_LAUNCH", value)
+    assert bo.lean_launch() is lean
+    assert ("default_grid_stride" in bo.module_options("sph")) is lean
+    if lean:
+        assert bo.module_options("sph")["default_grid_stride"] is False
+    monkeypatch.setenv("WICK_LEAN_LAUNCH", "maybe")
+    with pytest.raises(ValueError, match="WICK_LEAN_LAUNCH"):
+        bo.lean_launch()
