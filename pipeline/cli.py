@@ -26,7 +26,9 @@ def bad_input_types() -> tuple:
 
     from .resources import ResourceError
 
-    types = [ConfigError, AssetInputError, ResourceError]
+    from wick.solver.build_options import BuildOptionsError
+
+    types = [ConfigError, AssetInputError, ResourceError, BuildOptionsError]
     try:
         from wick.io.usd_in import AssetError
 
@@ -200,6 +202,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     bad = bad_input_types()
     try:
+        from wick.solver.build_options import fast_math_groups, lean_launch
+
+        fast_math_groups(), lean_launch()  # the environment's build settings, before any work
         return int(args.func(args) or 0)
     except bad as e:
         print(f"wick: error: {e}", file=sys.stderr)

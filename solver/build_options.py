@@ -25,13 +25,18 @@ GROUPS = ("sph", "coupling", "cloth", "ccd")
 """Module groups `WICK_FAST_MATH` can name."""
 
 
+class BuildOptionsError(ValueError):
+    """A build setting in the environment (`WICK_FAST_MATH`, `WICK_LEAN_LAUNCH`) that is not
+    understood; the message names the variable (bad input: `wick` exits with code 2)."""
+
+
 DEFAULT = "all"
 """`WICK_FAST_MATH` when unset."""
 
 
 def fast_math_groups() -> frozenset:
-    """The groups `WICK_FAST_MATH` turns CUDA fast math on for (ValueError naming the variable
-    for an unknown group)."""
+    """The groups `WICK_FAST_MATH` turns CUDA fast math on for (BuildOptionsError naming the
+    variable for an unknown group)."""
     raw = os.environ.get("WICK_FAST_MATH", DEFAULT).strip().lower()
     names = {s.strip() for s in raw.split(",") if s.strip()}
     if not names or names <= {"none", "off"}:
@@ -40,7 +45,7 @@ def fast_math_groups() -> frozenset:
         return frozenset(GROUPS)
     bad = sorted(names - set(GROUPS))
     if bad:
-        raise ValueError(f"WICK_FAST_MATH={raw!r}: unknown group(s) {bad}; use a comma-separated list of "
+        raise BuildOptionsError(f"WICK_FAST_MATH={raw!r}: unknown group(s) {bad}; use a comma-separated list of "
                          f"{', '.join(GROUPS)}, or all, or none")
     return frozenset(names)
 
@@ -52,7 +57,7 @@ def lean_launch() -> bool:
     Off (Warp's grid-stride loop) unless set, pending a timed comparison."""
     raw = os.environ.get("WICK_LEAN_LAUNCH", "0").strip().lower()
     if raw not in ("0", "1", "off", "on", "false", "true", ""):
-        raise ValueError(f"WICK_LEAN_LAUNCH={raw!r}: use 1 or 0")
+        raise BuildOptionsError(f"WICK_LEAN_LAUNCH={raw!r}: use 1 or 0")
     return raw in ("1", "on", "true")
 
 

@@ -345,6 +345,10 @@ class LiquidSolver:
         # ---- internal per-particle arrays --------------------------------------------
         self.support = wp.zeros(C, dtype=wp.float32, device=d)
         """Support radii h_i = 4 r_i [m], float32[C]."""
+        self.xh = wp.zeros(C, dtype=wp.vec4, device=d)
+        """(x_i, h_i) packed for the DFSPH neighbour loops [m], vec4[C]: written with the
+        supports at the start of each step, read until its advection (not a slot array: never
+        carried across a compaction)."""
         self.alpha = wp.zeros(C, dtype=wp.float32, device=d)
         """DFSPH factor alpha_i [m^2], float32[C]."""
         self.kappa = wp.zeros(C, dtype=wp.float32, device=d)
@@ -473,6 +477,9 @@ class LiquidSolver:
         """Boundary particle velocities [m/s], vec3[B]."""
         self.boundary_volume = wp.zeros(n, dtype=wp.float32, device=d)
         """Akinci 2012 volumes V_b [m^3], float32[B]."""
+        self.boundary_xv = wp.zeros(n, dtype=wp.vec4, device=d)
+        """(x_b, V_b) of the boundary particles packed for the DFSPH loops [m, m^3], vec4[B]
+        (dfsph.pack_boundary, after every boundary update)."""
         self.boundary_force = wp.zeros(n, dtype=wp.vec3, device=d)
         """Reaction force of the liquid on each boundary particle over the last step [N], vec3[B]."""
         self.boundary_force_fixed = wp.zeros(3 * n if self.fixed_reactions else 1, dtype=wp.int64, device=d)
@@ -523,10 +530,11 @@ class LiquidSolver:
     # ----------------------------------------------------------------------------------
     def _views(self):
         F = dfsph.FluidView()
-        F.x, F.v, F.mass, F.h = self.x, self.v, self.mass, self.support
+        F.x, F.v, F.mass, F.h, F.xh = self.x, self.v, self.mass, self.support, self.xh
         F.density, F.alpha, F.count = self.density, self.alpha, self.count
         B = dfsph.BoundaryView()
         B.x, B.v, B.volume, B.force = self.boundary_x, self.boundary_v, self.boundary_volume, self.boundary_force
+        B.xv = self.boundary_xv
         B.force_fixed, B.fixed = self.boundary_force_fixed, 1 if self.fixed_reactions else 0
         B.h = self.h0
         N = dfsph.NeighborView()
@@ -570,6 +578,8 @@ class LiquidSolver:
             if P > 0:
                 wp.launch(copy_pore_volume, dim=P, inputs=[self.boundary_volume, off, 1, self._pore_volume],
                           device=d)
+        wp.launch(dfsph.pack_boundary, dim=nb, inputs=[self.boundary_x, self.boundary_volume],
+                  outputs=[self.boundary_xv], device=d)
         self._boundary_dirty = False
 
     def _solve(self, F, B, N, dt, kind: str):
@@ -692,8 +702,8 @@ class LiquidSolver:
         self._update_boundary()
         mark("sph_boundary")
         # 2. neighbours
-        wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS],
-                  outputs=[self.support], device=d)
+        wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS, self.x],
+                  outputs=[self.support, self.xh], device=d)
         join = None
         if self.boundary_count > 0:  # needs only the supports and the boundary grid (step 1)
             join = run_beside(self._side_stream, d, lambda: self.boundary_neighbors.build(

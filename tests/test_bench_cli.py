@@ -36,6 +36,9 @@ def test_every_timed_substep_is_counted(bench_json):
     assert 0.0 <= ts["density_error_mean"] <= ts["density_error_max"] <= 0.001  # within the 0.1 % tolerance
     assert r["timed_frames_cloth"]["collision_substeps"] == 4
     assert r["timed_frames_cloth"]["pd_iterations"] == 20
+    # one self-intersection count per timed frame: the demo's hammock never crosses itself
+    assert r["cloth_self_intersections"] == [0]
+    assert set(r["fast_math"]) <= {"sph", "coupling", "cloth", "ccd"} and isinstance(r["lean_launch"], bool)
 
 
 def test_stages_and_sub_stages_are_all_timed(bench_json):

@@ -64,3 +64,12 @@ def test_lean_launch_of_the_variable(monkeypatch, value, lean):
     monkeypatch.setenv("WICK_LEAN_LAUNCH", "maybe")
     with pytest.raises(ValueError, match="WICK_LEAN_LAUNCH"):
         bo.lean_launch()
+
+
+def test_the_cli_reports_a_bad_setting_as_bad_input(monkeypatch, capsys):
+    from wick.pipeline.cli import EXIT_BAD_INPUT, main
+
+    monkeypatch.setenv("WICK_FAST_MATH", "sph,colisions")
+    assert main(["info"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "WICK_FAST_MATH" in err and "colisions" in err and "Traceback" not in err

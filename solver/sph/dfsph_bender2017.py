@@ -91,6 +91,11 @@ class FluidView:
     """Masses [kg]."""
     h: wp.array(dtype=wp.float32)
     """Support radii h = 4 r [m]."""
+    xh: wp.array(dtype=wp.vec4)
+    """(x, h) of each particle in one 16-byte word [m], vec4[capacity], written by
+    `compute_support` at the start of the step (x and h do not change until `advect`): the
+    neighbour loops read a neighbour's position and support with one 128-bit load instead of
+    four 32-bit ones."""
     density: wp.array(dtype=wp.float32)
     """Densities [kg/m^3]."""
     alpha: wp.array(dtype=wp.float32)
@@ -104,6 +109,10 @@ class BoundaryView:
     x: wp.array(dtype=wp.vec3)
     v: wp.array(dtype=wp.vec3)
     volume: wp.array(dtype=wp.float32)
+    xv: wp.array(dtype=wp.vec4)
+    """(x, volume) of each boundary particle in one 16-byte word [m, m^3], vec4[B], packed by
+    the liquid solver after the boundary is updated (`pack_boundary`): the fluid-boundary
+    loops read both with one 128-bit load."""
     force: wp.array(dtype=wp.vec3)
     """Reaction force of the liquid on each boundary particle [N], vec3[B] (float atomics)."""
     force_fixed: wp.array(dtype=wp.int64)
@@ -165,11 +174,30 @@ class NeighborView:
 
 @wp.kernel
 def compute_support(radius: wp.array(dtype=wp.float32), count: wp.array(dtype=wp.int32),
-                    support_per_radius: float, h: wp.array(dtype=wp.float32)):
+                    support_per_radius: float, x: wp.array(dtype=wp.vec3), h: wp.array(dtype=wp.float32),
+                    xh: wp.array(dtype=wp.vec4)):
+    """h_i = support_per_radius r_i, and xh_i = (x_i, h_i) (FluidView.xh)."""
     i = wp.tid()
     if i >= count[0]:
         return
-    h[i] = support_per_radius * radius[i]
+    hi = support_per_radius * radius[i]
+    h[i] = hi
+    xi = x[i]
+    xh[i] = wp.vec4(xi[0], xi[1], xi[2], hi)
+
+
+@wp.kernel
+def pack_boundary(x: wp.array(dtype=wp.vec3), volume: wp.array(dtype=wp.float32), xv: wp.array(dtype=wp.vec4)):
+    """xv_b = (x_b, V_b) (BoundaryView.xv)."""
+    b = wp.tid()
+    xb = x[b]
+    xv[b] = wp.vec4(xb[0], xb[1], xb[2], volume[b])
+
+
+@wp.func
+def pos(q: wp.vec4):
+    """The position part of an xh word [m]."""
+    return wp.vec3(q[0], q[1], q[2])
 
 
 @wp.kernel
@@ -179,8 +207,9 @@ def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
     i = wp.tid()
     if i >= F.count[0]:
         return
-    xi = F.x[i]
-    hi = F.h[i]
+    qi = F.xh[i]
+    xi = pos(qi)
+    hi = qi[3]
     Vi = F.mass[i] / rho0
     rho_hat = Vi * cubic_w0(hi)
     grad_sum = wp.vec3(0.0)
@@ -188,8 +217,9 @@ def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
     nf = N.f_count[i]
     for k in range(nf):
         j = N.f_list[k * N.f_stride + i]
-        d = xi - F.x[j]
-        hij = 0.5 * (hi + F.h[j])
+        qj = F.xh[j]
+        d = xi - pos(qj)
+        hij = 0.5 * (hi + qj[3])
         Vj = F.mass[j] / rho0
         rho_hat += Vj * cubic_w(wp.length(d), hij)
         g = cubic_grad_w(d, hij)
@@ -198,9 +228,10 @@ def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
     nb = N.b_count[i]
     for k in range(nb):
         b = N.b_list[k * N.b_stride + i]
-        d = xi - B.x[b]
+        qb = B.xv[b]
+        d = xi - pos(qb)
         hib = 0.5 * (hi + B.h)
-        Vb = B.volume[b]
+        Vb = qb[3]
         rho_hat += Vb * cubic_w(wp.length(d), hib)
         grad_sum += Vb * cubic_grad_w(d, hib)
     F.density[i] = rho0 * rho_hat
@@ -215,18 +246,21 @@ def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
 @wp.func
 def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
     """D_i = sum_j V_j (v_i - v_j) . grad W_ij + sum_b V_b (v_i - v_b) . grad W_ib [1/s]."""
-    xi = F.x[i]
+    qi = F.xh[i]
+    xi = pos(qi)
     vi = F.v[i]
-    hi = F.h[i]
+    hi = qi[3]
     s = float(0.0)
     for k in range(N.f_count[i]):
         j = N.f_list[k * N.f_stride + i]
-        hij = 0.5 * (hi + F.h[j])
-        s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - F.x[j], hij))
+        qj = F.xh[j]
+        hij = 0.5 * (hi + qj[3])
+        s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - pos(qj), hij))
     for k in range(N.b_count[i]):
         b = N.b_list[k * N.b_stride + i]
         hib = 0.5 * (hi + B.h)
-        s += B.volume[b] * wp.dot(vi - B.v[b], cubic_grad_w(xi - B.x[b], hib))
+        qb = B.xv[b]
+        s += qb[3] * wp.dot(vi - B.v[b], cubic_grad_w(xi - pos(qb), hib))
     return s
 
 
@@ -351,21 +385,24 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
     if i >= F.count[0] or live[0] == 0:
         return
     ki = dk[i]
-    xi = F.x[i]
-    hi = F.h[i]
+    qi = F.xh[i]
+    xi = pos(qi)
+    hi = qi[3]
     dv = wp.vec3(0.0)
     for k in range(N.f_count[i]):
         j = N.f_list[k * N.f_stride + i]
         kj = dk[j]
         if ki != 0.0 or kj != 0.0:
-            hij = 0.5 * (hi + F.h[j])
-            dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - F.x[j], hij)
+            qj = F.xh[j]
+            hij = 0.5 * (hi + qj[3])
+            dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - pos(qj), hij)
     if ki != 0.0:
         mi = F.mass[i]
         for k in range(N.b_count[i]):
             b = N.b_list[k * N.b_stride + i]
             hib = 0.5 * (hi + B.h)
-            g = B.volume[b] * ki * cubic_grad_w(xi - B.x[b], hib)
+            qb = B.xv[b]
+            g = qb[3] * ki * cubic_grad_w(xi - pos(qb), hib)
             dv -= g
             add_boundary_force(B, b, mi * g)
     F.v[i] = F.v[i] + dt * dv
@@ -430,13 +467,15 @@ def compute_normals(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec
     i = wp.tid()
     if i >= F.count[0]:
         return
-    xi = F.x[i]
-    hi = F.h[i]
+    qi = F.xh[i]
+    xi = pos(qi)
+    hi = qi[3]
     n = wp.vec3(0.0)
     for k in range(N.f_count[i]):
         j = N.f_list[k * N.f_stride + i]
-        hij = 0.5 * (hi + F.h[j])
-        n += (F.mass[j] / F.density[j]) * cubic_grad_w(xi - F.x[j], hij)
+        qj = F.xh[j]
+        hij = 0.5 * (hi + qj[3])
+        n += (F.mass[j] / F.density[j]) * cubic_grad_w(xi - pos(qj), hij)
     normal[i] = hi * n
 
 
@@ -450,9 +489,10 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
     i = wp.tid()
     if i >= F.count[0]:
         return
-    xi = F.x[i]
+    qi = F.xh[i]
+    xi = pos(qi)
     vi = F.v[i]
-    hi = F.h[i]
+    hi = qi[3]
     mi = F.mass[i]
     rho_i = F.density[i]
     ni = normal[i]
@@ -460,9 +500,10 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
     visc = wp.vec3(0.0)
     for k in range(N.f_count[i]):
         j = N.f_list[k * N.f_stride + i]
-        d = xi - F.x[j]
+        qj = F.xh[j]
+        d = xi - pos(qj)
         r = wp.length(d)
-        hij = 0.5 * (hi + F.h[j])
+        hij = 0.5 * (hi + qj[3])
         mj = F.mass[j]
         rho_j = F.density[j]
         visc += xsph_term(vi, F.v[j], mj, rho_i, rho_j, r, hij)
@@ -476,15 +517,16 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
     if beta != 0.0 or xsph != 0.0:
         for k in range(N.b_count[i]):
             b = N.b_list[k * N.b_stride + i]
-            d = xi - B.x[b]
+            qb = B.xv[b]
+            d = xi - pos(qb)
             r = wp.length(d)
             hib = 0.5 * (hi + B.h)
             f = wp.vec3(0.0)
             if beta != 0.0 and r > 1.0e-9:
-                f = -beta * mi * (rho0 * B.volume[b]) * adhesion_a(r, hib) * (d / r)  # [N]
+                f = -beta * mi * (rho0 * qb[3]) * adhesion_a(r, hib) * (d / r)  # [N]
             if xsph != 0.0:
                 # wall friction (Akinci 2012 Sec. 4.2 in XSPH form)
-                f += (xsph / dt) * mi * xsph_boundary_term(vi, B.v[b], B.volume[b], r, hib)
+                f += (xsph / dt) * mi * xsph_boundary_term(vi, B.v[b], qb[3], r, hib)
             a += f / mi
             add_boundary_force(B, b, -f)
     accel[i] = a
