@@ -581,6 +581,14 @@ SUITE = (
 """`wick bench --suite`: every measurement of docs/performance.md from one command (the
 seed's Table 2 scenes timed in contact, graphs against eager launches, the dam-break
 scaling with and without particle reordering, and the graph-vs-eager determinism check)."""
+SUITE_BUILDS = (
+    # (tag, environment, scene, warmup, frames): the build settings of solver/build_options.py
+    # are read when the solver is imported, so each row runs in a fresh process (tenth session)
+    ("scene (fast math off)", {"WICK_FAST_MATH": "none"}, "fig1_full", CONTACT_WARMUP["fig1_full"], 12),
+    ("scene (fast math off)", {"WICK_FAST_MATH": "none"}, "fig3_full", CONTACT_WARMUP["fig3_full"], 12),
+    ("scene (lean launches)", {"WICK_LEAN_LAUNCH": "1"}, "fig1_full", CONTACT_WARMUP["fig1_full"], 12),
+)
+"""`wick bench --suite` rows timed with another build setting, each against the suite's first runs."""
 SUITE_DETERMINISM = ("demo", 8, ("shot.deterministic=true",))
 """(scene, frames, overrides) of the suite's graph-vs-eager determinism run."""
 
@@ -846,6 +854,26 @@ def _cmd_bench(args) -> int:
                 for it in items:
                     path = scaling_config(it, Path(td)) if isinstance(it, float) else _scene_path(it)
                     run(path, graphs, f"  ({tag})", frames, warmup, overrides, kernels, tag)
+            # other build settings (fast math, lean launches): a fresh process each
+            for tag, env, scene, warmup, frames in SUITE_BUILDS:
+                if only and tag not in only:
+                    continue
+                out = Path(td) / "build.json"
+                out.unlink(missing_ok=True)
+                cmd = [sys.executable, "-m", "wick.pipeline.cli", "bench", scene, "--warmup", str(warmup),
+                       "--frames", str(frames), "--json", str(out)]
+                for o in args.overrides:
+                    cmd += ["--set", o]
+                if args.device:
+                    cmd += ["--device", args.device]
+                print(f"\n  ({tag}: {' '.join(f'{k}={v}' for k, v in env.items())}, a fresh process)", flush=True)
+                subprocess.run(cmd, check=False, env=dict(os.environ, **env))
+                if out.exists():
+                    for r in json.loads(out.read_text()):
+                        r["tag"] = tag
+                        r["environment"] = env
+                        results.append(r)
+                    save()
             # deterministic atomics change the generated code: a fresh process
             if only and "determinism" not in only:
                 save()

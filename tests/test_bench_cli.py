@@ -92,12 +92,17 @@ def test_suite_runs_every_measurement_and_writes_the_table(tmp_path, monkeypatch
         ("dam break (reorder off)", [0.0005], True, 0, 1, ("liquid.reorder_interval=0",), 0),
     ))
     monkeypatch.setattr(bench, "SUITE_DETERMINISM", ("demo", 2, ("shot.substeps=2",)))
+    monkeypatch.setattr(bench, "SUITE_BUILDS", (("scene (fast math off)", {"WICK_FAST_MATH": "none"}, "demo", 0, 1),))
     out, md = tmp_path / "s.json", tmp_path / "s.md"
     rc = main(["bench", "--suite", "--device", "cpu", "--json", str(out), "--markdown", str(md)])
     assert rc == 0
     res = json.loads(out.read_text())
     runs = [r for r in res if "determinism" not in r]
-    assert [r["tag"] for r in runs] == ["scene", "dam break (reorder off)"]
+    assert [r["tag"] for r in runs] == ["scene", "dam break (reorder off)", "scene (fast math off)"]
+    # the build-setting row ran in a fresh process with its environment (fast math off there,
+    # the default, every group, in this one)
+    assert runs[2]["fast_math"] == [] and runs[2]["environment"] == {"WICK_FAST_MATH": "none"}
+    assert set(runs[0]["fast_math"]) == {"sph", "coupling", "cloth", "ccd"}
     assert runs[1]["overrides"] == ["liquid.reorder_interval=0"] and runs[1]["cloth_nodes"] == 0
     assert runs[1]["particles"] > 300  # ~0.0005 M: a 8^3 block
     det = [r["determinism"] for r in res if "determinism" in r]
