@@ -711,7 +711,7 @@ class LiquidSolver:
                 exclude_self=False))
         self.fluid_grid.build(self.x, self.count)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
-                                   self.x, self.support, exclude_self=True)
+                                   self.x, self.support, exclude_self=True, pxh=self.xh)
         if join is not None:
             join()
         F, B, N = self._views()

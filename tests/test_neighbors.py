@@ -54,6 +54,36 @@ def test_grid_matches_brute_force_mixed_radii(seed, cooperative):
     assert all(max(s, default=0) < n_active for s in got)
 
 
+@pytest.mark.parametrize("cooperative", [False, True], ids=["thread", "coop"])
+def test_packed_points_give_the_same_lists_in_the_same_order(cooperative):
+    """NeighborList.build with the grid's points packed as (x, h) (`pxh`, what the liquid
+    passes: FluidView.xh) gives exactly the lists of separate x and h arrays, order included,
+    with overflowing rows (a cap below the densest row) and hash collisions."""
+    rng = np.random.default_rng(7)
+    cap, n_active = 900, 811
+    x = rng.uniform(-0.2, 0.2, size=(cap, 3)).astype(np.float32)
+    h = rng.uniform(0.05, 0.12, size=cap).astype(np.float32)
+    d = wp.get_device(DEVICE)
+    xd = wp.array(x, dtype=wp.vec3, device=d)
+    hd = wp.array(h, dtype=wp.float32, device=d)
+    xh = wp.array(np.column_stack([x, h]).astype(np.float32), dtype=wp.vec4, device=d)
+    cnt = wp.array([n_active], dtype=wp.int32, device=d)
+    grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=128)
+    grid.build(xd, cnt)
+    out = []
+    for packed in (None, xh):
+        nl = NeighborList(cap, 48, device=d, cooperative=cooperative)
+        nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True, pxh=packed)
+        out.append((nl.count.numpy().copy(), nl.list.numpy().copy(), int(nl.overflow.numpy()[0])))
+    assert out[0][2] > 48  # some rows overflowed the cap
+    assert np.array_equal(out[0][0], out[1][0]) and out[0][2] == out[1][2]
+    lst0 = out[0][1].reshape(48, cap)
+    lst1 = out[1][1].reshape(48, cap)
+    for i in range(n_active):
+        k = out[0][0][i]
+        assert np.array_equal(lst0[:k, i], lst1[:k, i])
+
+
 def test_grid_other_set_and_hashgrid():
     """Query points against a second point set (the boundary case) + wp.HashGrid agreement."""
     rng = np.random.default_rng(3)
