@@ -73,3 +73,47 @@ def test_the_cli_reports_a_bad_setting_as_bad_input(monkeypatch, capsys):
     assert main(["info"]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert "WICK_FAST_MATH" in err and "colisions" in err and "Traceback" not in err
+
+
+_RUN = """
+import sys, numpy as np, warp as wp
+wp.config.quiet = True
+from wick.pipeline.config import load_config
+from wick.pipeline.scene_builder import build_scene
+from wick.solver.simulation import Simulation
+cfg = load_config("configs/shots/demo.yaml", ["shot.substeps=3", "liquid.particle_radius=0.012"])
+sim = Simulation(build_scene(cfg), "cpu")
+sim.prime()
+for _ in range(8):
+    sim.step_frame()
+st = sim.frame_state()
+np.savez(sys.argv[1], **{k: v for k, v in st.items() if isinstance(v, np.ndarray)})
+"""
+
+
+def test_cpu_results_do_not_depend_on_the_setting(tmp_path):
+    """Warp's CPU builds ignore fast math and the grid-stride choice: the demo (ball, wet
+    hammock, drips) ends bitwise the same with every group fast and with none, although the
+    modules are other builds (other hashes)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    root = Path(__file__).resolve().parents[1]
+    script = tmp_path / "run.py"
+    script.write_text(_RUN)
+    out = {}
+    for tag, env in (("fast", {"WICK_FAST_MATH": "all", "WICK_LEAN_LAUNCH": "1"}),
+                     ("exact", {"WICK_FAST_MATH": "none", "WICK_LEAN_LAUNCH": "0"})):
+        f = tmp_path / f"{tag}.npz"
+        r = subprocess.run([sys.executable, str(script), str(f)], cwd=root, env=dict(os.environ, **env),
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[tag] = np.load(f)
+    a, b = out["fast"], out["exact"]
+    assert a["liquid_x"].shape[0] > 50  # the liquid is there
+    for k in a.files:
+        assert np.array_equal(a[k], b[k]), k
