@@ -891,7 +891,14 @@ def _cmd_bench(args) -> int:
                 results += json.loads(det_json.read_text())
     else:
         for name in ([] if args.determinism else args.scenes):
-            run(_scene_path(name), not args.eager)
+            reps = max(1, int(args.repeat))
+            for k in range(reps):
+                run(_scene_path(name), not args.eager, tag=f"repeat {k + 1} of {reps}" if reps > 1 else "")
+            if reps > 1:
+                meds = [r["ms_per_frame_median"] for r in results[-reps:] if "ms_per_frame_median" in r]
+                if meds:
+                    print(f"\n== {name}: {len(meds)} runs, ms/frame medians " + " ".join(f"{m:.1f}" for m in meds)
+                          + f"; median of the runs {float(np.median(meds)):.1f}, spread {min(meds):.1f}-{max(meds):.1f}")
             if args.compare_eager and not args.eager:
                 run(_scene_path(name), False, "  (same scene, eager launches, no CUDA graphs)")
         if args.scaling:
@@ -922,6 +929,9 @@ def register(subparsers):
     p.add_argument("--device", default=None, help="warp device (default cuda:0 if present)")
     p.add_argument("--scaling", default="", help="liquid-only sizes in millions of particles, e.g. 0.5,1,2,4")
     p.add_argument("--json", default=None, help="write all results as JSON")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="time each scene N times, each a fresh simulation (GPU runs of a folding cloth differ "
+                        "run to run: the median of the runs and their spread)")
     p.add_argument("--eager", action="store_true", help="no CUDA graphs")
     p.add_argument("--compare-eager", action="store_true", help="also time each scene without CUDA graphs")
     p.add_argument("--determinism", type=int, default=0, metavar="FRAMES",

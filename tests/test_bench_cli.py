@@ -218,3 +218,15 @@ def test_collision_module_builds_for_sm90_in_deterministic_mode(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "built ['edge_contacts', 'edge_contacts_capped', 'edge_contacts_listed', 'edge_contacts_listed_capped']" in r.stdout
+
+
+def test_repeat_times_fresh_runs_and_prints_their_spread(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc = main(["bench", "demo", "--frames", "1", "--warmup", "0", "--device", "cpu", "--repeat", "2",
+               "--set", "shot.substeps=2", "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert [r["tag"] for r in res] == ["repeat 1 of 2", "repeat 2 of 2"]
+    # fresh simulations: on the CPU the two runs simulate the same particles
+    assert res[0]["particles_timed"] == res[1]["particles_timed"]
+    assert "median of the runs" in capsys.readouterr().out
