@@ -10,9 +10,9 @@ adhesion), ``ccd`` (cloth and liquid-cloth collisions, colliders, the self-inter
 count), ``all`` (the default when the variable is unset) or ``none``. Warp's CPU builds ignore
 the option: CPU runs are the same either way.
 
-Measured on an H100 (docs/performance.md, tenth session): fig1_full 80.3 -> 73.8 ms per frame,
-the DFSPH solves 17 % and a collision iteration of fig3_full 45 % faster; what it changes in
-the results is float rounding (docs/reliability.md, "Fast math on the GPU"). The fast kernels
+Measured (docs/performance.md, tenth session): fig1_full 80.3 -> 73.8 ms per frame on an H100
+and 80.3 -> 72.7 ms on an H200, each DFSPH iteration 17-19 % cheaper in both Table 2 scenes;
+what it changes in the results is float rounding (docs/reliability.md, "Fast math on the GPU"). The fast kernels
 are other binaries (other module hashes): a precompiled kernel cache must be built with the
 setting of the run that loads it.
 """
