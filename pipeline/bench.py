@@ -70,6 +70,18 @@ def _mem_used(device) -> float:
         return float("nan")
 
 
+def _mem_current(device) -> float:
+    """Device memory in use now [bytes] (the mempool's current use; 0 where unknown)."""
+    import warp as wp
+
+    try:
+        if wp.is_mempool_enabled(device):
+            return float(wp.get_mempool_used_mem_current(device))
+    except Exception:
+        pass
+    return 0.0
+
+
 _count_within = None
 
 
@@ -283,11 +295,17 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     if cloth_stats is not None:
         cloth_before = cloth_stats()  # starts the counters' window at the timed frames
     crossings = None  # cloth self-intersections after each timed frame (read after its timing)
+    counter_bytes = 0.0  # what the counter holds on the device: left out of the per-particle memory
+    high_before = float("nan")  # the peak before the counter was allocated
     if getattr(sim.cloth, "node_count", 0) and getattr(sim.cloth, "tri_count", 0):
         from wick.solver.cloth.intersections import SelfIntersectionCounter
 
+        high_before = _mem_used(dev)
+        before = _mem_current(dev)
         crossings = SelfIntersectionCounter(sim.cloth.tri_indices, sim.cloth.edges, sim.cloth.node_count, dev)
         crossings.count(sim.cloth.x)  # (its BVH is built here, before the timed frames)
+        wp.synchronize_device(dev)
+        counter_bytes = max(0.0, _mem_current(dev) - before)
     timed_crossings = []
     frame_ms = []
     check_ms = []  # the per-frame host checks (end_frame, health, ledger) of each timed frame
@@ -351,6 +369,8 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     mean_pairs = float(np.mean(pairs)) if pairs else 0.0
     pairs_per_s = mean_pairs * passes * sub / (liquid_ms / 1000.0) if liquid_ms > 0 else float("nan")
     mem = _mem_used(dev)
+    if counter_bytes > 0.0:  # the simulation's peak without the counter (held from its creation on)
+        mem = max(high_before, mem - counter_bytes) if math.isfinite(high_before) else mem - counter_bytes
     out = {
         "scene": str(path), "card": dev.name if dev.is_cuda else "cpu", "device": str(dev), "commit": _commit(),
         "particles": int(n), "particles_timed": timed_counts, "particles_end": n_end, "cloth_nodes": int(sim.cloth.x.shape[0]) if getattr(sim.cloth, "x", None) is not None else 0,
@@ -368,7 +388,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "density_error_mean": ps["density_error_mean"], "density_error_max": ps["density_error_max"],
         "divergence_error_mean": ps["divergence_error_mean"],
         "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth,
-        "cloth_self_intersections": timed_crossings,
+        "cloth_self_intersections": timed_crossings, "self_intersection_counter_bytes": counter_bytes,
         "fast_math": sorted(fast_math_groups()), "lean_launch": lean_launch(),
         "coupling_pair_lists": sim.coupler.pair_stats(),
         "output": output,
