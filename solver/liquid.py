@@ -556,11 +556,12 @@ class LiquidSolver:
         off = self.collider_boundary_count
         moved = self._boundary_dirty  # colliders moved (or first call)
         if P > 0:  # pore particles follow the cloth every substep: the grid is rebuilt
-            wp.launch(copy_pore_particles, dim=P, inputs=[self._pore_x, self._pore_v, off],
-                      outputs=[self.boundary_x, self.boundary_v], device=d)
+            wp.launch(copy_pore_particles, dim=P, inputs=[self._pore_x, self._pore_v, off, self.boundary_volume],
+                      outputs=[self.boundary_x, self.boundary_v, self.boundary_xv], device=d)
         if not (moved or P > 0):
             return
         self.boundary_grid.build(self.boundary_x, self._boundary_count_dev)
+        pack = True  # (x, V) words of every boundary particle to repack (after the volumes)
         if P > 0 and self._pore_volume_from_coupler:
             # collider volumes from the collider particles only, when they moved (static
             # colliders: once); the pore particles' volumes are the coupler's
@@ -571,6 +572,7 @@ class LiquidSolver:
             if moved:
                 wp.launch(copy_pore_volume, dim=P, inputs=[self.boundary_volume, off, 0, self._pore_volume],
                           device=d)
+            pack = moved  # (else no volume changed: copy_pore_particles packed the pores' words)
         else:
             wp.launch(compute_boundary_volume, dim=nb,
                       inputs=[self.boundary_x, nb, self.boundary_grid.view, self.h0, BOUNDARY_GAMMA, nb],
@@ -578,8 +580,9 @@ class LiquidSolver:
             if P > 0:
                 wp.launch(copy_pore_volume, dim=P, inputs=[self.boundary_volume, off, 1, self._pore_volume],
                           device=d)
-        wp.launch(dfsph.pack_boundary, dim=nb, inputs=[self.boundary_x, self.boundary_volume],
-                  outputs=[self.boundary_xv], device=d)
+        if pack:
+            wp.launch(dfsph.pack_boundary, dim=nb, inputs=[self.boundary_x, self.boundary_volume],
+                      outputs=[self.boundary_xv], device=d)
         self._boundary_dirty = False
 
     def _solve(self, F, B, N, dt, kind: str):

@@ -87,13 +87,19 @@ def copy_pore_particles(
     pore_x: wp.array(dtype=wp.vec3),
     pore_v: wp.array(dtype=wp.vec3),
     offset: int,
+    bvol: wp.array(dtype=wp.float32),
     bx: wp.array(dtype=wp.vec3),
     bv: wp.array(dtype=wp.vec3),
+    bxv: wp.array(dtype=wp.vec4),
 ):
-    """Pore particles p -> boundary slots offset + p."""
+    """Pore particles p -> boundary slots offset + p, with their packed (x, V) words
+    (BoundaryView.xv) from the volumes as they stand in bvol."""
     p = wp.tid()
-    bx[offset + p] = pore_x[p]
-    bv[offset + p] = pore_v[p]
+    b = offset + p
+    xp = pore_x[p]
+    bx[b] = xp
+    bv[b] = pore_v[p]
+    bxv[b] = wp.vec4(xp[0], xp[1], xp[2], bvol[b])
 
 
 @wp.kernel
