@@ -52,6 +52,53 @@ def _commit() -> str:
         return "unknown"
 
 
+BUILDS_FILE = "wick_builds.json"
+"""What `--precompile-cuda` built into a kernel cache: one entry per (commit, build setting,
+deterministic mode, arch), so that a run on the GPU can say when its setting is not there."""
+
+
+def build_setting(deterministic: bool = False) -> dict:
+    """This process's kernel build setting: CUDA fast math groups, lean launches, deterministic mode."""
+    return {"fast_math": sorted(fast_math_groups()), "lean_launch": lean_launch(), "deterministic": bool(deterministic)}
+
+
+def record_build(cache_dir, arch: int, deterministic: bool) -> dict:
+    """Add this process's build (commit, setting, arch) to cache_dir/BUILDS_FILE; returns the entry."""
+    f = Path(cache_dir) / BUILDS_FILE
+    try:
+        builds = json.loads(f.read_text()) if f.is_file() else []
+    except Exception:
+        builds = []
+    entry = dict(build_setting(deterministic), commit=_commit(), arch=int(arch))
+    if entry not in builds:
+        builds.append(entry)
+    f.write_text(json.dumps(builds, indent=1))
+    return entry
+
+
+def missing_build_warning(cache_dir, deterministic: bool, arch: int = 90) -> str | None:
+    """A warning when the kernel cache at cache_dir was precompiled (it has BUILDS_FILE) but not
+    for this commit and build setting: the run will compile its kernels itself. None when it was,
+    or when nothing says what the cache holds."""
+    f = Path(cache_dir) / BUILDS_FILE
+    if not f.is_file():
+        return None
+    try:
+        builds = json.loads(f.read_text())
+    except Exception:
+        return None
+    want = dict(build_setting(deterministic), commit=_commit(), arch=int(arch))
+    if want in builds:
+        return None
+    have = "; ".join(f"{b.get('commit')} fast math {','.join(b.get('fast_math', [])) or 'off'}"
+                     f"{' lean' if b.get('lean_launch') else ''}{' deterministic' if b.get('deterministic') else ''}"
+                     for b in builds)
+    return (f"wick bench: the kernel cache {cache_dir} was precompiled for [{have}], not for this run "
+            f"({want['commit']} fast math {','.join(want['fast_math']) or 'off'}"
+            f"{' lean' if want['lean_launch'] else ''}{' deterministic' if want['deterministic'] else ''}): "
+            "modules that differ are compiled here (about 2 minutes of a fresh machine)")
+
+
 def _pct(a, q):
     return float(np.percentile(np.asarray(a, np.float64), q)) if len(a) else float("nan")
 
@@ -277,6 +324,11 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
 
     scene = build_scene(cfg)
     dev = wp.get_device(device)
+    if dev.is_cuda and os.environ.get("WARP_CACHE_PATH"):
+        warn = missing_build_warning(os.environ["WARP_CACHE_PATH"], bool(cfg.shot.deterministic),
+                                     dev.arch if isinstance(getattr(dev, "arch", None), int) else 90)
+        if warn:
+            print(warn, file=sys.stderr, flush=True)
     t_build = time.perf_counter()
     sim = Simulation(scene, device)
     sim.use_graphs = graphs
@@ -797,6 +849,7 @@ def _precompile_main(argv) -> int:
             except Exception as e:  # private Warp API: without it the GPU compiles this variant itself
                 print(f"wick bench: {m.name} not precompiled for block_dim {bd} ({e})", file=sys.stderr)
     root = Path(wp.config.kernel_cache_dir)
+    record_build(Path(a.precompile_cuda), a.arch, bool(cfgs and cfgs[0].shot.deterministic))
     for d in list(root.iterdir()):  # keep the CUDA builds only (the CPU ones are made where they run)
         if d.is_dir() and not any(f.suffix in (".cubin", ".ptx") for f in d.iterdir()):
             shutil.rmtree(d)

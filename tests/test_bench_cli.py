@@ -192,6 +192,27 @@ def test_precompile_cuda_writes_sm90_binaries_named_as_the_gpu_will_look_them_up
     assert not any(k.endswith("(adjoint)") for k in regs)  # forward-only modules (enable_backward off)
     with pytest.raises(ValueError, match="not a 64-bit ELF"):
         cubin_registers(root / ident / f"{ident}.meta")
+    # the cache says what it was built for: this commit and build setting, so a GPU run with
+    # this setting is quiet and one with another (fast math off) is warned it will compile
+    from wick.pipeline.bench import BUILDS_FILE, missing_build_warning
+
+    builds = json.loads((tmp_path / "cache" / BUILDS_FILE).read_text())
+    assert len(builds) == 1 and builds[0]["arch"] == 90 and builds[0]["deterministic"] is False
+    assert missing_build_warning(tmp_path / "cache", False) is None
+    import os
+
+    old = os.environ.get("WICK_FAST_MATH")
+    os.environ["WICK_FAST_MATH"] = "none"
+    try:
+        w = missing_build_warning(tmp_path / "cache", False)
+    finally:
+        if old is None:
+            del os.environ["WICK_FAST_MATH"]
+        else:
+            os.environ["WICK_FAST_MATH"] = old
+    assert w is not None and "fast math off" in w and "compiled here" in w
+    assert missing_build_warning(tmp_path / "cache", True) is not None  # deterministic kernels: not built
+    assert missing_build_warning(tmp_path / "nothing", False) is None  # a cache that says nothing
 
 
 def test_collision_module_builds_for_sm90_in_deterministic_mode(tmp_path):
