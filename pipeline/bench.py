@@ -163,12 +163,23 @@ def _peer_mean_neighbors(grid, pts, h: float, counts, device) -> float:
     return float(counts.numpy().mean())
 
 
+def peer_module():
+    """Warp's SPH example (the peer), compiled with the CUDA fast-math setting of our SPH
+    kernels (`WICK_FAST_MATH` names `sph`), so that the pair-throughput ratio compares like with
+    like (until the tenth session's last commits the peer was built without it)."""
+    import warp as wp
+    from warp.examples.core import example_sph as ex
+
+    wp.set_module_options({"fast_math": "sph" in fast_math_groups()}, module=ex.__name__)
+    return ex
+
+
 def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: int = 20) -> dict:
     """Time Warp's example_sph density + acceleration kernels on positions x [m], with the
     smoothing length bisected so that the peer sees our mean neighbour count."""
     import warp as wp
-    from warp.examples.core import example_sph as ex
 
+    ex = peer_module()
     _ensure_count_kernel()
     n = len(x)
     pts = wp.array(x.astype(np.float32), dtype=wp.vec3, device=device)
@@ -221,6 +232,7 @@ def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: 
     # pairs the peer evaluates per pass: its own measured neighbour count (within 1 % of ours)
     pairs = peer_neighbors * n
     return {"peer": "warp.examples.core.example_sph (compute_density + get_acceleration)",
+            "peer_fast_math": bool(wp.get_module(ex.__name__).options.get("fast_math", False)),
             "smoothing_length_m": h, "mean_neighbors": peer_neighbors, "target_mean_neighbors": float(mean_neighbors),
             "ms_per_pass_pair": 1000 * dt, "pairs": pairs, "pairs_per_s": 2.0 * pairs / dt}
 
@@ -825,7 +837,7 @@ def _precompile_main(argv) -> int:
         Simulation(build_scene(cfg), "cpu")
     import wick.solver.cloth.intersections  # noqa: F401  (the bench's self-intersection count)
     try:
-        import warp.examples.core.example_sph  # noqa: F401  (the benchmark's peer)
+        peer_module()  # the benchmark's peer, with its fast-math setting
     except Exception:
         pass
     from warp._src import context as ctx

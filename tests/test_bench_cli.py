@@ -133,6 +133,10 @@ def test_the_peer_sees_our_mean_neighbour_count_on_sparse_positions():
     assert peer["smoothing_length_m"] < 0.5 * h_box  # the bounding-box guess was far off
     assert peer["pairs"] == pytest.approx(peer["mean_neighbors"] * len(x))
     assert peer["pairs_per_s"] > 0.0
+    # the peer is compiled with our SPH kernels' CUDA fast-math setting (like with like)
+    from wick.solver.build_options import fast_math_groups
+
+    assert peer["peer_fast_math"] == ("sph" in fast_math_groups())
 
 
 def test_suite_part_and_results_written_after_every_run(tmp_path, monkeypatch):
