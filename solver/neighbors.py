@@ -303,20 +303,30 @@ class UniformGrid:
 
 @wp.func
 def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
-               ph: wp.array(dtype=wp.float32), exclude_self: int, write: int, n: int, max_neighbors: int,
-               stride: int, out_list: wp.array(dtype=wp.int32)):
+               ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
+               write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
     """The grid points of cell cc within (h_i + h_j) / 2 of x_i: returns n + their number;
     with write != 0 the k-th of them goes to out_list[(n + k) * stride + i] while n + k <
-    max_neighbors."""
+    max_neighbors. The points are px / ph, or with packed != 0 pxh = (x, h) (one 128-bit load
+    per candidate instead of four; the same tests, so the same lists)."""
     b = grid_hash(cc, grid.mask)
     for s in range(grid.cell_start[b], grid.cell_end[b]):
         j = grid.sorted_index[s]
         if exclude_self != 0 and j == i:
             continue
-        xj = px[j]
+        q = wp.vec4(0.0)
+        if packed != 0:
+            q = pxh[j]
+        else:
+            xp = px[j]
+            q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
+        xj = wp.vec3(q[0], q[1], q[2])
         if not same_cell(xj, cc, grid.inv_cell_size):
             continue  # another cell sharing this hash bucket
-        hij = 0.5 * (hi + ph[j])
+        hj = q[3]
+        if packed == 0:
+            hj = ph[j]
+        hij = 0.5 * (hi + hj)
         if wp.length_sq(xi - xj) < hij * hij:
             if write != 0 and n < max_neighbors:
                 out_list[n * stride + i] = j
@@ -332,6 +342,8 @@ def build_neighbor_list(
     grid: GridView,
     px: wp.array(dtype=wp.vec3),
     ph: wp.array(dtype=wp.float32),
+    pxh: wp.array(dtype=wp.vec4),
+    packed: int,
     exclude_self: int,
     max_neighbors: int,
     stride: int,
@@ -339,7 +351,8 @@ def build_neighbor_list(
     out_list: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """For each query point i < qcount[0]: the grid points j with |x_i - x_j| < (h_i + h_j) / 2.
+    """For each query point i < qcount[0]: the grid points j with |x_i - x_j| < (h_i + h_j) / 2
+    (points px / ph, or with packed != 0 the (x, h) words pxh).
 
     Writes out_count[i] (capped at max_neighbors) and out_list[k * stride + i] (k-th
     neighbour of i, in the order of the 27 cells (x fastest) and of the points in each cell;
@@ -354,8 +367,8 @@ def build_neighbor_list(
     c = grid_cell(xi, grid.inv_cell_size)
     n = int(0)
     for nb in range(27):
-        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, exclude_self, 1, n, max_neighbors, stride,
-                       out_list)
+        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
+                       max_neighbors, stride, out_list)
     if n > max_neighbors:
         wp.atomic_max(overflow, 0, n)
     out_count[i] = wp.min(n, max_neighbors)
@@ -369,6 +382,8 @@ def build_neighbor_list_coop(
     grid: GridView,
     px: wp.array(dtype=wp.vec3),
     ph: wp.array(dtype=wp.float32),
+    pxh: wp.array(dtype=wp.vec4),
+    packed: int,
     exclude_self: int,
     max_neighbors: int,
     stride: int,
@@ -390,106 +405,14 @@ def build_neighbor_list_coop(
     c = grid_cell(xi, grid.inv_cell_size)
     cnt = int(0)
     for nb in range(lane, 27, wp.block_dim()):
-        cnt = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, exclude_self, 0, cnt, max_neighbors, stride,
-                         out_list)
+        cnt = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 0, cnt,
+                         max_neighbors, stride, out_list)
     t = wp.tile(cnt)
     n = wp.untile(wp.tile_scan_exclusive(t))
     total = wp.tile_sum(t)
     for nb in range(lane, 27, wp.block_dim()):
-        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, exclude_self, 1, n, max_neighbors, stride,
-                       out_list)
-    if lane == 0:
-        m = total[0]
-        if m > max_neighbors:
-            wp.atomic_max(overflow, 0, m)
-        out_count[i] = wp.min(m, max_neighbors)
-
-
-@wp.func
-def _list_cell_packed(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, pxh: wp.array(dtype=wp.vec4),
-                      exclude_self: int, write: int, n: int, max_neighbors: int, stride: int,
-                      out_list: wp.array(dtype=wp.int32)):
-    """`_list_cell` for points packed as (x, h) in one vec4 (one 128-bit load per candidate
-    instead of four 32-bit ones): the same tests in the same order, so the same lists."""
-    b = grid_hash(cc, grid.mask)
-    for s in range(grid.cell_start[b], grid.cell_end[b]):
-        j = grid.sorted_index[s]
-        if exclude_self != 0 and j == i:
-            continue
-        q = pxh[j]
-        xj = wp.vec3(q[0], q[1], q[2])
-        if not same_cell(xj, cc, grid.inv_cell_size):
-            continue  # another cell sharing this hash bucket
-        hij = 0.5 * (hi + q[3])
-        if wp.length_sq(xi - xj) < hij * hij:
-            if write != 0 and n < max_neighbors:
-                out_list[n * stride + i] = j
-            n += 1
-    return n
-
-
-@wp.kernel
-def build_neighbor_list_packed(
-    qx: wp.array(dtype=wp.vec3),
-    qh: wp.array(dtype=wp.float32),
-    qcount: wp.array(dtype=wp.int32),
-    grid: GridView,
-    pxh: wp.array(dtype=wp.vec4),
-    exclude_self: int,
-    max_neighbors: int,
-    stride: int,
-    out_count: wp.array(dtype=wp.int32),
-    out_list: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-):
-    """`build_neighbor_list` with the grid's points packed as (x, h) (`NeighborList.build`
-    with `pxh`): the same lists."""
-    i = wp.tid()
-    if i >= qcount[0]:
-        return
-    xi = qx[i]
-    hi = qh[i]
-    c = grid_cell(xi, grid.inv_cell_size)
-    n = int(0)
-    for nb in range(27):
-        n = _list_cell_packed(i, xi, hi, neighbor_cell(c, nb), grid, pxh, exclude_self, 1, n, max_neighbors, stride,
-                              out_list)
-    if n > max_neighbors:
-        wp.atomic_max(overflow, 0, n)
-    out_count[i] = wp.min(n, max_neighbors)
-
-
-@wp.kernel
-def build_neighbor_list_packed_coop(
-    qx: wp.array(dtype=wp.vec3),
-    qh: wp.array(dtype=wp.float32),
-    qcount: wp.array(dtype=wp.int32),
-    grid: GridView,
-    pxh: wp.array(dtype=wp.vec4),
-    exclude_self: int,
-    max_neighbors: int,
-    stride: int,
-    out_count: wp.array(dtype=wp.int32),
-    out_list: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-):
-    """`build_neighbor_list_coop` with the grid's points packed as (x, h): the same lists."""
-    i, lane = wp.tid()
-    if i >= qcount[0]:
-        return
-    xi = qx[i]
-    hi = qh[i]
-    c = grid_cell(xi, grid.inv_cell_size)
-    cnt = int(0)
-    for nb in range(lane, 27, wp.block_dim()):
-        cnt = _list_cell_packed(i, xi, hi, neighbor_cell(c, nb), grid, pxh, exclude_self, 0, cnt, max_neighbors,
-                                stride, out_list)
-    t = wp.tile(cnt)
-    n = wp.untile(wp.tile_scan_exclusive(t))
-    total = wp.tile_sum(t)
-    for nb in range(lane, 27, wp.block_dim()):
-        n = _list_cell_packed(i, xi, hi, neighbor_cell(c, nb), grid, pxh, exclude_self, 1, n, max_neighbors,
-                              stride, out_list)
+        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
+                       max_neighbors, stride, out_list)
     if lane == 0:
         m = total[0]
         if m > max_neighbors:
@@ -528,15 +451,15 @@ class NeighborList:
         contiguous segment per k)."""
         self.overflow = wp.zeros(1, dtype=wp.int32, device=self.device)
         """Largest uncapped neighbour count seen when a row overflowed (0 = none), int32[1]."""
+        self._no_points = wp.zeros(1, dtype=wp.vec4, device=self.device)
+        """Stand-in for the packed points of a build given px / ph (never read)."""
 
     def build(self, qx, qh, qcount, grid: UniformGrid, px, ph, exclude_self: bool, pxh=None):
         """Fill the lists: query points (qx, qh, qcount) against the grid's points (px, ph).
         pxh: the same points packed as (x, h) in a vec4 array, read instead of px and ph
         (one load per candidate; the same lists)."""
-        tail = [1 if exclude_self else 0, self.max_neighbors, self.stride, self.count, self.list, self.overflow]
-        if pxh is not None:
-            launch_walk(build_neighbor_list_packed, build_neighbor_list_packed_coop, self.capacity,
-                        [qx, qh, qcount, grid.view, pxh] + tail, self.cooperative, self.device)
-            return
-        launch_walk(build_neighbor_list, build_neighbor_list_coop, self.capacity,
-                    [qx, qh, qcount, grid.view, px, ph] + tail, self.cooperative, self.device)
+        packed = pxh is not None
+        inputs = [qx, qh, qcount, grid.view, px, ph, pxh if packed else self._no_points, int(packed),
+                  1 if exclude_self else 0, self.max_neighbors, self.stride, self.count, self.list, self.overflow]
+        launch_walk(build_neighbor_list, build_neighbor_list_coop, self.capacity, inputs, self.cooperative,
+                    self.device)
