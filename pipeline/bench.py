@@ -62,40 +62,44 @@ def build_setting(deterministic: bool = False) -> dict:
     return {"fast_math": sorted(fast_math_groups()), "lean_launch": lean_launch(), "deterministic": bool(deterministic)}
 
 
-def record_build(cache_dir, arch: int, deterministic: bool) -> dict:
-    """Add this process's build (commit, setting, arch) to cache_dir/BUILDS_FILE; returns the entry."""
+def _read_builds(cache_dir) -> list | None:
+    """The entries of cache_dir/BUILDS_FILE, or None where there is no readable one."""
     f = Path(cache_dir) / BUILDS_FILE
     try:
-        builds = json.loads(f.read_text()) if f.is_file() else []
+        return json.loads(f.read_text()) if f.is_file() else None
     except Exception:
-        builds = []
+        return None
+
+
+def record_build(cache_dir, arch: int, deterministic: bool) -> dict:
+    """Add this process's build (commit, setting, arch) to cache_dir/BUILDS_FILE; returns the entry."""
+    builds = _read_builds(cache_dir) or []
     entry = dict(build_setting(deterministic), commit=_commit(), arch=int(arch))
     if entry not in builds:
         builds.append(entry)
-    f.write_text(json.dumps(builds, indent=1))
+    (Path(cache_dir) / BUILDS_FILE).write_text(json.dumps(builds, indent=1))
     return entry
+
+
+def _describe_build(b: dict) -> str:
+    """'commit fast math GROUPS [lean] [deterministic]' of a BUILDS_FILE entry."""
+    return (f"{b.get('commit')} fast math {','.join(b.get('fast_math', [])) or 'off'}"
+            f"{' lean' if b.get('lean_launch') else ''}{' deterministic' if b.get('deterministic') else ''}")
 
 
 def missing_build_warning(cache_dir, deterministic: bool, arch: int = 90) -> str | None:
     """A warning when the kernel cache at cache_dir was precompiled (it has BUILDS_FILE) but not
     for this commit and build setting: the run will compile its kernels itself. None when it was,
     or when nothing says what the cache holds."""
-    f = Path(cache_dir) / BUILDS_FILE
-    if not f.is_file():
-        return None
-    try:
-        builds = json.loads(f.read_text())
-    except Exception:
+    builds = _read_builds(cache_dir)
+    if builds is None:
         return None
     want = dict(build_setting(deterministic), commit=_commit(), arch=int(arch))
     if want in builds:
         return None
-    have = "; ".join(f"{b.get('commit')} fast math {','.join(b.get('fast_math', [])) or 'off'}"
-                     f"{' lean' if b.get('lean_launch') else ''}{' deterministic' if b.get('deterministic') else ''}"
-                     for b in builds)
+    have = "; ".join(_describe_build(b) for b in builds)
     return (f"wick bench: the kernel cache {cache_dir} was precompiled for [{have}], not for this run "
-            f"({want['commit']} fast math {','.join(want['fast_math']) or 'off'}"
-            f"{' lean' if want['lean_launch'] else ''}{' deterministic' if want['deterministic'] else ''}): "
+            f"({_describe_build(want)}): "
             "modules that differ are compiled here (about 2 minutes of a fresh machine)")
 
 
@@ -939,41 +943,36 @@ def _cmd_bench(args) -> int:
                 for it in items:
                     path = scaling_config(it, Path(td)) if isinstance(it, float) else _scene_path(it)
                     run(path, graphs, f"  ({tag})", frames, warmup, overrides, kernels, tag)
+            def fresh_process(bench_args, overrides, out: Path, env=None) -> list:
+                """`wick bench BENCH_ARGS --json OUT` in a new interpreter (a kernel build
+                setting or mode is taken at import): its results, [] if it wrote none."""
+                out.unlink(missing_ok=True)
+                cmd = [sys.executable, "-m", "wick.pipeline.cli", "bench", *bench_args, "--json", str(out)]
+                for o in overrides:
+                    cmd += ["--set", o]
+                if args.device:
+                    cmd += ["--device", args.device]
+                subprocess.run(cmd, check=False, env=dict(os.environ, **(env or {})))
+                return json.loads(out.read_text()) if out.exists() else []
+
             # other build settings (fast math, lean launches): a fresh process each
             for tag, env, scene, warmup, frames in SUITE_BUILDS:
                 if only and tag not in only:
                     continue
-                out = Path(td) / "build.json"
-                out.unlink(missing_ok=True)
-                cmd = [sys.executable, "-m", "wick.pipeline.cli", "bench", scene, "--warmup", str(warmup),
-                       "--frames", str(frames), "--json", str(out)]
-                for o in args.overrides:
-                    cmd += ["--set", o]
-                if args.device:
-                    cmd += ["--device", args.device]
                 print(f"\n  ({tag}: {' '.join(f'{k}={v}' for k, v in env.items())}, a fresh process)", flush=True)
-                subprocess.run(cmd, check=False, env=dict(os.environ, **env))
-                if out.exists():
-                    for r in json.loads(out.read_text()):
-                        r["tag"] = tag
-                        r["environment"] = env
-                        results.append(r)
-                    save()
+                for r in fresh_process([scene, "--warmup", str(warmup), "--frames", str(frames)], args.overrides,
+                                       Path(td) / "build.json", env):
+                    r["tag"] = tag
+                    r["environment"] = env
+                    results.append(r)
+                save()
             # deterministic atomics change the generated code: a fresh process
             if only and "determinism" not in only:
                 save()
                 return 0
-            det_json = Path(td) / "det.json"
             scene, dframes, dover = SUITE_DETERMINISM
-            cmd = [sys.executable, "-m", "wick.pipeline.cli", "bench", scene, "--determinism", str(dframes),
-                   "--graph-vs-eager", "--json", str(det_json)]
-            for o in list(args.overrides) + list(dover):
-                cmd += ["--set", o]
-            if args.device:
-                cmd += ["--device", args.device]
-            subprocess.run(cmd, check=False)
-            if det_json.exists():
-                results += json.loads(det_json.read_text())
+            results += fresh_process([scene, "--determinism", str(dframes), "--graph-vs-eager"],
+                                     list(args.overrides) + list(dover), Path(td) / "det.json")
     else:
         for name in ([] if args.determinism else args.scenes):
             reps = max(1, int(args.repeat))

@@ -89,6 +89,11 @@ def shot():
                 top0=BALL_Y + BALL_R + 0.006)
 
 
+CPU_ONLY = pytest.mark.skipif(DEVICE != "cpu", reason="a bitwise comparison of two runs: on a GPU float atomics "
+                              "add in another order each run (tests/test_gpu_switches.py covers the GPU walks)")
+"""The bitwise comparisons of this file run on the CPU only (WICK_TEST_DEVICE=cpu, as in CI)."""
+
+
 def test_no_liquid_is_thrown_above_the_ball(shot):
     assert max(r["ymax"] for r in shot["rows"]) <= shot["top0"] + 0.05
 
@@ -144,13 +149,12 @@ def test_wet_cloth_sags_more_than_dry(shot):
     assert wet > dry + 0.01, (wet, dry)
 
 
+@CPU_ONLY
 def test_reused_pore_grid_changes_nothing():
     """(A1) reuses the pore grid that porous_step built at the end of the last substep (the
     cloth does not move between substeps): the ball's impact on the damp hammock (attached
     liquid, absorption, drips) is bitwise the same with the rebuild (reuse_pore_grid off),
     through a load of an earlier state (the cloth jumps back: the grid must be rebuilt)."""
-    if DEVICE != "cpu":
-        pytest.skip("bitwise comparison: CPU only (on a GPU float atomics add in another order each run)")
     out = []
     for reuse in (False, True):
         sim = Simulation(prepare_scene(_scene()), DEVICE)
@@ -174,6 +178,7 @@ PORE_WALKS = {"pore_attached_mass_coop", "diffusion_demand_coop", "diffusion_exc
 LIQUID_WALKS = {"attach_liquid_coop", "share_motion_coop", "absorb_liquid_coop"}
 
 
+@CPU_ONLY
 def test_cooperative_walks_are_the_same_sums(monkeypatch):
     """coupling.cooperative_walks: attach, attached mass, share motion, pore flow, absorption (both
     steps) and the diffusion demand and exchange walk the 27 cells with a block of lanes per
@@ -182,8 +187,6 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
     bitwise the same as with one thread per query, with every walk cooperative (true) and with
     `auto` (the pore walks cooperative, the liquid walks by the capacity / pore ratio); and
     the cooperative kernels that each setting names are the ones that ran."""
-    if DEVICE != "cpu":
-        pytest.skip("bitwise comparison: CPU only (on a GPU float atomics add in another order each run)")
     from wick.solver.coupling.coupler import COOP_LIQUID_RATIO
 
     tiled = []
