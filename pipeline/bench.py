@@ -241,9 +241,9 @@ def peer_pair_throughput(x: np.ndarray, mean_neighbors: float, device, repeats: 
             "ms_per_pass_pair": 1000 * dt, "pairs": pairs, "pairs_per_s": 2.0 * pairs / dt}
 
 
-def kernel_timing(sim, frames: int = 1, top: int = 30) -> list:
+def kernel_timing(sim, frames: int = 1, top: int | None = None) -> list:
     """Per-kernel device time over `frames` eager frames: [(kernel, ms per frame, launches per
-    frame)], largest first. On CUDA Warp's activity timing (`wp.timing_begin`, CUDA events
+    frame)], largest first (all of them, or the `top` largest). On CUDA Warp's activity timing (`wp.timing_begin`, CUDA events
     around every launch) gives device times; on the CPU (synchronous launches) the host
     time of each `wp.launch`."""
     import time as _time
@@ -286,7 +286,7 @@ def kernel_timing(sim, frames: int = 1, top: int = 30) -> list:
     finally:
         sim.use_graphs = graphs
     rows = sorted(((k, v / frames, cnt[k] / frames) for k, v in tot.items()), key=lambda r: -r[1])
-    return rows[:top]
+    return rows if top is None else rows[:top]
 
 
 def _time_output(sim, scene, cfg, frames: int = 3) -> dict:
@@ -609,8 +609,9 @@ def _print(res: dict):
         print(f"  peer {res['peer']['peer']}: {res['peer']['pairs_per_s']:.3e} pairs/s -> ratio "
               f"{res['pair_throughput_ratio_vs_peer']:.2f}x")
     if res.get("kernels_ms_per_frame"):
-        print("  kernels (eager, ms/frame, launches/frame): " + ", ".join(
-            f"{r['kernel']} {r['ms']:.2f} ({r['launches']:.0f})" for r in res["kernels_ms_per_frame"]))
+        ks = res["kernels_ms_per_frame"]
+        print(f"  kernels (eager, ms/frame, launches/frame; the 30 largest of {len(ks)}, all in the JSON): "
+              + ", ".join(f"{r['kernel']} {r['ms']:.2f} ({r['launches']:.0f})" for r in ks[:30]))
     print("  stages (ms/frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(res["stage_ms_per_frame"].items(),
                                                                               key=lambda kv: -kv[1])))
 
@@ -1021,7 +1022,7 @@ def register(subparsers):
     p.add_argument("--determinism", type=int, default=0, metavar="FRAMES",
                    help="instead of timing: run each scene twice for FRAMES frames and report run-to-run differences")
     p.add_argument("--kernels", type=int, default=0, metavar="FRAMES",
-                   help="after the timing: per-kernel times over FRAMES eager frames (top 30)")
+                   help="after the timing: per-kernel times over FRAMES eager frames (the 30 largest printed, all in the JSON)")
     p.add_argument("--graph-vs-eager", action="store_true",
                    help="with --determinism: the second run launches eagerly (no CUDA graphs)")
     p.add_argument("--suite", action="store_true",
