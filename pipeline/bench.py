@@ -675,7 +675,7 @@ SUITE_BUILDS = (
     # are read when the solver is imported, so each row runs in a fresh process (tenth session)
     ("scene (fast math off)", {"WICK_FAST_MATH": "none"}, "fig1_full", CONTACT_WARMUP["fig1_full"], 12),
     ("scene (fast math off)", {"WICK_FAST_MATH": "none"}, "fig3_full", CONTACT_WARMUP["fig3_full"], 12),
-    ("scene (lean launches)", {"WICK_LEAN_LAUNCH": "1"}, "fig1_full", CONTACT_WARMUP["fig1_full"], 12),
+    ("scene (grid-stride launches)", {"WICK_LEAN_LAUNCH": "0"}, "fig1_full", CONTACT_WARMUP["fig1_full"], 12),
 )
 """`wick bench --suite` rows timed with another build setting, each against the suite's first runs."""
 SUITE_DETERMINISM = ("demo", 8, ("shot.deterministic=true",))

@@ -10,6 +10,9 @@ adhesion), ``ccd`` (cloth and liquid-cloth collisions, colliders, the self-inter
 count), ``all`` (the default when the variable is unset) or ``none``. Warp's CPU builds ignore
 the option: CPU runs are the same either way.
 
+``WICK_LEAN_LAUNCH`` (default on, ``0`` off) compiles the CUDA kernels without Warp's
+grid-stride loop (`lean_launch`).
+
 Measured (docs/performance.md, tenth session): fig1_full 80.3 -> 73.8 ms per frame on an H100
 and 80.3 -> 72.7 ms on an H200, each DFSPH iteration 17-19 % cheaper in both Table 2 scenes;
 what it changes in the results is float rounding (docs/reliability.md, "Fast math on the GPU"). The fast kernels
@@ -51,11 +54,13 @@ def fast_math_groups() -> frozenset:
 
 
 def lean_launch() -> bool:
-    """`WICK_LEAN_LAUNCH=1`: the modules' CUDA kernels without Warp's grid-stride loop (the
-    `default_grid_stride` module option off: one thread per index and an early return, fewer
-    registers and instructions per thread; no launch of the solver caps its block count).
-    Off (Warp's grid-stride loop) unless set, pending a timed comparison."""
-    raw = os.environ.get("WICK_LEAN_LAUNCH", "0").strip().lower()
+    """`WICK_LEAN_LAUNCH` (default on; `0` for Warp's grid-stride loop): the modules' CUDA
+    kernels without Warp's grid-stride loop (the `default_grid_stride` module option off: one
+    thread per index and an early return, fewer registers and instructions per thread; no
+    launch of the solver caps its block count). Measured (docs/performance.md, eleventh
+    session, H200): fig1_full 72.5 -> 70.0 ms per frame (cloth collisions -11 %, PD -5 %), the
+    same results (CPU builds ignore the option)."""
+    raw = os.environ.get("WICK_LEAN_LAUNCH", "1").strip().lower()
     if raw not in ("0", "1", "off", "on", "false", "true", ""):
         raise BuildOptionsError(f"WICK_LEAN_LAUNCH={raw!r}: use 1 or 0")
     return raw in ("1", "on", "true")

@@ -45,7 +45,7 @@ def test_stages_and_sub_stages_are_all_timed(bench_json):
     st = bench_json["stage_ms_per_frame"]
     want = {"control", "coupling_pores", "sph_neighbor_search", "sph_divergence_solve", "sph_density_solve",
             "liquid_cloth_ccd", "coupling_pore_grid", "coupling_attach", "coupling_forces", "cloth_pd",
-            "cloth_strain_limit", "cloth_collisions", "porous_share_motion", "porous_ccd_pass2", "porous_grids",
+            "cloth_strain_limit", "cloth_collision_iterations", "cloth_failsafe", "cloth_collisions", "porous_share_motion", "porous_ccd_pass2", "porous_grids",
             "porous_flow", "porous_absorb", "porous_emit", "porous_diffusion", "compact"}
     assert want <= set(st), want - set(st)
     assert all(v >= 0.0 for v in st.values())

@@ -51,7 +51,7 @@ def test_solver_modules_carry_the_setting():
     assert wp.get_module("wick.solver.cloth.collisions_bridson2002").options["max_unroll"] == 1
 
 
-@pytest.mark.parametrize("value, lean", [(None, False), ("0", False), ("1", True), ("on", True)])
+@pytest.mark.parametrize("value, lean", [(None, True), ("0", False), ("off", False), ("1", True), ("on", True)])
 def test_lean_launch_of_the_variable(monkeypatch, value, lean):
     if value is None:
         monkeypatch.delenv("WICK_LEAN_LAUNCH", raising=False)

@@ -2023,8 +2023,14 @@ class BridsonCollisions:
                           FAILSAFE_PASSES, self.later, int(self.lists), self.list_need, self.list_overflow,
                           self.list_counts])
 
-    def resolve(self, x0, x1, h: float):
-        """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place."""
+    def resolve(self, x0, x1, h: float, mark=None):
+        """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place.
+
+        mark: optional `mark(stage_name)` (the benchmark's profiler): called after the
+        collision iterations ("cloth_collision_iterations") and after the fail-safe passes
+        ("cloth_failsafe"); what is left of the stage (the moving colliders' boxes, the final
+        collider passes) is the caller's "cloth_collisions"."""
+        mark = mark or (lambda name: None)
         cs = self.cs
         d = self.device
         moving = self.colliders is not None and getattr(self.colliders, "animated", True)
@@ -2036,6 +2042,7 @@ class BridsonCollisions:
         # (the loop state was armed by the previous substep's record_passes, or at construction)
         if self.iterations > 0 and (self.colliders is not None or self.self_collision):
             run_while(self.resolve_active, self._resolve_iteration, self.iterations, x0=x0, x1=x1)
+        mark("cloth_collision_iterations")
         if self.colliders is not None:
             self._collider_pass(x0, x1)
         # ---- fail-safe: while a cloth-cloth collision remains, revert its nodes; at most
@@ -2043,6 +2050,7 @@ class BridsonCollisions:
         # while capturing, else fixed passes that are no-ops once the flag is 0): no host read.
         if self.self_collision and self.ccd:
             run_while(self.failsafe_active, self._failsafe_pass, FAILSAFE_PASSES + 1, x0=x0, x1=x1)
+        mark("cloth_failsafe")
         if self.colliders is not None:
             # no vertex ends inside a collider: reverted nodes that a moving collider has
             # swallowed are projected out (static colliders never need this)

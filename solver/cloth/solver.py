@@ -364,7 +364,7 @@ class ClothSolver:
             wp.launch(remove_momentum_defect, dim=self.node_count, device=self.device,
                       inputs=[self.pd.xk, self._node_cloth, self._cloth_free, self._defect, self._inertia])
         if self.collisions is not None:
-            self.collisions.resolve(self.pd.x0, self.pd.xk, dt)
+            self.collisions.resolve(self.pd.x0, self.pd.xk, dt, mark)  # (marks its iterations and fail-safe)
         mark("cloth_collisions")
         wp.launch(_finish_step, dim=self.node_count, device=self.device,
                   inputs=[self.pd.x0, self.pd.xk, 1.0 / dt],
