@@ -157,3 +157,34 @@ def test_grid_edge_pins_name_the_border_rows(tmp_path):
     """))
     with pytest.raises(ConfigError, match="cloths"):
         load_config(p)
+
+
+def test_every_switch_of_the_config_reaches_the_solver(tmp_path):
+    """Each boolean key of the liquid, coupling, collision, porous and cloth_solver sections that
+    the solver's parameters also have (the same name) arrives there, flipped from its default
+    by --set: a key the scene builder forgot to pass would be accepted and then ignored (the
+    eleventh session's concurrency switches were, until this test)."""
+    import dataclasses
+
+    from wick.pipeline.scene_builder import build_scene
+
+    p = write(tmp_path, """
+        shot: {name: switches}
+        cloths:
+          - name: c
+            grid: {size: [0.4, 0.3], resolution: [5, 4], center: [0, 1, 0], orientation: vertical}
+    """)
+    base = load_config(p)
+    pairs = (("liquid", "liquid"), ("coupling", "coupling"), ("collision", "collision"), ("porous", "porous"),
+             ("cloth_solver", "cloth"))
+    sets, want = [], {}
+    for sec, attr in pairs:
+        spec_fields = {f.name for f in dataclasses.fields(getattr(build_scene(base), attr))}
+        for name, value in getattr(base, sec).model_dump().items():
+            if isinstance(value, bool) and name in spec_fields:
+                sets.append(f"{sec}.{name}={str(not value).lower()}")
+                want[(attr, name)] = not value
+    assert len(want) >= 10 and ("liquid", "concurrent_boundary") in want and ("coupling", "concurrent_grids") in want
+    spec = build_scene(load_config(p, sets))
+    got = {k: getattr(getattr(spec, k[0]), k[1]) for k in want}
+    assert got == want, {k: v for k, v in got.items() if v != want[k]}
