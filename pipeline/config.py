@@ -131,7 +131,6 @@ class LiquidSection(_Model):
     reorder_interval: int = Field(10, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
     cooperative_lists: bool = Field(False, description="GPU speed choice: build the neighbour lists with 32 lanes per particle, one grid cell each (the same lists in the same order).")
     concurrent_lists: bool = Field(True, description="CUDA only: build the liquid-boundary neighbour lists on a second stream, beside the liquid-liquid lists (the same lists; a GPU speed choice).")
-    concurrent_boundary: bool = Field(True, description="CUDA only, with concurrent_lists: the boundary update before those lists (pore particles copied in, boundary grid, volumes) on the same second stream (the same results; a GPU speed choice).")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
 
 
@@ -374,8 +373,6 @@ class CouplingSection(_Model):
                                   "pore support h = 4 particle_radius [-].")
     max_pore_pairs: int = Field(64, ge=4, le=1024, description="Partners per pore in the pore pair lists [count]; a "
                                 "pore with more is walked on the grid (exact).")
-    concurrent_grids: bool = Field(True, description="CUDA only: the coupler sorts its liquid grid on a second stream, "
-                                   "beside the walks and sorts that do not read it (the same results; a GPU speed choice).")
 
     @field_validator("cooperative_walks", mode="before")
     @classmethod

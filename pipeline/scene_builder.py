@@ -91,8 +91,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         capacity=L.capacity, mass_min_ratio=L.mass_min_ratio, mass_max_ratio=L.mass_max_ratio,
         cfl_number=L.cfl_number,
         reorder_interval=L.reorder_interval,
-        concurrent_lists=L.concurrent_lists, concurrent_boundary=L.concurrent_boundary,
-        cooperative_lists=L.cooperative_lists,
+        concurrent_lists=L.concurrent_lists, cooperative_lists=L.cooperative_lists,
         max_fluid_neighbors=L.max_fluid_neighbors, max_boundary_neighbors=L.max_boundary_neighbors,
     )
     if L.domain is not None:
@@ -194,8 +193,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
                                   cooperative_walks=cfg.coupling.cooperative_walks,
                                   pore_pair_lists=cfg.coupling.pore_pair_lists,
                                   pore_pair_skin=cfg.coupling.pore_pair_skin,
-                                  max_pore_pairs=cfg.coupling.max_pore_pairs,
-                                  concurrent_grids=cfg.coupling.concurrent_grids),
+                                  max_pore_pairs=cfg.coupling.max_pore_pairs),
         adhesion=S.AdhesionParams(enabled=A.enabled, max_pressure=A.max_pressure, contact_distance=A.contact_distance,
                                   release_distance=A.release_distance, saturation_threshold=A.saturation_threshold,
                                   cloth_cloth=A.cloth_cloth, cloth_collider=A.cloth_collider,

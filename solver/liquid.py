@@ -442,8 +442,6 @@ class LiquidSolver:
         """Fluid-boundary neighbour lists."""
         self._side_stream = side_stream(d, bool(getattr(p, "concurrent_lists", True)))
         """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""
-        self._boundary_beside = self._side_stream is not None and bool(getattr(p, "concurrent_boundary", True))
-        """The boundary update runs on that stream too, before the lists (LiquidParams.concurrent_boundary)."""
 
         # ---- sources ------------------------------------------------------------------
         self.sources = SourceSet(scene.sources, self.r0, self.rho0, d)
@@ -703,24 +701,17 @@ class LiquidSolver:
         C = self.capacity
         dt = float(dt)
         mark = self.mark or (lambda name: None)
-        # 1. boundary particles (pores copied in, grid + Akinci volumes when moved); with
-        # concurrent_boundary on the side stream in step 2 instead (it needs nothing of step 2's
-        # main stream, and the main stream reads nothing of it before the join)
-        beside = self._boundary_beside and self.boundary_count > 0
-        if not beside:
-            self._update_boundary()
+        # 1. boundary particles (pores copied in, grid + Akinci volumes when moved)
+        self._update_boundary()
         mark("sph_boundary")
         # 2. neighbours
         wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS, self.x],
                   outputs=[self.support, self.xh], device=d)
         join = None
         if self.boundary_count > 0:  # needs only the supports and the boundary grid (step 1)
-            def boundary_side():
-                if beside:
-                    self._update_boundary()
-                self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid, self.boundary_x,
-                                              self.boundary_support, exclude_self=False)
-            join = run_beside(self._side_stream, d, boundary_side)
+            join = run_beside(self._side_stream, d, lambda: self.boundary_neighbors.build(
+                self.x, self.support, self.count, self.boundary_grid, self.boundary_x, self.boundary_support,
+                exclude_self=False))
         self.fluid_grid.build(self.x, self.count)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
                                    self.x, self.support, exclude_self=True, pxh=self.xh)

@@ -74,13 +74,6 @@ class LiquidParams:
     grid and the fluid-fluid lists are built (a fork and a join inside the substep's graph;
     the same lists either way). A GPU speed choice, on: timed faster on an H100 (the neighbour
     search 5.9 -> 4.4 ms per frame, fig1_full; docs/performance.md)."""
-    concurrent_boundary: bool = True
-    """CUDA only, with `concurrent_lists`: the boundary update before those lists (the pore
-    particles copied in, the boundary grid sorted, the volumes where they change) runs on the
-    same second stream, after the supports, beside the fluid grid and the fluid-fluid lists
-    (the same results; a GPU speed choice, eleventh session, docs/performance.md). The
-    profiler's `sph_boundary` stage is then empty and its work is timed in
-    `sph_neighbor_search`."""
 
     @property
     def nominal_mass(self) -> float:
@@ -307,15 +300,6 @@ class CouplingParams:
     max_pore_pairs: int = 64
     """Partners per pore in the pair lists [count]; a pore with more is walked on the grid
     (exact), and `stats['pore_pair_overflow']` reports the largest count seen."""
-    concurrent_grids: bool = True
-    """CUDA only: the coupler's liquid grid is sorted on a second stream, beside the work of
-    the main stream that does not read it: in the attachment (A1) beside the attach walk and
-    the cloth normals (which go on the second stream too), in the porous step's grids beside
-    the pore grid and the saturations (eqs 2-3). Forks and joins inside the substep's graph;
-    the same results (each kernel's arithmetic is unchanged, nothing is read before its join).
-    A GPU speed choice (eleventh session, docs/performance.md). With it the profiler's
-    `coupling_pore_grid` stage holds only the pore grid, and the liquid grid's sort is timed in
-    `coupling_attach`."""
 
 
 @dataclass

@@ -163,7 +163,7 @@ def test_every_switch_of_the_config_reaches_the_solver(tmp_path):
     """Each boolean key of the liquid, coupling, collision, porous and cloth_solver sections that
     the solver's parameters also have (the same name) arrives there, flipped from its default
     by --set: a key the scene builder forgot to pass would be accepted and then ignored (the
-    eleventh session's concurrency switches were, until this test)."""
+    eleventh session's two concurrency switches were, until this test)."""
     import dataclasses
 
     from wick.pipeline.scene_builder import build_scene
@@ -184,7 +184,7 @@ def test_every_switch_of_the_config_reaches_the_solver(tmp_path):
             if isinstance(value, bool) and name in spec_fields:
                 sets.append(f"{sec}.{name}={str(not value).lower()}")
                 want[(attr, name)] = not value
-    assert len(want) >= 10 and ("liquid", "concurrent_boundary") in want and ("coupling", "concurrent_grids") in want
+    assert len(want) >= 10 and ("liquid", "concurrent_lists") in want and ("coupling", "pore_pair_lists") in want
     spec = build_scene(load_config(p, sets))
     got = {k: getattr(getattr(spec, k[0]), k[1]) for k in want}
     assert got == want, {k: v for k, v in got.items() if v != want[k]}

@@ -45,7 +45,7 @@ def test_cooperative_lists_on_cuda_are_the_thread_lists():
 @cuda
 def test_switches_on_cuda_give_the_default_impact():
     """The ball on the damp hammock (test_coupling_impact) on CUDA, every switch off and on:
-    cooperative walks and lists, concurrent lists, boundary update, coupler grids and contacts, 128-thread edge blocks (256 off),
+    cooperative walks and lists, concurrent lists and contacts, 128-thread edge blocks (256 off),
     64-thread node blocks, incremental contact passes, the edge tests capped at 128 registers,
     candidate lists. Tile sums add in another order
     and float atomics are unordered, so not bitwise: the same to round-off, the ledger exact."""
@@ -55,8 +55,6 @@ def test_switches_on_cuda_give_the_default_impact():
         sc.coupling.cooperative_walks = on
         sc.liquid.cooperative_lists = on
         sc.liquid.concurrent_lists = on
-        sc.liquid.concurrent_boundary = on  # (the boundary update on the lists' side stream)
-        sc.coupling.concurrent_grids = on  # (the coupler's liquid grid sorted on a side stream)
         sc.collision.concurrent_contacts = on
         sc.collision.edge_block_dim = 128 if on else 256
         sc.cloth.node_block_dim = 64 if on else 256

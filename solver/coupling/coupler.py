@@ -31,17 +31,12 @@ import warp as wp
 from ..cloth.device_loops import run_if
 from ..neighbors import UniformGrid, launch_walk
 from ..slots import SLOTS
-from ..streams import run_beside, side_stream
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
 from . import ledger as _ledger
 from . import added_mass as am
 from . import porous_moonkim as pm
 from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
-
-def _no_join():
-    return None
-
 
 COOP_AUTO = "auto"
 """CouplingParams.cooperative_walks value: the per-pore walks cooperative, the per-liquid-particle
@@ -290,8 +285,6 @@ class Coupler:
         with `true`, or with `auto` when the liquid capacity is at most COOP_LIQUID_RATIO x the
         pore count (a block of 32 lanes per particle pays only where most particles are near
         the cloth; docs/performance.md, sixth session)."""
-        self._side = side_stream(self.device, bool(getattr(cp, "concurrent_grids", True)))
-        """Second CUDA stream for the liquid grid's sorts (CouplingParams.concurrent_grids), or None."""
         # ---- pore pair lists of the diffusion (CouplingParams.pore_pair_lists) -----------
         self.pair_lists = bool(getattr(cp, "pore_pair_lists", False)) and P > 1
         skin = float(getattr(cp, "pore_pair_skin", 0.25))
@@ -440,27 +433,14 @@ class Coupler:
         if not (self.reuse_pore_grid and self._pore_grid_current):
             self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self._pore_grid_current = False  # the cloth moves next
-        nrm = cl.node_added_normal
-
-        def beside_attach():
-            self._liquid_grid_build()  # (A2) gathers over the liquid at these positions
-            if self._side is not None:  # the cloth normals need only cl.x (read after the join)
-                self._added_normals(nrm)
-
-        if self._side is not None:  # (no mark while the side stream is forked: the stage is the pore grid)
-            self._mark("coupling_pore_grid")
-            join = run_beside(self._side, d, beside_attach)
-        else:
-            beside_attach()
-            self._mark("coupling_pore_grid")
-            join = _no_join
+        self._liquid_grid_build()  # (A2) gathers over the liquid at these positions
+        self._mark("coupling_pore_grid")
         wp.copy(self.x_attach, liq.x)
         self.v_attached_max.zero_()
         self._liquid_walk(am.attach_liquid, am.attach_liquid_coop,
                           inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
                                   self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
                           outputs=[self.liquid_attach, self.v_attached_max])
-        join()  # the liquid grid (and the normals) for what follows
         self._pore_walk(am.pore_attached_mass, am.pore_attached_mass_coop,
                         inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
                                 liq.mass, liq.radius, self.liquid_attach],
@@ -469,21 +449,16 @@ class Coupler:
         added.zero_()
         wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
                   inputs=[self.pore_added_mass, self.pore_nodes, self.pore_bary], outputs=[added])
-        if self._side is None:
-            self._added_normals(nrm)
+        nrm = cl.node_added_normal
+        nrm.zero_()
+        wp.launch(am.accumulate_normals, dim=self._tri_count, device=d, inputs=[cl.x, cl.tri_indices], outputs=[nrm])
+        wp.launch(am.normalize_normals, dim=self.node_count, device=d, inputs=[nrm])
         wp.launch(am.effective_added_mass, dim=self.node_count, device=d,
                   inputs=[cl.external_force, cl.node_solid_mass, cl.node_liquid_mass, nrm, self.v_attached_max,
                           self.g_dt, self.sub_dt, float(getattr(cl, "added_mass_tangential", 1.0))],
                   outputs=[added, self.node_share_ratio])
         wp.copy(self.cloth_v_before, cl.v)
         self._attached = True
-
-    def _added_normals(self, nrm):
-        """Area-weighted cloth node normals n of (A1-A3) into nrm, vec3[N] (three launches)."""
-        cl, d = self.cloth, self.device
-        nrm.zero_()
-        wp.launch(am.accumulate_normals, dim=self._tri_count, device=d, inputs=[cl.x, cl.tri_indices], outputs=[nrm])
-        wp.launch(am.normalize_normals, dim=self.node_count, device=d, inputs=[nrm])
 
     def share_cloth_motion(self, dt: float):
         """(A3) of added_mass.py, after cloth.step: the attached liquid takes the velocity change
@@ -532,20 +507,18 @@ class Coupler:
                   inputs=[cl.x, cl.v, self.pore_nodes, self.pore_bary], outputs=[self.pore_x, self.pore_v])
         if not p.enabled:
             return
-        # the liquid grid (read first by the pore flow) beside the pore grid and eqs 2-3
-        join = run_beside(self._side, d, self._liquid_grid_build)
         self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self._pore_grid_current = True  # also where the next substep's pores start
+        self._liquid_grid_build()
         if not self._bnd_static:
             self.boundary_grid.build(self._bnd_x, self._bnd_count)
+        self._mark("porous_grids")
         # eqs 2-3
         wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
                   outputs=[self.node_sat, self.node_snap])
         wp.launch(pm.pore_saturation, dim=P, device=d,
                   inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                   outputs=[self.pore_sat, self.pore_mass])
-        join()
-        self._mark("porous_grids")
         # eqs 4-5
         self._pore_walk(pm.pore_flow, pm.pore_flow_coop,
                         inputs=[self.pore_x, self.h_pore, self.liquid_grid.view, liq.count, liq.x, liq.mass,
