@@ -70,24 +70,14 @@ def _expected(st, pd, bonds, free, split=False, incremental=True):
     momentum (free cloths); per collision iteration collider pass + boxes + vertex and edge
     contacts + advance; the collider pass after them; per fail-safe pass boxes + vertex and edge
     contacts + revert + advance; the
-    inside-only collider pass; record_passes; finish. Refits, at most: the wet bonds' boxes, one
-    per contact pass, and with collision.incremental one more per pass after the substep's first
-    (the dirty-triangle BVH, behind a branch). The contact passes' refits are themselves behind
-    a branch (a BVH whose boxes are those of its last refit is not refit) and each clears its
-    BVH's stale flag with one launch: the launches returned are those without these clears."""
+    inside-only collider pass; record_passes; finish. Refits: the wet bonds' boxes, one per
+    contact pass, and with collision.incremental one more per pass after the substep's first
+    (the dirty-triangle BVH, behind a branch: no launch of its own)."""
     it, fs = st["collision_iterations"], st["failsafe_passes"]
     launches = (1 + 2 + (20 if bonds else 0) + pd * (2 if split else 1) + st["strain_limit_passes"] + (2 if free else 0)
                 + 5 * it + 1 + 5 * fs + 1 + 1 + 1)
     refits = 1 + it + fs + ((it + fs - 1) if incremental else 0)
     return launches, refits
-
-
-def _check_counts(counts, st, launches, refits):
-    """The counted launches and refits against `_expected`'s: every contact-pass refit brings
-    its flag's clear (one launch); the wet bonds' refit and the substep's first contact pass
-    (the PD moved the cloth) always refit, the others only where a box changed."""
-    assert 2 <= counts["refit"] <= refits, (counts, st)
-    assert counts["launch"] == launches + counts["refit"] - 1, (counts, st)
 
 
 def _hammock(device, pd_split):
@@ -124,15 +114,10 @@ def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
     assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
     assert st["adhesion_passes"] == 0
     launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=pd_split)
-    assert (launches, refits) == ((59 if pd_split else 39), 4)
-    _check_counts(counts, st, launches, refits)
-    # the fail-safe pass sees the boxes of the collision iteration (nothing moved in between):
-    # its two refits are skipped, and only the first pass's refit clears a flag
-    assert (counts["launch"], counts["refit"]) == ((60 if pd_split else 40), 2)
-    # graph nodes on the GPU: a refit is a memset + a kernel; 22 nodes of conditional overhead
-    # (2 while loops with one trip each, 8 branches: the wet bonds', the triangle BVH refit of
-    # each contact pass, the dirty-BVH refit of the incremental fail-safe pass and its stale
-    # test); 63 before the skipped refits (2 refits more, 3 branches less)
+    assert (counts["launch"], counts["refit"]) == (launches, refits) == ((59 if pd_split else 39), 4)
+    # graph nodes on the GPU: a refit is a memset + a kernel; 16 nodes of conditional overhead
+    # (2 while loops with one trip each, 5 branches: 2 of them the dirty-BVH refits of the
+    # incremental contact passes, one taken)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
     assert nodes <= (66 + s.pd.iterations if pd_split else 66), nodes  # 104 before issue 7's fusions
     # (84 launches, 5 refits); 55 before the vertex / edge contact split (one launch more per
@@ -151,7 +136,7 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
         counts, st = _count_substep(s, dt, monkeypatch)
         bonds = st["adhesion_passes"] > 0
         launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True, split=s.pd.split)
-        _check_counts(counts, st, launches, refits)
+        assert (counts["launch"], counts["refit"]) == (launches, refits), (k, st)
         seen.add((st["collision_iterations"] > 1, st["failsafe_passes"] > 1, bonds))
     assert (True, True, True) in seen  # contacts, reverts and bonds were all exercised
     # before issue 7 the same substep (4 iterations, 3 fail-safe passes, bonds) was 148
