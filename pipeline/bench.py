@@ -659,6 +659,10 @@ SUITE = (
     # (collision.candidate_lists, eighth session)
     _in_contact("scene (candidate lists)", "fig1_full", "collision.candidate_lists=true"),
     _in_contact("scene (candidate lists)", "fig3_full", "collision.candidate_lists=true"),
+    # a cloth BVH refit only where one of its boxes changed (collision.skip_unchanged_refits,
+    # eleventh session, not yet timed)
+    _in_contact("scene (skip unchanged refits)", "fig1_full", "collision.skip_unchanged_refits=true"),
+    _in_contact("scene (skip unchanged refits)", "fig3_full", "collision.skip_unchanged_refits=true"),
     # the edge contact tests capped at 128 registers per thread (timed: no change; off)
     _in_contact("scene (edge tests at 128 registers)", "fig1_full", "collision.edge_max_registers=128"),
     # all three defaults of the sixth session back at their fifth-session values

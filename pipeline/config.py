@@ -333,6 +333,8 @@ class CollisionSection(_Model):
                                   "the CPU, LBVH on CUDA); the same pairs.")
     list_margin: float = Field(0.5, gt=0, le=10, description="Move allowed beyond the sweep at the lists' build before "
                                "they are built again, as a fraction of the largest collision thickness [-].")
+    skip_unchanged_refits: bool = Field(False, description="GPU speed choice: refit a cloth triangle BVH only where "
+                                        "one of its boxes changed since its last refit (the same BVHs; not yet timed).")
 
 
 class PorousSection(_Model):

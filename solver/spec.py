@@ -353,6 +353,13 @@ class CollisionParams:
     list_margin: float = 0.5
     """Move allowed beyond the sweep at the lists' build before they are built again, as a
     fraction of the largest collision thickness [-]."""
+    skip_unchanged_refits: bool = False
+    """GPU speed choice: a cloth triangle BVH (the swept one and the dirty-triangle one) is
+    refit only where one of its leaf boxes changed since its last refit (a stale flag raised
+    by the box kernel, a conditional node in the graph; eager passes always refit). The same
+    BVHs, so the same result. Off pending its timing: it saves two refits of a resting
+    fail-safe pass and costs three conditional nodes more per substep (docs/performance.md,
+    eleventh session)."""
 
 
 @dataclass

@@ -486,3 +486,34 @@ def test_bvh_constructor_is_checked_and_changes_no_pair(device):
         assert np.abs(out[0][0] - out[1][0]).max() < 1e-3
     else:  # (GPU_DIVERGES)
         assert _intersection_free(out[0][0], c) and _intersection_free(out[1][0], c)
+
+
+def test_bvh_stale_flags_follow_the_boxes(device):
+    """The triangle BVHs are refit only where a leaf box changed since their last refit (a
+    conditional node on the GPU): the box kernel raises the flag of a BVH exactly when one of
+    its boxes differs, the refit clears it, and a pass over the same positions leaves it down."""
+    g, t = grid(6, 0.2)
+    sc = SceneSpec(cloths=[ClothSpec("sheet", g.copy(), t)], colliders=[])
+    s = ClothSolver(sc, device)
+    col = s.collisions
+    assert col.incremental and col.dirty_bvh is not None
+    assert col._stale.numpy().tolist() == [1, 1]  # nothing refit since the build
+    col._refit(col.tri_bvh, col.tri_stale)
+    col._refit(col.dirty_bvh, col.dirty_stale)
+    assert col._stale.numpy().tolist() == [0, 0]
+    x = wp.clone(s.x)
+    col._boxes(x, x, col._on)  # the same positions (and every node still dirty): no box changes
+    assert col._stale.numpy().tolist() == [0, 0]
+    xn = x.numpy()
+    xn[7, 1] += 1.0e-3
+    x1 = wp.array(xn, dtype=wp.vec3, device=device)
+    col._boxes(x, x1, col._on)  # one node moves: its triangles' boxes (and their dirty boxes) grow
+    assert col._stale.numpy().tolist() == [1, 1]
+    col._refit(col.tri_bvh, col.tri_stale)
+    assert col._stale.numpy().tolist() == [0, 1]  # each flag is its own BVH's
+    col.dirty.zero_()
+    col._boxes(x, x1, col._on)  # no dirty node: the dirty boxes become empty, the swept ones stay
+    assert col._stale.numpy().tolist() == [0, 1]
+    col._refit(col.dirty_bvh, col.dirty_stale)
+    col._boxes(x, x1, col._on)
+    assert col._stale.numpy().tolist() == [0, 0]

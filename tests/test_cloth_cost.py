@@ -80,7 +80,16 @@ def _expected(st, pd, bonds, free, split=False, incremental=True):
     return launches, refits
 
 
-def _hammock(device, pd_split):
+def _check_skipping_counts(counts, st, launches, refits):
+    """With collision.skip_unchanged_refits, the counted launches and refits against
+    `_expected`'s (its refits are then the most there can be): each contact-pass refit brings
+    the clear of its stale flag (one launch); the wet bonds' refit and the substep's first
+    contact pass (the PD moved the cloth) always refit, the others only where a box changed."""
+    assert 2 <= counts["refit"] <= refits, (counts, st)
+    assert counts["launch"] == launches + counts["refit"] - 1, (counts, st)
+
+
+def _hammock(device, pd_split, skip_refits=False):
     n = 12
     v, t = grid(n, 0.6, origin=(-0.3, -0.3), y=0.45)
     floor = ColliderSpec(name="floor", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=4.0)
@@ -89,6 +98,7 @@ def _hammock(device, pd_split):
     sc = SceneSpec(cloths=[ClothSpec("h", v, t, material=mat, pin_indices=[0, n - 1, n * (n - 1), n * n - 1])],
                    colliders=[floor])
     sc.cloth.pd_split = pd_split
+    sc.collision.skip_unchanged_refits = skip_refits
     return ClothSolver(sc, device), sc.frame_dt / sc.substeps
 
 
@@ -124,10 +134,30 @@ def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
     # pass: 255 -> 119 and 162 registers per thread)
 
 
-def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch):
+def test_resting_cloth_skips_unchanged_refits(device, monkeypatch):
+    """collision.skip_unchanged_refits: the resting hammock's fail-safe pass sees the boxes of
+    its collision iteration (nothing moved in between), so both of its refits are skipped; the
+    first pass's refit clears its flag (one launch). 2 refits instead of 4 for 3 nodes more
+    (6 conditional nodes of the stale tests, one clear, 4 refit nodes less)."""
+    s, dt = _hammock(device, True, skip_refits=True)
+    assert s.collisions.skip_refits
+    for _ in range(30):
+        s.step(dt)
+    counts, st = _count_substep(s, dt, monkeypatch)
+    assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
+    launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=True)
+    _check_skipping_counts(counts, st, launches, refits)
+    assert (counts["launch"], counts["refit"]) == (60, 2)
+    nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
+    assert nodes == 59 + 2 * 4 + 16 + 3  # (the default's 83)
+
+
+@pytest.mark.parametrize("skip_refits", [False, True], ids=["refits", "skip-unchanged"])
+def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch, skip_refits):
     """The folding wet sheet of test_cloth_nosync (self-contact, fail-safe reverts, wet bonds,
     no pins): every launch is accounted for by the loops' trip counts, substep after substep."""
     s, tri, dt = _buckling_sheet(device)
+    s.collisions.skip_refits = skip_refits
     seen = set()
     for k in range(72):
         if k < 48:
@@ -136,7 +166,10 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
         counts, st = _count_substep(s, dt, monkeypatch)
         bonds = st["adhesion_passes"] > 0
         launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True, split=s.pd.split)
-        assert (counts["launch"], counts["refit"]) == (launches, refits), (k, st)
+        if skip_refits:
+            _check_skipping_counts(counts, st, launches, refits)
+        else:
+            assert (counts["launch"], counts["refit"]) == (launches, refits), (k, st)
         seen.add((st["collision_iterations"] > 1, st["failsafe_passes"] > 1, bonds))
     assert (True, True, True) in seen  # contacts, reverts and bonds were all exercised
     # before issue 7 the same substep (4 iterations, 3 fail-safe passes, bonds) was 148

@@ -77,6 +77,28 @@ def test_switches_on_cuda_give_the_default_impact():
 
 
 @cuda
+def test_skipped_refits_on_cuda_give_the_default_impact():
+    """collision.skip_unchanged_refits (without candidate lists, which refit on their own
+    condition): the conditional refits, nested three deep in the fail-safe loop, are captured
+    (no fall-back to eager launches) and give the default's impact to round-off."""
+    out = []
+    for on in (False, True):
+        sc = _scene()
+        sc.collision.skip_unchanged_refits = on
+        sim = Simulation(prepare_scene(sc), "cuda:0")
+        assert sim.cloth.collisions.skip_refits is on and not sim.cloth.collisions.lists
+        sim.prime()
+        for _ in range(14):
+            sim.step_frame()
+        assert sim.graph_ok
+        assert sim.ledger()["error"] < 1e-5
+        out.append((sim.liquid.active_count(), sim.cloth.x.numpy()))
+    (n0, x0), (n1, x1) = out
+    assert abs(n0 - n1) <= max(3, n0 // 50)
+    assert np.abs(x0 - x1).max() < 5e-3  # [m]
+
+
+@cuda
 def test_deterministic_records_fit_in_heavy_boundary_contact(tmp_path):
     """shot.deterministic on CUDA, eager launches (where Warp checks its record buffers): a slab
     of water on a floor has about 3 boundary reactions per liquid slot. As float atomics

@@ -37,7 +37,10 @@ device flag (device_loops.run_while: a conditional graph node while a CUDA graph
 recorded, else FAILSAFE_PASSES + 1 passes whose kernels return at once after the loop ended),
 its counters live on the device (`failsafe_counts`, read by `stats()`); the collision
 iterations are such a device loop as well (`resolve_active`), and static colliders skip the
-per-substep box refit. So the whole substep can be recorded in a CUDA graph. The averaged self-collision corrections of a pass
+per-substep box refit. With CollisionParams.skip_unchanged_refits a cloth triangle BVH whose
+leaf boxes are those of its last refit is not refit (a stale flag per BVH, raised by the box
+kernel where a box changed, tested by a conditional node: the fail-safe pass after a collision
+iteration that moved nothing skips both of its refits). So the whole substep can be recorded in a CUDA graph. The averaged self-collision corrections of a pass
 are applied by the next collider pass (same arithmetic, one launch less per pass), and every
 contact test of a pass that only reads positions is one of two launches (`vertex_contacts`:
 vertex-triangle; `edge_contacts`: edge-edge, edge vs collider edge, the fail-safe's static
@@ -375,6 +378,13 @@ def swept_boxes(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: w
         edge_upper[k] = wp.max(wp.max(x0[a], x1[a]), wp.max(x0[b], x1[b])) + wp.vec3(pad)
 
 
+@wp.func
+def box_differs(lo: wp.vec3, hi: wp.vec3, b_lo: wp.vec3, b_hi: wp.vec3):
+    """Does box (lo, hi) differ from box (b_lo, b_hi) in any coordinate?"""
+    return (lo[0] != b_lo[0] or lo[1] != b_lo[1] or lo[2] != b_lo[2]
+            or hi[0] != b_hi[0] or hi[1] != b_hi[1] or hi[2] != b_hi[2])
+
+
 @wp.kernel
 def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32),
                        pad: float, active: wp.array(dtype=wp.int32), incremental: int,
@@ -382,14 +392,17 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
                        upper: wp.array(dtype=wp.vec3), dirty_lower: wp.array(dtype=wp.vec3),
                        dirty_upper: wp.array(dtype=wp.vec3), lists: int, margin: float,
                        x0_ref: wp.array(dtype=wp.vec3), x_ref: wp.array(dtype=wp.vec3),
-                       list_need: wp.array(dtype=wp.int32)):
+                       list_need: wp.array(dtype=wp.int32), stale: wp.array(dtype=wp.int32)):
     """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0.
     incremental != 0: also the boxes of the dirty triangles (a node with dirty[i] = 1, see
     BridsonCollisions.dirty) in dirty_lower / dirty_upper, an empty box (lower > upper, which
     no query overlaps) for the others: the dirty-triangle BVH.
     lists != 0 (CollisionParams.candidate_lists): list_need[0] = 1 when the candidate lists
     must be built in this pass: a node whose start or end position is outside the box of its
-    sweep at the last build (x0_ref -> x_ref) grown by `margin`, in this substep or an earlier one."""
+    sweep at the last build (x0_ref -> x_ref) grown by `margin`, in this substep or an earlier one.
+    stale[0] = 1 where a box of `lower` / `upper` changed, stale[1] = 1 where one of the dirty
+    boxes did (left as they are otherwise; BridsonCollisions._refit clears them): a BVH whose
+    leaves are the boxes of its last refit needs no refit (min / max unions of the same boxes)."""
     t = wp.tid()
     if active[0] == 0:
         return
@@ -411,15 +424,22 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
             rhi = wp.max(r0, r1) + wp.vec3(margin)
             if not (boxes_overlap(a, a, rlo, rhi) and boxes_overlap(b, b, rlo, rhi)):
                 list_need[0] = 1
-    lower[t] = lo - wp.vec3(pad)
-    upper[t] = hi + wp.vec3(pad)
+    blo = lo - wp.vec3(pad)
+    bhi = hi + wp.vec3(pad)
+    if box_differs(lower[t], upper[t], blo, bhi):
+        stale[0] = 1
+    lower[t] = blo
+    upper[t] = bhi
     if incremental != 0:
+        dlo = wp.vec3(1.0e30)
+        dhi = wp.vec3(-1.0e30)
         if d != 0:
-            dirty_lower[t] = lo - wp.vec3(pad)
-            dirty_upper[t] = hi + wp.vec3(pad)
-        else:
-            dirty_lower[t] = wp.vec3(1.0e30)
-            dirty_upper[t] = wp.vec3(-1.0e30)
+            dlo = blo
+            dhi = bhi
+        if box_differs(dirty_lower[t], dirty_upper[t], dlo, dhi):
+            stale[1] = 1
+        dirty_lower[t] = dlo
+        dirty_upper[t] = dhi
 
 
 def owned_triangle_edges(tri: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -1536,6 +1556,12 @@ module failed to build for the determinism check on an H100 (seventh session).""
 
 
 @wp.kernel
+def clear_flag(flag: wp.array(dtype=wp.int32)):
+    """flag[0] = 0 (one thread)."""
+    flag[0] = 0
+
+
+@wp.kernel
 def apply_corrections(x: wp.array(dtype=wp.vec3), dx: wp.array(dtype=wp.vec3), cnt: wp.array(dtype=float),
                       relax: float, incremental: int, active: wp.array(dtype=wp.int32),
                       flag: wp.array(dtype=wp.int32), dirty: wp.array(dtype=wp.int32)):
@@ -1706,6 +1732,8 @@ class BridsonCollisions:
         self.incremental = bool(getattr(p, "incremental", True))
         """Test only the pairs with a dirty node after the substep's first pass
         (CollisionParams.incremental): the same result, fewer tests."""
+        self.skip_refits = bool(getattr(p, "skip_unchanged_refits", False))
+        """Refit a triangle BVH only where its stale flag is up (CollisionParams.skip_unchanged_refits)."""
         N, T = cs.node_count, cs.tri_count
         self.owns_colliders = False
         if colliders is None and scene.colliders:
@@ -1852,6 +1880,15 @@ class BridsonCollisions:
         self.dirty_lower = wp.zeros(T if dirty_boxes else 1, dtype=wp.vec3, device=d)
         self.dirty_upper = wp.zeros(T if dirty_boxes else 1, dtype=wp.vec3, device=d)
         """Swept boxes of the triangles with a dirty node, empty boxes elsewhere [m], shape [T], vec3."""
+        self._stale = wp.ones(2, dtype=wp.int32, device=d)
+        """1 where a BVH's leaf boxes changed since its last refit [-], shape [2], int32: [0] the
+        triangle BVH (tri_lower / tri_upper), [1] the dirty-triangle BVH. Set by the box kernel
+        (swept_tri_boxes_if), cleared by the refit (`_refit`): a pass whose boxes are those of
+        the last refit skips it on the GPU (a conditional graph node; an eager pass refits)."""
+        self.tri_stale = self._stale[0:1]
+        """The triangle BVH's flag of `_stale`, shape [1], int32."""
+        self.dirty_stale = self._stale[1:2]
+        """The dirty-triangle BVH's flag of `_stale`, shape [1], int32."""
         self._boxes(cs.x, cs.x, self._on)
         ctor = str(getattr(p, "bvh_constructor", "auto"))
         if ctor not in ("auto", "sah", "median", "lbvh"):
@@ -1919,7 +1956,8 @@ class BridsonCollisions:
             wp.launch(swept_tri_boxes_if, dim=cs.tri_count, device=self.device,
                       inputs=[x0, x1, cs.tri_indices, self.pad, active, int(self.incremental and not self.lists),
                               self.dirty, self.tri_lower, self.tri_upper, self.dirty_lower, self.dirty_upper,
-                              int(self.lists), self.list_margin, self.x0_ref, self.x_ref, self.list_need])
+                              int(self.lists), self.list_margin, self.x0_ref, self.x_ref, self.list_need,
+                              self._stale])
 
     def _col_boxes(self):
         """Swept boxes of the collider triangles and edges, grown by the collider thickness (one launch)."""
@@ -1947,6 +1985,15 @@ class BridsonCollisions:
                   outputs=[self.dx, self.cnt, self.inside_hits if inside_only else self.hits, self.resolve_changed,
                            self.support])
 
+    def _refit(self, bvh, stale):
+        """Refit `bvh` and clear its stale flag (the body of a conditional node on the GPU)."""
+        bvh.refit()
+        wp.launch(clear_flag, dim=1, device=self.device, inputs=[stale])
+
+    def _refit_dirty(self):
+        """The dirty-triangle BVH's refit where its boxes changed since the last one."""
+        run_if(self.dirty_stale, self._refit, bvh=self.dirty_bvh, stale=self.dirty_stale)
+
     def _contacts(self, x0, x1, respond: int, active):
         """The contact tests of one pass, in two launches (vertex_contacts, edge_contacts): respond = 1 (a
         collision iteration): cloth edges vs collider edges (COLLIDER_EDGE_EDGE) and cloth vs
@@ -1967,11 +2014,13 @@ class BridsonCollisions:
             self._boxes(x0, x1, active)
             if self.lists:  # (only a pass that builds the lists walks the BVH)
                 run_if(self.list_need, self.tri_bvh.refit)
+            elif self.skip_refits:  # swept boxes (x0 -> x1); none changed since the last refit: no refit
+                run_if(self.tri_stale, self._refit, bvh=self.tri_bvh, stale=self.tri_stale)
             else:
                 self.tri_bvh.refit()  # swept boxes (x0 -> x1); the queries grow their own boxes
             if inc and self.dirty_bvh is not None:
                 # (every node is dirty in the substep's first pass: nothing queries this BVH there)
-                run_if(self.later, self.dirty_bvh.refit)
+                run_if(self.later, self._refit_dirty if self.skip_refits else self.dirty_bvh.refit)
         hits = self.hits if respond else self.failsafe_hits
         args = [x0, x1, cs.node_count, cs.tri_indices, self.edges, self.tri_edges, cs.node_inv_mass_scale,
                 cs.node_solid_mass, cs.node_liquid_mass, self.thickness, self.friction, self.adhesion_push,
