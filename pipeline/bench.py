@@ -71,10 +71,15 @@ def _read_builds(cache_dir) -> list | None:
         return None
 
 
+def _build_entry(deterministic: bool, arch: int) -> dict:
+    """This process's BUILDS_FILE entry: its build setting, the commit and the CUDA arch."""
+    return dict(build_setting(deterministic), commit=_commit(), arch=int(arch))
+
+
 def record_build(cache_dir, arch: int, deterministic: bool) -> dict:
     """Add this process's build (commit, setting, arch) to cache_dir/BUILDS_FILE; returns the entry."""
     builds = _read_builds(cache_dir) or []
-    entry = dict(build_setting(deterministic), commit=_commit(), arch=int(arch))
+    entry = _build_entry(deterministic, arch)
     if entry not in builds:
         builds.append(entry)
     (Path(cache_dir) / BUILDS_FILE).write_text(json.dumps(builds, indent=1))
@@ -94,7 +99,7 @@ def missing_build_warning(cache_dir, deterministic: bool, arch: int = 90) -> str
     builds = _read_builds(cache_dir)
     if builds is None:
         return None
-    want = dict(build_setting(deterministic), commit=_commit(), arch=int(arch))
+    want = _build_entry(deterministic, arch)
     if want in builds:
         return None
     have = "; ".join(_describe_build(b) for b in builds)
@@ -107,14 +112,24 @@ def _pct(a, q):
     return float(np.percentile(np.asarray(a, np.float64), q)) if len(a) else float("nan")
 
 
-def _mem_used(device) -> float:
+def _mempool_bytes(device, high: bool):
+    """The mempool's high-water (high) or current use [bytes]; None without a mempool."""
     import warp as wp
 
     try:
         if wp.is_mempool_enabled(device):
-            return float(wp.get_mempool_used_mem_high(device))
+            get = wp.get_mempool_used_mem_high if high else wp.get_mempool_used_mem_current
+            return float(get(device))
     except Exception:
         pass
+    return None
+
+
+def _mem_used(device) -> float:
+    """Peak device memory [bytes]: the mempool's high-water mark, else total - free (nan where unknown)."""
+    m = _mempool_bytes(device, high=True)
+    if m is not None:
+        return m
     try:
         return float(device.total_memory - device.free_memory)
     except Exception:
@@ -123,14 +138,8 @@ def _mem_used(device) -> float:
 
 def _mem_current(device) -> float:
     """Device memory in use now [bytes] (the mempool's current use; 0 where unknown)."""
-    import warp as wp
-
-    try:
-        if wp.is_mempool_enabled(device):
-            return float(wp.get_mempool_used_mem_current(device))
-    except Exception:
-        pass
-    return 0.0
+    m = _mempool_bytes(device, high=False)
+    return 0.0 if m is None else m
 
 
 _count_within = None
@@ -457,7 +466,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "divergence_error_mean": ps["divergence_error_mean"],
         "timed_frames_solves": timed_solves, "timed_frames_cloth": timed_cloth,
         "cloth_self_intersections": timed_crossings, "self_intersection_counter_bytes": counter_bytes,
-        "fast_math": sorted(fast_math_groups()), "lean_launch": lean_launch(),
+        **build_setting(bool(cfg.shot.deterministic)),
         "coupling_pair_lists": sim.coupler.pair_stats(),
         "output": output,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,

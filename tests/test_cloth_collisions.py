@@ -494,9 +494,10 @@ def test_bvh_stale_flags_follow_the_boxes(device):
     its boxes differs, the refit clears it, and a pass over the same positions leaves it down."""
     g, t = grid(6, 0.2)
     sc = SceneSpec(cloths=[ClothSpec("sheet", g.copy(), t)], colliders=[])
+    sc.collision.skip_unchanged_refits = True  # (without it the box kernel tracks nothing)
     s = ClothSolver(sc, device)
     col = s.collisions
-    assert col.incremental and col.dirty_bvh is not None
+    assert col.incremental and col.dirty_bvh is not None and col.skip_refits
     assert col._stale.numpy().tolist() == [1, 1]  # nothing refit since the build
     col._refit(col.tri_bvh, col.tri_stale)
     col._refit(col.dirty_bvh, col.dirty_stale)

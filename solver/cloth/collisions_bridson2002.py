@@ -392,7 +392,7 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
                        upper: wp.array(dtype=wp.vec3), dirty_lower: wp.array(dtype=wp.vec3),
                        dirty_upper: wp.array(dtype=wp.vec3), lists: int, margin: float,
                        x0_ref: wp.array(dtype=wp.vec3), x_ref: wp.array(dtype=wp.vec3),
-                       list_need: wp.array(dtype=wp.int32), stale: wp.array(dtype=wp.int32)):
+                       list_need: wp.array(dtype=wp.int32), track: int, stale: wp.array(dtype=wp.int32)):
     """Swept boxes of the cloth triangles (x0 -> x1, grown by pad); nothing when active[0] == 0.
     incremental != 0: also the boxes of the dirty triangles (a node with dirty[i] = 1, see
     BridsonCollisions.dirty) in dirty_lower / dirty_upper, an empty box (lower > upper, which
@@ -400,9 +400,10 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
     lists != 0 (CollisionParams.candidate_lists): list_need[0] = 1 when the candidate lists
     must be built in this pass: a node whose start or end position is outside the box of its
     sweep at the last build (x0_ref -> x_ref) grown by `margin`, in this substep or an earlier one.
-    stale[0] = 1 where a box of `lower` / `upper` changed, stale[1] = 1 where one of the dirty
-    boxes did (left as they are otherwise; BridsonCollisions._refit clears them): a BVH whose
-    leaves are the boxes of its last refit needs no refit (min / max unions of the same boxes)."""
+    track != 0 (CollisionParams.skip_unchanged_refits): stale[0] = 1 where a box of `lower` /
+    `upper` changed, stale[1] = 1 where one of the dirty boxes did (left as they are otherwise;
+    BridsonCollisions._refit clears them): a BVH whose leaves are the boxes of its last refit
+    needs no refit (min / max unions of the same boxes)."""
     t = wp.tid()
     if active[0] == 0:
         return
@@ -426,8 +427,9 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
                 list_need[0] = 1
     blo = lo - wp.vec3(pad)
     bhi = hi + wp.vec3(pad)
-    if box_differs(lower[t], upper[t], blo, bhi):
-        stale[0] = 1
+    if track != 0:
+        if box_differs(lower[t], upper[t], blo, bhi):
+            stale[0] = 1
     lower[t] = blo
     upper[t] = bhi
     if incremental != 0:
@@ -436,8 +438,9 @@ def swept_tri_boxes_if(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3),
         if d != 0:
             dlo = blo
             dhi = bhi
-        if box_differs(dirty_lower[t], dirty_upper[t], dlo, dhi):
-            stale[1] = 1
+        if track != 0:
+            if box_differs(dirty_lower[t], dirty_upper[t], dlo, dhi):
+                stale[1] = 1
         dirty_lower[t] = dlo
         dirty_upper[t] = dhi
 
@@ -1882,9 +1885,10 @@ class BridsonCollisions:
         """Swept boxes of the triangles with a dirty node, empty boxes elsewhere [m], shape [T], vec3."""
         self._stale = wp.ones(2, dtype=wp.int32, device=d)
         """1 where a BVH's leaf boxes changed since its last refit [-], shape [2], int32: [0] the
-        triangle BVH (tri_lower / tri_upper), [1] the dirty-triangle BVH. Set by the box kernel
-        (swept_tri_boxes_if), cleared by the refit (`_refit`): a pass whose boxes are those of
-        the last refit skips it on the GPU (a conditional graph node; an eager pass refits)."""
+        triangle BVH (tri_lower / tri_upper), [1] the dirty-triangle BVH. With skip_refits set by
+        the box kernel (swept_tri_boxes_if), cleared by the refit (`_refit`): a pass whose boxes
+        are those of the last refit skips it on the GPU (a conditional graph node; an eager pass
+        refits). Without skip_refits it stays 1 and is never read."""
         self.tri_stale = self._stale[0:1]
         """The triangle BVH's flag of `_stale`, shape [1], int32."""
         self.dirty_stale = self._stale[1:2]
@@ -1957,7 +1961,7 @@ class BridsonCollisions:
                       inputs=[x0, x1, cs.tri_indices, self.pad, active, int(self.incremental and not self.lists),
                               self.dirty, self.tri_lower, self.tri_upper, self.dirty_lower, self.dirty_upper,
                               int(self.lists), self.list_margin, self.x0_ref, self.x_ref, self.list_need,
-                              self._stale])
+                              int(self.skip_refits), self._stale])
 
     def _col_boxes(self):
         """Swept boxes of the collider triangles and edges, grown by the collider thickness (one launch)."""
