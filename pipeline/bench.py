@@ -672,6 +672,10 @@ SUITE = (
     # eleventh session, not yet timed)
     _in_contact("scene (skip unchanged refits)", "fig1_full", "collision.skip_unchanged_refits=true"),
     _in_contact("scene (skip unchanged refits)", "fig3_full", "collision.skip_unchanged_refits=true"),
+    # the fail-safe's first pass walks the BVH for every edge again (the static test out of the
+    # collision iterations, collision.static_test_in_iterations off; twelfth session)
+    _in_contact("scene (static test in the fail-safe)", "fig1_full", "collision.static_test_in_iterations=false"),
+    _in_contact("scene (static test in the fail-safe)", "fig3_full", "collision.static_test_in_iterations=false"),
     # the edge contact tests capped at 128 registers per thread (timed: no change; off)
     _in_contact("scene (edge tests at 128 registers)", "fig1_full", "collision.edge_max_registers=128"),
     # all three defaults of the sixth session back at their fifth-session values

@@ -335,6 +335,10 @@ class CollisionSection(_Model):
                                "they are built again, as a fraction of the largest collision thickness [-].")
     skip_unchanged_refits: bool = Field(False, description="GPU speed choice: refit a cloth triangle BVH only where "
                                         "one of its boxes changed since its last refit (the same BVHs; not yet timed).")
+    static_test_in_iterations: bool = Field(True, description="The collision iterations also run the fail-safe's "
+                                            "static edge-triangle test in their BVH walk, so the fail-safe's first "
+                                            "pass tests only the pairs with a node that moved or was flagged (the "
+                                            "same result, one BVH walk per edge less; needs incremental).")
 
 
 class PorousSection(_Model):

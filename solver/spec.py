@@ -360,6 +360,12 @@ class CollisionParams:
     BVHs, so the same result. Off pending its timing: it saves two refits of a resting
     fail-safe pass and costs three conditional nodes more per substep (docs/performance.md,
     eleventh session)."""
+    static_test_in_iterations: bool = True
+    """The collision iterations' edge walk also runs the fail-safe's static edge-triangle test
+    on the pairs it tests, and a hit flags its five nodes dirty, so the fail-safe's first pass
+    tests only the pairs with a dirty node instead of walking the BVH again for every edge.
+    Exactly the same fail-safe (a pair whose nodes are all clean repeats its last static test,
+    which found nothing); needs `incremental`."""
 
 
 @dataclass

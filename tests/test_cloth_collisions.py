@@ -518,3 +518,72 @@ def test_bvh_stale_flags_follow_the_boxes(device):
     col._refit(col.dirty_bvh, col.dirty_stale)
     col._boxes(x, x1, col._on)
     assert col._stale.numpy().tolist() == [0, 0]
+
+
+@pytest.mark.parametrize("lists", [False, True], ids=["bvh", "candidate_lists"])
+def test_static_test_in_iterations_gives_exactly_the_failsafe_result(device, lists):
+    """CollisionParams.static_test_in_iterations: the collision iterations run the fail-safe's
+    static edge-triangle test in their own edge walk and flag its hits dirty, so the fail-safe's
+    first pass tests only the pairs with a dirty node. The folding wet sheet (self contacts,
+    CCD hits, fail-safe reverts, the ground) ends where the fail-safe's full first pass puts it,
+    bit for bit on the CPU, with the same reverts and passes; the iterations did find static
+    hits (the path ran), and without the switch they count none."""
+    from test_cloth_nosync import _buckling_sheet
+    from wick.solver.cloth.solver import ClothSolver
+
+    out = []
+    for early in (False, True):
+        s, _, dt = _buckling_sheet(device)
+        s.scene.collision.static_test_in_iterations = early
+        s.scene.collision.candidate_lists = lists
+        s = ClothSolver(s.scene, device)
+        assert s.collisions.early_static == early and s.collisions.lists == lists
+        passes = []
+        for _ in range(90):
+            s.step(dt)
+            passes.append(s.collisions.pass_stats())
+        st = s.collisions.stats()
+        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"],
+                    [(p["collision_iterations"], p["failsafe_passes"]) for p in passes], st["ccd_hits"],
+                    st["iteration_static_hits"]))
+    full, early = out
+    assert full[1] > 0 and full[4] > 0 and max(p[1] for p in full[3]) > 1  # reverts happened
+    assert full[5] == 0 and early[5] > 0
+    if device == "cpu":  # (on a GPU float atomics are unordered: not bitwise, nor the counts)
+        assert early[1:5] == full[1:5]
+        assert np.array_equal(early[0], full[0])
+    else:  # (GPU_DIVERGES)
+        assert _intersection_free(early[0], s) and _intersection_free(full[0], s)
+
+
+def test_static_test_in_iterations_catches_an_edge_landing_flat(device):
+    """An edge that sinks onto a pinned triangle parallel to it, its ends beyond the triangle
+    and its triangle vertical: no continuous test sees it coming (no coplanar moment before the
+    crossing, and edge-edge pairs have no proximity test), so nothing in the collision
+    iterations touches its nodes, and only the fail-safe's static test stops it, within
+    static_eps. With the static test in the iterations the fail-safe reverts it exactly as its
+    full first pass does (same positions, reverts, hits); the iterations' walk found it."""
+    A = np.array([[-0.2, 0.0, -0.1], [0.2, 0.0, -0.1], [0.0, 0.0, 0.2]], np.float32)
+    B = np.array([[-0.4, 0.01, 0.0], [0.4, 0.01, 0.0], [0.0, 0.31, 0.0]], np.float32)
+    t = np.array([0, 1, 2], np.int32)
+    out = []
+    for early in (False, True):
+        sc = SceneSpec(cloths=[ClothSpec("floor", A.copy(), t, pin_indices=np.array([0, 1, 2], np.int32)),
+                               ClothSpec("edge", B.copy(), t)], colliders=[])
+        sc.collision.static_test_in_iterations = early
+        s = ClothSolver(sc, device)
+        assert s.collisions.early_static == early
+        dt = sc.frame_dt / sc.substeps
+        low = []
+        for _ in range(200):
+            s.step(dt)
+            low.append(float(s.x.numpy()[3:5, 1].min()))
+        st = s.collisions.stats()
+        out.append((s.x.numpy(), st["failsafe_reverts"], st["ccd_hits"], st["iteration_static_hits"], min(low)))
+    full, early = out
+    eps = float(s.collisions.static_eps)
+    assert full[1] > 0 and early[3] > 0 and full[3] == 0
+    assert full[4] > 0.5 * eps and early[4] > 0.5 * eps  # held above the triangle, never through it
+    if device == "cpu":
+        assert early[1:3] == full[1:3]
+        assert np.array_equal(early[0], full[0])

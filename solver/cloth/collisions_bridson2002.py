@@ -1227,6 +1227,9 @@ def self_edge_contact(
     ee_list: wp.array(dtype=wp.int32),
     ee_count: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
+    early: int,
+    tri: wp.array(dtype=wp.int32),
+    static_hits: wp.array(dtype=wp.int32),
     dx: wp.array(dtype=wp.vec3),
     cnt: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
@@ -1243,7 +1246,13 @@ def self_edge_contact(
     lists = 1 (CollisionParams.candidate_lists): as in self_vertex_contact, with the triangles
     of a box that also holds the fail-safe's static query (static_eps around the edge at x1),
     so that static_edge_check reads the same list (ee_list[e cap ...]). Returns 1 when that
-    list holds every candidate of this pass (lists on, no overflow), else 0."""
+    list holds every candidate of this pass (lists on, no overflow), else 0.
+
+    early = 1 (a collision iteration with CollisionParams.static_test_in_iterations): the same
+    walk also runs the fail-safe's static test (static_pair_hit) on every triangle it tests
+    that overlaps the static query box (static_eps around edge e at x1, inside the walk's box:
+    static_eps <= reach_ccd), for the pairs with a dirty node when only_dirty = 1; a hit flags
+    its five nodes, so they are dirty in the next pass, and counts in static_hits[0]."""
     ia = edges[e][0]
     ib = edges[e][1]
     p0 = x0[ia]
@@ -1254,6 +1263,8 @@ def self_edge_contact(
     g = reach_ccd(h, cull)  # (edge-edge pairs have no proximity test)
     lo = wp.min(wp.min(p0, p1), wp.min(q0, q1)) - wp.vec3(g)
     hi = wp.max(wp.max(p0, p1), wp.max(q0, q1)) + wp.vec3(g)
+    slo = wp.min(p1, q1) - wp.vec3(static_eps)  # the static test's query box (static_edge_check)
+    shi = wp.max(p1, q1) + wp.vec3(static_eps)
     read = int(0)
     qlo = lo
     qhi = hi
@@ -1288,6 +1299,24 @@ def self_edge_contact(
                 j += 1
             if not boxes_overlap(lo, hi, tri_lower[t], tri_upper[t]):
                 continue
+        if early != 0:
+            if boxes_overlap(slo, shi, tri_lower[t], tri_upper[t]):
+                a = tri[3 * t]
+                b = tri[3 * t + 1]
+                c = tri[3 * t + 2]
+                if a != ia and a != ib and b != ia and b != ib and c != ia and c != ib:
+                    test = int(1)
+                    if only_dirty != 0:
+                        if dirty[a] == 0 and dirty[b] == 0 and dirty[c] == 0:
+                            test = 0
+                    if test != 0:
+                        if static_pair_hit(ia, ib, a, b, c, x0, x1, static_eps):
+                            flag[ia] = 1
+                            flag[ib] = 1
+                            flag[a] = 1
+                            flag[b] = 1
+                            flag[c] = 1
+                            wp.atomic_add(static_hits, 0, 1)
         own = tri_edges[t]
         for k in range(3):
             f = own[k]
@@ -1337,6 +1366,19 @@ def edge_triangle_near(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec
         w2 = closest_point_triangle(r2, a, b, c)
         return wp.length(r2 - (w2[0] * a + w2[1] * b + w2[2] * c)) <= eps
     return False
+
+
+@wp.func
+def static_pair_hit(ia: int, ib: int, a: int, b: int, c: int, x0: wp.array(dtype=wp.vec3),
+                    x1: wp.array(dtype=wp.vec3), eps: float):
+    """The fail-safe's static test of one edge-triangle pair (edge ia-ib, triangle abc, no shared
+    node): it crosses or nearly crosses (within eps) at the end positions x1 but did not at the
+    start positions x0 (both [m]). One function for its two callers (static_edge_check, and the
+    collision iterations' edge walk with CollisionParams.static_test_in_iterations), so both
+    evaluate the same arithmetic."""
+    if not edge_triangle_near(x1[ia], x1[ib], x1[a], x1[b], x1[c], eps):
+        return False
+    return not edge_triangle_near(x0[ia], x0[ib], x0[a], x0[b], x0[c], eps)
 
 
 @wp.func
@@ -1398,16 +1440,13 @@ def static_edge_check(
         if only_dirty != 0:
             if dirty[a] == 0 and dirty[b] == 0 and dirty[c] == 0:
                 continue
-        if not edge_triangle_near(p1, q1, x1[a], x1[b], x1[c], eps):
-            continue
-        if edge_triangle_near(x0[ia], x0[ib], x0[a], x0[b], x0[c], eps):
-            continue
-        flag[ia] = 1
-        flag[ib] = 1
-        flag[a] = 1
-        flag[b] = 1
-        flag[c] = 1
-        wp.atomic_add(hits, 0, 1)
+        if static_pair_hit(ia, ib, a, b, c, x0, x1, eps):
+            flag[ia] = 1
+            flag[ib] = 1
+            flag[a] = 1
+            flag[b] = 1
+            flag[c] = 1
+            wp.atomic_add(hits, 0, 1)
 
 
 def _contacts_kernel(EDGES: int, LISTS: int):
@@ -1482,6 +1521,8 @@ def _contacts_kernel(EDGES: int, LISTS: int):
         x_ref: wp.array(dtype=wp.vec3),
         list_need: wp.array(dtype=wp.int32),
         list_overflow: wp.array(dtype=wp.int32),
+        early_static: int,
+        static_hits: wp.array(dtype=wp.int32),
     ):
         if active[0] == 0:
             return
@@ -1518,6 +1559,10 @@ def _contacts_kernel(EDGES: int, LISTS: int):
             if LISTS != 0:
                 build = list_need[0]
             listed = int(0)  # 1: edge e's list holds every candidate of this pass
+            # early_static (CollisionParams.static_test_in_iterations, incremental passes): the
+            # collision iterations run the fail-safe's static test in their edge walk, so the
+            # fail-safe's first pass tests only the pairs with a dirty node, as its later passes do
+            early = early_static * mk * self_vt
             if self_ee != 0:
                 bvh = tri_bvh
                 if clean != 0 and LISTS == 0:
@@ -1525,12 +1570,13 @@ def _contacts_kernel(EDGES: int, LISTS: int):
                 listed = self_edge_contact(e, x0, x1, edges, tri_edges, inv_mass_scale, m_solid, m_liquid, thickness,
                                            friction, bvh, respond, tol, cull, support, clean, dirty, mk, LISTS, build,
                                            cap, grow, static_eps, tri_lower, tri_upper, ee_list, ee_count,
-                                           list_overflow, dx, cnt, flag, hits, changed)
+                                           list_overflow, early, tri, static_hits, dx, cnt, flag, hits, changed)
             if respond == 0 and self_vt != 0:
-                # the static test has no earlier run in the substep's first fail-safe pass: all of it there
+                # without early_static the static test has no earlier run in the substep's first
+                # fail-safe pass: all of it there
                 sc = int(0)
                 bvh2 = tri_bvh
-                if clean != 0 and fs_pass[0] > 0:
+                if clean != 0 and (fs_pass[0] > 0 or early_static != 0):
                     sc = 1
                     if LISTS == 0:
                         bvh2 = dirty_bvh
@@ -1737,6 +1783,14 @@ class BridsonCollisions:
         (CollisionParams.incremental): the same result, fewer tests."""
         self.skip_refits = bool(getattr(p, "skip_unchanged_refits", False))
         """Refit a triangle BVH only where its stale flag is up (CollisionParams.skip_unchanged_refits)."""
+        self.early_static = bool(getattr(p, "static_test_in_iterations", True) and self.incremental
+                                 and self.self_collision and self.ccd)
+        """The collision iterations' edge walk runs the fail-safe's static test too, so the
+        fail-safe's first pass tests only the pairs with a dirty node
+        (CollisionParams.static_test_in_iterations; needs incremental passes)."""
+        self.static_hits = wp.zeros(1, dtype=wp.int32, device=device)
+        """Static-test hits found by the collision iterations (early_static), cumulative [count],
+        shape [1], int32 (read by `stats()`)."""
         N, T = cs.node_count, cs.tri_count
         self.owns_colliders = False
         if colliders is None and scene.colliders:
@@ -2039,7 +2093,7 @@ class BridsonCollisions:
                 self.dx, self.cnt, self.flag, hits, self.edge_hits, self.resolve_changed,
                 self.list_capacity, 2.0 * self.list_margin, self.tri_lower, self.tri_upper,
                 self.vt_list, self.vt_count, self.ee_list, self.ee_count, self.x0_ref, self.x_ref, self.list_need,
-                self.list_overflow]
+                self.list_overflow, int(self.early_static), self.static_hits]
         join = None
         if self_vt:  # the edge tests may run beside them: they share no write but the atomic sums
             join = run_beside(self._side if edge_tests else None, d,
@@ -2151,6 +2205,7 @@ class BridsonCollisions:
             "failsafe_full_reverts": int(counts[1]),
             "collider_inside_projections": int(self.inside_hits.numpy()[0]),
             "collider_edge_hits": int(self.edge_hits.numpy()[0]),
+            "iteration_static_hits": int(self.static_hits.numpy()[0]),
             **({"list_builds": int(lc[0]), "list_reads": int(lc[1]), "list_overflows": int(lc[2])}
                if self.lists else {}),
         }
