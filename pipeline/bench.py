@@ -676,6 +676,9 @@ SUITE = (
     # collision iterations, collision.static_test_in_iterations off; twelfth session)
     _in_contact("scene (static test in the fail-safe)", "fig1_full", "collision.static_test_in_iterations=false"),
     _in_contact("scene (static test in the fail-safe)", "fig3_full", "collision.static_test_in_iterations=false"),
+    # the diffusion in every 4th substep for 4 substeps (porous.diffusion_interval; twelfth session)
+    _in_contact("scene (diffusion every 4 substeps)", "fig1_full", "porous.diffusion_interval=4"),
+    _in_contact("scene (diffusion every 4 substeps)", "fig3_full", "porous.diffusion_interval=4"),
     # the edge contact tests capped at 128 registers per thread (timed: no change; off)
     _in_contact("scene (edge tests at 128 registers)", "fig1_full", "collision.edge_max_registers=128"),
     # all three defaults of the sixth session back at their fifth-session values

@@ -351,6 +351,9 @@ class PorousSection(_Model):
     eta_d: float = Field(0.01, ge=0, le=1, description="Diffusion gravity bias eta^d [-].")
     epsilon: float = Field(1.0e-3, gt=0, description="Pore-flow epsilon (eq 5) [m/s^2].")
     diffusion_substeps: int = Field(0, ge=0, le=1000, description="Diffusion sub-steps n; 0 = automatic.")
+    diffusion_interval: int = Field(1, ge=1, le=64, description="Substeps per diffusion step [count]: the diffusion "
+                                    "(eqs 8-9) runs in every diffusion_interval-th substep for the time since the "
+                                    "last one; 1 = every substep (the seed). Mass is conserved either way.")
     drip_limit_frames: int = Field(3, ge=0, le=100, description="Frames new drips are density/velocity limited.")
     drip_max_speed: float = Field(2.0, gt=0, description="Speed cap of new drips [m/s].")
 

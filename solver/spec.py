@@ -254,6 +254,11 @@ class PorousParams:
     """epsilon of the pore-flow normalisation (seed eq 5) [m/s^2]."""
     diffusion_substeps: int = 0
     """Diffusion sub-steps n (seed §2.7); 0 = choose automatically so no node goes negative."""
+    diffusion_interval: int = 1
+    """Substeps per diffusion step [count]: the diffusion of eqs 8-9 runs in every
+    diffusion_interval-th substep, for the time since the last one (interval x dt, in its own
+    n sub-steps). 1 (the default): every substep, as the seed. Wicking is slow beside a
+    substep (k^d 0.1), so 2-4 give the same spread for less work; mass is conserved either way."""
     drip_limit_frames: int = 3
     """Frames during which a new drip's density and velocity are limited (Solenthaler & Gross 2011)."""
     drip_max_speed: float = 2.0

@@ -66,7 +66,8 @@ def _lists(a, g, cap):
 
 
 GDIR = wp.vec3(0.0, -1.0, 0.0)
-ARGS = (H, 0.1, 0.01, GDIR, 1.0e-3)  # h, k_d, eta_d, gravity direction, dt
+ON = wp.ones(1, dtype=wp.int32, device=DEVICE)
+ARGS = (H, 0.1, 0.01, GDIR, 1.0e-3, ON)  # h, k_d, eta_d, gravity direction, dt, active (diffusion_interval)
 
 
 def _walk(a, g):

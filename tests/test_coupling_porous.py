@@ -82,9 +82,9 @@ def test_initial_saturation_and_wet_weight():
     assert led["error"] < 1e-12
 
 
-def _diffusion_scene(plane, eta, n=10, k_d=1.0):
+def _diffusion_scene(plane, eta, n=10, k_d=1.0, interval=1):
     v, t = grid_cloth(n, n, 2 * R0, plane=plane)
-    por = PorousParams(k_a=0.0, k_d=k_d, eta_d=eta)
+    por = PorousParams(k_a=0.0, k_d=k_d, eta_d=eta, diffusion_interval=interval)
     scene = make_scene(v, t, r0=R0, porous=por)
     return build(scene) + (v,)
 
@@ -111,6 +111,42 @@ def test_diffusion_spreads_symmetrically_and_conserves_mass():
     xz = v[:, [0, 2]].astype(np.float64)
     com = (m[:, None] * xz).sum(0) / m.sum()
     np.testing.assert_allclose(com, xz[centre], atol=1e-6)
+
+
+def test_diffusion_interval_diffuses_the_time_since_the_last_step():
+    """PorousParams.diffusion_interval = 4: the node masses stay exactly as they are for three
+    substeps, then the fourth diffuses for 4 dt, bit for bit what one step of 4 dt with
+    interval 1 gives (the same n sub-steps of the same length); mass is conserved, and the
+    substep clock is saved with the state, so a resumed run diffuses in the same substeps."""
+    n = 10
+    centre = (n // 2) * (n + 1) + n // 2
+    ref, _, _, v = _diffusion_scene("xz", 0.0, n)
+    m0 = np.zeros(len(v))
+    m0[centre] = ref.node_max_mass.numpy()[centre]
+    c, _, _, _ = _diffusion_scene("xz", 0.0, n, interval=4)
+    assert c.diffusion_interval == 4
+    c.node_mass.assign(m0)
+    want = [m0.copy()]
+    for _ in range(3):
+        r, _, _, _ = _diffusion_scene("xz", 0.0, n)
+        r.node_mass.assign(want[-1])
+        r.porous_step(0.2)
+        want.append(r.node_mass.numpy())
+    for k in range(12):
+        before = c.node_mass.numpy()
+        c.porous_step(0.05)
+        after = c.node_mass.numpy()
+        if k % 4 != 3:
+            assert np.array_equal(after, before)  # no diffusion in this substep
+            if k == 5:  # resume from a saved state in the middle of an interval
+                st = c.state_dict()
+                assert int(st["diffusion_clock"][0]) == 2
+                c, _, _, _ = _diffusion_scene("xz", 0.0, n, interval=4)
+                c.load_state_dict(st)
+        else:
+            assert np.array_equal(after, want[(k + 1) // 4])  # 4 dt at once, as one step of 4 dt
+            assert abs(after.sum() - m0.sum()) <= 1e-12 * m0.sum()
+    assert c.node_mass.numpy()[centre] < 0.6 * m0.sum()  # it did spread
 
 
 def test_diffusion_moves_down_a_hanging_cloth_with_eta():

@@ -306,6 +306,17 @@ class Coupler:
         self.pair_x_ref = wp.zeros(n_list, dtype=wp.vec3, device=d)
         """Pore positions at the last build [m], vec3[P]."""
         self.pair_need = wp.ones(1, dtype=wp.int32, device=d)
+        self.diffusion_interval = int(getattr(self.params, "diffusion_interval", 1))
+        """Substeps per diffusion step (PorousParams.diffusion_interval) [count]."""
+        if self.diffusion_interval < 1:
+            raise ValueError(f"porous.diffusion_interval must be >= 1, got {self.diffusion_interval}")
+        self.diffusion_clock = wp.zeros(1, dtype=wp.int32, device=d)
+        """Substeps since the last diffusion step [count], shape [1], int32 (diffusion_tick;
+        saved with the shot state, so a resumed shot diffuses in the same substeps)."""
+        self.diffusion_active = wp.ones(1, dtype=wp.int32, device=d)
+        """1 in a substep that runs the diffusion (every diffusion_interval-th), else 0 [-],
+        shape [1], int32: the condition of its conditional graph node, and the early exit of its
+        kernels on eager launches (device_loops.py). Always 1 with diffusion_interval 1."""
         """1: the lists must be rebuilt before the next diffusion (device flag), int32[1]."""
         self.pair_builds = wp.zeros(1, dtype=wp.int32, device=d)
         """Builds of the lists since the start [count], int32[1]."""
@@ -561,49 +572,67 @@ class Coupler:
         wp.launch(pm.resize_touched, dim=C, device=d,
                   inputs=[liq.count, liq.mass, liq.radius, self._touched, self.r0, self.m_nominal])
         self._mark("porous_emit")
-        # 2.7 diffusion (eqs 8-9) in n sub-steps of dt / n
+        # 2.7 diffusion (eqs 8-9) in n sub-steps of dt_d / n, dt_d = diffusion_interval x dt: every
+        # diffusion_interval-th substep (diffusion_active, on the device), for the time since the last
         if p.k_d > 0.0:
-            n = self.diffusion_substeps(dt)
+            k = self.diffusion_interval
+            dt_d = float(dt) * k
+            n = self.diffusion_substeps(dt_d)
             self.stats["diffusion_substeps"] = n
-            dts = float(dt) / n
+            dts = dt_d / n
+            if k > 1:
+                wp.launch(pm.diffusion_tick, dim=1, device=d, inputs=[self.diffusion_clock, k, self.diffusion_active])
             if self.pair_lists:  # Verlet lists: rebuilt on the device once a pore moved half the skin
                 wp.launch(pm.pore_pairs_check, dim=P, device=d,
                           inputs=[self.pore_x, self.pair_x_ref, self.pair_half_skin ** 2], outputs=[self.pair_need])
                 run_if(self.pair_need, self._build_pairs)
             for _ in range(n):
+                # (the saturations after absorption and emission in every substep, so what they
+                # leave for the output does not depend on whether the exchange ran)
                 wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
                           outputs=[self.node_sat, self.node_snap])
                 wp.launch(pm.pore_saturation, dim=P, device=d,
                           inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                           outputs=[self.pore_sat, self.pore_mass])
-                if self.pair_lists:
-                    wp.launch(pm.diffusion_demand_listed, dim=P, device=d,
-                              inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
-                                      self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap, self.h_pore,
-                                      float(p.k_d), float(p.eta_d), self.gdir, dts],
-                              outputs=[self._demand])
-                    wp.launch(pm.diffusion_exchange_listed, dim=P, device=d,
-                              inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
-                                      self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap,
-                                      self.pore_nodes, self.pore_wd, self.node_snap, self.node_wsum, self.h_pore,
-                                      float(p.k_d), float(p.eta_d), self.gdir, dts],
-                              outputs=[self.node_mass])
+                if k > 1:
+                    run_if(self.diffusion_active, self._diffusion_exchange, dts=dts)
                 else:
-                    self._pore_walk(pm.diffusion_demand, pm.diffusion_demand_coop,
-                                    inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
-                                            self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir,
-                                            dts],
-                                    outputs=[self._demand])
-                    self._pore_walk(pm.diffusion_exchange, pm.diffusion_exchange_coop,
-                                    inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
-                                            self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
-                                            self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts],
-                                    outputs=[self.node_mass])
+                    self._diffusion_exchange(dts)
             self._mark("porous_diffusion")
         # new drips (drip_age = 0) are aged, speed-capped and density-limited for
         # drip_limit_frames by the liquid (Solenthaler & Gross 2011)
         # wet weight and saturation for the cloth (item 7)
         self._write_cloth()
+
+    def _diffusion_exchange(self, dts: float):
+        """One diffusion sub-step of dts [s] (eqs 8-9): each pore's demand (the no-negative
+        limiter), then the pair exchange into the node masses; kernels that return at once
+        when diffusion_active[0] == 0 (an eager substep between two diffusion steps)."""
+        p, d, P = self.params, self.device, self.pore_count
+        if self.pair_lists:
+            wp.launch(pm.diffusion_demand_listed, dim=P, device=d,
+                      inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                              self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap, self.h_pore,
+                              float(p.k_d), float(p.eta_d), self.gdir, dts, self.diffusion_active],
+                      outputs=[self._demand])
+            wp.launch(pm.diffusion_exchange_listed, dim=P, device=d,
+                      inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                              self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap,
+                              self.pore_nodes, self.pore_wd, self.node_snap, self.node_wsum, self.h_pore,
+                              float(p.k_d), float(p.eta_d), self.gdir, dts, self.diffusion_active],
+                      outputs=[self.node_mass])
+        else:
+            self._pore_walk(pm.diffusion_demand, pm.diffusion_demand_coop,
+                            inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                                    self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir,
+                                    dts, self.diffusion_active],
+                            outputs=[self._demand])
+            self._pore_walk(pm.diffusion_exchange, pm.diffusion_exchange_coop,
+                            inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                                    self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
+                                    self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts,
+                                    self.diffusion_active],
+                            outputs=[self.node_mass])
 
     # ------------------------------------------------------------------ ledger
     def absorbed_mass(self) -> float:
@@ -644,6 +673,7 @@ class Coupler:
             out["pore_pending"] = self.pore_pending.numpy().copy()
             out["absorbed_total"] = self._absorbed.numpy().copy()
             out["emission_stats"] = self._stats.numpy().copy()
+            out["diffusion_clock"] = self.diffusion_clock.numpy().copy()
         return out
 
     def load_state_dict(self, d: dict):
@@ -664,5 +694,7 @@ class Coupler:
             self._absorbed.assign(np.asarray(d["absorbed_total"], np.float64))
         if "emission_stats" in d:
             self._stats.assign(np.asarray(d["emission_stats"], np.float64))
+        if "diffusion_clock" in d:
+            self.diffusion_clock.assign(np.asarray(d["diffusion_clock"], np.int32))
         with wp.ScopedDevice(self.device):
             self._write_cloth()

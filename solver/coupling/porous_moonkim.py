@@ -930,11 +930,14 @@ def diffusion_demand(
     eta: float,
     gdir: wp.vec3,
     dt: float,
+    active: wp.array(dtype=wp.int32),
     demand: wp.array(dtype=wp.float64),
 ):
     """Total mass pore p would give away in this sub-step (for the no-negative limiter).
     `diffusion_demand_coop`: the same with a block of lanes per pore."""
     p = wp.tid()
+    if active[0] == 0:  # (PorousParams.diffusion_interval: not this substep)
+        return
     demand[p] = _demand_walk(p, pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d, eta, gdir, dt)
 
 
@@ -950,12 +953,15 @@ def diffusion_demand_coop(
     eta: float,
     gdir: wp.vec3,
     dt: float,
+    active: wp.array(dtype=wp.int32),
     demand: wp.array(dtype=wp.float64),
 ):
     """`diffusion_demand` with one block of lanes per pore (wp.launch_tiled): lane l walks
     cells l, l + B, ... of the 27 (B = block_dim: 32 on the GPU, 1 on the CPU, where the sum is
     diffusion_demand's bit for bit), then the block sums the lanes (wp.tile_sum, fixed order)."""
     p, lane = wp.tid()
+    if active[0] == 0:  # (PorousParams.diffusion_interval: not this substep)
+        return
     out = wp.float64(0.0)
     c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
     for nb in range(lane, 27, wp.block_dim()):
@@ -964,6 +970,20 @@ def diffusion_demand_coop(
     total = wp.tile_sum(wp.tile(out))
     if lane == 0:
         demand[p] = total[0]
+
+
+@wp.kernel
+def diffusion_tick(clock: wp.array(dtype=wp.int32), interval: int, active: wp.array(dtype=wp.int32)):
+    """PorousParams.diffusion_interval (one thread): active[0] = 1 in every interval-th substep
+    (the diffusion of eqs 8-9 then runs with interval x dt), else 0; clock[0] counts the
+    substeps since the last diffusion."""
+    c = clock[0] + 1
+    if c >= interval:
+        c = 0
+        active[0] = 1
+    else:
+        active[0] = 0
+    clock[0] = c
 
 
 @wp.func
@@ -1068,6 +1088,7 @@ def diffusion_exchange(
     eta: float,
     gdir: wp.vec3,
     dt: float,
+    active: wp.array(dtype=wp.int32),
     node_mass: wp.array(dtype=wp.float64),
 ):
     """Eq 9: dm_p = sum_j (flow in from j - flow out to j), each pair evaluated in the same
@@ -1077,6 +1098,8 @@ def diffusion_exchange(
     to what they lent the pore (eq 7 split). `diffusion_exchange_coop`: the same with a block
     of lanes per pore."""
     p = wp.tid()
+    if active[0] == 0:  # (PorousParams.diffusion_interval: not this substep)
+        return
     delta = _exchange_walk(p, pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid, h, k_d, eta, gdir, dt)
     _exchange_to_nodes(p, delta, pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
 
@@ -1098,10 +1121,13 @@ def diffusion_exchange_coop(
     eta: float,
     gdir: wp.vec3,
     dt: float,
+    active: wp.array(dtype=wp.int32),
     node_mass: wp.array(dtype=wp.float64),
 ):
     """`diffusion_exchange` with one block of lanes per pore (as diffusion_demand_coop)."""
     p, lane = wp.tid()
+    if active[0] == 0:  # (PorousParams.diffusion_interval: not this substep)
+        return
     delta = wp.float64(0.0)
     c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
     for nb in range(lane, 27, wp.block_dim()):
@@ -1208,12 +1234,15 @@ def diffusion_demand_listed(
     eta: float,
     gdir: wp.vec3,
     dt: float,
+    active: wp.array(dtype=wp.int32),
     demand: wp.array(dtype=wp.float64),
 ):
     """`diffusion_demand` over pore p's listed partners (a superset of those within h: the
     others have G = 0 and add nothing), in ascending index order; a pore whose list
     overflowed walks the grid."""
     p = wp.tid()
+    if active[0] == 0:  # (PorousParams.diffusion_interval: not this substep)
+        return
     n = pair_count[p]
     if n > cap:
         demand[p] = _demand_walk(p, pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d, eta, gdir, dt)
@@ -1246,10 +1275,13 @@ def diffusion_exchange_listed(
     eta: float,
     gdir: wp.vec3,
     dt: float,
+    active: wp.array(dtype=wp.int32),
     node_mass: wp.array(dtype=wp.float64),
 ):
     """`diffusion_exchange` over pore p's listed partners (as diffusion_demand_listed)."""
     p = wp.tid()
+    if active[0] == 0:  # (PorousParams.diffusion_interval: not this substep)
+        return
     n = pair_count[p]
     if n > cap:
         delta = _exchange_walk(p, pore_x, pore_sat, pore_volume, pore_mass, demand, pore_grid, h, k_d, eta, gdir, dt)
