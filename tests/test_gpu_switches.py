@@ -110,3 +110,28 @@ def test_deterministic_records_fit_in_heavy_boundary_contact(tmp_path):
     assert "raised" in bad and "WarpDeterminismError" in bad["raised"][0], bad
     good = _pool_run(tmp_path, True, "cuda:0", "bounded", 2)
     assert "ran" in good and int(good["ran"][0]) > 1000, good
+
+
+@cuda
+def test_diffusion_interval_is_captured_and_replays_like_eager_launches():
+    """porous.diffusion_interval = 4 on CUDA: the diffusion behind a conditional node of the
+    substep's graph (a device clock) gives what eager launches give, whose diffusion kernels
+    return at once in three substeps of four (float atomics are unordered: the same to
+    round-off, the clock the same, the ledger exact)."""
+    out = []
+    for graphs in (True, False):
+        sc = _scene()
+        sc.porous.diffusion_interval = 4
+        sim = Simulation(prepare_scene(sc), "cuda:0")
+        sim.use_graphs = graphs
+        sim.prime()
+        for _ in range(14):
+            sim.step_frame()
+        assert sim.graph_ok and (sim._graph is not None) == graphs
+        led = sim.ledger()
+        assert led["error"] < 1e-5
+        out.append((sim.cloth.x.numpy(), led["absorbed"], int(sim.coupler.diffusion_clock.numpy()[0])))
+    (x0, a0, c0), (x1, a1, c1) = out
+    assert c0 == c1
+    assert np.abs(x0 - x1).max() < 5e-3  # [m]
+    assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
