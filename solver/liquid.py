@@ -713,8 +713,10 @@ class LiquidSolver:
                 self.x, self.support, self.count, self.boundary_grid, self.boundary_x, self.boundary_support,
                 exclude_self=False))
         self.fluid_grid.build(self.x, self.count)
+        # (the candidates read as x and h: with the packed xh words, the DFSPH loops' gain, this
+        # build measured 2.5 % slower on an H200, eleventh session: 16 B per candidate, not 12 B)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
-                                   self.x, self.support, exclude_self=True, pxh=self.xh)
+                                   self.x, self.support, exclude_self=True)
         if join is not None:
             join()
         F, B, N = self._views()
