@@ -337,8 +337,9 @@ class CollisionSection(_Model):
                                         "one of its boxes changed since its last refit (the same BVHs; not yet timed).")
     static_test_in_iterations: bool = Field(True, description="The collision iterations also run the fail-safe's "
                                             "static edge-triangle test in their BVH walk, so the fail-safe's first "
-                                            "pass tests only the pairs with a node that moved or was flagged (the "
-                                            "same result, one BVH walk per edge less; needs incremental).")
+                                            "pass tests only the pairs with a node that moved or was flagged, and "
+                                            "is skipped where there is none (the same result, one BVH walk per edge "
+                                            "less; needs incremental).")
 
 
 class PorousSection(_Model):

@@ -368,9 +368,10 @@ class CollisionParams:
     static_test_in_iterations: bool = True
     """The collision iterations' edge walk also runs the fail-safe's static edge-triangle test
     on the pairs it tests, and a hit flags its five nodes dirty, so the fail-safe's first pass
-    tests only the pairs with a dirty node instead of walking the BVH again for every edge.
-    Exactly the same fail-safe (a pair whose nodes are all clean repeats its last static test,
-    which found nothing); needs `incremental`."""
+    tests only the pairs with a dirty node instead of walking the BVH again for every edge,
+    and does not run at all where no node is dirty (arm_failsafe). Exactly the same fail-safe
+    (a pair whose nodes are all clean repeats its last test, which found nothing); needs
+    `incremental` and collision iterations."""
 
 
 @dataclass

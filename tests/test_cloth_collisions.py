@@ -229,6 +229,14 @@ def test_ccd_distance_cull_never_drops_a_hit(device):
     assert culled.mean(0).min() > 0.3  # ... and the cull does skip work
 
 
+def _passes_seen(passes):
+    """(collision iterations, fail-safe passes) per substep, a fail-safe that did not run
+    counted as the one pass that finds nothing: with collision.static_test_in_iterations the
+    fail-safe runs only where a node is dirty at its start, and otherwise its first pass would
+    have found nothing (BridsonCollisions.failsafe_gated)."""
+    return [(p["collision_iterations"], max(p["failsafe_passes"], 1)) for p in passes]
+
+
 def test_unpadded_boxes_and_the_cull_change_no_result(device):
     """The triangle BVHs without the padding (collisions: the thickness; wet bonds: thickness
     + release distance), and the CCD distance cull, give the folding wet sheet (contacts, CCD
@@ -277,8 +285,8 @@ def test_incremental_passes_give_exactly_the_full_result(device):
                 clean.append(1.0 - float(s.collisions.dirty.numpy().mean()))
             passes.append(s.collisions.pass_stats())
         st = s.collisions.stats()
-        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"],
-                    [(p["collision_iterations"], p["failsafe_passes"]) for p in passes], st["ccd_hits"]))
+        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"], _passes_seen(passes),
+                    st["ccd_hits"]))
     full, inc = out
     assert full[1] > 0 and full[4] > 0  # reverts and hits happened
     assert max(p[0] for p in full[3]) > 1  # later iterations ran
@@ -543,10 +551,11 @@ def test_static_test_in_iterations_gives_exactly_the_failsafe_result(device, lis
             s.step(dt)
             passes.append(s.collisions.pass_stats())
         st = s.collisions.stats()
-        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"],
-                    [(p["collision_iterations"], p["failsafe_passes"]) for p in passes], st["ccd_hits"],
-                    st["iteration_static_hits"]))
+        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"], _passes_seen(passes),
+                    st["ccd_hits"], st["iteration_static_hits"],
+                    sum(p["failsafe_passes"] == 0 for p in passes)))
     full, early = out
+    assert full[6] == 0 and early[6] > 0  # substeps in which nothing was dirty: no fail-safe pass
     assert full[1] > 0 and full[4] > 0 and max(p[1] for p in full[3]) > 1  # reverts happened
     assert full[5] == 0 and early[5] > 0
     if device == "cpu":  # (on a GPU float atomics are unordered: not bitwise, nor the counts)

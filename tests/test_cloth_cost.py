@@ -62,7 +62,7 @@ def _gpu_trip_counts(monkeypatch, counts):
     monkeypatch.undo()
 
 
-def _expected(st, pd, bonds, free, split=False, incremental=True):
+def _expected(st, pd, bonds, free, split=False, incremental=True, gated=True):
     """Launches and refits of one substep from its trip counts (pins / floor / self-collision /
     CCD / wet cohesion on): predict; adhesion boxes + find_bonds (+ 2 x (8 bond passes + finish)
     + forces + outputs with bonds); one launch per PD iteration (two with cloth_solver.pd_split:
@@ -70,12 +70,13 @@ def _expected(st, pd, bonds, free, split=False, incremental=True):
     momentum (free cloths); per collision iteration collider pass + boxes + vertex and edge
     contacts + advance; the collider pass after them; per fail-safe pass boxes + vertex and edge
     contacts + revert + advance; the
-    inside-only collider pass; record_passes; finish. Refits: the wet bonds' boxes, one per
-    contact pass, and with collision.incremental one more per pass after the substep's first
-    (the dirty-triangle BVH, behind a branch: no launch of its own)."""
+    inside-only collider pass; record_passes; finish; gated (collision.static_test_in_iterations,
+    the default): the kernel that starts the fail-safe only where a node is dirty. Refits: the
+    wet bonds' boxes, one per contact pass, and with collision.incremental one more per pass
+    after the substep's first (the dirty-triangle BVH, behind a branch: no launch of its own)."""
     it, fs = st["collision_iterations"], st["failsafe_passes"]
     launches = (1 + 2 + (20 if bonds else 0) + pd * (2 if split else 1) + st["strain_limit_passes"] + (2 if free else 0)
-                + 5 * it + 1 + 5 * fs + 1 + 1 + 1)
+                + 5 * it + 1 + int(gated) + 5 * fs + 1 + 1 + 1)
     refits = 1 + it + fs + ((it + fs - 1) if incremental else 0)
     return launches, refits
 
@@ -89,7 +90,7 @@ def _check_skipping_counts(counts, st, launches, refits):
     assert counts["launch"] == launches + counts["refit"] - 1, (counts, st)
 
 
-def _hammock(device, pd_split, skip_refits=False):
+def _hammock(device, pd_split, skip_refits=False, early_static=True):
     n = 12
     v, t = grid(n, 0.6, origin=(-0.3, -0.3), y=0.45)
     floor = ColliderSpec(name="floor", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=4.0)
@@ -99,6 +100,7 @@ def _hammock(device, pd_split, skip_refits=False):
                    colliders=[floor])
     sc.cloth.pd_split = pd_split
     sc.collision.skip_unchanged_refits = skip_refits
+    sc.collision.static_test_in_iterations = early_static
     return ClothSolver(sc, device), sc.frame_dt / sc.substeps
 
 
@@ -111,27 +113,28 @@ def _count_substep(s, dt, monkeypatch):
 
 @pytest.mark.parametrize("pd_split", [False, True], ids=["fused", "split"])
 def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
-    """A hanging sheet far from the floor and from itself: one collision iteration, one
-    fail-safe pass, two strain-limit passes (its edges are within their limits), no bond.
-    At most 60 graph nodes with the fused PD iteration; the split (the default) adds exactly
-    one launch per PD iteration, and is still faster on the GPU (pd_local / pd_global: 40
-    registers each, one thread per constraint; docs/performance.md)."""
+    """A hanging sheet far from the floor and from itself: one collision iteration, no
+    fail-safe pass (no node is dirty after the iteration, so the fail-safe has nothing to
+    test: collision.static_test_in_iterations), two strain-limit passes (its edges are within
+    their limits), no bond. 52 graph nodes with the fused PD iteration; the split (the
+    default) adds exactly one launch per PD iteration, and is still faster on the GPU
+    (pd_local / pd_global: 40 registers each, one thread per constraint; docs/performance.md)."""
     s, dt = _hammock(device, pd_split)
-    assert s.pd.split is pd_split
+    assert s.pd.split is pd_split and s.collisions.failsafe_gated
     for _ in range(30):
         s.step(dt)
     counts, st = _count_substep(s, dt, monkeypatch)
-    assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
+    assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 0, 2)
     assert st["adhesion_passes"] == 0
     launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=pd_split)
-    assert (counts["launch"], counts["refit"]) == (launches, refits) == ((59 if pd_split else 39), 4)
-    # graph nodes on the GPU: a refit is a memset + a kernel; 16 nodes of conditional overhead
-    # (2 while loops with one trip each, 5 branches: 2 of them the dirty-BVH refits of the
-    # incremental contact passes, one taken)
+    assert (counts["launch"], counts["refit"]) == (launches, refits) == ((55 if pd_split else 35), 2)
+    # graph nodes on the GPU: a refit is a memset + a kernel; 13 nodes of conditional overhead
+    # (2 while loops, the collision iterations' with one trip, the fail-safe's with none; 4
+    # branches: 1 of them the dirty-BVH refit of the incremental contact passes, not taken)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
-    assert nodes <= (66 + s.pd.iterations if pd_split else 66), nodes  # 104 before issue 7's fusions
-    # (84 launches, 5 refits); 55 before the vertex / edge contact split (one launch more per
-    # pass: 255 -> 119 and 162 registers per thread)
+    assert nodes == (52 + s.pd.iterations if pd_split else 52), nodes  # 83 / 63 with the fail-safe
+    # pass (twelfth session); 104 before issue 7's fusions (84 launches, 5 refits); 55 before the
+    # vertex / edge contact split (one launch more per pass: 255 -> 119 and 162 registers per thread)
 
 
 def test_resting_cloth_skips_unchanged_refits(device, monkeypatch):
@@ -139,13 +142,13 @@ def test_resting_cloth_skips_unchanged_refits(device, monkeypatch):
     its collision iteration (nothing moved in between), so both of its refits are skipped; the
     first pass's refit clears its flag (one launch). 2 refits instead of 4 for 3 nodes more
     (6 conditional nodes of the stale tests, one clear, 4 refit nodes less)."""
-    s, dt = _hammock(device, True, skip_refits=True)
-    assert s.collisions.skip_refits
+    s, dt = _hammock(device, True, skip_refits=True, early_static=False)  # (a fail-safe pass, then)
+    assert s.collisions.skip_refits and not s.collisions.failsafe_gated
     for _ in range(30):
         s.step(dt)
     counts, st = _count_substep(s, dt, monkeypatch)
     assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 1, 2)
-    launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=True)
+    launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=True, gated=False)
     _check_skipping_counts(counts, st, launches, refits)
     assert (counts["launch"], counts["refit"]) == (60, 2)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
@@ -165,7 +168,8 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
             continue
         counts, st = _count_substep(s, dt, monkeypatch)
         bonds = st["adhesion_passes"] > 0
-        launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True, split=s.pd.split)
+        launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True, split=s.pd.split,
+                                     gated=s.collisions.failsafe_gated)
         if skip_refits:
             _check_skipping_counts(counts, st, launches, refits)
         else:
@@ -175,5 +179,5 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
     # before issue 7 the same substep (4 iterations, 3 fail-safe passes, bonds) was 148
     # launches + 15 refits; now 100 + 8 (93 before the vertex / edge contact split)
     st = {"collision_iterations": 4, "failsafe_passes": 3, "strain_limit_passes": 16}
-    assert _expected(st, 20, bonds=True, free=True, incremental=False) == (100, 8)
-    assert _expected(st, 20, bonds=True, free=True) == (100, 14)
+    assert _expected(st, 20, bonds=True, free=True, incremental=False, gated=False) == (100, 8)
+    assert _expected(st, 20, bonds=True, free=True) == (101, 14)

@@ -53,6 +53,15 @@ position changed since the last pass, or a pair of it had a hit or a correction 
 through a second BVH of the dirty triangles for the clean queries. A pair of clean nodes
 would repeat its last test bit for bit, which found nothing, so the result is exactly the
 full one (docs/cloth.md, "Incremental contact passes").
+
+The static test in the collision iterations (CollisionParams.static_test_in_iterations, the
+default; twelfth session): the collision iterations' edge walk also runs the fail-safe's
+static edge-triangle test (static_pair_hit) on the pairs it tests, and a hit flags its five
+nodes, so they are dirty in the next pass. By the same argument as the incremental passes, a
+pair whose five nodes are clean at the fail-safe's first pass repeats its last static test,
+which found nothing; so that pass tests only the pairs with a dirty node (its later passes
+always did), and where no node is dirty the fail-safe does not run at all (arm_failsafe). The
+same fail-safe, bit for bit on the CPU (tests/test_cloth_collisions.py).
 """
 
 from __future__ import annotations
@@ -1658,16 +1667,30 @@ def revert_flagged(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), fla
 
 
 @wp.kernel
+def arm_failsafe(dirty: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32)):
+    """With the static test in the collision iterations (early_static): the fail-safe runs
+    (active[0] = 1, cleared by the last substep's record_passes) only where some node is dirty
+    at its start. With every node clean its first pass could test no pair (each repeats its
+    last test, which found nothing: BridsonCollisions.dirty), so it would find nothing and end."""
+    i = wp.tid()
+    if dirty[i] != 0:
+        active[0] = 1
+
+
+@wp.kernel
 def failsafe_advance(active: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32),
                      pass_index: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), last_pass: int,
                      later: wp.array(dtype=wp.int32), lists: int, list_need: wp.array(dtype=wp.int32),
-                     list_overflow: wp.array(dtype=wp.int32), list_counts: wp.array(dtype=wp.int32)):
+                     list_overflow: wp.array(dtype=wp.int32), list_counts: wp.array(dtype=wp.int32),
+                     ran: wp.array(dtype=wp.int32)):
     """End of a fail-safe pass (one thread): stop when it found nothing or was the last one
     (which reverted every node), else count the revert and go on with the hits cleared.
     counts[0] = passes that reverted nodes, counts[1] = whole-cloth reverts (cumulative).
-    later = 1: the next contact pass is not the substep's first. lists != 0: lists_advance."""
+    later = 1: the next contact pass is not the substep's first. lists != 0: lists_advance.
+    ran = 1: a fail-safe pass ran in this substep (record_passes)."""
     if active[0] == 0:
         return
+    ran[0] = 1
     later[0] = 1
     if lists != 0:
         lists_advance(list_need, list_overflow, list_counts)
@@ -1724,16 +1747,18 @@ def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass:
                   fs_last: int, use_failsafe: int, last: wp.array(dtype=wp.int32), window: wp.array(dtype=wp.int32),
                   resolve_active: wp.array(dtype=wp.int32), resolve_changed: wp.array(dtype=wp.int32),
                   fs_active: wp.array(dtype=wp.int32), fs_hits: wp.array(dtype=wp.int32),
-                  later: wp.array(dtype=wp.int32)):
+                  later: wp.array(dtype=wp.int32), fs_ran: wp.array(dtype=wp.int32), fs_arm: int):
     """End of `resolve` (one thread): the passes of this substep's device loops into
     last = (collision iterations, fail-safe passes) and the running window = (substeps, sum and
     max of the collision iterations, sum and max of the fail-safe passes, substeps whose
     collision iterations reached the cap), read by `BridsonCollisions.pass_stats`; then both
-    loops are armed for the next substep (running, pass 0, no hit)."""
+    loops are armed for the next substep (running, pass 0, no hit; the fail-safe with
+    fs_arm = 0 not running: arm_failsafe starts it where a node is dirty)."""
     it = iteration[0]
     fs = int(0)
-    if use_failsafe != 0:
+    if use_failsafe != 0 and fs_ran[0] != 0:
         fs = wp.min(fs_pass[0] + 1, fs_last + 1)  # the pass that found nothing, or the last one
+    fs_ran[0] = 0
     last[0] = it
     last[1] = fs
     window[0] = window[0] + 1
@@ -1748,7 +1773,7 @@ def record_passes(iteration: wp.array(dtype=wp.int32), iterations: int, fs_pass:
     resolve_active[0] = 1
     resolve_changed[0] = 0
     fs_pass[0] = 0
-    fs_active[0] = 1
+    fs_active[0] = fs_arm
     fs_hits[0] = 0
     later[0] = 0
 
@@ -1788,6 +1813,11 @@ class BridsonCollisions:
         """The collision iterations' edge walk runs the fail-safe's static test too, so the
         fail-safe's first pass tests only the pairs with a dirty node
         (CollisionParams.static_test_in_iterations; needs incremental passes)."""
+        self.failsafe_gated = bool(self.early_static and self.iterations > 0)
+        """The fail-safe runs only where a node is dirty at its start (arm_failsafe; with
+        early_static, whose iterations leave a clean node's pairs nothing to find)."""
+        self.failsafe_ran = wp.zeros(1, dtype=wp.int32, device=device)
+        """1 once a fail-safe pass ran in the current substep [-], shape [1], int32."""
         self.static_hits = wp.zeros(1, dtype=wp.int32, device=device)
         """Static-test hits found by the collision iterations (early_static), cumulative [count],
         shape [1], int32 (read by `stats()`)."""
@@ -2128,7 +2158,7 @@ class BridsonCollisions:
         wp.launch(failsafe_advance, dim=1, device=self.device,
                   inputs=[self.failsafe_active, self.failsafe_hits, self.failsafe_pass, self.failsafe_counts,
                           FAILSAFE_PASSES, self.later, int(self.lists), self.list_need, self.list_overflow,
-                          self.list_counts])
+                          self.list_counts, self.failsafe_ran])
 
     def resolve(self, x0, x1, h: float, mark=None):
         """Make the move x0 -> x1 (both [m], vec3[N]) collision-free; x1 is modified in place.
@@ -2156,6 +2186,9 @@ class BridsonCollisions:
         # FAILSAFE_PASSES + 1 passes. The loop runs on the device (a conditional graph node
         # while capturing, else fixed passes that are no-ops once the flag is 0): no host read.
         if self.self_collision and self.ccd:
+            if self.failsafe_gated:  # (dirty is final here: the pass above or the last iteration wrote it)
+                wp.launch(arm_failsafe, dim=cs.node_count, device=d, block_dim=cs.node_block_dim,
+                          inputs=[self.dirty, self.failsafe_active])
             run_while(self.failsafe_active, self._failsafe_pass, FAILSAFE_PASSES + 1, x0=x0, x1=x1)
         mark("cloth_failsafe")
         if self.colliders is not None:
@@ -2169,7 +2202,8 @@ class BridsonCollisions:
         wp.launch(record_passes, dim=1, device=d,
                   inputs=[self.resolve_iteration, self.iterations, self.failsafe_pass, FAILSAFE_PASSES, use_failsafe],
                   outputs=[self.pass_last, self.pass_window, self.resolve_active, self.resolve_changed,
-                           self.failsafe_active, self.failsafe_hits, self.later])
+                           self.failsafe_active, self.failsafe_hits, self.later, self.failsafe_ran,
+                           int(not self.failsafe_gated)])
 
     def pass_stats(self, reset: bool = True) -> dict:
         """Passes of the collision loops (reads the device; never inside a substep): the last
