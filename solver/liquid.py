@@ -713,10 +713,10 @@ class LiquidSolver:
                 self.x, self.support, self.count, self.boundary_grid, self.boundary_x, self.boundary_support,
                 exclude_self=False))
         self.fluid_grid.build(self.x, self.count)
-        # (the candidates read as x and h: with the packed xh words, the DFSPH loops' gain, this
-        # build measured 2.5 % slower on an H200, eleventh session: 16 B per candidate, not 12 B)
+        # (the candidates read as packed (x, h) words: reading x and h apart measured 3 % slower
+        # on an H200, twelfth session, 4.89 -> 5.04 ms per frame of fig1_full's neighbour search)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
-                                   self.x, self.support, exclude_self=True)
+                                   self.x, self.support, exclude_self=True, pxh=self.xh)
         if join is not None:
             join()
         F, B, N = self._views()

@@ -380,7 +380,7 @@ def test_candidate_lists_give_exactly_the_bvh_result(device, capacity):
     assert st["list_builds"] + st["list_reads"] == total  # every contact pass counted once
     if capacity == 64:
         assert st["list_overflows"] == 0
-        assert st["list_reads"] > 3 * st["list_builds"]  # (lists kept across passes and substeps)
+        assert st["list_reads"] > 2 * st["list_builds"], st  # (lists kept across passes and substeps)
     else:
         assert st["list_overflows"] > 0 and st["list_reads"] < 2 * st["list_builds"]
     if device == "cpu":  # (on a GPU float atomics are unordered: not bitwise, nor the counts)

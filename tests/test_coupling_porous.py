@@ -144,7 +144,11 @@ def test_diffusion_interval_diffuses_the_time_since_the_last_step():
                 c, _, _, _ = _diffusion_scene("xz", 0.0, n, interval=4)
                 c.load_state_dict(st)
         else:
-            assert np.array_equal(after, want[(k + 1) // 4])  # 4 dt at once, as one step of 4 dt
+            # 4 dt at once, as one step of 4 dt (on a GPU the float64 atomics add in another order)
+            if wp.get_device(DEVICE).is_cpu:
+                assert np.array_equal(after, want[(k + 1) // 4])
+            else:
+                np.testing.assert_allclose(after, want[(k + 1) // 4], rtol=1e-12, atol=1e-30)
             assert abs(after.sum() - m0.sum()) <= 1e-12 * m0.sum()
     assert c.node_mass.numpy()[centre] < 0.6 * m0.sum()  # it did spread
 
