@@ -274,15 +274,21 @@ def test_presaturated_cloth_drips_below_and_node_mass_falls_by_what_drips_carry(
 
 
 def test_emission_tops_up_particle_in_cone_first():
+    """An over-saturated sheet with a half-mass particle 3 r0 below its centre: the pores'
+    flow (eq 5) points down, the particle is inside their cones, and it is topped up before
+    any drip is emitted. (Closer under the sheet, at 1.5 r0, the particle's own virtual
+    pressure, eq 4, turns the flow of the pores above it sideways and up, away from it, and
+    nothing is topped up: this test used to sit there and passed on the CPU only because
+    float32(0.5 m) > 0.5 m in float64; the twelfth session's GPU run found it.)"""
     n = 4
     v, t = grid_cloth(n, n, 2 * R0)
     scene = make_scene(v, t, r0=R0, initial_saturation=1.1, porous=PorousParams(k_d=0.0, k_a=0.0), capacity=256)
     m_nom = scene.liquid.nominal_mass
-    c, liq, cloth = build(scene, positions=[(n * R0, -1.5 * R0, n * R0)], masses=[0.5 * m_nom])
-    excess = (c.node_mass.numpy() - c.node_max_mass.numpy()).clip(0).sum()
+    c, liq, cloth = build(scene, positions=[(n * R0, -3.0 * R0, n * R0)], masses=[0.5 * m_nom])
     c.porous_step(DT)
+    assert int(liq.count.numpy()[0]) == 1  # no drip emitted beside it
     m0 = liq.active("mass")[0]
-    assert m0 > 0.5 * m_nom  # topped up
+    assert m0 > 0.6 * m_nom  # topped up
     assert m0 <= m_nom * (1 + 1e-6)  # never above m_f,max
     assert liq.active("radius")[0] == pytest.approx(R0 * (m0 / m_nom) ** (1 / 3), rel=1e-5)
     assert c.ledger()["error"] < 1e-9
