@@ -2200,10 +2200,10 @@ class BridsonCollisions:
                       inputs=[self.colliders.vertices], outputs=[self.col_x0])
         use_failsafe = int(self.self_collision and self.ccd)
         wp.launch(record_passes, dim=1, device=d,
-                  inputs=[self.resolve_iteration, self.iterations, self.failsafe_pass, FAILSAFE_PASSES, use_failsafe],
-                  outputs=[self.pass_last, self.pass_window, self.resolve_active, self.resolve_changed,
-                           self.failsafe_active, self.failsafe_hits, self.later, self.failsafe_ran,
-                           int(not self.failsafe_gated)])
+                  inputs=[self.resolve_iteration, self.iterations, self.failsafe_pass, FAILSAFE_PASSES, use_failsafe,
+                          self.pass_last, self.pass_window, self.resolve_active, self.resolve_changed,
+                          self.failsafe_active, self.failsafe_hits, self.later, self.failsafe_ran,
+                          int(not self.failsafe_gated)])  # (fs_arm: 0 = arm_failsafe starts the fail-safe)
 
     def pass_stats(self, reset: bool = True) -> dict:
         """Passes of the collision loops (reads the device; never inside a substep): the last

@@ -306,6 +306,7 @@ class Coupler:
         self.pair_x_ref = wp.zeros(n_list, dtype=wp.vec3, device=d)
         """Pore positions at the last build [m], vec3[P]."""
         self.pair_need = wp.ones(1, dtype=wp.int32, device=d)
+        """1: the lists must be rebuilt before the next diffusion (device flag), int32[1]."""
         self.diffusion_interval = int(getattr(self.params, "diffusion_interval", 1))
         """Substeps per diffusion step (PorousParams.diffusion_interval) [count]."""
         if self.diffusion_interval < 1:
@@ -317,7 +318,6 @@ class Coupler:
         """1 in a substep that runs the diffusion (every diffusion_interval-th), else 0 [-],
         shape [1], int32: the condition of its conditional graph node, and the early exit of its
         kernels on eager launches (device_loops.py). Always 1 with diffusion_interval 1."""
-        """1: the lists must be rebuilt before the next diffusion (device flag), int32[1]."""
         self.pair_builds = wp.zeros(1, dtype=wp.int32, device=d)
         """Builds of the lists since the start [count], int32[1]."""
         self.pair_overflow = wp.zeros(1, dtype=wp.int32, device=d)
