@@ -669,7 +669,7 @@ SUITE = (
     _in_contact("scene (candidate lists)", "fig1_full", "collision.candidate_lists=true"),
     _in_contact("scene (candidate lists)", "fig3_full", "collision.candidate_lists=true"),
     # a cloth BVH refit only where one of its boxes changed (collision.skip_unchanged_refits,
-    # eleventh session, not yet timed)
+    # eleventh session; timed in the twelfth: no gain once a clean fail-safe is skipped)
     _in_contact("scene (skip unchanged refits)", "fig1_full", "collision.skip_unchanged_refits=true"),
     _in_contact("scene (skip unchanged refits)", "fig3_full", "collision.skip_unchanged_refits=true"),
     # the fail-safe's first pass walks the BVH for every edge again (the static test out of the

@@ -334,7 +334,8 @@ class CollisionSection(_Model):
     list_margin: float = Field(0.5, gt=0, le=10, description="Move allowed beyond the sweep at the lists' build before "
                                "they are built again, as a fraction of the largest collision thickness [-].")
     skip_unchanged_refits: bool = Field(False, description="GPU speed choice: refit a cloth triangle BVH only where "
-                                        "one of its boxes changed since its last refit (the same BVHs; not yet timed).")
+                                        "one of its boxes changed since its last refit (the same BVHs; timed: no gain "
+                                        "with static_test_in_iterations).")
     static_test_in_iterations: bool = Field(True, description="The collision iterations also run the fail-safe's "
                                             "static edge-triangle test in their BVH walk, so the fail-safe's first "
                                             "pass tests only the pairs with a node that moved or was flagged, and "

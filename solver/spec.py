@@ -362,9 +362,10 @@ class CollisionParams:
     """GPU speed choice: a cloth triangle BVH (the swept one and the dirty-triangle one) is
     refit only where one of its leaf boxes changed since its last refit (a stale flag raised
     by the box kernel, a conditional node in the graph; eager passes always refit). The same
-    BVHs, so the same result. Off pending its timing: it saves two refits of a resting
-    fail-safe pass and costs three conditional nodes more per substep (docs/performance.md,
-    eleventh session)."""
+    BVHs, so the same result. Off: it saved two refits of a resting fail-safe pass (−0.5 ms
+    per frame of fig1_full, H100), but with static_test_in_iterations a resting substep has no
+    fail-safe pass, and then its conditional nodes only cost (docs/performance.md, twelfth
+    session)."""
     static_test_in_iterations: bool = True
     """The collision iterations' edge walk also runs the fail-safe's static edge-triangle test
     on the pairs it tests, and a hit flags its five nodes dirty, so the fail-safe's first pass
