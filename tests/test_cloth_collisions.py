@@ -229,6 +229,19 @@ def test_ccd_distance_cull_never_drops_a_hit(device):
     assert culled.mean(0).min() > 0.3  # ... and the cull does skip work
 
 
+def _run_passes(s, dt, substeps=90, each=None):
+    """Step cloth solver s for `substeps` substeps of dt [s] (calling each(k) after substep k):
+    its end positions, the (collision iterations, fail-safe passes) statistics of every substep
+    (BridsonCollisions.pass_stats), and the collision counters (BridsonCollisions.stats)."""
+    passes = []
+    for k in range(substeps):
+        s.step(dt)
+        if each is not None:
+            each(k)
+        passes.append(s.collisions.pass_stats())
+    return s.x.numpy(), passes, s.collisions.stats()
+
+
 def _passes_seen(passes):
     """(collision iterations, fail-safe passes) per substep, a fail-safe that did not run
     counted as the one pass that finds nothing: with collision.static_test_in_iterations the
@@ -278,15 +291,12 @@ def test_incremental_passes_give_exactly_the_full_result(device):
     for inc in (False, True):
         s, _, dt = _buckling_sheet(device, incremental=inc)
         assert s.collisions.incremental == inc
-        passes = []
-        for k in range(90):
-            s.step(dt)
+        def note_clean(k):
             if inc and k >= 30:
                 clean.append(1.0 - float(s.collisions.dirty.numpy().mean()))
-            passes.append(s.collisions.pass_stats())
-        st = s.collisions.stats()
-        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"], _passes_seen(passes),
-                    st["ccd_hits"]))
+
+        x, passes, st = _run_passes(s, dt, each=note_clean)
+        out.append((x, st["failsafe_reverts"], st["failsafe_full_reverts"], _passes_seen(passes), st["ccd_hits"]))
     full, inc = out
     assert full[1] > 0 and full[4] > 0  # reverts and hits happened
     assert max(p[0] for p in full[3]) > 1  # later iterations ran
@@ -366,12 +376,8 @@ def test_candidate_lists_give_exactly_the_bvh_result(device, capacity):
         s.scene.collision.list_capacity = capacity
         s = ClothSolver(s.scene, device)
         assert s.collisions.lists == lists and (s.collisions.dirty_bvh is None) == lists
-        passes = []
-        for _ in range(90):
-            s.step(dt)
-            passes.append(s.collisions.pass_stats())
-        st = s.collisions.stats()
-        out.append((s.x.numpy(), st["failsafe_reverts"], st["ccd_hits"],
+        x, passes, st = _run_passes(s, dt)
+        out.append((x, st["failsafe_reverts"], st["ccd_hits"],
                     [(p["collision_iterations"], p["failsafe_passes"]) for p in passes], st))
     walk, kept = out
     assert walk[1] > 0 and walk[2] > 0 and max(p[0] for p in walk[3]) > 1
@@ -546,14 +552,9 @@ def test_static_test_in_iterations_gives_exactly_the_failsafe_result(device, lis
         s.scene.collision.candidate_lists = lists
         s = ClothSolver(s.scene, device)
         assert s.collisions.early_static == early and s.collisions.lists == lists
-        passes = []
-        for _ in range(90):
-            s.step(dt)
-            passes.append(s.collisions.pass_stats())
-        st = s.collisions.stats()
-        out.append((s.x.numpy(), st["failsafe_reverts"], st["failsafe_full_reverts"], _passes_seen(passes),
-                    st["ccd_hits"], st["iteration_static_hits"],
-                    sum(p["failsafe_passes"] == 0 for p in passes)))
+        x, passes, st = _run_passes(s, dt)
+        out.append((x, st["failsafe_reverts"], st["failsafe_full_reverts"], _passes_seen(passes),
+                    st["ccd_hits"], st["iteration_static_hits"], sum(p["failsafe_passes"] == 0 for p in passes)))
     full, early = out
     assert full[6] == 0 and early[6] > 0  # substeps in which nothing was dirty: no fail-safe pass
     assert full[1] > 0 and full[4] > 0 and max(p[1] for p in full[3]) > 1  # reverts happened

@@ -56,7 +56,7 @@ full one (docs/cloth.md, "Incremental contact passes").
 
 The static test in the collision iterations (CollisionParams.static_test_in_iterations, the
 default; twelfth session): the collision iterations' edge walk also runs the fail-safe's
-static edge-triangle test (static_pair_hit) on the pairs it tests, and a hit flags its five
+static edge-triangle test (static_pair) on the pairs it tests, and a hit flags its five
 nodes, so they are dirty in the next pass. By the same argument as the incremental passes, a
 pair whose five nodes are clean at the fail-safe's first pass repeats its last static test,
 which found nothing; so that pass tests only the pairs with a dirty node (its later passes
@@ -1258,7 +1258,7 @@ def self_edge_contact(
     list holds every candidate of this pass (lists on, no overflow), else 0.
 
     early = 1 (a collision iteration with CollisionParams.static_test_in_iterations): the same
-    walk also runs the fail-safe's static test (static_pair_hit) on every triangle it tests
+    walk also runs the fail-safe's static test (static_pair) on every triangle it tests
     that overlaps the static query box (static_eps around edge e at x1, inside the walk's box:
     static_eps <= reach_ccd), for the pairs with a dirty node when only_dirty = 1; a hit flags
     its five nodes, so they are dirty in the next pass, and counts in static_hits[0]."""
@@ -1310,22 +1310,7 @@ def self_edge_contact(
                 continue
         if early != 0:
             if boxes_overlap(slo, shi, tri_lower[t], tri_upper[t]):
-                a = tri[3 * t]
-                b = tri[3 * t + 1]
-                c = tri[3 * t + 2]
-                if a != ia and a != ib and b != ia and b != ib and c != ia and c != ib:
-                    test = int(1)
-                    if only_dirty != 0:
-                        if dirty[a] == 0 and dirty[b] == 0 and dirty[c] == 0:
-                            test = 0
-                    if test != 0:
-                        if static_pair_hit(ia, ib, a, b, c, x0, x1, static_eps):
-                            flag[ia] = 1
-                            flag[ib] = 1
-                            flag[a] = 1
-                            flag[b] = 1
-                            flag[c] = 1
-                            wp.atomic_add(static_hits, 0, 1)
+                static_pair(ia, ib, t, tri, x0, x1, static_eps, only_dirty, dirty, flag, static_hits)
         own = tri_edges[t]
         for k in range(3):
             f = own[k]
@@ -1378,16 +1363,33 @@ def edge_triangle_near(p: wp.vec3, q: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec
 
 
 @wp.func
-def static_pair_hit(ia: int, ib: int, a: int, b: int, c: int, x0: wp.array(dtype=wp.vec3),
-                    x1: wp.array(dtype=wp.vec3), eps: float):
-    """The fail-safe's static test of one edge-triangle pair (edge ia-ib, triangle abc, no shared
-    node): it crosses or nearly crosses (within eps) at the end positions x1 but did not at the
-    start positions x0 (both [m]). One function for its two callers (static_edge_check, and the
-    collision iterations' edge walk with CollisionParams.static_test_in_iterations), so both
-    evaluate the same arithmetic."""
+def static_pair(ia: int, ib: int, f: int, tri: wp.array(dtype=wp.int32), x0: wp.array(dtype=wp.vec3),
+                x1: wp.array(dtype=wp.vec3), eps: float, only_dirty: int, dirty: wp.array(dtype=wp.int32),
+                flag: wp.array(dtype=wp.int32), hits: wp.array(dtype=wp.int32)):
+    """The fail-safe's static test of edge ia-ib against candidate triangle f (skipped when they
+    share a node, and with only_dirty = 1 when no node of f is dirty): a pair that crosses or
+    nearly crosses (within eps) at the end positions x1 but did not at the start positions x0
+    (both [m]) flags its five nodes and counts in hits[0]. One function for its two callers
+    (static_edge_check, and the collision iterations' edge walk with
+    CollisionParams.static_test_in_iterations), so both evaluate the same arithmetic."""
+    a = tri[3 * f]
+    b = tri[3 * f + 1]
+    c = tri[3 * f + 2]
+    if a == ia or a == ib or b == ia or b == ib or c == ia or c == ib:
+        return
+    if only_dirty != 0:
+        if dirty[a] == 0 and dirty[b] == 0 and dirty[c] == 0:
+            return
     if not edge_triangle_near(x1[ia], x1[ib], x1[a], x1[b], x1[c], eps):
-        return False
-    return not edge_triangle_near(x0[ia], x0[ib], x0[a], x0[b], x0[c], eps)
+        return
+    if edge_triangle_near(x0[ia], x0[ib], x0[a], x0[b], x0[c], eps):
+        return
+    flag[ia] = 1
+    flag[ib] = 1
+    flag[a] = 1
+    flag[b] = 1
+    flag[c] = 1
+    wp.atomic_add(hits, 0, 1)
 
 
 @wp.func
@@ -1441,21 +1443,7 @@ def static_edge_check(
                 continue
         elif not wp.bvh_query_next(query, f):
             break
-        a = tri[3 * f]
-        b = tri[3 * f + 1]
-        c = tri[3 * f + 2]
-        if a == ia or a == ib or b == ia or b == ib or c == ia or c == ib:
-            continue
-        if only_dirty != 0:
-            if dirty[a] == 0 and dirty[b] == 0 and dirty[c] == 0:
-                continue
-        if static_pair_hit(ia, ib, a, b, c, x0, x1, eps):
-            flag[ia] = 1
-            flag[ib] = 1
-            flag[a] = 1
-            flag[b] = 1
-            flag[c] = 1
-            wp.atomic_add(hits, 0, 1)
+        static_pair(ia, ib, f, tri, x0, x1, eps, only_dirty, dirty, flag, hits)
 
 
 def _contacts_kernel(EDGES: int, LISTS: int):
