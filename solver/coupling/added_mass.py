@@ -24,7 +24,7 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
 
        m_a,p = sum_i c_ip m_i ,    m_a,k = sum_p w_pk m_a,p .                    (A2)
 
-   (A4, `effective_added_mass`) DFSPH stops the liquid against the cloth as against a wall, so
+   (A4, `node_coupling`) DFSPH stops the liquid against the cloth as against a wall, so
    one substep's impulse f_k dt on a node can carry the momentum of more liquid than the kernel
    layer: m_a,k is raised to |f_k dt| / v_ref - m_k (v_ref = the fastest attached particle
    before the step + |g| dt), and the share of (A3) is scaled by the same ratio.
@@ -75,8 +75,8 @@ SHARE_GUARD = 2.0
 """Last-resort guard of (A3): an attached particle's velocity change in one substep is at most
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
-__all__ = ["attach_liquid", "pore_attached_mass", "pore_to_node_mass", "effective_added_mass", "pore_velocity_change", "share_motion", "SHARE_GUARD", "reference_attachment", "accumulate_normals",
-           "normalize_normals"]
+__all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_velocity_change", "share_motion", "SHARE_GUARD",
+           "reference_attachment"]
 
 
 def reference_attachment(r0: float, h_pore: float, depth: float, gamma: float) -> float:
@@ -91,29 +91,6 @@ def reference_attachment(r0: float, h_pore: float, depth: float, gamma: float) -
     d = np.sqrt(rr ** 2 + (depth * r0) ** 2)
     h_pair = 0.5 * (h_pore + SUPPORT_PER_RADIUS * r0)
     return float(vol * cubic_w_np(d, h_pair).sum())
-
-
-@wp.kernel
-def accumulate_normals(x: wp.array(dtype=wp.vec3), tri: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3)):
-    """Area-weighted node normals, step 1: every triangle adds its (twice-area) normal."""
-    t = wp.tid()
-    a = tri[3 * t]
-    b = tri[3 * t + 1]
-    c = tri[3 * t + 2]
-    n = wp.cross(x[b] - x[a], x[c] - x[a])
-    wp.atomic_add(normal, a, n)
-    wp.atomic_add(normal, b, n)
-    wp.atomic_add(normal, c, n)
-
-
-@wp.kernel
-def normalize_normals(normal: wp.array(dtype=wp.vec3)):
-    """Area-weighted node normals, step 2: unit length (zero stays zero)."""
-    i = wp.tid()
-    n = normal[i]
-    ln = wp.length(n)
-    if ln > 0.0:
-        normal[i] = n / ln
 
 
 @wp.func
@@ -291,58 +268,81 @@ def pore_attached_mass_coop(
 
 
 @wp.kernel
-def pore_to_node_mass(
+def node_coupling(
+    pore_force: wp.array(dtype=wp.vec3),
     pore_added: wp.array(dtype=wp.float32),
-    pore_nodes: wp.array(dtype=wp.vec3i),
     pore_w: wp.array(dtype=wp.vec3),
-    node_added: wp.array(dtype=wp.float32),
-):
-    """(A2) m_a,k = sum_p w_pk m_a,p."""
-    p = wp.tid()
-    m = pore_added[p]
-    if m == 0.0:
-        return
-    n = pore_nodes[p]
-    w = pore_w[p]
-    wp.atomic_add(node_added, n[0], w[0] * m)
-    wp.atomic_add(node_added, n[1], w[1] * m)
-    wp.atomic_add(node_added, n[2], w[2] * m)
-
-
-@wp.kernel
-def effective_added_mass(
-    f_ext: wp.array(dtype=wp.vec3),
+    node_pore_start: wp.array(dtype=wp.int32),
+    node_pore: wp.array(dtype=wp.int32),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    tri: wp.array(dtype=wp.int32),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
     m_solid: wp.array(dtype=float),
     m_liquid: wp.array(dtype=float),
-    normal: wp.array(dtype=wp.vec3),
     v_attached_max: wp.array(dtype=wp.float32),
     g_dt: float,
     dt: float,
     tau: float,
+    f_ext: wp.array(dtype=wp.vec3),
     m_added: wp.array(dtype=float),
+    normal: wp.array(dtype=wp.vec3),
     ratio: wp.array(dtype=float),
+    v_before: wp.array(dtype=wp.vec3),
 ):
-    """(A4) m_a,k = max(m_a,k, |n_k.f_k| dt / v_ref - m_k), v_ref = the fastest attached liquid
-    before the step + |g| dt: DFSPH stops the liquid against the cloth as against a wall, so
-    the impulse f_k dt on a node can carry the momentum of more liquid than the kernel layer
-    (the pressure of the liquid behind it); the compound is made at least as heavy as the
-    liquid whose momentum it received, so the node is never kicked faster than the liquid that
-    pushes it. ratio_k = m_a,k(A4) / m_a,k(A2) scales the share of (A3) so the momentum stays
-    exact."""
+    """Everything of the coupling that node k gathers from its pore particles and triangles,
+    after the walks of (A1-A2), in one launch (gathers in increasing pore / triangle order:
+    the sums of the scatters they replace, in the same order, without atomics):
+
+    1. the liquid's reaction on the pore particles, F_k += sum_p w_pk F_p (two-way coupling),
+       added to what f_ext[k] already holds (the liquid-cloth CCD's impulses / dt);
+    2. (A2) m_a,k = sum_p w_pk m_a,p;
+    3. the area-weighted unit normal n_k of the node (the sum of its triangles' twice-area
+       normals, normalised; zero stays zero), at the cloth's positions x;
+    4. (A4) m_a,k = max(m_a,k, |n_k.F_k| dt / v_ref - m_k), v_ref = the fastest attached
+       liquid before the step + |g| dt: DFSPH stops the liquid against the cloth as against a
+       wall, so the impulse F_k dt on a node can carry the momentum of more liquid than the
+       kernel layer (the pressure of the liquid behind it); the compound is made at least as
+       heavy as the liquid whose momentum it received, so the node is never kicked faster than
+       the liquid that pushes it. ratio_k = m_a,k(A4) / m_a,k(A2) scales the share of (A3) so
+       the momentum stays exact;
+    5. the node's velocity before cloth.step, for (A3)."""
     k = wp.tid()
-    ma = m_added[k]
-    ratio[k] = 1.0
-    if ma <= 0.0:
-        return
-    v_ref = slots_max(v_attached_max, 0) + g_dt
     fk = f_ext[k]
-    fn = wp.abs(wp.dot(normal[k], fk))
-    if tau > 0.0:
-        fn = wp.length(fk)
-    need = fn * dt / wp.max(v_ref, 1.0e-6) - (m_solid[k] + m_liquid[k])
-    if need > ma:
-        ratio[k] = need / ma
-        m_added[k] = need
+    ma = float(0.0)
+    for q in range(node_pore_start[k], node_pore_start[k + 1]):
+        code = node_pore[q]
+        p = code // 3
+        w = pore_w[p][code - 3 * p]
+        fk = fk + w * pore_force[p]
+        m = pore_added[p]
+        if m != 0.0:
+            ma = ma + w * m
+    f_ext[k] = fk
+    nrm = wp.vec3(0.0)
+    for q in range(node_tri_start[k], node_tri_start[k + 1]):
+        t = node_tri[q] // 3
+        a = tri[3 * t]
+        b = tri[3 * t + 1]
+        c = tri[3 * t + 2]
+        nrm = nrm + wp.cross(x[b] - x[a], x[c] - x[a])
+    ln = wp.length(nrm)
+    if ln > 0.0:
+        nrm = nrm / ln
+    normal[k] = nrm
+    v_before[k] = v[k]
+    ratio[k] = 1.0
+    if ma > 0.0:
+        v_ref = slots_max(v_attached_max, 0) + g_dt
+        fn = wp.abs(wp.dot(nrm, fk))
+        if tau > 0.0:
+            fn = wp.length(fk)
+        need = fn * dt / wp.max(v_ref, 1.0e-6) - (m_solid[k] + m_liquid[k])
+        if need > ma:
+            ratio[k] = need / ma
+            ma = need
+    m_added[k] = ma
 
 
 @wp.kernel

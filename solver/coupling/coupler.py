@@ -28,6 +28,7 @@ import math
 import numpy as np
 import warp as wp
 
+from ..cloth.constraints import node_corner_csr
 from ..cloth.device_loops import run_if
 from ..neighbors import UniformGrid, launch_walk
 from ..slots import SLOTS
@@ -137,6 +138,11 @@ class Coupler:
         """Barycentric weights w of each pore particle [-], vec3[P]."""
         self.pore_nodes = wp.array(pnodes, dtype=wp.vec3i, device=d)
         """The three cloth nodes of each pore particle's face, vec3i[P]."""
+        ps, pe = node_corner_csr(N, pnodes.reshape(-1, 3))
+        self.node_pore_start = wp.array(ps, dtype=wp.int32, device=d)
+        """CSR offsets of the pore particles of each node, int32[N + 1] (added_mass.node_coupling)."""
+        self.node_pore = wp.array(pe, dtype=wp.int32, device=d)
+        """Pore particles of each node in increasing order, pore * 3 + corner, int32[3 P]."""
         self.pore_wd = wp.array(bary, dtype=wp.vec3d, device=d)
         """Barycentric weights in float64 (w2 = 1 - w0 - w1) for mass transfers [-], vec3d[P]."""
         self.pore_x = wp.zeros(P, dtype=wp.vec3, device=d)
@@ -349,7 +355,6 @@ class Coupler:
         self.g_dt = float(np.linalg.norm(np.asarray(scene.gravity, np.float64))) * sub_dt
         """|g| dt [m/s]."""
         self._attached = False
-        self._tri_count = int(cloth.tri_indices.shape[0]) // 3
 
     def _estimate_diffusion_rate(self) -> float:
         """max_p sum_j h^2 V lapW at rest, neighbours at half distance (for n of 2.7)."""
@@ -362,11 +367,11 @@ class Coupler:
 
     # ==================================================================================
     def _write_cloth(self):
+        """Wet weight and saturation of the cloth nodes, one gather over the nodes."""
         wp.launch(pm.write_cloth_wetness, dim=self.node_count, device=self.device,
-                  inputs=[self.node_mass, self.node_max_mass],
+                  inputs=[self.node_mass, self.node_max_mass, self.pore_pending, self.pore_bary, self.node_pore_start,
+                          self.node_pore],
                   outputs=[self.cloth.node_liquid_mass, self.cloth.node_saturation])
-        wp.launch(pm.add_pending_weight, dim=self.pore_count, device=self.device,
-                  inputs=[self.pore_pending, self.pore_nodes, self.pore_bary], outputs=[self.cloth.node_liquid_mass])
 
     def _liquid_walk(self, kernel, coop_kernel, inputs, outputs=()):
         """A grid walk over the liquid particles (dim = capacity), cooperative as
@@ -423,24 +428,30 @@ class Coupler:
         self.ccd.before_cloth(self.liquid, self.x_old, self.cloth)
 
     def liquid_to_cloth_forces(self):
-        """liquid.pore_force -> cloth.external_force by the weights w (two-way coupling)."""
+        """liquid.pore_force -> cloth.external_force by the weights w (two-way coupling); with
+        the added mass on, gathered per node together with (A2, A4) by `_attach`."""
         if not self.has_cloth:
             return
         pf = getattr(self.liquid, "pore_force", None)
         if pf is None or pf.shape[0] != self.pore_count:
             return
-        wp.launch(scatter_pore_forces, dim=self.pore_count, device=self.device,
-                  inputs=[pf, self.pore_nodes, self.pore_bary], outputs=[self.cloth.external_force])
-        self._attach()
-
-    def _attach(self):
-        """(A1-A2) of added_mass.py: attached liquid per pore particle and node, written to
-        cloth.node_added_mass (PD inertia only); remembers the cloth velocities for (A3)."""
-        cl, liq, d = self.cloth, self.liquid, self.device
+        cl = self.cloth
         self._attached = False
-        added = getattr(cl, "node_added_mass", None)
-        if not self.added_mass or added is None or getattr(cl, "node_added_normal", None) is None:
-            return
+        if (self.added_mass and getattr(cl, "node_added_mass", None) is not None
+                and getattr(cl, "node_added_normal", None) is not None):
+            self._attach(pf)
+        else:
+            wp.launch(scatter_pore_forces, dim=self.pore_count, device=self.device,
+                      inputs=[pf, self.pore_nodes, self.pore_bary], outputs=[cl.external_force])
+
+    def _attach(self, pore_force):
+        """(A1-A2) of added_mass.py: attached liquid per pore particle (the walks), then per node
+        in one gather (added_mass.node_coupling): the liquid's forces `pore_force` on the
+        pores to cloth.external_force, the attached mass (A2) and (A4) to
+        cloth.node_added_mass (PD inertia only), the node normals, and the cloth velocities
+        remembered for (A3)."""
+        cl, liq, d = self.cloth, self.liquid, self.device
+        added = cl.node_added_mass
         if not (self.reuse_pore_grid and self._pore_grid_current):
             self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self._pore_grid_current = False  # the cloth moves next
@@ -457,18 +468,13 @@ class Coupler:
                                 liq.mass, liq.radius, self.liquid_attach],
                         outputs=[self.pore_added_mass])
         self._mark("coupling_attach")
-        added.zero_()
-        wp.launch(am.pore_to_node_mass, dim=self.pore_count, device=d,
-                  inputs=[self.pore_added_mass, self.pore_nodes, self.pore_bary], outputs=[added])
-        nrm = cl.node_added_normal
-        nrm.zero_()
-        wp.launch(am.accumulate_normals, dim=self._tri_count, device=d, inputs=[cl.x, cl.tri_indices], outputs=[nrm])
-        wp.launch(am.normalize_normals, dim=self.node_count, device=d, inputs=[nrm])
-        wp.launch(am.effective_added_mass, dim=self.node_count, device=d,
-                  inputs=[cl.external_force, cl.node_solid_mass, cl.node_liquid_mass, nrm, self.v_attached_max,
-                          self.g_dt, self.sub_dt, float(getattr(cl, "added_mass_tangential", 1.0))],
-                  outputs=[added, self.node_share_ratio])
-        wp.copy(self.cloth_v_before, cl.v)
+        wp.launch(am.node_coupling, dim=self.node_count, device=d,
+                  inputs=[pore_force, self.pore_added_mass, self.pore_bary, self.node_pore_start, self.node_pore,
+                          cl.x, cl.v, cl.tri_indices, cl.pd.node_tri_start, cl.pd.node_tri, cl.node_solid_mass,
+                          cl.node_liquid_mass, self.v_attached_max, self.g_dt, self.sub_dt,
+                          float(getattr(cl, "added_mass_tangential", 1.0))],
+                  outputs=[cl.external_force, added, cl.node_added_normal, self.node_share_ratio,
+                           self.cloth_v_before])
         self._attached = True
 
     def share_cloth_motion(self, dt: float):
@@ -506,12 +512,15 @@ class Coupler:
         liq, cl, d = self.liquid, self.cloth, self.device
         P, N, C = self.pore_count, self.node_count, self.capacity
         # added mass (A3): the liquid attached to the cloth shares its velocity change; CCD pass
-        # 2 then maps each particle from where it was relative to the cloth before its step
-        wp.copy(self.x_old, liq.x)
+        # 2 then maps each particle from where it was relative to the cloth before its step:
+        # x_attach, where _attach found the liquid (nothing moved it since), else a copy
+        start = self.x_attach if self._attached else self.x_old
+        if not self._attached:
+            wp.copy(self.x_old, liq.x)
         self.share_cloth_motion(dt)
         self._mark("porous_share_motion")
         # CCD pass 2: the cloth has moved, particles near it are carried along (no tunnelling)
-        self.ccd.after_cloth(liq, self.x_old, cl, start_given=True)
+        self.ccd.after_cloth(liq, start, cl, start_given=True)
         self._mark("porous_ccd_pass2")
         # pore particles at the cloth's new positions
         wp.launch(interpolate_pores, dim=P, device=d,

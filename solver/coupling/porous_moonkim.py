@@ -784,23 +784,6 @@ def emit_liquid(
 
 
 @wp.kernel
-def add_pending_weight(
-    pending: wp.array(dtype=wp.float64),
-    pore_nodes: wp.array(dtype=wp.vec3i),
-    pore_w: wp.array(dtype=wp.vec3),
-    cloth_liquid_mass: wp.array(dtype=wp.float32),
-):
-    """Hanging drops weigh on their face nodes by w (wet weight)."""
-    p = wp.tid()
-    m = pending[p]
-    if m > wp.float64(0.0):
-        n = pore_nodes[p]
-        w = pore_w[p]
-        for k in range(3):
-            wp.atomic_add(cloth_liquid_mass, n[k], w[k] * wp.float32(m))
-
-
-@wp.kernel
 def resize_touched(
     liq_count: wp.array(dtype=wp.int32),
     liq_mass: wp.array(dtype=wp.float32),
@@ -1300,13 +1283,26 @@ def diffusion_exchange_listed(
 def write_cloth_wetness(
     node_mass: wp.array(dtype=wp.float64),
     node_max_mass: wp.array(dtype=wp.float64),
+    pending: wp.array(dtype=wp.float64),
+    pore_w: wp.array(dtype=wp.vec3),
+    node_pore_start: wp.array(dtype=wp.int32),
+    node_pore: wp.array(dtype=wp.int32),
     cloth_liquid_mass: wp.array(dtype=wp.float32),
     cloth_saturation: wp.array(dtype=wp.float32),
 ):
-    """node_liquid_mass (PD uses solid + liquid every substep) and node_saturation (eq 2)."""
+    """node_liquid_mass (PD uses solid + liquid every substep): the node's liquid, plus the
+    hanging drops of its pore particles by w (wet weight; gathered in increasing pore order);
+    node_saturation (eq 2)."""
     n = wp.tid()
     m = node_mass[n]
-    cloth_liquid_mass[n] = wp.float32(wp.max(m, wp.float64(0.0)))
+    wet = wp.float32(wp.max(m, wp.float64(0.0)))
+    for q in range(node_pore_start[n], node_pore_start[n + 1]):
+        code = node_pore[q]
+        p = code // 3
+        mp = pending[p]
+        if mp > wp.float64(0.0):
+            wet = wet + pore_w[p][code - 3 * p] * wp.float32(mp)
+    cloth_liquid_mass[n] = wet
     mx = node_max_mass[n]
     if mx > wp.float64(0.0):
         cloth_saturation[n] = wp.float32(m / mx)
