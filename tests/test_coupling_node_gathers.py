@@ -1,0 +1,111 @@
+"""The coupler's per-node gathers against float64 references of the scatters they replace
+(issue 7: one launch per node instead of atomics over the pore particles and triangles).
+
+`added_mass.node_coupling`: the liquid's forces on the pore particles to the nodes by the
+weights w (two-way coupling), the attached mass (A2), the area-weighted unit node normals and
+the effective added mass (A4) with its share ratio; `porous_moonkim.write_cloth_wetness`: the
+wet weight of the nodes (their liquid plus the hanging drops of their pore particles by w) and
+their saturation (eq 2). The pore particles are the coupler's own (sampled on a perturbed sheet),
+the forces, masses and drops random."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from coupling_stubs import DEVICE, build, grid_cloth, make_scene
+from wick.solver.cloth.constraints import node_corner_csr
+from wick.solver.coupling import added_mass as am
+from wick.solver.coupling import porous_moonkim as pm
+
+
+def _coupler(seed=0):
+    v, t = grid_cloth(6, 5, 0.02)
+    rng = np.random.default_rng(seed)
+    v = (v + rng.normal(0.0, 0.003, v.shape)).astype(np.float32)  # a crumpled sheet: normals vary
+    c, liq, cloth = build(make_scene(v, t, r0=0.004))
+    return c, cloth, v, t, rng
+
+
+def _scatter_reference(P, N, nodes, w, values):
+    out = np.zeros((N,) + values.shape[1:], np.float64)
+    for p in range(P):
+        for k in range(3):
+            out[nodes[p, k]] += w[p, k] * values[p]
+    return out
+
+
+@pytest.mark.parametrize("tau", [0.0, 1.0])
+def test_node_coupling_is_the_scatter_of_forces_masses_and_normals(tau):
+    c, cloth, v, t, rng = _coupler()
+    P, N = c.pore_count, c.node_count
+    assert P > 3 * N  # several pore particles per node
+    nodes, w = c.pore_nodes.numpy(), c.pore_bary.numpy().astype(np.float64)
+    F = rng.normal(0.0, 3e-2, (P, 3)).astype(np.float32)  # the liquid's reaction on each pore [N]
+    ma_p = np.where(rng.random(P) < 0.3, 0.0, rng.random(P) * 1e-4).astype(np.float32)  # (A1-A2) per pore [kg]
+    f0 = rng.normal(0.0, 1e-3, (N, 3)).astype(np.float32)  # the CCD's impulses / dt already there [N]
+    ms = np.full(N, 2e-5, np.float32)
+    ml = (rng.random(N) * 1e-5).astype(np.float32)
+    vmax = np.zeros(int(c.v_attached_max.shape[0]), np.float32)
+    vmax[3] = 0.7  # the fastest attached particle [m/s] (spread over slot words)
+    g_dt, dt = 9.81 * 1e-3, 1e-3
+    ts, te = node_corner_csr(N, t)
+    d = DEVICE
+    f_ext = wp.array(f0, dtype=wp.vec3, device=d)
+    m_added = wp.zeros(N, dtype=float, device=d)
+    normal = wp.zeros(N, dtype=wp.vec3, device=d)
+    ratio = wp.zeros(N, dtype=float, device=d)
+    v_before = wp.zeros(N, dtype=wp.vec3, device=d)
+    vel = rng.normal(0.0, 0.1, (N, 3)).astype(np.float32)
+    wp.launch(am.node_coupling, dim=N, device=d,
+              inputs=[wp.array(F, dtype=wp.vec3, device=d), wp.array(ma_p, dtype=wp.float32, device=d), c.pore_bary,
+                      c.node_pore_start, c.node_pore, wp.array(v, dtype=wp.vec3, device=d),
+                      wp.array(vel, dtype=wp.vec3, device=d), wp.array(t.reshape(-1), dtype=wp.int32, device=d),
+                      wp.array(ts, dtype=wp.int32, device=d), wp.array(te, dtype=wp.int32, device=d),
+                      wp.array(ms, dtype=float, device=d), wp.array(ml, dtype=float, device=d),
+                      wp.array(vmax, dtype=wp.float32, device=d), g_dt, dt, tau],
+              outputs=[f_ext, m_added, normal, ratio, v_before])
+    # references in float64
+    f_ref = f0.astype(np.float64) + _scatter_reference(P, N, nodes, w, F.astype(np.float64))
+    ma_ref = _scatter_reference(P, N, nodes, w, ma_p.astype(np.float64))
+    x = v.astype(np.float64)
+    n_ref = np.zeros((N, 3))
+    for a, b, cc in t:
+        fn = np.cross(x[b] - x[a], x[cc] - x[a])
+        n_ref[[a, b, cc]] += fn
+    n_ref /= np.linalg.norm(n_ref, axis=1)[:, None]
+    fn = np.linalg.norm(f_ref, axis=1) if tau > 0 else np.abs((n_ref * f_ref).sum(1))
+    need = fn * dt / (0.7 + g_dt) - (ms + ml)
+    raise_ = (ma_ref > 0) & (need > ma_ref)
+    ratio_ref = np.where(raise_, need / np.where(ma_ref > 0, ma_ref, 1.0), 1.0)
+    ma_final = np.where(raise_, need, ma_ref)
+    assert raise_.any() and (~raise_ & (ma_ref > 0)).any()  # both branches of (A4) are exercised
+    np.testing.assert_allclose(f_ext.numpy(), f_ref, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(normal.numpy(), n_ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m_added.numpy(), ma_final, rtol=1e-4, atol=1e-12)
+    np.testing.assert_allclose(ratio.numpy(), ratio_ref, rtol=1e-4)
+    np.testing.assert_array_equal(v_before.numpy(), vel)
+    # the gathered totals are the totals of the pore particles (nothing lost or counted twice)
+    assert f_ext.numpy().astype(np.float64).sum(0) == pytest.approx(f0.sum(0) + F.astype(np.float64).sum(0), abs=1e-7)
+
+
+def test_wet_weight_gathers_the_hanging_drops_of_each_node():
+    c, cloth, v, t, rng = _coupler(1)
+    P, N = c.pore_count, c.node_count
+    nodes, w = c.pore_nodes.numpy(), c.pore_bary.numpy().astype(np.float64)
+    m = rng.random(N) * 1e-4
+    m[::7] = -1e-12  # round-off below zero weighs nothing
+    pending = np.where(rng.random(P) < 0.5, 0.0, rng.random(P) * 1e-5)
+    mx = np.where(np.arange(N) % 5 == 0, 0.0, 2e-4)
+    d = DEVICE
+    wet = wp.zeros(N, dtype=wp.float32, device=d)
+    sat = wp.zeros(N, dtype=wp.float32, device=d)
+    wp.launch(pm.write_cloth_wetness, dim=N, device=d,
+              inputs=[wp.array(m, dtype=wp.float64, device=d), wp.array(mx, dtype=wp.float64, device=d),
+                      wp.array(pending, dtype=wp.float64, device=d), c.pore_bary, c.node_pore_start, c.node_pore],
+              outputs=[wet, sat])
+    wet_ref = np.maximum(m, 0.0) + _scatter_reference(P, N, nodes, w, pending)
+    np.testing.assert_allclose(wet.numpy(), wet_ref, rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(sat.numpy(), np.where(mx > 0, m / np.where(mx > 0, mx, 1.0), 0.0), rtol=1e-6, atol=1e-9)
+    assert wet.numpy().astype(np.float64).sum() == pytest.approx(np.maximum(m, 0).sum() + pending.sum(), rel=1e-6)
