@@ -37,7 +37,8 @@ LAUNCH_BLOCK_DIMS = (COOP_LANES,)
 """Block sizes other than Warp's 256 that kernels of this module are launched with:
 build_neighbor_list_coop; `wick bench --precompile-cuda` builds these variants too."""
 
-__all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "grid_near", "cell_morton",
+__all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "grid_near", "cell_morton", "list_near",
+           "launch_listed_walk", "LISTED_BLOCKS",
            "build_neighbor_list", "MORTON_BITS"]
 
 MORTON_BITS = 10
@@ -418,6 +419,35 @@ def build_neighbor_list_coop(
         if m > max_neighbors:
             wp.atomic_max(overflow, 0, m)
         out_count[i] = wp.min(m, max_neighbors)
+
+
+@wp.kernel
+def list_near(count: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), grid: GridView,
+              n_listed: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32)):
+    """The queries i < count[0] whose 27 cells may hold a point of `grid` (`grid_near`), in
+    `listed[0 : n_listed[0]]` (n_listed zeroed before; the order is that of the atomic adds,
+    and a walk over the list gives each query the sum it gives over all of them: the walks
+    write per query only)."""
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    if grid_near(grid, grid_cell(x[i], grid.inv_cell_size)):
+        listed[wp.atomic_add(n_listed, 0, 1)] = i
+
+
+LISTED_BLOCKS = 4096
+"""Blocks of a walk over a list (`launch_listed_walk`): each block takes the listed queries b,
+b + LISTED_BLOCKS, ... (a few resident blocks per SM of an H100 / H200, so no block is
+scheduled for a query that is not listed)."""
+
+
+def launch_listed_walk(coop_kernel, capacity: int, inputs, n_listed, listed, device):
+    """A cooperative grid walk over the listed queries only (`list_near`): `coop_kernel` with
+    `inputs` and then (n_listed, listed, blocks), one block of COOP_LANES lanes taking every
+    blocks-th listed query (wp.launch_tiled; on the CPU a block is one lane)."""
+    blocks = int(max(1, min(capacity, LISTED_BLOCKS)))
+    wp.launch_tiled(coop_kernel, dim=[blocks], inputs=list(inputs) + [n_listed, listed, blocks],
+                    block_dim=COOP_LANES, device=device)
 
 
 def launch_walk(kernel, coop_kernel, dim: int, inputs, cooperative: bool, device):

@@ -164,30 +164,30 @@ def attach_liquid_coop(
     v_before: wp.array(dtype=wp.vec3),
     att: wp.array(dtype=wp.float32),
     v_attached_max: wp.array(dtype=wp.float32),
+    n_listed: wp.array(dtype=wp.int32),
+    listed: wp.array(dtype=wp.int32),
+    blocks: int,
 ):
-    """`attach_liquid` with one block of lanes per particle (wp.launch_tiled): lane l walks
-    cells l, l + B, ... of the 27 (B = block_dim: 32 on the GPU, 1 on the CPU, where the sum
-    is the same as attach_liquid's bit for bit), then the block sums the lanes' partial sums
-    (wp.tile_sum, a fixed order). The early returns depend on the particle only, so a block
-    leaves together."""
-    i, lane = wp.tid()
-    if i >= liq_count[0]:
-        return
-    if remove_flag[i] != 0:
-        if lane == 0:
-            att[i] = 0.0
-        return
-    xi = liq_x[i]
-    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
-    c = grid_cell(xi, pore_grid.inv_cell_size)
-    s = float(0.0)
-    if grid_near(pore_grid, c):
-        for nb in range(lane, 27, wp.block_dim()):
-            s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
-    total = wp.tile_sum(wp.tile(s))
-    if lane == 0:
-        att[i] = 0.0
-        _attach_finish(i, total[0], s_ref, v_before, att, v_attached_max)
+    """`attach_liquid` with one block of lanes per particle (neighbors.launch_listed_walk), over
+    the particles near a pore only (neighbors.list_near; att is zeroed before, which is what
+    attach_liquid gives every other particle): block b takes the listed particles b, b +
+    blocks, ...; lane l walks cells l, l + B, ... of the 27 (B = block_dim: 32 on the GPU, 1 on
+    the CPU, where the sum is the same as attach_liquid's bit for bit), then the block sums the
+    lanes' partial sums (wp.tile_sum, a fixed order). The branches depend on the particle only,
+    so the lanes of a block stay together."""
+    b, lane = wp.tid()
+    for k in range(b, n_listed[0], blocks):
+        i = listed[k]
+        if remove_flag[i] == 0:
+            xi = liq_x[i]
+            hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+            c = grid_cell(xi, pore_grid.inv_cell_size)
+            s = float(0.0)
+            for nb in range(lane, 27, wp.block_dim()):
+                s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
+            total = wp.tile_sum(wp.tile(s))
+            if lane == 0:
+                _attach_finish(i, total[0], s_ref, v_before, att, v_attached_max)
 
 
 @wp.func
@@ -456,20 +456,23 @@ def share_motion_coop(
     liq_x: wp.array(dtype=wp.vec3),
     liq_v: wp.array(dtype=wp.vec3),
     clamped: wp.array(dtype=wp.int32),
+    n_listed: wp.array(dtype=wp.int32),
+    listed: wp.array(dtype=wp.int32),
+    blocks: int,
 ):
-    """`share_motion` with one block of lanes per particle (as attach_liquid_coop)."""
-    i, lane = wp.tid()
-    if i >= liq_count[0]:
-        return
-    a = att[i]
-    if a <= 0.0:
-        return
-    xi = x_att[i]
-    hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
-    c = grid_cell(xi, pore_grid.inv_cell_size)
-    dv = wp.vec3(0.0)
-    for nb in range(lane, 27, wp.block_dim()):
-        dv = _share_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_dv, dv)
-    total = wp.tile_sum(wp.tile(dv, preserve_type=True))
-    if lane == 0:
-        _share_finish(i, total[0], a, v_attached_max, g_dt, dv_factor, dt, liq_x, liq_v, clamped)
+    """`share_motion` with one block of lanes per particle, over the list of attach_liquid_coop
+    (the same positions x_att and pore grid: a particle off the list is not attached)."""
+    b, lane = wp.tid()
+    for k in range(b, n_listed[0], blocks):
+        i = listed[k]
+        a = att[i]
+        if a > 0.0:
+            xi = x_att[i]
+            hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+            c = grid_cell(xi, pore_grid.inv_cell_size)
+            dv = wp.vec3(0.0)
+            for nb in range(lane, 27, wp.block_dim()):
+                dv = _share_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_dv, dv)
+            total = wp.tile_sum(wp.tile(dv, preserve_type=True))
+            if lane == 0:
+                _share_finish(i, total[0], a, v_attached_max, g_dt, dv_factor, dt, liq_x, liq_v, clamped)

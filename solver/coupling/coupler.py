@@ -30,7 +30,7 @@ import warp as wp
 
 from ..cloth.constraints import node_corner_csr
 from ..cloth.device_loops import run_if
-from ..neighbors import UniformGrid, launch_walk
+from ..neighbors import UniformGrid, launch_listed_walk, launch_walk, list_near
 from ..slots import SLOTS
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
 from . import ledger as _ledger
@@ -332,6 +332,11 @@ class Coupler:
         """Liquid within attach_depth x r0 of the cloth is fully attached (A1) [-]."""
         self.s_ref = am.reference_attachment(self.r0, self.h_pore, self.attach_depth, BOUNDARY_GAMMA)
         """S_ref of (A1) [-]."""
+        self.near_count = wp.zeros(1, dtype=wp.int32, device=d)
+        """Liquid particles in `near_list` [count], int32[1]."""
+        self.near_list = wp.zeros(C, dtype=wp.int32, device=d)
+        """Liquid particles whose 27 cells may hold a pore particle (neighbors.list_near), the
+        queries of the cooperative liquid walks, int32[C] (the first near_count[0])."""
         self.liquid_attach = wp.zeros(C, dtype=wp.float32, device=d)
         """att_i = phi_i / S_i of (A1) per liquid particle [-], float32[C] (0 = not attached)."""
         self.x_attach = wp.zeros(C, dtype=wp.vec3, device=d)
@@ -373,10 +378,24 @@ class Coupler:
                           self.node_pore],
                   outputs=[self.cloth.node_liquid_mass, self.cloth.node_saturation])
 
-    def _liquid_walk(self, kernel, coop_kernel, inputs, outputs=()):
-        """A grid walk over the liquid particles (dim = capacity), cooperative as
-        coupling.cooperative_walks decides for them (`coop_liquid`; neighbors.launch_walk)."""
-        launch_walk(kernel, coop_kernel, self.capacity, list(inputs) + list(outputs), self.coop_liquid, self.device)
+    def _near_walk(self, kernel, coop_kernel, inputs, outputs, zero, x=None):
+        """A grid walk over the liquid particles from the pore grid (attach, share motion,
+        absorption). One thread per particle (dim = capacity), or with `coop_liquid` a block of
+        lanes per particle over the particles near a pore only: with `x` (their positions) the
+        list is made first (neighbors.list_near; else the last list is walked), and `zero`, the
+        walk's per-particle output, is zeroed, which is what the one-thread walk writes for
+        every particle off the list."""
+        if not self.coop_liquid:
+            launch_walk(kernel, coop_kernel, self.capacity, list(inputs) + list(outputs), False, self.device)
+            return
+        if x is not None:
+            self.near_count.zero_()
+            wp.launch(list_near, dim=self.capacity, device=self.device,
+                      inputs=[self.liquid.count, x, self.pore_grid.view], outputs=[self.near_count, self.near_list])
+        if zero is not None:
+            zero.zero_()
+        launch_listed_walk(coop_kernel, self.capacity, list(inputs) + list(outputs), self.near_count, self.near_list,
+                           self.device)
 
     def _pore_walk(self, kernel, coop_kernel, inputs, outputs=()):
         """A grid walk over the pore particles (dim = pore count), cooperative as
@@ -459,10 +478,10 @@ class Coupler:
         self._mark("coupling_pore_grid")
         wp.copy(self.x_attach, liq.x)
         self.v_attached_max.zero_()
-        self._liquid_walk(am.attach_liquid, am.attach_liquid_coop,
-                          inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
-                                  self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
-                          outputs=[self.liquid_attach, self.v_attached_max])
+        self._near_walk(am.attach_liquid, am.attach_liquid_coop,
+                        inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
+                                self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
+                        outputs=[self.liquid_attach, self.v_attached_max], zero=self.liquid_attach, x=liq.x)
         self._pore_walk(am.pore_attached_mass, am.pore_attached_mass_coop,
                         inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
                                 liq.mass, liq.radius, self.liquid_attach],
@@ -487,11 +506,11 @@ class Coupler:
                   inputs=[self.pore_nodes, self.pore_bary, cl.v, self.cloth_v_before, cl.node_added_normal,
                           self.node_share_ratio, float(getattr(cl, "added_mass_tangential", 1.0))],
                   outputs=[self.pore_dv])
-        self._liquid_walk(am.share_motion, am.share_motion_coop,
-                          inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view,
-                                  self.pore_x, self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max,
-                                  self.g_dt, am.SHARE_GUARD, float(dt)],
-                          outputs=[liq.x, liq.v, self.share_clamped])
+        self._near_walk(am.share_motion, am.share_motion_coop,  # (the list of the attach: same x, same grid)
+                        inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view,
+                                self.pore_x, self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max,
+                                self.g_dt, am.SHARE_GUARD, float(dt)],
+                        outputs=[liq.x, liq.v, self.share_clamped], zero=None)
         self._attached = False
 
     def diffusion_substeps(self, dt: float) -> int:
@@ -549,11 +568,11 @@ class Coupler:
         # 2.5 absorption (eq 4 of the section, eq 5)
         if p.k_a > 0.0:
             # per particle: how much it loses; per pore: its share, to the nodes; the new radii
-            self._liquid_walk(pm.absorb_liquid, pm.absorb_liquid_coop,
-                              inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
-                                      self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
-                                      float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
-                              outputs=[self._abs_scale])
+            self._near_walk(pm.absorb_liquid, pm.absorb_liquid_coop,
+                            inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
+                                    self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
+                                    float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
+                            outputs=[self._abs_scale], zero=self._abs_scale, x=liq.x)
             self._pore_walk(pm.pore_absorb, pm.pore_absorb_coop,
                             inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
                                     self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),

@@ -375,29 +375,28 @@ def absorb_liquid_coop(
     m_min: float,
     dt: float,
     abs_scale: wp.array(dtype=wp.float64),
+    n_listed: wp.array(dtype=wp.int32),
+    listed: wp.array(dtype=wp.int32),
+    blocks: int,
 ):
-    """`absorb_liquid` with one block of lanes per particle (as pore_flow_coop); the early
-    returns depend on the particle only, so a block leaves together."""
-    i, lane = wp.tid()
-    if i >= liq_count[0]:
-        return
-    m = liq_mass[i]
-    if remove_flag[i] != 0 or m <= 0.0:
-        if lane == 0:
-            abs_scale[i] = wp.float64(0.0)
-        return
-    xi = liq_x[i]
-    hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
-    c = grid_cell(xi, pore_grid.inv_cell_size)
-    total = wp.float64(0.0)
-    if grid_near(pore_grid, c):
-        for nb in range(lane, 27, wp.block_dim()):
-            total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow,
-                                 pore_cap, k_a, s_max, total)
-    t = wp.tile_sum(wp.tile(total))
-    if lane == 0:
-        abs_scale[i] = wp.float64(0.0)
-        _absorb_finish(i, m, t[0], m_min, dt, remove_flag, liq_mass, abs_scale)
+    """`absorb_liquid` with one block of lanes per particle (as attach_liquid_coop), over the
+    particles near a pore only (neighbors.list_near; abs_scale is zeroed before, which is what
+    absorb_liquid gives every other particle)."""
+    b, lane = wp.tid()
+    for k in range(b, n_listed[0], blocks):
+        i = listed[k]
+        m = liq_mass[i]
+        if remove_flag[i] == 0 and m > 0.0:
+            xi = liq_x[i]
+            hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
+            c = grid_cell(xi, pore_grid.inv_cell_size)
+            total = wp.float64(0.0)
+            for nb in range(lane, 27, wp.block_dim()):
+                total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat, flow,
+                                     pore_cap, k_a, s_max, total)
+            t = wp.tile_sum(wp.tile(total))
+            if lane == 0:
+                _absorb_finish(i, m, t[0], m_min, dt, remove_flag, liq_mass, abs_scale)
 
 
 @wp.func
