@@ -649,9 +649,10 @@ SUITE = (
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)
+    # (since the thirteenth session `auto` = `true`: every walk cooperative, the liquid walks
+    # over the particles near a pore only)
     _in_contact("scene (walks one thread each)", "fig1_full", "coupling.cooperative_walks=false"),
-    _in_contact("scene (all walks cooperative)", "fig1_full", "coupling.cooperative_walks=true"),
-    _in_contact("scene (all walks cooperative)", "fig3_full", "coupling.cooperative_walks=true"),
+    _in_contact("scene (walks one thread each)", "fig3_full", "coupling.cooperative_walks=false"),
     _in_contact("scene (cooperative lists)", "fig1_full", "liquid.cooperative_lists=true"),
     _in_contact("scene (lists in series)", "fig1_full", "liquid.concurrent_lists=false"),
     _in_contact("scene (concurrent contacts)", "fig1_full", "collision.concurrent_contacts=true"),

@@ -373,8 +373,8 @@ class CouplingSection(_Model):
                               "the cloth.")
     cooperative_walks: Any = Field(
         "auto", description="GPU speed choice: the coupler's grid walks run with 32 lanes per particle or pore (the "
-        "same sums in a fixed order; bitwise the same on the CPU). auto: the per-pore walks always, the per-liquid-"
-        "particle walks where the liquid capacity is at most 8 x the pore count; true: all; false: none.")
+        "same sums in a fixed order; bitwise the same on the CPU), the walks over liquid particles over those near "
+        "a pore only. auto (default) and true: all of them; false: none (one thread per particle or pore).")
 
     pore_pair_lists: bool = Field(False, description="GPU speed choice: the diffusion reads each pore's partners "
                                   "from Verlet lists (pores within h (1 + pore_pair_skin), rebuilt once a pore has "

@@ -288,9 +288,10 @@ class CouplingParams:
     flow, both absorption steps, diffusion demand and exchange) run with one block of 32 lanes
     per particle or pore, each lane walking some of the 27 cells, the lanes' sums added in a
     fixed order (wp.tile_sum). On the CPU the block is one lane: bitwise the same as off.
-    "auto" (default): the per-pore walks always, the per-liquid-particle walks (attach, share
-    motion, absorption) where the liquid capacity is at most coupler.COOP_LIQUID_RATIO x the
-    pore count; True: all; False: none. Timed on an H100 (docs/performance.md)."""
+    The per-liquid-particle walks (attach, share motion, absorption) then visit only the
+    particles whose 27 cells may hold a pore particle (neighbors.list_near), a block each.
+    "auto" (default) and True: all of them; False: none (one thread per query). Timed on an
+    H100 (docs/performance.md)."""
     pore_pair_lists: bool = False
     """GPU speed choice: the diffusion (eqs 8-9) reads each pore's partners from a list of the
     pores within h (1 + pore_pair_skin), rebuilt only once some pore has moved more than

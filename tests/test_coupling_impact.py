@@ -184,11 +184,9 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
     steps) and the diffusion demand and exchange walk the 27 cells with a block of lanes per
     query and add the lanes' sums with wp.tile_sum. On the CPU a block is one lane, so the
     ball's impact on the damp hammock (attached liquid, absorption, diffusion, drips) is
-    bitwise the same as with one thread per query, with every walk cooperative (true) and with
-    `auto` (the pore walks cooperative, the liquid walks by the capacity / pore ratio); and
+    bitwise the same as with one thread per query, with every walk cooperative (true and
+    `auto`: the liquid walks over the particles near a pore only, neighbors.list_near); and
     the cooperative kernels that each setting names are the ones that ran."""
-    from wick.solver.coupling.coupler import COOP_LIQUID_RATIO
-
     tiled = []
     launch_tiled = wp.launch_tiled
 
@@ -205,7 +203,7 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
         sim = Simulation(prepare_scene(sc), DEVICE)
         sim.prime()
         c = sim.coupler
-        liquid_coop = coop is True or (coop == "auto" and c.capacity <= COOP_LIQUID_RATIO * c.pore_count)
+        liquid_coop = coop is not False
         assert (c.coop_pores, c.coop_liquid) == (coop is not False, liquid_coop)
         for _ in range(12):
             sim.step_frame()

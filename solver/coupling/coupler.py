@@ -40,13 +40,12 @@ from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
 
 COOP_AUTO = "auto"
-"""CouplingParams.cooperative_walks value: the per-pore walks cooperative, the per-liquid-particle
-walks only where the liquid capacity is at most COOP_LIQUID_RATIO x the pore count."""
-COOP_LIQUID_RATIO = 8.0
-"""Liquid capacity per pore particle up to which `auto` runs the per-liquid-particle walks
-cooperatively [-]. Timed on an H100 (docs/performance.md, sixth session): fig1_full (120k
-capacity, 28.8k pores: 4.2) gains 2.5 ms per frame from them; fig3_full (~12 per pore) loses
-7 ms, its 32 lanes per particle mostly walking empty cells far from the cloth."""
+"""CouplingParams.cooperative_walks value (the default): every walk cooperative, the ones over
+the liquid particles over those near a pore only (neighbors.list_near). Until the thirteenth
+session the liquid walks were cooperative only where the capacity was at most 8 x the pore
+count: a block per liquid slot lost fig3_full 7 ms per frame on lanes walking empty cells far
+from the cloth (sixth session); over the listed particles they save fig3_full 10 ms per frame
+(attach, share motion and absorption 15.5 -> 5.7 ms, H100, docs/performance.md)."""
 
 __all__ = ["Coupler"]
 
@@ -286,11 +285,9 @@ class Coupler:
         self.coop_pores = coop is True or coop == COOP_AUTO
         """The per-pore walks (attached mass, pore flow, pore absorption, diffusion demand and
         exchange) run as *_coop kernels (CouplingParams.cooperative_walks; neighbors.launch_walk)."""
-        self.coop_liquid = coop is True or (coop == COOP_AUTO and C <= COOP_LIQUID_RATIO * max(P, 1))
-        """The per-liquid-particle walks (attach, share motion, absorption) run as *_coop kernels:
-        with `true`, or with `auto` when the liquid capacity is at most COOP_LIQUID_RATIO x the
-        pore count (a block of 32 lanes per particle pays only where most particles are near
-        the cloth; docs/performance.md, sixth session)."""
+        self.coop_liquid = coop is True or coop == COOP_AUTO
+        """The per-liquid-particle walks (attach, share motion, absorption) run as *_coop kernels
+        over the particles near a pore (`_near_walk`): with `true` or `auto`."""
         # ---- pore pair lists of the diffusion (CouplingParams.pore_pair_lists) -----------
         self.pair_lists = bool(getattr(cp, "pore_pair_lists", False)) and P > 1
         skin = float(getattr(cp, "pore_pair_skin", 0.25))
