@@ -425,9 +425,10 @@ def build_neighbor_list_coop(
 def list_near(count: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), grid: GridView,
               n_listed: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32)):
     """The queries i < count[0] whose 27 cells may hold a point of `grid` (`grid_near`), in
-    `listed[0 : n_listed[0]]` (n_listed zeroed before; the order is that of the atomic adds,
-    and a walk over the list gives each query the sum it gives over all of them: the walks
-    write per query only)."""
+    `listed[0 : n_listed[0]]` (n_listed zeroed before). The order is that of the atomic adds
+    and changes from run to run on the GPU; a walk over the list still gives each query the
+    sums a walk over all of them gives, since what the walks write is per query (or a maximum
+    or an integer count, the same in any order)."""
     i = wp.tid()
     if i >= count[0]:
         return
@@ -436,9 +437,9 @@ def list_near(count: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), grid:
 
 
 LISTED_BLOCKS = 4096
-"""Blocks of a walk over a list (`launch_listed_walk`): each block takes the listed queries b,
-b + LISTED_BLOCKS, ... (a few resident blocks per SM of an H100 / H200, so no block is
-scheduled for a query that is not listed)."""
+"""Blocks of a walk over a list (`launch_listed_walk`): block b takes the listed queries b,
+b + LISTED_BLOCKS, ... About one wave of 32-lane blocks on an H100 / H200 (132 SMs x at most 32
+resident blocks each), and no block is scheduled for a query that is not listed."""
 
 
 def launch_listed_walk(coop_kernel, capacity: int, inputs, n_listed, listed, device):
