@@ -374,7 +374,8 @@ class CouplingSection(_Model):
     cooperative_walks: Any = Field(
         "auto", description="GPU speed choice: the coupler's grid walks run with 32 lanes per particle or pore (the "
         "same sums in a fixed order; bitwise the same on the CPU), the walks over liquid particles over those near "
-        "a pore only. auto (default) and true: all of them; false: none (one thread per particle or pore).")
+        "a pore only. auto (default): all of them on a GPU, none on the CPU; true: all; false: none (one thread per "
+        "particle or pore).")
 
     pore_pair_lists: bool = Field(False, description="GPU speed choice: the diffusion reads each pore's partners "
                                   "from Verlet lists (pores within h (1 + pore_pair_skin), rebuilt once a pore has "

@@ -290,8 +290,8 @@ class CouplingParams:
     fixed order (wp.tile_sum). On the CPU the block is one lane: bitwise the same as off.
     The per-liquid-particle walks (attach, share motion, absorption) then visit only the
     particles whose 27 cells may hold a pore particle (neighbors.list_near), a block each.
-    "auto" (default) and True: all of them; False: none (one thread per query). Timed on an
-    H100 (docs/performance.md)."""
+    "auto" (default): all of them on a CUDA device, none on the CPU; True: all; False: none
+    (one thread per query). Timed on an H100 (docs/performance.md)."""
     pore_pair_lists: bool = False
     """GPU speed choice: the diffusion (eqs 8-9) reads each pore's partners from a list of the
     pores within h (1 + pore_pair_skin), rebuilt only once some pore has moved more than

@@ -51,9 +51,11 @@ def test_stages_and_sub_stages_are_all_timed(bench_json):
     assert all(v >= 0.0 for v in st.values())
     ks = {k["kernel"] for k in bench_json["kernels_ms_per_frame"]}
     assert "apply_pressure" in ks
-    # coupling.cooperative_walks auto: the walks over pores run cooperatively (32 lanes each)
-    assert {"diffusion_exchange_coop", "pore_absorb_coop"} <= ks and not {"diffusion_exchange", "pore_absorb"} & ks
-    assert len({"absorb_liquid", "absorb_liquid_coop"} & ks) == 1
+    # coupling.cooperative_walks auto on the CPU (this bench's --device): one thread per query,
+    # the same sums as the cooperative walks a GPU runs, faster there
+    coop = {"diffusion_exchange_coop", "pore_absorb_coop", "absorb_liquid_coop"}
+    plain = {"diffusion_exchange", "pore_absorb", "absorb_liquid"}
+    assert plain <= ks and not coop & ks, ks & (coop | plain)
     o = bench_json["output"]
     assert o["frame_state_ms"] > 0.0 and o["usd_frame_ms"] > 0.0
 

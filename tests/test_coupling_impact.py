@@ -184,9 +184,10 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
     steps) and the diffusion demand and exchange walk the 27 cells with a block of lanes per
     query and add the lanes' sums with wp.tile_sum. On the CPU a block is one lane, so the
     ball's impact on the damp hammock (attached liquid, absorption, diffusion, drips) is
-    bitwise the same as with one thread per query, with every walk cooperative (true and
-    `auto`: the liquid walks over the particles near a pore only, neighbors.list_near); and
-    the cooperative kernels that each setting names are the ones that ran."""
+    bitwise the same as with one thread per query, with every walk cooperative (true: the
+    liquid walks over the particles near a pore only, neighbors.list_near) and with `auto`
+    (all cooperative on a GPU, none on the CPU); and the cooperative kernels that each setting
+    names are the ones that ran."""
     tiled = []
     launch_tiled = wp.launch_tiled
 
@@ -203,12 +204,12 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
         sim = Simulation(prepare_scene(sc), DEVICE)
         sim.prime()
         c = sim.coupler
-        liquid_coop = coop is not False
-        assert (c.coop_pores, c.coop_liquid) == (coop is not False, liquid_coop)
+        on = coop is True or (coop == "auto" and wp.get_device(DEVICE).is_cuda)
+        assert (c.coop_pores, c.coop_liquid) == (on, on)
         for _ in range(12):
             sim.step_frame()
         walks = set(tiled) & (PORE_WALKS | LIQUID_WALKS)
-        assert walks == (PORE_WALKS if coop is not False else set()) | (LIQUID_WALKS if liquid_coop else set()), \
+        assert walks == (PORE_WALKS | LIQUID_WALKS if on else set()), \
             (coop, sorted(walks))
         out.append((sim.liquid.x.numpy()[:sim.liquid.active_count()], sim.liquid.v.numpy()[:sim.liquid.active_count()],
                     sim.cloth.x.numpy(), sim.coupler.node_mass.numpy()))

@@ -40,8 +40,11 @@ from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
 
 COOP_AUTO = "auto"
-"""CouplingParams.cooperative_walks value (the default): every walk cooperative, the ones over
-the liquid particles over those near a pore only (neighbors.list_near). Until the thirteenth
+"""CouplingParams.cooperative_walks value (the default): on a CUDA device every walk cooperative,
+the ones over the liquid particles over those near a pore only (neighbors.list_near); on the
+CPU none (a block is one lane there: the same sums bit for bit, slower by the tile machinery;
+the impact tests of tests/test_coupling_impact.py 75 s with the one-thread walks, 99 s with all
+cooperative). Until the thirteenth
 session the liquid walks were cooperative only where the capacity was at most 8 x the pore
 count: a block per liquid slot lost fig3_full 7 ms per frame on lanes walking empty cells far
 from the cloth (sixth session); over the listed particles they save fig3_full 10 ms per frame
@@ -282,12 +285,15 @@ class Coupler:
         coop = getattr(cp, "cooperative_walks", COOP_AUTO)
         if not (isinstance(coop, bool) or coop == COOP_AUTO):
             raise ValueError(f"coupling.cooperative_walks must be true, false or 'auto', got {coop!r}")
-        self.coop_pores = coop is True or coop == COOP_AUTO
+        auto = coop == COOP_AUTO and wp.get_device(d).is_cuda  # (on the CPU a block is one lane:
+        # the same sums as one thread per query, bit for bit, but the tile machinery costs time)
+        self.coop_pores = coop is True or auto
         """The per-pore walks (attached mass, pore flow, pore absorption, diffusion demand and
-        exchange) run as *_coop kernels (CouplingParams.cooperative_walks; neighbors.launch_walk)."""
-        self.coop_liquid = coop is True or coop == COOP_AUTO
+        exchange) run as *_coop kernels (CouplingParams.cooperative_walks; neighbors.launch_walk):
+        with `true`, or `auto` on a CUDA device."""
+        self.coop_liquid = coop is True or auto
         """The per-liquid-particle walks (attach, share motion, absorption) run as *_coop kernels
-        over the particles near a pore (`_near_walk`): with `true` or `auto`."""
+        over the particles near a pore (`_near_walk`): with `true`, or `auto` on a CUDA device."""
         # ---- pore pair lists of the diffusion (CouplingParams.pore_pair_lists) -----------
         self.pair_lists = bool(getattr(cp, "pore_pair_lists", False)) and P > 1
         skin = float(getattr(cp, "pore_pair_skin", 0.25))
