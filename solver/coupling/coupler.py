@@ -42,9 +42,9 @@ from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores,
 COOP_AUTO = "auto"
 """CouplingParams.cooperative_walks value (the default): on a CUDA device every walk cooperative,
 the ones over the liquid particles over those near a pore only (neighbors.list_near); on the
-CPU none (a block is one lane there: the same sums bit for bit, slower by the tile machinery;
-the impact tests of tests/test_coupling_impact.py 75 s with the one-thread walks, 99 s with all
-cooperative). Until the thirteenth
+CPU none (a block is one lane there: the same sums bit for bit, only the tile bookkeeping is
+added; the impact scene of tests/test_coupling_impact.py in contact took 5.65 s for 8 frames with
+every walk cooperative against 5.35 s with none). Until the thirteenth
 session the liquid walks were cooperative only where the capacity was at most 8 x the pore
 count: a block per liquid slot lost fig3_full 7 ms per frame on lanes walking empty cells far
 from the cloth (sixth session); over the listed particles they save fig3_full 10 ms per frame
