@@ -685,6 +685,10 @@ SUITE = (
     # all three defaults of the sixth session back at their fifth-session values
     _in_contact("scene (fifth-session switches)", "fig1_full", *FIFTH_SESSION),
     _in_contact("scene (fifth-session switches)", "fig3_full", *FIFTH_SESSION),
+    # the divergence-free solve also held to a per-particle bound of 10 x its tolerance (the rule
+    # until the fourteenth session; now the average alone, as in Bender & Koschier 2017)
+    _in_contact("scene (divergence particle bound)", "fig1_full", "liquid.divergence_particle_bound=10"),
+    _in_contact("scene (divergence particle bound)", "fig3_full", "liquid.divergence_particle_bound=10"),
     ("dam break", [0.5, 1.0, 2.0, 4.0], True, 2, 6, (), 0),
     ("dam break (reorder off)", [1.0, 4.0], True, 2, 3, ("liquid.reorder_interval=0",), 0),
 )

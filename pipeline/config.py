@@ -119,6 +119,11 @@ class LiquidSection(_Model):
     max_density_iterations: int = Field(100, ge=1, le=10000, description="Iteration cap of the constant-density solve [count].")
     min_divergence_iterations: int = Field(1, ge=1, le=1000, description="Minimum divergence-free iterations [count].")
     max_divergence_iterations: int = Field(100, ge=1, le=10000, description="Iteration cap of the divergence-free solve [count].")
+    density_particle_bound: float = Field(10.0, ge=0, le=1e6, description="The constant-density solve also continues while one particle's "
+                                          "density error exceeds this multiple of density_tolerance (0: the average alone, as in "
+                                          "Bender & Koschier 2017) [-].")
+    divergence_particle_bound: float = Field(0.0, ge=0, le=1e6, description="The same per-particle bound for the divergence-free solve, "
+                                             "a multiple of divergence_tolerance (0: the average alone, the paper's criterion) [-].")
     viscosity: float = Field(0.01, ge=0, le=1.0, description="XSPH viscosity k^v (seed 0.01) [-].")
     surface_tension: float = Field(0.05, ge=0, le=100.0, description="Akinci 2013 cohesion coefficient gamma [-].")
     adhesion: float = Field(0.05, ge=0, le=100.0, description="Akinci 2013 adhesion coefficient beta [-].")

@@ -87,6 +87,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         density_tolerance=L.density_tolerance, divergence_tolerance=L.divergence_tolerance,
         min_density_iterations=L.min_density_iterations, max_density_iterations=L.max_density_iterations,
         min_divergence_iterations=L.min_divergence_iterations, max_divergence_iterations=L.max_divergence_iterations,
+        density_particle_bound=L.density_particle_bound, divergence_particle_bound=L.divergence_particle_bound,
         xsph_viscosity=L.viscosity, surface_tension=L.surface_tension, adhesion=L.adhesion,
         capacity=L.capacity, mass_min_ratio=L.mass_min_ratio, mass_max_ratio=L.mass_max_ratio,
         cfl_number=L.cfl_number,

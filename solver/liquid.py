@@ -14,7 +14,9 @@ Per step (`step(dt)`), all on the device:
   8. advection (collider anti-tunnelling ray test, drip speed cap, domain kill box).
 The solves are the reference scheme of SPlisHSPlasH's TimeStepDFSPH (one-sided, unrelaxed
 Jacobi; see solver/sph/dfsph_bender2017.py); each stops when the average error is below
-its tolerance and no particle exceeds MAX_ERROR_FACTOR times it (or at the iteration cap).
+its tolerance (BK17) and, in the constant-density solve, no particle exceeds
+LiquidParams.density_particle_bound times it (or at the iteration cap; the same bound is
+optional in the divergence-free solve, LiquidParams.divergence_particle_bound).
 Reaction forces on boundary particles go to `boundary_force`; the pore part is copied to
 `pore_force` for the coupler.
 
@@ -264,9 +266,8 @@ del _T, _k
 class LiquidSolver:
     """DFSPH liquid with mixed radii, Akinci boundaries and sources (see module docstring)."""
 
-    MAX_ERROR_FACTOR = 10.0
-    """A solve also continues while one particle's error exceeds MAX_ERROR_FACTOR times the
-    (average) tolerance: local compression at impacts is resolved, not averaged away [-]."""
+    NO_PARTICLE_BOUND = 3.0e38
+    """The per-particle error limit of a solve without one (LiquidParams.*_particle_bound = 0) [-]."""
 
     MIN_DIVERGENCE_NEIGHBORS = 20
     """Particles with fewer fluid + boundary neighbours get no divergence correction (free
@@ -597,10 +598,14 @@ class LiquidSolver:
             slot, kap = 0, self.kappa_v
             tol, it_min, it_max = p.divergence_tolerance, p.min_divergence_iterations, p.max_divergence_iterations
             scale = dt  # average |D_i| dt: density-ratio change per step
+            bound = float(getattr(p, "divergence_particle_bound", 0.0))
         else:
             slot, kap = 1, self.kappa
             tol, it_min, it_max = p.density_tolerance, p.min_density_iterations, p.max_density_iterations
             scale = 1.0
+            bound = float(getattr(p, "density_particle_bound", 10.0))
+        # a single particle's error above bound x tol keeps the loop going (0: the average alone)
+        max_tol = bound * tol if bound > 0.0 else self.NO_PARTICLE_BOUND
         it_cap = max(int(it_max), 1)  # at least one iteration
         wp.launch(dfsph.begin_solve, dim=1,
                   inputs=[slot, self.solve_iterations, self.not_converged, self._live, self._err, self._err_max],
@@ -629,7 +634,7 @@ class LiquidSolver:
                                   self._dk, self._err, self._err_max, self.not_converged], device=d)
             wp.launch(dfsph.check_convergence, dim=1,
                       inputs=[self._err, self._err_max, self.count, float(scale), float(tol),
-                              float(self.MAX_ERROR_FACTOR * tol), int(it_min), it_cap, slot,
+                              float(max_tol), int(it_min), it_cap, slot,
                               self.solve_iterations, self.solve_residual, self.not_converged, self._live],
                       device=d)
             # the increment is applied in every iteration, the last one included (BK17 Alg. 2/3)

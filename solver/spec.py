@@ -36,6 +36,14 @@ class LiquidParams:
     max_density_iterations: int = 100
     min_divergence_iterations: int = 1
     max_divergence_iterations: int = 100
+    density_particle_bound: float = 10.0
+    """The constant-density solve also continues while one particle's density error exceeds this
+    multiple of density_tolerance (0: the average alone, as in BK17) [-]: the few particles of an
+    impact's contact layer are resolved, not averaged away."""
+    divergence_particle_bound: float = 0.0
+    """The same bound for the divergence-free solve, a multiple of divergence_tolerance [-];
+    0 (default): the average alone, BK17's criterion (fourteenth session: the bound of 10 doubled
+    to quadrupled its iterations in a jet's impact and did not lower the density solve's)."""
     xsph_viscosity: float = 0.01
     """XSPH viscosity coefficient k^v (seed constant 0.01) [-]."""
     surface_tension: float = 0.05

@@ -362,3 +362,57 @@ def test_step_max_speed_is_the_largest_particle_speed():
         _run(ls, 0.001 * (1 + k), 0.001, 1)
         vv = ls.v.numpy()[:n]
         assert ls.stats()["max_speed"] == pytest.approx(float(np.linalg.norm(vv, axis=1).max()), rel=1e-6)
+
+
+def _jet_onto_floor(div_bound: float, den_bound: float, steps: int = 90):
+    """A 3 m/s jet (r0 = 1 cm) straight down onto a floor, dt = 1/600 s (fig3_full's speed and
+    substep): each step's solver statistics (iterations, average and largest residuals)."""
+    r0 = 0.01
+    dt = 1.0 / 600.0
+    tol = 0.001
+    scene = prepare_scene(SceneSpec(
+        liquid=LiquidParams(particle_radius=r0, capacity=4000, surface_tension=0.0, adhesion=0.0,
+                            density_tolerance=tol, divergence_tolerance=tol,
+                            density_particle_bound=den_bound, divergence_particle_bound=div_bound),
+        sources=[NozzleSource(origin=(0.0, 0.12, 0.0), direction=(0.0, -1.0, 0.0), radius=0.05, speed=3.0,
+                              start_time=0.0, stop_time=1.0)],
+        colliders=[ColliderSpec("floor", "box", center=(0.0, -0.05, 0.0), half_extents=(0.4, 0.05, 0.4))]))
+    ls = LiquidSolver(scene, DEVICE)
+    rec = []
+    _run(ls, 0.0, dt, steps, lambda k, t: rec.append(ls.stats()))
+    return rec, scene.liquid, tol
+
+
+def test_particle_bounds_of_the_solves():
+    """The solves' stopping rules (BK17 Alg. 2/3 plus the per-particle bound): each solve ends at
+    the iteration cap or with its average residual at most the tolerance and, where a bound b is
+    set, no particle's residual above b x tolerance. In a jet's impact the divergence bound is what
+    drives that solve (largest particle residuals far above 10 x tol without it), and leaving it
+    off, the default, saves divergence iterations without changing the density solve's result."""
+    free, p, tol = _jet_onto_floor(div_bound=0.0, den_bound=10.0)
+    bound, _, _ = _jet_onto_floor(div_bound=10.0, den_bound=10.0)
+    for rec, b in ((free, 0.0), (bound, 10.0)):
+        hit = [s for s in rec if s["count"] > 0 and s["divergence_error_max"] > 0.0]
+        assert len(hit) > 30
+        for s in hit:
+            assert s["density_iterations"] == p.max_density_iterations or (
+                s["density_error"] <= tol and s["density_error_max"] <= 10.0 * tol)
+            assert s["divergence_iterations"] == p.max_divergence_iterations or s["divergence_error"] <= tol
+            if b > 0.0:
+                assert s["divergence_iterations"] == p.max_divergence_iterations or \
+                    s["divergence_error_max"] <= b * tol
+    # the impact makes the bound matter: without it, single particles end far above 10 x tol
+    assert max(s["divergence_error_max"] for s in free) > 30.0 * tol
+    it_free = np.mean([s["divergence_iterations"] for s in free[30:]])
+    it_bound = np.mean([s["divergence_iterations"] for s in bound[30:]])
+    den_free = np.mean([s["density_iterations"] for s in free[30:]])
+    den_bound = np.mean([s["density_iterations"] for s in bound[30:]])
+    print(f"divergence iterations {it_free:.2f} (no bound) vs {it_bound:.2f} (bound 10); density {den_free:.2f} vs "
+          f"{den_bound:.2f}; density error max {max(s['density_error'] for s in free):.2e} vs "
+          f"{max(s['density_error'] for s in bound):.2e}")
+    assert it_free < 0.7 * it_bound
+    assert den_free < 1.2 * den_bound
+    # no bound on the density solve: only its average is held
+    loose, _, _ = _jet_onto_floor(div_bound=0.0, den_bound=0.0, steps=60)
+    assert max(s["density_error_max"] for s in loose) > 10.0 * tol
+    assert all(s["density_error"] <= tol or s["density_iterations"] == p.max_density_iterations for s in loose)

@@ -22,10 +22,13 @@ Notation (per fluid particle i; j fluid neighbours, b boundary neighbours):
   Constant-density solve (BK17 Alg. 3): rho*_i = rho^_i + dt D_i,
                        dk_i = (max(rho*_i, 1) - 1) alpha_i / dt^2, v updated, k += dk, until
                        avg(max(rho*_i - 1, 0)) <= density_tolerance.
-  Both loops also continue while a single particle's error exceeds 10x the tolerance
-  (`LiquidSolver.MAX_ERROR_FACTOR`): the average over all particles would otherwise let the
-  few particles of an impact stay compressed (10 000 particles hitting a sheet: the contact
-  layer is < 5 % of them).
+  The constant-density loop also continues while a single particle's error exceeds 10x the
+  tolerance (`LiquidParams.density_particle_bound`): the average over all particles would
+  otherwise let the few particles of an impact stay compressed (10 000 particles hitting a
+  sheet: the contact layer is < 5 % of them). The divergence-free loop stops on the average
+  alone, as in BK17 (`LiquidParams.divergence_particle_bound`, default 0: until the fourteenth
+  session it had the same bound, which doubled to quadrupled its iterations in a jet's impact
+  and left the density solve's iterations and errors as they were).
 
 This is term by term the reference implementation, SPlisHSPlasH's `TimeStepDFSPH`
 (`computeDFSPHFactor`: the boundary enters the gradient sum of alpha but not the sum of
