@@ -16,6 +16,7 @@ This is a benchmark, not a test: it never runs in CI.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -134,6 +135,38 @@ def _mem_used(device) -> float:
         return float(device.total_memory - device.free_memory)
     except Exception:
         return float("nan")
+
+
+CU_MEMPOOL_ATTR_USED_MEM_HIGH = 8
+"""CUmemPool_attribute of the pool's high-water mark (CUDA driver API, cuda.h)."""
+
+
+def _reset_mem_high(device) -> bool:
+    """Reset the high-water mark of the device's default memory pool (the pool Warp allocates
+    from and `wp.get_mempool_used_mem_high` reads) to the memory in use now, through the CUDA
+    driver (cuMemPoolSetAttribute(USED_MEM_HIGH, 0): a high-water mark can only be reset), so
+    that a run's peak is its own and not that of an earlier, larger run in the same process
+    (`--repeat`, `--suite`). True when it took effect."""
+    import ctypes
+
+    import warp as wp
+
+    try:
+        if not device.is_cuda or not wp.is_mempool_enabled(device):
+            return False
+        cu = ctypes.CDLL("libcuda.so.1")
+        cu_dev = ctypes.c_int()
+        if cu.cuDeviceGet(ctypes.byref(cu_dev), ctypes.c_int(int(device.ordinal))) != 0:
+            return False
+        pool = ctypes.c_void_p()
+        if cu.cuDeviceGetDefaultMemPool(ctypes.byref(pool), cu_dev) != 0:
+            return False
+        zero = ctypes.c_uint64(0)
+        if cu.cuMemPoolSetAttribute(pool, ctypes.c_int(CU_MEMPOOL_ATTR_USED_MEM_HIGH), ctypes.byref(zero)) != 0:
+            return False
+        return wp.get_mempool_used_mem_high(device) <= wp.get_mempool_used_mem_current(device)
+    except Exception:
+        return False
 
 
 def _mem_current(device) -> float:
@@ -354,6 +387,13 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
                                      dev.arch if isinstance(getattr(dev, "arch", None), int) else 90)
         if warn:
             print(warn, file=sys.stderr, flush=True)
+    # the run's own peak: what an earlier run of this process left is freed (or, if still held,
+    # subtracted) and the pool's high-water mark is reset to what is in use now
+    gc.collect()
+    wp.synchronize_device(dev)
+    mem_base = _mem_current(dev)
+    mem_high_start = _mempool_bytes(dev, high=True)
+    mem_exact = _reset_mem_high(dev) or (mem_high_start is None or mem_high_start <= mem_base)
     t_build = time.perf_counter()
     sim = Simulation(scene, device)
     sim.use_graphs = graphs
@@ -448,6 +488,8 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     mem = _mem_used(dev)
     if counter_bytes > 0.0:  # the simulation's peak without the counter (held from its creation on)
         mem = max(high_before, mem - counter_bytes) if math.isfinite(high_before) else mem - counter_bytes
+    if math.isfinite(mem):
+        mem = mem - mem_base  # (0 in a process's first run)
     out = {
         "scene": str(path), "card": dev.name if dev.is_cuda else "cpu", "device": str(dev), "commit": _commit(),
         "particles": int(n), "particles_timed": timed_counts, "particles_end": n_end, "cloth_nodes": int(sim.cloth.x.shape[0]) if getattr(sim.cloth, "x", None) is not None else 0,
@@ -471,7 +513,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "output": output,
         "neighbor_pairs_mean": mean_pairs, "neighbor_pairs_per_s": pairs_per_s,
         "us_per_particle_per_frame": 1000.0 * med / max(n, 1),
-        "peak_gpu_mem_bytes": mem, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
+        "peak_gpu_mem_bytes": mem, "peak_gpu_mem_exact": bool(mem_exact), "gpu_mem_before_bytes": mem_base, "bytes_per_particle": mem / max(n, 1) if math.isfinite(mem) else float("nan"),
         "bytes_per_particle_end": mem / max(n_end, 1) if math.isfinite(mem) else float("nan"),
     }
     if kernels > 0:
@@ -613,7 +655,9 @@ def _print(res: dict):
                   f"{tc['list_reads']} read them, {tc['list_overflows']} overflowed one")
     print(f"  {res['us_per_particle_per_frame']:.3f} us/particle/frame; neighbour pairs/s "
           f"{res['neighbor_pairs_per_s']:.3e}; peak GPU mem {res['peak_gpu_mem_bytes'] / 2**20:.1f} MiB "
-          f"({res['bytes_per_particle']:.0f} B/particle)")
+          f"({res['bytes_per_particle']:.0f} B/particle)"
+          + ("" if res.get("peak_gpu_mem_exact", True) else
+             "; an upper bound: the pool's high-water mark of an earlier run in this process could not be reset"))
     if "peer" in res:
         print(f"  peer {res['peer']['peer']}: {res['peer']['pairs_per_s']:.3e} pairs/s -> ratio "
               f"{res['pair_throughput_ratio_vs_peer']:.2f}x")
