@@ -42,8 +42,9 @@ class LiquidParams:
     impact's contact layer are resolved, not averaged away."""
     divergence_particle_bound: float = 0.0
     """The same bound for the divergence-free solve, a multiple of divergence_tolerance [-];
-    0 (default): the average alone, BK17's criterion (fourteenth session: the bound of 10 doubled
-    to quadrupled its iterations in a jet's impact and did not lower the density solve's)."""
+    0 (default): the average alone, BK17's criterion (fourteenth session: in fig3_full's jet the
+    bound of 10 took 9.4 divergence iterations per substep against 2.1 and saved the density solve
+    3.2 of its 10.5; the frame was 5 % faster without it, H200)."""
     xsph_viscosity: float = 0.01
     """XSPH viscosity coefficient k^v (seed constant 0.01) [-]."""
     surface_tension: float = 0.05
