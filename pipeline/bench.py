@@ -674,7 +674,7 @@ FIFTH_SESSION = ("coupling.cooperative_walks=false", "liquid.concurrent_lists=fa
 
 CONTACT_WARMUP = {"fig1_full": 8, "fig3_full": 30}
 """Warm-up frames that bring a Table 2 scene into contact: fig1_full's water reaches the cloth
-at frame 6, fig3_full's jet has injected all 405,602 particles by frame 28."""
+at frame 6, fig3_full's jet has injected all 405,880 particles by frame 28."""
 
 
 def _in_contact(tag: str, scene: str, *overrides: str) -> tuple:

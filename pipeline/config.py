@@ -173,6 +173,10 @@ class NozzleSourceCfg(_Model):
     speed: float = Field(..., gt=0, le=1000, description="Inflow speed [m/s].")
     start_time: float = Field(0.0, ge=0, description="Start of emission [s].")
     stop_time: float = Field(1.0e9, ge=0, description="End of emission [s].")
+    barrel_length: Optional[float] = Field(None, ge=0, le=10, description="Length of the nozzle's barrel along the stream [m]: "
+                                           "the liquid inside it leaves every substep at the nozzle velocity, as the liquid "
+                                           "behind a real nozzle pushes the stream (null: 4 particle radii, one kernel "
+                                           "support; 0: none, and the stream breaks up at the nozzle).")
 
     @model_validator(mode="after")
     def _check(self):

@@ -112,7 +112,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
             sources.append(S.SphereSource(_v(src.center, up), src.radius, _v(src.velocity, up), src.start_time, src.name))
         else:
             sources.append(S.NozzleSource(_v(src.origin, up), _v(src.direction, up), src.radius, src.speed,
-                                          src.start_time, src.stop_time, src.name))
+                                          src.start_time, src.stop_time, src.name, src.barrel_length))
 
     colliders = []
     for i, col in enumerate(cfg.colliders):

@@ -747,6 +747,8 @@ class LiquidSolver:
         mark("sph_non_pressure")
         # 7. constant-density solve
         self._solve(F, B, N, dt, "density")
+        # 7b. the nozzles' barrels move their particles at the nozzle velocity
+        self.sources.hold(self, dt)
         mark("sph_density_solve")
         # 8. advection
         wp.launch(_begin_speed_max, dim=1, inputs=[self.speed_max], device=d)

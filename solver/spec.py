@@ -120,8 +120,9 @@ class SphereSource:
 class NozzleSource:
     """A circular nozzle emitting a stream of particles at `speed` along `direction`.
 
-    Emission is deterministic: the nozzle disc is filled with a hexagonal pattern of spacing
-    2 r0 and a new layer is emitted each time the stream has advanced by 2 r0, between
+    Emission is deterministic: the nozzle disc is filled with a square lattice of spacing
+    2 r0 (scaled to equal shares of the disc's area) and a new layer is emitted each time the
+    stream has advanced by 2 r0, between
     `start_time` and `stop_time`. Delivered mass = rho0 * pi R^2 * speed * duration (within
     one layer).
     """
@@ -137,6 +138,13 @@ class NozzleSource:
     start_time: float = 0.0
     stop_time: float = 1.0e9
     name: str = "nozzle"
+    barrel_length: float | None = None
+    """Length of the nozzle's barrel along the stream [m]; None: the support radius 4 r0,
+    0: no barrel. The particles inside it leave every step at the nozzle velocity (the
+    liquid behind a real nozzle pushes the stream; without it the stream's own pressure
+    pushes the newest layers back onto the next ones and the jet breaks up at the nozzle,
+    fourteenth session: in zero gravity the particles leaving a 3 m/s nozzle reached 5-7 m/s
+    within 0.1 s)."""
 
 
 # --------------------------------------------------------------------------------------

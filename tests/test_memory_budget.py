@@ -65,7 +65,7 @@ def test_full_size_scenes_fit_two_kilobytes_per_liquid_particle(shot):
     top = sorted(arrays.values(), key=lambda t: -t[1])[:5]
     print(f"\n{shot}: {n} liquid particles, {total / 2**20:.1f} MiB of arrays, {per:.0f} B/particle; "
           + ", ".join(f"{p} {b / 2**20:.1f} MiB" for p, b in top))
-    assert n == 74088 if shot == "fig1_full" else n == 278 * 1459  # 405,602
+    assert n == 74088 if shot == "fig1_full" else n == 278 * 1460  # 405,880
     # the neighbour lists are sized by the configured widths, not more
     L = sim.liquid
     assert L.fluid_neighbors.list.capacity == 4 * L.capacity * L.params.max_fluid_neighbors

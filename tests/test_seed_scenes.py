@@ -7,7 +7,7 @@ import pytest
 
 from wick.pipeline.config import load_config
 from wick.solver import spec as S
-from wick.solver.sph.sources import box_lattice, hex_disc, sphere_lattice
+from wick.solver.sph.sources import box_lattice, sphere_lattice, square_disc
 
 SHOTS = Path(__file__).resolve().parents[1] / "configs" / "shots"
 
@@ -25,7 +25,7 @@ def _particles(scene: S.SceneSpec) -> int:
             n += len(sphere_lattice(src.center, src.radius, sp))
         else:
             layers = int(np.ceil((src.stop_time - src.start_time) * src.speed / sp))
-            n += layers * len(hex_disc(src.radius, sp, src.direction))
+            n += layers * len(square_disc(src.radius, sp, src.direction))
     return n
 
 

@@ -417,3 +417,42 @@ def test_particle_bounds_of_the_solves():
     loose, _, _ = _jet_onto_floor(div_bound=0.0, den_bound=0.0, steps=60)
     assert max(s["density_error_max"] for s in loose) > 10.0 * tol
     assert all(s["density_error"] <= tol or s["density_iterations"] == p.max_density_iterations for s in loose)
+
+
+def _free_jet(barrel_length=None, steps: int = 120, surface_tension: float = 0.0):
+    """A 3 m/s nozzle jet (R = 8 cm, r0 = 1 cm) in zero gravity for 0.2 s. Returns (speeds [m/s], radial speeds [m/s], density / rho0, solver)."""
+    r0 = 0.01
+    dt = 1.0 / 600.0
+    speed = 3.0
+    scene = SceneSpec(
+        gravity=(0.0, 0.0, 0.0),
+        liquid=LiquidParams(particle_radius=r0, capacity=4000, surface_tension=surface_tension),
+        sources=[NozzleSource(origin=(0.0, 0.0, 0.0), direction=(0.0, 0.0, 1.0), radius=0.08, speed=speed,
+                              barrel_length=barrel_length)])
+    ls = LiquidSolver(scene, DEVICE)
+    _run(ls, 0.0, dt, steps)
+    n = ls.active_count()
+    v = ls.v.numpy()[:n].astype(np.float64)
+    return np.linalg.norm(v, axis=1), np.hypot(v[:, 0], v[:, 1]), ls.density.numpy()[:n] / 1000.0, ls
+
+
+def test_nozzle_stream_keeps_the_nozzle_speed():
+    """A free jet leaves at the nozzle speed and stays a coherent stream. Without surface
+    tension nothing should change its velocity at all: the square lattice is at the SPH rest
+    density (no pressure), and the barrel (the liquid behind the nozzle, 4 r0 by default) holds
+    the newest layers: every particle at 3 m/s to 0.1 %. With Akinci cohesion (0.05, the default)
+    the stream's surface pulls at it: within 3 % of the nozzle speed, sideways speeds below 5 %
+    of it. Without the barrel that pull is enough: the layers near the nozzle are pushed back
+    onto the next ones, pile up and burst into spray at twice the nozzle speed."""
+    s, vr, rho, ls = _free_jet()
+    print(f"barrel, no tension: speed {s.min():.4f}..{s.max():.4f} m/s, radial max {vr.max():.4f}, "
+          f"density max {rho.max():.4f}")
+    assert ls.active_count() > 1000
+    assert np.all(np.abs(s - 3.0) < 0.001 * 3.0) and vr.max() < 0.001 * 3.0
+    assert 0.995 < rho.max() < 1.001  # the stream's core at the rest density, no more
+    s, vr, rho, _ = _free_jet(surface_tension=0.05)
+    print(f"barrel, tension 0.05: speed {s.min():.3f}..{s.max():.3f} m/s, radial max {vr.max():.3f}")
+    assert np.all(np.abs(s - 3.0) < 0.03 * 3.0) and vr.max() < 0.05 * 3.0
+    s0, vr0, _, _ = _free_jet(barrel_length=0.0, surface_tension=0.05)
+    print(f"no barrel, tension 0.05: speed {s0.min():.3f}..{s0.max():.3f} m/s, radial max {vr0.max():.3f}")
+    assert s0.max() > 1.5 * 3.0 and vr0.max() > 0.5 * 3.0

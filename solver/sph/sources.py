@@ -3,8 +3,10 @@
 * `BoxSource` / `SphereSource`: the lattice points of spacing 2 r0 inside the box / ball
   appear once, in the first step whose interval [t, t + dt) reaches `start_time`; each
   particle has the nominal mass m0 = rho0 (2 r0)^3 and radius r0.
-* `NozzleSource`: a disc of radius R perpendicular to `direction`, filled with a hexagonal
-  pattern of spacing 2 r0. Layers leave the nozzle at t_k = start_time + k tau; over a finite
+* `NozzleSource`: a disc of radius R perpendicular to `direction`, filled with a square
+  lattice of spacing 2 r0 scaled to equal shares of the disc's area (`square_disc`: with the
+  layers 2 r0 apart, the box sources' cubic lattice, at the SPH rest density inside). Layers
+  leave the nozzle at t_k = start_time + k tau; over a finite
   window [start_time, stop_time) there are N = max(1, round(duration speed / (2 r0))) layers
   and tau = duration / N, so consecutive layers are ~2 r0 apart along the stream. Each layer
   carries exactly rho0 pi R^2 speed tau, so the delivered mass over the window is
@@ -12,7 +14,13 @@
   layer mass / n_disc, and the radius follows the mass convention r = r0 (m / m0)^(1/3).
   A layer emitted during [t, t + dt) is placed at origin + direction speed (t - t_k)
   (behind the nozzle plane), so after the step's advection it sits where a continuous
-  stream would be.
+  stream would be. The nozzle's barrel (`NozzleSource.barrel_length`, 4 r0 by default) is the
+  liquid behind a real nozzle: every particle inside it leaves each step at the nozzle velocity
+  (`hold_in_barrels`, after the constant-density solve; SPlisHSPlasH's emitters animate their
+  particles the same way). Without it the stream's pressure pushes the newest layers back onto
+  the next ones at every emission, the layers near the nozzle slow down and pile up, and the
+  jet bursts into spray (zero gravity, 3 m/s: particles at 5-7 m/s within 0.1 s; with the
+  barrel and the square lattice every particle keeps 3.000 m/s).
 
 All particles of one emission are written with one kernel launch starting at the device
 count; a tiny single-thread kernel then advances `count`, `next_id` and the device mass
@@ -35,7 +43,7 @@ from ..spec import BoxSource, NozzleSource, SphereSource
 wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 __all__ = ["SourceSet", "emit_particles", "advance_count", "box_lattice", "sphere_lattice",
-           "hex_disc"]
+           "square_disc"]
 
 _INFINITE_STOP = 1.0e8
 """stop_time beyond which a nozzle is treated as never stopping [s]."""
@@ -85,6 +93,40 @@ def emit_particles(
 
 
 @wp.kernel
+def hold_in_barrels(count: wp.array(dtype=wp.int32), dt: float, x: wp.array(dtype=wp.vec3),
+                    origin: wp.array(dtype=wp.vec3), axis: wp.array(dtype=wp.vec3),
+                    barrel: wp.array(dtype=wp.vec4), n_barrels: int, v: wp.array(dtype=wp.vec3)):
+    """The nozzles' barrels (SPlisHSPlasH's particles "animated by the emitter"): a particle
+    within barrel k -- axial distance s = (x - origin) . axis in [-speed dt, length],
+    radial distance <= radius + r0 (barrel[k][0]) -- leaves the step with the nozzle velocity speed * axis,
+    whatever the solves gave it. barrel[k] = (radius + r0, length, speed, active); the barrels
+    push the stream like the liquid behind a real nozzle, so that the pressure of the stream
+    cannot push the newest layers back into the next ones (velocity [m/s], vec3[C])."""
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    xi = x[i]
+    for k in range(n_barrels):
+        b = barrel[k]
+        if b[3] > 0.0:
+            a = axis[k]
+            d = xi - origin[k]
+            sa = wp.dot(d, a)
+            r = d - sa * a
+            # (a layer due in this step was placed up to speed dt behind the nozzle plane)
+            if sa <= b[1] and sa >= -(b[2] * dt) - 1.0e-3 * b[1] and wp.dot(r, r) <= b[0] * b[0]:
+                v[i] = b[2] * a
+                return
+
+
+@wp.kernel
+def set_barrel_active(barrel: wp.array(dtype=wp.vec4), k: int, active: float):
+    """barrel[k][3] = active (1: the barrel holds its particles, 0: off) [-]."""
+    b = barrel[k]
+    barrel[k] = wp.vec4(b[0], b[1], b[2], active)
+
+
+@wp.kernel
 def advance_count(count: wp.array(dtype=wp.int32), next_id: wp.array(dtype=wp.int32), n: int,
                   emitted: wp.array(dtype=wp.float64), particle_mass: wp.float64, capacity: int,
                   overflow: wp.array(dtype=wp.int32)):
@@ -130,27 +172,28 @@ def sphere_lattice(center, radius: float, spacing: float) -> np.ndarray:
     return (g + c).astype(np.float32)
 
 
-def hex_disc(radius: float, spacing: float, direction) -> np.ndarray:
-    """Hexagonal points of `spacing` in the disc |p| <= radius perpendicular to direction,
-    relative to the disc centre, [N, 3] (at least the centre point)."""
+def square_disc(radius: float, spacing: float, direction) -> np.ndarray:
+    """The points of a square lattice of `spacing` (cell centres at (i + 1/2, j + 1/2) spacing)
+    inside the disc |p| <= radius perpendicular to direction, relative to the disc centre,
+    [N, 3] (at least the centre point), scaled by sqrt(pi radius^2 / (N spacing^2)) so that
+    each point stands for the same share of the disc's area: a layer of them at the layers'
+    spacing 2 r0 is then the box sources' cubic lattice, at the SPH rest density in its
+    interior (a hexagonal disc stacked at 2 r0 is 3 % denser there, and its stream speeds up by
+    6 % as it expands; fourteenth session)."""
     d = np.asarray(direction, np.float64)
     d = d / np.linalg.norm(d)
     helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
     t1 = np.cross(d, helper)
     t1 /= np.linalg.norm(t1)
     t2 = np.cross(d, t1)
-    m = int(math.ceil(radius / spacing)) + 2
-    pts = []
-    for j in range(-2 * m, 2 * m + 1):
-        y = j * spacing * math.sqrt(3.0) / 2.0
-        off = 0.5 * spacing if (j % 2) else 0.0
-        for i in range(-m - 1, m + 2):
-            xx = i * spacing + off
-            if xx * xx + y * y <= radius * radius + 1e-9 * spacing * spacing:
-                pts.append((xx, y))
-    if not pts:
-        pts = [(0.0, 0.0)]
-    p = np.asarray(pts, np.float64)
+    m = int(math.ceil(radius / spacing)) + 1
+    ij = np.arange(-m, m) + 0.5
+    u, w = np.meshgrid(ij * spacing, ij * spacing, indexing="ij")
+    inside = u * u + w * w <= radius * radius + 1e-9 * spacing * spacing
+    p = np.stack([u[inside], w[inside]], axis=1)
+    if p.shape[0] == 0:
+        return np.zeros((1, 3), np.float32)
+    p *= math.sqrt(math.pi * radius * radius / (p.shape[0] * spacing * spacing))
     return (p[:, 0:1] * t1 + p[:, 1:2] * t2).astype(np.float32)
 
 
@@ -181,7 +224,7 @@ class _Emitter:
             if np.linalg.norm(d) < 1e-12:
                 raise ValueError(f"nozzle {spec.name!r}: direction must be non-zero")
             self.direction = d / np.linalg.norm(d)
-            pts = hex_disc(spec.radius, s, self.direction)
+            pts = square_disc(spec.radius, s, self.direction)
             duration = float(spec.stop_time) - float(spec.start_time)
             if duration <= 0.0:
                 self.n_layers = 0
@@ -195,6 +238,11 @@ class _Emitter:
             self.layer_mass = rho0 * math.pi * spec.radius ** 2 * spec.speed * self.tau
             """Mass of one layer [kg] (exact share of the configured flow)."""
             self.kind = "nozzle"
+            bl = getattr(spec, "barrel_length", None)
+            self.barrel_length = 4.0 * r0 if bl is None else float(bl)
+            """Barrel length [m] (NozzleSource.barrel_length; 4 r0 by default, 0: none)."""
+            if self.barrel_length < 0.0:
+                raise ValueError(f"nozzle {spec.name!r}: barrel_length must be >= 0")
             self.mass = self.layer_mass / pts.shape[0]
             self.radius = r0 * (self.mass / m0) ** (1.0 / 3.0)
         else:
@@ -244,6 +292,20 @@ class SourceSet:
         self.device = wp.get_device(device)
         self.rho0 = float(rho0)
         self.emitters = [_Emitter(s, r0, rho0, self.device) for s in sources]
+        self.barrels = [e for e in self.emitters if e.kind == "nozzle" and e.barrel_length > 0.0]
+        """The nozzle emitters with a barrel (NozzleSource.barrel_length > 0)."""
+        nb = max(len(self.barrels), 1)
+        self.barrel_origin = wp.array([tuple(e.spec.origin) for e in self.barrels] or [(0.0, 0.0, 0.0)],
+                                      dtype=wp.vec3, device=self.device)
+        """Nozzle centres of the barrels [m], vec3[max(barrels, 1)]."""
+        self.barrel_axis = wp.array([tuple(e.direction) for e in self.barrels] or [(0.0, 0.0, 1.0)],
+                                    dtype=wp.vec3, device=self.device)
+        """Stream directions of the barrels [-], vec3[max(barrels, 1)]."""
+        self.barrel = wp.array([(e.spec.radius + r0, e.barrel_length, e.spec.speed, 0.0) for e in self.barrels]
+                               or [(0.0, 0.0, 0.0, 0.0)], dtype=wp.vec4, device=self.device)
+        """(radius + r0 [m], length [m], speed [m/s], active [0/1]) of each barrel, vec4[max(barrels, 1)]."""
+        self._barrel_on = [False] * nb
+        """Host copy of the barrels' active flags (set in `emit`, read by `hold_in_barrels`)."""
         self.overflow = wp.zeros(2, dtype=wp.int32, device=self.device)
         """[requested active count, active count before] of the first emission that did not
         fit the liquid capacity (0 = none), int32[2] (device; read by check_overflow)."""
@@ -265,6 +327,7 @@ class SourceSet:
     def emit(self, solver, t: float, dt: float) -> float:
         """Append the particles due in [t, t + dt) to `solver` (a LiquidSolver). Returns the
         mass added [kg]."""
+        self._update_barrels(t, dt)
         plan = []
         total = 0
         for e in self.emitters:
@@ -294,6 +357,27 @@ class SourceSet:
             e.mark(n)
             added += mass_added
         return added
+
+    def _update_barrels(self, t: float, dt: float):
+        """A barrel holds its particles from the first step that emits until the last layer has
+        left it (stop_time + length / speed); the flag is written only when it changes (one tiny
+        launch, no host read), so a substep's CUDA graph reads it in place."""
+        for k, e in enumerate(self.barrels):
+            sp = e.spec
+            on = (t + dt > sp.start_time) and (t < sp.stop_time + e.barrel_length / sp.speed)
+            if on != self._barrel_on[k]:
+                wp.launch(set_barrel_active, dim=1, inputs=[self.barrel, k, 1.0 if on else 0.0], device=self.device)
+                self._barrel_on[k] = on
+
+    def hold(self, solver, dt: float):
+        """Step 7b (after the constant-density solve, before advection): the particles inside
+        the nozzles' barrels take the nozzle velocity (`hold_in_barrels`). The same launch every
+        step (the flags live on the device): part of the substep's CUDA graph."""
+        if not self.barrels:
+            return
+        wp.launch(hold_in_barrels, dim=solver.capacity,
+                  inputs=[solver.count, float(dt), solver.x, self.barrel_origin, self.barrel_axis, self.barrel,
+                          len(self.barrels)], outputs=[solver.v], device=self.device)
 
     # ----------------------------------------------------------------------------------
     def state_dict(self) -> dict:
