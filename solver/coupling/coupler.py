@@ -68,6 +68,8 @@ class Coupler:
         self.injected_initial = 0.0
         """Liquid pre-loaded into the cloths at build time [kg] (float64 on the host)."""
         self._last_ledger = None
+        self._device_ledger = None
+        """`ledger.DeviceLedger` of the ledger's sums, made at the first `ledger()`."""
         node_count = int(getattr(cloth, "node_count", 0) or 0) if cloth is not None else 0
         if cloth is not None and node_count == 0 and getattr(cloth, "x", None) is not None:
             node_count = int(cloth.x.shape[0])
@@ -673,11 +675,20 @@ class Coupler:
         return float(self.node_mass.numpy().sum()) + float(self.pore_pending.numpy().sum())
 
     def ledger(self) -> dict:
-        """Mass ledger [kg]: injected, free, in_flight, absorbed, killed and the relative error."""
-        injected = _ledger._host_scalar(getattr(self.liquid, "emitted_mass", None)) + self.injected_initial
-        free, in_flight = _ledger.liquid_mass_split(self.liquid)
-        killed = _ledger._host_scalar(getattr(self.liquid, "killed_mass", None))
-        out = _ledger.compute_ledger(injected, free, in_flight, self.absorbed_mass(), killed)
+        """Mass ledger [kg]: injected, free, in_flight, absorbed, killed and the relative error
+        (the sums on the device, `ledger.DeviceLedger`: one small read)."""
+        L = self.liquid
+        if all(isinstance(getattr(L, k, None), wp.array) for k in _ledger.DEVICE_LEDGER_ARRAYS):
+            if self._device_ledger is None:
+                self._device_ledger = _ledger.DeviceLedger(self.device)
+            emitted, free, in_flight, absorbed, killed = self._device_ledger.read(
+                L, self.node_mass if self.has_cloth else None, self.pore_pending if self.has_cloth else None)
+        else:  # a liquid without the device totals (test stand-ins): the host sums
+            emitted = _ledger._host_scalar(getattr(L, "emitted_mass", None))
+            free, in_flight = _ledger.liquid_mass_split(L)
+            absorbed = self.absorbed_mass()
+            killed = _ledger._host_scalar(getattr(L, "killed_mass", None))
+        out = _ledger.compute_ledger(emitted + self.injected_initial, free, in_flight, absorbed, killed)
         self._last_ledger = out
         return out
 
