@@ -598,12 +598,12 @@ class LiquidSolver:
             slot, kap = 0, self.kappa_v
             tol, it_min, it_max = p.divergence_tolerance, p.min_divergence_iterations, p.max_divergence_iterations
             scale = dt  # average |D_i| dt: density-ratio change per step
-            bound = float(getattr(p, "divergence_particle_bound", 0.0))
+            bound = float(p.divergence_particle_bound)
         else:
             slot, kap = 1, self.kappa
             tol, it_min, it_max = p.density_tolerance, p.min_density_iterations, p.max_density_iterations
             scale = 1.0
-            bound = float(getattr(p, "density_particle_bound", 10.0))
+            bound = float(p.density_particle_bound)
         # a single particle's error above bound x tol keeps the loop going (0: the average alone)
         max_tol = bound * tol if bound > 0.0 else self.NO_PARTICLE_BOUND
         it_cap = max(int(it_max), 1)  # at least one iteration

@@ -92,6 +92,7 @@ class StubLiquid:
         self.remove_flag = wp.zeros(C, dtype=wp.int32, device=device)
         self.drip_age = wp.full(C, -1.0, dtype=wp.float32, device=device)
         self.emitted_mass = wp.array([float(m[:n].astype(np.float64).sum())], dtype=wp.float64, device=device)
+        self.killed_mass = wp.zeros(1, dtype=wp.float64, device=device)
         self.pore_force = None
 
     def set_pore_particles(self, pore_x, pore_v, pore_volume, compute_volume=True):

@@ -668,26 +668,13 @@ class Coupler:
                             outputs=[self.node_mass])
 
     # ------------------------------------------------------------------ ledger
-    def absorbed_mass(self) -> float:
-        """Liquid held in the cloth nodes [kg] (host float64 sum)."""
-        if not self.has_cloth:
-            return 0.0
-        return float(self.node_mass.numpy().sum()) + float(self.pore_pending.numpy().sum())
-
     def ledger(self) -> dict:
         """Mass ledger [kg]: injected, free, in_flight, absorbed, killed and the relative error
         (the sums on the device, `ledger.DeviceLedger`: one small read)."""
-        L = self.liquid
-        if all(isinstance(getattr(L, k, None), wp.array) for k in _ledger.DEVICE_LEDGER_ARRAYS):
-            if self._device_ledger is None:
-                self._device_ledger = _ledger.DeviceLedger(self.device)
-            emitted, free, in_flight, absorbed, killed = self._device_ledger.read(
-                L, self.node_mass if self.has_cloth else None, self.pore_pending if self.has_cloth else None)
-        else:  # a liquid without the device totals (test stand-ins): the host sums
-            emitted = _ledger._host_scalar(getattr(L, "emitted_mass", None))
-            free, in_flight = _ledger.liquid_mass_split(L)
-            absorbed = self.absorbed_mass()
-            killed = _ledger._host_scalar(getattr(L, "killed_mass", None))
+        if self._device_ledger is None:
+            self._device_ledger = _ledger.DeviceLedger(self.device)
+        emitted, free, in_flight, absorbed, killed = self._device_ledger.read(
+            self.liquid, self.node_mass if self.has_cloth else None, self.pore_pending if self.has_cloth else None)
         out = _ledger.compute_ledger(emitted + self.injected_initial, free, in_flight, absorbed, killed)
         self._last_ledger = out
         return out

@@ -31,37 +31,6 @@ LEDGER_TOLERANCE = 1.0e-5
 LEDGER_KEYS = ("injected", "free", "in_flight", "absorbed", "killed", "error")
 
 
-def _host_scalar(arr) -> float:
-    """First element of a warp/numpy array or a Python number, as float64 (0 if None)."""
-    if arr is None:
-        return 0.0
-    if isinstance(arr, wp.array):
-        a = arr.numpy()
-        return float(np.asarray(a, dtype=np.float64).reshape(-1).sum()) if a.size else 0.0
-    a = np.asarray(arr, dtype=np.float64).reshape(-1)
-    return float(a.sum()) if a.size else 0.0
-
-
-def liquid_mass_split(liquid) -> tuple[float, float]:
-    """Host float64 sums (free, in_flight) [kg] of the active liquid particles.
-
-    Particles flagged in ``remove_flag`` are still counted (their mass is either zeroed by
-    the coupler when absorbed, or counted as killed by the liquid at compaction).
-    """
-    count = int(liquid.count.numpy()[0])
-    if count <= 0:
-        return 0.0, 0.0
-    mass = liquid.mass.numpy()[:count].astype(np.float64)
-    age = getattr(liquid, "drip_age", None)
-    if age is None:
-        return float(mass.sum()), 0.0
-    drip = age.numpy()[:count] >= 0.0
-    return float(mass[~drip].sum()), float(mass[drip].sum())
-
-
-DEVICE_LEDGER_ARRAYS = ("count", "mass", "drip_age", "emitted_mass", "killed_mass")
-"""The liquid's arrays `DeviceLedger.read` needs (a liquid without them: the host sums)."""
-
 LEDGER_CHUNKS = 1024
 """Threads of the ledger's partial sums (`ledger_partial_sums`) [count]."""
 
@@ -77,7 +46,7 @@ def ledger_partial_sums(count: wp.array(dtype=wp.int32), mass: wp.array(dtype=wp
     (free) into out[4 c], with drip_age >= 0 (in flight) into out[4 c + 1], of the nodes'
     liquid into out[4 c + 2] and of the pores' pending drops into out[4 c + 3] [kg];
     thread 0 also copies the emitted and killed totals to out[4 LEDGER_CHUNKS], out[4
-    LEDGER_CHUNKS + 1]. The host adds the chunks (`DeviceLedger.read`): one read of 32 KB per
+    LEDGER_CHUNKS + 1]. The host adds the chunks (`DeviceLedger.read`): one read of 32.8 KB per
     frame instead of the whole mass, drip-age, node and pore arrays."""
     c = wp.tid()
     n = count[0]

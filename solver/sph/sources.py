@@ -238,8 +238,7 @@ class _Emitter:
             self.layer_mass = rho0 * math.pi * spec.radius ** 2 * spec.speed * self.tau
             """Mass of one layer [kg] (exact share of the configured flow)."""
             self.kind = "nozzle"
-            bl = getattr(spec, "barrel_length", None)
-            self.barrel_length = 4.0 * r0 if bl is None else float(bl)
+            self.barrel_length = 4.0 * r0 if spec.barrel_length is None else float(spec.barrel_length)
             """Barrel length [m] (NozzleSource.barrel_length; 4 r0 by default, 0: none)."""
             if self.barrel_length < 0.0:
                 raise ValueError(f"nozzle {spec.name!r}: barrel_length must be >= 0")
@@ -294,7 +293,6 @@ class SourceSet:
         self.emitters = [_Emitter(s, r0, rho0, self.device) for s in sources]
         self.barrels = [e for e in self.emitters if e.kind == "nozzle" and e.barrel_length > 0.0]
         """The nozzle emitters with a barrel (NozzleSource.barrel_length > 0)."""
-        nb = max(len(self.barrels), 1)
         self.barrel_origin = wp.array([tuple(e.spec.origin) for e in self.barrels] or [(0.0, 0.0, 0.0)],
                                       dtype=wp.vec3, device=self.device)
         """Nozzle centres of the barrels [m], vec3[max(barrels, 1)]."""
@@ -304,7 +302,7 @@ class SourceSet:
         self.barrel = wp.array([(e.spec.radius + r0, e.barrel_length, e.spec.speed, 0.0) for e in self.barrels]
                                or [(0.0, 0.0, 0.0, 0.0)], dtype=wp.vec4, device=self.device)
         """(radius + r0 [m], length [m], speed [m/s], active [0/1]) of each barrel, vec4[max(barrels, 1)]."""
-        self._barrel_on = [False] * nb
+        self._barrel_on = [False] * len(self.barrels)
         """Host copy of the barrels' active flags (set in `emit`, read by `hold_in_barrels`)."""
         self.overflow = wp.zeros(2, dtype=wp.int32, device=self.device)
         """[requested active count, active count before] of the first emission that did not
