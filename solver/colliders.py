@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 from .build_options import module_options
+from .host_copies import HostStaging
 
 wp.set_module_options(module_options("ccd"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
@@ -113,6 +114,8 @@ class ColliderSet:
 
     def __init__(self, colliders: list, device=None):
         self.device = wp.get_device(device)
+        self._staging = None
+        """Pinned host buffers of frame_state (host_copies.HostStaging), made by its first call."""
         self.colliders = list(colliders)
         verts, tris, tri_col, fric, thick = [], [], [], [], []
         self.ranges = []
@@ -233,7 +236,9 @@ class ColliderSet:
         out = {}
         if self.vertex_count == 0:
             return out
-        x = self.vertices.numpy()
+        if self._staging is None:
+            self._staging = HostStaging(self.device)
+        x = self._staging.fetch({"x": (self.vertices, self.vertex_count)})["x"]
         for name, vs, ve, _, _ in self.ranges:
             out[f"collider_{name}_points"] = x[vs:ve].copy()
         return out

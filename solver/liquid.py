@@ -44,6 +44,7 @@ from .cloth.device_loops import conditional_nodes
 from .colliders import ColliderSet
 from .neighbors import NeighborList, UniformGrid
 from .slots import SLOTS, slots_max, slots_max_np
+from .host_copies import HostStaging
 from .spec import SceneSpec
 from .determinism import is_deterministic
 from .sph import dfsph_bender2017 as dfsph
@@ -277,6 +278,8 @@ class LiquidSolver:
                  max_boundary_neighbors: int | None = None, check_interval: int | None = None):
         self.scene = scene
         self.device = wp.get_device(device)
+        self._staging = None
+        """Pinned host buffers of frame_state (host_copies.HostStaging), made by its first call."""
         p = scene.liquid
         self.params = p
         if max_fluid_neighbors is None:
@@ -900,18 +903,17 @@ class LiquidSolver:
         return int(self.count.numpy()[0])
 
     def frame_state(self) -> dict:
-        """Host copies of the active particles and the collider vertices."""
+        """Host copies of the active particles and the collider vertices (the active count,
+        then one wait for all the copies: host_copies.HostStaging)."""
         n = self.active_count()
-        out = {
-            "liquid_x": self.x.numpy()[:n].copy(),
-            "liquid_v": self.v.numpy()[:n].copy(),
-            "liquid_radius": self.radius.numpy()[:n].copy(),
-            "liquid_mass": self.mass.numpy()[:n].copy(),
-            "liquid_ids": self.ids.numpy()[:n].astype(np.int64),
-            "liquid_density": self.density.numpy()[:n].copy(),
-        }
-        out.update(self.colliders.frame_state())
-        return out
+        if self._staging is None:
+            self._staging = HostStaging(self.device)
+        h = self._staging.fetch({"liquid_x": (self.x, n), "liquid_v": (self.v, n), "liquid_radius": (self.radius, n),
+                                 "liquid_mass": (self.mass, n), "liquid_ids": (self.ids, n),
+                                 "liquid_density": (self.density, n)})
+        h["liquid_ids"] = h["liquid_ids"].astype(np.int64)
+        h.update(self.colliders.frame_state())
+        return h
 
     _STATE_ARRAYS = ("x", "v", "mass", "radius", "ids", "density", "drip_age", "kappa", "kappa_v",
                      "remove_flag", "x_old")

@@ -137,6 +137,45 @@ def test_state_dict_continuation_is_identical(device):
     assert counts.tolist() == [3] * len(t) and idx.tolist() == t.reshape(-1).tolist()
 
 
+def _area_weighted_normals(x, tri):
+    """Reference: per node, the float64 sum of (x1 - x0) x (x2 - x0) over its triangles, unit length."""
+    x = np.asarray(x, np.float64)
+    fn = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])
+    n = np.zeros_like(x)
+    for k in range(3):
+        np.add.at(n, tri[:, k], fn)
+    return n / np.linalg.norm(n, axis=1)[:, None]
+
+
+def test_frame_state_normals_are_area_weighted_per_cloth(device):
+    """The output normals (computed on the device) are each cloth's area-weighted vertex
+    normals, and the output arrays are the solver's own, cloth by cloth."""
+    rng = np.random.default_rng(7)
+    va, ta = grid(7, 0.3, y=1.0)
+    vb, tb = grid(5, 0.2, origin=(1.0, 0.0), y=0.5)
+    # crumpled, with triangles of unequal area: a plain average of unit face normals differs
+    va = (va + rng.normal(0.0, 0.02, va.shape)).astype(np.float32)
+    vb = (vb + rng.normal(0.0, 0.02, vb.shape)).astype(np.float32)
+    sc = SceneSpec(cloths=[ClothSpec("a", va, ta), ClothSpec("b", vb, tb)], collision=NO_COLLISIONS)
+    s = ClothSolver(sc, device)
+    fs = s.frame_state()
+    for name, v, t in (("a", va, ta), ("b", vb, tb)):
+        np.testing.assert_array_equal(fs[f"cloth_{name}_points"], v)
+        np.testing.assert_allclose(fs[f"cloth_{name}_normals"], _area_weighted_normals(v, t), atol=2e-5)
+    unweighted = np.zeros((len(va), 3))
+    fa = np.cross(va[ta[:, 1]] - va[ta[:, 0]], va[ta[:, 2]] - va[ta[:, 0]]).astype(np.float64)
+    fa /= np.linalg.norm(fa, axis=1)[:, None]
+    for k in range(3):
+        np.add.at(unweighted, ta[:, k], fa)
+    unweighted /= np.linalg.norm(unweighted, axis=1)[:, None]
+    assert np.abs(unweighted - fs["cloth_a_normals"]).max() > 1e-3  # the test tells the two apart
+    x = s.x.numpy()
+    x[3] += 0.01  # a second output reads the moved nodes, not the first output's buffers
+    s.x.assign(x)
+    np.testing.assert_array_equal(s.frame_state()["cloth_a_points"], x[: len(va)])
+    assert fs["cloth_a_points"][3].tolist() == va[3].tolist()
+
+
 def test_split_iteration_is_the_fused_one(device):
     """cloth_solver.pd_split (each constraint projected once by pd_local, gathered per node by pd_global)
     does the arithmetic of the fused pd_iteration in the same order: the same folding wet

@@ -27,11 +27,35 @@ from .constraints import bending_hinges, lumped_mass, nearest_pin_paths, triangl
 from .device_loops import check_block_dim
 from .pd_wang2015 import JacobiPD, momentum_defect, remove_momentum_defect
 from .strain_limit_provot1995 import StrainLimiter
+from ..host_copies import HostStaging
 
 wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
 STRAIN_LIMIT_RELAX = 1.5
 """Over-relaxation of the averaged (Jacobi) strain-limiting corrections [-]."""
+
+
+@wp.kernel
+def vertex_normals(
+    x: wp.array(dtype=wp.vec3),
+    tri_indices: wp.array(dtype=wp.int32),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    normal: wp.array(dtype=wp.vec3),
+):
+    """Area-weighted unit normal of node i: the sum of (x1 - x0) x (x2 - x0) over the triangles
+    around it (their CSR, in increasing triangle order: the same sum on every run),
+    normalised; zero where that sum is zero. For the output of every frame, on the device."""
+    i = wp.tid()
+    acc = wp.vec3(0.0)
+    for q in range(node_tri_start[i], node_tri_start[i + 1]):
+        t = node_tri[q] // 3
+        a = x[tri_indices[3 * t]]
+        acc = acc + wp.cross(x[tri_indices[3 * t + 1]] - a, x[tri_indices[3 * t + 2]] - a)
+    ln = wp.length(acc)
+    if ln > 0.0:
+        acc = acc / ln
+    normal[i] = acc
 
 
 @wp.kernel
@@ -171,6 +195,9 @@ class ClothSolver:
         self.contact_adhesion = wp.zeros(N, dtype=wp.float32, device=d)
         """Magnitude of the wet adhesion force on each node in the last substep [N], shape [N],
         float32 (adhesion_lin2014.py; zero when dry)."""
+        self._normals = None
+        self._staging = None
+        """Output buffers of frame_state, allocated by its first call (never in a substep)."""
         if N == 0:
             self.pd = None
             self.collisions = None
@@ -405,33 +432,28 @@ class ClothSolver:
             out[name] = (np.full(len(t), 3, np.int32), t.reshape(-1).astype(np.int32))
         return out
 
-    @staticmethod
-    def vertex_normals(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
-        """Area-weighted unit vertex normals, float32[V, 3]."""
-        fn = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]]).astype(np.float64)
-        n = np.zeros((len(x), 3))
-        for k in range(3):
-            np.add.at(n, tri[:, k], fn)
-        ln = np.linalg.norm(n, axis=1)
-        n /= np.where(ln > 0, ln, 1.0)[:, None]
-        return n.astype(np.float32)
-
     def frame_state(self) -> dict:
-        """Host numpy arrays of every cloth: points [m], velocities [m/s], normals, wetness, adhesion."""
+        """Host numpy arrays of every cloth: points [m], velocities [m/s], unit normals
+        (area-weighted, computed on the device: `vertex_normals`), wetness, adhesion [N]. One
+        wait on the device for all of them (host_copies.HostStaging)."""
         if self.node_count == 0:
             return {}
-        x = self.x.numpy()
-        v = self.v.numpy()
-        s = self.node_saturation.numpy()
-        a = self.contact_adhesion.numpy()
-        tri = self.tri_indices.numpy().reshape(-1, 3)
+        N = self.node_count
+        if self._normals is None:
+            self._normals = wp.zeros(N, dtype=wp.vec3, device=self.device)
+            """Unit vertex normals of the last output [-], shape [N], vec3."""
+            self._staging = HostStaging(self.device)
+        wp.launch(vertex_normals, dim=N, inputs=[self.x, self.tri_indices, self.pd.node_tri_start, self.pd.node_tri],
+                  outputs=[self._normals], device=self.device)
+        h = self._staging.fetch({"x": (self.x, N), "v": (self.v, N), "n": (self._normals, N),
+                                 "s": (self.node_saturation, N), "a": (self.contact_adhesion, N)})
         out = {}
         for name, n0, n1, t0, t1 in self.cloth_ranges:
-            out[f"cloth_{name}_points"] = x[n0:n1].copy()
-            out[f"cloth_{name}_velocities"] = v[n0:n1].copy()
-            out[f"cloth_{name}_normals"] = self.vertex_normals(x[n0:n1], tri[t0:t1] - n0)
-            out[f"cloth_{name}_wetness"] = s[n0:n1].copy()
-            out[f"cloth_{name}_contact_adhesion"] = a[n0:n1].copy()
+            out[f"cloth_{name}_points"] = h["x"][n0:n1].copy()
+            out[f"cloth_{name}_velocities"] = h["v"][n0:n1].copy()
+            out[f"cloth_{name}_normals"] = h["n"][n0:n1].copy()
+            out[f"cloth_{name}_wetness"] = h["s"][n0:n1].copy()
+            out[f"cloth_{name}_contact_adhesion"] = h["a"][n0:n1].copy()
         return out
 
     _STATE = ("x", "v", "node_liquid_mass", "node_saturation", "contact_adhesion")

@@ -32,6 +32,7 @@ from ..cloth.constraints import node_corner_csr
 from ..cloth.device_loops import run_if
 from ..neighbors import UniformGrid, launch_listed_walk, launch_walk, list_near
 from ..slots import SLOTS
+from ..host_copies import HostStaging
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
 from . import ledger as _ledger
 from . import added_mass as am
@@ -61,6 +62,8 @@ class Coupler:
         self.liquid = liquid
         self.cloth = cloth
         self.device = wp.get_device(device)
+        self._staging = None
+        """Pinned host buffers of frame_state (host_copies.HostStaging), made by its first call."""
         self.params = scene.porous
         """PorousParams (seed constants by default)."""
         self.frame_count = 0
@@ -691,8 +694,11 @@ class Coupler:
         led = self.ledger()
         out = {"ledger_" + k: np.float64(v) for k, v in led.items()}
         if self.has_cloth:
-            out["pore_x"] = self.pore_x.numpy().copy()
-            out["pore_saturation"] = self.pore_sat.numpy().copy()
+            if self._staging is None:
+                self._staging = HostStaging(self.device)
+            P = self.pore_count
+            out.update({k: v for k, v in self._staging.fetch({"pore_x": (self.pore_x, P),
+                                                              "pore_saturation": (self.pore_sat, P)}).items()})
         return out
 
     def state_dict(self) -> dict:
