@@ -178,11 +178,25 @@ class HealthMonitor:
             wp.launch(check_coupling, dim=int(K.node_mass.shape[0]), inputs=[K.node_mass, K.node_sat, self.flags],
                       device=d)
 
-    def measure(self) -> dict:
-        """Run the checks; return the host values (one copy of flags and maxima)."""
+    def launch(self):
+        """Queue the check kernels (for a batched read: `reads`, then `measure(host)`)."""
         self._launch()
-        fl = self.flags.numpy()
-        fm = self.fmax.numpy()
+
+    def reads(self) -> dict:
+        """The words `measure` reads, as (array, count) by name (Simulation.end_frame_checks)."""
+        return {"health.flags": (self.flags, self.flags.shape[0]), "health.fmax": (self.fmax, self.fmax.shape[0])}
+
+    def measure(self, host=None) -> dict:
+        """Run the checks; return the host values (one copy of flags and maxima). host: after
+        `launch`, the words of `reads` and of the liquid's `frame_check_reads` already copied
+        to the host in one batch."""
+        if host is None:
+            self._launch()
+            fl = self.flags.numpy()
+            fm = self.fmax.numpy()
+        else:
+            fl = host["health.flags"]
+            fm = host["health.fmax"]
         out = {"liquid_nonfinite_x": int(fl[0]), "liquid_nonfinite_v": int(fl[1]),
                "cloth_nonfinite_x": int(fl[2]), "cloth_nonfinite_v": int(fl[3]),
                "coupling_nonfinite": int(fl[4]), "liquid_max_speed": float(fm[0]),
@@ -190,7 +204,7 @@ class HealthMonitor:
                "density_error": None}
         stats = getattr(self.liquid, "stats", None)
         if callable(stats):
-            s = stats()
+            s = stats() if host is None else stats(host)
             if s.get("steps", 1) and s.get("count", 1) and "density_error" in s:
                 out["density_error"] = float(s["density_error"])
         self.last = out
@@ -223,11 +237,12 @@ class HealthMonitor:
                                     "saturation"))
         return out
 
-    def check(self, frame_index: int) -> dict:
-        """Measure; raise SimulationBlowUp if any bound is broken. Returns the measurement."""
+    def check(self, frame_index: int, host=None) -> dict:
+        """Measure; raise SimulationBlowUp if any bound is broken. Returns the measurement.
+        host: as for `measure` (the kernels launched before the batched copy)."""
         if not self.limits.enabled:
             return {}
-        m = self.measure()
+        m = self.measure(host)
         bad = self.failures(m)
         if bad:
             stage, reason = bad[0]

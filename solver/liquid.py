@@ -771,11 +771,24 @@ class LiquidSolver:
                       device=d)
         mark("sph_advect")
 
-    def _check_neighbor_overflow(self, t: float):
-        """Warn once when a neighbour list dropped neighbours (two int reads per frame)."""
-        for lst, key in ((self.fluid_neighbors, "liquid.max_fluid_neighbors"),
-                         (self.boundary_neighbors, "liquid.max_boundary_neighbors")):
-            n = int(lst.overflow.numpy()[0])
+    def frame_check_reads(self) -> dict:
+        """The device words that `end_frame` and `stats` read, as (array, count) by name, for
+        one batched copy of a frame's checks (Simulation.end_frame_checks, host_copies)."""
+        return {"liquid.sources_overflow": (self.sources.overflow, 2),
+                "liquid.fluid_overflow": (self.fluid_neighbors.overflow, 1),
+                "liquid.boundary_overflow": (self.boundary_neighbors.overflow, 1),
+                "liquid.speed_max": (self.speed_max, self.speed_max.shape[0]),
+                "liquid.solve_iterations": (self.solve_iterations, 2),
+                "liquid.solve_residual": (self.solve_residual, 4),
+                "liquid.count": (self.count, 1),
+                "liquid.killed_mass": (self.killed_mass, 1)}
+
+    def _check_neighbor_overflow(self, t: float, host=None):
+        """Warn once when a neighbour list dropped neighbours (two int reads per frame, or
+        `host`: the words of `frame_check_reads` already on the host)."""
+        for lst, key, name in ((self.fluid_neighbors, "liquid.max_fluid_neighbors", "liquid.fluid_overflow"),
+                               (self.boundary_neighbors, "liquid.max_boundary_neighbors", "liquid.boundary_overflow")):
+            n = int(lst.overflow.numpy()[0] if host is None else host[name][0])
             if n > 0:
                 self._overflow_warned = True
                 warnings.warn(
@@ -784,17 +797,18 @@ class LiquidSolver:
                     RuntimeWarning, stacklevel=3)
                 return
 
-    def end_frame(self, t: float = float("nan")):
+    def end_frame(self, t: float = float("nan"), host=None):
         """Once per frame (host read of two floats and two ints): raise when a source's
         emission did not fit the capacity (sources.check_overflow; t [s] names the time in the
         message); warn once when the substep exceeds the CFL estimate cfl_number 2 r0 / v_max
-        of the fastest particle of the frame; then restart the frame's speed maximum."""
-        self.sources.check_overflow(self.capacity, t)
+        of the fastest particle of the frame; then restart the frame's speed maximum. host:
+        the words of `frame_check_reads` copied to the host in one batch (else read here)."""
+        self.sources.check_overflow(self.capacity, t, None if host is None else host["liquid.sources_overflow"])
         if not self._overflow_warned:
-            self._check_neighbor_overflow(t)
+            self._check_neighbor_overflow(t, host)
         if self._stats["steps"] == 0:
             return
-        sm = self.speed_max.numpy()
+        sm = self.speed_max.numpy() if host is None else host["liquid.speed_max"]
         vmax = float(max(sm[0], slots_max_np(sm, 1)))
         wp.launch(_end_frame_speed_max, dim=1, inputs=[self.speed_max], device=self.device)
         p = self.params
@@ -961,14 +975,18 @@ class LiquidSolver:
         self.reorder_clock.assign(np.asarray(d.get("reorder_clock", [0])).astype(np.int32).reshape(1))
         self._boundary_dirty = True
 
-    def stats(self) -> dict:
+    def stats(self, host=None) -> dict:
         """Last step's solver statistics: iterations, residuals (fraction of rho0: average
         `*_error`, largest single particle `*_error_max`), max speed [m/s], CFL dt [s],
-        neighbour overflow (largest uncapped count, 0 = none). Reads the device (synchronises)."""
-        if not self._stats_fresh:
-            it = self.solve_iterations.numpy()
-            res = self.solve_residual.numpy()
-            vmax = slots_max_np(self.speed_max.numpy(), 1)
+        neighbour overflow (largest uncapped count, 0 = none). Reads the device (synchronises),
+        or with `host` the words of `frame_check_reads` already copied to the host."""
+        def word(name, arr):
+            return arr.numpy() if host is None else host[name]
+
+        if not self._stats_fresh or host is not None:
+            it = word("liquid.solve_iterations", self.solve_iterations)
+            res = word("liquid.solve_residual", self.solve_residual)
+            vmax = slots_max_np(word("liquid.speed_max", self.speed_max), 1)
             cfl_dt = self.params.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")
             self._stats.update(divergence_iterations=int(it[0]), density_iterations=int(it[1]),
                                divergence_error=float(res[0]), divergence_error_max=float(res[1]),
@@ -976,9 +994,9 @@ class LiquidSolver:
                                max_speed=vmax, cfl_dt=cfl_dt)
             self._stats_fresh = True
         s = dict(self._stats)
-        s["neighbor_overflow"] = int(max(self.fluid_neighbors.overflow.numpy()[0],
-                                         self.boundary_neighbors.overflow.numpy()[0]))
-        s["count"] = self.active_count()
+        s["neighbor_overflow"] = int(max(word("liquid.fluid_overflow", self.fluid_neighbors.overflow)[0],
+                                         word("liquid.boundary_overflow", self.boundary_neighbors.overflow)[0]))
+        s["count"] = int(word("liquid.count", self.count)[0])
         s["emitted_mass"] = self.emitted_mass_total
-        s["killed_mass"] = float(self.killed_mass.numpy()[0])
+        s["killed_mass"] = float(word("liquid.killed_mass", self.killed_mass)[0])
         return s

@@ -25,6 +25,7 @@ import numpy as np
 import warp as wp
 
 from .spec import SceneSpec
+from .host_copies import HostStaging
 
 
 class Simulation:
@@ -64,6 +65,8 @@ class Simulation:
 
         self.health = HealthMonitor(self.liquid, self.cloth, self.coupler, self.device)
         """Per-frame blow-up checks (solver/health.py); `health.limits.enabled = False` turns them off."""
+        self._check_staging = HostStaging(self.device)
+        """Pinned host buffers of the batched read of the frame checks (end_frame_checks)."""
 
     # ----------------------------------------------------------------------------------
     def prime(self):
@@ -201,11 +204,19 @@ class Simulation:
     def end_frame_checks(self):
         """Once per frame, after `advance_frame`: the liquid's capacity and CFL checks, the
         blow-up checks (raises SimulationBlowUp, issue 8) and the mass ledger (raises on
-        drift). Small host reads: they wait for the frame's substeps to finish."""
+        drift). Their kernels are queued first, then every word they read comes to the host in
+        one batch (host_copies.HostStaging: one wait for the frame's substeps, where fourteen
+        reads each waited before), then the checks run on the host copies in that order."""
         with wp.ScopedDevice(self.device):
-            self.liquid.end_frame(self.time)
-            self.health.check(self.frame_index)
-        self.coupler.check_ledger()
+            reads = self.liquid.frame_check_reads()
+            if self.health.limits.enabled:
+                self.health.launch()
+                reads.update(self.health.reads())
+            reads.update(self.coupler.launch_ledger())
+            host = self._check_staging.fetch(reads)
+            self.liquid.end_frame(self.time, host)
+            self.health.check(self.frame_index, host)
+        self.coupler.check_ledger(host)
 
     # ----------------------------------------------------------------------------------
     def frame_state(self) -> dict:

@@ -257,3 +257,66 @@ def test_health_bounds_on_a_live_simulation(shot):
     sim.liquid._stats["density_error"] = float("nan")
     with pytest.raises(SimulationBlowUp, match="density error nan"):
         sim.health.check(sim.frame_index)
+
+
+def test_frame_checks_read_the_device_in_one_batch(shot):
+    """`end_frame_checks` queues its kernels, copies every word it reads in one batch
+    (HostStaging.fetch) and checks on those copies: no other read of a device array, and the
+    same numbers as the checks reading the device one word at a time; a ledger drift and a
+    blow-up still raise from the batched path."""
+    import warp as wp
+
+    from wick.solver import host_copies
+    from wick.solver.health import SimulationBlowUp
+    from wick.solver.simulation import Simulation
+
+    sim = Simulation(build_scene(load_config(shot)), "cpu")
+    sim.prime()
+    sim.advance_frame()
+    one_by_one = {"stats": dict(sim.liquid.stats()), "health": dict(sim.health.measure()),
+                  "ledger": dict(sim.coupler.ledger())}
+    fetches, reads = [], []
+    orig_fetch, orig_numpy = host_copies.HostStaging.fetch, wp.array.numpy
+    inside = [False]
+
+    def fetch(self, arrays):
+        fetches.append(sorted(arrays))
+        inside[0] = True
+        try:
+            return orig_fetch(self, arrays)
+        finally:
+            inside[0] = False
+
+    def numpy(self):
+        if not inside[0]:
+            reads.append(self.shape)
+        return orig_numpy(self)
+
+    host_copies.HostStaging.fetch, wp.array.numpy = fetch, numpy
+    try:
+        sim.end_frame_checks()
+    finally:
+        host_copies.HostStaging.fetch, wp.array.numpy = orig_fetch, orig_numpy
+    assert len(fetches) == 1 and reads == []
+    assert {"health.flags", "health.fmax", "coupler.ledger", "liquid.speed_max", "liquid.count"} <= set(fetches[0])
+    batched = {"stats": sim.liquid.stats(), "health": sim.health.last, "ledger": sim.coupler._last_ledger}
+    for key in ("density_error", "divergence_error", "density_iterations", "count", "killed_mass", "max_speed"):
+        assert batched["stats"][key] == one_by_one["stats"][key], key
+    for key, value in one_by_one["health"].items():
+        assert batched["health"][key] == value, key
+    for key, value in one_by_one["ledger"].items():
+        assert batched["ledger"][key] == value, key
+    # the batched path still raises: a ledger drift, then a non-finite cloth node
+    m = sim.coupler.node_mass.numpy()
+    m[0] += 1.0
+    sim.coupler.node_mass.assign(m)
+    with pytest.raises(RuntimeError, match="mass ledger drifted"):
+        sim.end_frame_checks()
+    m[0] -= 1.0
+    sim.coupler.node_mass.assign(m)
+    sim.end_frame_checks()
+    x = sim.cloth.x.numpy()
+    x[3, 1] = np.nan
+    sim.cloth.x.assign(x)
+    with pytest.raises(SimulationBlowUp, match=r"stage 'cloth'.*non-finite"):
+        sim.end_frame_checks()

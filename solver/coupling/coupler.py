@@ -671,21 +671,39 @@ class Coupler:
                             outputs=[self.node_mass])
 
     # ------------------------------------------------------------------ ledger
-    def ledger(self) -> dict:
-        """Mass ledger [kg]: injected, free, in_flight, absorbed, killed and the relative error
-        (the sums on the device, `ledger.DeviceLedger`: one small read)."""
+    def _ledger_sums(self):
         if self._device_ledger is None:
             self._device_ledger = _ledger.DeviceLedger(self.device)
-        emitted, free, in_flight, absorbed, killed = self._device_ledger.read(
-            self.liquid, self.node_mass if self.has_cloth else None, self.pore_pending if self.has_cloth else None)
+        return self._device_ledger
+
+    def launch_ledger(self) -> dict:
+        """Queue the ledger's device sums; returns the words `ledger(host)` reads, as (array,
+        count) by name, for a batched copy (Simulation.end_frame_checks)."""
+        dl = self._ledger_sums()
+        dl.launch(self.liquid, self.node_mass if self.has_cloth else None,
+                  self.pore_pending if self.has_cloth else None)
+        return {"coupler.ledger": (dl.sums, dl.sums.shape[0])}
+
+    def ledger(self, host=None) -> dict:
+        """Mass ledger [kg]: injected, free, in_flight, absorbed, killed and the relative error
+        (the sums on the device, `ledger.DeviceLedger`: one small read; with `host`, after
+        `launch_ledger`, its words already copied to the host)."""
+        dl = self._ledger_sums()
+        if host is None:
+            sums = dl.read(self.liquid, self.node_mass if self.has_cloth else None,
+                           self.pore_pending if self.has_cloth else None)
+        else:
+            sums = dl.finish(host["coupler.ledger"])
+        emitted, free, in_flight, absorbed, killed = sums
         out = _ledger.compute_ledger(emitted + self.injected_initial, free, in_flight, absorbed, killed)
         self._last_ledger = out
         return out
 
-    def check_ledger(self):
-        """Once per frame: raise RuntimeError('mass ledger drifted ...') beyond 1e-5 relative."""
+    def check_ledger(self, host=None):
+        """Once per frame: raise RuntimeError('mass ledger drifted ...') beyond 1e-5 relative.
+        host: as for `ledger`."""
         self.frame_count += 1
-        led = self.ledger()
+        led = self.ledger(host)
         _ledger.check(led, frame=self.frame_count)
         return led
 

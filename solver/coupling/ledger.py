@@ -95,6 +95,11 @@ class DeviceLedger:
         """(injected by the sources, free, in_flight, absorbed, killed) [kg], host float64, of
         `liquid` (its count, mass, drip_age, emitted_mass, killed_mass) and the cloth's node
         liquid and pending drops (float64 arrays, or None)."""
+        self.launch(liquid, node_mass, pending)
+        return self.finish(self.sums.numpy())
+
+    def launch(self, liquid, node_mass=None, pending=None):
+        """Queue the partial sums into `sums` (read them with `finish`)."""
         nm = node_mass if node_mass is not None else self._none
         pd = pending if pending is not None else self._none
         wp.launch(ledger_partial_sums, dim=LEDGER_CHUNKS,
@@ -102,7 +107,9 @@ class DeviceLedger:
                           nm, 0 if pending is None else int(pd.shape[0]), pd, liquid.emitted_mass,
                           liquid.killed_mass],
                   outputs=[self.sums], device=self.device)
-        a = self.sums.numpy()
+
+    def finish(self, a) -> tuple[float, float, float, float, float]:
+        """`read`'s totals from `sums` copied to the host (numpy float64)."""
         parts = a[:4 * LEDGER_CHUNKS].reshape(LEDGER_CHUNKS, 4).sum(axis=0)
         return (float(a[4 * LEDGER_CHUNKS]), float(parts[0]), float(parts[1]), float(parts[2] + parts[3]),
                 float(a[4 * LEDGER_CHUNKS + 1]))

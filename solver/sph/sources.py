@@ -308,12 +308,13 @@ class SourceSet:
         """[requested active count, active count before] of the first emission that did not
         fit the liquid capacity (0 = none), int32[2] (device; read by check_overflow)."""
 
-    def check_overflow(self, capacity: int, t: float):
+    def check_overflow(self, capacity: int, t: float, host=None):
         """Raise RuntimeError when an emission since the start did not fit `capacity`
-        (one host read of two ints; called once per frame)."""
+        (one host read of two ints; called once per frame). host: `overflow` already copied
+        to the host (numpy int32[2], a batched read of the frame's checks), else read here."""
         if not self.emitters:
             return
-        req, active = (int(a) for a in self.overflow.numpy())
+        req, active = (int(a) for a in (self.overflow.numpy() if host is None else host))
         if req == 0:
             return
         names = ", ".join(e.spec.name for e in self.emitters)
