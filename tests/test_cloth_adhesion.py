@@ -105,8 +105,12 @@ def test_wet_friction_is_linear_in_saturation_and_dry_cloth_is_unchanged(device)
     for _ in range(48):
         a.step(dt)
         b.step(dt)
-    # dry cloth: the wet model changes nothing, bit for bit
-    np.testing.assert_array_equal(a.x.numpy(), b.x.numpy())
+    # dry cloth: the wet model changes nothing, bit for bit (on a GPU, whose float atomics add
+    # in another order each run, within what two runs of one setting differ by: 1.5e-5 m)
+    if device == "cpu":
+        np.testing.assert_array_equal(a.x.numpy(), b.x.numpy())
+    else:
+        np.testing.assert_allclose(a.x.numpy(), b.x.numpy(), rtol=0.0, atol=1e-4)
     assert np.all(a.contact_adhesion.numpy() == 0.0)
     # eq. A6: friction goes linearly from the material's 0.3 to 0.9, saturating at s = 1
     sat = np.linspace(0.0, 1.18, len(v)).astype(np.float32)

@@ -420,11 +420,13 @@ def test_candidate_lists_are_rebuilt_when_a_node_leaves_its_margin(device):
     (x0, s0), (x1, s1), (x2, s2) = out
     assert s0["ccd_hits"] > 0
     assert s1["list_builds"] > 10 * s2["list_builds"] > 0 and s1["list_overflows"] == s2["list_overflows"] == 0
-    assert s1["list_builds"] + s1["list_reads"] == s2["list_builds"] + s2["list_reads"]
+    passes1, passes2 = s1["list_builds"] + s1["list_reads"], s2["list_builds"] + s2["list_reads"]
     if device == "cpu":
+        assert passes1 == passes2  # the same trajectory, so the same contact passes
         assert np.array_equal(x0, x1) and np.array_equal(x0, x2)
         assert s1["ccd_hits"] == s2["ccd_hits"] == s0["ccd_hits"]
-    else:
+    else:  # a GPU's float atomics add in another order each run: nearby trajectories
+        assert abs(passes1 - passes2) <= 0.02 * passes2
         assert np.abs(x0 - x1).max() < 1e-2 and np.abs(x0 - x2).max() < 1e-2
 
 

@@ -36,6 +36,23 @@ def _ball_on_floor(device):
 def test_step_reads_nothing_back_allocates_nothing_and_launches_the_same(device):
     ls = _ball_on_floor(device)
     ls.step(DT)  # kernels compiled and loaded
+    if not wp.get_device(device).is_cpu:
+        # On a GPU the step runs from a CUDA graph whose solver loops are conditional nodes;
+        # an eager CUDA step reads the solves' flag once per `check_interval` passes by design
+        # (LiquidSolver._run_loop). The graph's replay reads nothing back, allocates nothing,
+        # and the device still decides the iteration counts.
+        g = ls.capture_step(DT)
+        its = []
+        for _ in range(40):
+            with _no_host_round_trip():
+                ls.replay_step(g, DT)
+            st = ls.stats()
+            its.append((st["divergence_iterations"], st["density_iterations"]))
+            ls.compact()
+        assert len(set(its)) > 1 and max(i[1] for i in its) > 2
+        x = ls.x.numpy()[:ls.active_count()]
+        assert x[:, 1].min() > 0.0 and ls.active_count() == 515
+        return
     launches, its = [], []
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # no CFL warning from inside a step
