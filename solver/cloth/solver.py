@@ -196,8 +196,9 @@ class ClothSolver:
         """Magnitude of the wet adhesion force on each node in the last substep [N], shape [N],
         float32 (adhesion_lin2014.py; zero when dry)."""
         self._normals = None
+        """Unit vertex normals of the last output [-], shape [N], vec3: made by frame_state's
+        first call (never in a substep), as is `_staging` (its pinned host buffers)."""
         self._staging = None
-        """Output buffers of frame_state, allocated by its first call (never in a substep)."""
         if N == 0:
             self.pd = None
             self.collisions = None
@@ -441,7 +442,6 @@ class ClothSolver:
         N = self.node_count
         if self._normals is None:
             self._normals = wp.zeros(N, dtype=wp.vec3, device=self.device)
-            """Unit vertex normals of the last output [-], shape [N], vec3."""
             self._staging = HostStaging(self.device)
         wp.launch(vertex_normals, dim=N, inputs=[self.x, self.tri_indices, self.pd.node_tri_start, self.pd.node_tri],
                   outputs=[self._normals], device=self.device)

@@ -715,8 +715,7 @@ class Coupler:
             if self._staging is None:
                 self._staging = HostStaging(self.device)
             P = self.pore_count
-            out.update({k: v for k, v in self._staging.fetch({"pore_x": (self.pore_x, P),
-                                                              "pore_saturation": (self.pore_sat, P)}).items()})
+            out.update(self._staging.fetch({"pore_x": (self.pore_x, P), "pore_saturation": (self.pore_sat, P)}))
         return out
 
     def state_dict(self) -> dict:
