@@ -261,13 +261,16 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
                     raise
             t_sim = time.perf_counter()
             if frame in wanted:
+                led = None
                 if frame not in skipped:
                     state = sim.frame_state()  # device -> host copy (the writer gets its own arrays)
+                    led = _state_ledger(state) or None  # (read with it: no second read of the device)
                     row = {"frame": frame, "simulate_ms": 1000 * (t_sim - t0), "output_ms": 0.0}
                     output.submit(frame, state, row)  # raises the OutputError of the previous frame, if any
                     written.append(frame)
                     timing_rows.append(row)
-                led = sim.ledger()
+                if led is None:
+                    led = sim.ledger()
                 ledger_rows.append({"frame": frame, "time": float(sim.time), **led})
                 sim_ms.append(1000 * (time.perf_counter() - t0))
                 prog.update(frame, int(len(state.get("liquid_x", ()))) if state else 0)
@@ -419,6 +422,12 @@ def _write_meta(out: Path, cfg: ShotConfig, cloth_topo: dict, col_topo: dict, sc
     }
     (out / "states").mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "states" / "meta.json", json.dumps(meta))
+
+
+def _state_ledger(state: dict) -> dict:
+    """The mass ledger a frame's state carries (`ledger_<key>` of Simulation.frame_state), as
+    `Simulation.ledger()` returns it (the keys in the same order, host floats)."""
+    return {k[len("ledger_"):]: float(v) for k, v in state.items() if k.startswith("ledger_")}
 
 
 def _write_csv(path: Path, rows: list[dict]):

@@ -238,7 +238,7 @@ class ColliderSet:
             return out
         if self._staging is None:
             self._staging = HostStaging(self.device)
-        x = self._staging.fetch({"x": (self.vertices, self.vertex_count)})["x"]
+        x = self._staging.fetch({"x": (self.vertices, self.vertex_count)})["x"]  # (this output's own)
         for name, vs, ve, _, _ in self.ranges:
-            out[f"collider_{name}_points"] = x[vs:ve].copy()
+            out[f"collider_{name}_points"] = x[vs:ve]
         return out

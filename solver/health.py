@@ -204,7 +204,7 @@ class HealthMonitor:
                "density_error": None}
         stats = getattr(self.liquid, "stats", None)
         if callable(stats):
-            s = stats() if host is None else stats(host)
+            s = stats(host)
             if s.get("steps", 1) and s.get("count", 1) and "density_error" in s:
                 out["density_error"] = float(s["density_error"])
         self.last = out

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,6 +56,11 @@ def test_demo_shot_end_to_end_cpu(tmp_path):
     for row in rows:
         err_key = "rel_error" if "rel_error" in row else "error"
         assert abs(float(row[err_key])) <= 1e-5
+    # ... and ledger.csv holds the ledger each frame's state carries (the same read)
+    for row in rows:
+        with np.load(out / "states" / f"demo.{int(row['frame']):04d}.npz") as z:
+            for k in ("injected", "free", "in_flight", "absorbed", "killed"):
+                assert float(row[k]) == pytest.approx(float(z["ledger_" + k]), rel=1e-8, abs=1e-15), (row["frame"], k)
 
 
 def _demo_acceptance(out):

@@ -447,13 +447,13 @@ class ClothSolver:
                   outputs=[self._normals], device=self.device)
         h = self._staging.fetch({"x": (self.x, N), "v": (self.v, N), "n": (self._normals, N),
                                  "s": (self.node_saturation, N), "a": (self.contact_adhesion, N)})
-        out = {}
+        out = {}  # (slices of the fetched arrays, which are this output's own)
         for name, n0, n1, t0, t1 in self.cloth_ranges:
-            out[f"cloth_{name}_points"] = h["x"][n0:n1].copy()
-            out[f"cloth_{name}_velocities"] = h["v"][n0:n1].copy()
-            out[f"cloth_{name}_normals"] = h["n"][n0:n1].copy()
-            out[f"cloth_{name}_wetness"] = h["s"][n0:n1].copy()
-            out[f"cloth_{name}_contact_adhesion"] = h["a"][n0:n1].copy()
+            out[f"cloth_{name}_points"] = h["x"][n0:n1]
+            out[f"cloth_{name}_velocities"] = h["v"][n0:n1]
+            out[f"cloth_{name}_normals"] = h["n"][n0:n1]
+            out[f"cloth_{name}_wetness"] = h["s"][n0:n1]
+            out[f"cloth_{name}_contact_adhesion"] = h["a"][n0:n1]
         return out
 
     _STATE = ("x", "v", "node_liquid_mass", "node_saturation", "contact_adhesion")

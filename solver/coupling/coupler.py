@@ -708,14 +708,18 @@ class Coupler:
         return led
 
     def frame_state(self) -> dict:
-        """Ledger numbers (`ledger_<key>`, float64) and, with cloth, the pore particles."""
-        led = self.ledger()
-        out = {"ledger_" + k: np.float64(v) for k, v in led.items()}
+        """Ledger numbers (`ledger_<key>`, float64) and, with cloth, the pore particles: the
+        ledger's sums and the pore arrays come to the host in one batch (one wait)."""
+        if self._staging is None:
+            self._staging = HostStaging(self.device)
+        reads = self.launch_ledger()
         if self.has_cloth:
-            if self._staging is None:
-                self._staging = HostStaging(self.device)
             P = self.pore_count
-            out.update(self._staging.fetch({"pore_x": (self.pore_x, P), "pore_saturation": (self.pore_sat, P)}))
+            reads.update({"pore_x": (self.pore_x, P), "pore_saturation": (self.pore_sat, P)})
+        host = self._staging.fetch(reads)
+        out = {"ledger_" + k: np.float64(v) for k, v in self.ledger(host).items()}
+        if self.has_cloth:
+            out["pore_x"], out["pore_saturation"] = host["pore_x"], host["pore_saturation"]
         return out
 
     def state_dict(self) -> dict:
