@@ -182,26 +182,40 @@ class HealthMonitor:
         """Queue the check kernels (for a batched read: `reads`, then `measure(host)`)."""
         self._launch()
 
+    def _barrier_fail(self):
+        """The cloth's sticky grid-barrier failure word (solver/grid_barrier.py), or None."""
+        b = getattr(self.cloth, "grid_barrier", None) if self.cloth is not None else None
+        if b is None or not getattr(self.cloth, "persistent_loops", False):
+            return None
+        return b.fail
+
     def reads(self) -> dict:
         """The words `measure` reads, as (array, count) by name (Simulation.end_frame_checks)."""
-        return {"health.flags": (self.flags, self.flags.shape[0]), "health.fmax": (self.fmax, self.fmax.shape[0])}
+        out = {"health.flags": (self.flags, self.flags.shape[0]), "health.fmax": (self.fmax, self.fmax.shape[0])}
+        bf = self._barrier_fail()
+        if bf is not None:
+            out["health.barrier_fail"] = (bf, 1)
+        return out
 
     def measure(self, host=None) -> dict:
         """Run the checks; return the host values (one copy of flags and maxima). host: after
         `launch`, the words of `reads` and of the liquid's `frame_check_reads` already copied
         to the host in one batch."""
+        bf = self._barrier_fail()
         if host is None:
             self._launch()
             fl = self.flags.numpy()
             fm = self.fmax.numpy()
+            bfail = int(bf.numpy()[0]) if bf is not None else 0
         else:
             fl = host["health.flags"]
             fm = host["health.fmax"]
+            bfail = int(host["health.barrier_fail"][0]) if bf is not None else 0
         out = {"liquid_nonfinite_x": int(fl[0]), "liquid_nonfinite_v": int(fl[1]),
                "cloth_nonfinite_x": int(fl[2]), "cloth_nonfinite_v": int(fl[3]),
                "coupling_nonfinite": int(fl[4]), "liquid_max_speed": float(fm[0]),
                "cloth_max_speed": float(fm[1]), "cloth_max_stretch": float(fm[2]),
-               "density_error": None}
+               "density_error": None, "cloth_barrier_timeout": bfail}
         stats = getattr(self.liquid, "stats", None)
         if callable(stats):
             s = stats(host)
@@ -223,6 +237,10 @@ class HealthMonitor:
         if de is not None and not (de <= lim.max_density_error):
             out.append(("liquid", f"DFSPH average density error {de:.4g} exceeds {lim.max_density_error:g} "
                                   "(fraction of rest density)"))
+        if m.get("cloth_barrier_timeout"):
+            out.append(("cloth", "a grid barrier of the cloth's persistent PD / strain-limiting launch timed out (not "
+                                 "every block of the launch was resident: a GPU shared with other work?), so the "
+                                 "cloth's step is not valid; set cloth_solver.persistent_loops: false"))
         if m["cloth_nonfinite_x"] or m["cloth_nonfinite_v"]:
             out.append(("cloth", f"{m['cloth_nonfinite_x']} non-finite position(s) and "
                                  f"{m['cloth_nonfinite_v']} non-finite velocity(ies) of cloth nodes"))

@@ -408,6 +408,11 @@ class ClothParams:
     """Each PD iteration as two launches (pd_local per constraint + pd_global per node) instead
     of one (pd_iteration). The same arithmetic either way; the split is faster on the GPU
     (fig1_full on an H100: cloth PD 14.5 -> 8.7 ms per frame, docs/performance.md)."""
+    persistent_loops: bool = True
+    """The PD iterations and the strain-limiting passes of a substep each in one persistent
+    launch with grid barriers between the passes (solver/grid_barrier.py) instead of one launch
+    per pass; the same arithmetic in the same order (a speed choice: each pass of ~15k nodes
+    costs a kernel launch of ~10 us on a GPU otherwise)."""
     node_block_dim: int = 256
     """GPU speed choice: threads per block (256, 128 or 64) of the launches over cloth nodes and
     constraints: pd_local, pd_global (pd_iteration), limit_strain_gather, find_bonds,

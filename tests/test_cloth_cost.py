@@ -62,7 +62,7 @@ def _gpu_trip_counts(monkeypatch, counts):
     monkeypatch.undo()
 
 
-def _expected(st, pd, bonds, free, split=False, incremental=True, gated=True):
+def _expected(st, pd, bonds, free, split=False, incremental=True, gated=True, persistent=False):
     """Launches and refits of one substep from its trip counts (pins / floor / self-collision /
     CCD / wet cohesion on): predict; adhesion boxes + find_bonds (+ 2 x (8 bond passes + finish)
     + forces + outputs with bonds); one launch per PD iteration (two with cloth_solver.pd_split:
@@ -73,9 +73,13 @@ def _expected(st, pd, bonds, free, split=False, incremental=True, gated=True):
     inside-only collider pass; record_passes; finish; gated (collision.static_test_in_iterations,
     the default): the kernel that starts the fail-safe only where a node is dirty. Refits: the
     wet bonds' boxes, one per contact pass, and with collision.incremental one more per pass
-    after the substep's first (the dirty-triangle BVH, behind a branch: no launch of its own)."""
+    after the substep's first (the dirty-triangle BVH, behind a branch: no launch of its own).
+    persistent (cloth_solver.persistent_loops, the default): all PD iterations are one launch
+    and all strain-limit passes another."""
     it, fs = st["collision_iterations"], st["failsafe_passes"]
-    launches = (1 + 2 + (20 if bonds else 0) + pd * (2 if split else 1) + st["strain_limit_passes"] + (2 if free else 0)
+    pd_launches = 1 if persistent else pd * (2 if split else 1)
+    sl_launches = 1 if persistent else st["strain_limit_passes"]
+    launches = (1 + 2 + (20 if bonds else 0) + pd_launches + sl_launches + (2 if free else 0)
                 + 5 * it + 1 + int(gated) + 5 * fs + 1 + 1 + 1)
     refits = 1 + it + fs + ((it + fs - 1) if incremental else 0)
     return launches, refits
@@ -90,7 +94,7 @@ def _check_skipping_counts(counts, st, launches, refits):
     assert counts["launch"] == launches + counts["refit"] - 1, (counts, st)
 
 
-def _hammock(device, pd_split, skip_refits=False, early_static=True):
+def _hammock(device, pd_split, skip_refits=False, early_static=True, persistent=False):
     n = 12
     v, t = grid(n, 0.6, origin=(-0.3, -0.3), y=0.45)
     floor = ColliderSpec(name="floor", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=4.0)
@@ -99,6 +103,7 @@ def _hammock(device, pd_split, skip_refits=False, early_static=True):
     sc = SceneSpec(cloths=[ClothSpec("h", v, t, material=mat, pin_indices=[0, n - 1, n * (n - 1), n * n - 1])],
                    colliders=[floor])
     sc.cloth.pd_split = pd_split
+    sc.cloth.persistent_loops = persistent
     sc.collision.skip_unchanged_refits = skip_refits
     sc.collision.static_test_in_iterations = early_static
     return ClothSolver(sc, device), sc.frame_dt / sc.substeps
@@ -137,6 +142,24 @@ def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
     # vertex / edge contact split (one launch more per pass: 255 -> 119 and 162 registers per thread)
 
 
+def test_resting_cloth_persistent_loops_graph_nodes(device, monkeypatch):
+    """cloth_solver.persistent_loops (the default): the 20 PD iterations are one launch and
+    the strain-limit passes another (solver/grid_barrier.py), and the strain limiter's branch
+    is gone (its flag is read inside the launch): the resting hammock's substep is 15 launches
+    and 2 refits, 30 graph nodes (and the barrier counter's two memsets) against 72 with a
+    launch per pass (the split, above)."""
+    s, dt = _hammock(device, True, persistent=True)
+    assert s.pd.persistent and s.strain_limiter.persistent
+    for _ in range(30):
+        s.step(dt)
+    counts, st = _count_substep(s, dt, monkeypatch)
+    assert (st["collision_iterations"], st["failsafe_passes"], st["strain_limit_passes"]) == (1, 0, 2)
+    launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=True, persistent=True)
+    assert (counts["launch"], counts["refit"]) == (launches, refits) == (15, 2)
+    nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
+    assert nodes == (52 + s.pd.iterations) - (2 * s.pd.iterations - 1) - (2 - 1) - 2 == 30, nodes
+
+
 def test_resting_cloth_skips_unchanged_refits(device, monkeypatch):
     """collision.skip_unchanged_refits: the resting hammock's fail-safe pass sees the boxes of
     its collision iteration (nothing moved in between), so both of its refits are skipped; the
@@ -169,7 +192,7 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
         counts, st = _count_substep(s, dt, monkeypatch)
         bonds = st["adhesion_passes"] > 0
         launches, refits = _expected(st, s.pd.iterations, bonds=bonds, free=True, split=s.pd.split,
-                                     gated=s.collisions.failsafe_gated)
+                                     gated=s.collisions.failsafe_gated, persistent=s.persistent_loops)
         if skip_refits:
             _check_skipping_counts(counts, st, launches, refits)
         else:

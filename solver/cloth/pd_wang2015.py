@@ -39,6 +39,7 @@ import warp as wp
 from ..build_options import module_options
 
 from .device_loops import BLOCK_DIMS
+from ..grid_barrier import BLOCK as PERSISTENT_BLOCK, GridBarrier, grid_sync
 from .constraints import (constraint_gradient, hinge_residual, node_corner_csr, triangle_corner_gradient,
                           triangle_residual)
 
@@ -173,6 +174,36 @@ def pd_iteration(
                           x_prev)
 
 
+@wp.func
+def pd_local_item(
+    k: int,
+    x: wp.array(dtype=wp.vec3),
+    tri_count: int,
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+    tri_r0: wp.array(dtype=wp.vec3),
+    tri_r1: wp.array(dtype=wp.vec3),
+    hinge_r: wp.array(dtype=wp.vec3),
+):
+    """The local step of constraint k (k < T: triangle k, strain + shear, one SVD; else hinge
+    k - T, bending): its weighted residual w (A S x - p), gathered per node by pd_global_node."""
+    if k < tri_count:
+        r0, r1 = triangle_residual(k, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi)
+        tri_r0[k] = r0
+        tri_r1[k] = r1
+    else:
+        e = k - tri_count
+        hinge_r[e] = hinge_residual(e, x, hinge, K, rest_len, w_bend)
+
+
 @wp.kernel
 def pd_local(
     x: wp.array(dtype=wp.vec3),
@@ -194,14 +225,55 @@ def pd_local(
     """The local step of one PD iteration, once per constraint (`split`): thread t < T
     projects triangle t (strain + shear, one SVD), thread T + e hinge e (bending); each
     writes its weighted residual w (A S x - p), which pd_global gathers per node."""
-    k = wp.tid()
-    if k < tri_count:
-        r0, r1 = triangle_residual(k, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi)
-        tri_r0[k] = r0
-        tri_r1[k] = r1
+    pd_local_item(wp.tid(), x, tri_count, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K, rest_len,
+                  w_bend, tri_r0, tri_r1, hinge_r)
+
+
+@wp.func
+def pd_global_node(
+    i: int,
+    x: wp.array(dtype=wp.vec3),
+    s: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
+    diag_static: wp.array(dtype=float),
+    pinned: wp.array(dtype=wp.int32),
+    pin_target: wp.array(dtype=wp.vec3),
+    inv_h2: float,
+    tau: float,
+    gamma: float,
+    omega: float,
+    dm_inv: wp.array(dtype=wp.mat22),
+    K: wp.array(dtype=wp.vec4),
+    tri_r0: wp.array(dtype=wp.vec3),
+    tri_r1: wp.array(dtype=wp.vec3),
+    hinge_r: wp.array(dtype=wp.vec3),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+):
+    """The global (Jacobi) step and the Chebyshev blend of node i: its gradient
+    sum_i w_i S^T A^T (A S x - p) gathered from the local step's residuals in the fixed order
+    of constraints.constraint_gradient (triangles, then hinges, increasing), then the same
+    update as pd_iteration."""
+    if pinned[i] >= 0:
+        x_prev[i] = pin_target[pinned[i]]
         return
-    e = k - tri_count
-    hinge_r[e] = hinge_residual(e, x, hinge, K, rest_len, w_bend)
+    grad = wp.vec3(0.0)
+    for q in range(node_tri_start[i], node_tri_start[i + 1]):
+        code = node_tri[q]
+        t = code // 3
+        grad = grad + triangle_corner_gradient(tri_r0[t], tri_r1[t], dm_inv[t], code - 3 * t)
+    for q in range(node_hinge_start[i], node_hinge_start[i + 1]):
+        code = node_hinge[q]
+        e = code // 4
+        grad = grad + hinge_r[e] * K[e][code - 4 * e]
+    jacobi_chebyshev_step(i, grad, x, s, m_solid, m_liquid, m_added, n_added, diag_static, inv_h2, tau, gamma, omega,
+                          x_prev)
 
 
 @wp.kernel
@@ -230,25 +302,90 @@ def pd_global(
     node_hinge: wp.array(dtype=wp.int32),
     x_prev: wp.array(dtype=wp.vec3),
 ):
-    """The global (Jacobi) step and the Chebyshev blend of node i (`split`): its gradient
-    sum_i w_i S^T A^T (A S x - p) gathered from pd_local's residuals in the fixed order of
-    constraints.constraint_gradient (triangles, then hinges, increasing), then the same
-    update as pd_iteration."""
-    i = wp.tid()
-    if pinned[i] >= 0:
-        x_prev[i] = pin_target[pinned[i]]
-        return
-    grad = wp.vec3(0.0)
-    for q in range(node_tri_start[i], node_tri_start[i + 1]):
-        code = node_tri[q]
-        t = code // 3
-        grad = grad + triangle_corner_gradient(tri_r0[t], tri_r1[t], dm_inv[t], code - 3 * t)
-    for q in range(node_hinge_start[i], node_hinge_start[i + 1]):
-        code = node_hinge[q]
-        e = code // 4
-        grad = grad + hinge_r[e] * K[e][code - 4 * e]
-    jacobi_chebyshev_step(i, grad, x, s, m_solid, m_liquid, m_added, n_added, diag_static, inv_h2, tau, gamma, omega,
-                          x_prev)
+    """The global (Jacobi) step and the Chebyshev blend of every node (`split`), one thread
+    per node (pd_global_node)."""
+    pd_global_node(wp.tid(), x, s, m_solid, m_liquid, m_added, n_added, diag_static, pinned, pin_target, inv_h2, tau,
+                   gamma, omega, dm_inv, K, tri_r0, tri_r1, hinge_r, node_tri_start, node_tri, node_hinge_start,
+                   node_hinge, x_prev)
+
+
+@wp.kernel
+def pd_persistent(
+    buf0: wp.array(dtype=wp.vec3),
+    buf1: wp.array(dtype=wp.vec3),
+    off: int,
+    iterations: int,
+    omegas: wp.array(dtype=float),
+    node_count: int,
+    tri_count: int,
+    item_count: int,
+    threads: int,
+    blocks: int,
+    s: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
+    diag_static: wp.array(dtype=float),
+    pinned: wp.array(dtype=wp.int32),
+    pin_target: wp.array(dtype=wp.vec3),
+    inv_h2: float,
+    tau: float,
+    gamma: float,
+    tri: wp.array(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat22),
+    tri_w_strain: wp.array(dtype=float),
+    tri_w_shear: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    hinge: wp.array(dtype=wp.vec4i),
+    K: wp.array(dtype=wp.vec4),
+    rest_len: wp.array(dtype=float),
+    w_bend: wp.array(dtype=float),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+    tri_r0: wp.array(dtype=wp.vec3),
+    tri_r1: wp.array(dtype=wp.vec3),
+    hinge_r: wp.array(dtype=wp.vec3),
+    counter: wp.array(dtype=wp.int32),
+    fail: wp.array(dtype=wp.int32),
+):
+    """Every iteration of the split solve in one persistent launch (solver/grid_barrier.py): `threads` threads in `blocks` resident blocks stride over the
+    constraints (pd_local_item), meet at a grid barrier, stride over the nodes
+    (pd_global_node), meet again. Iteration k reads x^k from buffer (k + off) % 2 and writes
+    x^{k+1} into the other, as the split launches do: the same arithmetic in the same order."""
+    tid = wp.tid()
+    passed = int(0)
+    for k in range(iterations):
+        par = (k + off) % 2
+        j = tid
+        while j < item_count:
+            if par == 0:
+                pd_local_item(j, buf0, tri_count, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K, rest_len,
+                              w_bend, tri_r0, tri_r1, hinge_r)
+            else:
+                pd_local_item(j, buf1, tri_count, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K, rest_len,
+                              w_bend, tri_r0, tri_r1, hinge_r)
+            j += threads
+        passed += 1
+        grid_sync(counter, fail, passed * blocks)
+        om = omegas[k]
+        i = tid
+        while i < node_count:
+            if par == 0:
+                pd_global_node(i, buf0, s, m_solid, m_liquid, m_added, n_added, diag_static, pinned, pin_target,
+                               inv_h2, tau, gamma, om, dm_inv, K, tri_r0, tri_r1, hinge_r, node_tri_start, node_tri,
+                               node_hinge_start, node_hinge, buf1)
+            else:
+                pd_global_node(i, buf1, s, m_solid, m_liquid, m_added, n_added, diag_static, pinned, pin_target,
+                               inv_h2, tau, gamma, om, dm_inv, K, tri_r0, tri_r1, hinge_r, node_tri_start, node_tri,
+                               node_hinge_start, node_hinge, buf0)
+            i += threads
+        if k + 1 < iterations:
+            passed += 1
+            grid_sync(counter, fail, passed * blocks)
 
 
 @wp.kernel
@@ -317,7 +454,7 @@ class JacobiPD:
     """Preallocated buffers and the iteration loop of one PD solve (no allocation per substep)."""
 
     def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device,
-                 tri, hinge, split: bool = False):
+                 tri, hinge, split: bool = False, persistent: bool = False, barrier=None):
         self.n = n_nodes
         self.t = n_tris
         self.e = n_hinges
@@ -350,6 +487,16 @@ class JacobiPD:
         residual buffer, pd_global gathers per node) instead of one (pd_iteration: every node
         projects its own triangles and hinges, so each triangle 3 times, each hinge 4). The
         same arithmetic in the same order either way (cloth_solver.pd_split)."""
+        self.persistent = bool(persistent)
+        """All iterations in one persistent launch (pd_persistent: the split arithmetic with
+        grid barriers between the local and global steps instead of kernel boundaries;
+        cloth_solver.persistent_loops; on the CPU one thread does every step in turn)."""
+        if self.persistent:
+            self.split = True  # the same residual buffers and order
+            self.barrier = barrier if barrier is not None else GridBarrier(d)
+            """Counter and failure word of the persistent launch (solver/grid_barrier.py)."""
+            self.omega_array = wp.array(np.asarray(self.omegas, np.float32), dtype=float, device=d)
+            """omega_1..omega_K of eq. 12 for the persistent launch [-], shape [K], float32."""
         if self.split:
             self.tri_r0 = wp.zeros(max(n_tris, 1), dtype=wp.vec3, device=d)
             """Weighted strain/shear residual of each triangle, column 0 of w (F - p) [N m], shape [T], vec3."""
@@ -389,6 +536,20 @@ class JacobiPD:
         inv_h2 = 1.0 / (h * h)
         bufs = (self.xk, self.xkm1)
         off = self.iterations % 2
+        if self.persistent:
+            if self.iterations <= 0:
+                return
+            b = self.barrier
+            b.arm()
+            wp.launch(pd_persistent, dim=b.threads, device=dev, block_dim=PERSISTENT_BLOCK,
+                      inputs=[self.xk, self.xkm1, off, self.iterations, self.omega_array, self.n, self.t,
+                              self.t + self.e, b.threads, b.blocks, self.s, cs.node_solid_mass, cs.node_liquid_mass,
+                              cs.node_added_mass, cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target,
+                              inv_h2, float(cs.added_mass_tangential), self.gamma, cs.tri_indices, cs.tri_dm_inv,
+                              cs.tri_w_strain, cs.tri_w_shear, cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K,
+                              cs.hinge_rest, cs.hinge_w, self.node_tri_start, self.node_tri, self.node_hinge_start,
+                              self.node_hinge, self.tri_r0, self.tri_r1, self.hinge_r, b.counter, b.fail])
+            return
         if self.split:
             for k in range(self.iterations):
                 xk = bufs[(k + off) % 2]

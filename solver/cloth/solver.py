@@ -28,6 +28,7 @@ from .device_loops import check_block_dim
 from .pd_wang2015 import JacobiPD, momentum_defect, remove_momentum_defect
 from .strain_limit_provot1995 import StrainLimiter
 from ..host_copies import HostStaging
+from ..grid_barrier import GridBarrier
 
 wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
@@ -312,8 +313,14 @@ class ClothSolver:
         p = scene.cloth
         self.node_block_dim = check_block_dim(getattr(p, "node_block_dim", 256), "cloth_solver.node_block_dim")
         """Threads per block of the launches over nodes and constraints (ClothParams.node_block_dim)."""
+        self.persistent_loops = bool(getattr(p, "persistent_loops", False))
+        """PD and strain limiting each in one persistent launch (ClothParams.persistent_loops)."""
+        self.grid_barrier = GridBarrier(d)
+        """The barrier counter and the sticky failure word of the persistent launches
+        (solver/grid_barrier.py; the failure word is read by the frame's health check)."""
         self.pd = JacobiPD(N, T, len(hinge), p.pd_iterations, p.chebyshev_rho, p.jacobi_omega, d,
-                           tri=tri_host, hinge=hinge, split=p.pd_split)
+                           tri=tri_host, hinge=hinge, split=p.pd_split,
+                           persistent=self.persistent_loops, barrier=self.grid_barrier)
         self.edges = unique_edges(tri_host)
         """Unique cloth edges (host), int32[E, 2]."""
         ecl = node_cloth[self.edges[:, 0]]
@@ -333,8 +340,10 @@ class ClothSolver:
         """Pin slot each node is tethered to (-1 = none), shape [N], int32."""
         self.node_tether_length = wp.array(plen * np.array([m.stretch_limit for m in mats], np.float32)[node_cloth], dtype=float, device=d)
         """Maximum distance to the tether's pin, stretch_limit x rest path length [m], shape [N], float32."""
-        self.strain_limiter = StrainLimiter(self, p.strain_limit_iterations, STRAIN_LIMIT_RELAX, d)
-        """Tethers + strain-limiting passes, one launch per pass (strain_limit_provot1995.py)."""
+        self.strain_limiter = StrainLimiter(self, p.strain_limit_iterations, STRAIN_LIMIT_RELAX, d,
+                                            persistent=self.persistent_loops, barrier=self.grid_barrier)
+        """Tethers + strain-limiting passes, one launch per pass or all in one persistent launch
+        (strain_limit_provot1995.py)."""
         self.collisions = None
         if scene.colliders or scene.collision.self_collision or scene.collision.ccd:
             from .collisions_bridson2002 import BridsonCollisions

@@ -27,6 +27,7 @@ import warp as wp
 from ..build_options import module_options
 
 from .device_loops import BLOCK_DIMS
+from ..grid_barrier import BLOCK as PERSISTENT_BLOCK, GridBarrier, grid_sync
 
 wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
@@ -52,8 +53,9 @@ def tethered(x: wp.array(dtype=wp.vec3), j: int, use_tethers: int, tether_slot: 
     return xj
 
 
-@wp.kernel
-def limit_strain_gather(
+@wp.func
+def limit_strain_node(
+    i: int,
     x_in: wp.array(dtype=wp.vec3),
     edges: wp.array(dtype=wp.vec2i),
     rest: wp.array(dtype=float),
@@ -70,18 +72,12 @@ def limit_strain_gather(
     tol: float,
     flag_mode: int,
     flag: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
     x_out: wp.array(dtype=wp.vec3),
 ):
     """One averaged strain-limiting pass for node i: x_out[i] from x_in (module docstring).
-
-    flag_mode 1: flag[0] = 0 (thread 0; the first of the passes before the check);
+    flag_mode 1: flag[0] = 0 (node 0; the first of the passes before the check);
     flag_mode 2: flag[0] = 1 when one of the node's edges is off its limits by more than
-    tol x its rest length (the last pass before the check, see StrainLimiter.apply); 0: no flag.
-    Nothing at all when active[0] == 0 (a skipped pass, device_loops.run_if)."""
-    i = wp.tid()
-    if active[0] == 0:
-        return
+    tol x its rest length (the last pass before the check, see StrainLimiter.apply); 0: no flag."""
     if flag_mode == 1 and i == 0:
         flag[0] = 0
     acc = wp.vec3(0.0)
@@ -117,6 +113,141 @@ def limit_strain_gather(
     x_out[i] = xi
     if flag_mode == 2 and off != 0:
         flag[0] = 1
+
+
+@wp.kernel
+def limit_strain_gather(
+    x_in: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    node_edge_start: wp.array(dtype=wp.int32),
+    node_edge: wp.array(dtype=wp.int32),
+    relax: float,
+    use_tethers: int,
+    tether_slot: wp.array(dtype=wp.int32),
+    tether_len: wp.array(dtype=float),
+    pin_target: wp.array(dtype=wp.vec3),
+    tol: float,
+    flag_mode: int,
+    flag: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    x_out: wp.array(dtype=wp.vec3),
+):
+    """One averaged strain-limiting pass, one thread per node (limit_strain_node). Nothing at
+    all when active[0] == 0 (a skipped pass, device_loops.run_if)."""
+    i = wp.tid()
+    if active[0] == 0:
+        return
+    limit_strain_node(i, x_in, edges, rest, lo, hi, inv_mass, node_edge_start, node_edge, relax, use_tethers,
+                      tether_slot, tether_len, pin_target, tol, flag_mode, flag, x_out)
+
+
+@wp.func
+def _strain_group(
+    first: int,
+    count: int,
+    flag_last: int,
+    passed: int,
+    tid: int,
+    threads: int,
+    blocks: int,
+    node_count: int,
+    x: wp.array(dtype=wp.vec3),
+    x_tmp: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    node_edge_start: wp.array(dtype=wp.int32),
+    node_edge: wp.array(dtype=wp.int32),
+    relax: float,
+    tethers: int,
+    tether_slot: wp.array(dtype=wp.int32),
+    tether_len: wp.array(dtype=float),
+    pin_target: wp.array(dtype=wp.vec3),
+    tol: float,
+    flag: wp.array(dtype=wp.int32),
+    counter: wp.array(dtype=wp.int32),
+    fail: wp.array(dtype=wp.int32),
+):
+    """`count` passes from x back into x (through x_tmp; a copy when count is odd), as
+    StrainLimiter._passes launches them, with a grid barrier after each; returns the barriers
+    passed so far."""
+    for k in range(count):
+        mode = int(0)
+        if flag_last != 0 and k == count - 1:
+            mode = 2
+        elif flag_last != 0 and k == 0:
+            mode = 1
+        use_t = int(0)
+        if first + k == 0:
+            use_t = tethers
+        i = tid
+        while i < node_count:
+            if k % 2 == 0:
+                limit_strain_node(i, x, edges, rest, lo, hi, inv_mass, node_edge_start, node_edge, relax, use_t,
+                                  tether_slot, tether_len, pin_target, tol, mode, flag, x_tmp)
+            else:
+                limit_strain_node(i, x_tmp, edges, rest, lo, hi, inv_mass, node_edge_start, node_edge, relax, use_t,
+                                  tether_slot, tether_len, pin_target, tol, mode, flag, x)
+            i += threads
+        passed += 1
+        grid_sync(counter, fail, passed * blocks)
+    if count % 2 == 1:
+        i = tid
+        while i < node_count:
+            x[i] = x_tmp[i]
+            i += threads
+        passed += 1
+        grid_sync(counter, fail, passed * blocks)
+    return passed
+
+
+@wp.kernel
+def limit_strain_persistent(
+    x: wp.array(dtype=wp.vec3),
+    x_tmp: wp.array(dtype=wp.vec3),
+    prefix: int,
+    rest_passes: int,
+    threads: int,
+    blocks: int,
+    node_count: int,
+    edges: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    node_edge_start: wp.array(dtype=wp.int32),
+    node_edge: wp.array(dtype=wp.int32),
+    relax: float,
+    tethers: int,
+    tether_slot: wp.array(dtype=wp.int32),
+    tether_len: wp.array(dtype=float),
+    pin_target: wp.array(dtype=wp.vec3),
+    tol: float,
+    more: wp.array(dtype=wp.int32),
+    counter: wp.array(dtype=wp.int32),
+    fail: wp.array(dtype=wp.int32),
+):
+    """Every pass of StrainLimiter.apply in one persistent launch (solver/grid_barrier.py): the first `prefix` passes, then, when the last of them flagged an
+    edge off its limits (`more`, read by every thread after the barrier), the other
+    `rest_passes`; the same passes, buffers and flags as the per-pass launches."""
+    tid = wp.tid()
+    flag_last = int(0)
+    if rest_passes > 0:
+        flag_last = 1
+    passed = _strain_group(0, prefix, flag_last, 0, tid, threads, blocks, node_count, x, x_tmp, edges, rest, lo, hi,
+                           inv_mass, node_edge_start, node_edge, relax, tethers, tether_slot, tether_len, pin_target,
+                           tol, more, counter, fail)
+    if rest_passes > 0:
+        if more[0] != 0:
+            _strain_group(prefix, rest_passes, 0, passed, tid, threads, blocks, node_count, x, x_tmp, edges, rest, lo,
+                          hi, inv_mass, node_edge_start, node_edge, relax, tethers, tether_slot, tether_len,
+                          pin_target, tol, more, counter, fail)
 
 
 @wp.kernel
@@ -163,7 +294,7 @@ class StrainLimiter:
     """Largest violation of an edge's limits, as a fraction of its rest length, that lets the
     remaining passes be skipped [-]."""
 
-    def __init__(self, cs, iterations: int, relax: float, device):
+    def __init__(self, cs, iterations: int, relax: float, device, persistent: bool = False, barrier=None):
         self.cs = cs
         self.iterations = int(iterations)
         self.relax = float(relax)
@@ -181,6 +312,11 @@ class StrainLimiter:
         self.prefix = min(self.PREFIX, self.iterations)
         self._on = wp.ones(1, dtype=wp.int32, device=d)
         """Constant 1: the `active` flag of the passes that always run, shape [1], int32."""
+        self.persistent = bool(persistent)
+        """All passes in one persistent launch (limit_strain_persistent;
+        cloth_solver.persistent_loops), else one launch per pass."""
+        self.barrier = (barrier if barrier is not None else GridBarrier(d)) if self.persistent else None
+        """Counter and failure word of the persistent launch (solver/grid_barrier.py), or None."""
         assert self.PREFIX >= 2  # the first prefix pass clears `more`, the last one sets it
 
     def passes_last_substep(self) -> int:
@@ -217,6 +353,16 @@ class StrainLimiter:
         if self.iterations <= 0 or cs.node_count == 0:
             return
         rest = self.iterations - self.prefix
+        if self.persistent:
+            b = self.barrier
+            b.arm()
+            wp.launch(limit_strain_persistent, dim=b.threads, device=self.device, block_dim=PERSISTENT_BLOCK,
+                      inputs=[x, self.x_tmp, self.prefix, rest, b.threads, b.blocks, cs.node_count, cs.edge_indices,
+                              cs.edge_rest, cs.edge_compress, cs.edge_stretch, cs.node_inv_mass_scale,
+                              self.node_edge_start, self.node_edge, self.relax, int(cs.tether_count > 0),
+                              cs.node_tether_slot, cs.node_tether_length, cs.pin_target, self.TOL, self.more,
+                              b.counter, b.fail])
+            return
         self._passes(x, 0, self.prefix, rest > 0)
         if rest > 0:
             from .device_loops import run_if
