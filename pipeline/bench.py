@@ -688,11 +688,11 @@ SUITE = (
     ("scene", ["fig1_full"], True, CONTACT_WARMUP["fig1_full"], 12, (), 1),
     ("scene", ["fig3_full"], True, CONTACT_WARMUP["fig3_full"], 12, (), 1),
     ("scene (eager launches)", ["fig1_full"], False, CONTACT_WARMUP["fig1_full"], 4, (), 0),
-    # a launch per PD iteration and per strain-limit pass (cloth_solver.persistent_loops off,
-    # sixteenth session), and the PD iteration as one fused launch (cloth_solver.pd_split off)
-    _in_contact("scene (per-pass loops)", "fig1_full", "cloth_solver.persistent_loops=false"),
-    _in_contact("scene (per-pass loops)", "fig3_full", "cloth_solver.persistent_loops=false"),
-    _in_contact("scene (PD fused)", "fig1_full", "cloth_solver.persistent_loops=false", "cloth_solver.pd_split=false"),
+    # the PD iterations and the strain-limit passes each in one persistent launch
+    # (cloth_solver.persistent_loops, sixteenth session: no faster, off), and the PD iteration
+    # as one fused launch (cloth_solver.pd_split off)
+    _in_contact("scene (persistent loops)", "fig1_full", "cloth_solver.persistent_loops=true"),
+    _in_contact("scene (PD fused)", "fig1_full", "cloth_solver.pd_split=false"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

@@ -311,10 +311,15 @@ class ClothSolverSection(_Model):
     pd_split: bool = Field(True, description="Run each PD iteration as two launches (each constraint projected once, "
                            "then gathered per node) instead of one fused launch; the same result, a GPU speed choice "
                            "(fig1_full on an H100: cloth PD 14.5 -> 8.7 ms per frame).")
-    persistent_loops: bool = Field(True, description="Run all PD iterations of a substep in one launch, and all its "
+    persistent_loops: bool = Field(False, description="Run all PD iterations of a substep in one launch, and all its "
                                    "strain-limiting passes in another, with grid-wide barriers between the passes "
-                                   "instead of one launch per pass (the same result; a GPU speed choice). Turn off if "
-                                   "a run stops with 'grid barrier timed out' (a GPU shared with other work).")
+                                   "instead of one launch per pass (the same result; a GPU speed choice, measured no "
+                                   "faster on an H100, so off). Turn it off again if a run stops with 'grid barrier "
+                                   "timed out' (a GPU shared with other work).")
+    gather_lanes: Literal[1, 2, 4, 8, 16, 32] = Field(8, description="GPU speed choice: threads per cloth node in the "
+                                                      "PD's global step and the strain-limiting passes (the node's "
+                                                      "gather over its triangles, hinges or edges split over that many "
+                                                      "lanes of a warp); 1 = one thread per node. The CPU always uses 1.")
     node_block_dim: Literal[64, 128, 256] = Field(256, description="GPU speed choice: threads per block of the launches "
                                                   "over cloth nodes and constraints (PD, strain limiting, wet bonds, vertex "
                                                   "and collider contacts); the same result.")

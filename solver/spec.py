@@ -408,11 +408,17 @@ class ClothParams:
     """Each PD iteration as two launches (pd_local per constraint + pd_global per node) instead
     of one (pd_iteration). The same arithmetic either way; the split is faster on the GPU
     (fig1_full on an H100: cloth PD 14.5 -> 8.7 ms per frame, docs/performance.md)."""
-    persistent_loops: bool = True
+    persistent_loops: bool = False
     """The PD iterations and the strain-limiting passes of a substep each in one persistent
     launch with grid barriers between the passes (solver/grid_barrier.py) instead of one launch
-    per pass; the same arithmetic in the same order (a speed choice: each pass of ~15k nodes
-    costs a kernel launch of ~10 us on a GPU otherwise)."""
+    per pass; the same arithmetic in the same order. Off: on an H100 it saved nothing in
+    fig1_full (PD 7.98 -> 8.27 ms, strain limiting 2.56 -> 2.22 ms per frame; sixteenth session,
+    docs/performance.md): the passes cost their work's latency, not their launches."""
+    gather_lanes: int = 8
+    """GPU speed choice: threads per cloth node in the PD's global step and in the
+    strain-limiting passes (1, 2, 4, 8, 16 or 32; solver/lanes.py): the node's gather over its
+    incident triangles, hinges or edges split over that many lanes of a warp, summed by warp
+    shuffles. 1 = one thread per node; the CPU always uses 1 (bitwise the one-thread gather)."""
     node_block_dim: int = 256
     """GPU speed choice: threads per block (256, 128 or 64) of the launches over cloth nodes and
     constraints: pd_local, pd_global (pd_iteration), limit_strain_gather, find_bonds,

@@ -143,7 +143,7 @@ def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
 
 
 def test_resting_cloth_persistent_loops_graph_nodes(device, monkeypatch):
-    """cloth_solver.persistent_loops (the default): the 20 PD iterations are one launch and
+    """cloth_solver.persistent_loops (off by default: no faster on an H100): the 20 PD iterations are one launch and
     the strain-limit passes another (solver/grid_barrier.py), and the strain limiter's branch
     is gone (its flag is read inside the launch): the resting hammock's substep is 15 launches
     and 2 refits, 30 graph nodes (and the barrier counter's two memsets) against 72 with a

@@ -19,7 +19,7 @@ from wick.solver.spec import ClothSpec, ColliderSpec, SceneSpec
 from cloth_helpers import edge_triangle_intersections, grid
 
 
-def _buckling_sheet(device, pd_split: bool = True, incremental: bool = True, persistent: bool = True):
+def _buckling_sheet(device, pd_split: bool = True, incremental: bool = True, persistent: bool = False):
     """The wavy vertical sheet of test_cloth_collisions that folds onto itself on the ground:
     self-collision, CCD, fail-safe reverts, a collider, and wet bonds (saturation 0.9)."""
     n = 12

@@ -188,7 +188,7 @@ def test_split_iteration_is_the_fused_one(device):
 
     out = {}
     for split in (False, True):
-        s, _, dt = _buckling_sheet(device, pd_split=split, persistent=False)
+        s, _, dt = _buckling_sheet(device, pd_split=split)
         assert s.pd.split is split
         for _ in range(40):
             s.step(dt)

@@ -40,6 +40,7 @@ from ..build_options import module_options
 
 from .device_loops import BLOCK_DIMS
 from ..grid_barrier import BLOCK as PERSISTENT_BLOCK, GridBarrier, grid_sync
+from ..lanes import device_lanes, lane_sum_vec3, laned_dim
 from .constraints import (constraint_gradient, hinge_residual, node_corner_csr, triangle_corner_gradient,
                           triangle_residual)
 
@@ -310,6 +311,67 @@ def pd_global(
 
 
 @wp.kernel
+def pd_global_laned(
+    x: wp.array(dtype=wp.vec3),
+    s: wp.array(dtype=wp.vec3),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    m_added: wp.array(dtype=float),
+    n_added: wp.array(dtype=wp.vec3),
+    diag_static: wp.array(dtype=float),
+    pinned: wp.array(dtype=wp.int32),
+    pin_target: wp.array(dtype=wp.vec3),
+    inv_h2: float,
+    tau: float,
+    gamma: float,
+    omega: float,
+    dm_inv: wp.array(dtype=wp.mat22),
+    K: wp.array(dtype=wp.vec4),
+    tri_r0: wp.array(dtype=wp.vec3),
+    tri_r1: wp.array(dtype=wp.vec3),
+    hinge_r: wp.array(dtype=wp.vec3),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+    node_count: int,
+    lanes: int,
+    x_prev: wp.array(dtype=wp.vec3),
+):
+    """pd_global with `lanes` threads per node (solver/lanes.py; cloth_solver.gather_lanes):
+    lane l gathers the node's incident items l, l + lanes, ... (its triangles, then its
+    hinges: the order of pd_global_node when lanes = 1), the lanes' partial gradients are
+    summed by warp shuffles, and the node's first lane does the Jacobi step and the blend."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    grad = wp.vec3(0.0)
+    if i < node_count:
+        t0 = node_tri_start[i]
+        nt = node_tri_start[i + 1] - t0
+        h0 = node_hinge_start[i]
+        total = nt + node_hinge_start[i + 1] - h0
+        q = lane
+        while q < total:
+            if q < nt:
+                code = node_tri[t0 + q]
+                t = code // 3
+                grad = grad + triangle_corner_gradient(tri_r0[t], tri_r1[t], dm_inv[t], code - 3 * t)
+            else:
+                code = node_hinge[h0 + q - nt]
+                e = code // 4
+                grad = grad + hinge_r[e] * K[e][code - 4 * e]
+            q += lanes
+    grad = lane_sum_vec3(grad, lanes)  # (every lane of the warp, also those past the last node)
+    if lane == 0 and i < node_count:
+        if pinned[i] >= 0:
+            x_prev[i] = pin_target[pinned[i]]
+        else:
+            jacobi_chebyshev_step(i, grad, x, s, m_solid, m_liquid, m_added, n_added, diag_static, inv_h2, tau,
+                                  gamma, omega, x_prev)
+
+
+@wp.kernel
 def pd_persistent(
     buf0: wp.array(dtype=wp.vec3),
     buf1: wp.array(dtype=wp.vec3),
@@ -454,7 +516,7 @@ class JacobiPD:
     """Preallocated buffers and the iteration loop of one PD solve (no allocation per substep)."""
 
     def __init__(self, n_nodes: int, n_tris: int, n_hinges: int, iterations: int, rho: float, gamma: float, device,
-                 tri, hinge, split: bool = False, persistent: bool = False, barrier=None):
+                 tri, hinge, split: bool = False, persistent: bool = False, barrier=None, lanes: int = 1):
         self.n = n_nodes
         self.t = n_tris
         self.e = n_hinges
@@ -487,6 +549,11 @@ class JacobiPD:
         residual buffer, pd_global gathers per node) instead of one (pd_iteration: every node
         projects its own triangles and hinges, so each triangle 3 times, each hinge 4). The
         same arithmetic in the same order either way (cloth_solver.pd_split)."""
+        self.laned = int(lanes) > 1
+        """The split's global step as pd_global_laned (cloth_solver.gather_lanes > 1), else pd_global."""
+        self.lanes = device_lanes(lanes, d)
+        """Threads per node of pd_global_laned (cloth_solver.gather_lanes on a GPU; 1 on the
+        CPU, where the laned kernel is the one-thread gather bit for bit)."""
         self.persistent = bool(persistent)
         """All iterations in one persistent launch (pd_persistent: the split arithmetic with
         grid barriers between the local and global steps instead of kernel boundaries;
@@ -558,13 +625,18 @@ class JacobiPD:
                               inputs=[xk, self.t, cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
                                       cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w],
                               outputs=[self.tri_r0, self.tri_r1, self.hinge_r])
-                wp.launch(pd_global, dim=self.n, device=dev, block_dim=cs.node_block_dim,
-                          inputs=[xk, self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
-                                  cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
-                                  float(cs.added_mass_tangential), self.gamma, self.omegas[k], cs.tri_dm_inv,
-                                  cs.hinge_K, self.tri_r0, self.tri_r1, self.hinge_r, self.node_tri_start,
-                                  self.node_tri, self.node_hinge_start, self.node_hinge],
-                          outputs=[bufs[(k + off + 1) % 2]])
+                gin = [xk, self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
+                       cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
+                       float(cs.added_mass_tangential), self.gamma, self.omegas[k], cs.tri_dm_inv,
+                       cs.hinge_K, self.tri_r0, self.tri_r1, self.hinge_r, self.node_tri_start,
+                       self.node_tri, self.node_hinge_start, self.node_hinge]
+                if self.laned:
+                    wp.launch(pd_global_laned, dim=laned_dim(self.n, self.lanes), device=dev,
+                              block_dim=cs.node_block_dim, inputs=gin + [self.n, self.lanes],
+                              outputs=[bufs[(k + off + 1) % 2]])
+                else:
+                    wp.launch(pd_global, dim=self.n, device=dev, block_dim=cs.node_block_dim, inputs=gin,
+                              outputs=[bufs[(k + off + 1) % 2]])
             return
         for k in range(self.iterations):
             wp.launch(pd_iteration, dim=self.n, device=dev, block_dim=cs.node_block_dim,

@@ -320,7 +320,8 @@ class ClothSolver:
         (solver/grid_barrier.py; the failure word is read by the frame's health check)."""
         self.pd = JacobiPD(N, T, len(hinge), p.pd_iterations, p.chebyshev_rho, p.jacobi_omega, d,
                            tri=tri_host, hinge=hinge, split=p.pd_split,
-                           persistent=self.persistent_loops, barrier=self.grid_barrier)
+                           persistent=self.persistent_loops, barrier=self.grid_barrier,
+                           lanes=getattr(p, "gather_lanes", 1))
         self.edges = unique_edges(tri_host)
         """Unique cloth edges (host), int32[E, 2]."""
         ecl = node_cloth[self.edges[:, 0]]
@@ -341,7 +342,8 @@ class ClothSolver:
         self.node_tether_length = wp.array(plen * np.array([m.stretch_limit for m in mats], np.float32)[node_cloth], dtype=float, device=d)
         """Maximum distance to the tether's pin, stretch_limit x rest path length [m], shape [N], float32."""
         self.strain_limiter = StrainLimiter(self, p.strain_limit_iterations, STRAIN_LIMIT_RELAX, d,
-                                            persistent=self.persistent_loops, barrier=self.grid_barrier)
+                                            persistent=self.persistent_loops, barrier=self.grid_barrier,
+                                            lanes=getattr(p, "gather_lanes", 1))
         """Tethers + strain-limiting passes, one launch per pass or all in one persistent launch
         (strain_limit_provot1995.py)."""
         self.collisions = None

@@ -28,6 +28,7 @@ from ..build_options import module_options
 
 from .device_loops import BLOCK_DIMS
 from ..grid_barrier import BLOCK as PERSISTENT_BLOCK, GridBarrier, grid_sync
+from ..lanes import device_lanes, lane_sum_float, lane_sum_vec3, laned_dim
 
 wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
@@ -251,6 +252,82 @@ def limit_strain_persistent(
 
 
 @wp.kernel
+def limit_strain_laned(
+    x_in: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    node_edge_start: wp.array(dtype=wp.int32),
+    node_edge: wp.array(dtype=wp.int32),
+    relax: float,
+    use_tethers: int,
+    tether_slot: wp.array(dtype=wp.int32),
+    tether_len: wp.array(dtype=float),
+    pin_target: wp.array(dtype=wp.vec3),
+    tol: float,
+    flag_mode: int,
+    flag: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    node_count: int,
+    lanes: int,
+    x_out: wp.array(dtype=wp.vec3),
+):
+    """limit_strain_gather with `lanes` threads per node (solver/lanes.py;
+    cloth_solver.gather_lanes): lane l visits the node's edges l, l + lanes, ... (in increasing
+    edge order when lanes = 1: limit_strain_node bit for bit), the lanes' corrections and
+    counts are summed by warp shuffles, and the node's first lane moves it."""
+    tid = wp.tid()
+    if active[0] == 0:  # (the same for every thread: the whole launch is skipped)
+        return
+    i = tid // lanes
+    lane = tid - i * lanes
+    acc = wp.vec3(0.0)
+    n = float(0.0)
+    if i < node_count:
+        if flag_mode == 1 and i == 0 and lane == 0:
+            flag[0] = 0
+        off = int(0)
+        k0 = node_edge_start[i]
+        k = k0 + lane
+        while k < node_edge_start[i + 1]:
+            e = node_edge[k]
+            k += lanes
+            a = edges[e][0]
+            b = edges[e][1]
+            d = tethered(x_in, b, use_tethers, tether_slot, tether_len, pin_target) - tethered(
+                x_in, a, use_tethers, tether_slot, tether_len, pin_target)
+            l = wp.length(d)
+            l0 = rest[e]
+            target = wp.clamp(l, lo[e] * l0, hi[e] * l0)
+            if l < 1.0e-12 or wp.abs(target - l) <= 1.0e-7 * l0:
+                continue
+            if wp.abs(target - l) > tol * l0:
+                off = 1
+            wa = inv_mass[a]
+            wb = inv_mass[b]
+            ws = wa + wb
+            if ws <= 0.0:
+                continue
+            c = d * ((l - target) / (l * ws))
+            if a == i:
+                acc = acc + c * wa
+            else:
+                acc = acc - c * wb
+            n += 1.0
+        if flag_mode == 2 and off != 0:
+            flag[0] = 1
+    acc = lane_sum_vec3(acc, lanes)  # (every lane of the warp, also those past the last node)
+    n = lane_sum_float(n, lanes)
+    if lane == 0 and i < node_count:
+        xi = tethered(x_in, i, use_tethers, tether_slot, tether_len, pin_target)
+        if n > 0.0:
+            xi = xi + acc * (relax / n)
+        x_out[i] = xi
+
+
+@wp.kernel
 def copy_if(src: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.vec3)):
     """dst = src unless active[0] == 0."""
     i = wp.tid()
@@ -294,7 +371,8 @@ class StrainLimiter:
     """Largest violation of an edge's limits, as a fraction of its rest length, that lets the
     remaining passes be skipped [-]."""
 
-    def __init__(self, cs, iterations: int, relax: float, device, persistent: bool = False, barrier=None):
+    def __init__(self, cs, iterations: int, relax: float, device, persistent: bool = False, barrier=None,
+                 lanes: int = 1):
         self.cs = cs
         self.iterations = int(iterations)
         self.relax = float(relax)
@@ -312,6 +390,11 @@ class StrainLimiter:
         self.prefix = min(self.PREFIX, self.iterations)
         self._on = wp.ones(1, dtype=wp.int32, device=d)
         """Constant 1: the `active` flag of the passes that always run, shape [1], int32."""
+        self.laned = int(lanes) > 1
+        """Passes as limit_strain_laned (cloth_solver.gather_lanes > 1), else limit_strain_gather."""
+        self.lanes = device_lanes(lanes, d)
+        """Threads per node of limit_strain_laned (cloth_solver.gather_lanes on a GPU; 1 on the
+        CPU, where the laned kernel is the one-thread pass bit for bit)."""
         self.persistent = bool(persistent)
         """All passes in one persistent launch (limit_strain_persistent;
         cloth_solver.persistent_loops), else one launch per pass."""
@@ -338,12 +421,17 @@ class StrainLimiter:
                 mode = 2
             elif flag_last and k == 0:
                 mode = 1
-            wp.launch(limit_strain_gather, dim=cs.node_count, device=self.device, block_dim=cs.node_block_dim,
-                      inputs=[bufs[k % 2], cs.edge_indices, cs.edge_rest, cs.edge_compress, cs.edge_stretch,
-                              cs.node_inv_mass_scale, self.node_edge_start, self.node_edge, self.relax,
-                              tethers if first + k == 0 else 0, cs.node_tether_slot, cs.node_tether_length,
-                              cs.pin_target, self.TOL, mode, self.more, active],
-                      outputs=[bufs[(k + 1) % 2]])
+            inputs = [bufs[k % 2], cs.edge_indices, cs.edge_rest, cs.edge_compress, cs.edge_stretch,
+                      cs.node_inv_mass_scale, self.node_edge_start, self.node_edge, self.relax,
+                      tethers if first + k == 0 else 0, cs.node_tether_slot, cs.node_tether_length,
+                      cs.pin_target, self.TOL, mode, self.more, active]
+            if self.laned:
+                wp.launch(limit_strain_laned, dim=laned_dim(cs.node_count, self.lanes), device=self.device,
+                          block_dim=cs.node_block_dim, inputs=inputs + [cs.node_count, self.lanes],
+                          outputs=[bufs[(k + 1) % 2]])
+            else:
+                wp.launch(limit_strain_gather, dim=cs.node_count, device=self.device, block_dim=cs.node_block_dim,
+                          inputs=inputs, outputs=[bufs[(k + 1) % 2]])
         if count % 2:
             wp.launch(copy_if, dim=cs.node_count, device=self.device, inputs=[self.x_tmp, active], outputs=[x])
 

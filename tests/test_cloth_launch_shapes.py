@@ -1,4 +1,11 @@
-"""cloth_solver.persistent_loops (issue 7): the PD iterations and the strain-limiting passes
+"""Two launch shapes of the cloth's loops (issue 7), each of which must keep the physics.
+
+cloth_solver.gather_lanes: the per-node gathers of the PD's global step and of the strain
+limiter split over several lanes of a warp (solver/lanes.py): on the CPU the laned kernels
+run one lane per node and are the one-thread gathers bit for bit; on a GPU the lanes' sums
+are added in another (fixed) order, so the sheet agrees to float rounding.
+
+cloth_solver.persistent_loops: the PD iterations and the strain-limiting passes
 of a substep each run in one persistent launch, with grid barriers between the passes
 (solver/grid_barrier.py). They must do the per-pass launches' arithmetic in the same order
 (bitwise the same on the CPU, where the launch is one thread that does every pass in turn,
@@ -19,7 +26,7 @@ from cloth_helpers import grid
 from test_cloth_nosync import _buckling_sheet
 
 
-def _stretched_sheet(device, persistent):
+def _stretched_sheet(device, persistent, lanes=8):
     """A sheet pinned at its four corners, released 12 % stretched: PD pulls it back, and the
     strain limiter runs all of its passes (its edges stay off their limits)."""
     n = 16
@@ -28,6 +35,7 @@ def _stretched_sheet(device, persistent):
     sc = SceneSpec(cloths=[ClothSpec("s", v, t, material=ClothMaterial(stretch_limit=1.02), pin_indices=pins)],
                    collision=CollisionParams(self_collision=False, ccd=False))
     sc.cloth.persistent_loops = persistent
+    sc.cloth.gather_lanes = lanes
     s = ClothSolver(sc, device)
     c = v.mean(axis=0)
     s.x.assign((c + 1.12 * (v - c)).astype(np.float32))  # the rest lengths are those of v
@@ -53,14 +61,21 @@ def test_persistent_loops_are_the_per_pass_launches(device):
 
 def test_persistent_folding_sheet_is_the_per_pass_one(device):
     """The folding wet sheet (contacts, reverts, wet bonds, the strain limiter's early exit)
-    over 40 substeps: the same positions with one launch per loop as with one per pass."""
+    over 40 substeps: the same positions with one launch per loop as with one per pass,
+    bitwise on the CPU. On a GPU the compiler contracts the inlined steps of the persistent
+    kernel differently, and the folding's contacts amplify that rounding (as for
+    cloth_solver.pd_split, test_cloth_pd): a 1 cm bound there, which a dropped triangle breaks."""
     out = {}
     for persistent in (False, True):
         s, _, dt = _buckling_sheet(device, persistent=persistent)
+        assert s.pd.persistent is persistent
         for _ in range(40):
             s.step(dt)
         out[persistent] = s.x.numpy()
-    np.testing.assert_array_equal(out[True], out[False])
+    if device == "cpu":
+        np.testing.assert_array_equal(out[True], out[False])
+    else:
+        assert np.abs(out[True] - out[False]).max() < 1e-2
 
 
 def test_barrier_failure_stops_the_run_naming_the_switch(device):
@@ -88,3 +103,37 @@ def test_unmet_barrier_times_out_instead_of_hanging(device):
     s.step(dt)
     wp.synchronize_device(device)
     assert int(b.fail.numpy()[0]) == 1
+
+
+def test_laned_gathers_are_the_one_thread_gathers(device):
+    """gather_lanes 8 (the default) against 1 on the stretched sheet, whose limiter runs every
+    pass: bitwise on the CPU (the laned kernels with one lane); on a GPU within 1 um after six
+    substeps (the lanes' partial sums added in another order; a dropped lane would leave whole
+    edges' corrections out, millimetres here). And on the folding wet sheet over 40 substeps,
+    bitwise on the CPU and within the 1 cm that the folding's amplified rounding allows on a GPU."""
+    out = {}
+    for lanes in (1, 8):
+        s, dt = _stretched_sheet(device, False, lanes)
+        assert s.pd.laned is (lanes > 1) and s.strain_limiter.laned is (lanes > 1)
+        assert s.pd.lanes == (1 if device == "cpu" else lanes)
+        for _ in range(6):
+            s.step(dt)
+        assert s.strain_limiter.passes_last_substep() == 16
+        out[lanes] = s.x.numpy()
+    x0 = _stretched_sheet(device, False)[0].x.numpy()
+    assert np.abs(out[1] - x0).max() > 1e-3
+    if device == "cpu":
+        np.testing.assert_array_equal(out[8], out[1])
+    else:
+        assert np.abs(out[8] - out[1]).max() < 1e-6
+    fold = {}
+    for lanes in (1, 8):
+        s, _, dt = _buckling_sheet(device)
+        s.pd.laned = s.strain_limiter.laned = lanes > 1
+        for _ in range(40):
+            s.step(dt)
+        fold[lanes] = s.x.numpy()
+    if device == "cpu":
+        np.testing.assert_array_equal(fold[8], fold[1])
+    else:
+        assert np.abs(fold[8] - fold[1]).max() < 1e-2

@@ -1,0 +1,79 @@
+"""Sums across the lanes of a node: several threads share one node's gather (CUDA warp shuffles).
+
+A gather over a cloth node's incident constraints (the PD's global step, the strain
+limiter's pass) is a chain of ~6-18 dependent loads in one thread, and ~15k nodes are only
+~460 warps: the launch is as long as one thread's chain. With `lanes` threads per node
+(consecutive threads of one warp, lanes a power of two up to 32) each thread gathers every
+lanes-th incident item, and `lane_sum_*` adds the lanes' partial sums by an xor butterfly of
+warp shuffles (`__shfl_xor_sync`): every lane gets the same bits (IEEE addition commutes), in a
+fixed order, so the result is deterministic run to run. On the CPU, where Warp runs a launch's
+threads one after another, the callers launch one lane per node and the sums return their
+argument: the one-thread gather, bit for bit.
+
+Every thread of a warp must reach a lane sum (no early return before it), so the launches
+cover whole warps (`laned_dim`).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+_SUM_VEC3 = """
+#if defined(__CUDA_ARCH__)
+    wp::vec_t<3, wp::float32> r = v;
+    for (int o = 1; o < lanes; o <<= 1) {
+        r.c[0] += __shfl_xor_sync(0xffffffffu, r.c[0], o);
+        r.c[1] += __shfl_xor_sync(0xffffffffu, r.c[1], o);
+        r.c[2] += __shfl_xor_sync(0xffffffffu, r.c[2], o);
+    }
+    return r;
+#else
+    return v;
+#endif
+"""
+
+_SUM_FLOAT = """
+#if defined(__CUDA_ARCH__)
+    float r = v;
+    for (int o = 1; o < lanes; o <<= 1) {
+        r += __shfl_xor_sync(0xffffffffu, r, o);
+    }
+    return r;
+#else
+    return v;
+#endif
+"""
+
+
+@wp.func_native(_SUM_VEC3)
+def lane_sum_vec3(v: wp.vec3, lanes: int) -> wp.vec3:
+    """Sum of v over the `lanes` consecutive lanes of this thread's node (module docstring)."""
+    ...
+
+
+@wp.func_native(_SUM_FLOAT)
+def lane_sum_float(v: float, lanes: int) -> float:
+    """Sum of v over the `lanes` consecutive lanes of this thread's node (module docstring)."""
+    ...
+
+
+ALLOWED = (1, 2, 4, 8, 16, 32)
+"""Lanes per node a laned launch may use [count]."""
+
+
+def device_lanes(lanes: int, device) -> int:
+    """Lanes per node on `device`: `lanes` on a CUDA device, 1 on the CPU (ValueError naming
+    cloth_solver.gather_lanes for a count that is not a power of two up to 32)."""
+    lanes = int(lanes)
+    if lanes not in ALLOWED:
+        raise ValueError(f"cloth_solver.gather_lanes must be one of {ALLOWED}, got {lanes}")
+    return lanes if wp.get_device(device).is_cuda else 1
+
+
+def laned_dim(count: int, lanes: int) -> int:
+    """Threads of a launch with `lanes` threads per item over `count` items: whole warps of 32
+    when lanes > 1 (every lane of a warp takes part in the shuffles) [count]."""
+    n = int(count) * int(lanes)
+    if lanes > 1:
+        n = (n + 31) // 32 * 32
+    return n
