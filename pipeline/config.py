@@ -134,6 +134,7 @@ class LiquidSection(_Model):
     max_fluid_neighbors: int = Field(64, ge=8, le=1024, description="Width of the fluid neighbour lists (4 bytes x this per particle of capacity); more neighbours are dropped with a warning [count].")
     max_boundary_neighbors: int = Field(48, ge=8, le=1024, description="Width of the collider/pore neighbour lists; as above [count].")
     reorder_interval: int = Field(10, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
+    solver_lanes: Literal[1, 2, 4, 8] = Field(4, description="GPU speed choice: threads per particle in the DFSPH pressure iterations (each gathers every n-th neighbour, warp shuffles add them up); 1 = one thread per particle. The CPU always uses 1.")
     cooperative_lists: bool = Field(False, description="GPU speed choice: build the neighbour lists with 32 lanes per particle, one grid cell each (the same lists in the same order).")
     concurrent_lists: bool = Field(True, description="CUDA only: build the liquid-boundary neighbour lists on a second stream, beside the liquid-liquid lists (the same lists; a GPU speed choice).")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")

@@ -92,7 +92,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         capacity=L.capacity, mass_min_ratio=L.mass_min_ratio, mass_max_ratio=L.mass_max_ratio,
         cfl_number=L.cfl_number,
         reorder_interval=L.reorder_interval,
-        concurrent_lists=L.concurrent_lists, cooperative_lists=L.cooperative_lists,
+        concurrent_lists=L.concurrent_lists, cooperative_lists=L.cooperative_lists, solver_lanes=L.solver_lanes,
         max_fluid_neighbors=L.max_fluid_neighbors, max_boundary_neighbors=L.max_boundary_neighbors,
     )
     if L.domain is not None:

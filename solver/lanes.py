@@ -61,12 +61,12 @@ ALLOWED = (1, 2, 4, 8, 16, 32)
 """Lanes per node a laned launch may use [count]."""
 
 
-def device_lanes(lanes: int, device) -> int:
-    """Lanes per node on `device`: `lanes` on a CUDA device, 1 on the CPU (ValueError naming
-    cloth_solver.gather_lanes for a count that is not a power of two up to 32)."""
+def device_lanes(lanes: int, device, key: str = "cloth_solver.gather_lanes") -> int:
+    """Lanes per item on `device`: `lanes` on a CUDA device, 1 on the CPU (ValueError naming
+    the config `key` for a count that is not a power of two up to 32)."""
     lanes = int(lanes)
     if lanes not in ALLOWED:
-        raise ValueError(f"cloth_solver.gather_lanes must be one of {ALLOWED}, got {lanes}")
+        raise ValueError(f"{key} must be one of {ALLOWED}, got {lanes}")
     return lanes if wp.get_device(device).is_cuda else 1
 
 

@@ -43,6 +43,7 @@ from .build_options import module_options
 from .cloth.device_loops import conditional_nodes
 from .colliders import ColliderSet
 from .neighbors import NeighborList, UniformGrid
+from .lanes import device_lanes, laned_dim
 from .slots import SLOTS, slots_max, slots_max_np
 from .host_copies import HostStaging
 from .spec import SceneSpec
@@ -286,6 +287,12 @@ class LiquidSolver:
             max_fluid_neighbors = int(getattr(p, "max_fluid_neighbors", 64))
         if max_boundary_neighbors is None:
             max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
+        lanes = int(getattr(p, "solver_lanes", 1))
+        self.laned = lanes > 1
+        """The pressure iterations as the *_laned kernels (LiquidParams.solver_lanes > 1)."""
+        self.lanes = device_lanes(lanes, self.device, "liquid.solver_lanes")
+        """Threads per particle of the laned kernels: solver_lanes on a GPU, 1 on the CPU (where
+        they are the one-thread kernels bit for bit)."""
         self.fixed_reactions = is_deterministic(dfsph.apply_pressure)
         """The boundary reactions add up in fixed point (dfsph.add_boundary_force): in Warp's
         deterministic mode (the DFSPH module's, which holds both reaction kernels), whose float
@@ -622,27 +629,41 @@ class LiquidSolver:
             wp.launch(dfsph.warm_start_density, dim=C,
                       inputs=[F, B, N, self.rho0, dt, dfsph.WARM_START_FACTOR, self.drip_age,
                               self.drip_limit_age, kap, self._dk], device=d)
-        wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._live],
-                  device=d)
+        # (liquid.solver_lanes: the residual and pressure kernels with `lanes` threads per particle)
+        lanes, CL = self.lanes, laned_dim(C, self.lanes)
+
+        def apply():
+            if self.laned:
+                wp.launch(dfsph.apply_pressure_laned, dim=CL,
+                          inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._live, lanes], device=d)
+            else:
+                wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._live],
+                          device=d)
+
+        apply()
 
         def iteration():
             if kind == "divergence":
-                wp.launch(dfsph.compute_divergence_residual, dim=C,
-                          inputs=[F, B, N, self.rho0, dt, self.MIN_DIVERGENCE_NEIGHBORS,
-                                  self.n_neighbors, self._dk, self._err, self._err_max, self.not_converged],
-                          device=d)
+                args = [F, B, N, self.rho0, dt, self.MIN_DIVERGENCE_NEIGHBORS, self.n_neighbors, self._dk, self._err,
+                        self._err_max, self.not_converged]
+                if self.laned:
+                    wp.launch(dfsph.compute_divergence_residual_laned, dim=CL, inputs=args + [lanes], device=d)
+                else:
+                    wp.launch(dfsph.compute_divergence_residual, dim=C, inputs=args, device=d)
             else:
-                wp.launch(dfsph.compute_density_residual, dim=C,
-                          inputs=[F, B, N, self.rho0, dt, self.drip_age, self.drip_limit_age,
-                                  self._dk, self._err, self._err_max, self.not_converged], device=d)
+                args = [F, B, N, self.rho0, dt, self.drip_age, self.drip_limit_age, self._dk, self._err,
+                        self._err_max, self.not_converged]
+                if self.laned:
+                    wp.launch(dfsph.compute_density_residual_laned, dim=CL, inputs=args + [lanes], device=d)
+                else:
+                    wp.launch(dfsph.compute_density_residual, dim=C, inputs=args, device=d)
             wp.launch(dfsph.check_convergence, dim=1,
                       inputs=[self._err, self._err_max, self.count, float(scale), float(tol),
                               float(max_tol), int(it_min), it_cap, slot,
                               self.solve_iterations, self.solve_residual, self.not_converged, self._live],
                       device=d)
             # the increment is applied in every iteration, the last one included (BK17 Alg. 2/3)
-            wp.launch(dfsph.apply_pressure, dim=C, inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._live],
-                      device=d)
+            apply()
 
         self._run_loop(iteration, it_cap)
 

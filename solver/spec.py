@@ -73,6 +73,11 @@ class LiquidParams:
     more are dropped and reported once per frame (RuntimeWarning) [count]."""
     max_boundary_neighbors: int = 48
     """Width of the boundary (collider + pore particle) neighbour lists [count]; as above."""
+    solver_lanes: int = 4
+    """GPU speed choice: threads per particle in the DFSPH pressure iterations (the residual and
+    pressure kernels of both solves; 1, 2, 4 or 8): each gathers every lanes-th neighbour and
+    warp shuffles add the lanes' sums (solver/lanes.py). 1 = one thread per particle; the CPU
+    always uses 1 (bitwise the one-thread kernels)."""
     cooperative_lists: bool = False
     """GPU speed choice: build the neighbour lists with one block of 32 lanes per particle (lane
     l walks grid cell l; a scan over the lanes places their neighbours), the same lists in the

@@ -67,6 +67,7 @@ from __future__ import annotations
 import warp as wp
 from ..build_options import module_options
 
+from ..lanes import lane_sum_float, lane_sum_vec3
 from ..slots import SLOTS, slot
 from .kernels import cubic_grad_w, cubic_w, cubic_w0
 from .surface_tension_akinci2013 import adhesion_a, cohesion_c
@@ -410,6 +411,144 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
             add_boundary_force(B, b, mi * g)
     F.v[i] = F.v[i] + dt * dv
     kappa[i] = kappa[i] + ki
+
+
+# ---- laned pressure iterations (LiquidParams.solver_lanes): `lanes` threads per particle,
+# lane l gathers the neighbours l, l + lanes, ... of each list (the order of the one-thread
+# kernels when lanes = 1, which is what the CPU runs: bit for bit), the lanes' partial sums
+# are added by warp shuffles (solver/lanes.py), and the particle's first lane writes. Every
+# lane of a warp must reach the shuffle, so nothing returns early but on a flag that is the
+# same for the whole launch.
+
+@wp.func
+def density_rate_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
+    """Lane `lane`'s share of D_i (density_rate): neighbours lane, lane + lanes, ..."""
+    qi = F.xh[i]
+    xi = pos(qi)
+    vi = F.v[i]
+    hi = qi[3]
+    s = float(0.0)
+    for k in range(lane, N.f_count[i], lanes):
+        j = N.f_list[k * N.f_stride + i]
+        qj = F.xh[j]
+        hij = 0.5 * (hi + qj[3])
+        s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - pos(qj), hij))
+    for k in range(lane, N.b_count[i], lanes):
+        b = N.b_list[k * N.b_stride + i]
+        hib = 0.5 * (hi + B.h)
+        qb = B.xv[b]
+        s += qb[3] * wp.dot(vi - B.v[b], cubic_grad_w(xi - pos(qb), hib))
+    return s
+
+
+@wp.kernel
+def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                      dt: float, min_neighbors: int,
+                                      n_neighbors: wp.array(dtype=wp.int32),
+                                      dk: wp.array(dtype=wp.float32),
+                                      err_sum: wp.array(dtype=wp.float32),
+                                      err_max: wp.array(dtype=wp.float32),
+                                      active: wp.array(dtype=wp.int32), lanes: int):
+    """compute_divergence_residual with `lanes` threads per particle (above)."""
+    if active[0] == 0:
+        return
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    ok = int(0)
+    part = float(0.0)
+    if i < F.count[0]:
+        if n_neighbors[i] >= min_neighbors and F.alpha[i] > 0.0:
+            ok = 1
+            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
+    rate = lane_sum_float(part, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    if ok == 0:
+        dk[i] = 0.0
+        return
+    rate = wp.max(rate, 0.0)
+    dk[i] = rate * F.alpha[i] / dt
+    if rate > 0.0:
+        wp.atomic_add(err_sum, slot(i), rate)
+        wp.atomic_max(err_max, slot(i), rate)
+
+
+@wp.kernel
+def compute_density_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                   dt: float,
+                                   drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
+                                   dk: wp.array(dtype=wp.float32),
+                                   err_sum: wp.array(dtype=wp.float32),
+                                   err_max: wp.array(dtype=wp.float32),
+                                   active: wp.array(dtype=wp.int32), lanes: int):
+    """compute_density_residual with `lanes` threads per particle (above)."""
+    if active[0] == 0:
+        return
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    ok = int(0)
+    part = float(0.0)
+    if i < F.count[0]:
+        if F.alpha[i] > 0.0:
+            ok = 1
+            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
+    rate = lane_sum_float(part, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    if ok == 0:
+        dk[i] = 0.0
+        return
+    rho_hat = F.density[i] / rho0  # predicted_density_ratio, with D_i from the lanes
+    age = drip_age[i]
+    if age >= 0.0 and age < drip_limit_age:
+        rho_hat = wp.min(rho_hat, 1.0)
+    r = wp.max(rho_hat + dt * rate - 1.0, 0.0)
+    dk[i] = r * F.alpha[i] / (dt * dt)
+    if r > 0.0:
+        wp.atomic_add(err_sum, slot(i), r)
+        wp.atomic_max(err_max, slot(i), r)
+
+
+@wp.kernel
+def apply_pressure_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                         dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
+                         live: wp.array(dtype=wp.int32), lanes: int):
+    """apply_pressure with `lanes` threads per particle (above): each lane applies the
+    boundary reactions of its own boundary neighbours."""
+    if live[0] == 0:
+        return
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    dv = wp.vec3(0.0)
+    ki = float(0.0)
+    if i < F.count[0]:
+        ki = dk[i]
+        qi = F.xh[i]
+        xi = pos(qi)
+        hi = qi[3]
+        for k in range(lane, N.f_count[i], lanes):
+            j = N.f_list[k * N.f_stride + i]
+            kj = dk[j]
+            if ki != 0.0 or kj != 0.0:
+                qj = F.xh[j]
+                hij = 0.5 * (hi + qj[3])
+                dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - pos(qj), hij)
+        if ki != 0.0:
+            mi = F.mass[i]
+            for k in range(lane, N.b_count[i], lanes):
+                b = N.b_list[k * N.b_stride + i]
+                hib = 0.5 * (hi + B.h)
+                qb = B.xv[b]
+                g = qb[3] * ki * cubic_grad_w(xi - pos(qb), hib)
+                dv -= g
+                add_boundary_force(B, b, mi * g)
+    dv = lane_sum_vec3(dv, lanes)
+    if lane == 0 and i < F.count[0]:
+        F.v[i] = F.v[i] + dt * dv
+        kappa[i] = kappa[i] + ki
 
 
 @wp.kernel
