@@ -134,7 +134,7 @@ class LiquidSection(_Model):
     max_fluid_neighbors: int = Field(64, ge=8, le=1024, description="Width of the fluid neighbour lists (4 bytes x this per particle of capacity); more neighbours are dropped with a warning [count].")
     max_boundary_neighbors: int = Field(48, ge=8, le=1024, description="Width of the collider/pore neighbour lists; as above [count].")
     reorder_interval: int = Field(10, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
-    solver_lanes: Literal[1, 2, 4, 8] = Field(4, description="GPU speed choice: threads per particle in the DFSPH pressure iterations (each gathers every n-th neighbour, warp shuffles add them up); 1 = one thread per particle. The CPU always uses 1.")
+    solver_lanes: Literal["auto", 1, 2, 4, 8] = Field("auto", description="GPU speed choice: threads per particle in the DFSPH pressure iterations (each gathers every n-th neighbour, warp shuffles add them up); 1 = one thread per particle; auto = 4, 2 or 1 by the capacity (4 up to ~135k particles on an H100, 1 from ~270k: with more, one thread per particle already fills the GPU). The CPU always uses 1.")
     cooperative_lists: bool = Field(False, description="GPU speed choice: build the neighbour lists with 32 lanes per particle, one grid cell each (the same lists in the same order).")
     concurrent_lists: bool = Field(True, description="CUDA only: build the liquid-boundary neighbour lists on a second stream, beside the liquid-liquid lists (the same lists; a GPU speed choice).")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
@@ -317,10 +317,10 @@ class ClothSolverSection(_Model):
                                    "instead of one launch per pass (the same result; a GPU speed choice, measured no "
                                    "faster on an H100, so off). Turn it off again if a run stops with 'grid barrier "
                                    "timed out' (a GPU shared with other work).")
-    gather_lanes: Literal[1, 2, 4, 8, 16, 32] = Field(8, description="GPU speed choice: threads per cloth node in the "
-                                                      "PD's global step and the strain-limiting passes (the node's "
-                                                      "gather over its triangles, hinges or edges split over that many "
-                                                      "lanes of a warp); 1 = one thread per node. The CPU always uses 1.")
+    gather_lanes: Literal["auto", 1, 2, 4, 8, 16, 32] = Field(
+        "auto", description="GPU speed choice: threads per cloth node in the PD's global step and the strain-limiting "
+        "passes (the node's gather over its triangles, hinges or edges split over that many lanes of a warp); 1 = one "
+        "thread per node; auto = 8, fewer for cloths of more than ~67k nodes on an H100. The CPU always uses 1.")
     node_block_dim: Literal[64, 128, 256] = Field(256, description="GPU speed choice: threads per block of the launches "
                                                   "over cloth nodes and constraints (PD, strain limiting, wet bonds, vertex "
                                                   "and collider contacts); the same result.")

@@ -58,16 +58,49 @@ def lane_sum_float(v: float, lanes: int) -> float:
 
 
 ALLOWED = (1, 2, 4, 8, 16, 32)
-"""Lanes per node a laned launch may use [count]."""
+"""Lanes per item a laned launch may use [count]."""
+
+AUTO_THREADS_PER_SM = 4096
+"""`auto` lanes: the most lanes (up to the caller's) whose launch has at most this many
+threads per SM of the GPU, two full waves of an SM's 2048 resident threads [count]. Measured
+on an H100 (132 SMs; docs/performance.md, sixteenth session): the liquid's pressure
+iterations with 4 lanes were 2.6 ms per frame faster in fig1_full (capacity 120,000: 3.6
+threads per SM-slot of 4096 x 132), and slower at 1 M and 4 M particles (+7 % and +12 % per
+frame), where one lane already fills the GPU; the cloth's gathers with 8 lanes were faster
+at 14,641 and 18,225 nodes."""
 
 
-def device_lanes(lanes: int, device, key: str = "cloth_solver.gather_lanes") -> int:
-    """Lanes per item on `device`: `lanes` on a CUDA device, 1 on the CPU (ValueError naming
-    the config `key` for a count that is not a power of two up to 32)."""
+def device_lanes(lanes, device, key: str = "cloth_solver.gather_lanes", count: int = 0, most: int = 8) -> int:
+    """Lanes per item on `device` for a launch over `count` items: `lanes` on a CUDA device
+    ("auto": the most of `most`, `most` / 2, ..., 1 that keeps count x lanes within
+    AUTO_THREADS_PER_SM per SM), 1 on the CPU (ValueError naming the config `key` for a count
+    that is not a power of two up to 32)."""
+    d = wp.get_device(device)
+    if lanes == "auto":
+        if not d.is_cuda:
+            return 1
+        return auto_lanes(count, int(getattr(d, "sm_count", 0) or 1), most)
     lanes = int(lanes)
     if lanes not in ALLOWED:
-        raise ValueError(f"{key} must be one of {ALLOWED}, got {lanes}")
-    return lanes if wp.get_device(device).is_cuda else 1
+        raise ValueError(f"{key} must be one of {ALLOWED} or auto, got {lanes}")
+    return lanes if d.is_cuda else 1
+
+
+def auto_lanes(count: int, sm_count: int, most: int) -> int:
+    """The `auto` rule: the most of most, most / 2, ..., 1 lanes with count x lanes <=
+    AUTO_THREADS_PER_SM x sm_count [count]."""
+    cap = AUTO_THREADS_PER_SM * max(1, int(sm_count))
+    out = int(most)
+    while out > 1 and int(count) * out > cap:
+        out //= 2
+    return out
+
+
+def use_laned(lanes) -> bool:
+    """Whether a setting runs the laned kernels: any count above 1, and `auto` (on the CPU the
+    laned kernels with one lane, so that every CPU test runs them; on a GPU with the lanes
+    device_lanes picks, 1 included)."""
+    return lanes == "auto" or int(lanes) > 1
 
 
 def laned_dim(count: int, lanes: int) -> int:

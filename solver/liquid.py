@@ -43,7 +43,7 @@ from .build_options import module_options
 from .cloth.device_loops import conditional_nodes
 from .colliders import ColliderSet
 from .neighbors import NeighborList, UniformGrid
-from .lanes import device_lanes, laned_dim
+from .lanes import device_lanes, laned_dim, use_laned
 from .slots import SLOTS, slots_max, slots_max_np
 from .host_copies import HostStaging
 from .spec import SceneSpec
@@ -287,12 +287,13 @@ class LiquidSolver:
             max_fluid_neighbors = int(getattr(p, "max_fluid_neighbors", 64))
         if max_boundary_neighbors is None:
             max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
-        lanes = int(getattr(p, "solver_lanes", 1))
-        self.laned = lanes > 1
-        """The pressure iterations as the *_laned kernels (LiquidParams.solver_lanes > 1)."""
-        self.lanes = device_lanes(lanes, self.device, "liquid.solver_lanes")
-        """Threads per particle of the laned kernels: solver_lanes on a GPU, 1 on the CPU (where
-        they are the one-thread kernels bit for bit)."""
+        lanes = getattr(p, "solver_lanes", 1)
+        self.laned = use_laned(lanes)
+        """The pressure iterations as the *_laned kernels (LiquidParams.solver_lanes auto or > 1)."""
+        self.lanes = device_lanes(lanes, self.device, "liquid.solver_lanes", count=int(p.capacity), most=4)
+        """Threads per particle of the laned kernels: solver_lanes on a GPU (auto: by the
+        capacity, lanes.device_lanes), 1 on the CPU (where they are the one-thread kernels bit
+        for bit)."""
         self.fixed_reactions = is_deterministic(dfsph.apply_pressure)
         """The boundary reactions add up in fixed point (dfsph.add_boundary_force): in Warp's
         deterministic mode (the DFSPH module's, which holds both reaction kernels), whose float

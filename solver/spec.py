@@ -12,7 +12,7 @@ at build time.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -73,11 +73,12 @@ class LiquidParams:
     more are dropped and reported once per frame (RuntimeWarning) [count]."""
     max_boundary_neighbors: int = 48
     """Width of the boundary (collider + pore particle) neighbour lists [count]; as above."""
-    solver_lanes: int = 4
+    solver_lanes: Any = "auto"
     """GPU speed choice: threads per particle in the DFSPH pressure iterations (the residual and
-    pressure kernels of both solves; 1, 2, 4 or 8): each gathers every lanes-th neighbour and
-    warp shuffles add the lanes' sums (solver/lanes.py). 1 = one thread per particle; the CPU
-    always uses 1 (bitwise the one-thread kernels)."""
+    pressure kernels of both solves; 1, 2, 4, 8 or "auto"): each gathers every lanes-th
+    neighbour and warp shuffles add the lanes' sums (solver/lanes.py). 1 = one thread per
+    particle; auto = 4, 2 or 1 by the capacity (lanes.device_lanes: 4 up to ~135k particles on an
+    H100, 1 from ~270k); the CPU always uses 1 (bitwise the one-thread kernels)."""
     cooperative_lists: bool = False
     """GPU speed choice: build the neighbour lists with one block of 32 lanes per particle (lane
     l walks grid cell l; a scan over the lanes places their neighbours), the same lists in the
@@ -419,11 +420,13 @@ class ClothParams:
     per pass; the same arithmetic in the same order. Off: on an H100 it saved nothing in
     fig1_full (PD 7.98 -> 8.27 ms, strain limiting 2.56 -> 2.22 ms per frame; sixteenth session,
     docs/performance.md): the passes cost their work's latency, not their launches."""
-    gather_lanes: int = 8
+    gather_lanes: Any = "auto"
     """GPU speed choice: threads per cloth node in the PD's global step and in the
-    strain-limiting passes (1, 2, 4, 8, 16 or 32; solver/lanes.py): the node's gather over its
-    incident triangles, hinges or edges split over that many lanes of a warp, summed by warp
-    shuffles. 1 = one thread per node; the CPU always uses 1 (bitwise the one-thread gather)."""
+    strain-limiting passes (1, 2, 4, 8, 16, 32 or "auto"; solver/lanes.py): the node's gather
+    over its incident triangles, hinges or edges split over that many lanes of a warp, summed
+    by warp shuffles. 1 = one thread per node; auto = 8, halved while the launch would exceed
+    two waves of the GPU (lanes.device_lanes: 8 up to ~67k nodes on an H100); the CPU always
+    uses 1 (bitwise the one-thread gather)."""
     node_block_dim: int = 256
     """GPU speed choice: threads per block (256, 128 or 64) of the launches over cloth nodes and
     constraints: pd_local, pd_global (pd_iteration), limit_strain_gather, find_bonds,

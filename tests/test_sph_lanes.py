@@ -16,7 +16,7 @@ from wick.solver.spec import ColliderSpec, LiquidParams, SceneSpec, SphereSource
 DEVICE = os.environ.get("WICK_TEST_DEVICE", "cpu")
 
 
-def _drop(lanes: int, steps: int = 120):
+def _drop(lanes, steps: int = 120):
     """A ball of water thrown into a box: impact, splash, pooling (every solve iterates)."""
     r0, dt = 0.01, 0.002
     scene = prepare_scene(SceneSpec(
@@ -39,6 +39,22 @@ def _drop(lanes: int, steps: int = 120):
     return ls.x.numpy()[:n], ls.v.numpy()[:n], np.array(its), np.array(err), ls
 
 
+def test_auto_lanes_follow_the_measured_rule():
+    """`auto` on an H100 (132 SMs): fig1_full's liquid (capacity 120,000) gets 4 lanes, fig3_full's
+    (450,000) and the dam breaks' (>= 0.5 M) 1, where 4 lanes were measured slower; the cloths
+    of both (14,641 and 18,225 nodes) get 8; the CPU always 1."""
+    from wick.solver.lanes import auto_lanes, device_lanes
+
+    assert auto_lanes(120_000, 132, 4) == 4
+    assert auto_lanes(200_000, 132, 4) == 2
+    assert auto_lanes(450_000, 132, 4) == 1 and auto_lanes(525_000, 132, 4) == 1
+    assert auto_lanes(14_641, 132, 8) == 8 and auto_lanes(18_225, 132, 8) == 8
+    assert auto_lanes(100_000, 132, 8) == 4
+    assert device_lanes("auto", "cpu", count=10, most=8) == 1
+    with pytest.raises(ValueError, match="liquid.solver_lanes"):
+        device_lanes(3, "cpu", "liquid.solver_lanes")
+
+
 def test_laned_pressure_solves_are_the_one_thread_solves():
     x1, v1, it1, e1, _ = _drop(1)
     x4, v4, it4, e4, ls = _drop(4)
@@ -49,7 +65,13 @@ def test_laned_pressure_solves_are_the_one_thread_solves():
         np.testing.assert_array_equal(v4, v1)
         np.testing.assert_array_equal(it4, it1)
     else:
-        # 120 steps of a splash amplify the rounding of the sums' order; a lane's neighbours
-        # left out would leave the drop compressed (its pressure a quarter short), centimetres off
-        assert np.abs(x4 - x1).max() < 5e-3
-        assert abs(it4.mean() - it1.mean()) < 0.5
+        # a splash is chaotic: over 120 steps the rounding of the sums' order moves single
+        # particles by centimetres (25 cm measured on an H100), so the GPU compares the
+        # drop's whole: its centre of mass and the solver's work; a lane's neighbours left out
+        # would leave the drop under-pressured, sinking into the floor and iterating more
+        assert np.abs(x4.mean(0) - x1.mean(0)).max() < 2e-3
+        assert x4[:, 1].min() > 0.0
+        assert abs(it4[:, 1].mean() - it1[:, 1].mean()) < 0.5
+        xs1, _, _, _, _ = _drop(1, steps=5)
+        xs4, _, _, _, _ = _drop(4, steps=5)
+        assert np.abs(xs4 - xs1).max() < 1e-5  # before the splash: the same to rounding

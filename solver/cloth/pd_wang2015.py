@@ -40,7 +40,7 @@ from ..build_options import module_options
 
 from .device_loops import BLOCK_DIMS
 from ..grid_barrier import BLOCK as PERSISTENT_BLOCK, GridBarrier, grid_sync
-from ..lanes import device_lanes, lane_sum_vec3, laned_dim
+from ..lanes import device_lanes, lane_sum_vec3, laned_dim, use_laned
 from .constraints import (constraint_gradient, hinge_residual, node_corner_csr, triangle_corner_gradient,
                           triangle_residual)
 
@@ -549,9 +549,9 @@ class JacobiPD:
         residual buffer, pd_global gathers per node) instead of one (pd_iteration: every node
         projects its own triangles and hinges, so each triangle 3 times, each hinge 4). The
         same arithmetic in the same order either way (cloth_solver.pd_split)."""
-        self.laned = int(lanes) > 1
-        """The split's global step as pd_global_laned (cloth_solver.gather_lanes > 1), else pd_global."""
-        self.lanes = device_lanes(lanes, d)
+        self.laned = use_laned(lanes)
+        """The split's global step as pd_global_laned (cloth_solver.gather_lanes auto or > 1), else pd_global."""
+        self.lanes = device_lanes(lanes, d, count=n_nodes)
         """Threads per node of pd_global_laned (cloth_solver.gather_lanes on a GPU; 1 on the
         CPU, where the laned kernel is the one-thread gather bit for bit)."""
         self.persistent = bool(persistent)

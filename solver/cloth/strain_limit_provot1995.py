@@ -28,7 +28,7 @@ from ..build_options import module_options
 
 from .device_loops import BLOCK_DIMS
 from ..grid_barrier import BLOCK as PERSISTENT_BLOCK, GridBarrier, grid_sync
-from ..lanes import device_lanes, lane_sum_float, lane_sum_vec3, laned_dim
+from ..lanes import device_lanes, lane_sum_float, lane_sum_vec3, laned_dim, use_laned
 
 wp.set_module_options(module_options("cloth"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
@@ -390,9 +390,9 @@ class StrainLimiter:
         self.prefix = min(self.PREFIX, self.iterations)
         self._on = wp.ones(1, dtype=wp.int32, device=d)
         """Constant 1: the `active` flag of the passes that always run, shape [1], int32."""
-        self.laned = int(lanes) > 1
-        """Passes as limit_strain_laned (cloth_solver.gather_lanes > 1), else limit_strain_gather."""
-        self.lanes = device_lanes(lanes, d)
+        self.laned = use_laned(lanes)
+        """Passes as limit_strain_laned (cloth_solver.gather_lanes auto or > 1), else limit_strain_gather."""
+        self.lanes = device_lanes(lanes, d, count=cs.node_count)
         """Threads per node of limit_strain_laned (cloth_solver.gather_lanes on a GPU; 1 on the
         CPU, where the laned kernel is the one-thread pass bit for bit)."""
         self.persistent = bool(persistent)
