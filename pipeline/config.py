@@ -396,6 +396,11 @@ class CouplingSection(_Model):
         "a pore only. auto (default): all of them on a GPU, none on the CPU; true: all; false: none (one thread per "
         "particle or pore).")
 
+    pore_walk_lanes: Literal[0, 1, 2, 4, 8, 16, 32] = Field(0, description="GPU speed choice, with the cooperative walks: "
+                                                            "0 = each per-pore walk (attached mass, pore flow, pore absorption, "
+                                                            "diffusion) as one block of 32 lanes per pore; n = n lanes of a "
+                                                            "warp per pore, several pores per block (warp shuffles sum the "
+                                                            "lanes). The CPU runs one lane either way.")
     pore_pair_lists: bool = Field(False, description="GPU speed choice: the diffusion reads each pore's partners "
                                   "from Verlet lists (pores within h (1 + pore_pair_skin), rebuilt once a pore has "
                                   "moved more than half the skin) instead of walking the grid twice per sub-step; the "

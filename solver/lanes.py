@@ -45,6 +45,25 @@ _SUM_FLOAT = """
 """
 
 
+_SUM_F64 = """
+#if defined(__CUDA_ARCH__)
+    double r = v;
+    for (int o = 1; o < lanes; o <<= 1) {
+        r += __shfl_xor_sync(0xffffffffu, r, o);
+    }
+    return r;
+#else
+    return v;
+#endif
+"""
+
+
+@wp.func_native(_SUM_F64)
+def lane_sum_f64(v: wp.float64, lanes: int) -> wp.float64:
+    """Sum of v over the `lanes` consecutive lanes of this thread's item (module docstring)."""
+    ...
+
+
 @wp.func_native(_SUM_VEC3)
 def lane_sum_vec3(v: wp.vec3, lanes: int) -> wp.vec3:
     """Sum of v over the `lanes` consecutive lanes of this thread's node (module docstring)."""

@@ -226,3 +226,40 @@ def test_cooperative_walks_value_is_checked():
     sc.coupling.cooperative_walks = "sometimes"
     with pytest.raises(ValueError, match="coupling.cooperative_walks"):
         Simulation(prepare_scene(sc), DEVICE)
+
+
+@CPU_ONLY
+def test_pore_walk_lanes_are_the_same_sums(monkeypatch):
+    """coupling.pore_walk_lanes: the five per-pore walks as *_laned kernels, lanes of a warp per
+    pore summed by warp shuffles (solver/lanes.py). On the CPU they run one lane per pore, so the
+    ball's impact on the damp hammock is bitwise what the tiled cooperative walks give, and the
+    laned kernels are the ones that ran (instead of the tiled ones)."""
+    ran = []
+    launch = wp.launch
+
+    def spy(kernel, *a, **kw):
+        ran.append(kernel.key)
+        return launch(kernel, *a, **kw)
+
+    monkeypatch.setattr(wp, "launch", spy)
+    laned = {"pore_attached_mass_laned", "pore_flow_laned", "pore_absorb_laned", "diffusion_demand_laned",
+             "diffusion_exchange_laned"}
+    out = []
+    for lanes in (0, 8):
+        ran.clear()
+        sc = _scene()
+        sc.coupling.cooperative_walks = True
+        sc.coupling.pore_walk_lanes = lanes
+        sim = Simulation(prepare_scene(sc), DEVICE)
+        sim.prime()
+        assert sim.coupler.pore_walk_lanes == (1 if lanes else 0)
+        for _ in range(12):
+            sim.step_frame()
+        assert (set(ran) & laned) == (laned if lanes else set())
+        n = sim.liquid.active_count()
+        out.append((sim.liquid.x.numpy()[:n], sim.liquid.v.numpy()[:n], sim.cloth.x.numpy(),
+                    sim.coupler.node_mass.numpy()))
+        assert sim.ledger()["error"] < 1e-5
+    assert float(out[0][3].sum()) > 0.0
+    for a, b in zip(out[0], out[1]):
+        np.testing.assert_array_equal(a, b)

@@ -56,6 +56,7 @@ import numpy as np
 import warp as wp
 from ..build_options import module_options
 
+from ..lanes import lane_sum_float
 from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, grid_near, neighbor_cell, same_cell
 from ..slots import slot, slots_max
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
@@ -265,6 +266,39 @@ def pore_attached_mass_coop(
     total = wp.tile_sum(wp.tile(acc))
     if lane == 0:
         pore_added[p] = pore_volume[p] * total[0]
+
+
+@wp.kernel
+def pore_attached_mass_laned(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    att: wp.array(dtype=wp.float32),
+    count: int,
+    lanes: int,
+    pore_added: wp.array(dtype=wp.float32),
+):
+    """`pore_attached_mass` with `lanes` threads of a warp per pore (CouplingParams.walk_lanes;
+    solver/lanes.py; lanes = 1 on the CPU: pore_attached_mass bit for bit)."""
+    tid = wp.tid()
+    p = tid // lanes
+    lane = tid - p * lanes
+    acc = float(0.0)
+    if p < count:
+        xp = pore_x[p]
+        n_liq = liq_count[0]
+        c = grid_cell(xp, liq_grid.inv_cell_size)
+        for nb in range(lane, 27, lanes):
+            acc = _attached_mass_cell(xp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_mass, liq_radius,
+                                      att, acc)
+    acc = lane_sum_float(acc, lanes)
+    if lane == 0 and p < count:
+        pore_added[p] = pore_volume[p] * acc
 
 
 @wp.kernel

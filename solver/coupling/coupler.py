@@ -30,6 +30,7 @@ import warp as wp
 
 from ..cloth.constraints import node_corner_csr
 from ..cloth.device_loops import run_if
+from ..lanes import laned_dim
 from ..neighbors import UniformGrid, launch_listed_walk, launch_walk, list_near
 from ..slots import SLOTS
 from ..host_copies import HostStaging
@@ -296,6 +297,14 @@ class Coupler:
         """The per-pore walks (attached mass, pore flow, pore absorption, diffusion demand and
         exchange) run as *_coop kernels (CouplingParams.cooperative_walks; neighbors.launch_walk):
         with `true`, or `auto` on a CUDA device."""
+        wl = int(getattr(cp, "pore_walk_lanes", 0))
+        if wl not in (0, 1, 2, 4, 8, 16, 32):
+            raise ValueError(f"coupling.pore_walk_lanes must be 0, 1, 2, 4, 8, 16 or 32, got {wl!r}")
+        self.pore_walk_lanes = wl if wp.get_device(d).is_cuda else (1 if wl else 0)
+        """With the cooperative per-pore walks: 0 = one block of COOP_LANES lanes per pore
+        (wp.launch_tiled, the lanes summed by wp.tile_sum); n > 0 = the *_laned kernels, n
+        lanes of a warp per pore summed by warp shuffles (solver/lanes.py), 8 pores per block
+        of 256 instead of one per block (CouplingParams.pore_walk_lanes; 1 on the CPU)."""
         self.coop_liquid = coop is True or auto
         """The per-liquid-particle walks (attach, share motion, absorption) run as *_coop kernels
         over the particles near a pore (`_near_walk`): with `true`, or `auto` on a CUDA device."""
@@ -405,9 +414,15 @@ class Coupler:
         launch_listed_walk(coop_kernel, self.capacity, list(inputs) + list(outputs), self.near_count, self.near_list,
                            self.device)
 
-    def _pore_walk(self, kernel, coop_kernel, inputs, outputs=()):
+    def _pore_walk(self, kernel, coop_kernel, inputs, outputs=(), laned_kernel=None):
         """A grid walk over the pore particles (dim = pore count), cooperative as
-        coupling.cooperative_walks decides for them (`coop_pores`; neighbors.launch_walk)."""
+        coupling.cooperative_walks decides for them (`coop_pores`; neighbors.launch_walk), and
+        with coupling.pore_walk_lanes > 0 as `laned_kernel` (lanes of a warp per pore)."""
+        if self.coop_pores and self.pore_walk_lanes > 0 and laned_kernel is not None:
+            L, P = self.pore_walk_lanes, self.pore_count
+            wp.launch(laned_kernel, dim=laned_dim(P, L), device=self.device,
+                      inputs=list(inputs) + [P, L] + list(outputs))
+            return
         launch_walk(kernel, coop_kernel, self.pore_count, list(inputs) + list(outputs), self.coop_pores, self.device)
 
     def _build_pairs(self):
@@ -493,7 +508,7 @@ class Coupler:
         self._pore_walk(am.pore_attached_mass, am.pore_attached_mass_coop,
                         inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
                                 liq.mass, liq.radius, self.liquid_attach],
-                        outputs=[self.pore_added_mass])
+                        outputs=[self.pore_added_mass], laned_kernel=am.pore_attached_mass_laned)
         self._mark("coupling_attach")
         wp.launch(am.node_coupling, dim=self.node_count, device=d,
                   inputs=[pore_force, self.pore_added_mass, self.pore_bary, self.node_pore_start, self.node_pore,
@@ -571,7 +586,7 @@ class Coupler:
                         inputs=[self.pore_x, self.h_pore, self.liquid_grid.view, liq.count, liq.x, liq.mass,
                                 liq.density, liq.radius, liq.remove_flag, self.boundary_grid.view, self._bnd_count,
                                 self._bnd_x, self._bnd_vol, self.rho0, float(p.k_p), self.gravity, float(p.epsilon)],
-                        outputs=[self.pore_pressure, self.pore_flow])
+                        outputs=[self.pore_pressure, self.pore_flow], laned_kernel=pm.pore_flow_laned)
         self._mark("porous_flow")
         # 2.5 absorption (eq 4 of the section, eq 5)
         if p.k_a > 0.0:
@@ -585,7 +600,7 @@ class Coupler:
                             inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
                                     self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),
                                     self.liquid_grid.view, liq.count, liq.x, liq.radius, self._abs_scale],
-                            outputs=[self.node_mass, self._absorbed_partial])
+                            outputs=[self.node_mass, self._absorbed_partial], laned_kernel=pm.pore_absorb_laned)
             wp.launch(pm.resize_absorbed, dim=C, device=d,
                       inputs=[liq.count, liq.mass, liq.remove_flag, self._abs_scale, self.r0, self.m_nominal],
                       outputs=[liq.radius])
@@ -662,13 +677,13 @@ class Coupler:
                             inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
                                     self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir,
                                     dts, self.diffusion_active],
-                            outputs=[self._demand])
+                            outputs=[self._demand], laned_kernel=pm.diffusion_demand_laned)
             self._pore_walk(pm.diffusion_exchange, pm.diffusion_exchange_coop,
                             inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
                                     self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
                                     self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts,
                                     self.diffusion_active],
-                            outputs=[self.node_mass])
+                            outputs=[self.node_mass], laned_kernel=pm.diffusion_exchange_laned)
 
     # ------------------------------------------------------------------ ledger
     def _ledger_sums(self):

@@ -24,6 +24,7 @@ import warp as wp
 from ..build_options import module_options
 
 
+from ..lanes import lane_sum_f64, lane_sum_vec3
 from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, grid_near, neighbor_cell, same_cell
 from ..sph.kernels import cubic_grad_w, viscosity_laplacian
 
@@ -238,6 +239,54 @@ def pore_flow_coop(
     total = wp.tile_sum(wp.tile(acc, preserve_type=True))
     if lane == 0:
         _flow_finish(p, total[0], k_p, gravity, eps, pore_pressure, flow)
+
+
+@wp.kernel
+def pore_flow_laned(
+    pore_x: wp.array(dtype=wp.vec3),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_density: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    bnd_grid: GridView,
+    bnd_count: wp.array(dtype=wp.int32),
+    bnd_x: wp.array(dtype=wp.vec3),
+    bnd_volume: wp.array(dtype=wp.float32),
+    rho0: float,
+    k_p: float,
+    gravity: wp.vec3,
+    eps: float,
+    count: int,
+    lanes: int,
+    pore_pressure: wp.array(dtype=wp.vec3),
+    flow: wp.array(dtype=wp.vec3),
+):
+    """`pore_flow` with `lanes` threads of a warp per pore (CouplingParams.walk_lanes;
+    solver/lanes.py): lane l walks cells l, l + lanes, ... of the 27 of each grid, warp shuffles
+    sum the lanes (lanes = 1 on the CPU: pore_flow bit for bit)."""
+    tid = wp.tid()
+    p = tid // lanes
+    lane = tid - p * lanes
+    acc = wp.vec3(0.0)
+    if p < count:
+        xp = pore_x[p]
+        n_liq = liq_count[0]
+        c = grid_cell(xp, liq_grid.inv_cell_size)
+        for nb in range(lane, 27, lanes):
+            acc = _flow_liquid_cell(xp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_mass, liq_density,
+                                    liq_radius, remove_flag, rho0, acc)
+        n_b = bnd_count[0]
+        if n_b > 0:
+            c = grid_cell(xp, bnd_grid.inv_cell_size)
+            for nb in range(lane, 27, lanes):
+                acc = _flow_boundary_cell(xp, h_pore, neighbor_cell(c, nb), bnd_grid, n_b, bnd_x, bnd_volume, acc)
+    acc = lane_sum_vec3(acc, lanes)
+    if lane == 0 and p < count:
+        _flow_finish(p, acc, k_p, gravity, eps, pore_pressure, flow)
 
 
 # --------------------------------------------------------------------------------------
@@ -509,6 +558,45 @@ def pore_absorb_coop(
     t = wp.tile_sum(wp.tile(dm))
     if lane == 0:
         _pore_absorb_finish(j, t[0], pore_nodes, pore_wd, node_mass, absorbed_partial)
+
+
+@wp.kernel
+def pore_absorb_laned(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_sat: wp.array(dtype=wp.float32),
+    flow: wp.array(dtype=wp.vec3),
+    pore_cap: wp.array(dtype=wp.float32),
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    h_pore: float,
+    k_a: float,
+    s_max: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_radius: wp.array(dtype=wp.float32),
+    abs_scale: wp.array(dtype=wp.float64),
+    count: int,
+    lanes: int,
+    node_mass: wp.array(dtype=wp.float64),
+    absorbed_partial: wp.array(dtype=wp.float64),
+):
+    """`pore_absorb` with `lanes` threads of a warp per pore (as pore_flow_laned)."""
+    tid = wp.tid()
+    j = tid // lanes
+    lane = tid - j * lanes
+    dm = wp.float64(0.0)
+    if j < count:
+        xj = pore_x[j]
+        n_liq = liq_count[0]
+        c = grid_cell(xj, liq_grid.inv_cell_size)
+        for nb in range(lane, 27, lanes):
+            dm = _pore_absorb_cell(xj, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_radius, abs_scale,
+                                   pore_sat[j], flow[j], pore_cap[j], pore_volume[j], k_a, s_max, dm)
+    dm = lane_sum_f64(dm, lanes)
+    if lane == 0 and j < count:
+        _pore_absorb_finish(j, dm, pore_nodes, pore_wd, node_mass, absorbed_partial)
 
 
 @wp.kernel
@@ -955,6 +1043,40 @@ def diffusion_demand_coop(
 
 
 @wp.kernel
+def diffusion_demand_laned(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    active: wp.array(dtype=wp.int32),
+    count: int,
+    lanes: int,
+    demand: wp.array(dtype=wp.float64),
+):
+    """`diffusion_demand` with `lanes` threads of a warp per pore (as pore_flow_laned)."""
+    if active[0] == 0:  # (PorousParams.diffusion_interval: not this substep; the same for every thread)
+        return
+    tid = wp.tid()
+    p = tid // lanes
+    lane = tid - p * lanes
+    out = wp.float64(0.0)
+    if p < count:
+        c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+        for nb in range(lane, 27, lanes):
+            out = _demand_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, pore_grid, h, k_d,
+                               eta, gdir, dt, out)
+    out = lane_sum_f64(out, lanes)
+    if lane == 0 and p < count:
+        demand[p] = out
+
+
+@wp.kernel
 def diffusion_tick(clock: wp.array(dtype=wp.int32), interval: int, active: wp.array(dtype=wp.int32)):
     """PorousParams.diffusion_interval (one thread): active[0] = 1 in every interval-th substep
     (the diffusion of eqs 8-9 then runs with interval x dt), else 0; clock[0] counts the
@@ -1118,6 +1240,45 @@ def diffusion_exchange_coop(
     total = wp.tile_sum(wp.tile(delta))
     if lane == 0:
         _exchange_to_nodes(p, total[0], pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
+
+
+@wp.kernel
+def diffusion_exchange_laned(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_sat: wp.array(dtype=wp.float32),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_mass: wp.array(dtype=wp.float64),
+    demand: wp.array(dtype=wp.float64),
+    pore_grid: GridView,
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_wd: wp.array(dtype=wp.vec3d),
+    node_snap: wp.array(dtype=wp.float64),
+    node_wsum: wp.array(dtype=wp.float64),
+    h: float,
+    k_d: float,
+    eta: float,
+    gdir: wp.vec3,
+    dt: float,
+    active: wp.array(dtype=wp.int32),
+    count: int,
+    lanes: int,
+    node_mass: wp.array(dtype=wp.float64),
+):
+    """`diffusion_exchange` with `lanes` threads of a warp per pore (as pore_flow_laned)."""
+    if active[0] == 0:  # (the same for every thread)
+        return
+    tid = wp.tid()
+    p = tid // lanes
+    lane = tid - p * lanes
+    delta = wp.float64(0.0)
+    if p < count:
+        c = grid_cell(pore_x[p], pore_grid.inv_cell_size)
+        for nb in range(lane, 27, lanes):
+            delta = _exchange_cell(p, neighbor_cell(c, nb), pore_x, pore_sat, pore_volume, pore_mass, demand,
+                                   pore_grid, h, k_d, eta, gdir, dt, delta)
+    delta = lane_sum_f64(delta, lanes)
+    if lane == 0 and p < count:
+        _exchange_to_nodes(p, delta, pore_mass, pore_nodes, pore_wd, node_snap, node_wsum, node_mass)
 
 
 # --------------------------------------------------------------------------------------
