@@ -45,7 +45,8 @@ def test_cooperative_lists_on_cuda_are_the_thread_lists():
 @cuda
 def test_switches_on_cuda_give_the_default_impact():
     """The ball on the damp hammock (test_coupling_impact) on CUDA, every switch off and on:
-    cooperative walks and lists, concurrent lists and contacts, 128-thread edge blocks (256 off),
+    cooperative walks and lists, laned pore walks, pressure iterations and cloth gathers,
+    concurrent lists and contacts, 128-thread edge blocks (256 off),
     64-thread node blocks, incremental contact passes, the edge tests capped at 128 registers,
     candidate lists. Tile sums add in another order
     and float atomics are unordered, so not bitwise: the same to round-off, the ledger exact."""
@@ -62,6 +63,9 @@ def test_switches_on_cuda_give_the_default_impact():
         sc.collision.edge_max_registers = 128 if on else 0
         sc.collision.candidate_lists = on  # (under graph capture: the conditional refit of the lists' builds)
         sc.coupling.pore_pair_lists = on  # (under graph capture: the conditional rebuild of the pore pair lists)
+        sc.coupling.pore_walk_lanes = 8 if on else 0  # (warp-shuffle lanes against the tiled walks)
+        sc.liquid.solver_lanes = 4 if on else 1  # (the laned pressure iterations)
+        sc.cloth.gather_lanes = 8 if on else 1  # (the laned PD and strain-limiting gathers)
         sim = Simulation(prepare_scene(sc), "cuda:0")
         sim.prime()
         for _ in range(14):
