@@ -693,6 +693,12 @@ SUITE = (
     # as one fused launch (cloth_solver.pd_split off)
     _in_contact("scene (persistent loops)", "fig1_full", "cloth_solver.persistent_loops=true"),
     _in_contact("scene (PD fused)", "fig1_full", "cloth_solver.pd_split=false"),
+    # the lanes of the sixteenth session, each back at one thread (or one block) per item:
+    # the cloth's PD and strain-limiting gathers, the DFSPH pressure iterations, the per-pore walks
+    _in_contact("scene (one-lane cloth gathers)", "fig1_full", "cloth_solver.gather_lanes=1"),
+    _in_contact("scene (one-lane pressure iterations)", "fig1_full", "liquid.solver_lanes=1"),
+    _in_contact("scene (tiled pore walks)", "fig1_full", "coupling.pore_walk_lanes=0"),
+    _in_contact("scene (tiled pore walks)", "fig3_full", "coupling.pore_walk_lanes=0"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

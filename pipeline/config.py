@@ -396,7 +396,7 @@ class CouplingSection(_Model):
         "a pore only. auto (default): all of them on a GPU, none on the CPU; true: all; false: none (one thread per "
         "particle or pore).")
 
-    pore_walk_lanes: Literal[0, 1, 2, 4, 8, 16, 32] = Field(0, description="GPU speed choice, with the cooperative walks: "
+    pore_walk_lanes: Literal[0, 1, 2, 4, 8, 16, 32] = Field(8, description="GPU speed choice, with the cooperative walks: "
                                                             "0 = each per-pore walk (attached mass, pore flow, pore absorption, "
                                                             "diffusion) as one block of 32 lanes per pore; n = n lanes of a "
                                                             "warp per pore, several pores per block (warp shuffles sum the "

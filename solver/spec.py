@@ -307,10 +307,12 @@ class CouplingParams:
     """The momentum the liquid-cloth CCD takes from a stopped particle goes to the cloth
     (by the barycentric weights of the hit point), so the CCD conserves momentum too."""
     cooperative_walks: bool | str = "auto"
-    pore_walk_lanes: int = 0
+    pore_walk_lanes: int = 8
     """With cooperative walks: 0 = the per-pore walks as one block of 32 lanes per pore
     (wp.launch_tiled + wp.tile_sum); n = 1..32 = n lanes of a warp per pore summed by warp
-    shuffles (solver/lanes.py), several pores per block (coupler._pore_walk)."""
+    shuffles (solver/lanes.py), several pores per block (coupler._pore_walk). 8 (default):
+    fig1_full 59.5 -> 58.2 ms and fig3_full 115.9 -> 113.3 ms per frame on an H100 against the
+    tiled walks (sixteenth session; 16 lanes 57.8 ms in fig1_full, 32 lanes 58.6 / 114.6)."""
     """GPU speed choice: the coupler's grid walks (attach, attached mass, share motion, pore
     flow, both absorption steps, diffusion demand and exchange) run with one block of 32 lanes
     per particle or pore, each lane walking some of the 27 cells, the lanes' sums added in a

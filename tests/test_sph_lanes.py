@@ -36,7 +36,8 @@ def _drop(lanes, steps: int = 120):
         err.append(st["density_error"])
         t += dt
     n = ls.active_count()
-    return ls.x.numpy()[:n], ls.v.numpy()[:n], np.array(its), np.array(err), ls
+    order = np.argsort(ls.ids.numpy()[:n])  # (by particle id: a GPU source emits in any order)
+    return ls.x.numpy()[:n][order], ls.v.numpy()[:n][order], np.array(its), np.array(err), ls
 
 
 def test_auto_lanes_follow_the_measured_rule():
