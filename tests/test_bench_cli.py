@@ -50,7 +50,7 @@ def test_stages_and_sub_stages_are_all_timed(bench_json):
     assert want <= set(st), want - set(st)
     assert all(v >= 0.0 for v in st.values())
     ks = {k["kernel"] for k in bench_json["kernels_ms_per_frame"]}
-    assert "apply_pressure" in ks
+    assert "apply_pressure_laned" in ks  # (liquid.solver_lanes auto: on the CPU the laned kernel, one lane)
     # coupling.cooperative_walks auto on the CPU (this bench's --device): one thread per query,
     # the same sums as the cooperative walks a GPU runs, faster there
     coop = {"diffusion_exchange_coop", "pore_absorb_coop", "absorb_liquid_coop"}
