@@ -401,6 +401,11 @@ class CouplingSection(_Model):
                                                             "diffusion) as one block of 32 lanes per pore; n = n lanes of a "
                                                             "warp per pore, several pores per block (warp shuffles sum the "
                                                             "lanes). The CPU runs one lane either way.")
+    liquid_walk_lanes: Literal[0, 1, 2, 4, 8, 16, 32] = Field(0, description="GPU speed choice, with the cooperative "
+                                                              "walks: 0 = the three walks over the liquid particles near a "
+                                                              "pore (attachment, shared motion, absorption) as one block of "
+                                                              "32 lanes per particle; n = n lanes of a warp per particle "
+                                                              "(warp shuffles sum the lanes). The CPU runs one lane either way.")
     pore_pair_lists: bool = Field(False, description="GPU speed choice: the diffusion reads each pore's partners "
                                   "from Verlet lists (pores within h (1 + pore_pair_skin), rebuilt once a pore has "
                                   "moved more than half the skin) instead of walking the grid twice per sub-step; the "

@@ -198,6 +198,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
                                   attach_depth=cfg.coupling.attach_depth, ccd_impulse=cfg.coupling.ccd_impulse,
                                   cooperative_walks=cfg.coupling.cooperative_walks,
                                   pore_walk_lanes=cfg.coupling.pore_walk_lanes,
+                                  liquid_walk_lanes=cfg.coupling.liquid_walk_lanes,
                                   pore_pair_lists=cfg.coupling.pore_pair_lists,
                                   pore_pair_skin=cfg.coupling.pore_pair_skin,
                                   max_pore_pairs=cfg.coupling.max_pore_pairs),

@@ -231,10 +231,11 @@ def test_cooperative_walks_value_is_checked():
 
 @CPU_ONLY
 def test_pore_walk_lanes_are_the_same_sums(monkeypatch):
-    """coupling.pore_walk_lanes: the five per-pore walks as *_laned kernels, lanes of a warp per
-    pore summed by warp shuffles (solver/lanes.py). On the CPU they run one lane per pore, so the
-    ball's impact on the damp hammock is bitwise what the tiled cooperative walks give, and the
-    laned kernels are the ones that ran (instead of the tiled ones)."""
+    """coupling.pore_walk_lanes / liquid_walk_lanes: the five per-pore walks and the three walks
+    over the listed liquid particles as *_laned kernels, lanes of a warp per item summed by warp
+    shuffles (solver/lanes.py). On the CPU they run one lane per item, so the ball's impact on
+    the damp hammock is bitwise what the tiled cooperative walks give, and the laned kernels are
+    the ones that ran (instead of the tiled ones)."""
     ran = []
     launch = wp.launch
 
@@ -244,16 +245,17 @@ def test_pore_walk_lanes_are_the_same_sums(monkeypatch):
 
     monkeypatch.setattr(wp, "launch", spy)
     laned = {"pore_attached_mass_laned", "pore_flow_laned", "pore_absorb_laned", "diffusion_demand_laned",
-             "diffusion_exchange_laned"}
+             "diffusion_exchange_laned", "attach_liquid_laned", "share_motion_laned", "absorb_liquid_laned"}
     out = []
     for lanes in (0, 8):
         ran.clear()
         sc = _scene()
         sc.coupling.cooperative_walks = True
         sc.coupling.pore_walk_lanes = lanes
+        sc.coupling.liquid_walk_lanes = lanes
         sim = Simulation(prepare_scene(sc), DEVICE)
         sim.prime()
-        assert sim.coupler.pore_walk_lanes == (1 if lanes else 0)
+        assert sim.coupler.pore_walk_lanes == sim.coupler.liquid_walk_lanes == (1 if lanes else 0)
         for _ in range(12):
             sim.step_frame()
         assert (set(ran) & laned) == (laned if lanes else set())

@@ -64,6 +64,7 @@ def test_switches_on_cuda_give_the_default_impact():
         sc.collision.candidate_lists = on  # (under graph capture: the conditional refit of the lists' builds)
         sc.coupling.pore_pair_lists = on  # (under graph capture: the conditional rebuild of the pore pair lists)
         sc.coupling.pore_walk_lanes = 8 if on else 0  # (warp-shuffle lanes against the tiled walks)
+        sc.coupling.liquid_walk_lanes = 8 if on else 0
         sc.liquid.solver_lanes = 4 if on else 1  # (the laned pressure iterations)
         sc.cloth.gather_lanes = 8 if on else 1  # (the laned PD and strain-limiting gathers)
         sim = Simulation(prepare_scene(sc), "cuda:0")

@@ -56,7 +56,7 @@ import numpy as np
 import warp as wp
 from ..build_options import module_options
 
-from ..lanes import lane_sum_float
+from ..lanes import lane_sum_float, lane_sum_vec3
 from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, grid_near, neighbor_cell, same_cell
 from ..slots import slot, slots_max
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
@@ -189,6 +189,53 @@ def attach_liquid_coop(
             total = wp.tile_sum(wp.tile(s))
             if lane == 0:
                 _attach_finish(i, total[0], s_ref, v_before, att, v_attached_max)
+
+
+@wp.kernel
+def attach_liquid_laned(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    s_ref: float,
+    v_before: wp.array(dtype=wp.vec3),
+    att: wp.array(dtype=wp.float32),
+    v_attached_max: wp.array(dtype=wp.float32),
+    n_listed: wp.array(dtype=wp.int32),
+    listed: wp.array(dtype=wp.int32),
+    groups: int,
+    lanes: int,
+):
+    """`attach_liquid_coop` with `lanes` threads of a warp per listed particle
+    (CouplingParams.pore_walk_lanes; neighbors.launch_laned_listed_walk): group g of lanes takes
+    the listed particles g, g + groups, ... in rounds that every thread runs (the warp
+    shuffles need the whole warp), lane l walks cells l, l + lanes, ... (lanes = 1 on the CPU:
+    attach_liquid bit for bit)."""
+    tid = wp.tid()
+    g = tid // lanes
+    lane = tid - g * lanes
+    n = n_listed[0]
+    for r in range((n + groups - 1) // groups):
+        k = g + r * groups
+        i = int(-1)
+        s = float(0.0)
+        if k < n:
+            i = listed[k]
+            if remove_flag[i] == 0:
+                xi = liq_x[i]
+                hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+                c = grid_cell(xi, pore_grid.inv_cell_size)
+                for nb in range(lane, 27, lanes):
+                    s = _attach_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, s)
+            else:
+                i = -1
+        s = lane_sum_float(s, lanes)
+        if lane == 0 and i >= 0:
+            _attach_finish(i, s, s_ref, v_before, att, v_attached_max)
 
 
 @wp.func
@@ -510,3 +557,53 @@ def share_motion_coop(
             total = wp.tile_sum(wp.tile(dv, preserve_type=True))
             if lane == 0:
                 _share_finish(i, total[0], a, v_attached_max, g_dt, dv_factor, dt, liq_x, liq_v, clamped)
+
+
+@wp.kernel
+def share_motion_laned(
+    liq_count: wp.array(dtype=wp.int32),
+    x_att: wp.array(dtype=wp.vec3),
+    att: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_dv: wp.array(dtype=wp.vec3),
+    h_pore: float,
+    v_attached_max: wp.array(dtype=wp.float32),
+    g_dt: float,
+    dv_factor: float,
+    dt: float,
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_v: wp.array(dtype=wp.vec3),
+    clamped: wp.array(dtype=wp.int32),
+    n_listed: wp.array(dtype=wp.int32),
+    listed: wp.array(dtype=wp.int32),
+    groups: int,
+    lanes: int,
+):
+    """`share_motion_coop` with `lanes` threads of a warp per listed particle (as
+    attach_liquid_laned)."""
+    tid = wp.tid()
+    g = tid // lanes
+    lane = tid - g * lanes
+    n = n_listed[0]
+    for r in range((n + groups - 1) // groups):
+        k = g + r * groups
+        i = int(-1)
+        a = float(0.0)
+        dv = wp.vec3(0.0)
+        if k < n:
+            i = listed[k]
+            a = att[i]
+            if a > 0.0:
+                xi = x_att[i]
+                hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+                c = grid_cell(xi, pore_grid.inv_cell_size)
+                for nb in range(lane, 27, lanes):
+                    dv = _share_cell(xi, hip, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_dv, dv)
+            else:
+                i = -1
+        dv = lane_sum_vec3(dv, lanes)
+        if lane == 0 and i >= 0:
+            _share_finish(i, dv, a, v_attached_max, g_dt, dv_factor, dt, liq_x, liq_v, clamped)

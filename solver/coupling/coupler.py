@@ -31,7 +31,7 @@ import warp as wp
 from ..cloth.constraints import node_corner_csr
 from ..cloth.device_loops import run_if
 from ..lanes import laned_dim
-from ..neighbors import UniformGrid, launch_listed_walk, launch_walk, list_near
+from ..neighbors import COOP_LANES, LISTED_BLOCKS, UniformGrid, launch_listed_walk, launch_walk, list_near
 from ..slots import SLOTS
 from ..host_copies import HostStaging
 from ..sph.boundary_akinci2012 import BOUNDARY_GAMMA
@@ -305,6 +305,13 @@ class Coupler:
         (wp.launch_tiled, the lanes summed by wp.tile_sum); n > 0 = the *_laned kernels, n
         lanes of a warp per pore summed by warp shuffles (solver/lanes.py), 8 pores per block
         of 256 instead of one per block (CouplingParams.pore_walk_lanes; 1 on the CPU)."""
+        ll = int(getattr(cp, "liquid_walk_lanes", 0))
+        if ll not in (0, 1, 2, 4, 8, 16, 32):
+            raise ValueError(f"coupling.liquid_walk_lanes must be 0, 1, 2, 4, 8, 16 or 32, got {ll!r}")
+        self.liquid_walk_lanes = ll if wp.get_device(d).is_cuda else (1 if ll else 0)
+        """With the cooperative liquid walks: 0 = one block of COOP_LANES lanes per listed
+        particle (wp.launch_tiled); n > 0 = the *_laned kernels, n lanes of a warp per listed
+        particle (CouplingParams.liquid_walk_lanes; 1 on the CPU)."""
         self.coop_liquid = coop is True or auto
         """The per-liquid-particle walks (attach, share motion, absorption) run as *_coop kernels
         over the particles near a pore (`_near_walk`): with `true`, or `auto` on a CUDA device."""
@@ -395,7 +402,7 @@ class Coupler:
                           self.node_pore],
                   outputs=[self.cloth.node_liquid_mass, self.cloth.node_saturation])
 
-    def _near_walk(self, kernel, coop_kernel, inputs, outputs, zero, x=None):
+    def _near_walk(self, kernel, coop_kernel, inputs, outputs, zero, x=None, laned_kernel=None):
         """A grid walk over the liquid particles from the pore grid (attach, share motion,
         absorption). One thread per particle (dim = capacity), or with `coop_liquid` a block of
         lanes per particle over the particles near a pore only: with `x` (their positions) the
@@ -411,6 +418,12 @@ class Coupler:
                       inputs=[self.liquid.count, x, self.pore_grid.view], outputs=[self.near_count, self.near_list])
         if zero is not None:
             zero.zero_()
+        if self.liquid_walk_lanes > 0 and laned_kernel is not None:
+            L = self.liquid_walk_lanes
+            threads = laned_dim(max(1, min(self.capacity, LISTED_BLOCKS)) * COOP_LANES, 1)
+            wp.launch(laned_kernel, dim=threads, device=self.device,
+                      inputs=list(inputs) + list(outputs) + [self.near_count, self.near_list, threads // L, L])
+            return
         launch_listed_walk(coop_kernel, self.capacity, list(inputs) + list(outputs), self.near_count, self.near_list,
                            self.device)
 
@@ -504,7 +517,8 @@ class Coupler:
         self._near_walk(am.attach_liquid, am.attach_liquid_coop,
                         inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
                                 self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
-                        outputs=[self.liquid_attach, self.v_attached_max], zero=self.liquid_attach, x=liq.x)
+                        outputs=[self.liquid_attach, self.v_attached_max], zero=self.liquid_attach, x=liq.x,
+                        laned_kernel=am.attach_liquid_laned)
         self._pore_walk(am.pore_attached_mass, am.pore_attached_mass_coop,
                         inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
                                 liq.mass, liq.radius, self.liquid_attach],
@@ -533,7 +547,8 @@ class Coupler:
                         inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view,
                                 self.pore_x, self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max,
                                 self.g_dt, am.SHARE_GUARD, float(dt)],
-                        outputs=[liq.x, liq.v, self.share_clamped], zero=None)
+                        outputs=[liq.x, liq.v, self.share_clamped], zero=None,
+                        laned_kernel=am.share_motion_laned)
         self._attached = False
 
     def diffusion_substeps(self, dt: float) -> int:
@@ -595,7 +610,8 @@ class Coupler:
                             inputs=[liq.count, liq.x, liq.mass, liq.radius, liq.remove_flag, self.pore_grid.view,
                                     self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
                                     float(p.k_a), float(p.s_max), self.h_pore, self.m_min, float(dt)],
-                            outputs=[self._abs_scale], zero=self._abs_scale, x=liq.x)
+                            outputs=[self._abs_scale], zero=self._abs_scale, x=liq.x,
+                            laned_kernel=pm.absorb_liquid_laned)
             self._pore_walk(pm.pore_absorb, pm.pore_absorb_coop,
                             inputs=[self.pore_x, self.pore_volume, self.pore_sat, self.pore_flow, self.pore_cap,
                                     self.pore_nodes, self.pore_wd, self.h_pore, float(p.k_a), float(p.s_max),

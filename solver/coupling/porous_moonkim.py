@@ -448,6 +448,58 @@ def absorb_liquid_coop(
                 _absorb_finish(i, m, t[0], m_min, dt, remove_flag, liq_mass, abs_scale)
 
 
+
+@wp.kernel
+def absorb_liquid_laned(
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    remove_flag: wp.array(dtype=wp.int32),
+    pore_grid: GridView,
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    pore_sat: wp.array(dtype=wp.float32),
+    flow: wp.array(dtype=wp.vec3),
+    pore_cap: wp.array(dtype=wp.float32),
+    k_a: float,
+    s_max: float,
+    h_pore: float,
+    m_min: float,
+    dt: float,
+    abs_scale: wp.array(dtype=wp.float64),
+    n_listed: wp.array(dtype=wp.int32),
+    listed: wp.array(dtype=wp.int32),
+    groups: int,
+    lanes: int,
+):
+    """`absorb_liquid_coop` with `lanes` threads of a warp per listed particle (as
+    added_mass.attach_liquid_laned)."""
+    tid = wp.tid()
+    g = tid // lanes
+    lane = tid - g * lanes
+    n = n_listed[0]
+    for r in range((n + groups - 1) // groups):
+        k = g + r * groups
+        i = int(-1)
+        m = float(0.0)
+        total = wp.float64(0.0)
+        if k < n:
+            i = listed[k]
+            m = liq_mass[i]
+            if remove_flag[i] == 0 and m > 0.0:
+                xi = liq_x[i]
+                hij = 0.5 * (SUPPORT * liq_radius[i] + h_pore)
+                c = grid_cell(xi, pore_grid.inv_cell_size)
+                for nb in range(lane, 27, lanes):
+                    total = _absorb_cell(xi, hij, neighbor_cell(c, nb), pore_grid, pore_x, pore_volume, pore_sat,
+                                         flow, pore_cap, k_a, s_max, total)
+            else:
+                i = -1
+        total = lane_sum_f64(total, lanes)
+        if lane == 0 and i >= 0:
+            _absorb_finish(i, m, total, m_min, dt, remove_flag, liq_mass, abs_scale)
+
 @wp.func
 def _pore_absorb_cell(xj: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView, n_liq: int,
                       liq_x: wp.array(dtype=wp.vec3), liq_radius: wp.array(dtype=wp.float32),
