@@ -699,6 +699,7 @@ SUITE = (
     _in_contact("scene (one-lane pressure iterations)", "fig1_full", "liquid.solver_lanes=1"),
     _in_contact("scene (tiled pore walks)", "fig1_full", "coupling.pore_walk_lanes=0"),
     _in_contact("scene (tiled pore walks)", "fig3_full", "coupling.pore_walk_lanes=0"),
+    _in_contact("scene (tiled liquid walks)", "fig1_full", "coupling.liquid_walk_lanes=0"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

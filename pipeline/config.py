@@ -401,7 +401,7 @@ class CouplingSection(_Model):
                                                             "diffusion) as one block of 32 lanes per pore; n = n lanes of a "
                                                             "warp per pore, several pores per block (warp shuffles sum the "
                                                             "lanes). The CPU runs one lane either way.")
-    liquid_walk_lanes: Literal[0, 1, 2, 4, 8, 16, 32] = Field(0, description="GPU speed choice, with the cooperative "
+    liquid_walk_lanes: Literal[0, 1, 2, 4, 8, 16, 32] = Field(8, description="GPU speed choice, with the cooperative "
                                                               "walks: 0 = the three walks over the liquid particles near a "
                                                               "pore (attachment, shared motion, absorption) as one block of "
                                                               "32 lanes per particle; n = n lanes of a warp per particle "

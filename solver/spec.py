@@ -307,10 +307,11 @@ class CouplingParams:
     """The momentum the liquid-cloth CCD takes from a stopped particle goes to the cloth
     (by the barycentric weights of the hit point), so the CCD conserves momentum too."""
     cooperative_walks: bool | str = "auto"
-    liquid_walk_lanes: int = 0
+    liquid_walk_lanes: int = 8
     """With cooperative walks: 0 = the three walks over the liquid particles near a pore
     (attach, share motion, absorption) as one block of 32 lanes per particle; n = 1..32 = n lanes
-    of a warp per particle, summed by warp shuffles (coupler._near_walk)."""
+    of a warp per particle, summed by warp shuffles (coupler._near_walk). 8 (default): fig1_full
+    57.5 -> 56.1 ms per frame on an H100 against the tiled walks (sixteenth session)."""
     pore_walk_lanes: int = 8
     """With cooperative walks: 0 = the per-pore walks as one block of 32 lanes per pore
     (wp.launch_tiled + wp.tile_sum); n = 1..32 = n lanes of a warp per pore summed by warp

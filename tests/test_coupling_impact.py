@@ -201,7 +201,8 @@ def test_cooperative_walks_are_the_same_sums(monkeypatch):
         tiled.clear()
         sc = _scene()
         sc.coupling.cooperative_walks = coop
-        sc.coupling.pore_walk_lanes = 0  # (the tiled per-pore walks; the laned ones: below)
+        sc.coupling.pore_walk_lanes = 0  # (the tiled walks; the laned ones: below)
+        sc.coupling.liquid_walk_lanes = 0
         sim = Simulation(prepare_scene(sc), DEVICE)
         sim.prime()
         c = sim.coupler
