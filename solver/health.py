@@ -185,9 +185,7 @@ class HealthMonitor:
     def _barrier_fail(self):
         """The cloth's sticky grid-barrier failure word (solver/grid_barrier.py), or None."""
         b = getattr(self.cloth, "grid_barrier", None) if self.cloth is not None else None
-        if b is None or not getattr(self.cloth, "persistent_loops", False):
-            return None
-        return b.fail
+        return None if b is None else b.fail
 
     def reads(self) -> dict:
         """The words `measure` reads, as (array, count) by name (Simulation.end_frame_checks)."""

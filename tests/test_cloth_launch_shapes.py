@@ -88,8 +88,8 @@ def test_barrier_failure_stops_the_run_naming_the_switch(device):
     with pytest.raises(SimulationBlowUp, match="cloth_solver.persistent_loops"):
         mon.check(0)
     off, _ = _stretched_sheet(device, False)
-    off.grid_barrier.fail.fill_(1)  # not read when the persistent loops are off
-    assert "cloth_barrier_timeout" in HealthMonitor(None, off, None, device).check(0)
+    assert off.grid_barrier is None  # (no barrier without the persistent loops: nothing to read)
+    assert HealthMonitor(None, off, None, device).check(0)["cloth_barrier_timeout"] == 0
 
 
 @pytest.mark.skipif(os.environ.get("WICK_TEST_DEVICE", "cpu") == "cpu",

@@ -31,8 +31,6 @@ Damping: the velocity is scaled by exp(-damping h) before the prediction. Pinned
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 import warp as wp
@@ -231,6 +229,44 @@ def pd_local(
 
 
 @wp.func
+def pd_gather(
+    i: int,
+    lane: int,
+    lanes: int,
+    dm_inv: wp.array(dtype=wp.mat22),
+    K: wp.array(dtype=wp.vec4),
+    tri_r0: wp.array(dtype=wp.vec3),
+    tri_r1: wp.array(dtype=wp.vec3),
+    hinge_r: wp.array(dtype=wp.vec3),
+    node_tri_start: wp.array(dtype=wp.int32),
+    node_tri: wp.array(dtype=wp.int32),
+    node_hinge_start: wp.array(dtype=wp.int32),
+    node_hinge: wp.array(dtype=wp.int32),
+):
+    """Lane `lane` of `lanes`'s share of node i's gradient sum_i w_i S^T A^T (A S x - p),
+    gathered from the local step's residuals: the node's incident items lane, lane + lanes, ...
+    (its triangles, then its hinges, increasing: with lanes = 1 the fixed order of
+    constraints.constraint_gradient)."""
+    t0 = node_tri_start[i]
+    nt = node_tri_start[i + 1] - t0
+    h0 = node_hinge_start[i]
+    total = nt + node_hinge_start[i + 1] - h0
+    grad = wp.vec3(0.0)
+    q = lane
+    while q < total:
+        if q < nt:
+            code = node_tri[t0 + q]
+            t = code // 3
+            grad = grad + triangle_corner_gradient(tri_r0[t], tri_r1[t], dm_inv[t], code - 3 * t)
+        else:
+            code = node_hinge[h0 + q - nt]
+            e = code // 4
+            grad = grad + hinge_r[e] * K[e][code - 4 * e]
+        q += lanes
+    return grad
+
+
+@wp.func
 def pd_global_node(
     i: int,
     x: wp.array(dtype=wp.vec3),
@@ -264,15 +300,8 @@ def pd_global_node(
     if pinned[i] >= 0:
         x_prev[i] = pin_target[pinned[i]]
         return
-    grad = wp.vec3(0.0)
-    for q in range(node_tri_start[i], node_tri_start[i + 1]):
-        code = node_tri[q]
-        t = code // 3
-        grad = grad + triangle_corner_gradient(tri_r0[t], tri_r1[t], dm_inv[t], code - 3 * t)
-    for q in range(node_hinge_start[i], node_hinge_start[i + 1]):
-        code = node_hinge[q]
-        e = code // 4
-        grad = grad + hinge_r[e] * K[e][code - 4 * e]
+    grad = pd_gather(i, 0, 1, dm_inv, K, tri_r0, tri_r1, hinge_r, node_tri_start, node_tri, node_hinge_start,
+                     node_hinge)
     jacobi_chebyshev_step(i, grad, x, s, m_solid, m_liquid, m_added, n_added, diag_static, inv_h2, tau, gamma, omega,
                           x_prev)
 
@@ -347,21 +376,8 @@ def pd_global_laned(
     lane = tid - i * lanes
     grad = wp.vec3(0.0)
     if i < node_count:
-        t0 = node_tri_start[i]
-        nt = node_tri_start[i + 1] - t0
-        h0 = node_hinge_start[i]
-        total = nt + node_hinge_start[i + 1] - h0
-        q = lane
-        while q < total:
-            if q < nt:
-                code = node_tri[t0 + q]
-                t = code // 3
-                grad = grad + triangle_corner_gradient(tri_r0[t], tri_r1[t], dm_inv[t], code - 3 * t)
-            else:
-                code = node_hinge[h0 + q - nt]
-                e = code // 4
-                grad = grad + hinge_r[e] * K[e][code - 4 * e]
-            q += lanes
+        grad = pd_gather(i, lane, lanes, dm_inv, K, tri_r0, tri_r1, hinge_r, node_tri_start, node_tri,
+                         node_hinge_start, node_hinge)
     grad = lane_sum_vec3(grad, lanes)  # (every lane of the warp, also those past the last node)
     if lane == 0 and i < node_count:
         if pinned[i] >= 0:

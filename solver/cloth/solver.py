@@ -315,9 +315,9 @@ class ClothSolver:
         """Threads per block of the launches over nodes and constraints (ClothParams.node_block_dim)."""
         self.persistent_loops = bool(getattr(p, "persistent_loops", False))
         """PD and strain limiting each in one persistent launch (ClothParams.persistent_loops)."""
-        self.grid_barrier = GridBarrier(d)
+        self.grid_barrier = GridBarrier(d) if self.persistent_loops else None
         """The barrier counter and the sticky failure word of the persistent launches
-        (solver/grid_barrier.py; the failure word is read by the frame's health check)."""
+        (solver/grid_barrier.py; the failure word is read by the frame's health check), or None."""
         self.pd = JacobiPD(N, T, len(hinge), p.pd_iterations, p.chebyshev_rho, p.jacobi_omega, d,
                            tri=tri_host, hinge=hinge, split=p.pd_split,
                            persistent=self.persistent_loops, barrier=self.grid_barrier,

@@ -55,8 +55,10 @@ def tethered(x: wp.array(dtype=wp.vec3), j: int, use_tethers: int, tether_slot: 
 
 
 @wp.func
-def limit_strain_node(
+def limit_strain_part(
     i: int,
+    lane: int,
+    lanes: int,
     x_in: wp.array(dtype=wp.vec3),
     edges: wp.array(dtype=wp.vec2i),
     rest: wp.array(dtype=float),
@@ -65,27 +67,22 @@ def limit_strain_node(
     inv_mass: wp.array(dtype=float),
     node_edge_start: wp.array(dtype=wp.int32),
     node_edge: wp.array(dtype=wp.int32),
-    relax: float,
     use_tethers: int,
     tether_slot: wp.array(dtype=wp.int32),
     tether_len: wp.array(dtype=float),
     pin_target: wp.array(dtype=wp.vec3),
     tol: float,
-    flag_mode: int,
-    flag: wp.array(dtype=wp.int32),
-    x_out: wp.array(dtype=wp.vec3),
 ):
-    """One averaged strain-limiting pass for node i: x_out[i] from x_in (module docstring).
-    flag_mode 1: flag[0] = 0 (node 0; the first of the passes before the check);
-    flag_mode 2: flag[0] = 1 when one of the node's edges is off its limits by more than
-    tol x its rest length (the last pass before the check, see StrainLimiter.apply); 0: no flag."""
-    if flag_mode == 1 and i == 0:
-        flag[0] = 0
+    """Lane `lane` of `lanes`'s share of node i's pass (module docstring): the corrections
+    (sum, count) of the node's edges lane, lane + lanes, ... (increasing edge order when
+    lanes = 1), and 1 when one of them is off its limits by more than tol x its rest length."""
     acc = wp.vec3(0.0)
     n = float(0.0)
     off = int(0)
-    for k in range(node_edge_start[i], node_edge_start[i + 1]):
+    k = node_edge_start[i] + lane
+    while k < node_edge_start[i + 1]:
         e = node_edge[k]
+        k += lanes
         a = edges[e][0]
         b = edges[e][1]
         d = tethered(x_in, b, use_tethers, tether_slot, tether_len, pin_target) - tethered(
@@ -108,10 +105,50 @@ def limit_strain_node(
         else:
             acc = acc - c * wb
         n += 1.0
+    return acc, n, off
+
+
+@wp.func
+def limit_strain_finish(i: int, acc: wp.vec3, n: float, x_in: wp.array(dtype=wp.vec3), relax: float,
+                        use_tethers: int, tether_slot: wp.array(dtype=wp.int32), tether_len: wp.array(dtype=float),
+                        pin_target: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3)):
+    """x_out[i]: node i (tethered) moved by the over-relaxed average of its n corrections."""
     xi = tethered(x_in, i, use_tethers, tether_slot, tether_len, pin_target)
     if n > 0.0:
         xi = xi + acc * (relax / n)
     x_out[i] = xi
+
+
+@wp.func
+def limit_strain_node(
+    i: int,
+    x_in: wp.array(dtype=wp.vec3),
+    edges: wp.array(dtype=wp.vec2i),
+    rest: wp.array(dtype=float),
+    lo: wp.array(dtype=float),
+    hi: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    node_edge_start: wp.array(dtype=wp.int32),
+    node_edge: wp.array(dtype=wp.int32),
+    relax: float,
+    use_tethers: int,
+    tether_slot: wp.array(dtype=wp.int32),
+    tether_len: wp.array(dtype=float),
+    pin_target: wp.array(dtype=wp.vec3),
+    tol: float,
+    flag_mode: int,
+    flag: wp.array(dtype=wp.int32),
+    x_out: wp.array(dtype=wp.vec3),
+):
+    """One averaged strain-limiting pass for node i, one thread: x_out[i] from x_in.
+    flag_mode 1: flag[0] = 0 (node 0; the first of the passes before the check);
+    flag_mode 2: flag[0] = 1 when one of the node's edges is off its limits by more than
+    tol x its rest length (the last pass before the check, see StrainLimiter.apply); 0: no flag."""
+    if flag_mode == 1 and i == 0:
+        flag[0] = 0
+    acc, n, off = limit_strain_part(i, 0, 1, x_in, edges, rest, lo, hi, inv_mass, node_edge_start, node_edge,
+                                    use_tethers, tether_slot, tether_len, pin_target, tol)
+    limit_strain_finish(i, acc, n, x_in, relax, use_tethers, tether_slot, tether_len, pin_target, x_out)
     if flag_mode == 2 and off != 0:
         flag[0] = 1
 
@@ -288,43 +325,14 @@ def limit_strain_laned(
     if i < node_count:
         if flag_mode == 1 and i == 0 and lane == 0:
             flag[0] = 0
-        off = int(0)
-        k0 = node_edge_start[i]
-        k = k0 + lane
-        while k < node_edge_start[i + 1]:
-            e = node_edge[k]
-            k += lanes
-            a = edges[e][0]
-            b = edges[e][1]
-            d = tethered(x_in, b, use_tethers, tether_slot, tether_len, pin_target) - tethered(
-                x_in, a, use_tethers, tether_slot, tether_len, pin_target)
-            l = wp.length(d)
-            l0 = rest[e]
-            target = wp.clamp(l, lo[e] * l0, hi[e] * l0)
-            if l < 1.0e-12 or wp.abs(target - l) <= 1.0e-7 * l0:
-                continue
-            if wp.abs(target - l) > tol * l0:
-                off = 1
-            wa = inv_mass[a]
-            wb = inv_mass[b]
-            ws = wa + wb
-            if ws <= 0.0:
-                continue
-            c = d * ((l - target) / (l * ws))
-            if a == i:
-                acc = acc + c * wa
-            else:
-                acc = acc - c * wb
-            n += 1.0
+        acc, n, off = limit_strain_part(i, lane, lanes, x_in, edges, rest, lo, hi, inv_mass, node_edge_start,
+                                        node_edge, use_tethers, tether_slot, tether_len, pin_target, tol)
         if flag_mode == 2 and off != 0:
             flag[0] = 1
     acc = lane_sum_vec3(acc, lanes)  # (every lane of the warp, also those past the last node)
     n = lane_sum_float(n, lanes)
     if lane == 0 and i < node_count:
-        xi = tethered(x_in, i, use_tethers, tether_slot, tether_len, pin_target)
-        if n > 0.0:
-            xi = xi + acc * (relax / n)
-        x_out[i] = xi
+        limit_strain_finish(i, acc, n, x_in, relax, use_tethers, tether_slot, tether_len, pin_target, x_out)
 
 
 @wp.kernel

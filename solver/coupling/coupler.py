@@ -420,7 +420,7 @@ class Coupler:
             zero.zero_()
         if self.liquid_walk_lanes > 0 and laned_kernel is not None:
             L = self.liquid_walk_lanes
-            threads = laned_dim(max(1, min(self.capacity, LISTED_BLOCKS)) * COOP_LANES, 1)
+            threads = max(1, min(self.capacity, LISTED_BLOCKS)) * COOP_LANES  # (as many as the tiled walk's)
             wp.launch(laned_kernel, dim=threads, device=self.device,
                       inputs=list(inputs) + list(outputs) + [self.near_count, self.near_list, threads // L, L])
             return

@@ -248,24 +248,30 @@ def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
 
 
 @wp.func
-def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
-    """D_i = sum_j V_j (v_i - v_j) . grad W_ij + sum_b V_b (v_i - v_b) . grad W_ib [1/s]."""
+def density_rate_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
+    """Lane `lane`'s share of D_i (density_rate): neighbours lane, lane + lanes, ..."""
     qi = F.xh[i]
     xi = pos(qi)
     vi = F.v[i]
     hi = qi[3]
     s = float(0.0)
-    for k in range(N.f_count[i]):
+    for k in range(lane, N.f_count[i], lanes):
         j = N.f_list[k * N.f_stride + i]
         qj = F.xh[j]
         hij = 0.5 * (hi + qj[3])
         s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - pos(qj), hij))
-    for k in range(N.b_count[i]):
+    for k in range(lane, N.b_count[i], lanes):
         b = N.b_list[k * N.b_stride + i]
         hib = 0.5 * (hi + B.h)
         qb = B.xv[b]
         s += qb[3] * wp.dot(vi - B.v[b], cubic_grad_w(xi - pos(qb), hib))
     return s
+
+
+@wp.func
+def density_rate(i: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
+    """D_i = sum_j V_j (v_i - v_j) . grad W_ij + sum_b V_b (v_i - v_b) . grad W_ib [1/s]."""
+    return density_rate_part(i, 0, 1, F, B, N, rho0)
 
 
 ERR_SLOTS = SLOTS
@@ -295,11 +301,41 @@ def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, 
     if n_neighbors[i] < min_neighbors or a <= 0.0:
         dk[i] = 0.0
         return
-    rate = wp.max(density_rate(i, F, B, N, rho0), 0.0)
-    dk[i] = rate * a / dt
-    if rate > 0.0:  # spread over ERR_SLOTS words: one word for all particles serialised
-        wp.atomic_add(err_sum, slot(i), rate)
-        wp.atomic_max(err_max, slot(i), rate)
+    divergence_increment(i, density_rate(i, F, B, N, rho0), a, dt, dk, err_sum, err_max)
+
+
+@wp.func
+def density_ratio_after(i: int, F: FluidView, rho0: float, dt: float, rate: float,
+                        drip_age: wp.array(dtype=wp.float32), drip_limit_age: float):
+    """rho*_i / rho0 = rho^_i + dt D_i for a given D_i = `rate` (predicted_density_ratio)."""
+    rho_hat = F.density[i] / rho0
+    age = drip_age[i]
+    if age >= 0.0 and age < drip_limit_age:
+        rho_hat = wp.min(rho_hat, 1.0)
+    return rho_hat + dt * rate
+
+
+@wp.func
+def divergence_increment(i: int, rate: float, alpha: float, dt: float, dk: wp.array(dtype=wp.float32),
+                         err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32)):
+    """dk_i = max(D_i, 0) alpha_i / dt, and max(D_i, 0) into the residual sums (BK17 Alg. 2)."""
+    r = wp.max(rate, 0.0)
+    dk[i] = r * alpha / dt
+    if r > 0.0:  # spread over ERR_SLOTS words: one word for all particles serialised
+        wp.atomic_add(err_sum, slot(i), r)
+        wp.atomic_max(err_max, slot(i), r)
+
+
+@wp.func
+def density_increment(i: int, ratio: float, alpha: float, dt: float, dk: wp.array(dtype=wp.float32),
+                      err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32)):
+    """dk_i = (max(rho*_i, 1) - 1) alpha_i / dt^2, and max(rho*_i - 1, 0) into the residual
+    sums (BK17 Alg. 3)."""
+    r = wp.max(ratio - 1.0, 0.0)
+    dk[i] = r * alpha / (dt * dt)
+    if r > 0.0:
+        wp.atomic_add(err_sum, slot(i), r)
+        wp.atomic_max(err_max, slot(i), r)
 
 
 @wp.func
@@ -307,11 +343,7 @@ def predicted_density_ratio(i: int, F: FluidView, B: BoundaryView, N: NeighborVi
                             dt: float, drip_age: wp.array(dtype=wp.float32), drip_limit_age: float):
     """rho*_i / rho0 = rho^_i + dt D_i (BK17 eq. 13). Young drips (0 <= drip_age <
     drip_limit_age) use min(rho^_i, 1): their birth overlap is not corrected at once."""
-    rho_hat = F.density[i] / rho0
-    age = drip_age[i]
-    if age >= 0.0 and age < drip_limit_age:
-        rho_hat = wp.min(rho_hat, 1.0)
-    return rho_hat + dt * density_rate(i, F, B, N, rho0)
+    return density_ratio_after(i, F, rho0, dt, density_rate(i, F, B, N, rho0), drip_age, drip_limit_age)
 
 
 @wp.kernel
@@ -333,11 +365,8 @@ def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho
     if a <= 0.0:
         dk[i] = 0.0
         return
-    r = wp.max(predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age) - 1.0, 0.0)
-    dk[i] = r * a / (dt * dt)
-    if r > 0.0:
-        wp.atomic_add(err_sum, slot(i), r)
-        wp.atomic_max(err_max, slot(i), r)
+    density_increment(i, predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age), a, dt, dk,
+                      err_sum, err_max)
 
 
 @wp.kernel
@@ -378,6 +407,36 @@ def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: flo
     kappa[i] = 0.0
 
 
+@wp.func
+def pressure_dv_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                     dk: wp.array(dtype=wp.float32)):
+    """Lane `lane` of `lanes`'s share of -[sum_j V_j (dk_i + dk_j) grad W_ij + sum_b V_b dk_i grad W_ib]
+    over the neighbours lane, lane + lanes, ... of each list (all of them in order when lanes =
+    1), adding each boundary neighbour's reaction m_i dk_i V_b grad W_ib to B.force."""
+    ki = dk[i]
+    qi = F.xh[i]
+    xi = pos(qi)
+    hi = qi[3]
+    dv = wp.vec3(0.0)
+    for k in range(lane, N.f_count[i], lanes):
+        j = N.f_list[k * N.f_stride + i]
+        kj = dk[j]
+        if ki != 0.0 or kj != 0.0:
+            qj = F.xh[j]
+            hij = 0.5 * (hi + qj[3])
+            dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - pos(qj), hij)
+    if ki != 0.0:
+        mi = F.mass[i]
+        for k in range(lane, N.b_count[i], lanes):
+            b = N.b_list[k * N.b_stride + i]
+            hib = 0.5 * (hi + B.h)
+            qb = B.xv[b]
+            g = qb[3] * ki * cubic_grad_w(xi - pos(qb), hib)
+            dv -= g
+            add_boundary_force(B, b, mi * g)
+    return dv
+
+
 @wp.kernel
 def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
                    dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
@@ -388,29 +447,9 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
     i = wp.tid()
     if i >= F.count[0] or live[0] == 0:
         return
-    ki = dk[i]
-    qi = F.xh[i]
-    xi = pos(qi)
-    hi = qi[3]
-    dv = wp.vec3(0.0)
-    for k in range(N.f_count[i]):
-        j = N.f_list[k * N.f_stride + i]
-        kj = dk[j]
-        if ki != 0.0 or kj != 0.0:
-            qj = F.xh[j]
-            hij = 0.5 * (hi + qj[3])
-            dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - pos(qj), hij)
-    if ki != 0.0:
-        mi = F.mass[i]
-        for k in range(N.b_count[i]):
-            b = N.b_list[k * N.b_stride + i]
-            hib = 0.5 * (hi + B.h)
-            qb = B.xv[b]
-            g = qb[3] * ki * cubic_grad_w(xi - pos(qb), hib)
-            dv -= g
-            add_boundary_force(B, b, mi * g)
+    dv = pressure_dv_part(i, 0, 1, F, B, N, rho0, dk)
     F.v[i] = F.v[i] + dt * dv
-    kappa[i] = kappa[i] + ki
+    kappa[i] = kappa[i] + dk[i]
 
 
 # ---- laned pressure iterations (LiquidParams.solver_lanes): `lanes` threads per particle,
@@ -419,27 +458,6 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
 # are added by warp shuffles (solver/lanes.py), and the particle's first lane writes. Every
 # lane of a warp must reach the shuffle, so nothing returns early but on a flag that is the
 # same for the whole launch.
-
-@wp.func
-def density_rate_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
-    """Lane `lane`'s share of D_i (density_rate): neighbours lane, lane + lanes, ..."""
-    qi = F.xh[i]
-    xi = pos(qi)
-    vi = F.v[i]
-    hi = qi[3]
-    s = float(0.0)
-    for k in range(lane, N.f_count[i], lanes):
-        j = N.f_list[k * N.f_stride + i]
-        qj = F.xh[j]
-        hij = 0.5 * (hi + qj[3])
-        s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - pos(qj), hij))
-    for k in range(lane, N.b_count[i], lanes):
-        b = N.b_list[k * N.b_stride + i]
-        hib = 0.5 * (hi + B.h)
-        qb = B.xv[b]
-        s += qb[3] * wp.dot(vi - B.v[b], cubic_grad_w(xi - pos(qb), hib))
-    return s
-
 
 @wp.kernel
 def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
@@ -467,11 +485,7 @@ def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: Neighbor
     if ok == 0:
         dk[i] = 0.0
         return
-    rate = wp.max(rate, 0.0)
-    dk[i] = rate * F.alpha[i] / dt
-    if rate > 0.0:
-        wp.atomic_add(err_sum, slot(i), rate)
-        wp.atomic_max(err_max, slot(i), rate)
+    divergence_increment(i, rate, F.alpha[i], dt, dk, err_sum, err_max)
 
 
 @wp.kernel
@@ -500,15 +514,8 @@ def compute_density_residual_laned(F: FluidView, B: BoundaryView, N: NeighborVie
     if ok == 0:
         dk[i] = 0.0
         return
-    rho_hat = F.density[i] / rho0  # predicted_density_ratio, with D_i from the lanes
-    age = drip_age[i]
-    if age >= 0.0 and age < drip_limit_age:
-        rho_hat = wp.min(rho_hat, 1.0)
-    r = wp.max(rho_hat + dt * rate - 1.0, 0.0)
-    dk[i] = r * F.alpha[i] / (dt * dt)
-    if r > 0.0:
-        wp.atomic_add(err_sum, slot(i), r)
-        wp.atomic_max(err_max, slot(i), r)
+    density_increment(i, density_ratio_after(i, F, rho0, dt, rate, drip_age, drip_limit_age), F.alpha[i], dt, dk,
+                      err_sum, err_max)
 
 
 @wp.kernel
@@ -523,32 +530,12 @@ def apply_pressure_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
     i = tid // lanes
     lane = tid - i * lanes
     dv = wp.vec3(0.0)
-    ki = float(0.0)
     if i < F.count[0]:
-        ki = dk[i]
-        qi = F.xh[i]
-        xi = pos(qi)
-        hi = qi[3]
-        for k in range(lane, N.f_count[i], lanes):
-            j = N.f_list[k * N.f_stride + i]
-            kj = dk[j]
-            if ki != 0.0 or kj != 0.0:
-                qj = F.xh[j]
-                hij = 0.5 * (hi + qj[3])
-                dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - pos(qj), hij)
-        if ki != 0.0:
-            mi = F.mass[i]
-            for k in range(lane, N.b_count[i], lanes):
-                b = N.b_list[k * N.b_stride + i]
-                hib = 0.5 * (hi + B.h)
-                qb = B.xv[b]
-                g = qb[3] * ki * cubic_grad_w(xi - pos(qb), hib)
-                dv -= g
-                add_boundary_force(B, b, mi * g)
+        dv = pressure_dv_part(i, lane, lanes, F, B, N, rho0, dk)
     dv = lane_sum_vec3(dv, lanes)
     if lane == 0 and i < F.count[0]:
         F.v[i] = F.v[i] + dt * dv
-        kappa[i] = kappa[i] + ki
+        kappa[i] = kappa[i] + dk[i]
 
 
 @wp.kernel
