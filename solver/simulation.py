@@ -26,6 +26,7 @@ import warp as wp
 
 from .spec import SceneSpec
 from .host_copies import HostStaging
+from .streams import run_beside, side_stream
 
 
 class Simulation:
@@ -52,7 +53,8 @@ class Simulation:
         """False once graph capture failed or is unsupported (eager from then on)."""
         self._warm = False
         self._graph = None
-        """CUDA graph of `_device_substep` (recorded on the second substep), or None."""
+        """CUDA graph of `_device_substep` (recorded on the second substep), or None; with the
+        concurrent cloth on CUDA, the four graphs of `_record_parts`."""
         self._stage_graphs = None
         """[(stage name, graph)] of a per-stage recording (profiled runs), or None."""
         self.substep_hooks = []
@@ -61,6 +63,10 @@ class Simulation:
             self.liquid = LiquidSolver(scene, self.device)
             self.cloth = ClothSolver(scene, self.device)
             self.coupler = Coupler(scene, self.liquid, self.cloth, self.device)
+        self.concurrent_cloth = bool(self.coupler.has_cloth and self.coupler.concurrent_cloth)
+        """The cloth steps beside the liquid (CouplingParams.concurrent_cloth; `_concurrent_parts`)."""
+        self._cloth_stream = side_stream(self.device, self.concurrent_cloth)
+        """The concurrent cloth's stream on CUDA (made here, never in the step), else None."""
         from .health import HealthMonitor
 
         self.health = HealthMonitor(self.liquid, self.cloth, self.coupler, self.device)
@@ -109,6 +115,14 @@ class Simulation:
         loops of DFSPH and of the cloth run on the device with `wp.capture_while`), so it is
         recorded once into a CUDA graph (`_replay_substep`). `mark(name)` ends a stage (the
         profiler's timing events, or the segment boundaries of a per-stage recording)."""
+        if self.concurrent_cloth:
+            parts = self._concurrent_parts(dt, mark)
+            if mark is None:  # the cloth beside the liquid (a profiled substep runs them in turn)
+                self._run_parts(parts)
+            else:
+                for part in parts:
+                    part()
+            return
         mark = mark or (lambda name: None)
         liq = self.liquid
         liq.mark = mark  # the liquid, the coupler and the cloth mark their own sub-stages
@@ -132,6 +146,91 @@ class Simulation:
             liq.mark = None
             self.coupler.mark = None
             self.cloth.mark = None
+
+    def _concurrent_parts(self, dt: float, mark=None) -> tuple:
+        """The device substep with the concurrent cloth (CouplingParams.concurrent_cloth), in
+        four parts: (pre, cloth, liquid, post). `cloth` reads and writes nothing that `liquid`
+        reads or writes, so it may run on a second stream beside it, between `pre` and `post`:
+
+        pre:    2. pore particles from the cloth (and the cloth copied for CCD pass 1);
+                6a. the liquid's forces of the *previous* substep and the liquid attached at
+                the start of this one -> cloth.external_force, the added mass (A1-A2, A4);
+        cloth:  6b. cloth.step (PD + collisions);
+        liquid: 3-4. liquid.step; 5. CCD pass 1 against the cloth's copy (its momentum held);
+        post:   pass 1's momentum to the cloth's next step; 7. porous_step (A3 first); 8. compact.
+
+        The serial order (docs/architecture.md) instead gives the cloth the liquid's forces of
+        the same substep; here they arrive one substep later (docs/wet_cloth.md)."""
+        noop = lambda name: None  # noqa: E731
+        mk = mark or noop
+        liq, co, cl = self.liquid, self.coupler, self.cloth
+
+        def marked(fn):
+            def run():
+                liq.mark, co.mark, cl.mark = mk, mk, mk
+                try:
+                    fn()
+                finally:
+                    liq.mark = co.mark = cl.mark = None
+            return run
+
+        def pre():
+            co.update_pore_particles()
+            mk("coupling_pores")
+            co.liquid_to_cloth_forces()  # (liquid.pore_force: the previous substep's)
+            mk("coupling_forces")
+
+        def cloth():
+            cl.step(dt)
+            mk("cloth_pd_collisions")
+
+        def liquid():
+            liq.step(dt)  # host bookkeeping of step() runs once, while recording
+            co.liquid_cloth_ccd(dt)
+            mk("liquid_cloth_ccd")
+
+        def post():
+            co.join_concurrent_cloth()
+            co.porous_step(dt)
+            mk("porous")
+            liq.compact()
+            mk("compact")
+
+        return tuple(marked(f) for f in (pre, cloth, liquid, post))
+
+    def _run_parts(self, parts):
+        """pre; cloth on the side stream beside liquid on the current one; join; post."""
+        pre, cloth, liquid, post = parts
+        pre()
+        join = run_beside(self._cloth_stream, self.device, cloth)
+        liquid()
+        join()
+        post()
+
+    def _record_parts(self, dt: float) -> list:
+        """The four parts of `_concurrent_parts` as four CUDA graphs, the cloth's recorded on the
+        side stream (a stream forked inside one capture cannot hold the cloth's conditional
+        nodes: `wp.capture_while` needs the stream that began the capture)."""
+        graphs = []
+        for k, part in enumerate(self._concurrent_parts(dt)):
+            stream = self._cloth_stream if k == 1 else wp.get_stream(self.device)
+            with wp.ScopedStream(stream, sync_enter=False):
+                with wp.ScopedCapture(device=self.device, stream=stream, force_module_load=False) as cap:
+                    part()
+            graphs.append(cap.graph)
+        return graphs
+
+    def _launch_parts(self, graphs):
+        """Replay `_record_parts`: pre; the cloth's graph on the side stream after it, the
+        liquid's on the current stream; the current stream waits for the side; post."""
+        pre, cloth, liquid, post = graphs
+        main = wp.get_stream(self.device)
+        wp.capture_launch(pre)
+        self._cloth_stream.wait_stream(main)
+        wp.capture_launch(cloth, stream=self._cloth_stream)
+        wp.capture_launch(liquid)
+        main.wait_stream(self._cloth_stream)
+        wp.capture_launch(post)
 
     def _graph_path(self) -> bool:
         return bool(self.use_graphs and self.device.is_cuda and self.graph_ok)
@@ -161,7 +260,13 @@ class Simulation:
             self._device_substep(dt)
             return
         try:
-            if prof is None:
+            if prof is None and self.concurrent_cloth and self._cloth_stream is not None:
+                if self._graph is None:
+                    self._graph = self._record_parts(dt)
+                else:
+                    self.liquid._after_step(dt)
+                self._launch_parts(self._graph)
+            elif prof is None:
                 if self._graph is None:
                     with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
                         self._device_substep(dt)

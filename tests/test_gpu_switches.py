@@ -140,3 +140,33 @@ def test_diffusion_interval_is_captured_and_replays_like_eager_launches():
     assert c0 == c1
     assert np.abs(x0 - x1).max() < 5e-3  # [m]
     assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
+
+
+@cuda
+def test_concurrent_cloth_graphs_on_two_streams_replay_like_eager_launches():
+    """coupling.concurrent_cloth on CUDA: the substep as four graphs, the cloth's on a second
+    stream beside the liquid's (Simulation._record_parts), gives what eager launches in turn
+    give (float atomics are unordered: the same to round-off, the ledger exact); and it stays
+    within the tolerance of tests/test_coupling_impact.py's shot of the serial order."""
+    out = []
+    for graphs, concurrent in ((True, True), (False, True), (True, False)):
+        sc = _scene()
+        sc.coupling.concurrent_cloth = concurrent
+        sim = Simulation(prepare_scene(sc), "cuda:0")
+        assert sim.concurrent_cloth is concurrent and (sim._cloth_stream is not None) == concurrent
+        sim.use_graphs = graphs
+        sim.prime()
+        for _ in range(14):
+            sim.step_frame()
+        assert sim.graph_ok
+        if graphs and concurrent:
+            assert isinstance(sim._graph, list) and len(sim._graph) == 4  # pre, cloth, liquid, post
+        led = sim.ledger()
+        assert led["error"] < 1e-5
+        out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"]))
+    (n0, x0, a0), (n1, x1, a1), (n2, x2, a2) = out
+    assert abs(n0 - n1) <= max(3, n0 // 50)
+    assert np.abs(x0 - x1).max() < 5e-3  # [m]
+    assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
+    assert np.abs(x0 - x2).max() < 1e-2  # [m]: one substep's lag of the liquid's force
+    assert abs(a0 - a2) <= 0.05 * max(a2, 1e-9)

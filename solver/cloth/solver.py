@@ -467,7 +467,9 @@ class ClothSolver:
             out[f"cloth_{name}_contact_adhesion"] = h["a"][n0:n1]
         return out
 
-    _STATE = ("x", "v", "node_liquid_mass", "node_saturation", "contact_adhesion")
+    _STATE = ("x", "v", "node_liquid_mass", "node_saturation", "contact_adhesion", "external_force")
+    # (external_force between substeps: the momentum of the liquid-cloth CCD waiting for the
+    # next cloth step, coupling/liquid_cloth_ccd.py)
 
     def state_dict(self) -> dict:
         """Everything needed for an identical continuation (host numpy)."""

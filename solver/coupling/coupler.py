@@ -284,6 +284,13 @@ class Coupler:
         self.ccd = LiquidClothCCD(cloth.tri_indices, cloth.x, self.r0, d,
                                   inv_dt=(1.0 / sub_dt) if bool(getattr(cp, "ccd_impulse", True)) else 0.0)
 
+        self.concurrent_cloth = bool(getattr(cp, "concurrent_cloth", False))
+        """The cloth steps beside the liquid (CouplingParams.concurrent_cloth): the liquid's
+        forces of the previous substep, the attachment at the start of the substep, CCD pass 1
+        against a copy of the cloth at the start (Simulation._device_substep)."""
+        if self.concurrent_cloth:
+            self.ccd.enable_concurrent(cloth)
+
         # ---- added-mass stabilisation (added_mass.py) ----------------------------------
         cp = getattr(scene, "coupling", None)
         self.added_mass = bool(getattr(cp, "added_mass", True))
@@ -475,12 +482,21 @@ class Coupler:
         wp.copy(self.x_old, self.liquid.x)
         if self.added_mass:
             wp.copy(self.liquid_v_before, self.liquid.v)
+        if self.concurrent_cloth:
+            self.ccd.snapshot(self.cloth)  # the cloth as the liquid sees it, before it steps
 
     def liquid_cloth_ccd(self, dt: float):
-        """Swept liquid segments against the moving cloth: no tunnelling (issue 4 item 8)."""
+        """Swept liquid segments against the moving cloth: no tunnelling (issue 4 item 8).
+        With the concurrent cloth, against the cloth's copy of `update_pore_particles`."""
         if not self.has_cloth:
             return
-        self.ccd.before_cloth(self.liquid, self.x_old, self.cloth)
+        self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, concurrent=self.concurrent_cloth)
+
+    def join_concurrent_cloth(self):
+        """After the concurrent cloth and liquid steps: the momentum CCD pass 1 took from the
+        liquid goes to the cloth's next step (as pass 2's always does)."""
+        if self.has_cloth and self.concurrent_cloth:
+            self.ccd.land_pending(self.cloth)
 
     def liquid_to_cloth_forces(self):
         """liquid.pore_force -> cloth.external_force by the weights w (two-way coupling); with
@@ -571,8 +587,10 @@ class Coupler:
         # added mass (A3): the liquid attached to the cloth shares its velocity change; CCD pass
         # 2 then maps each particle from where it was relative to the cloth before its step:
         # x_attach, where _attach found the liquid (nothing moved it since), else a copy
-        start = self.x_attach if self._attached else self.x_old
-        if not self._attached:
+        # (concurrent cloth: _attach ran before the liquid step, so x_attach is where the
+        # liquid started; the segment starts are where the liquid step and pass 1 left it)
+        start = self.x_attach if (self._attached and not self.concurrent_cloth) else self.x_old
+        if start is self.x_old:
             wp.copy(self.x_old, liq.x)
         self.share_cloth_motion(dt)
         self._mark("porous_share_motion")
@@ -761,6 +779,9 @@ class Coupler:
             out["absorbed_total"] = self._absorbed.numpy().copy()
             out["emission_stats"] = self._stats.numpy().copy()
             out["diffusion_clock"] = self.diffusion_clock.numpy().copy()
+            pf = getattr(self.liquid, "pore_force", None)
+            if self.concurrent_cloth and pf is not None and pf.shape[0] == self.pore_count:
+                out["pore_force"] = pf.numpy().copy()  # (the next cloth step's liquid force)
         return out
 
     def load_state_dict(self, d: dict):
@@ -783,5 +804,8 @@ class Coupler:
             self._stats.assign(np.asarray(d["emission_stats"], np.float64))
         if "diffusion_clock" in d:
             self.diffusion_clock.assign(np.asarray(d["diffusion_clock"], np.int32))
+        pf = getattr(self.liquid, "pore_force", None)
+        if "pore_force" in d and pf is not None and pf.shape[0] == self.pore_count:
+            pf.assign(np.asarray(d["pore_force"], np.float32))
         with wp.ScopedDevice(self.device):
             self._write_cloth()

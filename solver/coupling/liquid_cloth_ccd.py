@@ -127,6 +127,14 @@ def _max_displacement(x0: wp.array(dtype=wp.vec3), x1: wp.array(dtype=wp.vec3), 
     wp.atomic_max(out, 0, wp.max(base, 2.0 * wp.length(x1[n] - x0[n])))
 
 
+@wp.kernel
+def _land_force(pending: wp.array(dtype=wp.vec3), force: wp.array(dtype=wp.vec3)):
+    """force += pending; pending = 0 (pass 1's momentum after a concurrent cloth step) [N]."""
+    n = wp.tid()
+    force[n] = force[n] + pending[n]
+    pending[n] = wp.vec3(0.0)
+
+
 class LiquidClothCCD:
     """Two refit-only meshes (cloth before / after `cloth.step`) and the two CCD passes."""
 
@@ -151,12 +159,46 @@ class LiquidClothCCD:
         """Carry-along reach of this substep: max(map_base, 2 x largest node displacement) [m], float32[1]."""
         self.hits = wp.zeros(1, dtype=wp.int32, device=device)
         """Particles stopped by the CCD since the start [count], int32[1]."""
+        self.v_prev = None
+        """Cloth node velocities at the start of the substep [m/s], vec3[N] (`snapshot`;
+        concurrent cloth only, else None)."""
+        self.pending_force = None
+        """Pass 1's momentum for the cloth, waiting for a concurrent cloth step to end [N],
+        vec3[N] (zero between substeps; concurrent cloth only, else None)."""
 
-    def before_cloth(self, liquid, x_old: wp.array, cloth):
-        """Pass 1: segments x_old -> x against the cloth as the liquid saw it."""
+    def enable_concurrent(self, cloth):
+        """Concurrent cloth (CouplingParams.concurrent_cloth): the copies `snapshot` fills (made
+        once, at build)."""
+        self.v_prev = wp.clone(cloth.v)
+        self.pending_force = wp.zeros_like(cloth.external_force)
+
+    def snapshot(self, cloth):
+        """Concurrent cloth: remember the cloth as the liquid sees it (positions and velocities
+        at the start of the substep) before `cloth.step` starts beside the liquid step; pass 1
+        then reads only these copies, and writes the momentum it takes to `pending_force`,
+        which `land_pending` hands to the cloth after both steps (in the next substep's force,
+        as pass 2's)."""
+        wp.copy(self.x_prev, cloth.x)
+        wp.copy(self.v_prev, cloth.v)
+
+    def before_cloth(self, liquid, x_old: wp.array, cloth, concurrent: bool = False):
+        """Pass 1: segments x_old -> x against the cloth as the liquid saw it. `concurrent`:
+        the cloth is stepping beside this pass; read the copies of `snapshot`, write the
+        momentum to `pending_force`."""
+        if concurrent:
+            self.mesh_prev.refit()
+            self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0,
+                         cloth_v=self.v_prev, force_out=self.pending_force)
+            return
         wp.copy(self.x_prev, cloth.x)
         self.mesh_prev.refit()
         self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0)
+
+    def land_pending(self, cloth):
+        """After a concurrent cloth step: pass 1's momentum into `cloth.external_force` (applied
+        in the next cloth step), `pending_force` cleared."""
+        wp.launch(_land_force, dim=self.pending_force.shape[0], device=self.device,
+                  inputs=[self.pending_force], outputs=[cloth.external_force])
 
     def after_cloth(self, liquid, x_tmp: wp.array, cloth, start_given: bool = False):
         """Pass 2: the cloth moved from x_prev to cloth.x; particles are carried along.
@@ -173,9 +215,11 @@ class LiquidClothCCD:
                   inputs=[self.x_prev, self.x_cur, self.map_base], outputs=[self.map_distance])
         self._launch(liquid, x_tmp, self.mesh_prev, self.mesh_cur, self.x_prev, self.x_cur, cloth, 1)
 
-    def _launch(self, liquid, x_old, mesh_prev, mesh_cur, x_prev, x_cur, cloth, use_map):
+    def _launch(self, liquid, x_old, mesh_prev, mesh_cur, x_prev, x_cur, cloth, use_map, cloth_v=None,
+                force_out=None):
         wp.launch(ccd_liquid_cloth, dim=liquid.x.shape[0], device=self.device,
                   inputs=[liquid.count, x_old, liquid.x, liquid.v, liquid.remove_flag,
                           mesh_prev.id, mesh_cur.id, self.tri, x_prev, x_cur,
-                          cloth.v, int(use_map), self.map_distance, self.offset, liquid.mass, self.inv_dt],
-                  outputs=[self.hits, cloth.external_force])
+                          cloth.v if cloth_v is None else cloth_v, int(use_map), self.map_distance, self.offset,
+                          liquid.mass, self.inv_dt],
+                  outputs=[self.hits, cloth.external_force if force_out is None else force_out])
