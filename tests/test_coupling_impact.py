@@ -79,14 +79,37 @@ def _run(scene: SceneSpec, frames: int):
     return sim, rows
 
 
+_SHOTS = {}
+
+
+def _shot(concurrent: bool) -> dict:
+    """The impact shot, in the serial order or with the concurrent cloth (run once each)."""
+    if concurrent not in _SHOTS:
+        scene = _scene()
+        scene.coupling.concurrent_cloth = concurrent
+        sim, rows = _run(scene, FRAMES)
+        born = next(i for i, r in enumerate(rows) if r["n"] > 0)
+        contact = next(i for i, r in enumerate(rows) if r["n"] > 0 and r["ymin"] < r["cloth_centre"] + 0.03)
+        impact_speed = rows[contact - 1]["vmax"]  # the falling ball, the frame before it touches
+        _SHOTS[concurrent] = dict(sim=sim, rows=rows, born=born, contact=contact, impact_speed=impact_speed,
+                                  top0=BALL_Y + BALL_R + 0.006)
+    return _SHOTS[concurrent]
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["serial", "concurrent-cloth"])
+def shot(request):
+    """Every physics test of the shot runs for both orders of the substep: the serial one
+    (the cloth after the liquid) and coupling.concurrent_cloth (the cloth beside the liquid,
+    with the liquid's forces of the previous substep)."""
+    return _shot(request.param)
+
+
 @pytest.fixture(scope="module")
-def shot():
-    sim, rows = _run(_scene(), FRAMES)
-    born = next(i for i, r in enumerate(rows) if r["n"] > 0)
-    contact = next(i for i, r in enumerate(rows) if r["n"] > 0 and r["ymin"] < r["cloth_centre"] + 0.03)
-    impact_speed = rows[contact - 1]["vmax"]  # the falling ball, the frame before it touches
-    return dict(sim=sim, rows=rows, born=born, contact=contact, impact_speed=impact_speed,
-                top0=BALL_Y + BALL_R + 0.006)
+def dry_rows():
+    scene = _scene()
+    scene.sources = []
+    scene.liquid.capacity = 16
+    return _run(scene, 24)[1]
 
 
 CPU_ONLY = pytest.mark.skipif(DEVICE != "cpu", reason="a bitwise comparison of two runs: on a GPU float atomics "
@@ -138,15 +161,54 @@ def test_absorption_spreading_and_dripping(shot):
     assert float(cp.pore_pending.numpy().sum()) + max(r["in_flight"] for r in rows) > 0.0
 
 
-def test_wet_cloth_sags_more_than_dry(shot):
+def test_wet_cloth_sags_more_than_dry(shot, dry_rows):
     """The same hammock without the ball (dry) hangs higher than the soaked one at the end."""
-    scene = _scene()
-    scene.sources = []
-    scene.liquid.capacity = 16
-    _, dry_rows = _run(scene, 24)
     dry = np.mean([Y_CLOTH - r["cloth_low"] for r in dry_rows[-6:]])
     wet = np.mean([Y_CLOTH - r["cloth_low"] for r in shot["rows"][-6:]])
     assert wet > dry + 0.01, (wet, dry)
+
+
+def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
+    """coupling.concurrent_cloth changes one thing: the cloth takes the liquid's forces one
+    substep (2.1 ms) late, and the liquid attached at the start of the substep. The shot
+    stays the serial one's within a few millimetres and a few per cent, every frame (and the
+    switch really arrived: not the same numbers)."""
+    a, b = _shot(False)["rows"], _shot(True)["rows"]
+    assert _shot(True)["sim"].concurrent_cloth and not _shot(False)["sim"].concurrent_cloth
+    assert any(ra["cloth_low"] != rb["cloth_low"] for ra, rb in zip(a, b))
+    for ra, rb in zip(a, b):
+        assert ra["n"] == rb["n"]
+        assert abs(ra["cloth_low"] - rb["cloth_low"]) < 6e-3  # [m]: the hammock sags 6-7 cm
+        assert abs(ra["cloth_centre"] - rb["cloth_centre"]) < 6e-3
+        assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.03 * ra["injected"]
+        assert rb["error"] < 1e-5
+
+
+@CPU_ONLY
+def test_concurrent_cloth_resumes_bitwise():
+    """A state saved between frames holds what the concurrent cloth carries into the next
+    substep (the liquid's last forces on the pores, the CCD's momentum waiting for the cloth):
+    loaded into a new simulation it continues bitwise as the run that did not stop."""
+    scene = _scene()
+    scene.coupling.concurrent_cloth = True
+    sim = Simulation(prepare_scene(scene), DEVICE)
+    sim.prime()
+    for _ in range(9):
+        sim.step_frame()
+    saved = sim.state_dict()
+    assert np.abs(saved["coupler.pore_force"]).max() > 0.0  # the ball presses on the hammock
+    for _ in range(3):
+        sim.step_frame()
+    other = Simulation(prepare_scene(scene), DEVICE)
+    other.prime()
+    other.load_state_dict(saved)
+    for _ in range(3):
+        other.step_frame()
+    n = sim.liquid.active_count()
+    assert other.liquid.active_count() == n > 100
+    np.testing.assert_array_equal(sim.liquid.x.numpy()[:n], other.liquid.x.numpy()[:n])
+    np.testing.assert_array_equal(sim.cloth.x.numpy(), other.cloth.x.numpy())
+    np.testing.assert_array_equal(sim.coupler.node_mass.numpy(), other.coupler.node_mass.numpy())
 
 
 @CPU_ONLY
