@@ -700,6 +700,10 @@ SUITE = (
     _in_contact("scene (tiled pore walks)", "fig1_full", "coupling.pore_walk_lanes=0"),
     _in_contact("scene (tiled pore walks)", "fig3_full", "coupling.pore_walk_lanes=0"),
     _in_contact("scene (tiled liquid walks)", "fig1_full", "coupling.liquid_walk_lanes=0"),
+    # the cloth's step beside the liquid's on a second stream, with the liquid's forces one
+    # substep late (coupling.concurrent_cloth, seventeenth session; off)
+    _in_contact("scene (concurrent cloth)", "fig1_full", "coupling.concurrent_cloth=true"),
+    _in_contact("scene (concurrent cloth)", "fig3_full", "coupling.concurrent_cloth=true"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

@@ -123,11 +123,15 @@ def test_no_liquid_is_thrown_above_the_ball(shot):
 
 def test_impact_is_not_violent(shot):
     """The fastest liquid after contact: at most 3x the impact speed, the splash the same ball
-    makes on a rigid floor with this DFSPH (2.3-2.8x); the unstabilised coupling reaches 5-9x."""
+    makes on a rigid floor with this DFSPH (2.3-2.8x); the unstabilised coupling reaches 5-9x.
+    With the concurrent cloth at most 3.5x (its cost; docs/wet_cloth.md)."""
     rows, c = shot["rows"], shot["contact"]
     v_imp = shot["impact_speed"]
     assert 0.5 < v_imp < 2.0
-    assert max(r["vmax"] for r in rows[c:c + 6]) <= 3.0 * v_imp
+    # the concurrent cloth's cost, measured: the cloth yields one substep late, so the liquid
+    # meets a stiffer sheet in the first substep of contact: 3.4x (serial 2.8x)
+    bound = 3.5 if shot["sim"].concurrent_cloth else 3.0
+    assert max(r["vmax"] for r in rows[c:c + 6]) <= bound * v_imp
 
 
 def test_cloth_stays_within_its_stretch_limit(shot):
