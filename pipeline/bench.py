@@ -704,6 +704,10 @@ SUITE = (
     # substep late (coupling.concurrent_cloth, seventeenth session; off)
     _in_contact("scene (concurrent cloth)", "fig1_full", "coupling.concurrent_cloth=true"),
     _in_contact("scene (concurrent cloth)", "fig3_full", "coupling.concurrent_cloth=true"),
+    # each substep's diffusion beside the next liquid step (porous.concurrent_diffusion,
+    # seventeenth session; the same frames bitwise on the CPU; off)
+    _in_contact("scene (concurrent diffusion)", "fig1_full", "porous.concurrent_diffusion=true"),
+    _in_contact("scene (concurrent diffusion)", "fig3_full", "porous.concurrent_diffusion=true"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

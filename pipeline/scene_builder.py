@@ -192,6 +192,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         porous=S.PorousParams(enabled=P.enabled, k_p=P.k_p, k_a=P.k_a, k_d=P.k_d, s_max=P.s_max,
                               cone_angle_deg=P.cone_angle_deg, eta_d=P.eta_d, epsilon=P.epsilon,
                               diffusion_substeps=P.diffusion_substeps, diffusion_interval=P.diffusion_interval,
+                              concurrent_diffusion=P.concurrent_diffusion,
                               drip_limit_frames=P.drip_limit_frames,
                               drip_max_speed=P.drip_max_speed),
         coupling=S.CouplingParams(added_mass=cfg.coupling.added_mass, tangential=cfg.coupling.tangential,

@@ -123,17 +123,21 @@ class Simulation:
                 for part in parts:
                     part()
             return
+        beside = mark is None  # (a profiled substep runs the concurrent parts in turn)
         mark = mark or (lambda name: None)
         liq = self.liquid
         liq.mark = mark  # the liquid, the coupler and the cloth mark their own sub-stages
         self.coupler.mark = mark
         self.cloth.mark = mark
         try:
+            # (porous.concurrent_diffusion: the last substep's diffusion beside steps 2-5)
+            join_diffusion = self.coupler.fork_diffusion(beside=beside)
             self.coupler.update_pore_particles()
             mark("coupling_pores")
             liq.step(dt)  # host bookkeeping of step() runs once, while recording
             self.coupler.liquid_cloth_ccd(dt)
             mark("liquid_cloth_ccd")
+            join_diffusion()
             self.coupler.liquid_to_cloth_forces()
             mark("coupling_forces")
             self.cloth.step(dt)
@@ -175,8 +179,10 @@ class Simulation:
             return run
 
         def pre():
+            join_diffusion = co.fork_diffusion(beside=mark is None)  # (porous.concurrent_diffusion)
             co.update_pore_particles()
             mk("coupling_pores")
+            join_diffusion()
             co.liquid_to_cloth_forces()  # (liquid.pore_force: the previous substep's)
             mk("coupling_forces")
 
@@ -301,9 +307,12 @@ class Simulation:
         self.end_frame_checks()
 
     def advance_frame(self):
-        """The frame's substeps only (queued on the device; nothing read back)."""
+        """The frame's substeps only (queued on the device; nothing read back); with
+        porous.concurrent_diffusion, then the last substep's diffusion, so the frame's
+        checks, output and state are those of the serial order."""
         for _ in range(self.scene.substeps):
             self.substep()
+        self.coupler.flush_diffusion()
         self.frame_index += 1
 
     def end_frame_checks(self):

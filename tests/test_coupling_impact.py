@@ -216,6 +216,52 @@ def test_concurrent_cloth_resumes_bitwise():
 
 
 @CPU_ONLY
+@pytest.mark.parametrize("interval", [1, 4])
+def test_concurrent_diffusion_gives_the_serial_frames_bitwise(interval):
+    """porous.concurrent_diffusion moves each substep's diffusion (eqs 8-9) and the wet weight
+    it gives the cloth to the start of the next substep (beside the pore placement, the liquid
+    step and CCD pass 1, which read none of it), and a frame's last one to the frame's end: every
+    frame is bitwise the serial one, with the diffusion every substep or every 4th, through a
+    save and load of the state."""
+    out = []
+    for concurrent in (False, True):
+        scene = _scene()
+        scene.porous.concurrent_diffusion = concurrent
+        scene.porous.diffusion_interval = interval
+        sim = Simulation(prepare_scene(scene), DEVICE)
+        assert sim.coupler.concurrent_diffusion is concurrent
+        runs = []
+        deferred = sim.coupler._deferred_diffusion
+        sim.coupler._deferred_diffusion = lambda: (runs.append(1), deferred())
+        sim.prime()
+        frames = []
+        for k in range(12):
+            sim.step_frame()
+            if k == 7:
+                saved = sim.state_dict()
+            if k == 9:
+                sim.load_state_dict(saved)
+            frames.append((sim.coupler.node_mass.numpy().copy(), sim.cloth.node_saturation.numpy().copy(),
+                           sim.cloth.x.numpy().copy(), sim.liquid.x.numpy()[:sim.liquid.active_count()].copy()))
+        out.append(frames)
+        # deferred: at the start of each substep and at each frame's end; serial: never
+        assert len(runs) == (12 * (scene.substeps + 1) if concurrent else 0)
+    assert out[0][-1][3].shape[0] > 100  # the ball is there
+    assert np.abs(out[0][-1][0] - out[0][4][0]).max() > 0.0  # and the node masses moved
+    for fa, fb in zip(*out):
+        for a, b in zip(fa, fb):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_concurrent_diffusion_refuses_pore_pair_lists():
+    scene = _scene()
+    scene.porous.concurrent_diffusion = True
+    scene.coupling.pore_pair_lists = True
+    with pytest.raises(ValueError, match="porous.concurrent_diffusion needs coupling.pore_pair_lists"):
+        Simulation(prepare_scene(scene), DEVICE)
+
+
+@CPU_ONLY
 def test_reused_pore_grid_changes_nothing():
     """(A1) reuses the pore grid that porous_step built at the end of the last substep (the
     cloth does not move between substeps): the ball's impact on the damp hammock (attached

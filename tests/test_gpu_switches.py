@@ -170,3 +170,30 @@ def test_concurrent_cloth_graphs_on_two_streams_replay_like_eager_launches():
     assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
     assert np.abs(x0 - x2).max() < 1e-2  # [m]: one substep's lag of the liquid's force
     assert abs(a0 - a2) <= 0.05 * max(a2, 1e-9)
+
+
+@cuda
+def test_concurrent_diffusion_on_cuda_gives_the_serial_frames():
+    """porous.concurrent_diffusion on CUDA: each substep's diffusion on a second stream beside
+    the next liquid step, inside the substep's one graph (a fork and a join, no conditional
+    node on the side), then the frame's last one at the frame's end: the serial shot to
+    round-off (float atomics are unordered), graphs and eager launches alike, the ledger exact."""
+    out = []
+    for graphs, concurrent in ((True, False), (True, True), (False, True)):
+        sc = _scene()
+        sc.porous.concurrent_diffusion = concurrent
+        sim = Simulation(prepare_scene(sc), "cuda:0")
+        assert (sim.coupler._diffusion_stream is not None) == concurrent
+        sim.use_graphs = graphs
+        sim.prime()
+        for _ in range(14):
+            sim.step_frame()
+        assert sim.graph_ok and (sim._graph is not None) == graphs
+        led = sim.ledger()
+        assert led["error"] < 1e-5
+        out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"], sim.coupler.node_mass.numpy()))
+    n0, x0, a0, m0 = out[0]
+    for n1, x1, a1, m1 in out[1:]:
+        assert abs(n0 - n1) <= max(3, n0 // 50)
+        assert np.abs(x0 - x1).max() < 5e-3  # [m]
+        assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)

@@ -40,6 +40,7 @@ from . import added_mass as am
 from . import porous_moonkim as pm
 from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
+from ..streams import run_beside, side_stream
 
 COOP_AUTO = "auto"
 """CouplingParams.cooperative_walks value (the default): on a CUDA device every walk cooperative,
@@ -53,6 +54,10 @@ from the cloth (sixth session); over the listed particles they save fig3_full 10
 (attach, share motion and absorption 15.5 -> 5.7 ms, H100, docs/performance.md)."""
 
 __all__ = ["Coupler"]
+
+
+def _no_join():
+    return None
 
 
 class Coupler:
@@ -355,6 +360,20 @@ class Coupler:
         """1 in a substep that runs the diffusion (every diffusion_interval-th), else 0 [-],
         shape [1], int32: the condition of its conditional graph node, and the early exit of its
         kernels on eager launches (device_loops.py). Always 1 with diffusion_interval 1."""
+        self.concurrent_diffusion = bool(getattr(self.params, "concurrent_diffusion", False)) and bool(
+            self.params.enabled) and float(self.params.k_d) > 0.0
+        """Each substep's diffusion runs at the start of the next one, beside the liquid step
+        (PorousParams.concurrent_diffusion; `fork_diffusion`, `flush_diffusion`)."""
+        if self.concurrent_diffusion and self.pair_lists:
+            raise ValueError("porous.concurrent_diffusion needs coupling.pore_pair_lists: false (the lists' "
+                             "conditional rebuild cannot run on a second stream)")
+        self._diffusion_stream = side_stream(d, self.concurrent_diffusion)
+        """The concurrent diffusion's CUDA stream (made here, never in the step), else None."""
+        self.diffusion_x = wp.clone(self.pore_x) if self.concurrent_diffusion else None
+        """Concurrent diffusion: the pore positions of the substep whose diffusion is pending
+        (the next substep places the pores again while it runs) [m], vec3[P]; else None."""
+        if self.concurrent_diffusion:
+            self.diffusion_active.zero_()  # (1 = a diffusion is pending: set by porous_step)
         self.pair_builds = wp.zeros(1, dtype=wp.int32, device=d)
         """Builds of the lists since the start [count], int32[1]."""
         self.pair_overflow = wp.zeros(1, dtype=wp.int32, device=d)
@@ -659,6 +678,18 @@ class Coupler:
         self._mark("porous_emit")
         # 2.7 diffusion (eqs 8-9) in n sub-steps of dt_d / n, dt_d = diffusion_interval x dt: every
         # diffusion_interval-th substep (diffusion_active, on the device), for the time since the last
+        if p.k_d > 0.0 and self.concurrent_diffusion:
+            # deferred to the start of the next substep (fork_diffusion) or the frame's end
+            # (flush_diffusion): armed here, at these pore positions
+            wp.copy(self.diffusion_x, self.pore_x)
+            if self.diffusion_interval > 1:
+                wp.launch(pm.diffusion_tick, dim=1, device=d,
+                          inputs=[self.diffusion_clock, self.diffusion_interval, self.diffusion_active])
+            else:
+                self.diffusion_active.fill_(1)
+            self.stats["diffusion_substeps"] = self.diffusion_substeps(float(dt) * self.diffusion_interval)
+            self._mark("porous_diffusion")
+            return  # (the wet weight for the cloth follows the diffusion)
         if p.k_d > 0.0:
             k = self.diffusion_interval
             dt_d = float(dt) * k
@@ -689,31 +720,72 @@ class Coupler:
         # wet weight and saturation for the cloth (item 7)
         self._write_cloth()
 
-    def _diffusion_exchange(self, dts: float):
+    def _deferred_diffusion(self):
+        """The pending diffusion of the last porous_step (concurrent diffusion): its n
+        sub-steps (kernels that return at once unless diffusion_active[0] is 1), then the wet
+        weight to the cloth, then diffusion_active[0] = 0. Run again with nothing pending it
+        changes nothing (the saturations and the wet weight are recomputed from the same node
+        masses)."""
+        d, N, P = self.device, self.node_count, self.pore_count
+        dt_d = self.sub_dt * self.diffusion_interval
+        n = self.diffusion_substeps(dt_d)
+        dts = dt_d / n
+        for _ in range(n):
+            wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
+                      outputs=[self.node_sat, self.node_snap])
+            wp.launch(pm.pore_saturation, dim=P, device=d,
+                      inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
+                      outputs=[self.pore_sat, self.pore_mass])
+            self._diffusion_exchange(dts, self.diffusion_x)
+        self._write_cloth()
+        self.diffusion_active.zero_()
+
+    def fork_diffusion(self, beside: bool = True):
+        """Concurrent diffusion, at the start of a substep: the pending diffusion on the side
+        stream (`beside`; else now, on the current stream); returns the join, to call before
+        anything reads the node masses (the attachment). Otherwise nothing, and the join does
+        nothing."""
+        if not (self.has_cloth and self.concurrent_diffusion):
+            return _no_join
+        if not beside:
+            self._deferred_diffusion()
+            self._mark("porous_diffusion")
+            return _no_join
+        return run_beside(self._diffusion_stream, self.device, self._deferred_diffusion)
+
+    def flush_diffusion(self):
+        """Concurrent diffusion, at the end of a frame: the pending diffusion now, so the frame's
+        checks, output and state are those of the serial order."""
+        if self.has_cloth and self.concurrent_diffusion:
+            with wp.ScopedDevice(self.device):
+                self._deferred_diffusion()
+
+    def _diffusion_exchange(self, dts: float, x=None):
         """One diffusion sub-step of dts [s] (eqs 8-9): each pore's demand (the no-negative
         limiter), then the pair exchange into the node masses; kernels that return at once
         when diffusion_active[0] == 0 (an eager substep between two diffusion steps)."""
         p, d, P = self.params, self.device, self.pore_count
+        x = self.pore_x if x is None else x
         if self.pair_lists:
             wp.launch(pm.diffusion_demand_listed, dim=P, device=d,
-                      inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                      inputs=[x, self.pore_sat, self.pore_volume, self.pore_mass,
                               self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap, self.h_pore,
                               float(p.k_d), float(p.eta_d), self.gdir, dts, self.diffusion_active],
                       outputs=[self._demand])
             wp.launch(pm.diffusion_exchange_listed, dim=P, device=d,
-                      inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                      inputs=[x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
                               self.pore_grid.view, self.pair_count, self.pairs, P, self.pair_cap,
                               self.pore_nodes, self.pore_wd, self.node_snap, self.node_wsum, self.h_pore,
                               float(p.k_d), float(p.eta_d), self.gdir, dts, self.diffusion_active],
                       outputs=[self.node_mass])
         else:
             self._pore_walk(pm.diffusion_demand, pm.diffusion_demand_coop,
-                            inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass,
+                            inputs=[x, self.pore_sat, self.pore_volume, self.pore_mass,
                                     self.pore_grid.view, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir,
                                     dts, self.diffusion_active],
                             outputs=[self._demand], laned_kernel=pm.diffusion_demand_laned)
             self._pore_walk(pm.diffusion_exchange, pm.diffusion_exchange_coop,
-                            inputs=[self.pore_x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
+                            inputs=[x, self.pore_sat, self.pore_volume, self.pore_mass, self._demand,
                                     self.pore_grid.view, self.pore_nodes, self.pore_wd, self.node_snap,
                                     self.node_wsum, self.h_pore, float(p.k_d), float(p.eta_d), self.gdir, dts,
                                     self.diffusion_active],
@@ -804,6 +876,8 @@ class Coupler:
             self._stats.assign(np.asarray(d["emission_stats"], np.float64))
         if "diffusion_clock" in d:
             self.diffusion_clock.assign(np.asarray(d["diffusion_clock"], np.int32))
+        if self.concurrent_diffusion:
+            self.diffusion_active.zero_()  # (a state is saved after the frame's diffusion)
         pf = getattr(self.liquid, "pore_force", None)
         if "pore_force" in d and pf is not None and pf.shape[0] == self.pore_count:
             pf.assign(np.asarray(d["pore_force"], np.float32))
