@@ -253,6 +253,27 @@ def test_concurrent_diffusion_gives_the_serial_frames_bitwise(interval):
             np.testing.assert_array_equal(a, b)
 
 
+@CPU_ONLY
+def test_concurrent_diffusion_with_the_concurrent_cloth_changes_nothing():
+    """Both switches together: the diffusion is deferred into the concurrent cloth's first
+    part (before the attachment), and every frame is bitwise that of the concurrent cloth
+    alone."""
+    out = []
+    for diffusion in (False, True):
+        scene = _scene()
+        scene.coupling.concurrent_cloth = True
+        scene.porous.concurrent_diffusion = diffusion
+        sim = Simulation(prepare_scene(scene), DEVICE)
+        sim.prime()
+        for _ in range(11):
+            sim.step_frame()
+        out.append((sim.coupler.node_mass.numpy(), sim.cloth.x.numpy(),
+                    sim.liquid.x.numpy()[:sim.liquid.active_count()]))
+    assert out[0][2].shape[0] > 100
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_concurrent_diffusion_refuses_pore_pair_lists():
     scene = _scene()
     scene.porous.concurrent_diffusion = True
