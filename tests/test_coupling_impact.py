@@ -189,18 +189,23 @@ def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
 
 
 @CPU_ONLY
-def test_concurrent_cloth_resumes_bitwise():
-    """A state saved between frames holds what the concurrent cloth carries into the next
-    substep (the liquid's last forces on the pores, the CCD's momentum waiting for the cloth):
-    loaded into a new simulation it continues bitwise as the run that did not stop."""
+@pytest.mark.parametrize("concurrent", [False, True], ids=["serial", "concurrent-cloth"])
+def test_shot_resumes_bitwise(concurrent):
+    """A state saved between frames holds what crosses into the next substep: the CCD's
+    momentum waiting for the cloth's next step (cloth.external_force; zero in this shot at the
+    save, where no particle hits the cloth), and with the concurrent cloth the liquid's last
+    forces on the pores (not zero: the ball lies on the hammock). Loaded into a new simulation
+    it continues bitwise as the run that did not stop."""
     scene = _scene()
-    scene.coupling.concurrent_cloth = True
+    scene.coupling.concurrent_cloth = concurrent
     sim = Simulation(prepare_scene(scene), DEVICE)
     sim.prime()
     for _ in range(9):
         sim.step_frame()
     saved = sim.state_dict()
-    assert np.abs(saved["coupler.pore_force"]).max() > 0.0  # the ball presses on the hammock
+    assert ("coupler.pore_force" in saved) is concurrent
+    if concurrent:
+        assert np.abs(saved["coupler.pore_force"]).max() > 0.0  # the ball presses on the hammock
     for _ in range(3):
         sim.step_frame()
     other = Simulation(prepare_scene(scene), DEVICE)
