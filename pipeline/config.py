@@ -394,11 +394,12 @@ class CouplingSection(_Model):
                                 "the cloth is fully attached [-] (fades to 0 at 4).")
     ccd_impulse: bool = Field(True, description="Momentum of particles stopped by the liquid-cloth CCD goes to "
                               "the cloth.")
-    concurrent_cloth: bool = Field(False, description="GPU speed choice with a physics cost: the cloth's step runs "
-                                   "beside the liquid's on a second GPU stream, so the cloth takes the liquid's forces "
-                                   "of the previous substep (one substep late) and the liquid attached at the start of "
-                                   "the substep. Off (default): the cloth steps after the liquid, with the forces of "
-                                   "the same substep. The CPU gives the same results as the GPU either way.")
+    concurrent_cloth: bool = Field(False, description="GPU speed choice that changes the coupling slightly: the "
+                                   "cloth's step runs beside the liquid's on a second GPU stream, so the cloth takes "
+                                   "the liquid's forces of the previous substep corrected by a prediction from the "
+                                   "attached liquid (added_mass.py A5), and the liquid attached at the start of the "
+                                   "substep. Off (default): the cloth steps after the liquid, with the forces of the "
+                                   "same substep. The CPU gives the same results as the GPU either way.")
     cooperative_walks: Any = Field(
         "auto", description="GPU speed choice: the coupler's grid walks run with 32 lanes per particle or pore (the "
         "same sums in a fixed order; bitwise the same on the CPU), the walks over liquid particles over those near "

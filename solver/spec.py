@@ -315,9 +315,10 @@ class CouplingParams:
     (by the barycentric weights of the hit point), so the CCD conserves momentum too."""
     concurrent_cloth: bool = False
     """The cloth's step runs beside the liquid's (a second CUDA stream; Simulation.
-    _concurrent_parts): the cloth takes the liquid's forces of the previous substep and the
-    liquid attached at the start of this one, CCD pass 1 tests against the cloth at the start
-    of the substep and its momentum reaches the cloth one substep later (as pass 2's). Off:
+    _concurrent_parts): the cloth takes the liquid's forces of the previous substep, corrected
+    by a prediction from the attached liquid ((A5) of coupling/added_mass.py), and the liquid
+    attached at the start of this one; CCD pass 1 tests against the cloth at the start of the
+    substep and its momentum reaches the cloth one substep later (as pass 2's). Off:
     the serial order of docs/architecture.md, the cloth steps after the liquid with the
     liquid's forces of the same substep. On the CPU the parts run in turn (the same results)."""
     cooperative_walks: bool | str = "auto"

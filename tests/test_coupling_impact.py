@@ -124,14 +124,13 @@ def test_no_liquid_is_thrown_above_the_ball(shot):
 def test_impact_is_not_violent(shot):
     """The fastest liquid after contact: at most 3x the impact speed, the splash the same ball
     makes on a rigid floor with this DFSPH (2.3-2.8x); the unstabilised coupling reaches 5-9x.
-    With the concurrent cloth at most 3.5x (its cost; docs/wet_cloth.md)."""
+    The same bound holds for the concurrent cloth (with its predictor, added_mass.py (A5))."""
     rows, c = shot["rows"], shot["contact"]
     v_imp = shot["impact_speed"]
     assert 0.5 < v_imp < 2.0
-    # the concurrent cloth's cost, measured: the cloth yields one substep late, so the liquid
-    # meets a stiffer sheet in the first substep of contact: 3.4x (serial 2.8x)
-    bound = 3.5 if shot["sim"].concurrent_cloth else 3.0
-    assert max(r["vmax"] for r in rows[c:c + 6]) <= bound * v_imp
+    # (the concurrent cloth without its predictor (A5) reached 3.4x here: the cloth yielded one
+    # substep late, so the liquid met a stiffer sheet in the substep of contact; with it 2.5x)
+    assert max(r["vmax"] for r in rows[c:c + 6]) <= 3.0 * v_imp
 
 
 def test_cloth_stays_within_its_stretch_limit(shot):
@@ -174,18 +173,23 @@ def test_wet_cloth_sags_more_than_dry(shot, dry_rows):
 
 def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
     """coupling.concurrent_cloth changes one thing: the cloth takes the liquid's forces one
-    substep (2.1 ms) late, and the liquid attached at the start of the substep. The shot
-    stays the serial one's within a few millimetres and a few per cent, every frame (and the
-    switch really arrived: not the same numbers)."""
+    substep (2.1 ms) late, corrected by the predictor (A5), and the liquid attached at the start
+    of the substep. The shot stays the serial one's within a few millimetres and a few per
+    cent, every frame, and the splash at impact is no faster (and the switch really arrived:
+    not the same numbers; the predictor ran)."""
     a, b = _shot(False)["rows"], _shot(True)["rows"]
-    assert _shot(True)["sim"].concurrent_cloth and not _shot(False)["sim"].concurrent_cloth
+    sim = _shot(True)["sim"]
+    assert sim.concurrent_cloth and not _shot(False)["sim"].concurrent_cloth
+    assert sim.coupler.predict_liquid_force and np.abs(sim.coupler.node_force_predicted.numpy()).max() > 0.0
     assert any(ra["cloth_low"] != rb["cloth_low"] for ra, rb in zip(a, b))
     for ra, rb in zip(a, b):
         assert ra["n"] == rb["n"]
         assert abs(ra["cloth_low"] - rb["cloth_low"]) < 6e-3  # [m]: the hammock sags 6-7 cm
         assert abs(ra["cloth_centre"] - rb["cloth_centre"]) < 6e-3
-        assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.03 * ra["injected"]
+        assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.02 * ra["injected"]
         assert rb["error"] < 1e-5
+    c = _shot(False)["contact"]
+    assert max(r["vmax"] for r in b[c:c + 6]) <= 1.05 * max(r["vmax"] for r in a[c:c + 6])
 
 
 @CPU_ONLY

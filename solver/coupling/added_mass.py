@@ -48,6 +48,20 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
    momentum of a cloth without pins exactly (a fixed number of Jacobi iterations alone does
    not; pd_wang2015.py projects the result).
 
+4. (A5, `pore_approach_momentum_laned`, `node_predicted_force`; only with
+   CouplingParams.concurrent_cloth, where the cloth steps beside the liquid and so cannot
+   wait for the liquid's forces F^n of its own substep) the cloth takes
+
+       f_k = F_k^{n-1} - Fhat_k^{n-1} + Fhat_k^n ,   Fhat_k = sum_p w_pk P_p / dt,
+       P_p = V_p sum_i att_i W_ip m_i min(0, (v_i - v_p).d_ip) d_ip ,
+
+   d_ip the unit vector from pore p to particle i: the momentum per substep that the attached
+   liquid brings toward the cloth, which DFSPH will stop against the pores in this substep.
+   The predictions telescope, so over a shot the cloth receives exactly the liquid's forces
+   (one substep late); at an impact it yields in the substep of contact, as in the serial
+   order. Without it the cloth yielded one substep late and the splash was faster (3.4x the
+   impact speed against 2.8x serial in tests/test_coupling_impact.py; with it 2.5x).
+
 """
 
 from __future__ import annotations
@@ -76,7 +90,8 @@ SHARE_GUARD = 2.0
 """Last-resort guard of (A3): an attached particle's velocity change in one substep is at most
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
-__all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_velocity_change", "share_motion", "SHARE_GUARD",
+__all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_approach_momentum_laned",
+           "node_predicted_force", "pore_velocity_change", "share_motion", "SHARE_GUARD",
            "reference_attachment"]
 
 
@@ -346,6 +361,108 @@ def pore_attached_mass_laned(
     acc = lane_sum_float(acc, lanes)
     if lane == 0 and p < count:
         pore_added[p] = pore_volume[p] * acc
+
+
+@wp.func
+def _approach_cell(xp: wp.vec3, vp: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView, n_liq: int,
+                   liq_x: wp.array(dtype=wp.vec3), liq_v: wp.array(dtype=wp.vec3),
+                   liq_mass: wp.array(dtype=wp.float32), liq_radius: wp.array(dtype=wp.float32),
+                   att: wp.array(dtype=wp.float32), acc: wp.vec3):
+    """(A5) of one grid cell: acc + sum_i att_i W(x_i - x_p, h_ip) m_i min(0, u_ip) d_ip over the
+    particles of cell cc, d_ip = (x_i - x_p) / |x_i - x_p|, u_ip = (v_i - v_p).d_ip: the attached
+    liquid's momentum toward the pore particle."""
+    b = grid_hash(cc, liq_grid.mask)
+    for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+        i = liq_grid.sorted_index[q]
+        if i >= n_liq:
+            continue
+        a = att[i]
+        if a <= 0.0:
+            continue
+        xi = liq_x[i]
+        if not same_cell(xi, cc, liq_grid.inv_cell_size):
+            continue
+        r = xi - xp
+        ln = wp.length(r)
+        if ln <= 1.0e-9:
+            continue
+        dd = r / ln
+        u = wp.dot(liq_v[i] - vp, dd)
+        if u >= 0.0:
+            continue
+        hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+        acc += dd * (a * cubic_w(ln, hip) * liq_mass[i] * u)
+    return acc
+
+
+@wp.kernel
+def pore_approach_momentum_laned(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_v: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_v: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    att: wp.array(dtype=wp.float32),
+    count: int,
+    lanes: int,
+    pore_momentum: wp.array(dtype=wp.vec3),
+):
+    """(A5) per pore particle, `lanes` threads of a warp per pore (1 = one thread, the CPU):
+    P_p = V_p sum_i att_i W_ip m_i min(0, u_ip) d_ip [kg m/s], the momentum the attached liquid
+    brings toward the pore (the concurrent cloth's predictor, node_predicted_force)."""
+    tid = wp.tid()
+    p = tid // lanes
+    lane = tid - p * lanes
+    acc = wp.vec3(0.0)
+    if p < count:
+        xp = pore_x[p]
+        vp = pore_v[p]
+        n_liq = liq_count[0]
+        c = grid_cell(xp, liq_grid.inv_cell_size)
+        for nb in range(lane, 27, lanes):
+            acc = _approach_cell(xp, vp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_v, liq_mass,
+                                 liq_radius, att, acc)
+    acc = lane_sum_vec3(acc, lanes)
+    if lane == 0 and p < count:
+        pore_momentum[p] = pore_volume[p] * acc
+
+
+@wp.kernel
+def node_predicted_force(
+    pore_momentum: wp.array(dtype=wp.vec3),
+    pore_w: wp.array(dtype=wp.vec3),
+    node_pore_start: wp.array(dtype=wp.int32),
+    node_pore: wp.array(dtype=wp.int32),
+    inv_dt: float,
+    f_ext: wp.array(dtype=wp.vec3),
+    f_pred: wp.array(dtype=wp.vec3),
+):
+    """(A5) per node, the concurrent cloth's predictor: the liquid's force of this substep is
+    not known yet (the liquid steps beside the cloth), so the cloth takes the liquid's force of
+    the last substep F^{n-1}, corrected by a prediction,
+
+        f_k = F_k^{n-1} - Fhat_k^{n-1} + Fhat_k^n,   Fhat_k = sum_p w_pk P_p / dt,
+
+    the momentum per substep that the attached liquid brings toward the cloth (the liquid
+    DFSPH stops against the pores in this substep). The predictions telescope: over the shot
+    the cloth receives exactly the liquid's forces, one substep late, but at an impact it
+    yields in the substep of contact, as in the serial order. f_pred holds Fhat of the last
+    substep [N]."""
+    k = wp.tid()
+    fh = wp.vec3(0.0)
+    for q in range(node_pore_start[k], node_pore_start[k + 1]):
+        code = node_pore[q]
+        p = code // 3
+        w = pore_w[p][code - 3 * p]
+        fh = fh + w * pore_momentum[p]
+    fh = fh * inv_dt
+    f_ext[k] = f_ext[k] + fh - f_pred[k]
+    f_pred[k] = fh
 
 
 @wp.kernel

@@ -295,6 +295,13 @@ class Coupler:
         against a copy of the cloth at the start (Simulation._device_substep)."""
         if self.concurrent_cloth:
             self.ccd.enable_concurrent(cloth)
+        self.predict_liquid_force = self.concurrent_cloth and bool(getattr(cp, "added_mass", True))
+        """(A5) of added_mass.py: with the concurrent cloth (and the attachment), the cloth's
+        liquid force is the last substep's corrected by a prediction from the attached liquid."""
+        self.pore_momentum = wp.zeros(P if self.predict_liquid_force else 1, dtype=wp.vec3, device=d)
+        """(A5) the attached liquid's momentum toward each pore particle [kg m/s], vec3[P]."""
+        self.node_force_predicted = wp.zeros(N if self.predict_liquid_force else 1, dtype=wp.vec3, device=d)
+        """(A5) the predicted liquid force of the last substep per node [N], vec3[N] (state)."""
 
         # ---- added-mass stabilisation (added_mass.py) ----------------------------------
         cp = getattr(scene, "coupling", None)
@@ -566,6 +573,17 @@ class Coupler:
                           float(getattr(cl, "added_mass_tangential", 1.0))],
                   outputs=[cl.external_force, added, cl.node_added_normal, self.node_share_ratio,
                            self.cloth_v_before])
+        if self.predict_liquid_force:  # (A5): the liquid's force of this substep, predicted
+            L = self.pore_walk_lanes if (self.coop_pores and self.pore_walk_lanes > 0) else 1
+            P = self.pore_count
+            wp.launch(am.pore_approach_momentum_laned, dim=laned_dim(P, L), device=d,
+                      inputs=[self.pore_x, self.pore_v, self.pore_volume, self.h_pore, self.liquid_grid.view,
+                              liq.count, liq.x, liq.v, liq.mass, liq.radius, self.liquid_attach, P, L],
+                      outputs=[self.pore_momentum])
+            wp.launch(am.node_predicted_force, dim=self.node_count, device=d,
+                      inputs=[self.pore_momentum, self.pore_bary, self.node_pore_start, self.node_pore,
+                              1.0 / self.sub_dt],
+                      outputs=[cl.external_force, self.node_force_predicted])
         self._attached = True
 
     def share_cloth_motion(self, dt: float):
@@ -854,6 +872,8 @@ class Coupler:
             pf = getattr(self.liquid, "pore_force", None)
             if self.concurrent_cloth and pf is not None and pf.shape[0] == self.pore_count:
                 out["pore_force"] = pf.numpy().copy()  # (the next cloth step's liquid force)
+            if self.predict_liquid_force:
+                out["node_force_predicted"] = self.node_force_predicted.numpy().copy()
         return out
 
     def load_state_dict(self, d: dict):
@@ -878,6 +898,8 @@ class Coupler:
             self.diffusion_clock.assign(np.asarray(d["diffusion_clock"], np.int32))
         if self.concurrent_diffusion:
             self.diffusion_active.zero_()  # (a state is saved after the frame's diffusion)
+        if "node_force_predicted" in d and self.predict_liquid_force:
+            self.node_force_predicted.assign(np.asarray(d["node_force_predicted"], np.float32))
         pf = getattr(self.liquid, "pore_force", None)
         if "pore_force" in d and pf is not None and pf.shape[0] == self.pore_count:
             pf.assign(np.asarray(d["pore_force"], np.float32))
