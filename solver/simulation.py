@@ -21,12 +21,18 @@ The solver imports only warp and numpy.
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import warp as wp
 
 from .spec import SceneSpec
 from .host_copies import HostStaging
 from .streams import run_beside, side_stream
+
+
+def _no_mark(name: str):
+    return None
 
 
 class Simulation:
@@ -124,12 +130,9 @@ class Simulation:
                     part()
             return
         beside = mark is None  # (a profiled substep runs the concurrent parts in turn)
-        mark = mark or (lambda name: None)
+        mark = mark or _no_mark
         liq = self.liquid
-        liq.mark = mark  # the liquid, the coupler and the cloth mark their own sub-stages
-        self.coupler.mark = mark
-        self.cloth.mark = mark
-        try:
+        with self._marks(mark):
             # (porous.concurrent_diffusion: the last substep's diffusion beside steps 2-5)
             join_diffusion = self.coupler.fork_diffusion(beside=beside)
             self.coupler.update_pore_particles()
@@ -146,10 +149,15 @@ class Simulation:
             mark("porous")
             liq.compact()
             mark("compact")
+
+    @contextlib.contextmanager
+    def _marks(self, mark):
+        """The liquid, the coupler and the cloth mark their own sub-stages with `mark` inside."""
+        self.liquid.mark = self.coupler.mark = self.cloth.mark = mark
+        try:
+            yield
         finally:
-            liq.mark = None
-            self.coupler.mark = None
-            self.cloth.mark = None
+            self.liquid.mark = self.coupler.mark = self.cloth.mark = None
 
     def _concurrent_parts(self, dt: float, mark=None) -> tuple:
         """The device substep with the concurrent cloth (CouplingParams.concurrent_cloth), in
@@ -165,17 +173,13 @@ class Simulation:
 
         The serial order (docs/architecture.md) instead gives the cloth the liquid's forces of
         the same substep; here they arrive one substep later (docs/wet_cloth.md)."""
-        noop = lambda name: None  # noqa: E731
-        mk = mark or noop
+        mk = mark or _no_mark
         liq, co, cl = self.liquid, self.coupler, self.cloth
 
         def marked(fn):
             def run():
-                liq.mark, co.mark, cl.mark = mk, mk, mk
-                try:
+                with self._marks(mk):
                     fn()
-                finally:
-                    liq.mark = co.mark = cl.mark = None
             return run
 
         def pre():

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["side_stream", "run_beside"]
+__all__ = ["side_stream", "run_beside", "no_join"]
 
 
 def side_stream(device, enabled: bool):
@@ -19,7 +19,8 @@ def side_stream(device, enabled: bool):
     return wp.Stream(device) if (enabled and device.is_cuda) else None
 
 
-def _no_join():
+def no_join():
+    """The join of work that ran at once (or not at all): nothing to wait for."""
     return None
 
 
@@ -29,7 +30,7 @@ def run_beside(side, device, work):
     runs at once on the current stream and the join does nothing."""
     if side is None:
         work()
-        return _no_join
+        return no_join
     main = wp.get_stream(device)
     side.wait_stream(main)  # fork: the side sees everything issued so far
     with wp.ScopedStream(side, sync_enter=False):

@@ -40,7 +40,7 @@ from . import added_mass as am
 from . import porous_moonkim as pm
 from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
-from ..streams import run_beside, side_stream
+from ..streams import no_join, run_beside, side_stream
 
 COOP_AUTO = "auto"
 """CouplingParams.cooperative_walks value (the default): on a CUDA device every walk cooperative,
@@ -54,10 +54,6 @@ from the cloth (sixth session); over the listed particles they save fig3_full 10
 (attach, share motion and absorption 15.5 -> 5.7 ms, H100, docs/performance.md)."""
 
 __all__ = ["Coupler"]
-
-
-def _no_join():
-    return None
 
 
 class Coupler:
@@ -381,6 +377,8 @@ class Coupler:
         (the next substep places the pores again while it runs) [m], vec3[P]; else None."""
         if self.concurrent_diffusion:
             self.diffusion_active.zero_()  # (1 = a diffusion is pending: set by porous_step)
+        self._diffusion_dt = self.sub_dt
+        """Concurrent diffusion: the substep [s] of the porous_step that armed the pending one."""
         self.pair_builds = wp.zeros(1, dtype=wp.int32, device=d)
         """Builds of the lists since the start [count], int32[1]."""
         self.pair_overflow = wp.zeros(1, dtype=wp.int32, device=d)
@@ -696,56 +694,39 @@ class Coupler:
         self._mark("porous_emit")
         # 2.7 diffusion (eqs 8-9) in n sub-steps of dt_d / n, dt_d = diffusion_interval x dt: every
         # diffusion_interval-th substep (diffusion_active, on the device), for the time since the last
-        if p.k_d > 0.0 and self.concurrent_diffusion:
-            # deferred to the start of the next substep (fork_diffusion) or the frame's end
-            # (flush_diffusion): armed here, at these pore positions
-            wp.copy(self.diffusion_x, self.pore_x)
-            if self.diffusion_interval > 1:
-                wp.launch(pm.diffusion_tick, dim=1, device=d,
-                          inputs=[self.diffusion_clock, self.diffusion_interval, self.diffusion_active])
-            else:
-                self.diffusion_active.fill_(1)
-            self.stats["diffusion_substeps"] = self.diffusion_substeps(float(dt) * self.diffusion_interval)
-            self._mark("porous_diffusion")
-            return  # (the wet weight for the cloth follows the diffusion)
         if p.k_d > 0.0:
             k = self.diffusion_interval
-            dt_d = float(dt) * k
-            n = self.diffusion_substeps(dt_d)
-            self.stats["diffusion_substeps"] = n
-            dts = dt_d / n
+            self.stats["diffusion_substeps"] = self.diffusion_substeps(float(dt) * k)
             if k > 1:
                 wp.launch(pm.diffusion_tick, dim=1, device=d, inputs=[self.diffusion_clock, k, self.diffusion_active])
+            if self.concurrent_diffusion:
+                # deferred to the start of the next substep (fork_diffusion) or the frame's end
+                # (flush_diffusion): armed here, at these pore positions
+                wp.copy(self.diffusion_x, self.pore_x)
+                self._diffusion_dt = float(dt)
+                if k == 1:
+                    self.diffusion_active.fill_(1)
+                self._mark("porous_diffusion")
+                return  # (the wet weight for the cloth follows the diffusion)
             if self.pair_lists:  # Verlet lists: rebuilt on the device once a pore moved half the skin
                 wp.launch(pm.pore_pairs_check, dim=P, device=d,
                           inputs=[self.pore_x, self.pair_x_ref, self.pair_half_skin ** 2], outputs=[self.pair_need])
                 run_if(self.pair_need, self._build_pairs)
-            for _ in range(n):
-                # (the saturations after absorption and emission in every substep, so what they
-                # leave for the output does not depend on whether the exchange ran)
-                wp.launch(pm.node_saturation, dim=N, device=d, inputs=[self.node_mass, self.node_max_mass],
-                          outputs=[self.node_sat, self.node_snap])
-                wp.launch(pm.pore_saturation, dim=P, device=d,
-                          inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
-                          outputs=[self.pore_sat, self.pore_mass])
-                if k > 1:
-                    run_if(self.diffusion_active, self._diffusion_exchange, dts=dts)
-                else:
-                    self._diffusion_exchange(dts)
+            self._diffusion(self.pore_x, k > 1, dt)
             self._mark("porous_diffusion")
         # new drips (drip_age = 0) are aged, speed-capped and density-limited for
         # drip_limit_frames by the liquid (Solenthaler & Gross 2011)
         # wet weight and saturation for the cloth (item 7)
         self._write_cloth()
 
-    def _deferred_diffusion(self):
-        """The pending diffusion of the last porous_step (concurrent diffusion): its n
-        sub-steps (kernels that return at once unless diffusion_active[0] is 1), then the wet
-        weight to the cloth, then diffusion_active[0] = 0. Run again with nothing pending it
-        changes nothing (the saturations and the wet weight are recomputed from the same node
-        masses)."""
+    def _diffusion(self, x: wp.array, branch: bool, dt: float):
+        """2.7 (eqs 8-9) for the time since the last diffusion step (diffusion_interval x dt) in
+        n sub-steps, at pore positions x: each one's saturations after absorption and emission
+        (every substep, so what they leave for the output does not depend on whether the
+        exchange ran), then the exchange, whose kernels return at once unless
+        diffusion_active[0] is 1; with `branch` also behind a conditional node on it."""
         d, N, P = self.device, self.node_count, self.pore_count
-        dt_d = self.sub_dt * self.diffusion_interval
+        dt_d = float(dt) * self.diffusion_interval
         n = self.diffusion_substeps(dt_d)
         dts = dt_d / n
         for _ in range(n):
@@ -754,7 +735,17 @@ class Coupler:
             wp.launch(pm.pore_saturation, dim=P, device=d,
                       inputs=[self.pore_nodes, self.pore_wd, self.node_sat, self.node_snap, self.node_wsum],
                       outputs=[self.pore_sat, self.pore_mass])
-            self._diffusion_exchange(dts, self.diffusion_x)
+            if branch:
+                run_if(self.diffusion_active, self._diffusion_exchange, dts=dts, x=x)
+            else:
+                self._diffusion_exchange(dts, x)
+
+    def _deferred_diffusion(self):
+        """The pending diffusion of the last porous_step (concurrent diffusion; no conditional
+        node: it may run on a side stream), then the wet weight to the cloth, then
+        diffusion_active[0] = 0. Run again with nothing pending it changes nothing (the
+        saturations and the wet weight are recomputed from the same node masses)."""
+        self._diffusion(self.diffusion_x, False, self._diffusion_dt)
         self._write_cloth()
         self.diffusion_active.zero_()
 
@@ -764,12 +755,11 @@ class Coupler:
         anything reads the node masses (the attachment). Otherwise nothing, and the join does
         nothing."""
         if not (self.has_cloth and self.concurrent_diffusion):
-            return _no_join
+            return no_join
+        join = run_beside(self._diffusion_stream if beside else None, self.device, self._deferred_diffusion)
         if not beside:
-            self._deferred_diffusion()
             self._mark("porous_diffusion")
-            return _no_join
-        return run_beside(self._diffusion_stream, self.device, self._deferred_diffusion)
+        return join
 
     def flush_diffusion(self):
         """Concurrent diffusion, at the end of a frame: the pending diffusion now, so the frame's

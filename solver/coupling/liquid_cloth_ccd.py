@@ -185,14 +185,11 @@ class LiquidClothCCD:
         """Pass 1: segments x_old -> x against the cloth as the liquid saw it. `concurrent`:
         the cloth is stepping beside this pass; read the copies of `snapshot`, write the
         momentum to `pending_force`."""
-        if concurrent:
-            self.mesh_prev.refit()
-            self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0,
-                         cloth_v=self.v_prev, force_out=self.pending_force)
-            return
-        wp.copy(self.x_prev, cloth.x)
+        if not concurrent:
+            wp.copy(self.x_prev, cloth.x)
         self.mesh_prev.refit()
-        self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0)
+        self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0,
+                     cloth_v=self.v_prev if concurrent else None, force_out=self.pending_force if concurrent else None)
 
     def land_pending(self, cloth):
         """After a concurrent cloth step: pass 1's momentum into `cloth.external_force` (applied
