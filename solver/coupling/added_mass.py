@@ -432,6 +432,80 @@ def pore_approach_momentum_laned(
         pore_momentum[p] = pore_volume[p] * acc
 
 
+@wp.func
+def _attached_mass_approach_cell(xp: wp.vec3, vp: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView,
+                                 n_liq: int, liq_x: wp.array(dtype=wp.vec3), liq_v: wp.array(dtype=wp.vec3),
+                                 liq_mass: wp.array(dtype=wp.float32), liq_radius: wp.array(dtype=wp.float32),
+                                 att: wp.array(dtype=wp.float32), acc: float, mom: wp.vec3):
+    """(A2) and (A5) of one grid cell in one pass over its particles: `_attached_mass_cell`'s
+    acc and `_approach_cell`'s momentum, each summed in the same order as there (so the same
+    bits as the two walks)."""
+    b = grid_hash(cc, liq_grid.mask)
+    for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
+        i = liq_grid.sorted_index[q]
+        if i >= n_liq:
+            continue
+        a = att[i]
+        if a <= 0.0:
+            continue
+        xi = liq_x[i]
+        if not same_cell(xi, cc, liq_grid.inv_cell_size):
+            continue
+        hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
+        r = xi - xp
+        ln = wp.length(r)
+        awm = a * cubic_w(ln, hip) * liq_mass[i]
+        acc += awm
+        if ln > 1.0e-9:
+            dd = r / ln
+            u = wp.dot(liq_v[i] - vp, dd)
+            if u < 0.0:
+                mom += dd * (awm * u)
+    return acc, mom
+
+
+@wp.kernel
+def pore_attached_mass_approach_laned(
+    pore_x: wp.array(dtype=wp.vec3),
+    pore_v: wp.array(dtype=wp.vec3),
+    pore_volume: wp.array(dtype=wp.float32),
+    h_pore: float,
+    liq_grid: GridView,
+    liq_count: wp.array(dtype=wp.int32),
+    liq_x: wp.array(dtype=wp.vec3),
+    liq_v: wp.array(dtype=wp.vec3),
+    liq_mass: wp.array(dtype=wp.float32),
+    liq_radius: wp.array(dtype=wp.float32),
+    att: wp.array(dtype=wp.float32),
+    count: int,
+    lanes: int,
+    pore_added: wp.array(dtype=wp.float32),
+    pore_momentum: wp.array(dtype=wp.vec3),
+):
+    """`pore_attached_mass_laned` (A2) and `pore_approach_momentum_laned` (A5) in one walk over
+    the liquid grid (the concurrent cloth's predictor needs both of the same particles at the
+    same positions): pore_added[p] = m_a,p, pore_momentum[p] = P_p; the bits of the two
+    kernels."""
+    tid = wp.tid()
+    p = tid // lanes
+    lane = tid - p * lanes
+    acc = float(0.0)
+    mom = wp.vec3(0.0)
+    if p < count:
+        xp = pore_x[p]
+        vp = pore_v[p]
+        n_liq = liq_count[0]
+        c = grid_cell(xp, liq_grid.inv_cell_size)
+        for nb in range(lane, 27, lanes):
+            acc, mom = _attached_mass_approach_cell(xp, vp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x,
+                                                    liq_v, liq_mass, liq_radius, att, acc, mom)
+    acc = lane_sum_float(acc, lanes)
+    mom = lane_sum_vec3(mom, lanes)
+    if lane == 0 and p < count:
+        pore_added[p] = pore_volume[p] * acc
+        pore_momentum[p] = pore_volume[p] * mom
+
+
 @wp.kernel
 def node_predicted_force(
     pore_momentum: wp.array(dtype=wp.vec3),

@@ -559,10 +559,20 @@ class Coupler:
                                 self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
                         outputs=[self.liquid_attach, self.v_attached_max], zero=self.liquid_attach, x=liq.x,
                         laned_kernel=am.attach_liquid_laned)
-        self._pore_walk(am.pore_attached_mass, am.pore_attached_mass_coop,
-                        inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count, liq.x,
-                                liq.mass, liq.radius, self.liquid_attach],
-                        outputs=[self.pore_added_mass], laned_kernel=am.pore_attached_mass_laned)
+        # (A5) with the walks in lanes (or one thread each): (A2) and the predictor in one walk
+        fused = self.predict_liquid_force and (self.pore_walk_lanes > 0 or not self.coop_pores)
+        L = self.pore_walk_lanes if (self.coop_pores and self.pore_walk_lanes > 0) else 1
+        P = self.pore_count
+        if fused:
+            wp.launch(am.pore_attached_mass_approach_laned, dim=laned_dim(P, L), device=d,
+                      inputs=[self.pore_x, self.pore_v, self.pore_volume, self.h_pore, self.liquid_grid.view,
+                              liq.count, liq.x, liq.v, liq.mass, liq.radius, self.liquid_attach, P, L],
+                      outputs=[self.pore_added_mass, self.pore_momentum])
+        else:
+            self._pore_walk(am.pore_attached_mass, am.pore_attached_mass_coop,
+                            inputs=[self.pore_x, self.pore_volume, self.h_pore, self.liquid_grid.view, liq.count,
+                                    liq.x, liq.mass, liq.radius, self.liquid_attach],
+                            outputs=[self.pore_added_mass], laned_kernel=am.pore_attached_mass_laned)
         self._mark("coupling_attach")
         wp.launch(am.node_coupling, dim=self.node_count, device=d,
                   inputs=[pore_force, self.pore_added_mass, self.pore_bary, self.node_pore_start, self.node_pore,
@@ -572,12 +582,11 @@ class Coupler:
                   outputs=[cl.external_force, added, cl.node_added_normal, self.node_share_ratio,
                            self.cloth_v_before])
         if self.predict_liquid_force:  # (A5): the liquid's force of this substep, predicted
-            L = self.pore_walk_lanes if (self.coop_pores and self.pore_walk_lanes > 0) else 1
-            P = self.pore_count
-            wp.launch(am.pore_approach_momentum_laned, dim=laned_dim(P, L), device=d,
-                      inputs=[self.pore_x, self.pore_v, self.pore_volume, self.h_pore, self.liquid_grid.view,
-                              liq.count, liq.x, liq.v, liq.mass, liq.radius, self.liquid_attach, P, L],
-                      outputs=[self.pore_momentum])
+            if not fused:  # (the tiled pore walks: the predictor's walk of its own)
+                wp.launch(am.pore_approach_momentum_laned, dim=laned_dim(P, L), device=d,
+                          inputs=[self.pore_x, self.pore_v, self.pore_volume, self.h_pore, self.liquid_grid.view,
+                                  liq.count, liq.x, liq.v, liq.mass, liq.radius, self.liquid_attach, P, L],
+                          outputs=[self.pore_momentum])
             wp.launch(am.node_predicted_force, dim=self.node_count, device=d,
                       inputs=[self.pore_momentum, self.pore_bary, self.node_pore_start, self.node_pore,
                               1.0 / self.sub_dt],
