@@ -716,6 +716,10 @@ SUITE = (
     _in_contact("scene (walks one thread each)", "fig1_full", "coupling.cooperative_walks=false"),
     _in_contact("scene (walks one thread each)", "fig3_full", "coupling.cooperative_walks=false"),
     _in_contact("scene (cooperative lists)", "fig1_full", "liquid.cooperative_lists=true"),
+    # the neighbour lists built with lanes of a warp per particle (liquid.list_lanes,
+    # eighteenth session; the same lists; off)
+    _in_contact("scene (laned lists)", "fig1_full", "liquid.list_lanes=4"),
+    _in_contact("scene (laned lists)", "fig3_full", "liquid.list_lanes=2"),
     _in_contact("scene (lists in series)", "fig1_full", "liquid.concurrent_lists=false"),
     _in_contact("scene (concurrent contacts)", "fig1_full", "collision.concurrent_contacts=true"),
     _in_contact("scene (edge blocks of 256)", "fig1_full", "collision.edge_block_dim=256"),

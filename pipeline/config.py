@@ -136,6 +136,7 @@ class LiquidSection(_Model):
     reorder_interval: int = Field(10, ge=0, le=100000, description="Sort the particles by grid cell every this many substeps, for coherent memory reads (0 = never) [substeps].")
     solver_lanes: Literal["auto", 1, 2, 4, 8] = Field("auto", description="GPU speed choice: threads per particle in the DFSPH pressure iterations (each gathers every n-th neighbour, warp shuffles add them up); 1 = one thread per particle; auto = 4, 2 or 1 by the capacity (4 up to ~135k particles on an H100, 1 from ~270k: with more, one thread per particle already fills the GPU). The CPU always uses 1.")
     cooperative_lists: bool = Field(False, description="GPU speed choice: build the neighbour lists with 32 lanes per particle, one grid cell each (the same lists in the same order).")
+    list_lanes: Literal["auto", 1, 2, 4, 8] = Field(1, description="GPU speed choice: threads per particle building the neighbour lists (each walks its own run of the 27 grid cells, counts, a warp scan places its neighbours, a second walk writes them: the same lists in the same order). 1 = one thread walking all 27 cells (the default until timed on a GPU); auto = 8, 4, 2 or 1 by the capacity. The CPU always uses one.")
     concurrent_lists: bool = Field(True, description="CUDA only: build the liquid-boundary neighbour lists on a second stream, beside the liquid-liquid lists (the same lists; a GPU speed choice).")
     domain: Optional[DomainSection] = Field(None, description="Kill box; liquid leaving it is removed and counted [m].")
 

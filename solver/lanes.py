@@ -76,6 +76,48 @@ def lane_sum_float(v: float, lanes: int) -> float:
     ...
 
 
+_SUM_INT = """
+#if defined(__CUDA_ARCH__)
+    int r = v;
+    for (int o = 1; o < lanes; o <<= 1) {
+        r += __shfl_xor_sync(0xffffffffu, r, o);
+    }
+    return r;
+#else
+    return v;
+#endif
+"""
+
+_SCAN_INT = """
+#if defined(__CUDA_ARCH__)
+    int r = v;
+    const int lane = threadIdx.x & (lanes - 1);
+    for (int o = 1; o < lanes; o <<= 1) {
+        const int t = __shfl_up_sync(0xffffffffu, r, o, lanes);
+        if (lane >= o) r += t;
+    }
+    return r - v;
+#else
+    return 0;
+#endif
+"""
+
+
+@wp.func_native(_SUM_INT)
+def lane_sum_int(v: int, lanes: int) -> int:
+    """Sum of v over the `lanes` consecutive lanes of this thread's item (module docstring)."""
+    ...
+
+
+@wp.func_native(_SCAN_INT)
+def lane_scan_exclusive_int(v: int, lanes: int) -> int:
+    """Sum of v over the lanes of this thread's item before this one (lane 0: 0): an exclusive
+    scan by warp shuffles up (`__shfl_up_sync` over segments of `lanes`). The item's lanes must
+    be consecutive threads starting at a multiple of `lanes` within the warp (`laned_dim`
+    launches, block sizes a multiple of 32); on the CPU (one lane) 0."""
+    ...
+
+
 ALLOWED = (1, 2, 4, 8, 16, 32)
 """Lanes per item a laned launch may use [count]."""
 

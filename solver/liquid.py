@@ -448,9 +448,14 @@ class LiquidSolver:
         self.fluid_grid = UniformGrid(C, self.h_max, d)
         """Grid over the liquid particles (cell = largest support)."""
         coop = bool(getattr(p, "cooperative_lists", False))
-        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d, cooperative=coop)
+        ll = getattr(p, "list_lanes", 1)
+        self.list_lanes = (device_lanes(ll, d, "liquid.list_lanes", count=C, most=8) if use_laned(ll) else 0)
+        """Threads per particle of the neighbour-list builds (LiquidParams.list_lanes: 0 = the
+        one-thread kernel; on the CPU 1 for any laned setting) [count]."""
+        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d, cooperative=coop, lanes=self.list_lanes)
         """Fluid-fluid neighbour lists (self excluded)."""
-        self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d, cooperative=coop)
+        self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d, cooperative=coop,
+                                               lanes=self.list_lanes)
         """Fluid-boundary neighbour lists."""
         self._side_stream = side_stream(d, bool(getattr(p, "concurrent_lists", True)))
         """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""

@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 from .build_options import module_options
+from .lanes import lane_scan_exclusive_int, lane_sum_int, laned_dim
 
 wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
@@ -422,6 +423,64 @@ def build_neighbor_list_coop(
 
 
 @wp.kernel
+def build_neighbor_list_laned(
+    qx: wp.array(dtype=wp.vec3),
+    qh: wp.array(dtype=wp.float32),
+    qcount: wp.array(dtype=wp.int32),
+    grid: GridView,
+    px: wp.array(dtype=wp.vec3),
+    ph: wp.array(dtype=wp.float32),
+    pxh: wp.array(dtype=wp.vec4),
+    packed: int,
+    exclude_self: int,
+    max_neighbors: int,
+    stride: int,
+    count: int,
+    lanes: int,
+    out_count: wp.array(dtype=wp.int32),
+    out_list: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """`build_neighbor_list` with `lanes` threads of a warp per query point (solver/lanes.py;
+    LiquidParams.list_lanes): lane l counts the neighbours in its own run of consecutive cells
+    (cells l c .. l c + c - 1 of the 27, c = ceil(27 / lanes)), an exclusive scan over the lanes
+    (warp shuffles) gives it where they start in the list, and a second walk of the same cells
+    writes them there. The same lists in the same order as build_neighbor_list's, with each
+    thread's chain of dependent loads 2 c cells long instead of 27 (on the CPU one lane walks
+    all 27 twice)."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    active = i < count
+    if active:
+        active = i < qcount[0]
+    xi = wp.vec3(0.0)
+    hi = float(0.0)
+    c = wp.vec3i(0, 0, 0)
+    per = (27 + lanes - 1) // lanes
+    first = wp.min(27, lane * per)
+    last = wp.min(27, first + per)
+    cnt = int(0)
+    if active:
+        xi = qx[i]
+        hi = qh[i]
+        c = grid_cell(xi, grid.inv_cell_size)
+        for nb in range(first, last):
+            cnt = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 0, cnt,
+                             max_neighbors, stride, out_list)
+    n = lane_scan_exclusive_int(cnt, lanes)
+    total = lane_sum_int(cnt, lanes)
+    if active:
+        for nb in range(first, last):
+            n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
+                           max_neighbors, stride, out_list)
+        if lane == 0:
+            if total > max_neighbors:
+                wp.atomic_max(overflow, 0, total)
+            out_count[i] = wp.min(total, max_neighbors)
+
+
+@wp.kernel
 def list_near(count: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), grid: GridView,
               n_listed: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32)):
     """The queries i < count[0] whose 27 cells may hold a point of `grid` (`grid_near`), in
@@ -464,11 +523,16 @@ def launch_walk(kernel, coop_kernel, dim: int, inputs, cooperative: bool, device
 class NeighborList:
     """Capped neighbour lists of `capacity` query points against one `UniformGrid`."""
 
-    def __init__(self, capacity: int, max_neighbors: int, device=None, cooperative: bool = False):
+    def __init__(self, capacity: int, max_neighbors: int, device=None, cooperative: bool = False,
+                 lanes: int = 0):
         self.device = wp.get_device(device)
         self.cooperative = bool(cooperative)
         """Build with `build_neighbor_list_coop` (a block of COOP_LANES lanes per query point;
         the same lists) instead of one thread per query point."""
+        self.lanes = int(lanes)
+        """Build with `build_neighbor_list_laned`, this many threads of a warp per query point
+        (LiquidParams.list_lanes, through lanes.device_lanes: 1 on the CPU; the same lists);
+        0: `build_neighbor_list` (or the cooperative form) [count]."""
         self.capacity = int(max(1, capacity))
         self.max_neighbors = int(max_neighbors)
         """Cap per query point [count]."""
@@ -492,5 +556,10 @@ class NeighborList:
         packed = pxh is not None
         inputs = [qx, qh, qcount, grid.view, px, ph, pxh if packed else self._no_points, int(packed),
                   1 if exclude_self else 0, self.max_neighbors, self.stride, self.count, self.list, self.overflow]
+        if self.lanes > 0 and not self.cooperative:
+            L = self.lanes
+            wp.launch(build_neighbor_list_laned, dim=laned_dim(self.capacity, L), device=self.device,
+                      inputs=inputs[:-3] + [self.capacity, L] + inputs[-3:])
+            return
         launch_walk(build_neighbor_list, build_neighbor_list_coop, self.capacity, inputs, self.cooperative,
                     self.device)

@@ -84,6 +84,15 @@ class LiquidParams:
     l walks grid cell l; a scan over the lanes places their neighbours), the same lists in the
     same order (solver/neighbors.py build_neighbor_list_coop). Off: timed slower on an H100
     (docs/performance.md, sixth session: the neighbour search 5.9 -> 8.0 ms per frame, fig1_full)."""
+    list_lanes: Any = 1
+    """GPU speed choice: threads per particle building the fluid-fluid and fluid-boundary
+    neighbour lists (1, 2, 4, 8 or "auto"; solver/neighbors.py build_neighbor_list_laned): each
+    lane walks its own run of consecutive grid cells, counts, a scan over the lanes (warp
+    shuffles) places its neighbours, a second walk writes them: the same lists in the same
+    order, each thread's chain 2 x ceil(27 / lanes) cells long instead of 27. 1 = one thread per
+    particle walking all 27 cells once (the default until timed); auto = 8, 4, 2 or 1 by the
+    capacity (lanes.device_lanes); on the CPU anything but 1 runs the laned kernel with one lane
+    (the same lists)."""
     concurrent_lists: bool = True
     """CUDA only: build the fluid-boundary neighbour lists on a second stream while the fluid
     grid and the fluid-fluid lists are built (a fork and a join inside the substep's graph;

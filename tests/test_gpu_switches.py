@@ -18,8 +18,10 @@ cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA devic
 
 
 @cuda
-def test_cooperative_lists_on_cuda_are_the_thread_lists():
-    """32 lanes per query point, a tile scan: the same lists in the same order (exact)."""
+def test_cooperative_and_laned_lists_on_cuda_are_the_thread_lists():
+    """32 lanes per query point and a tile scan (cooperative lists), 2, 4 and 8 lanes of a warp
+    and a shuffle scan (liquid.list_lanes): the same lists in the same order (exact), also
+    where rows overflow (width 24)."""
     rng = np.random.default_rng(11)
     cap, n = 20000, 18000
     x = rng.uniform(0.0, 0.6, size=(cap, 3)).astype(np.float32)
@@ -29,17 +31,21 @@ def test_cooperative_lists_on_cuda_are_the_thread_lists():
     cnt = wp.array([n], dtype=wp.int32, device=d)
     grid = UniformGrid(cap, cell_size=float(h.max()), device=d)
     grid.build(xd, cnt)
-    out = []
-    for coop in (False, True):
-        nl = NeighborList(cap, 48, device=d, cooperative=coop)
-        nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
-        c = nl.count.numpy()[:n]
-        lst = nl.list.numpy().reshape(48, nl.stride).T[:n]
-        out.append((c, np.where(np.arange(48)[None, :] < c[:, None], lst, -1), int(nl.overflow.numpy()[0])))
-    np.testing.assert_array_equal(out[0][0], out[1][0])
-    np.testing.assert_array_equal(out[0][1], out[1][1])
-    assert out[0][2] == out[1][2]
-    assert out[0][0].sum() > 5 * n
+    for width in (48, 24):
+        out = []
+        for coop, lanes in ((False, 0), (True, 0), (False, 2), (False, 4), (False, 8)):
+            nl = NeighborList(cap, width, device=d, cooperative=coop, lanes=lanes)
+            nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
+            c = nl.count.numpy()[:n]
+            lst = nl.list.numpy().reshape(width, nl.stride).T[:n]
+            out.append((c, np.where(np.arange(width)[None, :] < c[:, None], lst, -1), int(nl.overflow.numpy()[0])))
+        for k in range(1, len(out)):
+            np.testing.assert_array_equal(out[0][0], out[k][0])
+            np.testing.assert_array_equal(out[0][1], out[k][1])
+            assert out[0][2] == out[k][2]
+        assert out[0][0].sum() > 5 * n
+        if width == 24:
+            assert out[0][2] > 24  # the narrow rows overflow
 
 
 @cuda

@@ -129,10 +129,12 @@ def test_grid_other_set_and_hashgrid():
     assert sum(len(s) for s in got) > 5 * nq  # the test is not vacuous
 
 
-def test_cooperative_lists_are_the_same_lists_in_the_same_order():
-    """build_neighbor_list_coop (a block of lanes per query point, a scan over the lanes) writes
-    exactly what build_neighbor_list writes: the same neighbours in the same order, the same
-    counts, the same overflow, also when rows overflow their cap."""
+def test_cooperative_and_laned_lists_are_the_same_lists_in_the_same_order():
+    """build_neighbor_list_coop (a block of lanes per query point, a scan over the lanes) and
+    build_neighbor_list_laned (lanes of a warp per query point, each over its own run of cells;
+    one lane on the CPU, 2, 4 and 8 on a GPU) write exactly what build_neighbor_list writes: the
+    same neighbours in the same order, the same counts, the same overflow, also when rows
+    overflow their cap."""
     rng = np.random.default_rng(7)
     cap, n = 900, 800
     x = rng.uniform(0.0, 0.3, size=(cap, 3)).astype(np.float32)
@@ -144,15 +146,17 @@ def test_cooperative_lists_are_the_same_lists_in_the_same_order():
     grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=256)
     grid.build(xd, cnt)
     out = []
-    for coop in (False, True):
+    forms = [(False, 0), (True, 0)] + [(False, L) for L in ((1, 2, 4, 8) if d.is_cuda else (1,))]
+    for coop, lanes in forms:
         for width in (256, 24):  # 24: many rows overflow
-            nl = NeighborList(cap, width, device=d, cooperative=coop)
+            nl = NeighborList(cap, width, device=d, cooperative=coop, lanes=lanes)
             nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
             c = nl.count.numpy()[:n]
             lst = nl.list.numpy().reshape(width, nl.stride).T[:n]
             rows = [lst[i, :c[i]].tolist() for i in range(n)]
             out.append((c.tolist(), rows, int(nl.overflow.numpy()[0])))
-    assert out[0] == out[2] and out[1] == out[3]
+    for k in range(1, len(forms)):
+        assert out[2 * k] == out[0] and out[2 * k + 1] == out[1], forms[k]
     assert out[1][2] > 24 and out[0][2] == 0  # the narrow lists overflowed, the wide ones did not
     assert min(out[0][0]) > 0 and sum(out[0][0]) > 20 * n  # not vacuous
 

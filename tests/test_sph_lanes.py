@@ -16,11 +16,11 @@ from wick.solver.spec import ColliderSpec, LiquidParams, SceneSpec, SphereSource
 DEVICE = os.environ.get("WICK_TEST_DEVICE", "cpu")
 
 
-def _drop(lanes, steps: int = 120):
+def _drop(lanes, steps: int = 120, list_lanes=1):
     """A ball of water thrown into a box: impact, splash, pooling (every solve iterates)."""
     r0, dt = 0.01, 0.002
     scene = prepare_scene(SceneSpec(
-        liquid=LiquidParams(particle_radius=r0, capacity=400, solver_lanes=lanes),
+        liquid=LiquidParams(particle_radius=r0, capacity=400, solver_lanes=lanes, list_lanes=list_lanes),
         sources=[SphereSource(center=(0.0, 0.2, 0.0), radius=0.06, velocity=(0.6, -0.5, 0.0))],
         colliders=[ColliderSpec("box", "box", center=(0.0, 0.15, 0.0), half_extents=(0.1, 0.15, 0.1))]))
     ls = LiquidSolver(scene, DEVICE)
@@ -76,3 +76,23 @@ def test_laned_pressure_solves_are_the_one_thread_solves():
         xs1, _, _, _, _ = _drop(1, steps=5)
         xs4, _, _, _, _ = _drop(4, steps=5)
         assert np.abs(xs4 - xs1).max() < 1e-5  # before the splash: the same to rounding
+
+
+def test_laned_list_builds_give_the_one_thread_drop():
+    """liquid.list_lanes: the neighbour lists built with lanes of a warp per particle are the
+    same lists in the same order (test_neighbors.py), so the drop is the same: bit for bit on
+    the CPU (one lane, the laned kernel), to rounding on a GPU (float atomics of the boundary
+    reactions add in any order)."""
+    x1, v1, it1, _, ls1 = _drop(1)
+    x4, v4, it4, _, ls4 = _drop(1, list_lanes=4)
+    assert ls1.list_lanes == 0 and ls4.list_lanes == (1 if DEVICE == "cpu" else 4)
+    assert it1[:, 1].max() >= 3  # the density solve iterated (the impact)
+    if DEVICE == "cpu":
+        np.testing.assert_array_equal(x4, x1)
+        np.testing.assert_array_equal(v4, v1)
+        np.testing.assert_array_equal(it4, it1)
+    else:
+        assert np.abs(x4.mean(0) - x1.mean(0)).max() < 2e-3
+        xs1, _, _, _, _ = _drop(1, steps=5)
+        xs4, _, _, _, _ = _drop(1, steps=5, list_lanes=4)
+        assert np.abs(xs4 - xs1).max() < 1e-5
