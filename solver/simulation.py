@@ -60,7 +60,7 @@ class Simulation:
         self._warm = False
         self._graph = None
         """CUDA graph of `_device_substep` (recorded on the second substep), or None; with the
-        concurrent cloth on CUDA, the four graphs of `_record_parts`."""
+        concurrent cloth or diffusion on CUDA, the graphs of `_record_parts`."""
         self._stage_graphs = None
         """[(stage name, graph)] of a per-stage recording (profiled runs), or None."""
         self.substep_hooks = []
@@ -208,6 +208,46 @@ class Simulation:
 
         return tuple(marked(f) for f in (pre, cloth, liquid, post))
 
+    def _diffusion_parts(self, dt: float) -> tuple:
+        """The serial substep with the concurrent diffusion (porous.concurrent_diffusion) as
+        parts for CUDA graphs: (None, side, main, post). `side` is the last substep's deferred
+        diffusion and the wet weight it gives the cloth (coupler._deferred_diffusion), `main`
+        steps 2-5 (pores, liquid, CCD pass 1), `post` the rest (forces, cloth, porous_step,
+        compaction), which waits for both. Inside one capture a forked stream cannot stay
+        unjoined across the liquid's `wp.capture_while` loops (CUDA error 904, measured on an
+        H200 in the eighteenth session), so the side part is a graph of its own, replayed on
+        the coupler's diffusion stream beside `main`; the same launches as `_device_substep`."""
+        liq, co, cl = self.liquid, self.coupler, self.cloth
+
+        def marked(fn):
+            def run():
+                with self._marks(_no_mark):
+                    fn()
+            return run
+
+        def main():
+            co.update_pore_particles()
+            liq.step(dt)  # host bookkeeping of step() runs once, while recording
+            co.liquid_cloth_ccd(dt)
+
+        def post():
+            co.liquid_to_cloth_forces()
+            cl.step(dt)
+            co.porous_step(dt)
+            liq.compact()
+
+        return (None, marked(co._deferred_diffusion), marked(main), marked(post))
+
+    def _multi_graph(self):
+        """(parts, side stream) of a substep replayed as several CUDA graphs on two streams
+        (the concurrent cloth; else the concurrent diffusion in the serial order), or None."""
+        if self.concurrent_cloth and self._cloth_stream is not None:
+            return self._concurrent_parts, self._cloth_stream
+        co = self.coupler
+        if co.has_cloth and co.concurrent_diffusion and co._diffusion_stream is not None:
+            return self._diffusion_parts, co._diffusion_stream
+        return None
+
     def _run_parts(self, parts):
         """pre; cloth on the side stream beside liquid on the current one; join; post."""
         pre, cloth, liquid, post = parts
@@ -217,29 +257,35 @@ class Simulation:
         join()
         post()
 
-    def _record_parts(self, dt: float) -> list:
-        """The four parts of `_concurrent_parts` as four CUDA graphs, the cloth's recorded on the
-        side stream (a stream forked inside one capture cannot hold the cloth's conditional
-        nodes: `wp.capture_while` needs the stream that began the capture)."""
+    def _record_parts(self, dt: float, parts_of, side) -> list:
+        """The four parts (pre, side, main, post) of `parts_of(dt)` (`_concurrent_parts`,
+        `_diffusion_parts`) as CUDA graphs (None for a part that is None), the side part's
+        recorded on the `side` stream (a stream forked inside one capture cannot hold the
+        conditional nodes of the cloth or the liquid: `wp.capture_while` needs the stream that
+        began the capture, and no fork may stay unjoined across one)."""
         graphs = []
-        for k, part in enumerate(self._concurrent_parts(dt)):
-            stream = self._cloth_stream if k == 1 else wp.get_stream(self.device)
+        for k, part in enumerate(parts_of(dt)):
+            if part is None:
+                graphs.append(None)
+                continue
+            stream = side if k == 1 else wp.get_stream(self.device)
             with wp.ScopedStream(stream, sync_enter=False):
                 with wp.ScopedCapture(device=self.device, stream=stream, force_module_load=False) as cap:
                     part()
             graphs.append(cap.graph)
         return graphs
 
-    def _launch_parts(self, graphs):
-        """Replay `_record_parts`: pre; the cloth's graph on the side stream after it, the
-        liquid's on the current stream; the current stream waits for the side; post."""
-        pre, cloth, liquid, post = graphs
+    def _launch_parts(self, graphs, side):
+        """Replay `_record_parts`: pre; the side part's graph on the `side` stream after it, the
+        main part's on the current stream; the current stream waits for the side; post."""
+        pre, beside, here, post = graphs
         main = wp.get_stream(self.device)
-        wp.capture_launch(pre)
-        self._cloth_stream.wait_stream(main)
-        wp.capture_launch(cloth, stream=self._cloth_stream)
-        wp.capture_launch(liquid)
-        main.wait_stream(self._cloth_stream)
+        if pre is not None:
+            wp.capture_launch(pre)
+        side.wait_stream(main)
+        wp.capture_launch(beside, stream=side)
+        wp.capture_launch(here)
+        main.wait_stream(side)
         wp.capture_launch(post)
 
     def _graph_path(self) -> bool:
@@ -270,12 +316,13 @@ class Simulation:
             self._device_substep(dt)
             return
         try:
-            if prof is None and self.concurrent_cloth and self._cloth_stream is not None:
+            multi = self._multi_graph() if prof is None else None
+            if multi is not None:  # (the concurrent cloth or diffusion: graphs on two streams)
                 if self._graph is None:
-                    self._graph = self._record_parts(dt)
+                    self._graph = self._record_parts(dt, *multi)
                 else:
                     self.liquid._after_step(dt)
-                self._launch_parts(self._graph)
+                self._launch_parts(self._graph, multi[1])
             elif prof is None:
                 if self._graph is None:
                     with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:

@@ -183,13 +183,16 @@ def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
     assert sim.coupler.predict_liquid_force and np.abs(sim.coupler.node_force_predicted.numpy()).max() > 0.0
     assert any(ra["cloth_low"] != rb["cloth_low"] for ra, rb in zip(a, b))
     for ra, rb in zip(a, b):
-        assert ra["n"] == rb["n"]
-        assert abs(ra["cloth_low"] - rb["cloth_low"]) < 6e-3  # [m]: the hammock sags 6-7 cm
+        # (on a GPU float atomics add in another order each run: which particle falls below
+        # the removal mass first, and when, may differ by a few)
+        assert abs(ra["n"] - rb["n"]) <= (0 if DEVICE == "cpu" else max(3, ra["n"] // 50)), (ra["n"], rb["n"])
+        assert abs(ra["cloth_low"] - rb["cloth_low"]) < 6e-3, (ra["cloth_low"], rb["cloth_low"])  # [m]: sags 6-7 cm
         assert abs(ra["cloth_centre"] - rb["cloth_centre"]) < 6e-3
-        assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.02 * ra["injected"]
+        assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.02 * ra["injected"], (ra["absorbed"], rb["absorbed"])
         assert rb["error"] < 1e-5
     c = _shot(False)["contact"]
-    assert max(r["vmax"] for r in b[c:c + 6]) <= 1.05 * max(r["vmax"] for r in a[c:c + 6])
+    va, vb = max(r["vmax"] for r in a[c:c + 6]), max(r["vmax"] for r in b[c:c + 6])
+    assert vb <= 1.05 * va, (vb, va)
 
 
 @CPU_ONLY
