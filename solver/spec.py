@@ -90,7 +90,8 @@ class LiquidParams:
     lane walks its own run of consecutive grid cells, counts, a scan over the lanes (warp
     shuffles) places its neighbours, a second walk writes them: the same lists in the same
     order, each thread's chain 2 x ceil(27 / lanes) cells long instead of 27. 1 = one thread per
-    particle walking all 27 cells once (the default until timed); auto = 8, 4, 2 or 1 by the
+    particle walking all 27 cells once (the default: 4 lanes timed slower on an H200, the
+    neighbour search of fig1_full 4.3 -> 5.0 ms per frame, eighteenth session); auto = 8, 4, 2 or 1 by the
     capacity (lanes.device_lanes); on the CPU anything but 1 runs the laned kernel with one lane
     (the same lists)."""
     concurrent_lists: bool = True
