@@ -1,4 +1,4 @@
-"""fig1_full at half resolution on the CPU, serial vs concurrent cloth: what is left, absorbed, killed, the sag."""
+"""fig1_full (with "full" as the third argument; else at half resolution) on the CPU, serial vs concurrent cloth: what is left, absorbed, killed, the sag."""
 import sys, json, time
 import numpy as np
 import warp as wp
@@ -7,7 +7,7 @@ from wick.pipeline.config import load_config
 from wick.pipeline.scene_builder import build_scene
 from wick.solver.simulation import Simulation
 cc = sys.argv[1] == "cc"; frames = int(sys.argv[2])
-ov = ["liquid.particle_radius=0.01", "liquid.capacity=16000", "cloths.0.grid.resolution=[61,61]"]
+ov = [] if "full" in sys.argv else ["liquid.particle_radius=0.01", "liquid.capacity=16000", "cloths.0.grid.resolution=[61,61]"]
 if cc: ov.append("coupling.concurrent_cloth=true")
 cfg = load_config(str(__import__("pathlib").Path(__file__).resolve().parents[2] / "configs/shots/fig1_full.yaml"), ov)
 sim = Simulation(build_scene(cfg), "cpu"); sim.prime()
