@@ -2,8 +2,10 @@
 # 121 x 121 = 14,641 cloth nodes (Table 2: 14,569, +0.5 %), 42^3 = 74,088 liquid particles.
 # Frame = 1/30 s. 20 substeps (dt = 1.67 ms): CFL 0.4 at the ~2.4 m/s impact speed
 # with 1 cm particle spacing is 1.7 ms, so 20 is the fewest substeps that stay stable.
-# The fastest splash particles reach 2.67 m/s (H100, sixth session), CFL 0.45 for them: the
-# liquid's CFL warning fires once, and the density error stays under 0.1 % in every substep.
+# The liquid's CFL warning fires once, at 2.67 m/s in the free fall (frame 8; CFL 0.45), and the
+# density error stays under 0.1 % in every substep. After the impact (frame 10) about 2,000
+# particles near the cloth move at 5-13 m/s (CPU, eighteenth session; docs/performance.md):
+# an open physics question, not covered by the warning, which fires once per run.
 shot:
   name: fig1_full
   fps: 30
