@@ -48,7 +48,7 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
    momentum of a cloth without pins exactly (a fixed number of Jacobi iterations alone does
    not; pd_wang2015.py projects the result).
 
-4. (A5, `pore_approach_momentum_laned`, `node_predicted_force`; only with
+4. (A5, `pore_attached_mass_approach_laned`, `node_predicted_force`; only with
    CouplingParams.concurrent_cloth, where the cloth steps beside the liquid and so cannot
    wait for the liquid's forces F^n of its own substep) the cloth takes
 
@@ -90,7 +90,7 @@ SHARE_GUARD = 2.0
 """Last-resort guard of (A3): an attached particle's velocity change in one substep is at most
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
-__all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_approach_momentum_laned",
+__all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_attached_mass_approach_laned",
            "node_predicted_force", "pore_velocity_change", "share_motion", "SHARE_GUARD",
            "reference_attachment"]
 
@@ -364,82 +364,14 @@ def pore_attached_mass_laned(
 
 
 @wp.func
-def _approach_cell(xp: wp.vec3, vp: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView, n_liq: int,
-                   liq_x: wp.array(dtype=wp.vec3), liq_v: wp.array(dtype=wp.vec3),
-                   liq_mass: wp.array(dtype=wp.float32), liq_radius: wp.array(dtype=wp.float32),
-                   att: wp.array(dtype=wp.float32), acc: wp.vec3):
-    """(A5) of one grid cell: acc + sum_i att_i W(x_i - x_p, h_ip) m_i min(0, u_ip) d_ip over the
-    particles of cell cc, d_ip = (x_i - x_p) / |x_i - x_p|, u_ip = (v_i - v_p).d_ip: the attached
-    liquid's momentum toward the pore particle."""
-    b = grid_hash(cc, liq_grid.mask)
-    for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
-        i = liq_grid.sorted_index[q]
-        if i >= n_liq:
-            continue
-        a = att[i]
-        if a <= 0.0:
-            continue
-        xi = liq_x[i]
-        if not same_cell(xi, cc, liq_grid.inv_cell_size):
-            continue
-        r = xi - xp
-        ln = wp.length(r)
-        if ln <= 1.0e-9:
-            continue
-        dd = r / ln
-        u = wp.dot(liq_v[i] - vp, dd)
-        if u >= 0.0:
-            continue
-        hip = 0.5 * (SUPPORT_PER_RADIUS * liq_radius[i] + h_pore)
-        acc += dd * (a * cubic_w(ln, hip) * liq_mass[i] * u)
-    return acc
-
-
-@wp.kernel
-def pore_approach_momentum_laned(
-    pore_x: wp.array(dtype=wp.vec3),
-    pore_v: wp.array(dtype=wp.vec3),
-    pore_volume: wp.array(dtype=wp.float32),
-    h_pore: float,
-    liq_grid: GridView,
-    liq_count: wp.array(dtype=wp.int32),
-    liq_x: wp.array(dtype=wp.vec3),
-    liq_v: wp.array(dtype=wp.vec3),
-    liq_mass: wp.array(dtype=wp.float32),
-    liq_radius: wp.array(dtype=wp.float32),
-    att: wp.array(dtype=wp.float32),
-    count: int,
-    lanes: int,
-    pore_momentum: wp.array(dtype=wp.vec3),
-):
-    """(A5) per pore particle, `lanes` threads of a warp per pore (1 = one thread, the CPU):
-    P_p = V_p sum_i att_i W_ip m_i min(0, u_ip) d_ip [kg m/s], the momentum the attached liquid
-    brings toward the pore (the concurrent cloth's predictor, node_predicted_force)."""
-    tid = wp.tid()
-    p = tid // lanes
-    lane = tid - p * lanes
-    acc = wp.vec3(0.0)
-    if p < count:
-        xp = pore_x[p]
-        vp = pore_v[p]
-        n_liq = liq_count[0]
-        c = grid_cell(xp, liq_grid.inv_cell_size)
-        for nb in range(lane, 27, lanes):
-            acc = _approach_cell(xp, vp, h_pore, neighbor_cell(c, nb), liq_grid, n_liq, liq_x, liq_v, liq_mass,
-                                 liq_radius, att, acc)
-    acc = lane_sum_vec3(acc, lanes)
-    if lane == 0 and p < count:
-        pore_momentum[p] = pore_volume[p] * acc
-
-
-@wp.func
 def _attached_mass_approach_cell(xp: wp.vec3, vp: wp.vec3, h_pore: float, cc: wp.vec3i, liq_grid: GridView,
                                  n_liq: int, liq_x: wp.array(dtype=wp.vec3), liq_v: wp.array(dtype=wp.vec3),
                                  liq_mass: wp.array(dtype=wp.float32), liq_radius: wp.array(dtype=wp.float32),
                                  att: wp.array(dtype=wp.float32), acc: float, mom: wp.vec3):
     """(A2) and (A5) of one grid cell in one pass over its particles: `_attached_mass_cell`'s
-    acc and `_approach_cell`'s momentum, each summed in the same order as there (so the same
-    bits as the two walks)."""
+    acc (the same bits), and acc + sum_i att_i W(x_i - x_p, h_ip) m_i min(0, u_ip) d_ip,
+    d_ip = (x_i - x_p) / |x_i - x_p|, u_ip = (v_i - v_p).d_ip: the attached liquid's momentum
+    toward the pore particle."""
     b = grid_hash(cc, liq_grid.mask)
     for q in range(liq_grid.cell_start[b], liq_grid.cell_end[b]):
         i = liq_grid.sorted_index[q]
@@ -482,10 +414,11 @@ def pore_attached_mass_approach_laned(
     pore_added: wp.array(dtype=wp.float32),
     pore_momentum: wp.array(dtype=wp.vec3),
 ):
-    """`pore_attached_mass_laned` (A2) and `pore_approach_momentum_laned` (A5) in one walk over
-    the liquid grid (the concurrent cloth's predictor needs both of the same particles at the
-    same positions): pore_added[p] = m_a,p, pore_momentum[p] = P_p; the bits of the two
-    kernels."""
+    """`pore_attached_mass_laned` (A2) and the predictor's momentum (A5) in one walk over the
+    liquid grid (the concurrent cloth needs both of the same particles at the same positions):
+    pore_added[p] = m_a,p (the bits of pore_attached_mass_laned), pore_momentum[p] = P_p =
+    V_p sum_i att_i W_ip m_i min(0, u_ip) d_ip [kg m/s], the momentum the attached liquid brings
+    toward the pore (node_predicted_force)."""
     tid = wp.tid()
     p = tid // lanes
     lane = tid - p * lanes

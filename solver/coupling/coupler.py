@@ -559,11 +559,10 @@ class Coupler:
                                 self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
                         outputs=[self.liquid_attach, self.v_attached_max], zero=self.liquid_attach, x=liq.x,
                         laned_kernel=am.attach_liquid_laned)
-        # (A5) with the walks in lanes (or one thread each): (A2) and the predictor in one walk
-        fused = self.predict_liquid_force and (self.pore_walk_lanes > 0 or not self.coop_pores)
-        L = self.pore_walk_lanes if (self.coop_pores and self.pore_walk_lanes > 0) else 1
-        P = self.pore_count
-        if fused:
+        # (A5): (A2) and the predictor in one walk (one lane per pore with the tiled pore walks)
+        if self.predict_liquid_force:
+            L = self.pore_walk_lanes if (self.coop_pores and self.pore_walk_lanes > 0) else 1
+            P = self.pore_count
             wp.launch(am.pore_attached_mass_approach_laned, dim=laned_dim(P, L), device=d,
                       inputs=[self.pore_x, self.pore_v, self.pore_volume, self.h_pore, self.liquid_grid.view,
                               liq.count, liq.x, liq.v, liq.mass, liq.radius, self.liquid_attach, P, L],
@@ -582,11 +581,6 @@ class Coupler:
                   outputs=[cl.external_force, added, cl.node_added_normal, self.node_share_ratio,
                            self.cloth_v_before])
         if self.predict_liquid_force:  # (A5): the liquid's force of this substep, predicted
-            if not fused:  # (the tiled pore walks: the predictor's walk of its own)
-                wp.launch(am.pore_approach_momentum_laned, dim=laned_dim(P, L), device=d,
-                          inputs=[self.pore_x, self.pore_v, self.pore_volume, self.h_pore, self.liquid_grid.view,
-                                  liq.count, liq.x, liq.v, liq.mass, liq.radius, self.liquid_attach, P, L],
-                          outputs=[self.pore_momentum])
             wp.launch(am.node_predicted_force, dim=self.node_count, device=d,
                       inputs=[self.pore_momentum, self.pore_bary, self.node_pore_start, self.node_pore,
                               1.0 / self.sub_dt],
