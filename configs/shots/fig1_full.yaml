@@ -4,8 +4,10 @@
 # with 1 cm particle spacing is 1.7 ms, so 20 is the fewest substeps that stay stable.
 # The liquid's CFL warning fires once, at 2.67 m/s in the free fall (frame 8; CFL 0.45), and the
 # density error stays under 0.1 % in every substep. After the impact (frame 10) about 2,000
-# particles near the cloth move at 5-13 m/s (CPU, eighteenth session; docs/performance.md):
-# an open physics question, not covered by the warning, which fires once per run.
+# particles near the cloth move at 5-13 m/s: the flat block's sideways jets (the same block on
+# the rigid floor throws them at up to 18 m/s), and the cloth under the block, kicked to up to
+# 28 m/s within frame 10 by the added mass's share (docs/wet_cloth.md "Limits"; CPU, nineteenth
+# session, docs/performance.md). The warning fires once per run, so it says nothing of frame 10.
 shot:
   name: fig1_full
   fps: 30
