@@ -1,0 +1,51 @@
+"""fig1_full's impact at full size, on a GPU: the known kick of the cloth (a defect, held here
+until it is fixed; docs/wet_cloth.md "Limits", docs/performance.md "Nineteenth session").
+
+74 kg of water lands flat at 3 m/s on the 0.29 kg cloth. A cloth pushed by the liquid should
+move at about the liquid's speed; measured on the CPU (5e3808f), the nodes under the block
+reach 28 m/s within frame 10: the added mass's share (A3) hands the momentum DFSPH took from
+the whole column to the thin attached layer. A small block on the hammock of
+tests/test_coupling_impact.py shows only a 2x kick, so this needs the full size: ~45 s per frame
+on the CPU, well under a second on a GPU. Skipped on the CPU (CI)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import warp as wp
+
+from coupling_stubs import DEVICE
+from wick.pipeline.config import load_config
+from wick.pipeline.scene_builder import build_scene
+from wick.solver.simulation import Simulation
+
+pytestmark = pytest.mark.skipif(DEVICE == "cpu", reason="fig1_full at full size: about 45 s per frame on the CPU")
+
+FIG1 = Path(__file__).resolve().parents[1] / "configs" / "shots" / "fig1_full.yaml"
+
+
+@wp.kernel
+def _speed_max(v: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    wp.atomic_max(out, 0, wp.length(v[i]))
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: the cloth is kicked at the impact (28 m/s on the CPU); "
+                   "the fix is a strong liquid-cloth coupling (docs/wet_cloth.md, Limits)")
+def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
+    sim = Simulation(build_scene(load_config(str(FIG1))), DEVICE)
+    sim.prime()
+    for _ in range(9):  # the fall: the block touches the cloth in frame 10
+        sim.step_frame()
+    n = sim.liquid.active_count()
+    landing = float(np.linalg.norm(sim.liquid.v.numpy()[:n], axis=1).max())
+    assert 2.5 < landing < 3.5  # the free fall's 3.0 m/s
+    cloth_max = wp.zeros(1, dtype=wp.float32, device=sim.device)
+    sim.substep_hooks.append(lambda: wp.launch(_speed_max, dim=sim.cloth.x.shape[0], inputs=[sim.cloth.v, cloth_max],
+                                               device=sim.device))
+    for _ in range(3):  # frames 10-12: the impact
+        sim.step_frame()
+    fastest = float(cloth_max.numpy()[0])
+    assert fastest <= 3.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
