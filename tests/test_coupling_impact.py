@@ -182,12 +182,15 @@ def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
     assert sim.concurrent_cloth and not _shot(False)["sim"].concurrent_cloth
     assert sim.coupler.predict_liquid_force and np.abs(sim.coupler.node_force_predicted.numpy()).max() > 0.0
     assert any(ra["cloth_low"] != rb["cloth_low"] for ra, rb in zip(a, b))
+    # [m], of sags of 6-7 cm. On a GPU float atomics add in another order each run, so the two
+    # shots are two samples of the impact, not one order against the other: their lowest nodes
+    # differed by 6.85 mm on an H200 (5e3808f, nineteenth session), against < 6 mm on the CPU.
+    sag_tol = 6e-3 if DEVICE == "cpu" else 1.0e-2
     for ra, rb in zip(a, b):
-        # (on a GPU float atomics add in another order each run: which particle falls below
-        # the removal mass first, and when, may differ by a few)
+        # (on a GPU: which particle falls below the removal mass first, and when, may differ by a few)
         assert abs(ra["n"] - rb["n"]) <= (0 if DEVICE == "cpu" else max(3, ra["n"] // 50)), (ra["n"], rb["n"])
-        assert abs(ra["cloth_low"] - rb["cloth_low"]) < 6e-3, (ra["cloth_low"], rb["cloth_low"])  # [m]: sags 6-7 cm
-        assert abs(ra["cloth_centre"] - rb["cloth_centre"]) < 6e-3
+        assert abs(ra["cloth_low"] - rb["cloth_low"]) < sag_tol, (ra["cloth_low"], rb["cloth_low"])
+        assert abs(ra["cloth_centre"] - rb["cloth_centre"]) < sag_tol, (ra["cloth_centre"], rb["cloth_centre"])
         assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.02 * ra["injected"], (ra["absorbed"], rb["absorbed"])
         assert rb["error"] < 1e-5
     c = _shot(False)["contact"]
