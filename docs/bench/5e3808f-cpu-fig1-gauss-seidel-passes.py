@@ -1,5 +1,6 @@
 # Gauss-Seidel passes of the whole substep: the liquid steps against pores moving at the cloth velocity
-# the previous pass ended with (a strong-coupling experiment; CPU, fig1_full frame 10 from state9)
+# the previous pass ended with (a strong-coupling experiment; CPU, fig1_full's frame 10 from the state that
+# `python docs/bench/5e3808f-cpu-fig1-impact-stages.py save 9` writes). Usage: python THIS PASSES SUBSTEPS
 import sys, numpy as np, warp as wp
 wp.config.quiet = True
 from wick.pipeline.config import load_config
