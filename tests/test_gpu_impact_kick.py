@@ -1,5 +1,7 @@
 """fig1_full's impact at full size, on a GPU: the known kick of the cloth (a defect, held here
-until it is fixed; docs/wet_cloth.md "Limits", docs/performance.md "Nineteenth session").
+until it is fixed; docs/wet_cloth.md "Limits", docs/performance.md "Nineteenth session"). Only
+the bound on the cloth's speed is the expected failure (`raises=AssertionError`); a scene that
+no longer lands at 3 m/s, a blow-up or any other error fails the test.
 
 74 kg of water lands flat at 3 m/s on the 0.29 kg cloth. A cloth pushed by the liquid should
 move at about the liquid's speed; measured on the CPU (5e3808f), the nodes under the block
@@ -32,8 +34,10 @@ def _speed_max(v: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.float32)):
     wp.atomic_max(out, 0, wp.length(v[i]))
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: the cloth is kicked at the impact (28 m/s on the CPU); "
-                   "the fix is a strong liquid-cloth coupling (docs/wet_cloth.md, Limits)")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect: the cloth is kicked at the impact (27.9 m/s on the CPU and on an H200); "
+                   "the fix must change where the added mass's share (A3) puts the column's momentum "
+                   "(docs/wet_cloth.md, Limits)")
 def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
     sim = Simulation(build_scene(load_config(str(FIG1))), DEVICE)
     sim.prime()
@@ -41,7 +45,8 @@ def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
         sim.step_frame()
     n = sim.liquid.active_count()
     landing = float(np.linalg.norm(sim.liquid.v.numpy()[:n], axis=1).max())
-    assert 2.5 < landing < 3.5  # the free fall's 3.0 m/s
+    if not 2.5 < landing < 3.5:  # the free fall's 3.0 m/s (not the expected failure: a real one)
+        raise RuntimeError(f"the block lands at {landing:.2f} m/s, not at the free fall's 3.0 m/s: the scene changed")
     cloth_max = wp.zeros(1, dtype=wp.float32, device=sim.device)
     sim.substep_hooks.append(lambda: wp.launch(_speed_max, dim=sim.cloth.x.shape[0], inputs=[sim.cloth.v, cloth_max],
                                                device=sim.device))
