@@ -199,6 +199,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         coupling=S.CouplingParams(added_mass=cfg.coupling.added_mass, tangential=cfg.coupling.tangential,
                                   attach_depth=cfg.coupling.attach_depth, ccd_impulse=cfg.coupling.ccd_impulse,
                                   concurrent_cloth=cfg.coupling.concurrent_cloth,
+                                  compliant_pores=cfg.coupling.compliant_pores,
                                   cooperative_walks=cfg.coupling.cooperative_walks,
                                   pore_walk_lanes=cfg.coupling.pore_walk_lanes,
                                   liquid_walk_lanes=cfg.coupling.liquid_walk_lanes,

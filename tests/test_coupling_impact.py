@@ -82,11 +82,13 @@ def _run(scene: SceneSpec, frames: int):
 _SHOTS = {}
 
 
-def _shot(concurrent: bool) -> dict:
-    """The impact shot, in the serial order or with the concurrent cloth (run once each)."""
+def _shot(concurrent) -> dict:
+    """The impact shot, in the serial order (False), with the concurrent cloth (True) or in the
+    serial order with the compliant pores ("compliant", coupling.compliant_pores), run once each."""
     if concurrent not in _SHOTS:
         scene = _scene()
-        scene.coupling.concurrent_cloth = concurrent
+        scene.coupling.concurrent_cloth = concurrent is True
+        scene.coupling.compliant_pores = concurrent == "compliant"
         sim, rows = _run(scene, FRAMES)
         born = next(i for i, r in enumerate(rows) if r["n"] > 0)
         contact = next(i for i, r in enumerate(rows) if r["n"] > 0 and r["ymin"] < r["cloth_centre"] + 0.03)
@@ -96,11 +98,12 @@ def _shot(concurrent: bool) -> dict:
     return _SHOTS[concurrent]
 
 
-@pytest.fixture(scope="module", params=[False, True], ids=["serial", "concurrent-cloth"])
+@pytest.fixture(scope="module", params=[False, True, "compliant"], ids=["serial", "concurrent-cloth", "compliant-pores"])
 def shot(request):
     """Every physics test of the shot runs for both orders of the substep: the serial one
     (the cloth after the liquid) and coupling.concurrent_cloth (the cloth beside the liquid,
-    with the liquid's forces of the previous substep)."""
+    with the liquid's forces of the previous substep), and for the serial order with the
+    compliant pores (coupling.compliant_pores: the cloth yields inside the pressure solve)."""
     return _shot(request.param)
 
 
@@ -198,8 +201,26 @@ def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
     assert vb <= 1.05 * va, (vb, va)
 
 
+def test_compliant_pores_yield_inside_the_pressure_solve():
+    """coupling.compliant_pores reached the liquid (its pressure iterations rewrite the pores'
+    boundary velocities) and the shot is the serial one's within a centimetre of sag and a few
+    per cent of absorbed mass, every frame, with a splash no faster than the serial one's."""
+    a, b = _shot(False)["rows"], _shot("compliant")["rows"]
+    sim = _shot("compliant")["sim"]
+    assert sim.coupler.compliant_pores and not _shot(False)["sim"].coupler.compliant_pores
+    assert sim.liquid.boundary_response is not None and np.abs(sim.coupler.node_yield_dv.numpy()).max() > 0.0
+    assert any(ra["cloth_low"] != rb["cloth_low"] for ra, rb in zip(a, b))
+    for ra, rb in zip(a, b):
+        assert abs(ra["cloth_low"] - rb["cloth_low"]) < 1.0e-2, (ra["cloth_low"], rb["cloth_low"])
+        assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.03 * ra["injected"], (ra["absorbed"], rb["absorbed"])
+        assert rb["error"] < 1e-5
+    c = _shot(False)["contact"]
+    va, vb = max(r["vmax"] for r in a[c:c + 6]), max(r["vmax"] for r in b[c:c + 6])
+    assert vb <= 1.05 * va, (vb, va)
+
+
 @CPU_ONLY
-@pytest.mark.parametrize("concurrent", [False, True], ids=["serial", "concurrent-cloth"])
+@pytest.mark.parametrize("concurrent", [False, True, "compliant"], ids=["serial", "concurrent-cloth", "compliant-pores"])
 def test_shot_resumes_bitwise(concurrent):
     """A state saved between frames holds what crosses into the next substep: the CCD's
     momentum waiting for the cloth's next step (cloth.external_force; zero in this shot at the
@@ -207,14 +228,16 @@ def test_shot_resumes_bitwise(concurrent):
     forces on the pores (not zero: the ball lies on the hammock). Loaded into a new simulation
     it continues bitwise as the run that did not stop."""
     scene = _scene()
-    scene.coupling.concurrent_cloth = concurrent
+    scene.coupling.concurrent_cloth = concurrent is True
+    scene.coupling.compliant_pores = concurrent == "compliant"
     sim = Simulation(prepare_scene(scene), DEVICE)
     sim.prime()
     for _ in range(9):
         sim.step_frame()
     saved = sim.state_dict()
-    assert ("coupler.pore_force" in saved) is concurrent
-    if concurrent:
+    assert ("coupler.pore_force" in saved) is (concurrent is True)
+    assert ("coupler.pore_added_mass" in saved) is (concurrent == "compliant")  # (A6) reads the last (A2)
+    if concurrent is True:
         assert np.abs(saved["coupler.pore_force"]).max() > 0.0  # the ball presses on the hammock
     for _ in range(3):
         sim.step_frame()

@@ -109,3 +109,59 @@ def test_wet_weight_gathers_the_hanging_drops_of_each_node():
     np.testing.assert_allclose(wet.numpy(), wet_ref, rtol=1e-5, atol=1e-12)
     np.testing.assert_allclose(sat.numpy(), np.where(mx > 0, m / np.where(mx > 0, mx, 1.0), 0.0), rtol=1e-6, atol=1e-9)
     assert wet.numpy().astype(np.float64).sum() == pytest.approx(np.maximum(m, 0).sum() + pending.sum(), rel=1e-6)
+
+
+@pytest.mark.parametrize("tau,fixed", [(1.0, 0), (0.3, 0), (1.0, 1)])
+def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
+    """(A6, coupling.compliant_pores): inside the DFSPH pressure iterations each node takes
+    dv_k = M'_k^-1 F_k dt from the liquid's reactions on its pore particles (M'_k = m_k I +
+    m_a,k (tau I + (1 - tau) n_k n_k^T), m_a,k the (A2) gather of the pores' attached mass) and
+    each pore particle's boundary velocity becomes v_p + sum_k w_pk dv_k. Against a float64
+    reference; the pores sit after `off` collider particles in the liquid's boundary arrays, which
+    keep their velocities; with `fixed` the reactions are read from the fixed-point sums of
+    deterministic mode."""
+    from wick.solver.sph.dfsph_bender2017 import FORCE_FIXED_SCALE
+
+    c, cloth, v, t, rng = _coupler(1)
+    P, N = c.pore_count, c.node_count
+    nodes, w = c.pore_nodes.numpy(), c.pore_bary.numpy().astype(np.float64)
+    off = 5
+    F = rng.normal(0.0, 3e-2, (P, 3)).astype(np.float32)
+    Fb = np.concatenate([rng.normal(0.0, 1.0, (off, 3)).astype(np.float32), F])
+    fixed_words = np.round(Fb.astype(np.float64) * float(FORCE_FIXED_SCALE)).astype(np.int64).reshape(-1)
+    ma_p = np.where(rng.random(P) < 0.3, 0.0, rng.random(P) * 1e-4).astype(np.float32)
+    ms = np.full(N, 2e-5, np.float32)
+    ml = (rng.random(N) * 1e-5).astype(np.float32)
+    nrm = rng.normal(0.0, 1.0, (N, 3))
+    nrm = (nrm / np.linalg.norm(nrm, axis=1)[:, None]).astype(np.float32)
+    vp = rng.normal(0.0, 0.5, (P, 3)).astype(np.float32)
+    vb0 = rng.normal(0.0, 0.5, (off + P, 3)).astype(np.float32)
+    dt = 1.0e-3
+    d = DEVICE
+    dv = wp.zeros(N, dtype=wp.vec3, device=d)
+    bv = wp.array(vb0, dtype=wp.vec3, device=d)
+    wp.launch(am.node_pressure_yield, dim=N, device=d,
+              inputs=[wp.array(Fb if not fixed else np.zeros_like(Fb), dtype=wp.vec3, device=d),
+                      wp.array(fixed_words if fixed else np.zeros(1, np.int64), dtype=wp.int64, device=d),
+                      fixed, off, wp.array(ma_p, dtype=wp.float32, device=d), c.pore_bary, c.node_pore_start,
+                      c.node_pore, wp.array(ms, dtype=float, device=d), wp.array(ml, dtype=float, device=d),
+                      wp.array(nrm, dtype=wp.vec3, device=d), tau, dt],
+              outputs=[dv])
+    wp.launch(am.pore_pressure_yield, dim=P, device=d,
+              inputs=[c.pore_nodes, c.pore_bary, wp.array(vp, dtype=wp.vec3, device=d), dv, off], outputs=[bv])
+    f_ref = _scatter_reference(P, N, nodes, w, F.astype(np.float64))
+    ma_ref = _scatter_reference(P, N, nodes, w, ma_p.astype(np.float64))
+    m = ms.astype(np.float64) + ml
+    dv_ref = np.zeros((N, 3))
+    for k in range(N):
+        Mk = m[k] * np.eye(3) + ma_ref[k] * (tau * np.eye(3) + (1.0 - tau) * np.outer(nrm[k], nrm[k]))
+        dv_ref[k] = np.linalg.solve(Mk, f_ref[k] * dt)
+    np.testing.assert_allclose(dv.numpy(), dv_ref, rtol=2e-4, atol=1e-9)
+    vb_ref = vp.astype(np.float64) + (w[:, :, None] * dv_ref[nodes]).sum(1)
+    out = bv.numpy()
+    np.testing.assert_array_equal(out[:off], vb0[:off])  # the collider particles keep theirs
+    np.testing.assert_allclose(out[off:], vb_ref, rtol=2e-4, atol=1e-8)
+    # momentum: each compound gains the impulse the liquid gave its pore particles
+    gained = np.einsum("kij,kj->ki", m[:, None, None] * np.eye(3) + ma_ref[:, None, None] * (
+        tau * np.eye(3) + (1.0 - tau) * np.einsum("ki,kj->kij", nrm, nrm)), dv.numpy().astype(np.float64))
+    np.testing.assert_allclose(gained.sum(0), F.astype(np.float64).sum(0) * dt, rtol=1e-4, atol=1e-10)

@@ -8,7 +8,11 @@ move at about the liquid's speed; measured on the CPU (5e3808f), the nodes under
 reach 28 m/s within frame 10: the added mass's share (A3) hands the momentum DFSPH took from
 the whole column to the thin attached layer. A small block on the hammock of
 tests/test_coupling_impact.py shows only a 2x kick, so this needs the full size: ~45 s per frame
-on the CPU, well under a second on a GPU. Skipped on the CPU (CI)."""
+on the CPU, well under a second on a GPU. Skipped on the CPU (CI).
+
+With coupling.compliant_pores ((A6) of solver/coupling/added_mass.py: the cloth yields inside
+the DFSPH pressure iterations) the kick is less than half (12.7 m/s on the CPU, twentieth
+session), held here to 5x the landing speed; 3x is still not met."""
 
 from __future__ import annotations
 
@@ -34,12 +38,9 @@ def _speed_max(v: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.float32)):
     wp.atomic_max(out, 0, wp.length(v[i]))
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: the cloth is kicked at the impact (27.9 m/s on the CPU and on an H200); "
-                   "the fix must change where the added mass's share (A3) puts the column's momentum "
-                   "(docs/wet_cloth.md, Limits)")
-def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
-    sim = Simulation(build_scene(load_config(str(FIG1))), DEVICE)
+def _fastest_cloth_node(sets=()) -> tuple[float, float]:
+    """(fastest cloth node over frames 10-12, the block's landing speed) [m/s]."""
+    sim = Simulation(build_scene(load_config(str(FIG1), list(sets))), DEVICE)
     sim.prime()
     for _ in range(9):  # the fall: the block touches the cloth in frame 10
         sim.step_frame()
@@ -52,5 +53,18 @@ def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
                                                device=sim.device))
     for _ in range(3):  # frames 10-12: the impact
         sim.step_frame()
-    fastest = float(cloth_max.numpy()[0])
+    return float(cloth_max.numpy()[0]), landing
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect: the cloth is kicked at the impact (27.9 m/s on the CPU and on an H200); "
+                   "the fix must change where the added mass's share (A3) puts the column's momentum "
+                   "(docs/wet_cloth.md, Limits)")
+def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
+    fastest, landing = _fastest_cloth_node()
     assert fastest <= 3.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
+
+
+def test_fig1_full_compliant_pores_halve_the_kick():
+    fastest, landing = _fastest_cloth_node(["coupling.compliant_pores=true"])
+    assert fastest <= 5.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"

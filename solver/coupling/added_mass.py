@@ -73,6 +73,7 @@ from ..build_options import module_options
 from ..lanes import lane_sum_float, lane_sum_vec3
 from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, grid_near, neighbor_cell, same_cell
 from ..slots import slot, slots_max
+from ..sph.dfsph_bender2017 import FORCE_FIXED_SCALE
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
 
 wp.set_module_options(module_options("coupling"))  # forward-only kernels; fast math per WICK_FAST_MATH
@@ -91,7 +92,7 @@ SHARE_GUARD = 2.0
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
 __all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_attached_mass_approach_laned",
-           "node_predicted_force", "pore_velocity_change", "share_motion", "SHARE_GUARD",
+           "node_predicted_force", "node_pressure_yield", "pore_pressure_yield", "yielded_velocity", "pore_velocity_change", "share_motion", "SHARE_GUARD",
            "reference_attachment"]
 
 
@@ -548,6 +549,86 @@ def node_coupling(
             ratio[k] = need / ma
             ma = need
     m_added[k] = ma
+
+
+@wp.kernel
+def node_pressure_yield(
+    boundary_force: wp.array(dtype=wp.vec3),
+    boundary_force_fixed: wp.array(dtype=wp.int64),
+    fixed: int,
+    offset: int,
+    pore_added: wp.array(dtype=wp.float32),
+    pore_w: wp.array(dtype=wp.vec3),
+    node_pore_start: wp.array(dtype=wp.int32),
+    node_pore: wp.array(dtype=wp.int32),
+    m_solid: wp.array(dtype=float),
+    m_liquid: wp.array(dtype=float),
+    normal: wp.array(dtype=wp.vec3),
+    tau: float,
+    dt: float,
+    node_dv: wp.array(dtype=wp.vec3),
+):
+    """(A6) per node, inside the DFSPH pressure iterations (CouplingParams.compliant_pores):
+    the velocity the node would gain from the liquid's reaction summed so far in this step,
+
+        dv_k = M'_k^-1 F_k dt,   F_k = sum_p w_pk F_p,   M'_k = m_k I + m_a,k (tau I + (1 - tau) n_k n_k^T),
+
+    the compound inertia of the cloth solve ((A2) m_a,k from the last attachment, n_k the last
+    normals; with tau = 1 simply F_k dt / (m_k + m_a,k)). F_p is read from the liquid's
+    boundary reactions (offset = the collider particles before the pores; `fixed`: the
+    fixed-point sums of deterministic mode) [m/s]."""
+    k = wp.tid()
+    f = wp.vec3(0.0)
+    ma = float(0.0)
+    for q in range(node_pore_start[k], node_pore_start[k + 1]):
+        code = node_pore[q]
+        p = code // 3
+        w = pore_w[p][code - 3 * p]
+        b = offset + p
+        if fixed != 0:
+            inv = wp.float64(1.0) / wp.float64(FORCE_FIXED_SCALE)
+            fp = wp.vec3(wp.float32(wp.float64(boundary_force_fixed[3 * b]) * inv),
+                         wp.float32(wp.float64(boundary_force_fixed[3 * b + 1]) * inv),
+                         wp.float32(wp.float64(boundary_force_fixed[3 * b + 2]) * inv))
+        else:
+            fp = boundary_force[b]
+        f = f + w * fp
+        ma = ma + w * pore_added[p]
+    m = float(m_solid[k] + m_liquid[k])
+    if m <= 0.0:
+        node_dv[k] = wp.vec3(0.0)
+        return
+    if tau >= 1.0:
+        node_dv[k] = f * (dt / (m + ma))
+    else:
+        n = normal[k]
+        fn = wp.dot(n, f)
+        node_dv[k] = n * (fn * dt / (m + ma)) + (f - n * fn) * (dt / (m + tau * ma))
+
+
+@wp.kernel
+def pore_pressure_yield(
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_w: wp.array(dtype=wp.vec3),
+    pore_v: wp.array(dtype=wp.vec3),
+    node_dv: wp.array(dtype=wp.vec3),
+    offset: int,
+    boundary_v: wp.array(dtype=wp.vec3),
+):
+    """(A6) per pore particle: the boundary velocity the next pressure iteration sees,
+    v_b = v_p + sum_k w_pk dv_k (v_p = sum_k w_pk v_k^n of the cloth at the substep's start)."""
+    p = wp.tid()
+    n = pore_nodes[p]
+    w = pore_w[p]
+    boundary_v[offset + p] = pore_v[p] + w[0] * node_dv[n[0]] + w[1] * node_dv[n[1]] + w[2] * node_dv[n[2]]
+
+
+@wp.kernel
+def yielded_velocity(v: wp.array(dtype=wp.vec3), node_dv: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
+    """(A6) out_k = v_k^n + dv_k: the velocity each node yielded to inside the liquid step,
+    the cloth velocity CCD pass 1 stops particles relative to [m/s]."""
+    k = wp.tid()
+    out[k] = v[k] + node_dv[k]
 
 
 @wp.kernel

@@ -410,6 +410,19 @@ class Coupler:
         over SLOTS words, solver/slots.py: the maximum is the largest of them)."""
         self.node_share_ratio = wp.ones(N, dtype=wp.float32, device=d)
         """m_a(A4) / m_a(A2) of each node [-], float32[N]."""
+        self.compliant_pores = (bool(getattr(cp, "compliant_pores", False)) and bool(getattr(cp, "added_mass", True))
+                                and not self.concurrent_cloth and hasattr(liquid, "boundary_response")
+                                and getattr(cloth, "node_added_mass", None) is not None)
+        """(A6, CouplingParams.compliant_pores): the pores yield inside the liquid's pressure
+        iterations (`_pressure_yield`, the liquid's `boundary_response`)."""
+        self.node_yield_dv = wp.zeros(N if self.compliant_pores else 1, dtype=wp.vec3, device=d)
+        """(A6) velocity change of each node from the liquid's reactions summed so far in the
+        liquid step [m/s], vec3[N] (scratch of the pressure iterations)."""
+        self.cloth_v_yield = wp.zeros(N if self.compliant_pores else 1, dtype=wp.vec3, device=d)
+        """(A6) v_k^n + dv_k after the liquid step: the cloth velocity CCD pass 1 stops particles
+        against [m/s], vec3[N]."""
+        if self.compliant_pores:
+            liquid.boundary_response = self._pressure_yield
         self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)
         """Liquid particles whose (A3) velocity change hit the guard dv_max since the start [count]."""
         self.g_dt = float(np.linalg.norm(np.asarray(scene.gravity, np.float64))) * sub_dt
@@ -514,6 +527,11 @@ class Coupler:
         With the concurrent cloth, against the cloth's copy of `update_pore_particles`."""
         if not self.has_cloth:
             return
+        if self.compliant_pores:  # (A6) pass 1 stops particles relative to the cloth as it yields
+            wp.launch(am.yielded_velocity, dim=self.node_count, device=self.device,
+                      inputs=[self.cloth.v, self.node_yield_dv], outputs=[self.cloth_v_yield])
+            self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, cloth_v=self.cloth_v_yield)
+            return
         self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, concurrent=self.concurrent_cloth)
 
     def join_concurrent_cloth(self):
@@ -586,6 +604,21 @@ class Coupler:
                               1.0 / self.sub_dt],
                       outputs=[cl.external_force, self.node_force_predicted])
         self._attached = True
+
+    def _pressure_yield(self, dt: float):
+        """(A6) after a pressure increment of the liquid: node velocity changes from the reactions
+        so far (compound inertia), then the pores' boundary velocities from them."""
+        liq, cl, d = self.liquid, self.cloth, self.device
+        off = int(liq.collider_boundary_count)
+        wp.launch(am.node_pressure_yield, dim=self.node_count, device=d,
+                  inputs=[liq.boundary_force, liq.boundary_force_fixed, 1 if liq.fixed_reactions else 0, off,
+                          self.pore_added_mass, self.pore_bary, self.node_pore_start, self.node_pore,
+                          cl.node_solid_mass, cl.node_liquid_mass, cl.node_added_normal,
+                          float(getattr(cl, "added_mass_tangential", 1.0)), float(dt)],
+                  outputs=[self.node_yield_dv])
+        wp.launch(am.pore_pressure_yield, dim=self.pore_count, device=d,
+                  inputs=[self.pore_nodes, self.pore_bary, self.pore_v, self.node_yield_dv, off],
+                  outputs=[liq.boundary_v])
 
     def share_cloth_motion(self, dt: float):
         """(A3) of added_mass.py, after cloth.step: the attached liquid takes the velocity change
@@ -867,6 +900,8 @@ class Coupler:
                 out["pore_force"] = pf.numpy().copy()  # (the next cloth step's liquid force)
             if self.predict_liquid_force:
                 out["node_force_predicted"] = self.node_force_predicted.numpy().copy()
+            if self.compliant_pores:  # (A6) reads the last attachment's (A2)
+                out["pore_added_mass"] = self.pore_added_mass.numpy().copy()
         return out
 
     def load_state_dict(self, d: dict):
@@ -893,6 +928,8 @@ class Coupler:
             self.diffusion_active.zero_()  # (a state is saved after the frame's diffusion)
         if "node_force_predicted" in d and self.predict_liquid_force:
             self.node_force_predicted.assign(np.asarray(d["node_force_predicted"], np.float32))
+        if "pore_added_mass" in d and self.compliant_pores:
+            self.pore_added_mass.assign(np.asarray(d["pore_added_mass"], np.float32))
         pf = getattr(self.liquid, "pore_force", None)
         if "pore_force" in d and pf is not None and pf.shape[0] == self.pore_count:
             pf.assign(np.asarray(d["pore_force"], np.float32))
