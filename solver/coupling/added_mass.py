@@ -62,6 +62,24 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
    order. Without it the cloth yielded one substep late and the splash was faster (3.4x the
    impact speed against 2.8x serial in tests/test_coupling_impact.py; with it 2.5x).
 
+5. (A6, `node_pressure_yield`, `pore_pressure_yield`; only with CouplingParams.compliant_pores,
+   serial order) without it DFSPH meets the pores as a wall that holds still for the whole
+   substep: a landing block is stopped against a cloth that is about to move, and (A3-A4) must
+   hand the stopped momentum back (a heavy flat impact kicks the cloth, docs/wet_cloth.md
+   "Limits"). With it the pores yield inside the pressure iterations: after every pressure
+   increment of both solves (the liquid's `boundary_response` hook), each node takes the
+   velocity change of its compound (the inertia M'_k of 2., with m_a,k of the last (A2))
+
+       dv_k = M'_k^-1 F_k dt,   F_k = sum_p w_pk F_p   (the reactions summed so far in the step),
+
+   and its pores move at v_p = sum_k w_pk (v_k^n + dv_k) in the next iteration's density
+   rate (BK17 eq. 13's boundary term). The liquid is stopped by a cloth that gives way as it
+   will in cloth.step, which still receives the whole F (so (A2-A4) keep the momentum exact).
+   CCD pass 1 takes a stopped particle's normal velocity relative to v_k^n + dv_k
+   (`yielded_velocity`). m_a,k regularises the Jacobi iteration: with the node's mass alone
+   (3e-5 kg in fig1_full) the first increment, computed by every particle of the layer as if
+   the wall were rigid, would throw it at many times the liquid's speed.
+
 """
 
 from __future__ import annotations
