@@ -395,7 +395,7 @@ class CouplingSection(_Model):
                                 "the cloth is fully attached [-] (fades to 0 at 4).")
     ccd_impulse: bool = Field(True, description="Momentum of particles stopped by the liquid-cloth CCD goes to "
                               "the cloth.")
-    compliant_pores: bool = Field(False, description="The cloth gives way inside the liquid's pressure solve "
+    compliant_pores: bool = Field(True, description="The cloth gives way inside the liquid's pressure solve "
                                   "(added_mass.py A6): after every pressure iteration each cloth node takes the "
                                   "velocity its share of the liquid's push gives the node and the liquid attached "
                                   "to it, and the liquid sees the cloth moving so. Off: the liquid meets the cloth "

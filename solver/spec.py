@@ -323,13 +323,14 @@ class CouplingParams:
     ccd_impulse: bool = True
     """The momentum the liquid-cloth CCD takes from a stopped particle goes to the cloth
     (by the barycentric weights of the hit point), so the CCD conserves momentum too."""
-    compliant_pores: bool = False
+    compliant_pores: bool = True
     """(A6) of coupling/added_mass.py, serial order only: the cloth's pore particles yield
     inside the DFSPH pressure iterations. After every pressure increment each node takes the
     velocity change M'^-1 F dt of the reactions summed so far (M' the compound inertia of the
     cloth solve: node + absorbed + attached liquid) and its pores move with it, so the liquid
     is stopped by a cloth that gives way, as it will in its step, instead of by a wall that
-    holds still for the substep. Off: the pores are a rigid wall within the liquid step (the
+    holds still for the substep (default since the twentieth session: fig1_full's impact kick
+    halved, docs/wet_cloth.md). Off: the pores are a rigid wall within the liquid step (the
     partitioned scheme of (A1-A4) alone). Needs added_mass; ignored with concurrent_cloth."""
     concurrent_cloth: bool = False
     """The cloth's step runs beside the liquid's (a second CUDA stream; Simulation.

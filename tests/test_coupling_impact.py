@@ -83,12 +83,13 @@ _SHOTS = {}
 
 
 def _shot(concurrent) -> dict:
-    """The impact shot, in the serial order (False), with the concurrent cloth (True) or in the
-    serial order with the compliant pores ("compliant", coupling.compliant_pores), run once each."""
+    """The impact shot, in the serial order (False; the compliant pores on, the default), with
+    the concurrent cloth (True) or in the serial order with the pores a rigid wall within the
+    liquid step ("rigid", coupling.compliant_pores off), run once each."""
     if concurrent not in _SHOTS:
         scene = _scene()
         scene.coupling.concurrent_cloth = concurrent is True
-        scene.coupling.compliant_pores = concurrent == "compliant"
+        scene.coupling.compliant_pores = concurrent != "rigid"
         sim, rows = _run(scene, FRAMES)
         born = next(i for i, r in enumerate(rows) if r["n"] > 0)
         contact = next(i for i, r in enumerate(rows) if r["n"] > 0 and r["ymin"] < r["cloth_centre"] + 0.03)
@@ -98,12 +99,13 @@ def _shot(concurrent) -> dict:
     return _SHOTS[concurrent]
 
 
-@pytest.fixture(scope="module", params=[False, True, "compliant"], ids=["serial", "concurrent-cloth", "compliant-pores"])
+@pytest.fixture(scope="module", params=[False, True, "rigid"], ids=["serial", "concurrent-cloth", "rigid-pores"])
 def shot(request):
     """Every physics test of the shot runs for both orders of the substep: the serial one
     (the cloth after the liquid) and coupling.concurrent_cloth (the cloth beside the liquid,
     with the liquid's forces of the previous substep), and for the serial order with the
-    compliant pores (coupling.compliant_pores: the cloth yields inside the pressure solve)."""
+    pores a rigid wall within the liquid step (coupling.compliant_pores off; on by default:
+    the cloth yields inside the pressure solve)."""
     return _shot(request.param)
 
 
@@ -202,25 +204,26 @@ def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
 
 
 def test_compliant_pores_yield_inside_the_pressure_solve():
-    """coupling.compliant_pores reached the liquid (its pressure iterations rewrite the pores'
-    boundary velocities) and the shot is the serial one's within a centimetre of sag and a few
-    per cent of absorbed mass, every frame, with a splash no faster than the serial one's."""
-    a, b = _shot(False)["rows"], _shot("compliant")["rows"]
-    sim = _shot("compliant")["sim"]
-    assert sim.coupler.compliant_pores and not _shot(False)["sim"].coupler.compliant_pores
-    assert sim.liquid.boundary_response is not None and np.abs(sim.coupler.node_yield_dv.numpy()).max() > 0.0
+    """coupling.compliant_pores (the default) reached the liquid (its pressure iterations
+    rewrite the pores' boundary velocities), and the shot is the one with the pores a rigid wall
+    within the liquid step within a centimetre of sag and a few per cent of absorbed mass,
+    every frame, with a splash no faster."""
+    a, b = _shot("rigid")["rows"], _shot(False)["rows"]
+    sim = _shot(False)["sim"]
+    assert sim.coupler.compliant_pores and not _shot("rigid")["sim"].coupler.compliant_pores
+    assert sim.liquid.boundary_response is not None and _shot("rigid")["sim"].liquid.boundary_response is None
     assert any(ra["cloth_low"] != rb["cloth_low"] for ra, rb in zip(a, b))
     for ra, rb in zip(a, b):
         assert abs(ra["cloth_low"] - rb["cloth_low"]) < 1.0e-2, (ra["cloth_low"], rb["cloth_low"])
         assert abs(ra["absorbed"] - rb["absorbed"]) <= 0.03 * ra["injected"], (ra["absorbed"], rb["absorbed"])
         assert rb["error"] < 1e-5
-    c = _shot(False)["contact"]
+    c = _shot("rigid")["contact"]
     va, vb = max(r["vmax"] for r in a[c:c + 6]), max(r["vmax"] for r in b[c:c + 6])
     assert vb <= 1.05 * va, (vb, va)
 
 
 @CPU_ONLY
-@pytest.mark.parametrize("concurrent", [False, True, "compliant"], ids=["serial", "concurrent-cloth", "compliant-pores"])
+@pytest.mark.parametrize("concurrent", [False, True, "rigid"], ids=["serial", "concurrent-cloth", "rigid-pores"])
 def test_shot_resumes_bitwise(concurrent):
     """A state saved between frames holds what crosses into the next substep: the CCD's
     momentum waiting for the cloth's next step (cloth.external_force; zero in this shot at the
@@ -229,14 +232,14 @@ def test_shot_resumes_bitwise(concurrent):
     it continues bitwise as the run that did not stop."""
     scene = _scene()
     scene.coupling.concurrent_cloth = concurrent is True
-    scene.coupling.compliant_pores = concurrent == "compliant"
+    scene.coupling.compliant_pores = concurrent != "rigid"
     sim = Simulation(prepare_scene(scene), DEVICE)
     sim.prime()
     for _ in range(9):
         sim.step_frame()
     saved = sim.state_dict()
     assert ("coupler.pore_force" in saved) is (concurrent is True)
-    assert ("coupler.pore_added_mass" in saved) is (concurrent == "compliant")  # (A6) reads the last (A2)
+    assert ("coupler.pore_added_mass" in saved) is (concurrent is False)  # (A6) reads the last (A2)
     if concurrent is True:
         assert np.abs(saved["coupler.pore_force"]).max() > 0.0  # the ball presses on the hammock
     for _ in range(3):

@@ -111,12 +111,19 @@ def test_wet_weight_gathers_the_hanging_drops_of_each_node():
     assert wet.numpy().astype(np.float64).sum() == pytest.approx(np.maximum(m, 0).sum() + pending.sum(), rel=1e-6)
 
 
+@wp.kernel
+def _node_yield(Y: am.YieldView, out: wp.array(dtype=wp.vec3)):
+    k = wp.tid()
+    out[k] = am.node_yield(k, Y)
+
+
 @pytest.mark.parametrize("tau,fixed", [(1.0, 0), (0.3, 0), (1.0, 1)])
 def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     """(A6, coupling.compliant_pores): inside the DFSPH pressure iterations each node takes
     dv_k = M'_k^-1 F_k dt from the liquid's reactions on its pore particles (M'_k = m_k I +
     m_a,k (tau I + (1 - tau) n_k n_k^T), m_a,k the (A2) gather of the pores' attached mass) and
-    each pore particle's boundary velocity becomes v_p + sum_k w_pk dv_k. Against a float64
+    each pore particle's boundary velocity becomes v_p + sum_k w_pk dv_k (one launch per pressure
+    increment, each pore recomputing its nodes' dv). Against a float64
     reference; the pores sit after `off` collider particles in the liquid's boundary arrays, which
     keep their velocities; with `fixed` the reactions are read from the fixed-point sums of
     deterministic mode."""
@@ -138,17 +145,19 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     vb0 = rng.normal(0.0, 0.5, (off + P, 3)).astype(np.float32)
     dt = 1.0e-3
     d = DEVICE
+    Y = am.YieldView()
+    Y.boundary_force = wp.array(Fb if not fixed else np.zeros_like(Fb), dtype=wp.vec3, device=d)
+    Y.boundary_force_fixed = wp.array(fixed_words if fixed else np.zeros(1, np.int64), dtype=wp.int64, device=d)
+    Y.fixed, Y.offset = fixed, off
+    Y.pore_added, Y.pore_w = wp.array(ma_p, dtype=wp.float32, device=d), c.pore_bary
+    Y.node_pore_start, Y.node_pore = c.node_pore_start, c.node_pore
+    Y.m_solid, Y.m_liquid = wp.array(ms, dtype=float, device=d), wp.array(ml, dtype=float, device=d)
+    Y.normal, Y.tau, Y.dt = wp.array(nrm, dtype=wp.vec3, device=d), tau, dt
     dv = wp.zeros(N, dtype=wp.vec3, device=d)
     bv = wp.array(vb0, dtype=wp.vec3, device=d)
-    wp.launch(am.node_pressure_yield, dim=N, device=d,
-              inputs=[wp.array(Fb if not fixed else np.zeros_like(Fb), dtype=wp.vec3, device=d),
-                      wp.array(fixed_words if fixed else np.zeros(1, np.int64), dtype=wp.int64, device=d),
-                      fixed, off, wp.array(ma_p, dtype=wp.float32, device=d), c.pore_bary, c.node_pore_start,
-                      c.node_pore, wp.array(ms, dtype=float, device=d), wp.array(ml, dtype=float, device=d),
-                      wp.array(nrm, dtype=wp.vec3, device=d), tau, dt],
-              outputs=[dv])
+    wp.launch(_node_yield, dim=N, device=d, inputs=[Y], outputs=[dv])
     wp.launch(am.pore_pressure_yield, dim=P, device=d,
-              inputs=[c.pore_nodes, c.pore_bary, wp.array(vp, dtype=wp.vec3, device=d), dv, off], outputs=[bv])
+              inputs=[Y, c.pore_nodes, wp.array(vp, dtype=wp.vec3, device=d)], outputs=[bv])
     f_ref = _scatter_reference(P, N, nodes, w, F.astype(np.float64))
     ma_ref = _scatter_reference(P, N, nodes, w, ma_p.astype(np.float64))
     m = ms.astype(np.float64) + ml

@@ -11,8 +11,9 @@ tests/test_coupling_impact.py shows only a 2x kick, so this needs the full size:
 on the CPU, well under a second on a GPU. Skipped on the CPU (CI).
 
 With coupling.compliant_pores ((A6) of solver/coupling/added_mass.py: the cloth yields inside
-the DFSPH pressure iterations) the kick is less than half (12.7 m/s on the CPU, twentieth
-session), held here to 5x the landing speed; 3x is still not met."""
+the DFSPH pressure iterations; the default since the twentieth session) the kick is less than
+half (12.7 m/s on the CPU), held here to 5x the landing speed and 0.6x the rigid pores' kick;
+3x is still not met."""
 
 from __future__ import annotations
 
@@ -38,9 +39,20 @@ def _speed_max(v: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.float32)):
     wp.atomic_max(out, 0, wp.length(v[i]))
 
 
+_RUNS = {}
+
+
 def _fastest_cloth_node(sets=()) -> tuple[float, float]:
-    """(fastest cloth node over frames 10-12, the block's landing speed) [m/s]."""
-    sim = Simulation(build_scene(load_config(str(FIG1), list(sets))), DEVICE)
+    """(fastest cloth node over frames 10-12, the block's landing speed) [m/s], one run per
+    `sets` for the tests of this module."""
+    key = tuple(sets)
+    if key not in _RUNS:
+        _RUNS[key] = _run(list(sets))
+    return _RUNS[key]
+
+
+def _run(sets):
+    sim = Simulation(build_scene(load_config(str(FIG1), sets)), DEVICE)
     sim.prime()
     for _ in range(9):  # the fall: the block touches the cloth in frame 10
         sim.step_frame()
@@ -57,14 +69,19 @@ def _fastest_cloth_node(sets=()) -> tuple[float, float]:
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: the cloth is kicked at the impact (27.9 m/s on the CPU and on an H200); "
-                   "the fix must change where the added mass's share (A3) puts the column's momentum "
-                   "(docs/wet_cloth.md, Limits)")
+                   reason="known defect: the cloth is kicked at the impact (27.9 m/s with the pores a rigid wall "
+                   "within the liquid step, 12.7 m/s with the compliant pores, the default, on the CPU); the rest of "
+                   "the kick comes from (A3)'s share on top of the yield the layer already followed, and CCD pass 1's "
+                   "hits (docs/wet_cloth.md, Limits)")
 def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
     fastest, landing = _fastest_cloth_node()
     assert fastest <= 3.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
 
 
 def test_fig1_full_compliant_pores_halve_the_kick():
-    fastest, landing = _fastest_cloth_node(["coupling.compliant_pores=true"])
+    """The default (coupling.compliant_pores) within 5x the landing speed; the pores as a rigid
+    wall within the liquid step reach 9.3x (27.9 m/s, CPU and H200)."""
+    fastest, landing = _fastest_cloth_node()
     assert fastest <= 5.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
+    rigid, _ = _fastest_cloth_node(["coupling.compliant_pores=false"])
+    assert fastest <= 0.6 * rigid, (fastest, rigid)

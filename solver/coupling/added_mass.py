@@ -75,8 +75,12 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
    and its pores move at v_p = sum_k w_pk (v_k^n + dv_k) in the next iteration's density
    rate (BK17 eq. 13's boundary term). The liquid is stopped by a cloth that gives way as it
    will in cloth.step, which still receives the whole F (so (A2-A4) keep the momentum exact).
-   CCD pass 1 takes a stopped particle's normal velocity relative to v_k^n + dv_k
-   (`yielded_velocity`). m_a,k regularises the Jacobi iteration: with the node's mass alone
+   CCD pass 1 is unchanged: a particle it stops takes the cloth's velocity at the start of
+   the substep and hands its relative momentum to the compound, which it is then attached to,
+   so (A3) gives it the cloth's velocity change (a perfectly inelastic hit). (Taking its
+   velocity relative to v_k^n + dv_k instead would give it the yield twice; measured at
+   fig1_full's impact on the CPU: cloth 12.1 against 12.7 m/s, liquid 15.6 against 13.6 m/s,
+   61 against 17 particles above 5 m/s after frame 11.) m_a,k regularises the Jacobi iteration: with the node's mass alone
    (3e-5 kg in fig1_full) the first increment, computed by every particle of the layer as if
    the wall were rigid, would throw it at many times the liquid's speed.
 
@@ -110,7 +114,7 @@ SHARE_GUARD = 2.0
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
 __all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_attached_mass_approach_laned",
-           "node_predicted_force", "node_pressure_yield", "pore_pressure_yield", "yielded_velocity", "pore_velocity_change", "share_motion", "SHARE_GUARD",
+           "node_predicted_force", "YieldView", "node_yield", "pore_pressure_yield", "pore_velocity_change", "share_motion", "SHARE_GUARD",
            "reference_attachment"]
 
 
@@ -569,84 +573,90 @@ def node_coupling(
     m_added[k] = ma
 
 
-@wp.kernel
-def node_pressure_yield(
-    boundary_force: wp.array(dtype=wp.vec3),
-    boundary_force_fixed: wp.array(dtype=wp.int64),
-    fixed: int,
-    offset: int,
-    pore_added: wp.array(dtype=wp.float32),
-    pore_w: wp.array(dtype=wp.vec3),
-    node_pore_start: wp.array(dtype=wp.int32),
-    node_pore: wp.array(dtype=wp.int32),
-    m_solid: wp.array(dtype=float),
-    m_liquid: wp.array(dtype=float),
-    normal: wp.array(dtype=wp.vec3),
-    tau: float,
-    dt: float,
-    node_dv: wp.array(dtype=wp.vec3),
-):
-    """(A6) per node, inside the DFSPH pressure iterations (CouplingParams.compliant_pores):
-    the velocity the node would gain from the liquid's reaction summed so far in this step,
+@wp.struct
+class YieldView:
+    """What (A6) reads: the liquid's boundary reactions summed so far in the step and the
+    compounds' inertia."""
 
-        dv_k = M'_k^-1 F_k dt,   F_k = sum_p w_pk F_p,   M'_k = m_k I + m_a,k (tau I + (1 - tau) n_k n_k^T),
+    boundary_force: wp.array(dtype=wp.vec3)
+    """Liquid reactions on the boundary particles [N], vec3[B] (colliders first, then pores)."""
+    boundary_force_fixed: wp.array(dtype=wp.int64)
+    """The same in fixed point (dfsph_bender2017.FORCE_FIXED_SCALE per N), int64[3 B], read when
+    `fixed` != 0 (deterministic mode)."""
+    fixed: int
+    offset: int
+    """Collider boundary particles before the first pore particle [count]."""
+    pore_added: wp.array(dtype=wp.float32)
+    """(A2) m_a,p of the last attachment [kg], float32[P]."""
+    pore_w: wp.array(dtype=wp.vec3)
+    """Barycentric weights w_pk of each pore particle's face nodes [-], vec3[P]."""
+    node_pore_start: wp.array(dtype=wp.int32)
+    """CSR offsets of each node's pore entries, int32[N + 1]."""
+    node_pore: wp.array(dtype=wp.int32)
+    """CSR entries 3 p + j (pore p, its j-th face node), int32[3 P]."""
+    m_solid: wp.array(dtype=float)
+    """Node cloth masses m_k [kg], float32[N]."""
+    m_liquid: wp.array(dtype=float)
+    """Node absorbed liquid masses [kg], float32[N]."""
+    normal: wp.array(dtype=wp.vec3)
+    """Node unit normals of the last (A4) gather [-], vec3[N] (read only when tau < 1)."""
+    tau: float
+    dt: float
 
-    the compound inertia of the cloth solve ((A2) m_a,k from the last attachment, n_k the last
-    normals; with tau = 1 simply F_k dt / (m_k + m_a,k)). F_p is read from the liquid's
-    boundary reactions (offset = the collider particles before the pores; `fixed`: the
-    fixed-point sums of deterministic mode) [m/s]."""
-    k = wp.tid()
+
+@wp.func
+def node_yield(k: int, Y: YieldView):
+    """(A6) dv_k = M'_k^-1 F_k dt, F_k = sum_p w_pk F_p over node k's pore particles,
+    M'_k = m_k I + m_a,k (tau I + (1 - tau) n_k n_k^T) [m/s]."""
     f = wp.vec3(0.0)
     ma = float(0.0)
-    for q in range(node_pore_start[k], node_pore_start[k + 1]):
-        code = node_pore[q]
+    for q in range(Y.node_pore_start[k], Y.node_pore_start[k + 1]):
+        code = Y.node_pore[q]
         p = code // 3
-        w = pore_w[p][code - 3 * p]
-        b = offset + p
-        if fixed != 0:
+        w = Y.pore_w[p][code - 3 * p]
+        b = Y.offset + p
+        fp = wp.vec3(0.0)
+        if Y.fixed != 0:
             inv = wp.float64(1.0) / wp.float64(FORCE_FIXED_SCALE)
-            fp = wp.vec3(wp.float32(wp.float64(boundary_force_fixed[3 * b]) * inv),
-                         wp.float32(wp.float64(boundary_force_fixed[3 * b + 1]) * inv),
-                         wp.float32(wp.float64(boundary_force_fixed[3 * b + 2]) * inv))
+            fp = wp.vec3(wp.float32(wp.float64(Y.boundary_force_fixed[3 * b]) * inv),
+                         wp.float32(wp.float64(Y.boundary_force_fixed[3 * b + 1]) * inv),
+                         wp.float32(wp.float64(Y.boundary_force_fixed[3 * b + 2]) * inv))
         else:
-            fp = boundary_force[b]
+            fp = Y.boundary_force[b]
         f = f + w * fp
-        ma = ma + w * pore_added[p]
-    m = float(m_solid[k] + m_liquid[k])
-    if m <= 0.0:
-        node_dv[k] = wp.vec3(0.0)
-        return
-    if tau >= 1.0:
-        node_dv[k] = f * (dt / (m + ma))
-    else:
-        n = normal[k]
-        fn = wp.dot(n, f)
-        node_dv[k] = n * (fn * dt / (m + ma)) + (f - n * fn) * (dt / (m + tau * ma))
+        ma = ma + w * Y.pore_added[p]
+    m = float(Y.m_solid[k] + Y.m_liquid[k])
+    dv = wp.vec3(0.0)
+    if m > 0.0:
+        if Y.tau >= 1.0:
+            dv = f * (Y.dt / (m + ma))
+        else:
+            n = Y.normal[k]
+            fn = wp.dot(n, f)
+            dv = n * (fn * Y.dt / (m + ma)) + (f - n * fn) * (Y.dt / (m + Y.tau * ma))
+    return dv
 
 
 @wp.kernel
 def pore_pressure_yield(
+    Y: YieldView,
     pore_nodes: wp.array(dtype=wp.vec3i),
-    pore_w: wp.array(dtype=wp.vec3),
     pore_v: wp.array(dtype=wp.vec3),
-    node_dv: wp.array(dtype=wp.vec3),
-    offset: int,
     boundary_v: wp.array(dtype=wp.vec3),
 ):
-    """(A6) per pore particle: the boundary velocity the next pressure iteration sees,
-    v_b = v_p + sum_k w_pk dv_k (v_p = sum_k w_pk v_k^n of the cloth at the substep's start)."""
+    """(A6) inside the DFSPH pressure iterations (CouplingParams.compliant_pores), one launch
+    per pressure increment: each pore particle's boundary velocity for the next iteration,
+
+        v_b = v_p + sum_k w_pk dv_k,   dv_k = node_yield(k)  (the compound's response to the
+        reactions summed so far),
+
+    v_p = sum_k w_pk v_k^n of the cloth at the substep's start. Each pore recomputes its three
+    nodes' dv (one launch instead of a node pass and a pore pass)."""
     p = wp.tid()
     n = pore_nodes[p]
-    w = pore_w[p]
-    boundary_v[offset + p] = pore_v[p] + w[0] * node_dv[n[0]] + w[1] * node_dv[n[1]] + w[2] * node_dv[n[2]]
-
-
-@wp.kernel
-def yielded_velocity(v: wp.array(dtype=wp.vec3), node_dv: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
-    """(A6) out_k = v_k^n + dv_k: the velocity each node yielded to inside the liquid step,
-    the cloth velocity CCD pass 1 stops particles relative to [m/s]."""
-    k = wp.tid()
-    out[k] = v[k] + node_dv[k]
+    w = Y.pore_w[p]
+    boundary_v[Y.offset + p] = (pore_v[p] + w[0] * node_yield(n[0], Y) + w[1] * node_yield(n[1], Y)
+                                + w[2] * node_yield(n[2], Y))
 
 
 @wp.kernel

@@ -415,12 +415,6 @@ class Coupler:
                                 and getattr(cloth, "node_added_mass", None) is not None)
         """(A6, CouplingParams.compliant_pores): the pores yield inside the liquid's pressure
         iterations (`_pressure_yield`, the liquid's `boundary_response`)."""
-        self.node_yield_dv = wp.zeros(N if self.compliant_pores else 1, dtype=wp.vec3, device=d)
-        """(A6) velocity change of each node from the liquid's reactions summed so far in the
-        liquid step [m/s], vec3[N] (scratch of the pressure iterations)."""
-        self.cloth_v_yield = wp.zeros(N if self.compliant_pores else 1, dtype=wp.vec3, device=d)
-        """(A6) v_k^n + dv_k after the liquid step: the cloth velocity CCD pass 1 stops particles
-        against [m/s], vec3[N]."""
         if self.compliant_pores:
             liquid.boundary_response = self._pressure_yield
         self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)
@@ -527,11 +521,6 @@ class Coupler:
         With the concurrent cloth, against the cloth's copy of `update_pore_particles`."""
         if not self.has_cloth:
             return
-        if self.compliant_pores:  # (A6) pass 1 stops particles relative to the cloth as it yields
-            wp.launch(am.yielded_velocity, dim=self.node_count, device=self.device,
-                      inputs=[self.cloth.v, self.node_yield_dv], outputs=[self.cloth_v_yield])
-            self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, cloth_v=self.cloth_v_yield)
-            return
         self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, concurrent=self.concurrent_cloth)
 
     def join_concurrent_cloth(self):
@@ -605,20 +594,24 @@ class Coupler:
                       outputs=[cl.external_force, self.node_force_predicted])
         self._attached = True
 
+    def _yield_view(self, dt: float):
+        liq, cl = self.liquid, self.cloth
+        Y = am.YieldView()
+        Y.boundary_force, Y.boundary_force_fixed = liq.boundary_force, liq.boundary_force_fixed
+        Y.fixed = 1 if liq.fixed_reactions else 0
+        Y.offset = int(liq.collider_boundary_count)
+        Y.pore_added, Y.pore_w = self.pore_added_mass, self.pore_bary
+        Y.node_pore_start, Y.node_pore = self.node_pore_start, self.node_pore
+        Y.m_solid, Y.m_liquid, Y.normal = cl.node_solid_mass, cl.node_liquid_mass, cl.node_added_normal
+        Y.tau = float(getattr(cl, "added_mass_tangential", 1.0))
+        Y.dt = float(dt)
+        return Y
+
     def _pressure_yield(self, dt: float):
-        """(A6) after a pressure increment of the liquid: node velocity changes from the reactions
-        so far (compound inertia), then the pores' boundary velocities from them."""
-        liq, cl, d = self.liquid, self.cloth, self.device
-        off = int(liq.collider_boundary_count)
-        wp.launch(am.node_pressure_yield, dim=self.node_count, device=d,
-                  inputs=[liq.boundary_force, liq.boundary_force_fixed, 1 if liq.fixed_reactions else 0, off,
-                          self.pore_added_mass, self.pore_bary, self.node_pore_start, self.node_pore,
-                          cl.node_solid_mass, cl.node_liquid_mass, cl.node_added_normal,
-                          float(getattr(cl, "added_mass_tangential", 1.0)), float(dt)],
-                  outputs=[self.node_yield_dv])
-        wp.launch(am.pore_pressure_yield, dim=self.pore_count, device=d,
-                  inputs=[self.pore_nodes, self.pore_bary, self.pore_v, self.node_yield_dv, off],
-                  outputs=[liq.boundary_v])
+        """(A6) after a pressure increment of the liquid: the pores' boundary velocities from
+        their nodes' compound response to the reactions so far (one launch)."""
+        wp.launch(am.pore_pressure_yield, dim=self.pore_count, device=self.device,
+                  inputs=[self._yield_view(dt), self.pore_nodes, self.pore_v], outputs=[self.liquid.boundary_v])
 
     def share_cloth_motion(self, dt: float):
         """(A3) of added_mass.py, after cloth.step: the attached liquid takes the velocity change

@@ -181,19 +181,15 @@ class LiquidClothCCD:
         wp.copy(self.x_prev, cloth.x)
         wp.copy(self.v_prev, cloth.v)
 
-    def before_cloth(self, liquid, x_old: wp.array, cloth, concurrent: bool = False, cloth_v=None):
+    def before_cloth(self, liquid, x_old: wp.array, cloth, concurrent: bool = False):
         """Pass 1: segments x_old -> x against the cloth as the liquid saw it. `concurrent`:
         the cloth is stepping beside this pass; read the copies of `snapshot`, write the
-        momentum to `pending_force`. `cloth_v`: the node velocities a stopped particle's
-        normal velocity is taken relative to (default cloth.v; the coupler's compliant pores
-        pass the velocities the cloth yielded to inside the liquid step, added_mass.py A6)."""
+        momentum to `pending_force`."""
         if not concurrent:
             wp.copy(self.x_prev, cloth.x)
         self.mesh_prev.refit()
-        if concurrent:
-            cloth_v = self.v_prev
         self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0,
-                     cloth_v=cloth_v, force_out=self.pending_force if concurrent else None)
+                     cloth_v=self.v_prev if concurrent else None, force_out=self.pending_force if concurrent else None)
 
     def land_pending(self, cloth):
         """After a concurrent cloth step: pass 1's momentum into `cloth.external_force` (applied
