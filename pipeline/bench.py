@@ -704,10 +704,11 @@ SUITE = (
     # substep late (coupling.concurrent_cloth, seventeenth session; off)
     _in_contact("scene (concurrent cloth)", "fig1_full", "coupling.concurrent_cloth=true"),
     _in_contact("scene (concurrent cloth)", "fig3_full", "coupling.concurrent_cloth=true"),
-    # the cloth's pores yielding inside the DFSPH pressure iterations (coupling.compliant_pores,
-    # (A6), twentieth session: the impact's kick halved; two launches per pressure iteration)
-    _in_contact("scene (compliant pores)", "fig1_full", "coupling.compliant_pores=true"),
-    _in_contact("scene (compliant pores)", "fig3_full", "coupling.compliant_pores=true"),
+    # the cloth's pores as a rigid wall within the liquid step (coupling.compliant_pores off; on
+    # by default since the twentieth session: (A6), the impact's kick halved, one launch per
+    # pressure iteration)
+    _in_contact("scene (rigid pores)", "fig1_full", "coupling.compliant_pores=false"),
+    _in_contact("scene (rigid pores)", "fig3_full", "coupling.compliant_pores=false"),
     # each substep's diffusion beside the next liquid step (porous.concurrent_diffusion,
     # seventeenth session; the same frames bitwise on the CPU; off)
     _in_contact("scene (concurrent diffusion)", "fig1_full", "porous.concurrent_diffusion=true"),
