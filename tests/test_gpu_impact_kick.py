@@ -65,6 +65,7 @@ def _run(sets):
                                                device=sim.device))
     for _ in range(3):  # frames 10-12: the impact
         sim.step_frame()
+    print(f"fig1_full {sets or 'default'}: landing {landing:.2f} m/s, fastest cloth node {float(cloth_max.numpy()[0]):.2f} m/s")
     return float(cloth_max.numpy()[0]), landing
 
 
