@@ -2,7 +2,7 @@
 docs/performance.md): from the state after frame 9 (`5e3808f-cpu-fig1-impact-stages.py save 9`
 -> /tmp/fig1_state9.npz), frames 10.. substep by substep.
 
-    python docs/bench/cpu-fig1-compliant-pores.py off|on FRAMES [key=value ...]
+    python docs/bench/80c9224-cpu-fig1-compliant-pores.py off|on FRAMES [key=value ...]
 
 Prints, after every substep, the fastest cloth node, the liquid's fastest particle and how many
 move faster than 5 m/s, the DFSPH iterations, and after every frame the ledger's absorbed mass,
