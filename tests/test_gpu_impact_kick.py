@@ -71,7 +71,7 @@ def _run(sets):
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="known defect: the cloth is kicked at the impact (27.9 m/s with the pores a rigid wall "
-                   "within the liquid step, 12.7 m/s with the compliant pores, the default, on the CPU); the rest of "
+                   "within the liquid step, 13.2 m/s with the compliant pores, the default, on an H100); the rest of "
                    "the kick comes from (A3)'s share on top of the yield the layer already followed, and CCD pass 1's "
                    "hits (docs/wet_cloth.md, Limits)")
 def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
