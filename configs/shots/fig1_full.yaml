@@ -1,13 +1,16 @@
 # Seed Fig. 1 at the paper's size (Table 2): water falling on cloth.
 # 121 x 121 = 14,641 cloth nodes (Table 2: 14,569, +0.5 %), 42^3 = 74,088 liquid particles.
-# Frame = 1/30 s. 20 substeps (dt = 1.67 ms): CFL 0.4 at the ~2.4 m/s impact speed
-# with 1 cm particle spacing is 1.7 ms, so 20 is the fewest substeps that stay stable.
-# The liquid's CFL warning fires once, at 2.67 m/s in the free fall (frame 8; CFL 0.45), and the
-# density error stays under 0.1 % in every substep. After the impact (frame 10) about 2,000
-# particles near the cloth move at 5-13 m/s: the flat block's sideways jets (the same block on
-# the rigid floor throws them at up to 18 m/s), and the cloth under the block, kicked to up to
-# 28 m/s within frame 10 by the added mass's share (docs/wet_cloth.md "Limits"; CPU, nineteenth
-# session, docs/performance.md). The warning fires once per run, so it says nothing of frame 10.
+# Frame = 1/30 s. 20 substeps (dt = 1.67 ms): CFL 0.5 at the 3.0 m/s landing with 1 cm
+# particle spacing. The liquid's CFL warning fires once, at 2.67 m/s in the free fall (frame 8;
+# CFL 0.45), and the density error stays under 0.1 % in every substep. 16 substeps also stay
+# stable (CPU, frames 10-15, twentieth session: a little rougher after the impact, the sag
+# within 1.6 cm) and are 17.5 % faster on an H100; 20 stay until a whole shot is compared.
+# After the impact (frame 10) about 1,000 particles near the cloth move at 5-13.6 m/s: the
+# flat block's sideways jets (the same block on the rigid floor throws them at up to 18 m/s).
+# The cloth under the block is kicked to 12.7 m/s (13.2 on an H100) with the compliant pores,
+# the default (28 m/s with coupling.compliant_pores: false; docs/wet_cloth.md "Limits",
+# docs/performance.md, twentieth session). The warning fires once per run, so it says nothing
+# of frame 10.
 shot:
   name: fig1_full
   fps: 30
