@@ -122,7 +122,8 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     """(A6, coupling.compliant_pores): inside the DFSPH pressure iterations each node takes
     dv_k = M'_k^-1 F_k dt from the liquid's reactions on its pore particles (M'_k = m_k I +
     m_a,k (tau I + (1 - tau) n_k n_k^T), m_a,k the (A2) gather of the pores' attached mass) and
-    each pore particle's boundary velocity becomes v_p + sum_k w_pk dv_k (one launch per pressure
+    a pinned node does not yield (dv 0); each pore particle's boundary velocity becomes
+    v_p + sum_k w_pk dv_k (one launch per pressure
     increment, each pore recomputing its nodes' dv). Against a float64
     reference; the pores sit after `off` collider particles in the liquid's boundary arrays, which
     keep their velocities; with `fixed` the reactions are read from the fixed-point sums of
@@ -153,6 +154,9 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     Y.node_pore_start, Y.node_pore = c.node_pore_start, c.node_pore
     Y.m_solid, Y.m_liquid = wp.array(ms, dtype=float, device=d), wp.array(ml, dtype=float, device=d)
     Y.normal, Y.tau, Y.dt = wp.array(nrm, dtype=wp.vec3, device=d), tau, dt
+    free = (rng.random(N) > 0.15).astype(np.float32)  # 0: pinned (follows its pin, not the liquid)
+    assert 0 < free.sum() < N
+    Y.inv_mass_scale = wp.array(free, dtype=float, device=d)
     dv = wp.zeros(N, dtype=wp.vec3, device=d)
     bv = wp.array(vb0, dtype=wp.vec3, device=d)
     wp.launch(_node_yield, dim=N, device=d, inputs=[Y], outputs=[dv])
@@ -164,7 +168,7 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     dv_ref = np.zeros((N, 3))
     for k in range(N):
         Mk = m[k] * np.eye(3) + ma_ref[k] * (tau * np.eye(3) + (1.0 - tau) * np.outer(nrm[k], nrm[k]))
-        dv_ref[k] = np.linalg.solve(Mk, f_ref[k] * dt)
+        dv_ref[k] = np.linalg.solve(Mk, f_ref[k] * dt) if free[k] else 0.0
     np.testing.assert_allclose(dv.numpy(), dv_ref, rtol=2e-4, atol=1e-9)
     vb_ref = vp.astype(np.float64) + (w[:, :, None] * dv_ref[nodes]).sum(1)
     out = bv.numpy()
@@ -173,4 +177,5 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     # momentum: each compound gains the impulse the liquid gave its pore particles
     gained = np.einsum("kij,kj->ki", m[:, None, None] * np.eye(3) + ma_ref[:, None, None] * (
         tau * np.eye(3) + (1.0 - tau) * np.einsum("ki,kj->kij", nrm, nrm)), dv.numpy().astype(np.float64))
-    np.testing.assert_allclose(gained.sum(0), F.astype(np.float64).sum(0) * dt, rtol=1e-4, atol=1e-10)
+    fk_free = (free[:, None] * f_ref).sum(0)  # (the pinned nodes' share goes to their pins)
+    np.testing.assert_allclose(gained.sum(0), fk_free * dt, rtol=1e-4, atol=1e-10)

@@ -600,6 +600,9 @@ class YieldView:
     """Node absorbed liquid masses [kg], float32[N]."""
     normal: wp.array(dtype=wp.vec3)
     """Node unit normals of the last (A4) gather [-], vec3[N] (read only when tau < 1)."""
+    inv_mass_scale: wp.array(dtype=float)
+    """1 for a free node, 0 for a pinned one (cloth.node_inv_mass_scale) [-], float32[N]: a
+    pinned node follows its pin, not the liquid, so its pores do not yield."""
     tau: float
     dt: float
 
@@ -607,7 +610,7 @@ class YieldView:
 @wp.func
 def node_yield(k: int, Y: YieldView):
     """(A6) dv_k = M'_k^-1 F_k dt, F_k = sum_p w_pk F_p over node k's pore particles,
-    M'_k = m_k I + m_a,k (tau I + (1 - tau) n_k n_k^T) [m/s]."""
+    M'_k = m_k I + m_a,k (tau I + (1 - tau) n_k n_k^T); 0 for a pinned node [m/s]."""
     f = wp.vec3(0.0)
     ma = float(0.0)
     for q in range(Y.node_pore_start[k], Y.node_pore_start[k + 1]):
@@ -627,7 +630,7 @@ def node_yield(k: int, Y: YieldView):
         ma = ma + w * Y.pore_added[p]
     m = float(Y.m_solid[k] + Y.m_liquid[k])
     dv = wp.vec3(0.0)
-    if m > 0.0:
+    if m > 0.0 and Y.inv_mass_scale[k] > 0.0:
         if Y.tau >= 1.0:
             dv = f * (Y.dt / (m + ma))
         else:

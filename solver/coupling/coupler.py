@@ -603,6 +603,7 @@ class Coupler:
         Y.pore_added, Y.pore_w = self.pore_added_mass, self.pore_bary
         Y.node_pore_start, Y.node_pore = self.node_pore_start, self.node_pore
         Y.m_solid, Y.m_liquid, Y.normal = cl.node_solid_mass, cl.node_liquid_mass, cl.node_added_normal
+        Y.inv_mass_scale = cl.node_inv_mass_scale
         Y.tau = float(getattr(cl, "added_mass_tangential", 1.0))
         Y.dt = float(dt)
         return Y
