@@ -318,6 +318,8 @@ class LiquidSolver:
         """Solver iterations between host convergence reads in eager CUDA stepping [count]
         (CPU and recorded graphs never read the device; see `_run_loop`)."""
         self.mark = None
+        """Optional `mark(stage_name)` called at the end of each sub-stage of `step` (benchmark
+        profiling; set by Simulation._device_substep, like the cloth's and the coupler's)."""
         self.boundary_response = None
         """Optional callable(dt) launched after every pressure increment of both solves (the
         warm start's included): it may rewrite `boundary_v` from the reactions summed so far in
@@ -325,8 +327,6 @@ class LiquidSolver:
         (the coupler's compliant pores, (A6) of coupling/added_mass.py). None: a rigid
         boundary within the step, as in BK17. Device launches only (it is recorded in the
         step's graph)."""
-        """Optional `mark(stage_name)` called at the end of each sub-stage of `step` (benchmark
-        profiling; set by Simulation._device_substep, like the cloth's and the coupler's)."""
         d = self.device
 
         # ---- public particle arrays ---------------------------------------------------

@@ -62,8 +62,8 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
    order. Without it the cloth yielded one substep late and the splash was faster (3.4x the
    impact speed against 2.8x serial in tests/test_coupling_impact.py; with it 2.5x).
 
-5. (A6, `node_pressure_yield`, `pore_pressure_yield`; only with CouplingParams.compliant_pores,
-   serial order) without it DFSPH meets the pores as a wall that holds still for the whole
+5. (A6, `node_yield`, `pore_pressure_yield`; CouplingParams.compliant_pores, the default;
+   serial order only) without it DFSPH meets the pores as a wall that holds still for the whole
    substep: a landing block is stopped against a cloth that is about to move, and (A3-A4) must
    hand the stopped momentum back (a heavy flat impact kicks the cloth, docs/wet_cloth.md
    "Limits"). With it the pores yield inside the pressure iterations: after every pressure
@@ -80,9 +80,10 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
    so (A3) gives it the cloth's velocity change (a perfectly inelastic hit). (Taking its
    velocity relative to v_k^n + dv_k instead would give it the yield twice; measured at
    fig1_full's impact on the CPU: cloth 12.1 against 12.7 m/s, liquid 15.6 against 13.6 m/s,
-   61 against 17 particles above 5 m/s after frame 11.) m_a,k regularises the Jacobi iteration: with the node's mass alone
-   (3e-5 kg in fig1_full) the first increment, computed by every particle of the layer as if
-   the wall were rigid, would throw it at many times the liquid's speed.
+   61 against 17 particles above 5 m/s after frame 11.) m_a,k regularises the Jacobi
+   iteration: with the node's mass alone (3e-5 kg in fig1_full) the first increment, computed
+   by every particle of the layer as if the wall were rigid, would throw it at many times the
+   liquid's speed. A pinned node does not yield.
 
 """
 
@@ -95,7 +96,7 @@ from ..build_options import module_options
 from ..lanes import lane_sum_float, lane_sum_vec3
 from ..neighbors import COOP_LANES, GridView, grid_cell, grid_hash, grid_near, neighbor_cell, same_cell
 from ..slots import slot, slots_max
-from ..sph.dfsph_bender2017 import FORCE_FIXED_SCALE
+from ..sph.dfsph_bender2017 import fixed_boundary_force
 from ..sph.kernels import SUPPORT_PER_RADIUS, cubic_w, cubic_w_np
 
 wp.set_module_options(module_options("coupling"))  # forward-only kernels; fast math per WICK_FAST_MATH
@@ -114,8 +115,8 @@ SHARE_GUARD = 2.0
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
 __all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_attached_mass_approach_laned",
-           "node_predicted_force", "YieldView", "node_yield", "pore_pressure_yield", "pore_velocity_change", "share_motion", "SHARE_GUARD",
-           "reference_attachment"]
+           "node_predicted_force", "node_pore_entry", "YieldView", "node_yield", "pore_pressure_yield", "pore_velocity_change",
+           "share_motion", "SHARE_GUARD", "reference_attachment"]
 
 
 def reference_attachment(r0: float, h_pore: float, depth: float, gamma: float) -> float:
@@ -462,6 +463,15 @@ def pore_attached_mass_approach_laned(
         pore_momentum[p] = pore_volume[p] * mom
 
 
+@wp.func
+def node_pore_entry(node_pore: wp.array(dtype=wp.int32), pore_w: wp.array(dtype=wp.vec3), q: int):
+    """Entry q of the node -> pore CSR (coupler.node_pore, codes 3 p + j: pore p, its j-th face
+    node): (p, w_pk), the pore particle and its barycentric weight on the node."""
+    code = node_pore[q]
+    p = code // 3
+    return p, pore_w[p][code - 3 * p]
+
+
 @wp.kernel
 def node_predicted_force(
     pore_momentum: wp.array(dtype=wp.vec3),
@@ -486,9 +496,7 @@ def node_predicted_force(
     k = wp.tid()
     fh = wp.vec3(0.0)
     for q in range(node_pore_start[k], node_pore_start[k + 1]):
-        code = node_pore[q]
-        p = code // 3
-        w = pore_w[p][code - 3 * p]
+        p, w = node_pore_entry(node_pore, pore_w, q)
         fh = fh + w * pore_momentum[p]
     fh = fh * inv_dt
     f_ext[k] = f_ext[k] + fh - f_pred[k]
@@ -540,9 +548,7 @@ def node_coupling(
     fk = f_ext[k]
     ma = float(0.0)
     for q in range(node_pore_start[k], node_pore_start[k + 1]):
-        code = node_pore[q]
-        p = code // 3
-        w = pore_w[p][code - 3 * p]
+        p, w = node_pore_entry(node_pore, pore_w, q)
         fk = fk + w * pore_force[p]
         m = pore_added[p]
         if m != 0.0:
@@ -614,16 +620,11 @@ def node_yield(k: int, Y: YieldView):
     f = wp.vec3(0.0)
     ma = float(0.0)
     for q in range(Y.node_pore_start[k], Y.node_pore_start[k + 1]):
-        code = Y.node_pore[q]
-        p = code // 3
-        w = Y.pore_w[p][code - 3 * p]
+        p, w = node_pore_entry(Y.node_pore, Y.pore_w, q)
         b = Y.offset + p
         fp = wp.vec3(0.0)
         if Y.fixed != 0:
-            inv = wp.float64(1.0) / wp.float64(FORCE_FIXED_SCALE)
-            fp = wp.vec3(wp.float32(wp.float64(Y.boundary_force_fixed[3 * b]) * inv),
-                         wp.float32(wp.float64(Y.boundary_force_fixed[3 * b + 1]) * inv),
-                         wp.float32(wp.float64(Y.boundary_force_fixed[3 * b + 2]) * inv))
+            fp = fixed_boundary_force(Y.boundary_force_fixed, b)
         else:
             fp = Y.boundary_force[b]
         f = f + w * fp

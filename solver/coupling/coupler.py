@@ -410,11 +410,13 @@ class Coupler:
         over SLOTS words, solver/slots.py: the maximum is the largest of them)."""
         self.node_share_ratio = wp.ones(N, dtype=wp.float32, device=d)
         """m_a(A4) / m_a(A2) of each node [-], float32[N]."""
-        self.compliant_pores = (bool(getattr(cp, "compliant_pores", False)) and bool(getattr(cp, "added_mass", True))
+        self.compliant_pores = (bool(getattr(cp, "compliant_pores", True)) and bool(getattr(cp, "added_mass", True))
                                 and not self.concurrent_cloth and hasattr(liquid, "boundary_response")
                                 and getattr(cloth, "node_added_mass", None) is not None)
         """(A6, CouplingParams.compliant_pores): the pores yield inside the liquid's pressure
         iterations (`_pressure_yield`, the liquid's `boundary_response`)."""
+        self._yield = None
+        """(A6) (dt, the kernel's YieldView) of `_yield_view`, made at the first pressure increment."""
         if self.compliant_pores:
             liquid.boundary_response = self._pressure_yield
         self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)
@@ -595,6 +597,9 @@ class Coupler:
         self._attached = True
 
     def _yield_view(self, dt: float):
+        """The YieldView of (A6): arrays the liquid, cloth and coupler allocate once, and dt."""
+        if self._yield is not None and self._yield[0] == float(dt):
+            return self._yield[1]
         liq, cl = self.liquid, self.cloth
         Y = am.YieldView()
         Y.boundary_force, Y.boundary_force_fixed = liq.boundary_force, liq.boundary_force_fixed
@@ -606,6 +611,7 @@ class Coupler:
         Y.inv_mass_scale = cl.node_inv_mass_scale
         Y.tau = float(getattr(cl, "added_mass_tangential", 1.0))
         Y.dt = float(dt)
+        self._yield = (float(dt), Y)
         return Y
 
     def _pressure_yield(self, dt: float):

@@ -151,16 +151,23 @@ def add_boundary_force(B: BoundaryView, b: int, f: wp.vec3):
         wp.atomic_add(B.force, b, f)
 
 
+@wp.func
+def fixed_boundary_force(force_fixed: wp.array(dtype=wp.int64), b: int):
+    """force_fixed[3 b .. 3 b + 2] / FORCE_FIXED_SCALE: boundary particle b's reaction in
+    newtons from its fixed-point sums [N]."""
+    inv = wp.float64(1.0) / wp.float64(FORCE_FIXED_SCALE)
+    return wp.vec3(wp.float32(wp.float64(force_fixed[3 * b]) * inv),
+                   wp.float32(wp.float64(force_fixed[3 * b + 1]) * inv),
+                   wp.float32(wp.float64(force_fixed[3 * b + 2]) * inv))
+
+
 @wp.kernel
 def boundary_force_from_fixed(force_fixed: wp.array(dtype=wp.int64), force: wp.array(dtype=wp.vec3)):
     """force[b] = force_fixed[3 b .. 3 b + 2] / FORCE_FIXED_SCALE, after the reactions of a
     step are in and before anything reads them (the liquid solver clears both at the start of
     the step)."""
     b = wp.tid()
-    inv = wp.float64(1.0) / wp.float64(FORCE_FIXED_SCALE)
-    force[b] = wp.vec3(wp.float32(wp.float64(force_fixed[3 * b]) * inv),
-                       wp.float32(wp.float64(force_fixed[3 * b + 1]) * inv),
-                       wp.float32(wp.float64(force_fixed[3 * b + 2]) * inv))
+    force[b] = fixed_boundary_force(force_fixed, b)
 
 
 @wp.struct
