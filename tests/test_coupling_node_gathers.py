@@ -121,13 +121,12 @@ def _node_yield(Y: am.YieldView, out: wp.array(dtype=wp.vec3)):
 def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     """(A6, coupling.compliant_pores): inside the DFSPH pressure iterations each node takes
     dv_k = M'_k^-1 F_k dt from the liquid's reactions on its pore particles (M'_k = m_k I +
-    m_a,k (tau I + (1 - tau) n_k n_k^T), m_a,k the (A2) gather of the pores' attached mass) and
-    a pinned node does not yield (dv 0); each pore particle's boundary velocity becomes
-    v_p + sum_k w_pk dv_k (one launch per pressure
-    increment, each pore recomputing its nodes' dv). Against a float64
-    reference; the pores sit after `off` collider particles in the liquid's boundary arrays, which
-    keep their velocities; with `fixed` the reactions are read from the fixed-point sums of
-    deterministic mode."""
+    m_a,k (tau I + (1 - tau) n_k n_k^T), m_a,k the (A2) gather of the pores' attached mass); a
+    pinned node does not yield (dv 0); each pore particle's boundary velocity becomes
+    v_p + sum_k w_pk dv_k (one launch per pressure increment, each pore recomputing its nodes'
+    dv). Against a float64 reference; the pores sit after `off` collider particles in the
+    liquid's boundary arrays, which keep their velocities; with `fixed` the reactions are read
+    from the fixed-point sums of deterministic mode (the float array is zero then)."""
     from wick.solver.sph.dfsph_bender2017 import FORCE_FIXED_SCALE
 
     c, cloth, v, t, rng = _coupler(1)
