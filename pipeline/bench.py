@@ -709,6 +709,11 @@ SUITE = (
     # pressure iteration)
     _in_contact("scene (rigid pores)", "fig1_full", "coupling.compliant_pores=false"),
     _in_contact("scene (rigid pores)", "fig3_full", "coupling.compliant_pores=false"),
+    # the work that reads only the cloth as it stands (the wet bonds' search, the CCD meshes)
+    # in line instead of beside the liquid step (coupling.overlap_cloth_prep off; on by
+    # default since the twenty-first session)
+    _in_contact("scene (cloth prep in line)", "fig1_full", "coupling.overlap_cloth_prep=false"),
+    _in_contact("scene (cloth prep in line)", "fig3_full", "coupling.overlap_cloth_prep=false"),
     # each substep's diffusion beside the next liquid step (porous.concurrent_diffusion,
     # seventeenth session; the same frames bitwise on the CPU; off)
     _in_contact("scene (concurrent diffusion)", "fig1_full", "porous.concurrent_diffusion=true"),

@@ -401,6 +401,10 @@ class CouplingSection(_Model):
                                   "to it, and the liquid sees the cloth moving so. Off: the liquid meets the cloth "
                                   "as a wall that holds still for the substep. Serial order only (ignored with "
                                   "concurrent_cloth); needs added_mass.")
+    overlap_cloth_prep: bool = Field(True, description="CUDA only, a GPU speed choice with the same result: "
+                                     "the work that reads only the cloth as it stands (the wet bonds' search, the "
+                                     "meshes of the liquid-cloth CCD) runs on a second GPU stream beside the liquid "
+                                     "step. Serial order only (ignored with concurrent_cloth).")
     concurrent_cloth: bool = Field(False, description="GPU speed choice that changes the coupling slightly: the "
                                    "cloth's step runs beside the liquid's on a second GPU stream, so the cloth takes "
                                    "the liquid's forces of the previous substep corrected by a prediction from the "

@@ -208,16 +208,23 @@ class Simulation:
 
         return tuple(marked(f) for f in (pre, cloth, liquid, post))
 
-    def _diffusion_parts(self, dt: float) -> tuple:
-        """The serial substep with the concurrent diffusion (porous.concurrent_diffusion) as
-        parts for CUDA graphs: (None, side, main, post). `side` is the last substep's deferred
-        diffusion and the wet weight it gives the cloth (coupler._deferred_diffusion), `main`
-        steps 2-5 (pores, liquid, CCD pass 1), `post` the rest (forces, cloth, porous_step,
-        compaction), which waits for both. Inside one capture a forked stream cannot stay
-        unjoined across the liquid's `wp.capture_while` loops (CUDA error 904, measured on an
-        H200 in the eighteenth session), so the side part is a graph of its own, replayed on
-        the coupler's diffusion stream beside `main`; the same launches as `_device_substep`."""
+    def _beside_liquid_parts(self, dt: float) -> tuple:
+        """The serial substep as parts for CUDA graphs, (None, side, main, post), where work
+        beside the liquid step pays: the last substep's deferred diffusion and the wet weight
+        it gives the cloth (porous.concurrent_diffusion, coupler._deferred_diffusion), then the
+        work that reads only the cloth as it stands (coupling.overlap_cloth_prep: the wet
+        bonds' search, ClothSolver.prepare_step, and CCD pass 1's mesh, coupler.
+        prepare_ccd_pass1). `side` is replayed on a second stream beside `main` (steps 2-4:
+        pores and the liquid step; with the concurrent diffusion alone also CCD pass 1),
+        `post` (the rest: CCD pass 1, forces, cloth, porous_step, compaction) waits for both;
+        inside `post`, CCD pass 2's mesh is made beside (A3)'s share (coupler.porous_step).
+        Inside one capture a forked stream cannot stay unjoined across the liquid's
+        `wp.capture_while` loops (CUDA error 904, measured on an H200 in the eighteenth
+        session), so the side part is a graph of its own. The same launches as
+        `_device_substep`, on the same inputs."""
         liq, co, cl = self.liquid, self.coupler, self.cloth
+        diffuse = bool(co.has_cloth and co.concurrent_diffusion)
+        overlap = bool(co.overlap_prep and co._prep_stream is not None)
 
         def marked(fn):
             def run():
@@ -225,27 +232,44 @@ class Simulation:
                     fn()
             return run
 
+        def side():
+            if diffuse:
+                co._deferred_diffusion()
+            if overlap:
+                cl.prepare_step()
+                co.prepare_ccd_pass1()
+
         def main():
             co.update_pore_particles()
             liq.step(dt)  # host bookkeeping of step() runs once, while recording
-            co.liquid_cloth_ccd(dt)
+            if not overlap:
+                co.liquid_cloth_ccd(dt)
 
         def post():
+            if overlap:
+                co.liquid_cloth_ccd(dt)
             co.liquid_to_cloth_forces()
             cl.step(dt)
-            co.porous_step(dt)
+            co.prep_beside = overlap
+            try:
+                co.porous_step(dt)
+            finally:
+                co.prep_beside = False
             liq.compact()
 
-        return (None, marked(co._deferred_diffusion), marked(main), marked(post))
+        return (None, marked(side), marked(main), marked(post))
 
     def _multi_graph(self):
         """(parts, side stream) of a substep replayed as several CUDA graphs on two streams
-        (the concurrent cloth; else the concurrent diffusion in the serial order), or None."""
+        (the concurrent cloth; else, in the serial order, the concurrent diffusion or the
+        overlapped cloth preparation), or None."""
         if self.concurrent_cloth and self._cloth_stream is not None:
             return self._concurrent_parts, self._cloth_stream
         co = self.coupler
         if co.has_cloth and co.concurrent_diffusion and co._diffusion_stream is not None:
-            return self._diffusion_parts, co._diffusion_stream
+            return self._beside_liquid_parts, co._diffusion_stream
+        if co.overlap_prep and co._prep_stream is not None:
+            return self._beside_liquid_parts, co._prep_stream
         return None
 
     def _run_parts(self, parts):
@@ -259,7 +283,7 @@ class Simulation:
 
     def _record_parts(self, dt: float, parts_of, side) -> list:
         """The four parts (pre, side, main, post) of `parts_of(dt)` (`_concurrent_parts`,
-        `_diffusion_parts`) as CUDA graphs (None for a part that is None), the side part's
+        `_beside_liquid_parts`) as CUDA graphs (None for a part that is None), the side part's
         recorded on the `side` stream (a stream forked inside one capture cannot hold the
         conditional nodes of the cloth or the liquid: `wp.capture_while` needs the stream that
         began the capture, and no fork may stay unjoined across one)."""

@@ -332,6 +332,13 @@ class CouplingParams:
     holds still for the substep (default since the twentieth session: fig1_full's impact kick
     halved, docs/wet_cloth.md). Off: the pores are a rigid wall within the liquid step (the
     partitioned scheme of (A1-A4) alone). Needs added_mass; ignored with concurrent_cloth."""
+    overlap_cloth_prep: bool = True
+    """CUDA only, serial order, a GPU speed choice: the substep's work that reads only the
+    cloth as it stands (the wet bonds' search of adhesion_lin2014.prepare and the mesh of
+    CCD pass 1, at the start of the substep; the mesh of CCD pass 2, after the cloth step)
+    runs on a second CUDA stream beside the liquid step and beside (A3)'s share of the
+    cloth's motion, instead of before them (Simulation._beside_liquid_parts). The same
+    launches on the same inputs, so the same results; on the CPU they run in place."""
     concurrent_cloth: bool = False
     """The cloth's step runs beside the liquid's (a second CUDA stream; Simulation.
     _concurrent_parts): the cloth takes the liquid's forces of the previous substep, corrected

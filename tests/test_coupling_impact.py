@@ -295,6 +295,51 @@ def test_concurrent_diffusion_gives_the_serial_frames_bitwise(interval):
 
 
 @CPU_ONLY
+def test_overlapped_cloth_prep_gives_the_serial_frames_bitwise(monkeypatch):
+    """coupling.overlap_cloth_prep: the wet bonds' search and CCD pass 1's mesh made at the
+    start of the substep (beside the liquid step on a GPU), CCD pass 2's mesh before (A3)'s
+    share (beside it), CCD pass 1 after the liquid step in the last part: the substep as the
+    parts of Simulation._beside_liquid_parts, run in turn here (the CPU has no second stream),
+    is bitwise the serial substep, through the impact (CCD hits) and the wet bonds."""
+    import wick.solver.coupling.coupler as coupler_mod
+
+    monkeypatch.setattr(coupler_mod, "run_beside", lambda side, device, work: (work(), coupler_mod.no_join)[1])
+    FR = 18
+    out = []
+    for parts in (False, True):
+        sim = Simulation(prepare_scene(_scene()), DEVICE)
+        co = sim.coupler
+        assert co.overlap_prep and co._prep_stream is None  # (no stream on the CPU: in place)
+        calls = []
+        if parts:
+            co._prep_stream = object()  # (stands for the side stream; run_beside runs the work at once)
+            prep = sim.cloth.prepare_step
+            sim.cloth.prepare_step = lambda: (calls.append(1), prep())[1]
+
+            def substep(dt, mark=None):
+                for part in sim._beside_liquid_parts(dt):
+                    if part is not None:
+                        part()
+            sim._device_substep = substep
+        sim.prime()
+        frames = []
+        for _ in range(FR):
+            sim.step_frame()
+            frames.append((sim.cloth.x.numpy().copy(), sim.cloth.v.numpy().copy(), sim.coupler.node_mass.numpy().copy(),
+                           sim.liquid.x.numpy()[:sim.liquid.active_count()].copy()))
+        assert not co.prep_beside and not co._ccd_prepared and not sim.cloth._prepared
+        out.append((frames, int(co.ccd.hits.numpy()[0])))
+        if parts:
+            assert sum(calls) == FR * sim.scene.substeps
+    assert out[0][1] > 0  # the CCD stopped particles: its meshes mattered
+    assert out[0][0][-1][3].shape[0] > 100
+    assert out[0][1] == out[1][1]
+    for fa, fb in zip(out[0][0], out[1][0]):
+        for a, b in zip(fa, fb):
+            np.testing.assert_array_equal(a, b)
+
+
+@CPU_ONLY
 def test_concurrent_diffusion_with_the_concurrent_cloth_changes_nothing():
     """Both switches together: the diffusion is deferred into the concurrent cloth's first
     part (before the attachment), and every frame is bitwise that of the concurrent cloth

@@ -203,3 +203,33 @@ def test_concurrent_diffusion_on_cuda_gives_the_serial_frames():
         assert abs(n0 - n1) <= max(3, n0 // 50)
         assert np.abs(x0 - x1).max() < 5e-3  # [m]
         assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
+
+
+@cuda
+def test_overlapped_cloth_prep_on_cuda_gives_the_serial_frames():
+    """coupling.overlap_cloth_prep on CUDA: the wet bonds' search and CCD pass 1's mesh as a
+    graph on a second stream beside the liquid step's, CCD pass 2's mesh forked beside (A3)'s
+    share inside the last graph (Simulation._beside_liquid_parts), gives the serial shot (one
+    graph) to round-off (float atomics are unordered), and eager launches alike; the ledger exact."""
+    out = []
+    for graphs, overlap in ((True, False), (True, True), (False, True)):
+        sc = _scene()
+        sc.coupling.overlap_cloth_prep = overlap
+        sim = Simulation(prepare_scene(sc), "cuda:0")
+        assert (sim.coupler._prep_stream is not None) == overlap
+        sim.use_graphs = graphs
+        sim.prime()
+        for _ in range(18):
+            sim.step_frame()
+        assert sim.graph_ok
+        if graphs:
+            assert isinstance(sim._graph, list) == overlap  # (None, side, main, post) against one graph
+        led = sim.ledger()
+        assert led["error"] < 1e-5
+        out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"], int(sim.coupler.ccd.hits.numpy()[0])))
+    n0, x0, a0, h0 = out[0]
+    assert h0 > 0
+    for n1, x1, a1, h1 in out[1:]:
+        assert abs(n0 - n1) <= max(3, n0 // 50)
+        assert np.abs(x0 - x1).max() < 5e-3  # [m]
+        assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)

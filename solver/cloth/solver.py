@@ -138,6 +138,8 @@ class ClothSolver:
         self.mark = None
         """Optional `mark(stage_name)` called after PD, strain limiting and collisions
         (benchmark profiling; set by Simulation._device_substep)."""
+        self._prepared = False
+        """`prepare_step` has run for the coming `step` (host flag, read while recording)."""
         xs, tris, masses, vels, sats = [], [], [], [], []
         mats_t, mats_n = [], []
         pins = []
@@ -374,6 +376,17 @@ class ClothSolver:
         if self.collisions is not None:
             self.collisions.update_control(t)
 
+    def prepare_step(self) -> bool:
+        """The part of `step` that reads only the cloth as it stands at the start of the substep
+        (positions, saturation, colliders): the wet bonds' search (adhesion_lin2014.prepare).
+        Called before `step` (beside the liquid step: coupling.overlap_cloth_prep), the next
+        `step` skips it. Returns whether there was anything to run."""
+        if self.node_count == 0 or self.adhesion is None:
+            return False
+        self.adhesion.prepare()
+        self._prepared = True
+        return True
+
     def step(self, dt: float):
         """Advance the cloth by one substep dt [s].
 
@@ -385,7 +398,9 @@ class ClothSolver:
             return
         mark = self.mark or (lambda name: None)
         if self.adhesion is not None:
-            self.adhesion.prepare()  # wet friction, adhesion pairs at x_n (adhesion_lin2014.py)
+            if not self._prepared:
+                self.adhesion.prepare()  # wet friction, adhesion pairs at x_n (adhesion_lin2014.py)
+            self._prepared = False
             self.pd.solve(self, dt, self.adhesion.apply)  # bonds move the inertial targets
             self.adhesion.correct(self.pd.xk, dt)  # and hold against the elastic forces
         else:

@@ -419,6 +419,16 @@ class Coupler:
         """(A6) (dt, the kernel's YieldView) of `_yield_view`, made at the first pressure increment."""
         if self.compliant_pores:
             liquid.boundary_response = self._pressure_yield
+        self.overlap_prep = (bool(getattr(cp, "overlap_cloth_prep", True)) and self.has_cloth
+                             and not self.concurrent_cloth)
+        """(CouplingParams.overlap_cloth_prep) the CCD meshes (and the cloth's bond search,
+        Simulation._beside_liquid_parts) are made beside the liquid work on `_prep_stream`."""
+        self._prep_stream = side_stream(d, self.overlap_prep)
+        """The overlapped preparation's CUDA stream (made here, never in the step), else None."""
+        self.prep_beside = False
+        """Set by the Simulation while it records the substep as parts: `porous_step` makes CCD
+        pass 2's mesh on `_prep_stream` beside (A3)'s share; `_ccd_prepared` says pass 1's is made."""
+        self._ccd_prepared = False
         self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)
         """Liquid particles whose (A3) velocity change hit the guard dv_max since the start [count]."""
         self.g_dt = float(np.linalg.norm(np.asarray(scene.gravity, np.float64))) * sub_dt
@@ -523,7 +533,16 @@ class Coupler:
         With the concurrent cloth, against the cloth's copy of `update_pore_particles`."""
         if not self.has_cloth:
             return
-        self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, concurrent=self.concurrent_cloth)
+        self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, concurrent=self.concurrent_cloth,
+                              prepared=self._ccd_prepared)
+        self._ccd_prepared = False
+
+    def prepare_ccd_pass1(self):
+        """CCD pass 1's mesh of the cloth as it stands (LiquidClothCCD.prepare_before), ahead
+        of `liquid_cloth_ccd` (beside the liquid step: coupling.overlap_cloth_prep)."""
+        if self.has_cloth and not self.concurrent_cloth:
+            self.ccd.prepare_before(self.cloth)
+            self._ccd_prepared = True
 
     def join_concurrent_cloth(self):
         """After the concurrent cloth and liquid steps: the momentum CCD pass 1 took from the
@@ -663,10 +682,14 @@ class Coupler:
         start = self.x_attach if (self._attached and not self.concurrent_cloth) else self.x_old
         if start is self.x_old:
             wp.copy(self.x_old, liq.x)
+        # (coupling.overlap_cloth_prep: CCD pass 2's mesh of the moved cloth beside the share)
+        prepared = bool(self.prep_beside and self._prep_stream is not None)
+        join = run_beside(self._prep_stream, d, lambda: self.ccd.prepare_after(cl)) if prepared else no_join
         self.share_cloth_motion(dt)
+        join()
         self._mark("porous_share_motion")
         # CCD pass 2: the cloth has moved, particles near it are carried along (no tunnelling)
-        self.ccd.after_cloth(liq, start, cl, start_given=True)
+        self.ccd.after_cloth(liq, start, cl, start_given=True, prepared=prepared)
         self._mark("porous_ccd_pass2")
         # pore particles at the cloth's new positions
         wp.launch(interpolate_pores, dim=P, device=d,

@@ -181,13 +181,21 @@ class LiquidClothCCD:
         wp.copy(self.x_prev, cloth.x)
         wp.copy(self.v_prev, cloth.v)
 
-    def before_cloth(self, liquid, x_old: wp.array, cloth, concurrent: bool = False):
+    def prepare_before(self, cloth):
+        """Pass 1's mesh: the cloth as it stands at the start of the substep (x_prev, its
+        refit). Reads only cloth.x, so it may run beside the liquid step (coupling.
+        overlap_cloth_prep); `before_cloth(prepared=True)` then skips it."""
+        wp.copy(self.x_prev, cloth.x)
+        self.mesh_prev.refit()
+
+    def before_cloth(self, liquid, x_old: wp.array, cloth, concurrent: bool = False, prepared: bool = False):
         """Pass 1: segments x_old -> x against the cloth as the liquid saw it. `concurrent`:
         the cloth is stepping beside this pass; read the copies of `snapshot`, write the
-        momentum to `pending_force`."""
-        if not concurrent:
-            wp.copy(self.x_prev, cloth.x)
-        self.mesh_prev.refit()
+        momentum to `pending_force`. `prepared`: `prepare_before` has run in this substep."""
+        if concurrent:
+            self.mesh_prev.refit()
+        elif not prepared:
+            self.prepare_before(cloth)
         self._launch(liquid, x_old, self.mesh_prev, self.mesh_prev, self.x_prev, self.x_prev, cloth, 0,
                      cloth_v=self.v_prev if concurrent else None, force_out=self.pending_force if concurrent else None)
 
@@ -197,19 +205,28 @@ class LiquidClothCCD:
         wp.launch(_land_force, dim=self.pending_force.shape[0], device=self.device,
                   inputs=[self.pending_force], outputs=[cloth.external_force])
 
-    def after_cloth(self, liquid, x_tmp: wp.array, cloth, start_given: bool = False):
+    def prepare_after(self, cloth):
+        """Pass 2's mesh: the cloth after its step (x_cur, its refit) and the carry-along
+        reach from its largest node displacement. Reads only the cloth (x_prev, cloth.x), so it
+        may run beside (A3)'s share of the cloth's motion (coupling.overlap_cloth_prep);
+        `after_cloth(prepared=True)` then skips it."""
+        wp.copy(self.x_cur, cloth.x)
+        self.mesh_cur.refit()
+        self.map_distance.fill_(self.map_base)
+        wp.launch(_max_displacement, dim=self.x_cur.shape[0], device=self.device,
+                  inputs=[self.x_prev, self.x_cur, self.map_base], outputs=[self.map_distance])
+
+    def after_cloth(self, liquid, x_tmp: wp.array, cloth, start_given: bool = False, prepared: bool = False):
         """Pass 2: the cloth moved from x_prev to cloth.x; particles are carried along.
 
         x_tmp: scratch for the segment starts; with `start_given` it already holds them (the
         positions relative to the cloth before its step, when the coupler has moved the liquid
-        attached to the cloth since: added_mass.py), else liquid.x is copied into it."""
-        wp.copy(self.x_cur, cloth.x)
-        self.mesh_cur.refit()
+        attached to the cloth since: added_mass.py), else liquid.x is copied into it.
+        `prepared`: `prepare_after` has run since the cloth step."""
+        if not prepared:
+            self.prepare_after(cloth)
         if not start_given:
             wp.copy(x_tmp, liquid.x)
-        self.map_distance.fill_(self.map_base)
-        wp.launch(_max_displacement, dim=self.x_cur.shape[0], device=self.device,
-                  inputs=[self.x_prev, self.x_cur, self.map_base], outputs=[self.map_distance])
         self._launch(liquid, x_tmp, self.mesh_prev, self.mesh_cur, self.x_prev, self.x_cur, cloth, 1)
 
     def _launch(self, liquid, x_old, mesh_prev, mesh_cur, x_prev, x_cur, cloth, use_map, cloth_v=None,
