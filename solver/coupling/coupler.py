@@ -411,7 +411,7 @@ class Coupler:
         self.node_share_ratio = wp.ones(N, dtype=wp.float32, device=d)
         """m_a(A4) / m_a(A2) of each node [-], float32[N]."""
         self.compliant_pores = (bool(getattr(cp, "compliant_pores", True)) and bool(getattr(cp, "added_mass", True))
-                                and not self.concurrent_cloth and hasattr(liquid, "boundary_response")
+                                and hasattr(liquid, "boundary_response")
                                 and getattr(cloth, "node_added_mass", None) is not None)
         """(A6, CouplingParams.compliant_pores): the pores yield inside the liquid's pressure
         iterations (`_pressure_yield`, the liquid's `boundary_response`)."""
