@@ -399,8 +399,7 @@ class CouplingSection(_Model):
                                   "(added_mass.py A6): after every pressure iteration each cloth node takes the "
                                   "velocity its share of the liquid's push gives the node and the liquid attached "
                                   "to it, and the liquid sees the cloth moving so. Off: the liquid meets the cloth "
-                                  "as a wall that holds still for the substep. Serial order only (ignored with "
-                                  "concurrent_cloth); needs added_mass.")
+                                  "as a wall that holds still for the substep. Needs added_mass.")
     overlap_cloth_prep: bool = Field(True, description="CUDA only, a GPU speed choice with the same result: "
                                      "the work that reads only the cloth as it stands (the wet bonds' search, the "
                                      "meshes of the liquid-cloth CCD) runs on a second GPU stream beside the liquid "

@@ -331,7 +331,9 @@ class CouplingParams:
     is stopped by a cloth that gives way, as it will in its step, instead of by a wall that
     holds still for the substep (default since the twentieth session: fig1_full's impact kick
     halved, docs/wet_cloth.md). Off: the pores are a rigid wall within the liquid step (the
-    partitioned scheme of (A1-A4) alone). Needs added_mass; ignored with concurrent_cloth."""
+    partitioned scheme of (A1-A4) alone). Needs added_mass. With concurrent_cloth too (since the
+    twenty-first session): it reads only the attachment of the substep's first part and the
+    liquid's reactions, nothing the cloth step beside it writes."""
     overlap_cloth_prep: bool = True
     """CUDA only, serial order, a GPU speed choice: the substep's work that reads only the
     cloth as it stands (the wet bonds' search of adhesion_lin2014.prepare and the mesh of

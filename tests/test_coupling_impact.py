@@ -186,6 +186,7 @@ def test_concurrent_cloth_is_the_serial_shot_one_substep_late():
     sim = _shot(True)["sim"]
     assert sim.concurrent_cloth and not _shot(False)["sim"].concurrent_cloth
     assert sim.coupler.predict_liquid_force and np.abs(sim.coupler.node_force_predicted.numpy()).max() > 0.0
+    assert sim.coupler.compliant_pores and sim.liquid.boundary_response is not None  # (A6) in both orders
     assert any(ra["cloth_low"] != rb["cloth_low"] for ra, rb in zip(a, b))
     # [m], of sags of 6-7 cm. On a GPU float atomics add in another order each run, so the two
     # shots are two samples of the impact, not one order against the other: their lowest nodes
@@ -239,7 +240,7 @@ def test_shot_resumes_bitwise(concurrent):
         sim.step_frame()
     saved = sim.state_dict()
     assert ("coupler.pore_force" in saved) is (concurrent is True)
-    assert ("coupler.pore_added_mass" in saved) is (concurrent is False)  # (A6) reads the last (A2)
+    assert ("coupler.pore_added_mass" in saved) is (concurrent != "rigid")  # (A6) reads the last (A2) (serial order)
     if concurrent is True:
         assert np.abs(saved["coupler.pore_force"]).max() > 0.0  # the ball presses on the hammock
     for _ in range(3):
