@@ -156,15 +156,17 @@ def test_wet_cloth_sags_more_than_dry():
     assert sag[1.0] > sag[0.0] + 0.003
 
 
-@pytest.mark.parametrize("compliant", [False, True], ids=["rigid-pores", "compliant-pores"])
-def test_liquid_pushes_a_free_cloth_and_momentum_is_shared(compliant):
+@pytest.mark.parametrize("compliant, concurrent", [(False, False), (True, False), (True, True)],
+                         ids=["rigid-pores", "compliant-pores", "compliant-pores-concurrent-cloth"])
+def test_liquid_pushes_a_free_cloth_and_momentum_is_shared(compliant, concurrent):
     """Two-way coupling: a liquid slab at 1 m/s hits a free cloth (no gravity, no absorption);
     the cloth is pushed along and the total momentum is conserved (to 1 %: the added-mass
     sharing is exact and the PD result of a pin-free cloth is projected onto its momentum).
     The elastic sheet struck in its middle whips its edges forward, so it moves at least as
     fast as the common velocity, but not twice as fast. With the compliant pores (A6: the
     cloth yields inside the pressure solve) it overshoots the common velocity less: 1.29x
-    against 1.55x with the pores a rigid wall within the liquid step (CPU), held to 1.4x."""
+    against 1.55x with the pores a rigid wall within the liquid step (CPU), held to 1.4x; with
+    the concurrent cloth (the liquid's forces a substep late) 1.35x against 1.50x with rigid pores."""
     r0 = 0.004
     v, t, _ = _sheet(0.16, 8, pins=None)
     scene = SceneSpec(substeps=8, gravity=(0.0, 0.0, 0.0))
@@ -172,10 +174,11 @@ def test_liquid_pushes_a_free_cloth_and_momentum_is_shared(compliant):
     scene.liquid.capacity = 1000
     scene.porous.enabled = False
     scene.coupling.compliant_pores = compliant
+    scene.coupling.concurrent_cloth = concurrent
     scene.sources = [BoxSource(lower=(-0.04, 0.012, -0.04), upper=(0.04, 0.052, 0.04), velocity=(0.0, -1.0, 0.0))]
     scene.cloths = [ClothSpec(name="sheet", vertices=v, triangles=t, material=ClothMaterial(areal_density=0.5))]
     sim = _sim(scene)
-    assert sim.coupler.compliant_pores is compliant
+    assert sim.coupler.compliant_pores is compliant and sim.concurrent_cloth is concurrent
     n = int(sim.liquid.count.numpy()[0])
     ml = sim.liquid.mass.numpy()[:n].astype(np.float64)
     mc = sim.cloth.node_solid_mass.numpy().astype(np.float64)
