@@ -86,3 +86,13 @@ def test_fig1_full_compliant_pores_halve_the_kick():
     assert fastest <= 5.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
     rigid, _ = _fastest_cloth_node(["coupling.compliant_pores=false"])
     assert fastest <= 0.6 * rigid, (fastest, rigid)
+
+
+def test_fig1_full_concurrent_cloth_with_compliant_pores_halves_the_kick():
+    """coupling.concurrent_cloth with the compliant pores (since the twenty-first session (A6)
+    applies there too): within 5x the landing speed, and at most 0.6x the kick of the concurrent
+    cloth with the pores a rigid wall within the liquid step (its physics before)."""
+    fastest, landing = _fastest_cloth_node(["coupling.concurrent_cloth=true"])
+    assert fastest <= 5.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
+    rigid, _ = _fastest_cloth_node(["coupling.concurrent_cloth=true", "coupling.compliant_pores=false"])
+    assert fastest <= 0.6 * rigid, (fastest, rigid)
