@@ -4,6 +4,10 @@ the concurrent cloth.
 
     python docs/bench/ae8c731-gpu-fig1-whole-shot.py TAG OUTDIR [key=value ...]
 
+Environment: WICK_STATE=path.npz starts from a saved state (Simulation.state_dict, e.g. the one
+after frame 9 of `5e3808f-cpu-fig1-impact-stages.py save 9`), WICK_FRAMES=N runs N frames only
+(the CPU comparisons of the twenty-first session: frames 10-40 from the state after frame 9).
+
 Writes OUTDIR/TAG.json: per frame the ledger (absorbed, free, in flight, killed, error), the
 particles left, the hammock's sag (its lowest node and its centre node), the fastest cloth node
 and liquid particle, the drips emitted so far, the cloth's self-intersections, the DFSPH
@@ -11,6 +15,7 @@ statistics of every substep of the frame (density error mean / max, iterations) 
 wall time; and OUTDIR/TAG.npz: the cloth's positions at frames 10, 20, 30, 45, 60, 90.
 """
 import json
+import os
 import sys
 import time
 
@@ -32,6 +37,11 @@ dev = "cuda:0" if wp.is_cuda_available() else "cpu"
 frames = int(cfg.shot.frame_end - cfg.shot.frame_start + 1)
 sim = Simulation(build_scene(cfg), dev)
 sim.prime()
+if os.environ.get("WICK_STATE"):
+    sim.load_state_dict(dict(np.load(os.environ["WICK_STATE"])))
+    frames -= sim.frame_index
+if os.environ.get("WICK_FRAMES"):
+    frames = int(os.environ["WICK_FRAMES"])
 lq, cl, co = sim.liquid, sim.cloth, sim.coupler
 acc = SolveStatsAccumulator(lq)
 sim.substep_hooks.append(acc.record)
@@ -60,7 +70,7 @@ for f in range(frames):
                self_intersections=int(cross.count(cl.x)), **{"ledger_" + k: float(w) for k, w in led.items()},
                **{"solve_" + k: w for k, w in s.items()})
     rows.append(row)
-    if sim.frame_index in (10, 20, 30, 45, 60, 90):
+    if sim.frame_index in (10, 20, 30, 40, 45, 60, 90):
         keep[f"x{sim.frame_index}"] = x
     print(f"{tag} f{sim.frame_index:3d} {ms:7.1f} ms n {n:6d} abs {led['absorbed']:.4f} killed {led.get('killed', 0):.4f} "
           f"ymin {row['cloth_y_min']:.4f} yc {row['cloth_y_centre']:.4f} cv {row['cloth_v_max']:.2f} "
