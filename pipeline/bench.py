@@ -709,6 +709,9 @@ SUITE = (
     # pressure iteration)
     _in_contact("scene (rigid pores)", "fig1_full", "coupling.compliant_pores=false"),
     _in_contact("scene (rigid pores)", "fig3_full", "coupling.compliant_pores=false"),
+    # fig1_full at its old 20 substeps (16 since the twenty-first session: the whole shot
+    # compared, docs/performance.md)
+    _in_contact("scene (20 substeps)", "fig1_full", "shot.substeps=20"),
     # the work that reads only the cloth as it stands (the wet bonds' search, the CCD meshes)
     # in line instead of beside the liquid step (coupling.overlap_cloth_prep off; on by
     # default since the twenty-first session)

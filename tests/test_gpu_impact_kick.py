@@ -12,8 +12,10 @@ on the CPU, well under a second on a GPU. Skipped on the CPU (CI).
 
 With coupling.compliant_pores ((A6) of solver/coupling/added_mass.py: the cloth yields inside
 the DFSPH pressure iterations; the default since the twentieth session) the kick is less than
-half (12.7 m/s on the CPU), held here to 5x the landing speed and 0.6x the rigid pores' kick;
-3x is still not met."""
+half (12.7 m/s on the CPU at 20 substeps), held here to 5x the landing speed and 0.6x the rigid
+pores' kick; 3x is still not met. At fig1_full's 16 substeps (its config since the twenty-first
+session) the CPU measures 9.13 m/s with the compliant pores (3.03x the 3.01 m/s landing) and
+21.9 m/s with rigid pores; 13.2 and 27.9 m/s at 20 substeps on an H100."""
 
 from __future__ import annotations
 
@@ -71,7 +73,8 @@ def _run(sets):
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="known defect: the cloth is kicked at the impact (27.9 m/s with the pores a rigid wall "
-                   "within the liquid step, 13.2 m/s with the compliant pores, the default, on an H100); the rest of "
+                   "within the liquid step, 13.2 m/s with the compliant pores, the default, on an H100 at 20 "
+                   "substeps; 21.9 and 9.13 m/s at 16 substeps on the CPU, 3.03x the landing); the rest of "
                    "the kick comes from (A3)'s share on top of the yield the layer already followed, and CCD pass 1's "
                    "hits (docs/wet_cloth.md, Limits)")
 def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():

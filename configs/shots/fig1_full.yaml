@@ -1,14 +1,17 @@
 # Seed Fig. 1 at the paper's size (Table 2): water falling on cloth.
 # 121 x 121 = 14,641 cloth nodes (Table 2: 14,569, +0.5 %), 42^3 = 74,088 liquid particles.
-# Frame = 1/30 s. 20 substeps (dt = 1.67 ms): CFL 0.5 at the 3.0 m/s landing with 1 cm
-# particle spacing. The liquid's CFL warning fires once, at 2.67 m/s in the free fall (frame 8;
-# CFL 0.45), and the density error stays under 0.1 % in every substep. 16 substeps also stay
-# stable (CPU, frames 10-15, twentieth session: a little rougher after the impact, the sag
-# within 1.6 cm) and are 17.5 % faster on an H100; 20 stay until a whole shot is compared.
-# After the impact (frame 10) about 1,000 particles near the cloth move at 5-13.6 m/s: the
+# Frame = 1/30 s. 16 substeps (dt = 2.08 ms), the fewest that keep the shot: at 16 against 20
+# substeps the whole shot (frames 1-90, H200, twenty-first session, docs/performance.md) keeps
+# the absorbed mass within 1.0 % of its final 8.7 kg in every frame (8.728 against 8.689 kg at
+# frame 90), the hammock's lowest node within 0.8 cm after frame 20 (2.8 cm in the impact
+# frame), no cloth self-intersection, the density error under 0.1 % in every substep; 17 %
+# faster. 12 substeps do not (CPU, frames 10-15 from one state: 3 cm more sag, 10 % less absorbed
+# at frame 13, twice the pressure iterations). CFL 0.62 at the 3.0 m/s landing with 1 cm particle
+# spacing: the liquid's CFL warning (cfl_number 0.4) fires once, in the free fall (frame 6, 1.96 m/s).
+# After the impact (frame 10) about 1,000 particles near the cloth move at 5-14 m/s: the
 # flat block's sideways jets (the same block on the rigid floor throws them at up to 18 m/s).
-# The cloth under the block is kicked to 12.7 m/s (13.2 on an H100) with the compliant pores,
-# the default (28 m/s with coupling.compliant_pores: false; docs/wet_cloth.md "Limits",
+# The cloth under the block is kicked to about 10-13 m/s with the compliant pores, the default
+# (28 m/s with coupling.compliant_pores: false; docs/wet_cloth.md "Limits",
 # docs/performance.md, twentieth session). The warning fires once per run, so it says nothing
 # of frame 10.
 shot:
@@ -16,7 +19,7 @@ shot:
   fps: 30
   frame_start: 1001
   frame_end: 1090
-  substeps: 20
+  substeps: 16
   device: auto
 liquid:
   particle_radius: 0.005
