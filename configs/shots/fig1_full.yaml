@@ -6,7 +6,8 @@
 # frame 90), the hammock's lowest node within 0.8 cm after frame 20 (2.8 cm in the impact
 # frame), no cloth self-intersection, the density error under 0.1 % in every substep; 17 %
 # faster. 12 substeps do not (CPU, frames 10-15 from one state: 3 cm more sag, 10 % less absorbed
-# at frame 13, twice the pressure iterations). CFL 0.62 at the 3.0 m/s landing with 1 cm particle
+# at frame 13, 6.3 divergence and 10.0 density iterations per substep against 3.7 and 6.8;
+# docs/bench/2f4ddaa-cpu-fig1-compliant-pores-12-substeps.txt). CFL 0.62 at the 3.0 m/s landing with 1 cm particle
 # spacing: the liquid's CFL warning (cfl_number 0.4) fires once, in the free fall (frame 6, 1.96 m/s).
 # After the impact (frame 10) about 1,000 particles near the cloth move at 5-14 m/s: the
 # flat block's sideways jets (the same block on the rigid floor throws them at up to 18 m/s).
