@@ -1,6 +1,7 @@
 # Seed Fig. 1 at the paper's size (Table 2): water falling on cloth.
 # 121 x 121 = 14,641 cloth nodes (Table 2: 14,569, +0.5 %), 42^3 = 74,088 liquid particles.
-# Frame = 1/30 s. 16 substeps (dt = 2.08 ms), the fewest that keep the shot: at 16 against 20
+# Frame = 1/30 s. 16 substeps (dt = 2.08 ms), the fewest of those compared (12, 16, 20) that keep
+# the shot: at 16 against 20
 # substeps the whole shot (frames 1-90, H200, twenty-first session, docs/performance.md) keeps
 # the absorbed mass within 1.0 % of its final 8.7 kg in every frame (8.728 against 8.689 kg at
 # frame 90), the hammock's lowest node within 0.8 cm after frame 20 (2.8 cm in the impact
