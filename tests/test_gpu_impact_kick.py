@@ -13,7 +13,7 @@ on the CPU, well under a second on a GPU. Skipped on the CPU (CI).
 With coupling.compliant_pores ((A6) of solver/coupling/added_mass.py: the cloth yields inside
 the DFSPH pressure iterations; the default since the twentieth session) the kick is less than
 half (12.7 m/s on the CPU at 20 substeps), held here to 5x the landing speed and 0.6x the rigid
-pores' kick; 3x is still not met. At fig1_full's 16 substeps (its config since the twenty-first
+pores' kick; 2x (the expected failure's bound) is still not met. At fig1_full's 16 substeps (its config since the twenty-first
 session) the CPU measures 9.13 m/s with the compliant pores (3.03x the 3.01 m/s landing) and
 21.9 m/s with rigid pores; 13.2 and 27.9 m/s at 20 substeps on an H100."""
 
@@ -77,9 +77,12 @@ def _run(sets):
                    "substeps; 21.9 and 9.13 m/s at 16 substeps on the CPU, 3.03x the landing); the rest of "
                    "the kick comes from (A3)'s share on top of the yield the layer already followed, and CCD pass 1's "
                    "hits (docs/wet_cloth.md, Limits)")
-def test_fig1_full_cloth_is_not_kicked_past_three_times_the_landing_speed():
+def test_fig1_full_cloth_is_not_kicked_past_twice_the_landing_speed():
+    """The defect's bound: a cloth pushed by the liquid moves at about the liquid's speed, so
+    twice the landing speed at most. (It was 3x until the twenty-first session; at 16 substeps
+    the CPU measures 3.03x, too close to that bound to tell a fix from run-to-run spread.)"""
     fastest, landing = _fastest_cloth_node()
-    assert fastest <= 3.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
+    assert fastest <= 2.0 * landing, f"the cloth's fastest node {fastest:.2f} m/s, the liquid landed at {landing:.2f} m/s"
 
 
 def test_fig1_full_compliant_pores_halve_the_kick():
