@@ -247,14 +247,10 @@ class Simulation:
 
         def post():
             if overlap:
-                co.liquid_cloth_ccd(dt)
+                co.liquid_cloth_ccd(dt, prepared=True)
             co.liquid_to_cloth_forces()
-            cl.step(dt)
-            co.prep_beside = overlap
-            try:
-                co.porous_step(dt)
-            finally:
-                co.prep_beside = False
+            cl.step(dt, prepared=overlap)
+            co.porous_step(dt, prep_beside=overlap)
             liq.compact()
 
         return (None, marked(side), marked(main), marked(post))

@@ -312,10 +312,10 @@ def test_overlapped_cloth_prep_gives_the_serial_frames_bitwise(monkeypatch):
         co = sim.coupler
         assert co.overlap_prep and co._prep_stream is None  # (no stream on the CPU: in place)
         calls = []
+        prep = sim.cloth.prepare_step
+        sim.cloth.prepare_step = lambda: (calls.append(1), prep())[1]
         if parts:
             co._prep_stream = object()  # (stands for the side stream; run_beside runs the work at once)
-            prep = sim.cloth.prepare_step
-            sim.cloth.prepare_step = lambda: (calls.append(1), prep())[1]
 
             def substep(dt, mark=None):
                 for part in sim._beside_liquid_parts(dt):
@@ -328,10 +328,10 @@ def test_overlapped_cloth_prep_gives_the_serial_frames_bitwise(monkeypatch):
             sim.step_frame()
             frames.append((sim.cloth.x.numpy().copy(), sim.cloth.v.numpy().copy(), sim.coupler.node_mass.numpy().copy(),
                            sim.liquid.x.numpy()[:sim.liquid.active_count()].copy()))
-        assert not co.prep_beside and not co._ccd_prepared and not sim.cloth._prepared
         out.append((frames, int(co.ccd.hits.numpy()[0])))
-        if parts:
-            assert sum(calls) == FR * sim.scene.substeps
+        # the bond search once per substep in both: ahead of the cloth step in the parts, inside
+        # it in the serial substep (the prepared step does not search again)
+        assert sum(calls) == FR * sim.scene.substeps
     assert out[0][1] > 0  # the CCD stopped particles: its meshes mattered
     assert out[0][0][-1][3].shape[0] > 100
     assert out[0][1] == out[1][1]

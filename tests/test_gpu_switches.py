@@ -178,31 +178,45 @@ def test_concurrent_cloth_graphs_on_two_streams_replay_like_eager_launches():
     assert abs(a0 - a2) <= 0.05 * max(a2, 1e-9)
 
 
-@cuda
-def test_concurrent_diffusion_on_cuda_gives_the_serial_frames():
-    """porous.concurrent_diffusion on CUDA: each substep's diffusion on a second stream beside
-    the next liquid step, inside the substep's one graph (a fork and a join, no conditional
-    node on the side), then the frame's last one at the frame's end: the serial shot to
-    round-off (float atomics are unordered), graphs and eager launches alike, the ledger exact."""
-    out = []
-    for graphs, concurrent in ((True, False), (True, True), (False, True)):
-        sc = _scene()
-        sc.porous.concurrent_diffusion = concurrent
-        sim = Simulation(prepare_scene(sc), "cuda:0")
-        assert (sim.coupler._diffusion_stream is not None) == concurrent
-        sim.use_graphs = graphs
-        sim.prime()
-        for _ in range(14):
-            sim.step_frame()
-        assert sim.graph_ok and (sim._graph is not None) == graphs
-        led = sim.ledger()
-        assert led["error"] < 1e-5
-        out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"], sim.coupler.node_mass.numpy()))
-    n0, x0, a0, m0 = out[0]
-    for n1, x1, a1, m1 in out[1:]:
+def _switch_shot(configure, graphs: bool, frames: int):
+    """The damp-hammock impact on CUDA with `configure(scene)` applied, `frames` frames with
+    CUDA graphs or eager launches; the graphs recorded (or eager on purpose) and the ledger
+    exact. Returns (sim, ledger)."""
+    sc = _scene()
+    configure(sc)
+    sim = Simulation(prepare_scene(sc), "cuda:0")
+    sim.use_graphs = graphs
+    sim.prime()
+    for _ in range(frames):
+        sim.step_frame()
+    assert sim.graph_ok and (sim._graph is not None) == graphs
+    led = sim.ledger()
+    assert led["error"] < 1e-5
+    return sim, led
+
+
+def _assert_same_shots(out):
+    """(particles left, cloth positions, absorbed mass) of each run against the first's: the same
+    shot to round-off (float atomics are unordered)."""
+    n0, x0, a0 = out[0][:3]
+    for n1, x1, a1 in (o[:3] for o in out[1:]):
         assert abs(n0 - n1) <= max(3, n0 // 50)
         assert np.abs(x0 - x1).max() < 5e-3  # [m]
         assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
+
+
+@cuda
+def test_concurrent_diffusion_on_cuda_gives_the_serial_frames():
+    """porous.concurrent_diffusion on CUDA: each substep's diffusion on a second stream beside
+    the next liquid step (a graph of its own, Simulation._beside_liquid_parts), then the
+    frame's last one at the frame's end: the serial shot to round-off (float atomics are
+    unordered), graphs and eager launches alike, the ledger exact."""
+    out = []
+    for graphs, concurrent in ((True, False), (True, True), (False, True)):
+        sim, led = _switch_shot(lambda sc: setattr(sc.porous, "concurrent_diffusion", concurrent), graphs, 14)
+        assert (sim.coupler._diffusion_stream is not None) == concurrent
+        out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"]))
+    _assert_same_shots(out)
 
 
 @cuda
@@ -213,23 +227,10 @@ def test_overlapped_cloth_prep_on_cuda_gives_the_serial_frames():
     graph) to round-off (float atomics are unordered), and eager launches alike; the ledger exact."""
     out = []
     for graphs, overlap in ((True, False), (True, True), (False, True)):
-        sc = _scene()
-        sc.coupling.overlap_cloth_prep = overlap
-        sim = Simulation(prepare_scene(sc), "cuda:0")
+        sim, led = _switch_shot(lambda sc: setattr(sc.coupling, "overlap_cloth_prep", overlap), graphs, 18)
         assert (sim.coupler._prep_stream is not None) == overlap
-        sim.use_graphs = graphs
-        sim.prime()
-        for _ in range(18):
-            sim.step_frame()
-        assert sim.graph_ok
         if graphs:
             assert isinstance(sim._graph, list) == overlap  # (None, side, main, post) against one graph
-        led = sim.ledger()
-        assert led["error"] < 1e-5
         out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"], int(sim.coupler.ccd.hits.numpy()[0])))
-    n0, x0, a0, h0 = out[0]
-    assert h0 > 0
-    for n1, x1, a1, h1 in out[1:]:
-        assert abs(n0 - n1) <= max(3, n0 // 50)
-        assert np.abs(x0 - x1).max() < 5e-3  # [m]
-        assert abs(a0 - a1) <= 0.02 * max(a0, 1e-9)
+    assert out[0][3] > 0
+    _assert_same_shots(out)

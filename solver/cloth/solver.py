@@ -138,8 +138,6 @@ class ClothSolver:
         self.mark = None
         """Optional `mark(stage_name)` called after PD, strain limiting and collisions
         (benchmark profiling; set by Simulation._device_substep)."""
-        self._prepared = False
-        """`prepare_step` has run for the coming `step` (host flag, read while recording)."""
         xs, tris, masses, vels, sats = [], [], [], [], []
         mats_t, mats_n = [], []
         pins = []
@@ -376,19 +374,15 @@ class ClothSolver:
         if self.collisions is not None:
             self.collisions.update_control(t)
 
-    def prepare_step(self) -> bool:
+    def prepare_step(self):
         """The part of `step` that reads only the cloth as it stands at the start of the substep
         (positions, saturation, colliders): the wet bonds' search (adhesion_lin2014.prepare).
-        Called before `step` (beside the liquid step: coupling.overlap_cloth_prep), the next
-        `step` skips it. Returns whether there was anything to run."""
-        if self.node_count == 0 or self.adhesion is None:
-            return False
-        self.adhesion.prepare()
-        self._prepared = True
-        return True
+        Run ahead of `step(dt, prepared=True)` (beside the liquid step: coupling.overlap_cloth_prep)."""
+        if self.node_count and self.adhesion is not None:
+            self.adhesion.prepare()
 
-    def step(self, dt: float):
-        """Advance the cloth by one substep dt [s].
+    def step(self, dt: float, prepared: bool = False):
+        """Advance the cloth by one substep dt [s]; `prepared`: `prepare_step` has run for it.
 
         Reads nothing back from the device, synchronises nothing and allocates nothing (the
         data-dependent loops run on the device, device_loops.py), so the substep can be
@@ -398,9 +392,8 @@ class ClothSolver:
             return
         mark = self.mark or (lambda name: None)
         if self.adhesion is not None:
-            if not self._prepared:
-                self.adhesion.prepare()  # wet friction, adhesion pairs at x_n (adhesion_lin2014.py)
-            self._prepared = False
+            if not prepared:
+                self.prepare_step()  # wet friction, adhesion pairs at x_n (adhesion_lin2014.py)
             self.pd.solve(self, dt, self.adhesion.apply)  # bonds move the inertial targets
             self.adhesion.correct(self.pd.xk, dt)  # and hold against the elastic forces
         else:

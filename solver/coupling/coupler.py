@@ -425,10 +425,6 @@ class Coupler:
         Simulation._beside_liquid_parts) are made beside the liquid work on `_prep_stream`."""
         self._prep_stream = side_stream(d, self.overlap_prep)
         """The overlapped preparation's CUDA stream (made here, never in the step), else None."""
-        self.prep_beside = False
-        """Set by the Simulation while it records the substep as parts: `porous_step` makes CCD
-        pass 2's mesh on `_prep_stream` beside (A3)'s share; `_ccd_prepared` says pass 1's is made."""
-        self._ccd_prepared = False
         self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)
         """Liquid particles whose (A3) velocity change hit the guard dv_max since the start [count]."""
         self.g_dt = float(np.linalg.norm(np.asarray(scene.gravity, np.float64))) * sub_dt
@@ -528,21 +524,19 @@ class Coupler:
         if self.concurrent_cloth:
             self.ccd.snapshot(self.cloth)  # the cloth as the liquid sees it, before it steps
 
-    def liquid_cloth_ccd(self, dt: float):
+    def liquid_cloth_ccd(self, dt: float, prepared: bool = False):
         """Swept liquid segments against the moving cloth: no tunnelling (issue 4 item 8).
         With the concurrent cloth, against the cloth's copy of `update_pore_particles`."""
         if not self.has_cloth:
             return
         self.ccd.before_cloth(self.liquid, self.x_old, self.cloth, concurrent=self.concurrent_cloth,
-                              prepared=self._ccd_prepared)
-        self._ccd_prepared = False
+                              prepared=prepared)
 
     def prepare_ccd_pass1(self):
         """CCD pass 1's mesh of the cloth as it stands (LiquidClothCCD.prepare_before), ahead
-        of `liquid_cloth_ccd` (beside the liquid step: coupling.overlap_cloth_prep)."""
-        if self.has_cloth and not self.concurrent_cloth:
+        of `liquid_cloth_ccd(dt, prepared=True)` (beside the liquid step: coupling.overlap_cloth_prep)."""
+        if self.has_cloth:
             self.ccd.prepare_before(self.cloth)
-            self._ccd_prepared = True
 
     def join_concurrent_cloth(self):
         """After the concurrent cloth and liquid steps: the momentum CCD pass 1 took from the
@@ -666,9 +660,11 @@ class Coupler:
         rate = dt * float(p.k_d) * self._diffusion_rate_bound * (smax + abs(float(p.eta_d)))
         return int(max(1, math.ceil(rate / 0.5)))
 
-    def porous_step(self, dt: float):
+    def porous_step(self, dt: float, prep_beside: bool = False):
         """Seed 2.3-2.7: saturation (1-3), pore flow (4-5), absorption (2.5), emission (6-7),
-        diffusion (8-9) in n sub-steps; then the wet weight goes to the cloth."""
+        diffusion (8-9) in n sub-steps; then the wet weight goes to the cloth. `prep_beside`
+        (coupling.overlap_cloth_prep, with a side stream): CCD pass 2's mesh is made on it
+        beside (A3)'s share."""
         if not self.has_cloth:
             return
         p = self.params
@@ -683,7 +679,7 @@ class Coupler:
         if start is self.x_old:
             wp.copy(self.x_old, liq.x)
         # (coupling.overlap_cloth_prep: CCD pass 2's mesh of the moved cloth beside the share)
-        prepared = bool(self.prep_beside and self._prep_stream is not None)
+        prepared = bool(prep_beside and self._prep_stream is not None)
         join = run_beside(self._prep_stream, d, lambda: self.ccd.prepare_after(cl)) if prepared else no_join
         self.share_cloth_motion(dt)
         join()
