@@ -213,11 +213,13 @@ class Simulation:
         beside the liquid step pays: the last substep's deferred diffusion and the wet weight
         it gives the cloth (porous.concurrent_diffusion, coupler._deferred_diffusion), then the
         work that reads only the cloth as it stands (coupling.overlap_cloth_prep: the wet
-        bonds' search, ClothSolver.prepare_step, and CCD pass 1's mesh, coupler.
-        prepare_ccd_pass1). `side` is replayed on a second stream beside `main` (steps 2-4:
-        pores and the liquid step; with the concurrent diffusion alone also CCD pass 1),
-        `post` (the rest: CCD pass 1, forces, cloth, porous_step, compaction) waits for both;
-        inside `post`, CCD pass 2's mesh is made beside (A3)'s share (coupler.porous_step).
+        bonds' search, ClothSolver.prepare_step, CCD pass 1's mesh, coupler.
+        prepare_ccd_pass1, and the attachment's pore grid, coupler.prepare_attach_grid).
+        `side` is replayed on a second stream beside `main` (steps 2-4: pores and the liquid
+        step; with the concurrent diffusion alone also CCD pass 1), `post` (the rest: CCD pass
+        1, forces, cloth, porous_step, compaction) waits for both; inside `post`, CCD pass 2's
+        mesh and the porous stages' pore grid are made beside (A3)'s share and CCD pass 2
+        (coupler.porous_step).
         Inside one capture a forked stream cannot stay unjoined across the liquid's
         `wp.capture_while` loops (CUDA error 904, measured on an H200 in the eighteenth
         session), so the side part is a graph of its own. The same launches as
@@ -238,6 +240,7 @@ class Simulation:
             if overlap:
                 cl.prepare_step()
                 co.prepare_ccd_pass1()
+                co.prepare_attach_grid()
 
         def main():
             co.update_pore_particles()
@@ -248,7 +251,7 @@ class Simulation:
         def post():
             if overlap:
                 co.liquid_cloth_ccd(dt, prepared=True)
-            co.liquid_to_cloth_forces()
+            co.liquid_to_cloth_forces(grid_ready=overlap)
             cl.step(dt, prepared=overlap)
             co.porous_step(dt, prep_beside=overlap)
             liq.compact()

@@ -301,21 +301,33 @@ def test_overlapped_cloth_prep_gives_the_serial_frames_bitwise(monkeypatch):
     start of the substep (beside the liquid step on a GPU), CCD pass 2's mesh before (A3)'s
     share (beside it), CCD pass 1 after the liquid step in the last part: the substep as the
     parts of Simulation._beside_liquid_parts, run in turn here (the CPU has no second stream),
-    is bitwise the serial substep, through the impact (CCD hits) and the wet bonds."""
+    is bitwise the serial substep, through the impact (CCD hits) and the wet bonds. With the
+    side streams, the attachment and (A3)'s share walk a pore grid of their own (sorted in the
+    first part), and porous_step sorts the moved pores into the porous stages' grid before the
+    share (beside it on a GPU)."""
     import wick.solver.coupling.coupler as coupler_mod
 
     monkeypatch.setattr(coupler_mod, "run_beside", lambda side, device, work: (work(), coupler_mod.no_join)[1])
     FR = 18
     out = []
     for parts in (False, True):
+        if parts:  # (objects stand for the side streams; run_beside runs the work at once)
+            monkeypatch.setattr(coupler_mod, "side_stream", lambda device, enabled: object() if enabled else None)
         sim = Simulation(prepare_scene(_scene()), DEVICE)
         co = sim.coupler
-        assert co.overlap_prep and co._prep_stream is None  # (no stream on the CPU: in place)
+        assert co.overlap_prep
+        assert (co._prep_stream is not None) == parts  # (no stream on the CPU: in place)
+        assert (co.attach_grid is not co.pore_grid) == parts
         calls = []
         prep = sim.cloth.prepare_step
         sim.cloth.prepare_step = lambda: (calls.append(1), prep())[1]
+        builds = []
+        for name, grid in (("attach", co.attach_grid), ("pores", co.pore_grid)):
+            if name == "attach" and grid is co.pore_grid:
+                continue  # (the serial substep's attachment walks pore_grid itself)
+            b = grid.build
+            grid.build = (lambda b, name: lambda *a: (builds.append(name), b(*a))[1])(b, name)
         if parts:
-            co._prep_stream = object()  # (stands for the side stream; run_beside runs the work at once)
 
             def substep(dt, mark=None):
                 for part in sim._beside_liquid_parts(dt):
@@ -331,7 +343,12 @@ def test_overlapped_cloth_prep_gives_the_serial_frames_bitwise(monkeypatch):
         out.append((frames, int(co.ccd.hits.numpy()[0])))
         # the bond search once per substep in both: ahead of the cloth step in the parts, inside
         # it in the serial substep (the prepared step does not search again)
-        assert sum(calls) == FR * sim.scene.substeps
+        steps = FR * sim.scene.substeps
+        assert sum(calls) == steps
+        # serial: one pore grid, sorted in porous_step and reused by the next attachment (built
+        # again only in the first substep); parts: the attachment's own every substep, too
+        assert builds.count("pores") == steps + (0 if parts else 1)
+        assert builds.count("attach") == (steps if parts else 0)
     assert out[0][1] > 0  # the CCD stopped particles: its meshes mattered
     assert out[0][0][-1][3].shape[0] > 100
     assert out[0][1] == out[1][1]

@@ -425,6 +425,20 @@ class Coupler:
         Simulation._beside_liquid_parts) are made beside the liquid work on `_prep_stream`."""
         self._prep_stream = side_stream(d, self.overlap_prep)
         """The overlapped preparation's CUDA stream (made here, never in the step), else None."""
+        beside = self._prep_stream is not None
+        self._pore_stream = side_stream(d, self.overlap_prep) if beside else None
+        """(overlap_cloth_prep) the stream on which porous_step places the pores at the moved
+        cloth and sorts them into `pore_grid`, beside (A3)'s share and CCD pass 2, else None."""
+        self.attach_grid = UniformGrid(P, self.cell_size, device=d, dilate=True) if beside else self.pore_grid
+        """The pore particles by cell for (A1)'s attachment and (A3)'s share, which read the
+        pores where the substep started. With the overlap on a GPU a grid of its own, sorted
+        beside the liquid step (`prepare_attach_grid`), so that porous_step can sort the moved
+        pores into `pore_grid` while the share still walks these; otherwise `pore_grid` itself."""
+        self.attach_x = wp.zeros(P, dtype=wp.vec3, device=d) if beside else self.pore_x
+        """Pore positions of `attach_grid` [m], vec3[P]: those of the substep's start (the
+        values update_pore_particles computes into pore_x); `pore_x` itself without the overlap."""
+        self._attach_v = wp.zeros(P, dtype=wp.vec3, device=d) if beside else None
+        """Scratch for the pore velocities interpolated with `attach_x` [m/s], vec3[P] (unread)."""
         self.share_clamped = wp.zeros(1, dtype=wp.int32, device=d)
         """Liquid particles whose (A3) velocity change hit the guard dv_max since the start [count]."""
         self.g_dt = float(np.linalg.norm(np.asarray(scene.gravity, np.float64))) * sub_dt
@@ -448,20 +462,21 @@ class Coupler:
                           self.node_pore],
                   outputs=[self.cloth.node_liquid_mass, self.cloth.node_saturation])
 
-    def _near_walk(self, kernel, coop_kernel, inputs, outputs, zero, x=None, laned_kernel=None):
-        """A grid walk over the liquid particles from the pore grid (attach, share motion,
-        absorption). One thread per particle (dim = capacity), or with `coop_liquid` a block of
-        lanes per particle over the particles near a pore only: with `x` (their positions) the
-        list is made first (neighbors.list_near; else the last list is walked), and `zero`, the
-        walk's per-particle output, is zeroed, which is what the one-thread walk writes for
-        every particle off the list."""
+    def _near_walk(self, kernel, coop_kernel, inputs, outputs, zero, x=None, laned_kernel=None, grid=None):
+        """A grid walk over the liquid particles from a pore grid (attach, share motion:
+        `attach_grid`; absorption: `pore_grid`, the default `grid`). One thread per particle
+        (dim = capacity), or with `coop_liquid` a block of lanes per particle over the particles
+        near a pore only: with `x` (their positions) the list is made first (neighbors.list_near,
+        from `grid`; else the last list is walked), and `zero`, the walk's per-particle output,
+        is zeroed, which is what the one-thread walk writes for every particle off the list."""
+        grid = self.pore_grid if grid is None else grid
         if not self.coop_liquid:
             launch_walk(kernel, coop_kernel, self.capacity, list(inputs) + list(outputs), False, self.device)
             return
         if x is not None:
             self.near_count.zero_()
             wp.launch(list_near, dim=self.capacity, device=self.device,
-                      inputs=[self.liquid.count, x, self.pore_grid.view], outputs=[self.near_count, self.near_list])
+                      inputs=[self.liquid.count, x, grid.view], outputs=[self.near_count, self.near_list])
         if zero is not None:
             zero.zero_()
         if self.liquid_walk_lanes > 0 and laned_kernel is not None:
@@ -538,15 +553,28 @@ class Coupler:
         if self.has_cloth:
             self.ccd.prepare_before(self.cloth)
 
+    def prepare_attach_grid(self):
+        """`attach_grid` at the pores of the cloth as it stands (the substep's start), ahead of
+        `liquid_to_cloth_forces(grid_ready=True)`: beside the liquid step with the overlap
+        (Simulation._beside_liquid_parts), in line in `_attach` otherwise. Nothing without its
+        own grid (no overlap: `_attach` reuses or builds `pore_grid`)."""
+        if not self.has_cloth or self.attach_grid is self.pore_grid:
+            return
+        wp.launch(interpolate_pores, dim=self.pore_count, device=self.device,
+                  inputs=[self.cloth.x, self.cloth.v, self.pore_nodes, self.pore_bary],
+                  outputs=[self.attach_x, self._attach_v])
+        self.attach_grid.build(self.attach_x, self._pore_count_arr)
+
     def join_concurrent_cloth(self):
         """After the concurrent cloth and liquid steps: the momentum CCD pass 1 took from the
         liquid goes to the cloth's next step (as pass 2's always does)."""
         if self.has_cloth and self.concurrent_cloth:
             self.ccd.land_pending(self.cloth)
 
-    def liquid_to_cloth_forces(self):
+    def liquid_to_cloth_forces(self, grid_ready: bool = False):
         """liquid.pore_force -> cloth.external_force by the weights w (two-way coupling); with
-        the added mass on, gathered per node together with (A2, A4) by `_attach`."""
+        the added mass on, gathered per node together with (A2, A4) by `_attach`. `grid_ready`:
+        `prepare_attach_grid` has run for this substep (beside the liquid step)."""
         if not self.has_cloth:
             return
         pf = getattr(self.liquid, "pore_force", None)
@@ -556,12 +584,12 @@ class Coupler:
         self._attached = False
         if (self.added_mass and getattr(cl, "node_added_mass", None) is not None
                 and getattr(cl, "node_added_normal", None) is not None):
-            self._attach(pf)
+            self._attach(pf, grid_ready)
         else:
             wp.launch(scatter_pore_forces, dim=self.pore_count, device=self.device,
                       inputs=[pf, self.pore_nodes, self.pore_bary], outputs=[cl.external_force])
 
-    def _attach(self, pore_force):
+    def _attach(self, pore_force, grid_ready: bool = False):
         """(A1-A2) of added_mass.py: attached liquid per pore particle (the walks), then per node
         in one gather (added_mass.node_coupling): the liquid's forces `pore_force` on the
         pores to cloth.external_force, the attached mass (A2) and (A4) to
@@ -569,7 +597,10 @@ class Coupler:
         remembered for (A3)."""
         cl, liq, d = self.cloth, self.liquid, self.device
         added = cl.node_added_mass
-        if not (self.reuse_pore_grid and self._pore_grid_current):
+        if self.attach_grid is not self.pore_grid:  # (its own grid: overlap_cloth_prep on a GPU)
+            if not grid_ready:
+                self.prepare_attach_grid()
+        elif not (self.reuse_pore_grid and self._pore_grid_current):
             self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self._pore_grid_current = False  # the cloth moves next
         self._liquid_grid_build()  # (A2) gathers over the liquid at these positions
@@ -577,10 +608,10 @@ class Coupler:
         wp.copy(self.x_attach, liq.x)
         self.v_attached_max.zero_()
         self._near_walk(am.attach_liquid, am.attach_liquid_coop,
-                        inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.pore_grid.view, self.pore_x,
+                        inputs=[liq.count, liq.x, liq.radius, liq.remove_flag, self.attach_grid.view, self.attach_x,
                                 self.pore_volume, self.h_pore, self.s_ref, self.liquid_v_before],
                         outputs=[self.liquid_attach, self.v_attached_max], zero=self.liquid_attach, x=liq.x,
-                        laned_kernel=am.attach_liquid_laned)
+                        laned_kernel=am.attach_liquid_laned, grid=self.attach_grid)
         # (A5): (A2) and the predictor in one walk (one lane per pore with the tiled pore walks)
         if self.predict_liquid_force:
             L = self.pore_walk_lanes if (self.coop_pores and self.pore_walk_lanes > 0) else 1
@@ -644,8 +675,8 @@ class Coupler:
                           self.node_share_ratio, float(getattr(cl, "added_mass_tangential", 1.0))],
                   outputs=[self.pore_dv])
         self._near_walk(am.share_motion, am.share_motion_coop,  # (the list of the attach: same x, same grid)
-                        inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.pore_grid.view,
-                                self.pore_x, self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max,
+                        inputs=[liq.count, self.x_attach, self.liquid_attach, liq.radius, self.attach_grid.view,
+                                self.attach_x, self.pore_volume, self.pore_dv, self.h_pore, self.v_attached_max,
                                 self.g_dt, am.SHARE_GUARD, float(dt)],
                         outputs=[liq.x, liq.v, self.share_clamped], zero=None,
                         laned_kernel=am.share_motion_laned)
@@ -678,8 +709,11 @@ class Coupler:
         start = self.x_attach if (self._attached and not self.concurrent_cloth) else self.x_old
         if start is self.x_old:
             wp.copy(self.x_old, liq.x)
-        # (coupling.overlap_cloth_prep: CCD pass 2's mesh of the moved cloth beside the share)
-        prepared = bool(prep_beside and self._prep_stream is not None)
+        # (coupling.overlap_cloth_prep: beside the share and CCD pass 2, which read neither, the
+        # pores at the moved cloth sorted into pore_grid on one stream (the share walks
+        # attach_grid / attach_x), CCD pass 2's mesh of the moved cloth on another)
+        prepared = bool(prep_beside and self._prep_stream is not None and self._pore_stream is not None)
+        join_pores = run_beside(self._pore_stream, d, lambda: self._place_pores(p.enabled)) if prepared else no_join
         join = run_beside(self._prep_stream, d, lambda: self.ccd.prepare_after(cl)) if prepared else no_join
         self.share_cloth_motion(dt)
         join()
@@ -688,11 +722,12 @@ class Coupler:
         self.ccd.after_cloth(liq, start, cl, start_given=True, prepared=prepared)
         self._mark("porous_ccd_pass2")
         # pore particles at the cloth's new positions
-        wp.launch(interpolate_pores, dim=P, device=d,
-                  inputs=[cl.x, cl.v, self.pore_nodes, self.pore_bary], outputs=[self.pore_x, self.pore_v])
+        if prepared:
+            join_pores()
+        else:
+            self._place_pores(p.enabled)
         if not p.enabled:
             return
-        self.pore_grid.build(self.pore_x, self._pore_count_arr)
         self._pore_grid_current = True  # also where the next substep's pores start
         self._liquid_grid_build()
         if not self._bnd_static:
@@ -773,6 +808,15 @@ class Coupler:
         # drip_limit_frames by the liquid (Solenthaler & Gross 2011)
         # wet weight and saturation for the cloth (item 7)
         self._write_cloth()
+
+    def _place_pores(self, grid: bool):
+        """Pore particles at the cloth's current positions (pore_x, pore_v), and with `grid`
+        sorted into pore_grid (the porous stages' walks)."""
+        wp.launch(interpolate_pores, dim=self.pore_count, device=self.device,
+                  inputs=[self.cloth.x, self.cloth.v, self.pore_nodes, self.pore_bary],
+                  outputs=[self.pore_x, self.pore_v])
+        if grid:
+            self.pore_grid.build(self.pore_x, self._pore_count_arr)
 
     def _diffusion(self, x: wp.array, branch: bool, dt: float):
         """2.7 (eqs 8-9) for the time since the last diffusion step (diffusion_interval x dt) in
