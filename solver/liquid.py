@@ -745,24 +745,31 @@ class LiquidSolver:
         C = self.capacity
         dt = float(dt)
         mark = self.mark or (lambda name: None)
-        # 1. boundary particles (pores copied in, grid + Akinci volumes when moved)
-        self._update_boundary()
-        mark("sph_boundary")
-        # 2. neighbours
+        # 1. boundary particles (pores copied in, grid + Akinci volumes when moved) and 2. the
+        # neighbours. The boundary's sort and its lists read nothing of the fluid's but the
+        # supports: with liquid.concurrent_lists they run on the side stream beside the fluid
+        # grid's sort and lists (in turn with a profiler, which marks the boundary's stage)
+        profiled = self.mark is not None
+        if profiled:
+            self._update_boundary()
+            mark("sph_boundary")
         wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS, self.x],
                   outputs=[self.support, self.xh], device=d)
-        join = None
-        if self.boundary_count > 0:  # needs only the supports and the boundary grid (step 1)
-            join = run_beside(self._side_stream, d, lambda: self.boundary_neighbors.build(
-                self.x, self.support, self.count, self.boundary_grid, self.boundary_x, self.boundary_support,
-                exclude_self=False))
+
+        def boundary():
+            if not profiled:
+                self._update_boundary()
+            if self.boundary_count > 0:  # needs only the supports and the boundary grid (step 1)
+                self.boundary_neighbors.build(self.x, self.support, self.count, self.boundary_grid, self.boundary_x,
+                                              self.boundary_support, exclude_self=False)
+
+        join = run_beside(self._side_stream if self.boundary_count > 0 else None, d, boundary)
         self.fluid_grid.build(self.x, self.count)
         # (the candidates read as packed (x, h) words: reading x and h apart measured 3 % slower
         # on an H200, twelfth session, 4.89 -> 5.04 ms per frame of fig1_full's neighbour search)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
                                    self.x, self.support, exclude_self=True, pxh=self.xh)
-        if join is not None:
-            join()
+        join()
         F, B, N = self._views()
         mark("sph_neighbor_search")
         # 3. densities and factors alpha

@@ -95,10 +95,12 @@ class LiquidParams:
     capacity (lanes.device_lanes); on the CPU anything but 1 runs the laned kernel with one lane
     (the same lists)."""
     concurrent_lists: bool = True
-    """CUDA only: build the fluid-boundary neighbour lists on a second stream while the fluid
-    grid and the fluid-fluid lists are built (a fork and a join inside the substep's graph;
-    the same lists either way). A GPU speed choice, on: timed faster on an H100 (the neighbour
-    search 5.9 -> 4.4 ms per frame, fig1_full; docs/performance.md)."""
+    """CUDA only: the boundary particles' update (the pores copied in, their grid sorted) and
+    the fluid-boundary neighbour lists on a second stream while the fluid grid is sorted and
+    the fluid-fluid lists are built (a fork and a join inside the substep's graph; the same
+    lists either way). A GPU speed choice, on: timed faster on an H100 (the neighbour search
+    5.9 -> 4.4 ms per frame, fig1_full; docs/performance.md); the boundary's sort beside the
+    fluid's since the twenty-second session."""
 
     @property
     def nominal_mass(self) -> float:
