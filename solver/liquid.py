@@ -672,15 +672,36 @@ class LiquidSolver:
                     wp.launch(dfsph.compute_density_residual_laned, dim=CL, inputs=args + [lanes], device=d)
                 else:
                     wp.launch(dfsph.compute_density_residual, dim=C, inputs=args, device=d)
+            # the increment is applied in every iteration, the last one included (BK17 Alg. 2/3)
+            check = [self._err, self._err_max, float(scale), float(tol), float(max_tol), int(it_min), it_cap, slot,
+                     self.solve_iterations, self.solve_residual, self.not_converged]
+            if loop_on_device:  # (the body runs only while active: the check rides on the increment)
+                if self.laned:
+                    wp.launch(dfsph.apply_pressure_laned_checked, dim=CL,
+                              inputs=[F, B, N, self.rho0, dt, self._dk, kap] + check + [lanes], device=d)
+                else:
+                    wp.launch(dfsph.apply_pressure_checked, dim=C,
+                              inputs=[F, B, N, self.rho0, dt, self._dk, kap] + check, device=d)
+                if self.boundary_response is not None:
+                    self.boundary_response(dt)
+                return
             wp.launch(dfsph.check_convergence, dim=1,
                       inputs=[self._err, self._err_max, self.count, float(scale), float(tol),
                               float(max_tol), int(it_min), it_cap, slot,
                               self.solve_iterations, self.solve_residual, self.not_converged, self._live],
                       device=d)
-            # the increment is applied in every iteration, the last one included (BK17 Alg. 2/3)
             apply()
 
+        loop_on_device = self._loop_on_device()
         self._run_loop(iteration, it_cap)
+
+    def _loop_on_device(self) -> bool:
+        """`_run_loop` is a `wp.capture_while` (the CPU, or a CUDA graph with conditional
+        nodes): its body runs only while the flag is up, so each iteration's convergence check
+        is folded into its pressure increment (dfsph.apply_pressure_checked: one launch less
+        per iteration, the same arithmetic)."""
+        d = self.device
+        return bool(d.is_cpu or conditional_nodes(d))
 
     def _run_loop(self, body, max_passes: int):
         """`while not_converged[0]: body()` without a host round trip where possible:
@@ -694,7 +715,7 @@ class LiquidSolver:
           (the only host read of a solve; extra passes of a group do nothing).
         """
         d = self.device
-        if d.is_cpu or conditional_nodes(d):
+        if self._loop_on_device():
             wp.capture_while(self.not_converged, body)
         elif d.is_capturing:
             for _ in range(max_passes):

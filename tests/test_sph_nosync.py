@@ -67,12 +67,13 @@ def test_step_reads_nothing_back_allocates_nothing_and_launches_the_same(device)
     assert len(set(its)) > 1 and max(i[1] for i in its) > 2
     # ... while the host launched the same kernels every step (the loops are device loops;
     # on the CPU `wp.capture_while` reads the flag in place), except for the iteration
-    # kernels themselves (3 per iteration, counted on the device)
-    fixed = [n - 3 * (a + b) for n, (a, b) in zip(launches, its)]
+    # kernels themselves (2 per iteration, counted on the device: the residual, and the
+    # pressure increment with the convergence check folded in, dfsph.apply_pressure_checked)
+    fixed = [n - 2 * (a + b) for n, (a, b) in zip(launches, its)]
     assert len(set(fixed)) == 1
     x = ls.x.numpy()[:ls.active_count()]
     assert x[:, 1].min() > 0.0 and ls.active_count() == 515  # it landed on the floor, none lost
-    print(f"\nwp.launch calls per eager liquid step: {fixed[0]} + 3 per solver iteration")
+    print(f"\nwp.launch calls per eager liquid step: {fixed[0]} + 2 per solver iteration")
 
 
 def test_recorded_step_replays_bitwise_like_eager_launches(device):

@@ -546,6 +546,51 @@ def apply_pressure_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
 
 
 @wp.kernel
+def apply_pressure_checked(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                           dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
+                           err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
+                           scale: float, tol: float, max_tol: float, it_min: int, it_max: int, slot: int,
+                           iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
+                           active: wp.array(dtype=wp.int32)):
+    """One launch for check_convergence and apply_pressure, inside a device loop that runs its
+    body only while `active` (wp.capture_while: the iteration is live, so the increment is
+    applied; what the two launches do, with the same arithmetic): thread 0 also updates the
+    residuals, the count and the loop flag (convergence_step), which no other thread reads."""
+    i = wp.tid()
+    if i == 0:
+        convergence_step(err_sum, err_max, F.count, scale, tol, max_tol, it_min, it_max, slot, iterations,
+                         residual, active)
+    if i >= F.count[0]:
+        return
+    dv = pressure_dv_part(i, 0, 1, F, B, N, rho0, dk)
+    F.v[i] = F.v[i] + dt * dv
+    kappa[i] = kappa[i] + dk[i]
+
+
+@wp.kernel
+def apply_pressure_laned_checked(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                                 dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
+                                 err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
+                                 scale: float, tol: float, max_tol: float, it_min: int, it_max: int, slot: int,
+                                 iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
+                                 active: wp.array(dtype=wp.int32), lanes: int):
+    """apply_pressure_checked with `lanes` threads per particle (apply_pressure_laned)."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    dv = wp.vec3(0.0)
+    if i < F.count[0]:
+        dv = pressure_dv_part(i, lane, lanes, F, B, N, rho0, dk)
+    dv = lane_sum_vec3(dv, lanes)
+    if lane == 0 and i < F.count[0]:
+        F.v[i] = F.v[i] + dt * dv
+        kappa[i] = kappa[i] + dk[i]
+    if tid == 0:
+        convergence_step(err_sum, err_max, F.count, scale, tol, max_tol, it_min, it_max, slot, iterations,
+                         residual, active)
+
+
+@wp.kernel
 def begin_solve(slot: int, iterations: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
                 live: wp.array(dtype=wp.int32), err_sum: wp.array(dtype=wp.float32),
                 err_max: wp.array(dtype=wp.float32)):
@@ -557,6 +602,35 @@ def begin_solve(slot: int, iterations: wp.array(dtype=wp.int32), active: wp.arra
     for k in range(ERR_SLOTS):
         err_sum[k] = 0.0
         err_max[k] = 0.0
+
+
+@wp.func
+def convergence_step(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
+                     count: wp.array(dtype=wp.int32), scale: float, tol: float, max_tol: float,
+                     it_min: int, it_max: int, slot: int,
+                     iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
+                     active: wp.array(dtype=wp.int32)):
+    """check_convergence of an active iteration (the residuals, the count, the loop flag, the
+    error sums cleared), for one thread: check_convergence's, or the first thread of the
+    checked pressure increment (apply_pressure_checked)."""
+    n = wp.max(count[0], 1)
+    es = float(0.0)
+    em = float(0.0)
+    for k in range(ERR_SLOTS):
+        es += err_sum[k]
+        em = wp.max(em, err_max[k])
+        err_sum[k] = 0.0
+        err_max[k] = 0.0
+    r = scale * es / float(n)
+    rm = scale * em
+    residual[2 * slot] = r
+    residual[2 * slot + 1] = rm
+    it = iterations[slot] + 1
+    iterations[slot] = it
+    cont = int(0)
+    if it < it_max and (it < it_min or r > tol or rm > max_tol):
+        cont = 1
+    active[0] = cont
 
 
 @wp.kernel
@@ -577,24 +651,7 @@ def check_convergence(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dty
     live[0] = a
     if a == 0:
         return
-    n = wp.max(count[0], 1)
-    es = float(0.0)
-    em = float(0.0)
-    for k in range(ERR_SLOTS):
-        es += err_sum[k]
-        em = wp.max(em, err_max[k])
-        err_sum[k] = 0.0
-        err_max[k] = 0.0
-    r = scale * es / float(n)
-    rm = scale * em
-    residual[2 * slot] = r
-    residual[2 * slot + 1] = rm
-    it = iterations[slot] + 1
-    iterations[slot] = it
-    cont = int(0)
-    if it < it_max and (it < it_min or r > tol or rm > max_tol):
-        cont = 1
-    active[0] = cont
+    convergence_step(err_sum, err_max, count, scale, tol, max_tol, it_min, it_max, slot, iterations, residual, active)
 
 
 @wp.kernel
