@@ -33,6 +33,9 @@ def _drop_on_hammock(capacity=1500):
 
 
 def test_device_substep_reads_nothing_back_and_allocates_nothing():
+    if not wp.get_device(DEVICE).is_cpu:
+        pytest.skip("eager CUDA launches read the solves' flags by design (LiquidSolver._run_loop); on a GPU "
+                    "the substep is the recorded graph (tests/test_gpu_switches.py, tests/test_sph_nosync.py)")
     sim = _drop_on_hammock()
     n0 = sim.liquid.active_count()
     for _ in range(2):
@@ -50,6 +53,19 @@ def test_device_substep_reads_nothing_back_and_allocates_nothing():
     np.testing.assert_allclose(sim.cloth.node_liquid_mass.numpy().sum(), led["absorbed"], rtol=1e-5)  # wet weight
     assert sim.liquid.active_count() <= n0
     assert led["error"] < 1e-9
+
+
+def test_a_liquid_alone_records_one_graph():
+    """Without a cloth the substep is one CUDA graph (no parts on side streams): the coupler's
+    switches read off, not missing (a missing one failed the capture, so a liquid-only shot
+    stepped eagerly on a GPU)."""
+    s = SceneSpec(substeps=2)
+    s.liquid.capacity = 50
+    s.sources = [BoxSource(name="tank", lower=(0.0, 0.0, 0.0), upper=(0.05, 0.05, 0.05))]
+    sim = Simulation(prepare_scene(s), DEVICE)
+    assert not sim.coupler.has_cloth
+    assert sim._multi_graph() is None
+    assert not sim.coupler.overlap_prep and sim.coupler._prep_stream is None
 
 
 def test_sources_check_the_capacity_on_the_device():

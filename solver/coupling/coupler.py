@@ -89,6 +89,10 @@ class Coupler:
         self.mark = None
         """Optional `mark(stage_name)` called at the end of each sub-stage (benchmark profiling;
         set by Simulation._device_substep)."""
+        self.overlap_prep = False
+        """(CouplingParams.overlap_cloth_prep, set by _build for a scene with cloth)."""
+        self._prep_stream = self._pore_stream = None
+        """The overlap's side streams (made by _build with the overlap on a GPU)."""
         if not self.has_cloth:
             return
         with wp.ScopedDevice(self.device):
