@@ -152,8 +152,10 @@ class Simulation:
 
     @contextlib.contextmanager
     def _marks(self, mark):
-        """The liquid, the coupler and the cloth mark their own sub-stages with `mark` inside."""
-        self.liquid.mark = self.coupler.mark = self.cloth.mark = mark
+        """The liquid, the coupler and the cloth mark their own sub-stages with `mark` inside
+        (None for `_no_mark`: an unprofiled substep, whose parts may then fork onto side streams
+        where a profiled one runs them in turn, e.g. the liquid's boundary update)."""
+        self.liquid.mark = self.coupler.mark = self.cloth.mark = None if mark is _no_mark else mark
         try:
             yield
         finally:
