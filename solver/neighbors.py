@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 from .build_options import module_options
+from .determinism import is_deterministic
 from .lanes import lane_scan_exclusive_int, lane_sum_int, laned_dim
 
 wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
@@ -179,6 +180,48 @@ def _compute_keys(
 
 
 @wp.kernel
+def _count_cells(
+    x: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
+    inv_cell_size: float,
+    mask: int,
+    keys: wp.array(dtype=wp.int32),
+    slot: wp.array(dtype=wp.int32),
+    cell_count: wp.array(dtype=wp.int32),
+):
+    """Counting sort, pass 1 (UniformGrid.build): each active point's bucket keys[i] and its
+    rank slot[i] among the bucket's points (an atomic increment of cell_count[bucket])."""
+    tid = wp.tid()
+    if tid >= count[0]:
+        return
+    k = grid_hash(grid_cell(x[tid], inv_cell_size), mask)
+    keys[tid] = k
+    slot[tid] = wp.atomic_add(cell_count, k, 1)
+
+
+@wp.kernel
+def _scatter_cells(
+    keys: wp.array(dtype=wp.int32),
+    slot: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    n: int,
+    table_size: int,
+    cell_start: wp.array(dtype=wp.int32),
+    cell_count: wp.array(dtype=wp.int32),
+    sorted_index: wp.array(dtype=wp.int32),
+    cell_end: wp.array(dtype=wp.int32),
+):
+    """Counting sort, pass 2: point i to its bucket's slots (cell_start = the exclusive scan of
+    cell_count), and cell_end = cell_start + cell_count for every bucket (one launch over
+    max(n, table_size) threads)."""
+    tid = wp.tid()
+    if tid < table_size:
+        cell_end[tid] = cell_start[tid] + cell_count[tid]
+    if tid < n and tid < count[0]:
+        sorted_index[cell_start[keys[tid]] + slot[tid]] = tid
+
+
+@wp.kernel
 def _mark_near(x: wp.array(dtype=wp.vec3), count: wp.array(dtype=wp.int32), inv_cell_size: float, mask: int,
                near: wp.array(dtype=wp.int32)):
     """near[bucket] = 1 for the 27 cells around each active point's cell (UniformGrid dilate)."""
@@ -223,7 +266,7 @@ class UniformGrid:
     """Hashed uniform grid over up to `capacity` points (active ones: index < count[0])."""
 
     def __init__(self, capacity: int, cell_size: float, device=None, table_size: int | None = None,
-                 dilate: bool = False):
+                 dilate: bool = False, counting: bool | None = None):
         self.device = wp.get_device(device)
         self.capacity = int(max(1, capacity))
         """Maximum number of points [count]."""
@@ -247,6 +290,25 @@ class UniformGrid:
         self.cell_end = wp.zeros(self.table_size, dtype=wp.int32, device=d)
         """One past the last sorted slot of each bucket, int32[table_size]."""
         self._end_bit = int(np.ceil(np.log2(self.table_size + 1))) + 1
+        if counting is None:  # (Warp's deterministic atomics leave int atomics alone: radix there)
+            counting = not is_deterministic(_count_cells)
+        self.counting = bool(counting)
+        """`build` sorts by a counting sort (an atomic count per bucket, a scan, a scatter:
+        five launches) instead of a radix sort (about fifteen). On the CPU the launches run in
+        thread order, so the buckets hold their points in index order, as after the stable radix
+        sort: the same grid, bit for bit. On a GPU the order inside a bucket follows the
+        atomics (the same points, another order: sums over neighbours may round differently),
+        so `shot.deterministic` keeps the radix sort."""
+        if self.counting:
+            self.slot = wp.zeros(self.capacity, dtype=wp.int32, device=d)
+            """Rank of each point in its bucket, int32[capacity] (counting sort)."""
+            self.cell_count = wp.zeros(self.table_size, dtype=wp.int32, device=d)
+            """Points per bucket, int32[table_size] (counting sort)."""
+            self._scan_temp = None
+            if d.is_cuda:
+                size = wp.utils.array_scan_temp_storage_size(self.table_size, wp.int32, device=d)
+                self._scan_temp = wp.empty(max(1, int(size)), dtype=wp.uint8, device=d)
+                """CUB's scratch of the scan, made once (no allocation in the step)."""
         self.dilate = bool(dilate)
         """`build` also marks the buckets near the points (`near`, `grid_near`)."""
         self.near = wp.zeros(self.table_size if self.dilate else 1, dtype=wp.int32, device=d)
@@ -270,14 +332,23 @@ class UniformGrid:
         """Sort points x (vec3, length >= capacity) with active count count[0] (device)."""
         d = self.device
         n = self.capacity
-        wp.launch(_compute_keys, dim=n,
-                  inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1, self.table_size],
-                  outputs=[self.keys, self.sorted_index], device=d)
-        wp.utils.radix_sort_pairs(self.keys, self.sorted_index, n, 0, self._end_bit)
-        wp.launch(_clear_cells, dim=self.table_size, inputs=[self.cell_start, self.cell_end], device=d)
-        wp.launch(_find_cell_bounds, dim=n,
-                  inputs=[self.keys, n, self.table_size], outputs=[self.cell_start, self.cell_end],
-                  device=d)
+        if self.counting:
+            self.cell_count.zero_()
+            wp.launch(_count_cells, dim=n, inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1],
+                      outputs=[self.keys, self.slot, self.cell_count], device=d)
+            wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False, temp_storage=self._scan_temp)
+            wp.launch(_scatter_cells, dim=max(n, self.table_size),
+                      inputs=[self.keys, self.slot, count, n, self.table_size, self.cell_start, self.cell_count],
+                      outputs=[self.sorted_index, self.cell_end], device=d)
+        else:
+            wp.launch(_compute_keys, dim=n,
+                      inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1, self.table_size],
+                      outputs=[self.keys, self.sorted_index], device=d)
+            wp.utils.radix_sort_pairs(self.keys, self.sorted_index, n, 0, self._end_bit)
+            wp.launch(_clear_cells, dim=self.table_size, inputs=[self.cell_start, self.cell_end], device=d)
+            wp.launch(_find_cell_bounds, dim=n,
+                      inputs=[self.keys, n, self.table_size], outputs=[self.cell_start, self.cell_end],
+                      device=d)
         if self.dilate:
             self.near.zero_()
             wp.launch(_mark_near, dim=n, inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1],

@@ -84,3 +84,32 @@ def test_bucket_is_murmur3_fmix32_of_the_summed_primes():
 
     got = _buckets(cells, mask + 1)
     assert list(got) == [ref(*map(int, c)) for c in cells]
+
+
+def test_counting_sort_grid_is_the_radix_sort_grid_bit_for_bit_on_the_cpu():
+    """UniformGrid's counting sort (the default without shot.deterministic) against its radix
+    sort: on the CPU the atomics run in thread order, so every bucket holds the same points in
+    the same (index) order; inactive points (index >= count) are in no bucket. Checked on a
+    clustered cloud whose buckets hold up to dozens of points, with a third of the capacity off."""
+    from wick.solver.neighbors import UniformGrid
+
+    rng = np.random.default_rng(3)
+    cap = 6000
+    x = np.concatenate([rng.normal(0.0, 0.05, (cap // 2, 3)), rng.uniform(-0.5, 0.5, (cap - cap // 2, 3))])
+    xa = wp.array(x.astype(np.float32), dtype=wp.vec3, device=DEVICE)
+    count = wp.array([4000], dtype=wp.int32, device=DEVICE)
+    grids = [UniformGrid(cap, 0.03, DEVICE, counting=c) for c in (False, True)]
+    for g in grids:
+        g.build(xa, count)
+    radix, counting = grids
+    assert counting.counting and not radix.counting
+    start, end = radix.cell_start.numpy(), radix.cell_end.numpy()
+    np.testing.assert_array_equal(counting.cell_end.numpy() - counting.cell_start.numpy(), end - start)
+    occupied = np.nonzero(end > start)[0]
+    assert (end - start).max() > 20 and (end - start).sum() == 4000
+    si_r, si_c = radix.sorted_index.numpy(), counting.sorted_index.numpy()
+    cs_c = counting.cell_start.numpy()
+    for b in occupied:
+        np.testing.assert_array_equal(si_c[cs_c[b]:cs_c[b] + end[b] - start[b]], si_r[start[b]:end[b]])
+    listed = np.concatenate([si_c[cs_c[b]:cs_c[b] + end[b] - start[b]] for b in occupied])
+    assert listed.max() < 4000 and len(np.unique(listed)) == 4000
