@@ -300,10 +300,12 @@ class UniformGrid:
         atomics (the same points, another order: sums over neighbours may round differently),
         so `shot.deterministic` keeps the radix sort."""
         if self.counting:
-            self.slot = wp.zeros(self.capacity, dtype=wp.int32, device=d)
-            """Rank of each point in its bucket, int32[capacity] (counting sort)."""
-            self.cell_count = wp.zeros(self.table_size, dtype=wp.int32, device=d)
-            """Points per bucket, int32[table_size] (counting sort)."""
+            self.slot = self.keys[self.capacity:]
+            """Rank of each point in its bucket, int32[capacity] (counting sort): the second
+            half of `keys`, the radix sort's scratch (no memory of its own)."""
+            self.cell_count = self.cell_end
+            """Points per bucket, int32[table_size] (counting sort): `cell_end` itself, which
+            the scatter turns into cell_start + count in place (each bucket by one thread)."""
             self._scan_temp = None
             if d.is_cuda:
                 size = wp.utils.array_scan_temp_storage_size(self.table_size, wp.int32, device=d)

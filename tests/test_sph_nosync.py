@@ -49,7 +49,7 @@ def test_step_reads_nothing_back_allocates_nothing_and_launches_the_same(device)
             st = ls.stats()
             its.append((st["divergence_iterations"], st["density_iterations"]))
             ls.compact()
-        assert len(set(its)) > 1 and max(i[1] for i in its) > 2
+        assert len(set(its)) > 1 and max(a + b for a, b in its) > 3
         x = ls.x.numpy()[:ls.active_count()]
         assert x[:, 1].min() > 0.0 and ls.active_count() == 515
         return
