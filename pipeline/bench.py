@@ -717,10 +717,11 @@ SUITE = (
     # default since the twenty-first session)
     _in_contact("scene (cloth prep in line)", "fig1_full", "coupling.overlap_cloth_prep=false"),
     _in_contact("scene (cloth prep in line)", "fig3_full", "coupling.overlap_cloth_prep=false"),
-    # each substep's diffusion beside the next liquid step (porous.concurrent_diffusion,
-    # seventeenth session; the same frames bitwise on the CPU; off)
-    _in_contact("scene (concurrent diffusion)", "fig1_full", "porous.concurrent_diffusion=true"),
-    _in_contact("scene (concurrent diffusion)", "fig3_full", "porous.concurrent_diffusion=true"),
+    # each substep's diffusion in line instead of beside the next liquid step
+    # (porous.concurrent_diffusion off; seventeenth session, the same frames bitwise on the
+    # CPU; on by default since the twenty-second session)
+    _in_contact("scene (diffusion in line)", "fig1_full", "porous.concurrent_diffusion=false"),
+    _in_contact("scene (diffusion in line)", "fig3_full", "porous.concurrent_diffusion=false"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

@@ -376,10 +376,11 @@ class PorousSection(_Model):
     diffusion_interval: int = Field(1, ge=1, le=64, description="Substeps per diffusion step [count]: the diffusion "
                                     "(eqs 8-9) runs in every diffusion_interval-th substep for the time since the "
                                     "last one; 1 = every substep (the seed). Mass is conserved either way.")
-    concurrent_diffusion: bool = Field(False, description="GPU speed choice, the same results: each substep's "
-                                       "diffusion runs at the start of the next substep on a second GPU stream, beside "
-                                       "the liquid step; a frame's last one before the frame is written. Needs "
-                                       "coupling.pore_pair_lists: false.")
+    concurrent_diffusion: Optional[bool] = Field(None, description="GPU speed choice, the same results: each "
+                                                 "substep's diffusion runs at the start of the next substep on a "
+                                                 "second GPU stream, beside the liquid step; a frame's last one before "
+                                                 "the frame is written. null (the default): on, unless "
+                                                 "coupling.pore_pair_lists (true with them is an error).")
     drip_limit_frames: int = Field(3, ge=0, le=100, description="Frames new drips are density/velocity limited.")
     drip_max_speed: float = Field(2.0, gt=0, description="Speed cap of new drips [m/s].")
 

@@ -294,13 +294,15 @@ class PorousParams:
     diffusion_interval-th substep, for the time since the last one (interval x dt, in its own
     n sub-steps). 1 (the default): every substep, as the seed. Wicking is slow beside a
     substep (k^d 0.1), so 2-4 give the same spread for less work; mass is conserved either way."""
-    concurrent_diffusion: bool = False
+    concurrent_diffusion: Any = None
     """GPU speed choice, the same physics: the diffusion of a substep (eqs 8-9, and the wet
     weight it hands to the cloth) runs at the start of the next substep on a second CUDA stream,
     beside the pore placement, the liquid step and CCD pass 1, none of which reads or writes
     what it does; the attachment waits for it. Each frame's last one runs before the frame's
     checks and output, so every frame is bitwise the serial one (the CPU runs it the same way,
-    in turn). Needs coupling.pore_pair_lists off."""
+    in turn). None (the default): on, unless coupling.pore_pair_lists (whose conditional
+    rebuild cannot run on a second stream; True with them is an error). On by default since the
+    twenty-second session (fig1_full 39.3 -> 38.1 ms per frame, H200)."""
     drip_limit_frames: int = 3
     """Frames during which a new drip's density and velocity are limited (Solenthaler & Gross 2011)."""
     drip_max_speed: float = 2.0

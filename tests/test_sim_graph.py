@@ -47,6 +47,7 @@ def test_device_substep_reads_nothing_back_and_allocates_nothing():
             sim._device_substep(dt)
         sim.liquid._after_step(dt)
         sim.time = t + dt
+    sim.coupler.flush_diffusion()  # (the concurrent diffusion's last one, as the frame's end runs it)
     led = sim.ledger()
     # the coupling did its work inside the recorded part: liquid went into the cloth
     assert led["absorbed"] > 0.2 * led["injected"]

@@ -367,8 +367,10 @@ class Coupler:
         """1 in a substep that runs the diffusion (every diffusion_interval-th), else 0 [-],
         shape [1], int32: the condition of its conditional graph node, and the early exit of its
         kernels on eager launches (device_loops.py). Always 1 with diffusion_interval 1."""
-        self.concurrent_diffusion = bool(getattr(self.params, "concurrent_diffusion", False)) and bool(
-            self.params.enabled) and float(self.params.k_d) > 0.0
+        wanted = getattr(self.params, "concurrent_diffusion", None)
+        if wanted is None:  # (the default: on, unless the pore pair lists)
+            wanted = not self.pair_lists
+        self.concurrent_diffusion = bool(wanted) and bool(self.params.enabled) and float(self.params.k_d) > 0.0
         """Each substep's diffusion runs at the start of the next one, beside the liquid step
         (PorousParams.concurrent_diffusion; `fork_diffusion`, `flush_diffusion`)."""
         if self.concurrent_diffusion and self.pair_lists:
