@@ -735,7 +735,7 @@ SUITE = (
     _in_contact("scene (laned lists)", "fig1_full", "liquid.list_lanes=4"),
     _in_contact("scene (laned lists)", "fig3_full", "liquid.list_lanes=2"),
     _in_contact("scene (lists in series)", "fig1_full", "liquid.concurrent_lists=false"),
-    _in_contact("scene (concurrent contacts)", "fig1_full", "collision.concurrent_contacts=true"),
+    _in_contact("scene (contacts in series)", "fig1_full", "collision.concurrent_contacts=false"),
     _in_contact("scene (edge blocks of 256)", "fig1_full", "collision.edge_block_dim=256"),
     # cloth node and constraint launches in smaller blocks (cloth_solver.node_block_dim; timed
     # on an H200 in the seventh session: no change, 256 stays)

@@ -340,8 +340,9 @@ class CollisionSection(_Model):
     incremental: bool = Field(True, description="After the first contact pass of a substep, test only the pairs with "
                               "a node that moved or took part in a hit since the last pass (the same result, fewer "
                               "tests; off: every pass tests every pair).")
-    concurrent_contacts: bool = Field(False, description="CUDA only: the vertex and edge contact tests of each pass run "
-                                      "on two streams at once (the same result; a GPU speed choice).")
+    concurrent_contacts: bool = Field(True, description="CUDA only: the vertex and edge contact tests of each pass run "
+                                      "on two streams at once (the same result; a GPU speed choice, on since the "
+                                      "twenty-second session: fig1_full 37.8 -> 36.5 ms per frame on an H200).")
     candidate_lists: bool = Field(False, description="Keep the candidate pairs a contact pass finds in the BVH and "
                                   "read them in the later passes (also of later substeps) instead of walking it again, "
                                   "while no node moves more than list_margin beyond its sweep at the build (the same "

@@ -412,12 +412,14 @@ class CollisionParams:
     its last test bit for bit, which found nothing, so the result is exactly the same as
     testing everything (tests/test_cloth_collisions.py); the later collision iterations and
     the fail-safe passes only test where the cloth still moves. Off: every pass tests every pair."""
-    concurrent_contacts: bool = False
+    concurrent_contacts: bool = True
     """CUDA only, a GPU speed choice: in each contact pass the vertex and the edge tests
     (vertex_contacts, edge_contacts: independent, they share only atomic sums) run on two
-    streams at once (a fork and a join inside the pass's graph). Off: on an H100 it saved
-    2.3 ms per frame of cloth collisions alone, but nothing measurable on top of
-    edge_block_dim 128 (docs/performance.md, sixth session)."""
+    streams at once (a fork and a join inside the pass's graph). On since the twenty-second
+    session: fig1_full 37.84 -> 36.52 ms per frame on an H200 (every timed frame 0.6-2 ms
+    lower; the sixth session had measured nothing on top of edge_block_dim 128 on an H100).
+    A driver that refuses the fork inside a conditional body fails the capture, and the run
+    steps eagerly with a warning."""
     candidate_lists: bool = False
     """Candidate lists: a contact pass keeps the candidates its BVH walks find (grown by
     2 x list_margin) for every cloth vertex and edge, and the later passes (the collision
