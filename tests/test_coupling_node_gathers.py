@@ -173,18 +173,6 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     out = bv.numpy()
     np.testing.assert_array_equal(out[:off], vb0[:off])  # the collider particles keep theirs
     np.testing.assert_allclose(out[off:], vb_ref, rtol=2e-4, atol=1e-8)
-    # the laned kernel of the GPU (one thread per node's gather): one lane is the one-thread
-    # kernel bit for bit; four lanes (on a GPU) the same to round-off
-    from wick.solver.lanes import laned_dim
-
-    for lanes in ((1, 4) if wp.get_device(d).is_cuda else (1,)):
-        bl = wp.array(vb0, dtype=wp.vec3, device=d)
-        wp.launch(am.pore_pressure_yield_laned, dim=laned_dim(P, lanes), device=d,
-                  inputs=[Y, c.pore_nodes, wp.array(vp, dtype=wp.vec3, device=d), P, lanes], outputs=[bl])
-        if lanes == 1:
-            np.testing.assert_array_equal(bl.numpy(), out)
-        else:
-            np.testing.assert_allclose(bl.numpy(), out, rtol=1e-5, atol=1e-7)
     # momentum: each compound gains the impulse the liquid gave its pore particles
     gained = np.einsum("kij,kj->ki", m[:, None, None] * np.eye(3) + ma_ref[:, None, None] * (
         tau * np.eye(3) + (1.0 - tau) * np.einsum("ki,kj->kij", nrm, nrm)), dv.numpy().astype(np.float64))

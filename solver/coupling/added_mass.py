@@ -664,36 +664,6 @@ def pore_pressure_yield(
 
 
 @wp.kernel
-def pore_pressure_yield_laned(
-    Y: YieldView,
-    pore_nodes: wp.array(dtype=wp.vec3i),
-    pore_v: wp.array(dtype=wp.vec3),
-    count: int,
-    lanes: int,
-    boundary_v: wp.array(dtype=wp.vec3),
-):
-    """pore_pressure_yield with `lanes` threads of a warp per pore (solver/lanes.py): lane l
-    computes node l's share w_pl dv_l (lane 0 also v_p), and a lane sum adds them, so the three
-    node gathers run side by side instead of one after another. With one lane (the CPU) the
-    sum is v_p + w_p0 dv_0 + w_p1 dv_1 + w_p2 dv_2 in that order: pore_pressure_yield's, bit for
-    bit."""
-    tid = wp.tid()
-    p = tid // lanes
-    lane = tid - p * lanes
-    part = wp.vec3(0.0)
-    if p < count:
-        n = pore_nodes[p]
-        w = Y.pore_w[p]
-        if lane == 0:
-            part = pore_v[p]
-        for k in range(lane, 3, lanes):
-            part = part + w[k] * node_yield(n[k], Y)
-    v = lane_sum_vec3(part, lanes)
-    if lane == 0 and p < count:
-        boundary_v[Y.offset + p] = v
-
-
-@wp.kernel
 def pore_velocity_change(
     pore_nodes: wp.array(dtype=wp.vec3i),
     pore_w: wp.array(dtype=wp.vec3),

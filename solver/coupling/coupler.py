@@ -42,10 +42,6 @@ from .liquid_cloth_ccd import LiquidClothCCD
 from .pore_particles import interpolate_pores, pore_akinci_volume, sample_pores, scatter_pore_forces
 from ..streams import no_join, run_beside, side_stream
 
-YIELD_LANES = 4
-"""Threads of a warp per pore particle in (A6)'s yield on a GPU: three of them gather one
-node's reactions each (am.pore_pressure_yield_laned; the CPU runs one, in order)."""
-
 COOP_AUTO = "auto"
 """CouplingParams.cooperative_walks value (the default): on a CUDA device every walk cooperative,
 the ones over the liquid particles over those near a pore only (neighbors.list_near); on the
@@ -670,12 +666,9 @@ class Coupler:
 
     def _pressure_yield(self, dt: float):
         """(A6) after a pressure increment of the liquid: the pores' boundary velocities from
-        their nodes' compound response to the reactions so far (one launch; on a GPU with
-        YIELD_LANES threads per pore, one per node's gather: am.pore_pressure_yield_laned)."""
-        L = YIELD_LANES if self.device.is_cuda else 1
-        wp.launch(am.pore_pressure_yield_laned, dim=laned_dim(self.pore_count, L), device=self.device,
-                  inputs=[self._yield_view(dt), self.pore_nodes, self.pore_v, self.pore_count, L],
-                  outputs=[self.liquid.boundary_v])
+        their nodes' compound response to the reactions so far (one launch)."""
+        wp.launch(am.pore_pressure_yield, dim=self.pore_count, device=self.device,
+                  inputs=[self._yield_view(dt), self.pore_nodes, self.pore_v], outputs=[self.liquid.boundary_v])
 
     def share_cloth_motion(self, dt: float):
         """(A3) of added_mass.py, after cloth.step: the attached liquid takes the velocity change
