@@ -226,8 +226,13 @@ def test_overlapped_cloth_prep_on_cuda_gives_the_serial_frames():
     share inside the last graph (Simulation._beside_liquid_parts), gives the serial shot (one
     graph) to round-off (float atomics are unordered), and eager launches alike; the ledger exact."""
     out = []
+
+    def switch(sc, overlap):
+        sc.coupling.overlap_cloth_prep = overlap
+        sc.porous.concurrent_diffusion = False  # (it records the parts too; on by default since the 22nd session)
+
     for graphs, overlap in ((True, False), (True, True), (False, True)):
-        sim, led = _switch_shot(lambda sc: setattr(sc.coupling, "overlap_cloth_prep", overlap), graphs, 18)
+        sim, led = _switch_shot(lambda sc: switch(sc, overlap), graphs, 18)
         assert (sim.coupler._prep_stream is not None) == overlap
         if graphs:
             assert isinstance(sim._graph, list) == overlap  # (None, side, main, post) against one graph
