@@ -98,6 +98,7 @@ def test_counting_sort_grid_is_the_radix_sort_grid_bit_for_bit_on_the_cpu():
     x = np.concatenate([rng.normal(0.0, 0.05, (cap // 2, 3)), rng.uniform(-0.5, 0.5, (cap - cap // 2, 3))])
     xa = wp.array(x.astype(np.float32), dtype=wp.vec3, device=DEVICE)
     count = wp.array([4000], dtype=wp.int32, device=DEVICE)
+    assert UniformGrid(8, 0.03, DEVICE).counting  # (the default without shot.deterministic)
     grids = [UniformGrid(cap, 0.03, DEVICE, counting=c) for c in (False, True)]
     for g in grids:
         g.build(xa, count)

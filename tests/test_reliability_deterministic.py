@@ -56,11 +56,16 @@ def test_deterministic_record_floor_reaches_the_solver_modules():
         "import wick.solver.cloth.collisions_bridson2002 as m\n"
         "o = wp.get_module(m.__name__).resolve_options(wp.config)\n"
         "print('module', o['deterministic'], o['deterministic_max_records'])\n"
+        "from wick.solver.neighbors import UniformGrid\n"
+        "print('counting', UniformGrid(8, 0.1, 'cpu').counting)\n"
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "floor False 0" in p.stdout and "floor True 48" in p.stdout
     assert "module 1 48" in p.stdout, p.stdout  # (RUN_TO_RUN = 1)
+    # the hashed grids sort by radix in this mode (the counting sort's int atomics would order
+    # a bucket's points differently run to run on a GPU)
+    assert "counting False" in p.stdout, p.stdout
 
 
 POOL = """
