@@ -44,7 +44,8 @@ SAMPLING_HOST_BYTES = 96
 BYTES_PER = {
     "liquid_capacity": 930,   # particle arrays, neighbour lists (96 + 64 slots), grids, scratch
     "boundary_particle": 145,  # collider boundary particles (x, v, volume, force, grid, bary)
-    "pore_particle": 270,      # pore particles: boundary copy + porous-model state + grid
+    "pore_particle": 330,      # pore particles: boundary copy + porous-model state + grid, the concurrent
+                               # diffusion's positions, on a GPU the attachment's own grid (22nd session)
     "cloth_node": 400,         # PD state, pins, tethers, strain limiting, collision scratch
     "cloth_triangle": 135,     # Dm^-1, weights, hinge / edge share, BVH
     "collider_vertex": 64,     # mesh points (+ animated samples counted separately)

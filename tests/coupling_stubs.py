@@ -43,6 +43,11 @@ def make_scene(verts, tris, r0=0.005, porous=None, initial_saturation=0.0, poros
     scene.liquid.particle_radius = r0
     scene.liquid.capacity = capacity
     scene.porous = porous or PorousParams()
+    if scene.porous.concurrent_diffusion is None:
+        # these scenes drive porous_step by hand, as the serial substep does (the concurrent
+        # diffusion, on by default, leaves each step's diffusion to the next substep's start or
+        # the frame's end: Simulation forks and flushes it)
+        scene.porous.concurrent_diffusion = False
     scene.cloths = [ClothSpec(name="sheet", vertices=verts, triangles=tris,
                               material=ClothMaterial(porosity=porosity), initial_saturation=initial_saturation,
                               pin_indices=np.asarray(pins if pins is not None else [], np.int32))]
