@@ -656,6 +656,7 @@ class LiquidSolver:
                 self.boundary_response(dt)
 
         apply()
+        loop_on_device = self._loop_on_device()
 
         def iteration():
             if kind == "divergence":
@@ -673,15 +674,12 @@ class LiquidSolver:
                 else:
                     wp.launch(dfsph.compute_density_residual, dim=C, inputs=args, device=d)
             # the increment is applied in every iteration, the last one included (BK17 Alg. 2/3)
-            check = [self._err, self._err_max, float(scale), float(tol), float(max_tol), int(it_min), it_cap, slot,
-                     self.solve_iterations, self.solve_residual, self.not_converged]
             if loop_on_device:  # (the body runs only while active: the check rides on the increment)
-                if self.laned:
-                    wp.launch(dfsph.apply_pressure_laned_checked, dim=CL,
-                              inputs=[F, B, N, self.rho0, dt, self._dk, kap] + check + [lanes], device=d)
-                else:
-                    wp.launch(dfsph.apply_pressure_checked, dim=C,
-                              inputs=[F, B, N, self.rho0, dt, self._dk, kap] + check, device=d)
+                L = lanes if self.laned else 1
+                wp.launch(dfsph.apply_pressure_laned_checked, dim=laned_dim(C, L),
+                          inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._err, self._err_max, float(scale),
+                                  float(tol), float(max_tol), int(it_min), it_cap, slot, self.solve_iterations,
+                                  self.solve_residual, self.not_converged, L], device=d)
                 if self.boundary_response is not None:
                     self.boundary_response(dt)
                 return
@@ -692,13 +690,12 @@ class LiquidSolver:
                       device=d)
             apply()
 
-        loop_on_device = self._loop_on_device()
         self._run_loop(iteration, it_cap)
 
     def _loop_on_device(self) -> bool:
         """`_run_loop` is a `wp.capture_while` (the CPU, or a CUDA graph with conditional
         nodes): its body runs only while the flag is up, so each iteration's convergence check
-        is folded into its pressure increment (dfsph.apply_pressure_checked: one launch less
+        is folded into its pressure increment (dfsph.apply_pressure_laned_checked: one launch less
         per iteration, the same arithmetic)."""
         d = self.device
         return bool(d.is_cpu or conditional_nodes(d))

@@ -68,7 +68,7 @@ def test_step_reads_nothing_back_allocates_nothing_and_launches_the_same(device)
     # ... while the host launched the same kernels every step (the loops are device loops;
     # on the CPU `wp.capture_while` reads the flag in place), except for the iteration
     # kernels themselves (2 per iteration, counted on the device: the residual, and the
-    # pressure increment with the convergence check folded in, dfsph.apply_pressure_checked)
+    # pressure increment with the convergence check folded in, dfsph.apply_pressure_laned_checked)
     fixed = [n - 2 * (a + b) for n, (a, b) in zip(launches, its)]
     assert len(set(fixed)) == 1
     x = ls.x.numpy()[:ls.active_count()]

@@ -700,8 +700,8 @@ class Coupler:
     def porous_step(self, dt: float, prep_beside: bool = False):
         """Seed 2.3-2.7: saturation (1-3), pore flow (4-5), absorption (2.5), emission (6-7),
         diffusion (8-9) in n sub-steps; then the wet weight goes to the cloth. `prep_beside`
-        (coupling.overlap_cloth_prep, with a side stream): CCD pass 2's mesh is made on it
-        beside (A3)'s share."""
+        (coupling.overlap_cloth_prep, with its side streams): CCD pass 2's mesh and the pores at
+        the moved cloth (sorted into pore_grid) are made on them beside (A3)'s share."""
         if not self.has_cloth:
             return
         p = self.params
@@ -718,7 +718,7 @@ class Coupler:
         # (coupling.overlap_cloth_prep: beside the share and CCD pass 2, which read neither, the
         # pores at the moved cloth sorted into pore_grid on one stream (the share walks
         # attach_grid / attach_x), CCD pass 2's mesh of the moved cloth on another)
-        prepared = bool(prep_beside and self._prep_stream is not None and self._pore_stream is not None)
+        prepared = bool(prep_beside and self._pore_stream is not None)  # (made with _prep_stream)
         join_pores = run_beside(self._pore_stream, d, lambda: self._place_pores(p.enabled)) if prepared else no_join
         join = run_beside(self._prep_stream, d, lambda: self.ccd.prepare_after(cl)) if prepared else no_join
         self.share_cloth_motion(dt)

@@ -533,7 +533,14 @@ def apply_pressure_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
     boundary reactions of its own boundary neighbours."""
     if live[0] == 0:
         return
-    tid = wp.tid()
+    pressure_increment_laned(wp.tid(), lanes, F, B, N, rho0, dt, dk, kappa)
+
+
+@wp.func
+def pressure_increment_laned(tid: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                             dt: float, dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32)):
+    """Thread `tid`'s part of a laned pressure increment (apply_pressure_laned and its checked
+    form): its lane's share of the particle's dv, the lane sum, and lane 0's update."""
     i = tid // lanes
     lane = tid - i * lanes
     dv = wp.vec3(0.0)
@@ -543,28 +550,6 @@ def apply_pressure_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
     if lane == 0 and i < F.count[0]:
         F.v[i] = F.v[i] + dt * dv
         kappa[i] = kappa[i] + dk[i]
-
-
-@wp.kernel
-def apply_pressure_checked(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
-                           dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
-                           err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
-                           scale: float, tol: float, max_tol: float, it_min: int, it_max: int, slot: int,
-                           iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
-                           active: wp.array(dtype=wp.int32)):
-    """One launch for check_convergence and apply_pressure, inside a device loop that runs its
-    body only while `active` (wp.capture_while: the iteration is live, so the increment is
-    applied; what the two launches do, with the same arithmetic): thread 0 also updates the
-    residuals, the count and the loop flag (convergence_step), which no other thread reads."""
-    i = wp.tid()
-    if i == 0:
-        convergence_step(err_sum, err_max, F.count, scale, tol, max_tol, it_min, it_max, slot, iterations,
-                         residual, active)
-    if i >= F.count[0]:
-        return
-    dv = pressure_dv_part(i, 0, 1, F, B, N, rho0, dk)
-    F.v[i] = F.v[i] + dt * dv
-    kappa[i] = kappa[i] + dk[i]
 
 
 @wp.kernel
@@ -574,17 +559,13 @@ def apply_pressure_laned_checked(F: FluidView, B: BoundaryView, N: NeighborView,
                                  scale: float, tol: float, max_tol: float, it_min: int, it_max: int, slot: int,
                                  iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
                                  active: wp.array(dtype=wp.int32), lanes: int):
-    """apply_pressure_checked with `lanes` threads per particle (apply_pressure_laned)."""
+    """One launch for check_convergence and apply_pressure_laned (any `lanes`, 1 included: the
+    one-thread increment's arithmetic), inside a device loop that runs its body only while
+    `active` (wp.capture_while: the iteration is live, so the increment is applied): thread 0
+    also updates the residuals, the count and the loop flag (convergence_step), which no other
+    thread reads."""
     tid = wp.tid()
-    i = tid // lanes
-    lane = tid - i * lanes
-    dv = wp.vec3(0.0)
-    if i < F.count[0]:
-        dv = pressure_dv_part(i, lane, lanes, F, B, N, rho0, dk)
-    dv = lane_sum_vec3(dv, lanes)
-    if lane == 0 and i < F.count[0]:
-        F.v[i] = F.v[i] + dt * dv
-        kappa[i] = kappa[i] + dk[i]
+    pressure_increment_laned(tid, lanes, F, B, N, rho0, dt, dk, kappa)
     if tid == 0:
         convergence_step(err_sum, err_max, F.count, scale, tol, max_tol, it_min, it_max, slot, iterations,
                          residual, active)
@@ -612,7 +593,7 @@ def convergence_step(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtyp
                      active: wp.array(dtype=wp.int32)):
     """check_convergence of an active iteration (the residuals, the count, the loop flag, the
     error sums cleared), for one thread: check_convergence's, or the first thread of the
-    checked pressure increment (apply_pressure_checked)."""
+    checked pressure increment (apply_pressure_laned_checked)."""
     n = wp.max(count[0], 1)
     es = float(0.0)
     em = float(0.0)
