@@ -287,6 +287,8 @@ class LiquidSolver:
             max_fluid_neighbors = int(getattr(p, "max_fluid_neighbors", 64))
         if max_boundary_neighbors is None:
             max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
+        self.sorted_candidates = bool(getattr(p, "sorted_candidates", True))
+        """The liquid and boundary grids keep their sorted points (LiquidParams.sorted_candidates)."""
         lanes = getattr(p, "solver_lanes", 1)
         self.laned = use_laned(lanes)
         """The pressure iterations as the *_laned kernels (LiquidParams.solver_lanes auto or > 1)."""
@@ -452,8 +454,9 @@ class LiquidSolver:
         self._alloc_boundary()
 
         # ---- neighbour search ---------------------------------------------------------
-        self.fluid_grid = UniformGrid(C, self.h_max, d)
-        """Grid over the liquid particles (cell = largest support)."""
+        self.fluid_grid = UniformGrid(C, self.h_max, d, sorted_points=self.sorted_candidates)
+        """Grid over the liquid particles (cell = largest support; with
+        LiquidParams.sorted_candidates each slot's (x, h) too)."""
         coop = bool(getattr(p, "cooperative_lists", False))
         ll = getattr(p, "list_lanes", 1)
         self.list_lanes = (device_lanes(ll, d, "liquid.list_lanes", count=C, most=8) if use_laned(ll) else 0)
@@ -511,8 +514,9 @@ class LiquidSolver:
         `fixed_reactions`, int64[3 B]; else one element."""
         self.boundary_support = wp.full(max(n, 1), self.h0, dtype=wp.float32, device=d)
         self._boundary_count_dev = wp.array([n], dtype=wp.int32, device=d)
-        self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d)
-        """Grid over the boundary particles."""
+        self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d, sorted_points=self.sorted_candidates)
+        """Grid over the boundary particles (with LiquidParams.sorted_candidates each slot's
+        (x, h) too)."""
         self._boundary_dirty = True
         if self.collider_boundary_count > 0:
             self.colliders.eval_samples(self.boundary_face, self.boundary_bary,
@@ -584,7 +588,7 @@ class LiquidSolver:
                       outputs=[self.boundary_x, self.boundary_v, self.boundary_xv], device=d)
         if not (moved or P > 0):
             return
-        self.boundary_grid.build(self.boundary_x, self._boundary_count_dev)
+        self.boundary_grid.build(self.boundary_x, self._boundary_count_dev, h=self.boundary_support)
         pack = True  # (x, V) words of every boundary particle to repack (after the volumes)
         if P > 0 and self._pore_volume_from_coupler:
             # collider volumes from the collider particles only, when they moved (static
@@ -782,7 +786,7 @@ class LiquidSolver:
                                               self.boundary_support, exclude_self=False)
 
         join = run_beside(self._side_stream if self.boundary_count > 0 else None, d, boundary)
-        self.fluid_grid.build(self.x, self.count)
+        self.fluid_grid.build(self.x, self.count, h=self.support)
         # (the candidates read as packed (x, h) words: reading x and h apart measured 3 % slower
         # on an H200, twelfth session, 4.89 -> 5.04 ms per frame of fig1_full's neighbour search)
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,

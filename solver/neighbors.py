@@ -65,6 +65,11 @@ class GridView:
     near: wp.array(dtype=wp.int32)
     """With `UniformGrid(dilate=True)`: near[b] = 1 where some point lies within one cell (the
     27 around) of a cell of bucket b, int32[table_size]; else one element, 1 (`grid_near`)."""
+    sorted_xh: wp.array(dtype=wp.vec4)
+    """With `UniformGrid(sorted_points=True)`: (x, h) of the point at each sorted slot
+    [m, m], vec4[capacity] (`build` with the supports h): a walk over a cell reads its
+    candidates' positions in slot order, one load each, and the index only for the ones it
+    keeps; else one element (never read)."""
 
 
 @wp.func
@@ -208,17 +213,43 @@ def _scatter_cells(
     table_size: int,
     cell_start: wp.array(dtype=wp.int32),
     cell_count: wp.array(dtype=wp.int32),
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=wp.float32),
+    with_points: int,
     sorted_index: wp.array(dtype=wp.int32),
     cell_end: wp.array(dtype=wp.int32),
+    sorted_xh: wp.array(dtype=wp.vec4),
 ):
     """Counting sort, pass 2: point i to its bucket's slots (cell_start = the exclusive scan of
     cell_count), and cell_end = cell_start + cell_count for every bucket (one launch over
-    max(n, table_size) threads)."""
+    max(n, table_size) threads); with_points != 0: sorted_xh at the slot = (x_i, h_i)."""
     tid = wp.tid()
     if tid < table_size:
         cell_end[tid] = cell_start[tid] + cell_count[tid]
     if tid < n and tid < count[0]:
-        sorted_index[cell_start[keys[tid]] + slot[tid]] = tid
+        dst = cell_start[keys[tid]] + slot[tid]
+        sorted_index[dst] = tid
+        if with_points != 0:
+            xi = x[tid]
+            sorted_xh[dst] = wp.vec4(xi[0], xi[1], xi[2], h[tid])
+
+
+@wp.kernel
+def _gather_sorted_points(
+    sorted_index: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=wp.float32),
+    sorted_xh: wp.array(dtype=wp.vec4),
+):
+    """sorted_xh[s] = (x_j, h_j) of the point j at sorted slot s < count[0] (after the radix
+    sort, whose slots hold the active points first)."""
+    s = wp.tid()
+    if s >= count[0]:
+        return
+    j = sorted_index[s]
+    xj = x[j]
+    sorted_xh[s] = wp.vec4(xj[0], xj[1], xj[2], h[j])
 
 
 @wp.kernel
@@ -266,7 +297,7 @@ class UniformGrid:
     """Hashed uniform grid over up to `capacity` points (active ones: index < count[0])."""
 
     def __init__(self, capacity: int, cell_size: float, device=None, table_size: int | None = None,
-                 dilate: bool = False, counting: bool | None = None):
+                 dilate: bool = False, counting: bool | None = None, sorted_points: bool = False):
         self.device = wp.get_device(device)
         self.capacity = int(max(1, capacity))
         """Maximum number of points [count]."""
@@ -318,6 +349,15 @@ class UniformGrid:
         `dilate`; one element (1: every bucket may be near) without."""
         if not self.dilate:
             self.near.fill_(1)
+        self.sorted_points = bool(sorted_points)
+        """`build` (given the supports h) also writes each slot's (x, h) (`sorted_xh`)."""
+        self.sorted_xh = wp.zeros(self.capacity if self.sorted_points else 1, dtype=wp.vec4, device=d)
+        """(x, h) of the point at each sorted slot [m, m], vec4[capacity] with `sorted_points`
+        (GridView.sorted_xh); else one element. 16 bytes per point."""
+        self._no_h = wp.zeros(1, dtype=wp.float32, device=d)
+        """Stand-in for the supports of a build without sorted points (never read)."""
+        self.points_fresh = False
+        """The last `build` wrote `sorted_xh` (the neighbour lists read it only then)."""
 
     @property
     def view(self) -> GridView:
@@ -328,20 +368,27 @@ class UniformGrid:
         g.inv_cell_size = 1.0 / self.cell_size
         g.mask = self.table_size - 1
         g.near = self.near
+        g.sorted_xh = self.sorted_xh
         return g
 
-    def build(self, x: wp.array, count: wp.array):
-        """Sort points x (vec3, length >= capacity) with active count count[0] (device)."""
+    def build(self, x: wp.array, count: wp.array, h: wp.array | None = None):
+        """Sort points x (vec3, length >= capacity) with active count count[0] (device). With
+        `sorted_points` and the supports h (float32, length >= capacity) [m], also each
+        slot's (x, h) in `sorted_xh` (in the counting sort's scatter, or one gather after the
+        radix sort)."""
         d = self.device
         n = self.capacity
+        points = self.sorted_points and h is not None
+        self.points_fresh = points
         if self.counting:
             self.cell_count.zero_()
             wp.launch(_count_cells, dim=n, inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1],
                       outputs=[self.keys, self.slot, self.cell_count], device=d)
             wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False, temp_storage=self._scan_temp)
             wp.launch(_scatter_cells, dim=max(n, self.table_size),
-                      inputs=[self.keys, self.slot, count, n, self.table_size, self.cell_start, self.cell_count],
-                      outputs=[self.sorted_index, self.cell_end], device=d)
+                      inputs=[self.keys, self.slot, count, n, self.table_size, self.cell_start, self.cell_count,
+                              x, h if points else self._no_h, 1 if points else 0],
+                      outputs=[self.sorted_index, self.cell_end, self.sorted_xh], device=d)
         else:
             wp.launch(_compute_keys, dim=n,
                       inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1, self.table_size],
@@ -351,6 +398,9 @@ class UniformGrid:
             wp.launch(_find_cell_bounds, dim=n,
                       inputs=[self.keys, n, self.table_size], outputs=[self.cell_start, self.cell_end],
                       device=d)
+            if points:
+                wp.launch(_gather_sorted_points, dim=n, inputs=[self.sorted_index, count, x, h],
+                          outputs=[self.sorted_xh], device=d)
         if self.dilate:
             self.near.zero_()
             wp.launch(_mark_near, dim=n, inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1],
@@ -382,19 +432,25 @@ def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px:
                write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
     """The grid points of cell cc within (h_i + h_j) / 2 of x_i: returns n + their number;
     with write != 0 the k-th of them goes to out_list[(n + k) * stride + i] while n + k <
-    max_neighbors. The points are px / ph, or with packed != 0 pxh = (x, h) (one 128-bit load
-    per candidate instead of four; the same tests, so the same lists)."""
+    max_neighbors. The points are px / ph; with packed == 1 pxh = (x, h) (one 128-bit load
+    per candidate instead of four); with packed == 2 the grid's own sorted_xh, read in slot
+    order, and a candidate's index only when it is kept (one load per candidate and no
+    dependent one). The same tests in the same order, so the same lists."""
     b = grid_hash(cc, grid.mask)
     for s in range(grid.cell_start[b], grid.cell_end[b]):
-        j = grid.sorted_index[s]
-        if exclude_self != 0 and j == i:
-            continue
+        j = int(-1)
         q = wp.vec4(0.0)
-        if packed != 0:
-            q = pxh[j]
+        if packed == 2:
+            q = grid.sorted_xh[s]
         else:
-            xp = px[j]
-            q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
+            j = grid.sorted_index[s]
+            if exclude_self != 0 and j == i:
+                continue
+            if packed != 0:
+                q = pxh[j]
+            else:
+                xp = px[j]
+                q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
         xj = wp.vec3(q[0], q[1], q[2])
         if not same_cell(xj, cc, grid.inv_cell_size):
             continue  # another cell sharing this hash bucket
@@ -403,6 +459,10 @@ def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px:
             hj = ph[j]
         hij = 0.5 * (hi + hj)
         if wp.length_sq(xi - xj) < hij * hij:
+            if packed == 2:
+                j = grid.sorted_index[s]
+                if exclude_self != 0 and j == i:
+                    continue
             if write != 0 and n < max_neighbors:
                 out_list[n * stride + i] = j
             n += 1
@@ -625,9 +685,11 @@ class NeighborList:
     def build(self, qx, qh, qcount, grid: UniformGrid, px, ph, exclude_self: bool, pxh=None):
         """Fill the lists: query points (qx, qh, qcount) against the grid's points (px, ph).
         pxh: the same points packed as (x, h) in a vec4 array, read instead of px and ph
-        (one load per candidate; the same lists)."""
-        packed = pxh is not None
-        inputs = [qx, qh, qcount, grid.view, px, ph, pxh if packed else self._no_points, int(packed),
+        (one load per candidate; the same lists). A grid built with its sorted points
+        (`UniformGrid.sorted_points`, `points_fresh`) is read from those instead (no dependent
+        load per candidate; the same lists)."""
+        packed = 2 if grid.points_fresh else (1 if pxh is not None else 0)
+        inputs = [qx, qh, qcount, grid.view, px, ph, pxh if packed == 1 else self._no_points, int(packed),
                   1 if exclude_self else 0, self.max_neighbors, self.stride, self.count, self.list, self.overflow]
         if self.lanes > 0 and not self.cooperative:
             L = self.lanes

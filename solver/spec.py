@@ -94,6 +94,12 @@ class LiquidParams:
     neighbour search of fig1_full 4.3 -> 5.0 ms per frame, eighteenth session); auto = 8, 4, 2 or 1 by the
     capacity (lanes.device_lanes); on the CPU anything but 1 runs the laned kernel with one lane
     (the same lists)."""
+    sorted_candidates: bool = True
+    """GPU speed choice: the liquid and boundary grids keep each sorted slot's (x, h)
+    (solver/neighbors.py UniformGrid sorted_points, 16 bytes per point), so the list builds read
+    a candidate's position in slot order with one load and its index only when it is a
+    neighbour, instead of the index and then the position (two dependent loads per candidate).
+    The same lists in the same order (bitwise the same shot)."""
     concurrent_lists: bool = True
     """CUDA only: the boundary particles' update (the pores copied in, their grid sorted) and
     the fluid-boundary neighbour lists on a second stream while the fluid grid is sorted and

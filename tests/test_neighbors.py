@@ -129,6 +129,54 @@ def test_grid_other_set_and_hashgrid():
     assert sum(len(s) for s in got) > 5 * nq  # the test is not vacuous
 
 
+@pytest.mark.parametrize("counting", [True, False], ids=["counting", "radix"])
+def test_sorted_candidates_give_the_same_lists_in_the_same_order(counting):
+    """A grid that keeps each sorted slot's (x, h) (`UniformGrid(sorted_points=True)`, what
+    liquid.sorted_candidates builds) holds exactly the points of its slots, and the lists read
+    from it are those of the packed points, order, counts and overflow included: against the
+    grid's own points (self excluded) and against another point set (the boundary's lists),
+    with hash collisions and overflowing rows, after the counting sort and the radix sort."""
+    rng = np.random.default_rng(11)
+    cap, n_active = 900, 811
+    x = rng.uniform(-0.2, 0.2, size=(cap, 3)).astype(np.float32)
+    h = rng.uniform(0.05, 0.12, size=cap).astype(np.float32)
+    qx = rng.uniform(-0.25, 0.25, size=(400, 3)).astype(np.float32)
+    qh = rng.uniform(0.05, 0.12, size=400).astype(np.float32)
+    d = wp.get_device(DEVICE)
+    xd = wp.array(x, dtype=wp.vec3, device=d)
+    hd = wp.array(h, dtype=wp.float32, device=d)
+    xh = wp.array(np.column_stack([x, h]).astype(np.float32), dtype=wp.vec4, device=d)
+    qxd = wp.array(qx, dtype=wp.vec3, device=d)
+    qhd = wp.array(qh, dtype=wp.float32, device=d)
+    cnt = wp.array([n_active], dtype=wp.int32, device=d)
+    qcnt = wp.array([400], dtype=wp.int32, device=d)
+    plain = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=128, counting=counting)
+    plain.build(xd, cnt)
+    grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=128, counting=counting,
+                       sorted_points=True)
+    grid.build(xd, cnt, h=hd)
+    assert grid.points_fresh and not plain.points_fresh
+    # the slots hold the points of their indices
+    idx = grid.sorted_index.numpy()[:n_active]
+    assert sorted(idx.tolist()) == list(range(n_active))
+    np.testing.assert_array_equal(grid.sorted_xh.numpy()[:n_active], np.column_stack([x, h])[idx])
+    for (qa, qb, qc, n, excl, width) in ((xd, hd, cnt, n_active, True, 48), (xd, hd, cnt, n_active, True, 256),
+                                        (qxd, qhd, qcnt, 400, False, 32)):
+        out = []
+        for g, pxh in ((plain, xh), (grid, None)):
+            nl = NeighborList(cap, width, device=d)
+            nl.build(qa, qb, qc, g, xd, hd, exclude_self=excl, pxh=pxh)
+            c = nl.count.numpy()[:n]
+            lst = nl.list.numpy().reshape(width, nl.stride).T[:n]
+            out.append((c.tolist(), [lst[i, :c[i]].tolist() for i in range(n)], int(nl.overflow.numpy()[0])))
+        assert out[0] == out[1], (excl, width)
+        assert sum(out[0][0]) > 5 * n  # not vacuous
+        if width == 48:
+            assert out[0][2] > 48  # rows overflowed the cap
+        if excl:  # the query itself is never its own neighbour
+            assert all(i not in row for i, row in enumerate(out[1][1]))
+
+
 def test_cooperative_and_laned_lists_are_the_same_lists_in_the_same_order():
     """build_neighbor_list_coop (a block of lanes per query point, a scan over the lanes) and
     build_neighbor_list_laned (lanes of a warp per query point, each over its own run of cells;
