@@ -411,6 +411,8 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
     cloth_before = {}
     if cloth_stats is not None:
         cloth_before = cloth_stats()  # starts the counters' window at the timed frames
+    pipelined = bool(getattr(cfg.shot, "pipelined_frames", True))
+    snaps = []  # pipelined: the cloth positions of each timed frame, for the self-intersection count
     crossings = None  # cloth self-intersections after each timed frame (read after its timing)
     counter_bytes = 0.0  # what the counter holds on the device: left out of the per-particle memory
     high_before = float("nan")  # the peak before the counter was allocated
@@ -421,25 +423,64 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         before = _mem_current(dev)
         crossings = SelfIntersectionCounter(sim.cloth.tri_indices, sim.cloth.edges, sim.cloth.node_count, dev)
         crossings.count(sim.cloth.x)  # (its BVH is built here, before the timed frames)
+        if pipelined:  # (each timed frame's cloth, counted after the timed frames: below)
+            snaps = [wp.empty_like(sim.cloth.x) for _ in range(frames)]
         wp.synchronize_device(dev)
         counter_bytes = max(0.0, _mem_current(dev) - before)
     timed_crossings = []
     frame_ms = []
     check_ms = []  # the per-frame host checks (end_frame, health, ledger) of each timed frame
     timed_counts = []  # liquid particles at the end of each timed frame (read after its timing)
-    for _ in range(frames):
-        t0 = time.perf_counter()
-        sim.advance_frame()
+    if pipelined:
+        # as `wick run` steps (shot.pipelined_frames): each frame's checks read on the host while
+        # the next frame simulates; a frame's time runs from the end of the last frame's checks
+        # to the end of its own (the first from an idle GPU, the last with nothing queued
+        # behind it). The cloth of each frame is kept (a device copy queued behind its
+        # substeps) for the self-intersection count after the timed frames.
+
+        def queue_frame(k):
+            sim.advance_frame()
+            e = sim.begin_frame_end()
+            if snaps:
+                wp.copy(snaps[k], sim.cloth.x)
+            return e
+
+        t_prev = time.perf_counter()
+        end = queue_frame(0)
+        for k in range(frames):
+            ahead = k + 1 < frames
+            if ahead:
+                sim.advance_frame()  # frame k + 1 queued behind frame k's copies
+            if end.pending._event is not None:
+                wp.synchronize_event(end.pending._event)  # frame k done on the device
+            t1 = time.perf_counter()
+            sim.finish_frame_end(end)  # frame k's checks, while frame k + 1 runs
+            t2 = time.perf_counter()
+            frame_ms.append(1000 * (t2 - t_prev))
+            check_ms.append(1000 * (t2 - t1))
+            t_prev = t2
+            timed_counts.append(int(end.host["liquid.count"][0]))
+            if ahead:
+                end = sim.begin_frame_end()
+                if snaps:
+                    wp.copy(snaps[k + 1], sim.cloth.x)
         wp.synchronize_device(dev)
-        t1 = time.perf_counter()
-        sim.end_frame_checks()  # = sim.step_frame(), with the substeps' end marked
-        wp.synchronize_device(dev)
-        t2 = time.perf_counter()
-        frame_ms.append(1000 * (t2 - t0))
-        check_ms.append(1000 * (t2 - t1))
-        timed_counts.append(int(sim.liquid.active_count()))
-        if crossings is not None:
-            timed_crossings.append(crossings.count(sim.cloth.x))
+        timed_crossings = [crossings.count(x) for x in snaps]
+        del snaps
+    else:
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            sim.advance_frame()
+            wp.synchronize_device(dev)
+            t1 = time.perf_counter()
+            sim.end_frame_checks()  # = sim.step_frame(), with the substeps' end marked
+            wp.synchronize_device(dev)
+            t2 = time.perf_counter()
+            frame_ms.append(1000 * (t2 - t0))
+            check_ms.append(1000 * (t2 - t1))
+            timed_counts.append(int(sim.liquid.active_count()))
+            if crossings is not None:
+                timed_crossings.append(crossings.count(sim.cloth.x))
     sim.substep_hooks.remove(solve_acc.record)
     timed_solves = solve_acc.read()
     timed_cloth = cloth_stats() if cloth_stats is not None else {}
@@ -498,7 +539,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
         "ms_per_frame_median": med, "ms_per_frame_p10": _pct(frame_ms, 10), "ms_per_frame_p90": _pct(frame_ms, 90),
         "ms_per_frame": [float(v) for v in frame_ms],
         "profiled_frame_ms_median": float(np.median(prof_wall_ms)),
-        "check_ms_per_frame_median": float(np.median(check_ms)),
+        "check_ms_per_frame_median": float(np.median(check_ms)), "pipelined_frames": pipelined,
         "stage_sum_ms_per_frame": float(sum(stage_ms.values())),
         "ms_per_substep_median": med / sub,
         "stage_ms_per_frame": stage_ms,
@@ -621,7 +662,9 @@ def _print(res: dict):
     if res.get("ms_per_frame"):
         print("  each timed frame (ms): " + " ".join(f"{v:.1f}" for v in res["ms_per_frame"]))
     if res.get("profiled_frame_ms_median") is not None:
-        print(f"  of which the per-frame host checks: {res['check_ms_per_frame_median']:.2f} ms/frame; later profiled "
+        checks = ("per-frame host checks (beside the next frame: shot.pipelined_frames)"
+                  if res.get("pipelined_frames") else "of which the per-frame host checks")
+        print(f"  {checks}: {res['check_ms_per_frame_median']:.2f} ms/frame; later profiled "
               f"frames (one graph per stage): wall {res['profiled_frame_ms_median']:.2f} ms/frame, stages sum "
               f"{res['stage_sum_ms_per_frame']:.2f}")
     print(f"  DFSPH iterations: divergence {res['divergence_iterations_mean']:.1f}, density "

@@ -83,6 +83,7 @@ class ShotSection(_Model):
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Random seed for particle sampling [-].")
     deterministic: bool = Field(False, description="GPU: Warp's run-to-run deterministic atomics (bitwise repeatable on one GPU architecture, slower); CPU runs are always bitwise repeatable. In this mode the liquid's boundary reactions add up in int64 fixed point and the cloth contact kernels get larger atomic record buffers, so dense contact drops no records (docs/reliability.md, 'Atomic records in heavy contact').")
     deterministic_max_records: int = Field(0, ge=0, le=4096, description="With deterministic: Warp's deterministic_max_records, the atomic records per thread and per target its buffers hold at least (0: Warp's own count of atomic sites). Each buffer costs this x launch size x (8 B + value size) of GPU memory.")
+    pipelined_frames: bool = Field(True, description="Speed choice: frame N's checks (blow-up, mass ledger, capacity) and the copies of its output run on the host while frame N+1 simulates on the device. A failed check still stops the shot at frame N with nothing of frame N written (the frame simulated ahead is dropped); not ahead of a checkpoint frame, the last frame or a requested stop. The frames are bitwise the same either way.")
 
     @model_validator(mode="after")
     def _range(self):

@@ -42,9 +42,9 @@ SAMPLING_HOST_BYTES = 96
 """Host bytes per surface sample while sampling (float64 temporaries + the int32/float32 result) [B]."""
 
 BYTES_PER = {
-    "liquid_capacity": 930,   # particle arrays, neighbour lists (96 + 64 slots), grids, scratch
-    "boundary_particle": 145,  # collider boundary particles (x, v, volume, force, grid, bary)
-    "pore_particle": 330,      # pore particles: boundary copy + porous-model state + grid, the concurrent
+    "liquid_capacity": 946,   # particle arrays, neighbour lists (96 + 64 slots), grids (+ sorted points), scratch
+    "boundary_particle": 161,  # collider boundary particles (x, v, volume, force, grid + sorted points, bary)
+    "pore_particle": 346,      # pore particles: boundary copy (+ its sorted points) + porous-model state + grid, the concurrent
                                # diffusion's positions, on a GPU the attachment's own grid (22nd session)
     "cloth_node": 400,         # PD state, pins, tethers, strain limiting, collision scratch
     "cloth_triangle": 135,     # Dm^-1, weights, hinge / edge share, BVH

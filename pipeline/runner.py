@@ -242,38 +242,66 @@ def run_shot(cfg: ShotConfig, out_dir: str | os.PathLike | None = None, frames: 
     ckpt_path = None
     stopped = False
     output = _FrameOutput(out, shot, writer, cfg.output.states, cfg.output.overlap)
+    # shot.pipelined_frames: frame N's checks and output copies are read on the host while
+    # frame N + 1 simulates (its substeps queued before N's checks run). Not ahead of a
+    # checkpoint (it must hold frame N's state), of the last frame, or once a stop is asked for.
+    pipelined = bool(getattr(cfg.shot, "pipelined_frames", True))
+    ahead = None  # the FrameEnd of frame + 1, queued ahead (its substeps are on the device)
+
+    def blow_up(e):
+        output.drain()  # the frames before the blow-up are on disk before it is reported
+        last_ck = ckpt_path  # written by this run, or the one it resumed from
+        if last_ck is None and restored is not None:
+            from wick.io.checkpoint import checkpoint_path
+
+            last_ck = checkpoint_path(ckpts.dir, restored[0])
+        e.locate(frame, last_ck)
+        _safe_status(out, "failed", frame=frame, stage=e.stage, error=str(e),
+                     checkpoint=str(last_ck) if last_ck else None)
+
     with GracefulStop() as stop, output:
         while frame <= last:
             t0 = time.perf_counter()
+            state = None
+            led = None
+            sim_time = None
             if frame > cfg.shot.frame_start:
+                want = frame in wanted and frame not in skipped
                 try:
-                    sim.step_frame()
+                    end = ahead
+                    if end is None:
+                        sim.advance_frame()
+                        end = sim.begin_frame_end(state=want)
+                    ahead = None
+                    go_ahead = pipelined and frame < last and not ckpts.due(frame, last) and not stop.requested
+                    if go_ahead:
+                        sim.advance_frame()  # frame + 1, queued behind this frame's copies
+                    state = sim.finish_frame_end(end)  # waits for this frame's copies only
+                    led, sim_time = end.ledger, end.time
+                    if go_ahead:
+                        nxt = frame + 1
+                        ahead = sim.begin_frame_end(state=nxt in wanted and nxt not in skipped)
                 except SimulationBlowUp as e:
-                    output.drain()  # the frames before the blow-up are on disk before it is reported
-                    last_ck = ckpt_path  # written by this run, or the one it resumed from
-                    if last_ck is None and restored is not None:
-                        from wick.io.checkpoint import checkpoint_path
-
-                        last_ck = checkpoint_path(ckpts.dir, restored[0])
-                    e.locate(frame, last_ck)
-                    _safe_status(out, "failed", frame=frame, stage=e.stage, error=str(e),
-                                 checkpoint=str(last_ck) if last_ck else None)
+                    blow_up(e)
                     raise
             t_sim = time.perf_counter()
             if frame in wanted:
-                led = None
                 if frame not in skipped:
-                    state = sim.frame_state()  # device -> host copy (the writer gets its own arrays)
-                    led = _state_ledger(state) or None  # (read with it: no second read of the device)
+                    if state is None:  # (the first frame: the initial state, not simulated)
+                        state = sim.frame_state()  # device -> host copy (the writer gets its own arrays)
+                    led = _state_ledger(state) or led  # (read with it: no second read of the device)
                     row = {"frame": frame, "simulate_ms": 1000 * (t_sim - t0), "output_ms": 0.0}
                     output.submit(frame, state, row)  # raises the OutputError of the previous frame, if any
                     written.append(frame)
                     timing_rows.append(row)
                 if led is None:
                     led = sim.ledger()
-                ledger_rows.append({"frame": frame, "time": float(sim.time), **led})
+                ledger_rows.append({"frame": frame, "time": float(sim.time if sim_time is None else sim_time), **led})
                 sim_ms.append(1000 * (time.perf_counter() - t0))
                 prog.update(frame, int(len(state.get("liquid_x", ()))) if state else 0)
+            if ahead is not None:  # (neither a checkpoint nor a stop was due when it was queued)
+                frame += 1
+                continue
             if ckpts.due(frame, last) or (stop.requested and frame < last):
                 output.drain()  # a checkpoint never claims a frame whose files are not on disk
                 try:

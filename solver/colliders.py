@@ -238,7 +238,18 @@ class ColliderSet:
             return out
         if self._staging is None:
             self._staging = HostStaging(self.device)
-        x = self._staging.fetch({"x": (self.vertices, self.vertex_count)})["x"]  # (this output's own)
+        return self.frame_state_from(self._staging.fetch(self.frame_state_reads()))
+
+    def frame_state_reads(self) -> dict:
+        """What `frame_state` copies, as (array, count) by name."""
+        return {"x": (self.vertices, self.vertex_count)} if self.vertex_count else {}
+
+    def frame_state_from(self, host: dict) -> dict:
+        """`frame_state` from the host copies of `frame_state_reads`."""
+        out = {}
+        if self.vertex_count == 0:
+            return out
+        x = host["x"]  # (this output's own)
         for name, vs, ve, _, _ in self.ranges:
             out[f"collider_{name}_points"] = x[vs:ve]
         return out

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-__all__ = ["HostStaging"]
+__all__ = ["HostStaging", "PendingCopies"]
 
 
 class HostStaging:
@@ -39,8 +39,16 @@ class HostStaging:
         """name -> (1-D device array, count) to name -> numpy copy of its first `count`
         elements (shape [count] or [count, width] for vector dtypes). One wait on the device
         for all of them."""
+        return self.queue(arrays).collect()
+
+    def queue(self, arrays: dict) -> "PendingCopies":
+        """`fetch` in two halves: the copies queued now on the device's current stream, behind
+        everything queued before (nothing waits); `PendingCopies.collect` waits for them alone
+        (a CUDA event, not the device: work queued after them, the next frame's substeps, goes
+        on) and hands back the numpy copies. The buffers are reused by the next `queue`, so
+        collect before queueing again. On the CPU the copies are taken now."""
         if not self.device.is_cuda:
-            return {k: a.numpy()[: int(n)].copy() for k, (a, n) in arrays.items()}
+            return PendingCopies({k: a.numpy()[: int(n)].copy() for k, (a, n) in arrays.items()})
         staged = {}
         for k, (a, n) in arrays.items():
             n = int(min(int(n), a.shape[0]))
@@ -48,5 +56,19 @@ class HostStaging:
             if n > 0:
                 wp.copy(b, a, count=n)  # to pinned memory: queued, no wait
             staged[k] = (b, n)
-        wp.synchronize_device(self.device)
-        return {k: np.array(b.numpy()[:n], copy=True) for k, (b, n) in staged.items()}
+        return PendingCopies(staged, wp.record_event())
+
+
+class PendingCopies:
+    """Copies queued by `HostStaging.queue`: `collect` waits for them (their event) and returns
+    name -> numpy copy."""
+
+    def __init__(self, staged: dict, event=None):
+        self._staged = staged
+        self._event = event
+
+    def collect(self) -> dict:
+        if self._event is None:  # (CPU: already numpy copies)
+            return self._staged
+        wp.synchronize_event(self._event)
+        return {k: np.array(b.numpy()[:n], copy=True) for k, (b, n) in self._staged.items()}

@@ -862,12 +862,19 @@ class LiquidSolver:
                     RuntimeWarning, stacklevel=3)
                 return
 
-    def end_frame(self, t: float = float("nan"), host=None):
+    def restart_frame_speed(self):
+        """Queue the restart of the frame's speed maximum (what `end_frame` does after its
+        read; Simulation.begin_frame_end queues it behind the batched copy instead, so the next
+        frame's substeps may be queued before the checks run)."""
+        wp.launch(_end_frame_speed_max, dim=1, inputs=[self.speed_max], device=self.device)
+
+    def end_frame(self, t: float = float("nan"), host=None, restart: bool = True):
         """Once per frame (host read of two floats and two ints): raise when a source's
         emission did not fit the capacity (sources.check_overflow; t [s] names the time in the
         message); warn once when the substep exceeds the CFL estimate cfl_number 2 r0 / v_max
-        of the fastest particle of the frame; then restart the frame's speed maximum. host:
-        the words of `frame_check_reads` copied to the host in one batch (else read here)."""
+        of the fastest particle of the frame; then (`restart`) restart the frame's speed
+        maximum. host: the words of `frame_check_reads` copied to the host in one batch (else
+        read here)."""
         self.sources.check_overflow(self.capacity, t, None if host is None else host["liquid.sources_overflow"])
         if not self._overflow_warned:
             self._check_neighbor_overflow(t, host)
@@ -875,7 +882,8 @@ class LiquidSolver:
             return
         sm = self.speed_max.numpy() if host is None else host["liquid.speed_max"]
         vmax = float(max(sm[0], slots_max_np(sm, 1)))
-        wp.launch(_end_frame_speed_max, dim=1, inputs=[self.speed_max], device=self.device)
+        if restart:
+            self.restart_frame_speed()
         p = self.params
         cfl_dt = p.cfl_number * 2.0 * self.r0 / vmax if vmax > 0.0 else float("inf")
         dt = self._last_dt
@@ -987,11 +995,31 @@ class LiquidSolver:
         n = self.active_count()
         if self._staging is None:
             self._staging = HostStaging(self.device)
-        h = self._staging.fetch({"liquid_x": (self.x, n), "liquid_v": (self.v, n), "liquid_radius": (self.radius, n),
-                                 "liquid_mass": (self.mass, n), "liquid_ids": (self.ids, n),
-                                 "liquid_density": (self.density, n)})
+        return self.frame_state_from(self._staging.fetch(self.frame_state_reads(n)))
+
+    def frame_state_reads(self, n: int | None = None) -> dict:
+        """What `frame_state` copies, as (array, count) by name: the first n particles, or with
+        n None the whole capacity and the active count (`liquid.count`; for a copy queued
+        before the count is known on the host: Simulation.begin_frame_end), then the collider
+        vertices (`collider.*`)."""
+        C = self.capacity if n is None else int(n)
+        out = {"liquid_x": (self.x, C), "liquid_v": (self.v, C), "liquid_radius": (self.radius, C),
+               "liquid_mass": (self.mass, C), "liquid_ids": (self.ids, C), "liquid_density": (self.density, C)}
+        if n is None:
+            out["liquid.count"] = (self.count, 1)
+        out.update({"collider." + k: v for k, v in self.colliders.frame_state_reads().items()})
+        return out
+
+    _FRAME_ARRAYS = ("liquid_x", "liquid_v", "liquid_radius", "liquid_mass", "liquid_ids", "liquid_density")
+
+    def frame_state_from(self, host: dict) -> dict:
+        """`frame_state` from the host copies of `frame_state_reads` (cut to the active count
+        where the whole capacity was copied)."""
+        n = int(host["liquid.count"][0]) if "liquid.count" in host else None
+        h = {k: host[k][:n] if n is not None else host[k] for k in self._FRAME_ARRAYS}
         h["liquid_ids"] = h["liquid_ids"].astype(np.int64)
-        h.update(self.colliders.frame_state())
+        h.update(self.colliders.frame_state_from({k[len("collider."):]: v for k, v in host.items()
+                                                  if k.startswith("collider.")}))
         return h
 
     _STATE_ARRAYS = ("x", "v", "mass", "radius", "ids", "density", "drip_age", "kappa", "kappa_v",
@@ -1057,7 +1085,9 @@ class LiquidSolver:
                                divergence_error=float(res[0]), divergence_error_max=float(res[1]),
                                density_error=float(res[2]), density_error_max=float(res[3]),
                                max_speed=vmax, cfl_dt=cfl_dt)
-            self._stats_fresh = True
+            # (host words may be a frame old when the next frame is already queued,
+            # Simulation.begin_frame_end: they never mark the device's values read)
+            self._stats_fresh = host is None
         s = dict(self._stats)
         s["neighbor_overflow"] = int(max(word("liquid.fluid_overflow", self.fluid_neighbors.overflow)[0],
                                          word("liquid.boundary_overflow", self.boundary_neighbors.overflow)[0]))

@@ -396,17 +396,58 @@ class Simulation:
         blow-up checks (raises SimulationBlowUp, issue 8) and the mass ledger (raises on
         drift). Their kernels are queued first, then every word they read comes to the host in
         one batch (host_copies.HostStaging: one wait for the frame's substeps, where fourteen
-        reads each waited before), then the checks run on the host copies in that order."""
+        reads each waited before), then the checks run on the host copies in that order.
+        `begin_frame_end` and `finish_frame_end` in one."""
+        self.finish_frame_end(self.begin_frame_end())
+
+    def begin_frame_end(self, state: bool = False) -> "FrameEnd":
+        """The device half of `end_frame_checks`, queued behind the frame's substeps with
+        nothing waited for: the check kernels, the batched copy of the words they read (and,
+        with `state`, of the frame's output arrays, as `frame_state` copies them) into pinned
+        buffers, a CUDA event, then the restart of the frame's speed maximum. The next frame's
+        substeps may be queued before `finish_frame_end` (shot.pipelined_frames): they run on
+        the GPU while the host checks this frame's copies. Call `finish_frame_end` before the
+        next `begin_frame_end` (the buffers are reused)."""
         with wp.ScopedDevice(self.device):
             reads = self.liquid.frame_check_reads()
             if self.health.limits.enabled:
                 self.health.launch()
                 reads.update(self.health.reads())
             reads.update(self.coupler.launch_ledger())
-            host = self._check_staging.fetch(reads)
-            self.liquid.end_frame(self.time, host)
-            self.health.check(self.frame_index, host)
-        self.coupler.check_ledger(host)
+            if state:
+                for part, r in (("liquid", self.liquid.frame_state_reads()),
+                                ("cloth", self.cloth.frame_state_reads()),
+                                ("coupler", self.coupler.frame_state_reads())):
+                    reads.update({f"state/{part}/{k}": v for k, v in r.items()})
+            pending = self._check_staging.queue(reads)
+            restart = self.liquid._stats["steps"] > 0
+            if restart:
+                self.liquid.restart_frame_speed()
+        return FrameEnd(pending, self.time, self.frame_index, state)
+
+    def finish_frame_end(self, end: "FrameEnd"):
+        """The host half of `end_frame_checks` for the frame `end` was queued at: waits for its
+        copies only (not for work queued since), then the checks in `end_frame_checks`' order
+        (raising as it does, naming that frame and its time). Returns the frame's output
+        (`frame_state`'s dict) when it was queued with `state`, else None."""
+        host = end.pending.collect()
+        self.liquid.end_frame(end.time, host, restart=False)
+        self.health.check(end.frame_index, host)
+        led = self.coupler.check_ledger(host)
+        end.ledger = led
+        end.host = host
+        if not end.state:
+            return None
+        out = {"time": np.float64(end.time), "frame_index": np.int64(end.frame_index)}
+
+        def part(name):
+            p = f"state/{name}/"
+            return {k[len(p):]: v for k, v in host.items() if k.startswith(p)}
+
+        out.update(self.liquid.frame_state_from(part("liquid")))
+        out.update(self.cloth.frame_state_from(part("cloth")))
+        out.update(self.coupler.frame_state_from(part("coupler"), ledger=led))
+        return out
 
     # ----------------------------------------------------------------------------------
     def frame_state(self) -> dict:
@@ -460,3 +501,23 @@ def _record_stages(device, body) -> list:
         g = wp.capture_end(device=device)
     stages.append(("<tail>", g))
     return stages
+
+
+class FrameEnd:
+    """A frame's checks and output copies queued by `Simulation.begin_frame_end`, with the
+    time [s] and frame index they belong to (the simulation may be a frame further when
+    `finish_frame_end` reads them)."""
+
+    __slots__ = ("pending", "time", "frame_index", "state", "ledger", "host")
+
+    def __init__(self, pending, time: float, frame_index: int, state: bool):
+        self.pending = pending
+        self.time = float(time)
+        """Simulated time at the end of the frame [s]."""
+        self.frame_index = int(frame_index)
+        self.state = bool(state)
+        """The frame's output arrays were queued too."""
+        self.ledger = None
+        """The frame's mass ledger [kg] (coupler.ledger's dict), set by `finish_frame_end`."""
+        self.host = None
+        """The host copies the checks read (name -> numpy), set by `finish_frame_end`."""

@@ -257,3 +257,24 @@ def test_repeat_times_fresh_runs_and_prints_their_spread(tmp_path, capsys):
     # fresh simulations: on the CPU the two runs simulate the same particles
     assert res[0]["particles_timed"] == res[1]["particles_timed"]
     assert "median of the runs" in capsys.readouterr().out
+
+
+def test_pipelined_timed_frames_measure_the_same_frames_as_frames_in_turn(tmp_path):
+    """shot.pipelined_frames (the default, as `wick run` steps): each timed frame's checks are
+    read while the next frame simulates. The timed frames are the same frames: the same
+    particle counts, self-intersection counts (from each frame's own cloth, copied on the device
+    before the next frame runs) and solver statistics as the timing with the frames in turn."""
+    res = {}
+    for tag, extra in (("piped", []), ("serial", ["--set", "shot.pipelined_frames=false"])):
+        out = tmp_path / f"{tag}.json"
+        rc = main(["bench", "demo", "--frames", "3", "--warmup", "7", "--device", "cpu",
+                   "--set", "shot.substeps=4", "--json", str(out)] + extra)
+        assert rc == 0
+        res[tag] = json.loads(out.read_text())[0]
+    a, b = res["piped"], res["serial"]
+    assert a["pipelined_frames"] is True and b["pipelined_frames"] is False
+    assert len(a["ms_per_frame"]) == 3 and all(v > 0.0 for v in a["ms_per_frame"])
+    assert a["particles_timed"] == b["particles_timed"] and a["particles_timed"][0] > 100
+    assert a["cloth_self_intersections"] == b["cloth_self_intersections"] and len(a["cloth_self_intersections"]) == 3
+    assert a["timed_frames_solves"] == b["timed_frames_solves"]
+    assert a["timed_frames_solves"]["substeps"] == 12

@@ -7,6 +7,8 @@ import os
 import signal
 import warnings
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -41,13 +43,25 @@ class FakeSim:
         self.primed += 1
         self.injected += 1.0
 
-    def step_frame(self):
+    def advance_frame(self):
         for _ in range(self.scene.substeps):
             self.x = (np.sin(3.7 * self.x + np.float32(self.time)) * np.float32(0.9)).astype(np.float32)
             self.time += self.scene.frame_dt / self.scene.substeps
         self.frame_index += 1
         if FakeSim.kill_at == self.frame_index:
             os.kill(os.getpid(), signal.SIGTERM)
+
+    def step_frame(self):
+        self.advance_frame()
+
+    def begin_frame_end(self, state=False):
+        """(Simulation.begin_frame_end: the frame's output taken now, handed back by
+        finish_frame_end after the next frame may have advanced)."""
+        return SimpleNamespace(state=self.frame_state() if state else None, time=self.time,
+                               frame_index=self.frame_index, ledger=self.ledger())
+
+    def finish_frame_end(self, end):
+        return end.state
 
     def frame_state(self):
         n = len(self.x)

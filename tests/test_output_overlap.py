@@ -69,7 +69,7 @@ def test_the_write_of_a_frame_runs_while_the_next_frame_simulates(shot, tmp_path
 
     from wick.solver.simulation import Simulation
 
-    orig_write, orig_step, orig_submit = runner_mod._write_npz, Simulation.step_frame, runner_mod._FrameOutput.submit
+    orig_write, orig_step, orig_submit = runner_mod._write_npz, Simulation.advance_frame, runner_mod._FrameOutput.submit
     steps = []
     at_submit = {}
     seen = {}
@@ -92,12 +92,64 @@ def test_the_write_of_a_frame_runs_while_the_next_frame_simulates(shot, tmp_path
             seen["thread"] = threading.current_thread().name
         return orig_write(path, arrays)
 
-    monkeypatch.setattr(Simulation, "step_frame", step)
+    monkeypatch.setattr(Simulation, "advance_frame", step)
     monkeypatch.setattr(runner_mod._FrameOutput, "submit", submit)
     monkeypatch.setattr(runner_mod, "_write_npz", write)
-    assert main(["run", str(shot), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    # (frames in turn: pipelined, frame 3 would be simulated before frame 2 is handed over)
+    assert main(["run", str(shot), "--out", str(tmp_path / "o"), "--quiet",
+                 "--set", "shot.pipelined_frames=false"]) == 0
     assert seen["thread"].startswith("wick-output")
     assert seen["overlap"], "frame 3 did not start while frame 2 was being written"
+
+
+def test_pipelined_frames_check_each_frame_while_the_next_simulates_and_write_the_same_files(shot, tmp_path,
+                                                                                           monkeypatch):
+    """shot.pipelined_frames (the default): frame N + 1's substeps are queued before frame N's
+    checks and output copies are read (`Simulation.begin_frame_end` / `finish_frame_end`),
+    except before a checkpoint frame (3 and 5 here) and the last; the files, the ledger and the
+    checkpoints are bitwise those of the frames in turn."""
+    from wick.solver.simulation import Simulation
+
+    orig_adv, orig_fin = Simulation.advance_frame, Simulation.finish_frame_end
+    log = []
+
+    def adv(self):
+        orig_adv(self)
+        log.append(("advance", self.frame_index))
+
+    def fin(self, end):
+        log.append(("finish", end.frame_index, self.frame_index))
+        return orig_fin(self, end)
+
+    a, b = tmp_path / "pipelined", tmp_path / "in_turn"
+    monkeypatch.setattr(Simulation, "advance_frame", adv)
+    monkeypatch.setattr(Simulation, "finish_frame_end", fin)
+    assert main(["run", str(shot), "--out", str(a), "--quiet"]) == 0
+    piped = list(log)
+    log.clear()
+    assert main(["run", str(shot), "--out", str(b), "--quiet", "--set", "shot.pipelined_frames=false"]) == 0
+    serial = list(log)
+    # frames 2..5 are frame indices 1..4; checkpoints follow frames 3 (index 2) and 5 (index 4)
+    ahead = {f[1]: f[2] - f[1] for f in piped if f[0] == "finish"}
+    assert ahead == {1: 1, 2: 0, 3: 1, 4: 0}, piped
+    assert all(f[2] == f[1] for f in serial if f[0] == "finish")
+    fa, fb = _files(a), _files(b)
+    assert len([k for k in fa if k.startswith("states/")]) == 5 and fa.keys() == fb.keys()
+    for k in fa:
+        if k.endswith(".npz"):
+            with np.load(a / k) as za, np.load(b / k) as zb:
+                assert za.files == zb.files
+                for n in za.files:
+                    assert za[n].tobytes() == zb[n].tobytes(), (k, n)
+        else:
+            assert fa[k] == fb[k], k
+    assert (a / "ledger.csv").read_text() == (b / "ledger.csv").read_text()
+    for ck in sorted((a / "checkpoints").glob("*.npz")):
+        with np.load(ck) as za, np.load(b / "checkpoints" / ck.name) as zb:
+            assert za.files == zb.files
+            for n in za.files:
+                if n != "__wick_meta__":  # (the config's hash and the timings differ)
+                    assert za[n].tobytes() == zb[n].tobytes(), (ck.name, n)
 
 
 def test_a_full_disk_with_overlap_stops_at_that_frame_and_keeps_the_earlier_ones(shot, tmp_path, monkeypatch,

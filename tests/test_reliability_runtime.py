@@ -261,7 +261,7 @@ def test_health_bounds_on_a_live_simulation(shot):
 
 def test_frame_checks_read_the_device_in_one_batch(shot):
     """`end_frame_checks` queues its kernels, copies every word it reads in one batch
-    (HostStaging.fetch) and checks on those copies: no other read of a device array, and the
+    (HostStaging.queue) and checks on those copies: no other read of a device array, and the
     same numbers as the checks reading the device one word at a time; a ledger drift and a
     blow-up still raise from the batched path."""
     import warp as wp
@@ -276,10 +276,10 @@ def test_frame_checks_read_the_device_in_one_batch(shot):
     one_by_one = {"stats": dict(sim.liquid.stats()), "health": dict(sim.health.measure()),
                   "ledger": dict(sim.coupler.ledger())}
     fetches, reads = [], []
-    orig_fetch, orig_numpy = host_copies.HostStaging.fetch, wp.array.numpy
+    orig_fetch, orig_numpy = host_copies.HostStaging.queue, wp.array.numpy
     inside = [False]
 
-    def fetch(self, arrays):
+    def fetch(self, arrays):  # (HostStaging.queue: what end_frame_checks' batch goes through)
         fetches.append(sorted(arrays))
         inside[0] = True
         try:
@@ -292,11 +292,11 @@ def test_frame_checks_read_the_device_in_one_batch(shot):
             reads.append(self.shape)
         return orig_numpy(self)
 
-    host_copies.HostStaging.fetch, wp.array.numpy = fetch, numpy
+    host_copies.HostStaging.queue, wp.array.numpy = fetch, numpy
     try:
         sim.end_frame_checks()
     finally:
-        host_copies.HostStaging.fetch, wp.array.numpy = orig_fetch, orig_numpy
+        host_copies.HostStaging.queue, wp.array.numpy = orig_fetch, orig_numpy
     assert len(fetches) == 1 and reads == []
     assert {"health.flags", "health.fmax", "coupler.ledger", "liquid.speed_max", "liquid.count"} <= set(fetches[0])
     batched = {"stats": sim.liquid.stats(), "health": sim.health.last, "ledger": sim.coupler._last_ledger}

@@ -458,14 +458,27 @@ class ClothSolver:
         wait on the device for all of them (host_copies.HostStaging)."""
         if self.node_count == 0:
             return {}
+        if self._staging is None:
+            self._staging = HostStaging(self.device)
+        return self.frame_state_from(self._staging.fetch(self.frame_state_reads()))
+
+    def frame_state_reads(self) -> dict:
+        """What `frame_state` copies, as (array, count) by name, after queueing the normals'
+        kernel (so a copy queued now holds this frame's normals)."""
+        if self.node_count == 0:
+            return {}
         N = self.node_count
         if self._normals is None:
             self._normals = wp.zeros(N, dtype=wp.vec3, device=self.device)
-            self._staging = HostStaging(self.device)
         wp.launch(vertex_normals, dim=N, inputs=[self.x, self.tri_indices, self.pd.node_tri_start, self.pd.node_tri],
                   outputs=[self._normals], device=self.device)
-        h = self._staging.fetch({"x": (self.x, N), "v": (self.v, N), "n": (self._normals, N),
-                                 "s": (self.node_saturation, N), "a": (self.contact_adhesion, N)})
+        return {"x": (self.x, N), "v": (self.v, N), "n": (self._normals, N),
+                "s": (self.node_saturation, N), "a": (self.contact_adhesion, N)}
+
+    def frame_state_from(self, h: dict) -> dict:
+        """`frame_state` from the host copies of `frame_state_reads`."""
+        if self.node_count == 0:
+            return {}
         out = {}  # (slices of the fetched arrays, which are this output's own)
         for name, n0, n1, t0, t1 in self.cloth_ranges:
             out[f"cloth_{name}_points"] = h["x"][n0:n1]

@@ -947,11 +947,23 @@ class Coupler:
         if self._staging is None:
             self._staging = HostStaging(self.device)
         reads = self.launch_ledger()
-        if self.has_cloth:
-            P = self.pore_count
-            reads.update({"pore_x": (self.pore_x, P), "pore_saturation": (self.pore_sat, P)})
-        host = self._staging.fetch(reads)
-        out = {"ledger_" + k: np.float64(v) for k, v in self.ledger(host).items()}
+        reads.update(self.frame_state_reads())
+        return self.frame_state_from(self._staging.fetch(reads))
+
+    def frame_state_reads(self) -> dict:
+        """The pore arrays `frame_state` copies, as (array, count) by name (the ledger's words
+        are `launch_ledger`'s)."""
+        if not self.has_cloth:
+            return {}
+        P = self.pore_count
+        return {"pore_x": (self.pore_x, P), "pore_saturation": (self.pore_sat, P)}
+
+    def frame_state_from(self, host: dict, ledger: dict | None = None) -> dict:
+        """`frame_state` from the host copies of `launch_ledger` and `frame_state_reads` (or the
+        ledger already computed from them: `ledger`)."""
+        if ledger is None:
+            ledger = self.ledger(host)
+        out = {"ledger_" + k: np.float64(v) for k, v in ledger.items()}
         if self.has_cloth:
             out["pore_x"], out["pore_saturation"] = host["pore_x"], host["pore_saturation"]
         return out
