@@ -4,6 +4,7 @@ writing in turn, the writes really run beside the simulation, and a write error 
 the shot at that frame with the earlier frames whole."""
 
 import errno
+import os
 import textwrap
 import threading
 
@@ -173,3 +174,27 @@ def test_a_full_disk_with_overlap_stops_at_that_frame_and_keeps_the_earlier_ones
         with np.load(out / "states" / f"ov.{f:04d}.npz") as z:
             assert len(z["liquid_x"]) > 0 or f == 1
     assert not (out / "states" / "ov.0004.npz").exists()  # nothing is written after the failed frame
+
+
+@pytest.mark.skipif(not os.environ.get("WICK_TEST_DEVICE", "cpu").startswith("cuda"),
+                    reason="needs a CUDA device (WICK_TEST_DEVICE=cuda:0)")
+def test_pipelined_frames_on_a_gpu_write_each_frame_its_own_state(shot, tmp_path):
+    """On a GPU the pipelined frames wait for a frame's copies through a CUDA event while the
+    next frame is queued: each written frame must still be that frame's state, not the next
+    one's. The GPU's atomics make two runs differ by rounding only, far less than a frame's
+    motion, which a frame's offset would show."""
+    dev = os.environ["WICK_TEST_DEVICE"]
+    a, b = tmp_path / "pipelined", tmp_path / "in_turn"
+    assert main(["run", str(shot), "--out", str(a), "--quiet", "--set", f"shot.device={dev}"]) == 0
+    assert main(["run", str(shot), "--out", str(b), "--quiet", "--set", f"shot.device={dev}",
+                 "--set", "shot.pipelined_frames=false"]) == 0
+    moved = []
+    for f in range(2, 6):
+        with np.load(a / "states" / f"ov.{f:04d}.npz") as za, np.load(b / "states" / f"ov.{f:04d}.npz") as zb, \
+                np.load(b / "states" / f"ov.{f - 1:04d}.npz") as zp:
+            xa, xb, xp = za["liquid_x"], zb["liquid_x"], zp["liquid_x"]
+            assert xa.shape == xb.shape
+            if xp.shape == xb.shape:
+                moved.append(float(np.abs(xb - xp).max()))
+            assert float(np.abs(xa - xb).max()) < 1e-3, f
+    assert moved and max(moved) > 1e-2  # a frame's offset would have shown
