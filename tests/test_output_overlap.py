@@ -185,16 +185,20 @@ def test_pipelined_frames_on_a_gpu_write_each_frame_its_own_state(shot, tmp_path
     motion, which a frame's offset would show."""
     dev = os.environ["WICK_TEST_DEVICE"]
     a, b = tmp_path / "pipelined", tmp_path / "in_turn"
-    assert main(["run", str(shot), "--out", str(a), "--quiet", "--set", f"shot.device={dev}"]) == 0
-    assert main(["run", str(shot), "--out", str(b), "--quiet", "--set", f"shot.device={dev}",
-                 "--set", "shot.pipelined_frames=false"]) == 0
+    common = ["--quiet", "--set", f"shot.device={dev}", "--set", "output.usd=false"]  # (states only)
+    assert main(["run", str(shot), "--out", str(a)] + common) == 0
+    assert main(["run", str(shot), "--out", str(b)] + common + ["--set", "shot.pipelined_frames=false"]) == 0
     moved = []
+
+    def by_id(z):
+        return dict(zip(z["liquid_ids"].tolist(), z["liquid_x"]))
+
     for f in range(2, 6):
         with np.load(a / "states" / f"ov.{f:04d}.npz") as za, np.load(b / "states" / f"ov.{f:04d}.npz") as zb, \
                 np.load(b / "states" / f"ov.{f - 1:04d}.npz") as zp:
-            xa, xb, xp = za["liquid_x"], zb["liquid_x"], zp["liquid_x"]
-            assert xa.shape == xb.shape
-            if xp.shape == xb.shape:
-                moved.append(float(np.abs(xb - xp).max()))
-            assert float(np.abs(xa - xb).max()) < 1e-3, f
-    assert moved and max(moved) > 1e-2  # a frame's offset would have shown
+            xa, xb, xp = by_id(za), by_id(zb), by_id(zp)
+        common = xa.keys() & xb.keys()  # (absorption may remove a particle in one run only)
+        assert len(common) >= 0.95 * max(len(xa), len(xb)) > 0, f
+        assert max(float(np.abs(xa[i] - xb[i]).max()) for i in common) < 1e-3, f
+        moved.append(max(float(np.abs(xb[i] - xp[i]).max()) for i in xb.keys() & xp.keys()))
+    assert max(moved) > 1e-2  # a frame's offset would have shown
