@@ -122,7 +122,8 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     """(A6, coupling.compliant_pores): inside the DFSPH pressure iterations each node takes
     dv_k = M'_k^-1 F_k dt from the liquid's reactions on its pore particles (M'_k = m_k I +
     m_a,k (tau I + (1 - tau) n_k n_k^T), m_a,k the (A2) gather of the pores' attached mass); a
-    pinned node does not yield (dv 0); each pore particle's boundary velocity becomes
+    pinned node does not yield (dv 0; its inertia, made once per substep by node_yield_inertia,
+    is (0, 0)); each pore particle's boundary velocity becomes
     v_p + sum_k w_pk dv_k (one launch per pressure increment, each pore recomputing its nodes'
     dv). Against a float64 reference; the pores sit after `off` collider particles in the
     liquid's boundary arrays, which keep their velocities; with `fixed` the reactions are read
@@ -156,6 +157,9 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     free = (rng.random(N) > 0.15).astype(np.float32)  # 0: pinned (follows its pin, not the liquid)
     assert 0 < free.sum() < N
     Y.inv_mass_scale = wp.array(free, dtype=float, device=d)
+    Y.inertia = wp.zeros(N, dtype=wp.vec2, device=d)  # (once per substep, after the attachment)
+    wp.launch(am.node_yield_inertia, dim=N, device=d, inputs=[Y], outputs=[Y.inertia])
+    inertia = Y.inertia.numpy().astype(np.float64)
     dv = wp.zeros(N, dtype=wp.vec3, device=d)
     bv = wp.array(vb0, dtype=wp.vec3, device=d)
     wp.launch(_node_yield, dim=N, device=d, inputs=[Y], outputs=[dv])
@@ -164,6 +168,9 @@ def test_pressure_yield_is_the_compound_response_of_each_node(tau, fixed):
     f_ref = _scatter_reference(P, N, nodes, w, F.astype(np.float64))
     ma_ref = _scatter_reference(P, N, nodes, w, ma_p.astype(np.float64))
     m = ms.astype(np.float64) + ml
+    # the compounds' inertia: (m + m_a, m + tau m_a), (0, 0) for a pinned node
+    np.testing.assert_allclose(inertia[:, 0], np.where(free > 0, m + ma_ref, 0.0), rtol=1e-5)
+    np.testing.assert_allclose(inertia[:, 1], np.where(free > 0, m + tau * ma_ref, 0.0), rtol=1e-5)
     dv_ref = np.zeros((N, 3))
     for k in range(N):
         Mk = m[k] * np.eye(3) + ma_ref[k] * (tau * np.eye(3) + (1.0 - tau) * np.outer(nrm[k], nrm[k]))

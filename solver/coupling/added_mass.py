@@ -115,7 +115,7 @@ SHARE_GUARD = 2.0
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
 __all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_attached_mass_approach_laned",
-           "node_predicted_force", "node_pore_entry", "YieldView", "node_yield", "pore_pressure_yield", "pore_velocity_change",
+           "node_predicted_force", "node_pore_entry", "YieldView", "node_yield", "node_yield_inertia", "pore_pressure_yield", "pore_velocity_change",
            "share_motion", "SHARE_GUARD", "reference_attachment"]
 
 
@@ -611,14 +611,37 @@ class YieldView:
     pinned node follows its pin, not the liquid, so its pores do not yield."""
     tau: float
     dt: float
+    inertia: wp.array(dtype=wp.vec2)
+    """(m_k + m_a,k, m_k + tau m_a,k) of each node [kg], vec2[N], (0, 0) for a pinned or
+    massless node: the compound's normal and tangential inertia, made once per substep by
+    `node_yield_inertia` (after the attachment, from the masses the cloth's step will use), so
+    the pressure iterations' yields gather only the forces."""
+
+
+@wp.kernel
+def node_yield_inertia(Y: YieldView, inertia: wp.array(dtype=wp.vec2)):
+    """(A6) per node, once per substep after (A2): inertia_k = (m_k + m_a,k, m_k + tau m_a,k),
+    m_k = m_solid + m_liquid, m_a,k = sum_p w_pk m_a,p over node k's pore particles (in the
+    order of its CSR entries); (0, 0) for a pinned node or one without mass (it does not
+    yield)."""
+    k = wp.tid()
+    ma = float(0.0)
+    for q in range(Y.node_pore_start[k], Y.node_pore_start[k + 1]):
+        p, w = node_pore_entry(Y.node_pore, Y.pore_w, q)
+        ma = ma + w * Y.pore_added[p]
+    m = float(Y.m_solid[k] + Y.m_liquid[k])
+    out = wp.vec2(0.0, 0.0)
+    if m > 0.0 and Y.inv_mass_scale[k] > 0.0:
+        out = wp.vec2(m + ma, m + Y.tau * ma)
+    inertia[k] = out
 
 
 @wp.func
 def node_yield(k: int, Y: YieldView):
     """(A6) dv_k = M'_k^-1 F_k dt, F_k = sum_p w_pk F_p over node k's pore particles,
-    M'_k = m_k I + m_a,k (tau I + (1 - tau) n_k n_k^T); 0 for a pinned node [m/s]."""
+    M'_k = m_k I + m_a,k (tau I + (1 - tau) n_k n_k^T) (Y.inertia: `node_yield_inertia`); 0 for
+    a pinned node [m/s]."""
     f = wp.vec3(0.0)
-    ma = float(0.0)
     for q in range(Y.node_pore_start[k], Y.node_pore_start[k + 1]):
         p, w = node_pore_entry(Y.node_pore, Y.pore_w, q)
         b = Y.offset + p
@@ -628,16 +651,15 @@ def node_yield(k: int, Y: YieldView):
         else:
             fp = Y.boundary_force[b]
         f = f + w * fp
-        ma = ma + w * Y.pore_added[p]
-    m = float(Y.m_solid[k] + Y.m_liquid[k])
+    M = Y.inertia[k]
     dv = wp.vec3(0.0)
-    if m > 0.0 and Y.inv_mass_scale[k] > 0.0:
+    if M[0] > 0.0:
         if Y.tau >= 1.0:
-            dv = f * (Y.dt / (m + ma))
+            dv = f * (Y.dt / M[0])
         else:
             n = Y.normal[k]
             fn = wp.dot(n, f)
-            dv = n * (fn * Y.dt / (m + ma)) + (f - n * fn) * (Y.dt / (m + Y.tau * ma))
+            dv = n * (fn * Y.dt / M[0]) + (f - n * fn) * (Y.dt / M[1])
     return dv
 
 

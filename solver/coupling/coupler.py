@@ -423,6 +423,11 @@ class Coupler:
         iterations (`_pressure_yield`, the liquid's `boundary_response`)."""
         self._yield = None
         """(A6) (dt, the kernel's YieldView) of `_yield_view`, made at the first pressure increment."""
+        self.yield_inertia = wp.zeros(N if self.compliant_pores else 1, dtype=wp.vec2, device=d)
+        """(A6) the compounds' inertia (m_k + m_a,k, m_k + tau m_a,k) for the next liquid step's
+        yields [kg], vec2[N] (added_mass.node_yield_inertia, after each attachment: made from
+        the masses of that substep's cloth step, so the liquid step reads nothing that the
+        concurrent diffusion writes beside it)."""
         if self.compliant_pores:
             liquid.boundary_response = self._pressure_yield
         self.overlap_prep = (bool(getattr(cp, "overlap_cloth_prep", True)) and self.has_cloth
@@ -450,6 +455,9 @@ class Coupler:
         self.g_dt = float(np.linalg.norm(np.asarray(scene.gravity, np.float64))) * sub_dt
         """|g| dt [m/s]."""
         self._attached = False
+        if self.has_cloth:
+            with wp.ScopedDevice(d):
+                self.update_yield_inertia()  # (the first liquid step's: no liquid attached yet)
 
     def _estimate_diffusion_rate(self) -> float:
         """max_p sum_j h^2 V lapW at rest, neighbours at half distance (for n of 2.7)."""
@@ -644,7 +652,16 @@ class Coupler:
                       inputs=[self.pore_momentum, self.pore_bary, self.node_pore_start, self.node_pore,
                               1.0 / self.sub_dt],
                       outputs=[cl.external_force, self.node_force_predicted])
+        self.update_yield_inertia()
         self._attached = True
+
+    def update_yield_inertia(self):
+        """(A6) the compounds' inertia for the next liquid step's yields, from this
+        attachment's (A2) and the cloth's masses now (`yield_inertia`)."""
+        if self.compliant_pores:
+            self._yield = None  # (the view again: the liquid's boundary arrays may have been re-bound)
+            wp.launch(am.node_yield_inertia, dim=self.node_count, device=self.device,
+                      inputs=[self._yield_view(self.sub_dt)], outputs=[self.yield_inertia])
 
     def _yield_view(self, dt: float):
         """The YieldView of (A6): arrays the liquid, cloth and coupler allocate once, and dt."""
@@ -661,6 +678,7 @@ class Coupler:
         Y.inv_mass_scale = cl.node_inv_mass_scale
         Y.tau = float(getattr(cl, "added_mass_tangential", 1.0))
         Y.dt = float(dt)
+        Y.inertia = self.yield_inertia
         self._yield = (float(dt), Y)
         return Y
 
@@ -981,8 +999,9 @@ class Coupler:
                 out["pore_force"] = pf.numpy().copy()  # (the next cloth step's liquid force)
             if self.predict_liquid_force:
                 out["node_force_predicted"] = self.node_force_predicted.numpy().copy()
-            if self.compliant_pores:  # (A6) reads the last attachment's (A2)
+            if self.compliant_pores:  # (A6) reads the last attachment's (A2) and its inertia
                 out["pore_added_mass"] = self.pore_added_mass.numpy().copy()
+                out["yield_inertia"] = self.yield_inertia.numpy().copy()
         return out
 
     def load_state_dict(self, d: dict):
@@ -1016,3 +1035,8 @@ class Coupler:
             pf.assign(np.asarray(d["pore_force"], np.float32))
         with wp.ScopedDevice(self.device):
             self._write_cloth()
+            if self.compliant_pores:
+                if "yield_inertia" in d:
+                    self.yield_inertia.assign(np.asarray(d["yield_inertia"], np.float32).reshape(-1, 2))
+                else:  # (a checkpoint written before the inertia was kept: made again)
+                    self.update_yield_inertia()
