@@ -42,7 +42,7 @@ SAMPLING_HOST_BYTES = 96
 """Host bytes per surface sample while sampling (float64 temporaries + the int32/float32 result) [B]."""
 
 BYTES_PER = {
-    "liquid_capacity": 946,   # particle arrays, neighbour lists (96 + 64 slots), grids (+ sorted points), scratch
+    "liquid_capacity": 962,   # particle arrays (+ packed (v, V)), neighbour lists (96 + 64 slots), grids (+ sorted points), scratch
     "boundary_particle": 161,  # collider boundary particles (x, v, volume, force, grid + sorted points, bary)
     "pore_particle": 346,      # pore particles: boundary copy (+ its sorted points) + porous-model state + grid, the concurrent
                                # diffusion's positions, on a GPU the attachment's own grid (22nd session)

@@ -366,6 +366,9 @@ class LiquidSolver:
         # ---- internal per-particle arrays --------------------------------------------
         self.support = wp.zeros(C, dtype=wp.float32, device=d)
         """Support radii h_i = 4 r_i [m], float32[C]."""
+        self.vv = wp.zeros(C, dtype=wp.vec4, device=d)
+        """(v_i, m_i / rho0) packed for the DFSPH residuals [m/s, m^3], vec4[C]: written at the
+        start of each step and kept with v through the solves (FluidView.vv; not a slot array)."""
         self.xh = wp.zeros(C, dtype=wp.vec4, device=d)
         """(x_i, h_i) packed for the DFSPH neighbour loops [m], vec4[C]: written with the
         supports at the start of each step, read until its advection (not a slot array: never
@@ -558,7 +561,7 @@ class LiquidSolver:
     # ----------------------------------------------------------------------------------
     def _views(self):
         F = dfsph.FluidView()
-        F.x, F.v, F.mass, F.h, F.xh = self.x, self.v, self.mass, self.support, self.xh
+        F.x, F.v, F.mass, F.h, F.xh, F.vv = self.x, self.v, self.mass, self.support, self.xh, self.vv
         F.density, F.alpha, F.count = self.density, self.alpha, self.count
         B = dfsph.BoundaryView()
         B.x, B.v, B.volume, B.force = self.boundary_x, self.boundary_v, self.boundary_volume, self.boundary_force
@@ -775,8 +778,9 @@ class LiquidSolver:
         if profiled:
             self._update_boundary()
             mark("sph_boundary")
-        wp.launch(dfsph.compute_support, dim=C, inputs=[self.radius, self.count, SUPPORT_PER_RADIUS, self.x],
-                  outputs=[self.support, self.xh], device=d)
+        wp.launch(dfsph.compute_support, dim=C,
+                  inputs=[self.radius, self.count, SUPPORT_PER_RADIUS, self.x, self.v, self.mass, self.rho0],
+                  outputs=[self.support, self.xh, self.vv], device=d)
 
         def boundary():
             if not profiled:
@@ -811,7 +815,7 @@ class LiquidSolver:
                           self.normal, self.accel],
                   device=d)
         # 6. velocity prediction
-        wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v], device=d)
+        wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v, self.vv], device=d)
         mark("sph_non_pressure")
         # 7. constant-density solve
         self._solve(F, B, N, dt, "density")

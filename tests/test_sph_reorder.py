@@ -252,8 +252,8 @@ def _pair_spread(ls):
     """Neighbour lists of the current order: mean and median |i - j| over the pairs, and the
     distinct 32-slot blocks (128 bytes of a float32 array) a warp of 32 queries gathers from."""
     n = ls.active_count()
-    wp.launch(dfsph.compute_support, dim=ls.capacity, inputs=[ls.radius, ls.count, 4.0, ls.x],
-              outputs=[ls.support, ls.xh], device=ls.device)
+    wp.launch(dfsph.compute_support, dim=ls.capacity, inputs=[ls.radius, ls.count, 4.0, ls.x, ls.v, ls.mass, ls.rho0],
+              outputs=[ls.support, ls.xh, ls.vv], device=ls.device)
     ls.fluid_grid.build(ls.x, ls.count)
     nb = ls.fluid_neighbors
     nb.build(ls.x, ls.support, ls.count, ls.fluid_grid, ls.x, ls.support, exclude_self=True)

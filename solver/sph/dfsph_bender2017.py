@@ -100,6 +100,12 @@ class FluidView:
     `compute_support` at the start of the step (x and h do not change until `advect`): the
     neighbour loops read a neighbour's position and support with one 128-bit load instead of
     four 32-bit ones."""
+    vv: wp.array(dtype=wp.vec4)
+    """(v_i, V_i = m_i / rho0) of each particle in one 16-byte word [m/s, m^3], vec4[capacity],
+    written by `compute_support` at the start of the step and kept with v by every kernel that
+    changes v until the last residual (the pressure increments, `predict_velocity`): the
+    residuals read a neighbour's velocity and volume with one aligned 128-bit load instead of
+    a 12-byte and a 4-byte one. The same values, so the same sums."""
     density: wp.array(dtype=wp.float32)
     """Densities [kg/m^3]."""
     alpha: wp.array(dtype=wp.float32)
@@ -185,9 +191,11 @@ class NeighborView:
 
 @wp.kernel
 def compute_support(radius: wp.array(dtype=wp.float32), count: wp.array(dtype=wp.int32),
-                    support_per_radius: float, x: wp.array(dtype=wp.vec3), h: wp.array(dtype=wp.float32),
-                    xh: wp.array(dtype=wp.vec4)):
-    """h_i = support_per_radius r_i, and xh_i = (x_i, h_i) (FluidView.xh)."""
+                    support_per_radius: float, x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3),
+                    mass: wp.array(dtype=wp.float32), rho0: float, h: wp.array(dtype=wp.float32),
+                    xh: wp.array(dtype=wp.vec4), vv: wp.array(dtype=wp.vec4)):
+    """h_i = support_per_radius r_i, xh_i = (x_i, h_i) (FluidView.xh) and vv_i = (v_i,
+    m_i / rho0) (FluidView.vv)."""
     i = wp.tid()
     if i >= count[0]:
         return
@@ -195,6 +203,15 @@ def compute_support(radius: wp.array(dtype=wp.float32), count: wp.array(dtype=wp
     h[i] = hi
     xi = x[i]
     xh[i] = wp.vec4(xi[0], xi[1], xi[2], hi)
+    vi = v[i]
+    vv[i] = wp.vec4(vi[0], vi[1], vi[2], mass[i] / rho0)
+
+
+@wp.func
+def set_velocity(F: FluidView, i: int, vi: wp.vec3):
+    """v_i = vi, in F.v and in F.vv (its volume kept)."""
+    F.v[i] = vi
+    F.vv[i] = wp.vec4(vi[0], vi[1], vi[2], F.vv[i][3])
 
 
 @wp.kernel
@@ -266,7 +283,8 @@ def density_rate_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryVi
         j = N.f_list[k * N.f_stride + i]
         qj = F.xh[j]
         hij = 0.5 * (hi + qj[3])
-        s += (F.mass[j] / rho0) * wp.dot(vi - F.v[j], cubic_grad_w(xi - pos(qj), hij))
+        uj = F.vv[j]  # (v_j, V_j = m_j / rho0)
+        s += uj[3] * wp.dot(vi - pos(uj), cubic_grad_w(xi - pos(qj), hij))
     for k in range(lane, N.b_count[i], lanes):
         b = N.b_list[k * N.b_stride + i]
         hib = 0.5 * (hi + B.h)
@@ -455,7 +473,7 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
     if i >= F.count[0] or live[0] == 0:
         return
     dv = pressure_dv_part(i, 0, 1, F, B, N, rho0, dk)
-    F.v[i] = F.v[i] + dt * dv
+    set_velocity(F, i, F.v[i] + dt * dv)
     kappa[i] = kappa[i] + dk[i]
 
 
@@ -548,7 +566,7 @@ def pressure_increment_laned(tid: int, lanes: int, F: FluidView, B: BoundaryView
         dv = pressure_dv_part(i, lane, lanes, F, B, N, rho0, dk)
     dv = lane_sum_vec3(dv, lanes)
     if lane == 0 and i < F.count[0]:
-        F.v[i] = F.v[i] + dt * dv
+        set_velocity(F, i, F.v[i] + dt * dv)
         kappa[i] = kappa[i] + dk[i]
 
 
@@ -708,11 +726,14 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
 
 @wp.kernel
 def predict_velocity(count: wp.array(dtype=wp.int32), dt: float,
-                     accel: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3)):
+                     accel: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), vv: wp.array(dtype=wp.vec4)):
+    """v_i += dt a_i (and vv_i's velocity with it: FluidView.vv)."""
     i = wp.tid()
     if i >= count[0]:
         return
-    v[i] = v[i] + dt * accel[i]
+    vi = v[i] + dt * accel[i]
+    v[i] = vi
+    vv[i] = wp.vec4(vi[0], vi[1], vi[2], vv[i][3])
 
 
 @wp.kernel
