@@ -379,7 +379,10 @@ class LiquidSolver:
         """Accumulated constant-density pressure k_i = rho0 p_i / rho_i^2 [m^2/s^2] (warm start)."""
         self.kappa_v = wp.zeros(C, dtype=wp.float32, device=d)
         """Accumulated divergence-free pressure k^v_i [m^2/s^2] (warm start)."""
-        self._dk = wp.zeros(C, dtype=wp.float32, device=d)
+        self._dk = wp.zeros(C, dtype=wp.vec2, device=d)
+        """(dk_i, V_i) of the current pressure iteration [m^2/s^2, m^3], vec2[C]: the increment of
+        k (or k^v) and the particle's volume m_i / rho0, read together by the pressure increment
+        (dfsph_bender2017.put_dk)."""
         self.accel = wp.zeros(C, dtype=wp.vec3, device=d)
         """Non-pressure acceleration of the last step [m/s^2], vec3[C]."""
         self.normal = wp.zeros(C, dtype=wp.vec3, device=d)

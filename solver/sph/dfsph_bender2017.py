@@ -208,6 +208,13 @@ def compute_support(radius: wp.array(dtype=wp.float32), count: wp.array(dtype=wp
 
 
 @wp.func
+def put_dk(F: FluidView, dk: wp.array(dtype=wp.vec2), i: int, value: float):
+    """dk_i = value, stored as (dk_i, V_i) (V_i = FluidView.vv's volume): the pressure
+    increment reads a neighbour's dk and volume with one 8-byte load."""
+    dk[i] = wp.vec2(value, F.vv[i][3])
+
+
+@wp.func
 def set_velocity(F: FluidView, i: int, vi: wp.vec3):
     """v_i = vi, in F.v and in F.vv (its volume kept)."""
     F.v[i] = vi
@@ -310,7 +317,7 @@ same address, one after another."""
 def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                 dt: float, min_neighbors: int,
                                 n_neighbors: wp.array(dtype=wp.int32),
-                                dk: wp.array(dtype=wp.float32),
+                                dk: wp.array(dtype=wp.vec2),
                                 err_sum: wp.array(dtype=wp.float32),
                                 err_max: wp.array(dtype=wp.float32),
                                 active: wp.array(dtype=wp.int32)):
@@ -324,9 +331,9 @@ def compute_divergence_residual(F: FluidView, B: BoundaryView, N: NeighborView, 
         return
     a = F.alpha[i]
     if n_neighbors[i] < min_neighbors or a <= 0.0:
-        dk[i] = 0.0
+        put_dk(F, dk, i, 0.0)
         return
-    divergence_increment(i, density_rate(i, F, B, N, rho0), a, dt, dk, err_sum, err_max)
+    divergence_increment(F, i, density_rate(i, F, B, N, rho0), a, dt, dk, err_sum, err_max)
 
 
 @wp.func
@@ -341,23 +348,23 @@ def density_ratio_after(i: int, F: FluidView, rho0: float, dt: float, rate: floa
 
 
 @wp.func
-def divergence_increment(i: int, rate: float, alpha: float, dt: float, dk: wp.array(dtype=wp.float32),
+def divergence_increment(F: FluidView, i: int, rate: float, alpha: float, dt: float, dk: wp.array(dtype=wp.vec2),
                          err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32)):
     """dk_i = max(D_i, 0) alpha_i / dt, and max(D_i, 0) into the residual sums (BK17 Alg. 2)."""
     r = wp.max(rate, 0.0)
-    dk[i] = r * alpha / dt
+    put_dk(F, dk, i, r * alpha / dt)
     if r > 0.0:  # spread over ERR_SLOTS words: one word for all particles serialised
         wp.atomic_add(err_sum, slot(i), r)
         wp.atomic_max(err_max, slot(i), r)
 
 
 @wp.func
-def density_increment(i: int, ratio: float, alpha: float, dt: float, dk: wp.array(dtype=wp.float32),
+def density_increment(F: FluidView, i: int, ratio: float, alpha: float, dt: float, dk: wp.array(dtype=wp.vec2),
                       err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32)):
     """dk_i = (max(rho*_i, 1) - 1) alpha_i / dt^2, and max(rho*_i - 1, 0) into the residual
     sums (BK17 Alg. 3)."""
     r = wp.max(ratio - 1.0, 0.0)
-    dk[i] = r * alpha / (dt * dt)
+    put_dk(F, dk, i, r * alpha / (dt * dt))
     if r > 0.0:
         wp.atomic_add(err_sum, slot(i), r)
         wp.atomic_max(err_max, slot(i), r)
@@ -375,7 +382,7 @@ def predicted_density_ratio(i: int, F: FluidView, B: BoundaryView, N: NeighborVi
 def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                              dt: float,
                              drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
-                             dk: wp.array(dtype=wp.float32),
+                             dk: wp.array(dtype=wp.vec2),
                              err_sum: wp.array(dtype=wp.float32),
                              err_max: wp.array(dtype=wp.float32),
                              active: wp.array(dtype=wp.int32)):
@@ -388,9 +395,9 @@ def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho
         return
     a = F.alpha[i]
     if a <= 0.0:
-        dk[i] = 0.0
+        put_dk(F, dk, i, 0.0)
         return
-    density_increment(i, predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age), a, dt, dk,
+    density_increment(F, i, predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age), a, dt, dk,
                       err_sum, err_max)
 
 
@@ -399,7 +406,7 @@ def warm_start_divergence(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
                           factor: float, min_neighbors: int,
                           n_neighbors: wp.array(dtype=wp.int32),
                           kappa_v: wp.array(dtype=wp.float32),
-                          dk: wp.array(dtype=wp.float32)):
+                          dk: wp.array(dtype=wp.vec2)):
     """Warm start of the divergence solve: dk = factor * previous k^v where the fluid is
     still compressing (D_i > 0, enough neighbours), else 0; kappa_v = 0 (re-accumulated)."""
     i = wp.tid()
@@ -409,7 +416,7 @@ def warm_start_divergence(F: FluidView, B: BoundaryView, N: NeighborView, rho0: 
     if n_neighbors[i] >= min_neighbors and F.alpha[i] > 0.0:
         if density_rate(i, F, B, N, rho0) > 0.0:
             w = factor * wp.max(kappa_v[i], 0.0)
-    dk[i] = w
+    put_dk(F, dk, i, w)
     kappa_v[i] = 0.0
 
 
@@ -418,7 +425,7 @@ def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: flo
                        factor: float,
                        drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
                        kappa: wp.array(dtype=wp.float32),
-                       dk: wp.array(dtype=wp.float32)):
+                       dk: wp.array(dtype=wp.vec2)):
     """Warm start of the constant-density solve: dk = factor * previous k where the
     predicted density is above rest (rho*_i > 1), else 0; kappa = 0 (re-accumulated)."""
     i = wp.tid()
@@ -428,28 +435,29 @@ def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: flo
     if F.alpha[i] > 0.0:
         if predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age) > 1.0:
             w = factor * wp.max(kappa[i], 0.0)
-    dk[i] = w
+    put_dk(F, dk, i, w)
     kappa[i] = 0.0
 
 
 @wp.func
 def pressure_dv_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                     dk: wp.array(dtype=wp.float32)):
+                     dk: wp.array(dtype=wp.vec2)):
     """Lane `lane` of `lanes`'s share of -[sum_j V_j (dk_i + dk_j) grad W_ij + sum_b V_b dk_i grad W_ib]
     over the neighbours lane, lane + lanes, ... of each list (all of them in order when lanes =
     1), adding each boundary neighbour's reaction m_i dk_i V_b grad W_ib to B.force."""
-    ki = dk[i]
+    ki = dk[i][0]
     qi = F.xh[i]
     xi = pos(qi)
     hi = qi[3]
     dv = wp.vec3(0.0)
     for k in range(lane, N.f_count[i], lanes):
         j = N.f_list[k * N.f_stride + i]
-        kj = dk[j]
+        uj = dk[j]  # (dk_j, V_j = m_j / rho0)
+        kj = uj[0]
         if ki != 0.0 or kj != 0.0:
             qj = F.xh[j]
             hij = 0.5 * (hi + qj[3])
-            dv -= (F.mass[j] / rho0) * (ki + kj) * cubic_grad_w(xi - pos(qj), hij)
+            dv -= uj[1] * (ki + kj) * cubic_grad_w(xi - pos(qj), hij)
     if ki != 0.0:
         mi = F.mass[i]
         for k in range(lane, N.b_count[i], lanes):
@@ -464,7 +472,7 @@ def pressure_dv_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryVie
 
 @wp.kernel
 def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
-                   dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
+                   dk: wp.array(dtype=wp.vec2), kappa: wp.array(dtype=wp.float32),
                    live: wp.array(dtype=wp.int32)):
     """v_i -= dt [sum_j V_j (dk_i + dk_j) grad W_ij + sum_b V_b dk_i grad W_ib]; kappa += dk;
     boundary reaction F_b += m_i dk_i V_b grad W_ib (the negated force on i).
@@ -474,7 +482,7 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
         return
     dv = pressure_dv_part(i, 0, 1, F, B, N, rho0, dk)
     set_velocity(F, i, F.v[i] + dt * dv)
-    kappa[i] = kappa[i] + dk[i]
+    kappa[i] = kappa[i] + dk[i][0]
 
 
 # ---- laned pressure iterations (LiquidParams.solver_lanes): `lanes` threads per particle,
@@ -488,7 +496,7 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
 def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                       dt: float, min_neighbors: int,
                                       n_neighbors: wp.array(dtype=wp.int32),
-                                      dk: wp.array(dtype=wp.float32),
+                                      dk: wp.array(dtype=wp.vec2),
                                       err_sum: wp.array(dtype=wp.float32),
                                       err_max: wp.array(dtype=wp.float32),
                                       active: wp.array(dtype=wp.int32), lanes: int):
@@ -508,16 +516,16 @@ def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: Neighbor
     if lane != 0 or i >= F.count[0]:
         return
     if ok == 0:
-        dk[i] = 0.0
+        put_dk(F, dk, i, 0.0)
         return
-    divergence_increment(i, rate, F.alpha[i], dt, dk, err_sum, err_max)
+    divergence_increment(F, i, rate, F.alpha[i], dt, dk, err_sum, err_max)
 
 
 @wp.kernel
 def compute_density_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                    dt: float,
                                    drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
-                                   dk: wp.array(dtype=wp.float32),
+                                   dk: wp.array(dtype=wp.vec2),
                                    err_sum: wp.array(dtype=wp.float32),
                                    err_max: wp.array(dtype=wp.float32),
                                    active: wp.array(dtype=wp.int32), lanes: int):
@@ -537,15 +545,15 @@ def compute_density_residual_laned(F: FluidView, B: BoundaryView, N: NeighborVie
     if lane != 0 or i >= F.count[0]:
         return
     if ok == 0:
-        dk[i] = 0.0
+        put_dk(F, dk, i, 0.0)
         return
-    density_increment(i, density_ratio_after(i, F, rho0, dt, rate, drip_age, drip_limit_age), F.alpha[i], dt, dk,
+    density_increment(F, i, density_ratio_after(i, F, rho0, dt, rate, drip_age, drip_limit_age), F.alpha[i], dt, dk,
                       err_sum, err_max)
 
 
 @wp.kernel
 def apply_pressure_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
-                         dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
+                         dk: wp.array(dtype=wp.vec2), kappa: wp.array(dtype=wp.float32),
                          live: wp.array(dtype=wp.int32), lanes: int):
     """apply_pressure with `lanes` threads per particle (above): each lane applies the
     boundary reactions of its own boundary neighbours."""
@@ -556,7 +564,7 @@ def apply_pressure_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: f
 
 @wp.func
 def pressure_increment_laned(tid: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                             dt: float, dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32)):
+                             dt: float, dk: wp.array(dtype=wp.vec2), kappa: wp.array(dtype=wp.float32)):
     """Thread `tid`'s part of a laned pressure increment (apply_pressure_laned and its checked
     form): its lane's share of the particle's dv, the lane sum, and lane 0's update."""
     i = tid // lanes
@@ -567,12 +575,12 @@ def pressure_increment_laned(tid: int, lanes: int, F: FluidView, B: BoundaryView
     dv = lane_sum_vec3(dv, lanes)
     if lane == 0 and i < F.count[0]:
         set_velocity(F, i, F.v[i] + dt * dv)
-        kappa[i] = kappa[i] + dk[i]
+        kappa[i] = kappa[i] + dk[i][0]
 
 
 @wp.kernel
 def apply_pressure_laned_checked(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
-                                 dk: wp.array(dtype=wp.float32), kappa: wp.array(dtype=wp.float32),
+                                 dk: wp.array(dtype=wp.vec2), kappa: wp.array(dtype=wp.float32),
                                  err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
                                  scale: float, tol: float, max_tol: float, it_min: int, it_max: int, slot: int,
                                  iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
