@@ -83,7 +83,9 @@ What wick does (the Robin / added-mass idea of these papers, written for particl
    61 against 17 particles above 5 m/s after frame 11.) m_a,k regularises the Jacobi
    iteration: with the node's mass alone (3e-5 kg in fig1_full) the first increment, computed
    by every particle of the layer as if the wall were rigid, would throw it at many times the
-   liquid's speed. A pinned node does not yield.
+   liquid's speed. A pinned node does not yield. The inertia M'_k (m_k, m_a,k, tau) is made once
+   per substep, after (A2), from the masses of that substep's cloth step (`node_yield_inertia`):
+   the next liquid step's yields read nothing the concurrent diffusion writes beside it.
 
 """
 
