@@ -468,10 +468,16 @@ class LiquidSolver:
         self.list_lanes = (device_lanes(ll, d, "liquid.list_lanes", count=C, most=8) if use_laned(ll) else 0)
         """Threads per particle of the neighbour-list builds (LiquidParams.list_lanes: 0 = the
         one-thread kernel; on the CPU 1 for any laned setting) [count]."""
-        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d, cooperative=coop, lanes=self.list_lanes)
+        cl = getattr(p, "candidate_lanes", 0)
+        self.candidate_lanes = (0 if cl in (0, "0") else
+                                device_lanes(cl, d, "liquid.candidate_lanes", count=C, most=16))
+        """Threads per particle sharing a cell's candidates in the list builds
+        (LiquidParams.candidate_lanes; 0 = off; 1 on the CPU for any other setting) [count]."""
+        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d, cooperative=coop, lanes=self.list_lanes,
+                                            candidate_lanes=self.candidate_lanes)
         """Fluid-fluid neighbour lists (self excluded)."""
         self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d, cooperative=coop,
-                                               lanes=self.list_lanes)
+                                               lanes=self.list_lanes, candidate_lanes=self.candidate_lanes)
         """Fluid-boundary neighbour lists."""
         self._side_stream = side_stream(d, bool(getattr(p, "concurrent_lists", True)))
         """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""
@@ -644,14 +650,23 @@ class LiquidSolver:
                   inputs=[slot, self.solve_iterations, self.not_converged, self._live, self._err, self._err_max],
                   device=d)
         # warm start (Bender & Koschier 2017): apply part of last step's pressure first
+        # (liquid.solver_lanes: with the residuals' lanes; one lane: the one-thread sums)
         if kind == "divergence":
-            wp.launch(dfsph.warm_start_divergence, dim=C,
-                      inputs=[F, B, N, self.rho0, dfsph.WARM_START_FACTOR, self.MIN_DIVERGENCE_NEIGHBORS,
-                              self.n_neighbors, kap, self._dk], device=d)
+            args = [F, B, N, self.rho0, dfsph.WARM_START_FACTOR, self.MIN_DIVERGENCE_NEIGHBORS,
+                    self.n_neighbors, kap, self._dk]
+            if self.laned:
+                wp.launch(dfsph.warm_start_divergence_laned, dim=laned_dim(C, self.lanes),
+                          inputs=args + [self.lanes], device=d)
+            else:
+                wp.launch(dfsph.warm_start_divergence, dim=C, inputs=args, device=d)
         else:
-            wp.launch(dfsph.warm_start_density, dim=C,
-                      inputs=[F, B, N, self.rho0, dt, dfsph.WARM_START_FACTOR, self.drip_age,
-                              self.drip_limit_age, kap, self._dk], device=d)
+            args = [F, B, N, self.rho0, dt, dfsph.WARM_START_FACTOR, self.drip_age, self.drip_limit_age, kap,
+                    self._dk]
+            if self.laned:
+                wp.launch(dfsph.warm_start_density_laned, dim=laned_dim(C, self.lanes),
+                          inputs=args + [self.lanes], device=d)
+            else:
+                wp.launch(dfsph.warm_start_density, dim=C, inputs=args, device=d)
         # (liquid.solver_lanes: the residual and pressure kernels with `lanes` threads per particle)
         lanes, CL = self.lanes, laned_dim(C, self.lanes)
 
@@ -802,8 +817,12 @@ class LiquidSolver:
         F, B, N = self._views()
         mark("sph_neighbor_search")
         # 3. densities and factors alpha
-        wp.launch(dfsph.compute_density_alpha, dim=C, inputs=[F, B, N, self.rho0, self.n_neighbors],
-                  device=d)
+        if self.laned:  # (liquid.solver_lanes)
+            wp.launch(dfsph.compute_density_alpha_laned, dim=laned_dim(C, self.lanes),
+                      inputs=[F, B, N, self.rho0, self.n_neighbors, self.lanes], device=d)
+        else:
+            wp.launch(dfsph.compute_density_alpha, dim=C, inputs=[F, B, N, self.rho0, self.n_neighbors],
+                      device=d)
         mark("sph_density_alpha")
         # 4. divergence-free solve
         self._solve(F, B, N, dt, "divergence")

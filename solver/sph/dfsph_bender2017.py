@@ -598,6 +598,114 @@ def apply_pressure_laned_checked(F: FluidView, B: BoundaryView, N: NeighborView,
 
 
 @wp.kernel
+def warm_start_divergence_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                factor: float, min_neighbors: int,
+                                n_neighbors: wp.array(dtype=wp.int32),
+                                kappa_v: wp.array(dtype=wp.float32),
+                                dk: wp.array(dtype=wp.vec2), lanes: int):
+    """warm_start_divergence with `lanes` threads per particle (the residuals' lanes)."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    ok = int(0)
+    part = float(0.0)
+    if i < F.count[0]:
+        if n_neighbors[i] >= min_neighbors and F.alpha[i] > 0.0:
+            ok = 1
+            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
+    rate = lane_sum_float(part, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    w = float(0.0)
+    if ok != 0 and rate > 0.0:
+        w = factor * wp.max(kappa_v[i], 0.0)
+    put_dk(F, dk, i, w)
+    kappa_v[i] = 0.0
+
+
+@wp.kernel
+def warm_start_density_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                             factor: float,
+                             drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
+                             kappa: wp.array(dtype=wp.float32),
+                             dk: wp.array(dtype=wp.vec2), lanes: int):
+    """warm_start_density with `lanes` threads per particle (the residuals' lanes)."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    ok = int(0)
+    part = float(0.0)
+    if i < F.count[0]:
+        if F.alpha[i] > 0.0:
+            ok = 1
+            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
+    rate = lane_sum_float(part, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    w = float(0.0)
+    if ok != 0:
+        if density_ratio_after(i, F, rho0, dt, rate, drip_age, drip_limit_age) > 1.0:
+            w = factor * wp.max(kappa[i], 0.0)
+    put_dk(F, dk, i, w)
+    kappa[i] = 0.0
+
+
+@wp.kernel
+def compute_density_alpha_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                n_neighbors: wp.array(dtype=wp.int32), lanes: int):
+    """compute_density_alpha with `lanes` threads per particle: lane l sums the neighbours
+    l, l + lanes, ... of each list (lane 0 starting from the particle's own term), the lanes'
+    sums are added by warp shuffles; one lane: compute_density_alpha's sums in its order."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    rho_hat = float(0.0)
+    grad_sum = wp.vec3(0.0)
+    sq_sum = float(0.0)
+    nf = int(0)
+    nb = int(0)
+    if i < F.count[0]:
+        qi = F.xh[i]
+        xi = pos(qi)
+        hi = qi[3]
+        Vi = F.mass[i] / rho0
+        if lane == 0:
+            rho_hat = Vi * cubic_w0(hi)
+        nf = N.f_count[i]
+        for k in range(lane, nf, lanes):
+            j = N.f_list[k * N.f_stride + i]
+            qj = F.xh[j]
+            d = xi - pos(qj)
+            hij = 0.5 * (hi + qj[3])
+            Vj = F.mass[j] / rho0
+            rho_hat += Vj * cubic_w(wp.length(d), hij)
+            g = cubic_grad_w(d, hij)
+            grad_sum += Vj * g
+            sq_sum += Vi * Vj * wp.dot(g, g)
+        nb = N.b_count[i]
+        for k in range(lane, nb, lanes):
+            b = N.b_list[k * N.b_stride + i]
+            qb = B.xv[b]
+            d = xi - pos(qb)
+            hib = 0.5 * (hi + B.h)
+            Vb = qb[3]
+            rho_hat += Vb * cubic_w(wp.length(d), hib)
+            grad_sum += Vb * cubic_grad_w(d, hib)
+    rho_hat = lane_sum_float(rho_hat, lanes)
+    grad_sum = lane_sum_vec3(grad_sum, lanes)
+    sq_sum = lane_sum_float(sq_sum, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    F.density[i] = rho0 * rho_hat
+    den = wp.dot(grad_sum, grad_sum) + sq_sum
+    if den > 1.0e-6:
+        F.alpha[i] = 1.0 / den
+    else:
+        F.alpha[i] = 0.0
+    n_neighbors[i] = nf + nb
+
+
+@wp.kernel
 def begin_solve(slot: int, iterations: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
                 live: wp.array(dtype=wp.int32), err_sum: wp.array(dtype=wp.float32),
                 err_max: wp.array(dtype=wp.float32)):
