@@ -254,7 +254,13 @@ def test_state_dict_roundtrip_continues_identically():
     _run(b, t, dt, 5)
     n = a.active_count()
     assert b.active_count() == n
-    np.testing.assert_array_equal(a.x.numpy()[:n], b.x.numpy()[:n])
+    if wp.get_device(DEVICE).is_cuda:
+        # on a GPU the grid's counting sort orders a bucket's particles as its atomics land
+        # (solver/neighbors.py UniformGrid.counting; shot.deterministic keeps the radix sort), so
+        # the neighbour sums of two runs may round differently: the same state to rounding
+        np.testing.assert_allclose(a.x.numpy()[:n], b.x.numpy()[:n], rtol=0.0, atol=1e-7)
+    else:
+        np.testing.assert_array_equal(a.x.numpy()[:n], b.x.numpy()[:n])
     np.testing.assert_array_equal(a.ids.numpy()[:n], b.ids.numpy()[:n])
 
 
