@@ -830,12 +830,18 @@ class LiquidSolver:
         # 5. non-pressure forces
         p = self.params
         if p.surface_tension != 0.0:
-            wp.launch(dfsph.compute_normals, dim=C, inputs=[F, N, self.normal], device=d)
-        wp.launch(dfsph.compute_non_pressure_accel, dim=C,
-                  inputs=[F, B, N, self.rho0, dt, wp.vec3(*self.gravity), float(p.xsph_viscosity),
-                          float(p.surface_tension), float(p.adhesion),
-                          self.normal, self.accel],
-                  device=d)
+            if self.laned:  # (liquid.solver_lanes)
+                wp.launch(dfsph.compute_normals_laned, dim=laned_dim(C, self.lanes),
+                          inputs=[F, N, self.normal, self.lanes], device=d)
+            else:
+                wp.launch(dfsph.compute_normals, dim=C, inputs=[F, N, self.normal], device=d)
+        args = [F, B, N, self.rho0, dt, wp.vec3(*self.gravity), float(p.xsph_viscosity), float(p.surface_tension),
+                float(p.adhesion), self.normal, self.accel]
+        if self.laned:
+            wp.launch(dfsph.compute_non_pressure_accel_laned, dim=laned_dim(C, self.lanes), inputs=args + [self.lanes],
+                      device=d)
+        else:
+            wp.launch(dfsph.compute_non_pressure_accel, dim=C, inputs=args, device=d)
         # 6. velocity prediction
         wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v, self.vv], device=d)
         mark("sph_non_pressure")

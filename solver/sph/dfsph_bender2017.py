@@ -841,6 +841,99 @@ def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, r
 
 
 @wp.kernel
+def compute_normals_laned(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec3), lanes: int):
+    """compute_normals with `lanes` threads per particle (the pressure iterations' lanes; one
+    lane: its sum in its order)."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    n = wp.vec3(0.0)
+    hi = float(0.0)
+    if i < F.count[0]:
+        qi = F.xh[i]
+        xi = pos(qi)
+        hi = qi[3]
+        for k in range(lane, N.f_count[i], lanes):
+            j = N.f_list[k * N.f_stride + i]
+            qj = F.xh[j]
+            hij = 0.5 * (hi + qj[3])
+            n += (F.mass[j] / F.density[j]) * cubic_grad_w(xi - pos(qj), hij)
+    n = lane_sum_vec3(n, lanes)
+    if lane == 0 and i < F.count[0]:
+        normal[i] = hi * n
+
+
+@wp.kernel
+def compute_non_pressure_accel_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                     dt: float, gravity: wp.vec3, xsph: float, gamma: float,
+                                     beta: float, normal: wp.array(dtype=wp.vec3),
+                                     accel: wp.array(dtype=wp.vec3), lanes: int):
+    """compute_non_pressure_accel with `lanes` threads per particle: lane l takes the fluid and
+    boundary neighbours l, l + lanes, ... (lane 0 starting from gravity, and after the lanes'
+    fluid sums and the viscosity are added, from their total), each lane applies the adhesion
+    reactions of its own boundary neighbours; one lane: compute_non_pressure_accel's sums in its
+    order, bit for bit."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    live = i < F.count[0]
+    a = wp.vec3(0.0)
+    visc = wp.vec3(0.0)
+    xi = wp.vec3(0.0)
+    vi = wp.vec3(0.0)
+    hi = float(0.0)
+    mi = float(0.0)
+    if live:
+        qi = F.xh[i]
+        xi = pos(qi)
+        vi = F.v[i]
+        hi = qi[3]
+        mi = F.mass[i]
+        rho_i = F.density[i]
+        ni = normal[i]
+        if lane == 0:
+            a = gravity
+        for k in range(lane, N.f_count[i], lanes):
+            j = N.f_list[k * N.f_stride + i]
+            qj = F.xh[j]
+            d = xi - pos(qj)
+            r = wp.length(d)
+            hij = 0.5 * (hi + qj[3])
+            mj = F.mass[j]
+            rho_j = F.density[j]
+            visc += xsph_term(vi, F.v[j], mj, rho_i, rho_j, r, hij)
+            if gamma != 0.0:
+                kij = 2.0 * rho0 / (rho_i + rho_j)
+                st = -gamma * (ni - normal[j])  # curvature term / m_i
+                if r > 1.0e-9:
+                    st -= gamma * mj * cohesion_c(r, hij) * (d / r)  # cohesion / m_i
+                a += kij * st
+    a = lane_sum_vec3(a, lanes)
+    visc = lane_sum_vec3(visc, lanes)
+    a += (xsph / dt) * visc
+    if lane != 0:
+        a = wp.vec3(0.0)  # (the total stays with lane 0; the others sum their boundary terms)
+    if live and (beta != 0.0 or xsph != 0.0):
+        for k in range(lane, N.b_count[i], lanes):
+            b = N.b_list[k * N.b_stride + i]
+            qb = B.xv[b]
+            d = xi - pos(qb)
+            r = wp.length(d)
+            hib = 0.5 * (hi + B.h)
+            f = wp.vec3(0.0)
+            if beta != 0.0 and r > 1.0e-9:
+                f = -beta * mi * (rho0 * qb[3]) * adhesion_a(r, hib) * (d / r)  # [N]
+            if xsph != 0.0:
+                # wall friction (Akinci 2012 Sec. 4.2 in XSPH form)
+                f += (xsph / dt) * mi * xsph_boundary_term(vi, B.v[b], qb[3], r, hib)
+            a += f / mi
+            add_boundary_force(B, b, -f)
+    a = lane_sum_vec3(a, lanes)
+    if lane == 0 and live:
+        accel[i] = a
+
+
+@wp.kernel
 def predict_velocity(count: wp.array(dtype=wp.int32), dt: float,
                      accel: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), vv: wp.array(dtype=wp.vec4)):
     """v_i += dt a_i (and vv_i's velocity with it: FluidView.vv)."""
