@@ -451,8 +451,7 @@ def bench_scene(path: Path, frames: int, warmup: int, device: str, overrides=(),
             ahead = k + 1 < frames
             if ahead:
                 sim.advance_frame()  # frame k + 1 queued behind frame k's copies
-            if end.pending._event is not None:
-                wp.synchronize_event(end.pending._event)  # frame k done on the device
+            end.pending.wait()  # frame k done on the device
             t1 = time.perf_counter()
             sim.finish_frame_end(end)  # frame k's checks, while frame k + 1 runs
             t2 = time.perf_counter()

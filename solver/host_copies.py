@@ -67,8 +67,13 @@ class PendingCopies:
         self._staged = staged
         self._event = event
 
+    def wait(self):
+        """Block until the copies are on the host (their event; at once on the CPU)."""
+        if self._event is not None:
+            wp.synchronize_event(self._event)
+
     def collect(self) -> dict:
         if self._event is None:  # (CPU: already numpy copies)
             return self._staged
-        wp.synchronize_event(self._event)
+        self.wait()
         return {k: np.array(b.numpy()[:n], copy=True) for k, (b, n) in self._staged.items()}
