@@ -13,7 +13,7 @@ on the order the threads took their slots in.
 An atomic site inside a loop over neighbours records once per neighbour, which the static
 count does not see. Two kernels of the solvers have such sites:
 
-* DFSPH's boundary reaction `B.force` (apply_pressure, compute_non_pressure_accel): one
+* DFSPH's boundary reaction `B.force` (apply_pressure, compute_non_pressure_accel_laned): one
   record per boundary neighbour, up to `max_boundary_neighbors` per liquid slot, where the
   buffer holds one. A bound of that many records per slot was tried first (ninth session):
   correct, but in a CUDA graph Warp sorts the whole buffer after every launch (it cannot know

@@ -649,26 +649,18 @@ class LiquidSolver:
         wp.launch(dfsph.begin_solve, dim=1,
                   inputs=[slot, self.solve_iterations, self.not_converged, self._live, self._err, self._err_max],
                   device=d)
-        # warm start (Bender & Koschier 2017): apply part of last step's pressure first
-        # (liquid.solver_lanes: with the residuals' lanes; one lane: the one-thread sums)
-        if kind == "divergence":
-            args = [F, B, N, self.rho0, dfsph.WARM_START_FACTOR, self.MIN_DIVERGENCE_NEIGHBORS,
-                    self.n_neighbors, kap, self._dk]
-            if self.laned:
-                wp.launch(dfsph.warm_start_divergence_laned, dim=laned_dim(C, self.lanes),
-                          inputs=args + [self.lanes], device=d)
-            else:
-                wp.launch(dfsph.warm_start_divergence, dim=C, inputs=args, device=d)
-        else:
-            args = [F, B, N, self.rho0, dt, dfsph.WARM_START_FACTOR, self.drip_age, self.drip_limit_age, kap,
-                    self._dk]
-            if self.laned:
-                wp.launch(dfsph.warm_start_density_laned, dim=laned_dim(C, self.lanes),
-                          inputs=args + [self.lanes], device=d)
-            else:
-                wp.launch(dfsph.warm_start_density, dim=C, inputs=args, device=d)
-        # (liquid.solver_lanes: the residual and pressure kernels with `lanes` threads per particle)
+        # (liquid.solver_lanes: the warm start, residual and pressure kernels with `lanes` threads
+        # per particle; one lane: the one-thread sums)
         lanes, CL = self.lanes, laned_dim(C, self.lanes)
+        # warm start (Bender & Koschier 2017): apply part of last step's pressure first
+        if kind == "divergence":
+            wp.launch(dfsph.warm_start_divergence_laned, dim=CL,
+                      inputs=[F, B, N, self.rho0, dfsph.WARM_START_FACTOR, self.MIN_DIVERGENCE_NEIGHBORS,
+                              self.n_neighbors, kap, self._dk, lanes], device=d)
+        else:
+            wp.launch(dfsph.warm_start_density_laned, dim=CL,
+                      inputs=[F, B, N, self.rho0, dt, dfsph.WARM_START_FACTOR, self.drip_age, self.drip_limit_age,
+                              kap, self._dk, lanes], device=d)
 
         def apply():
             if self.laned:
@@ -817,12 +809,9 @@ class LiquidSolver:
         F, B, N = self._views()
         mark("sph_neighbor_search")
         # 3. densities and factors alpha
-        if self.laned:  # (liquid.solver_lanes)
-            wp.launch(dfsph.compute_density_alpha_laned, dim=laned_dim(C, self.lanes),
-                      inputs=[F, B, N, self.rho0, self.n_neighbors, self.lanes], device=d)
-        else:
-            wp.launch(dfsph.compute_density_alpha, dim=C, inputs=[F, B, N, self.rho0, self.n_neighbors],
-                      device=d)
+        L, CL = self.lanes, laned_dim(C, self.lanes)  # (liquid.solver_lanes; 1: the one-thread sums)
+        wp.launch(dfsph.compute_density_alpha_laned, dim=CL, inputs=[F, B, N, self.rho0, self.n_neighbors, L],
+                  device=d)
         mark("sph_density_alpha")
         # 4. divergence-free solve
         self._solve(F, B, N, dt, "divergence")
@@ -830,18 +819,11 @@ class LiquidSolver:
         # 5. non-pressure forces
         p = self.params
         if p.surface_tension != 0.0:
-            if self.laned:  # (liquid.solver_lanes)
-                wp.launch(dfsph.compute_normals_laned, dim=laned_dim(C, self.lanes),
-                          inputs=[F, N, self.normal, self.lanes], device=d)
-            else:
-                wp.launch(dfsph.compute_normals, dim=C, inputs=[F, N, self.normal], device=d)
-        args = [F, B, N, self.rho0, dt, wp.vec3(*self.gravity), float(p.xsph_viscosity), float(p.surface_tension),
-                float(p.adhesion), self.normal, self.accel]
-        if self.laned:
-            wp.launch(dfsph.compute_non_pressure_accel_laned, dim=laned_dim(C, self.lanes), inputs=args + [self.lanes],
-                      device=d)
-        else:
-            wp.launch(dfsph.compute_non_pressure_accel, dim=C, inputs=args, device=d)
+            wp.launch(dfsph.compute_normals_laned, dim=CL, inputs=[F, N, self.normal, L], device=d)
+        wp.launch(dfsph.compute_non_pressure_accel_laned, dim=CL,
+                  inputs=[F, B, N, self.rho0, dt, wp.vec3(*self.gravity), float(p.xsph_viscosity),
+                          float(p.surface_tension), float(p.adhesion), self.normal, self.accel, L],
+                  device=d)
         # 6. velocity prediction
         wp.launch(dfsph.predict_velocity, dim=C, inputs=[self.count, dt, self.accel, self.v, self.vv], device=d)
         mark("sph_non_pressure")

@@ -79,10 +79,10 @@ WARM_START_FACTOR = 0.5
 """Fraction of the previous step's accumulated k (and k^v) used as the initial guess [-]."""
 
 __all__ = ["WARM_START_FACTOR", "FluidView", "BoundaryView", "NeighborView", "compute_support",
-           "compute_density_alpha", "compute_divergence_residual", "compute_density_residual",
-           "apply_pressure", "warm_start_divergence", "warm_start_density", "begin_solve",
-           "check_convergence", "compute_normals",
-           "compute_non_pressure_accel", "predict_velocity", "advect"]
+           "compute_density_alpha_laned", "compute_divergence_residual", "compute_density_residual",
+           "apply_pressure", "warm_start_divergence_laned", "warm_start_density_laned", "begin_solve",
+           "check_convergence", "compute_normals_laned",
+           "compute_non_pressure_accel_laned", "predict_velocity", "advect"]
 
 
 @wp.struct
@@ -235,49 +235,6 @@ def pos(q: wp.vec4):
     return wp.vec3(q[0], q[1], q[2])
 
 
-@wp.kernel
-def compute_density_alpha(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                          n_neighbors: wp.array(dtype=wp.int32)):
-    """rho_i (SPH density with Akinci boundary) and the DFSPH factor alpha_i."""
-    i = wp.tid()
-    if i >= F.count[0]:
-        return
-    qi = F.xh[i]
-    xi = pos(qi)
-    hi = qi[3]
-    Vi = F.mass[i] / rho0
-    rho_hat = Vi * cubic_w0(hi)
-    grad_sum = wp.vec3(0.0)
-    sq_sum = float(0.0)
-    nf = N.f_count[i]
-    for k in range(nf):
-        j = N.f_list[k * N.f_stride + i]
-        qj = F.xh[j]
-        d = xi - pos(qj)
-        hij = 0.5 * (hi + qj[3])
-        Vj = F.mass[j] / rho0
-        rho_hat += Vj * cubic_w(wp.length(d), hij)
-        g = cubic_grad_w(d, hij)
-        grad_sum += Vj * g
-        sq_sum += Vi * Vj * wp.dot(g, g)
-    nb = N.b_count[i]
-    for k in range(nb):
-        b = N.b_list[k * N.b_stride + i]
-        qb = B.xv[b]
-        d = xi - pos(qb)
-        hib = 0.5 * (hi + B.h)
-        Vb = qb[3]
-        rho_hat += Vb * cubic_w(wp.length(d), hib)
-        grad_sum += Vb * cubic_grad_w(d, hib)
-    F.density[i] = rho0 * rho_hat
-    den = wp.dot(grad_sum, grad_sum) + sq_sum
-    if den > 1.0e-6:
-        F.alpha[i] = 1.0 / den
-    else:
-        F.alpha[i] = 0.0
-    n_neighbors[i] = nf + nb
-
-
 @wp.func
 def density_rate_part(i: int, lane: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float):
     """Lane `lane`'s share of D_i (density_rate): neighbours lane, lane + lanes, ..."""
@@ -399,44 +356,6 @@ def compute_density_residual(F: FluidView, B: BoundaryView, N: NeighborView, rho
         return
     density_increment(F, i, predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age), a, dt, dk,
                       err_sum, err_max)
-
-
-@wp.kernel
-def warm_start_divergence(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                          factor: float, min_neighbors: int,
-                          n_neighbors: wp.array(dtype=wp.int32),
-                          kappa_v: wp.array(dtype=wp.float32),
-                          dk: wp.array(dtype=wp.vec2)):
-    """Warm start of the divergence solve: dk = factor * previous k^v where the fluid is
-    still compressing (D_i > 0, enough neighbours), else 0; kappa_v = 0 (re-accumulated)."""
-    i = wp.tid()
-    if i >= F.count[0]:
-        return
-    w = float(0.0)
-    if n_neighbors[i] >= min_neighbors and F.alpha[i] > 0.0:
-        if density_rate(i, F, B, N, rho0) > 0.0:
-            w = factor * wp.max(kappa_v[i], 0.0)
-    put_dk(F, dk, i, w)
-    kappa_v[i] = 0.0
-
-
-@wp.kernel
-def warm_start_density(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
-                       factor: float,
-                       drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
-                       kappa: wp.array(dtype=wp.float32),
-                       dk: wp.array(dtype=wp.vec2)):
-    """Warm start of the constant-density solve: dk = factor * previous k where the
-    predicted density is above rest (rho*_i > 1), else 0; kappa = 0 (re-accumulated)."""
-    i = wp.tid()
-    if i >= F.count[0]:
-        return
-    w = float(0.0)
-    if F.alpha[i] > 0.0:
-        if predicted_density_ratio(i, F, B, N, rho0, dt, drip_age, drip_limit_age) > 1.0:
-            w = factor * wp.max(kappa[i], 0.0)
-    put_dk(F, dk, i, w)
-    kappa[i] = 0.0
 
 
 @wp.func
@@ -603,7 +522,9 @@ def warm_start_divergence_laned(F: FluidView, B: BoundaryView, N: NeighborView, 
                                 n_neighbors: wp.array(dtype=wp.int32),
                                 kappa_v: wp.array(dtype=wp.float32),
                                 dk: wp.array(dtype=wp.vec2), lanes: int):
-    """warm_start_divergence with `lanes` threads per particle (the residuals' lanes)."""
+    """Warm start of the divergence solve: dk = factor * previous k^v where the fluid is
+    still compressing (D_i > 0, enough neighbours), else 0; kappa_v = 0 (re-accumulated).
+    `lanes` threads per particle (the residuals' lanes; one lane: the one-thread sum)."""
     tid = wp.tid()
     i = tid // lanes
     lane = tid - i * lanes
@@ -629,7 +550,9 @@ def warm_start_density_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho
                              drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
                              kappa: wp.array(dtype=wp.float32),
                              dk: wp.array(dtype=wp.vec2), lanes: int):
-    """warm_start_density with `lanes` threads per particle (the residuals' lanes)."""
+    """Warm start of the constant-density solve: dk = factor * previous k where the
+    predicted density is above rest (rho*_i > 1), else 0; kappa = 0 (re-accumulated).
+    `lanes` threads per particle (the residuals' lanes; one lane: the one-thread sum)."""
     tid = wp.tid()
     i = tid // lanes
     lane = tid - i * lanes
@@ -653,9 +576,10 @@ def warm_start_density_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho
 @wp.kernel
 def compute_density_alpha_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                 n_neighbors: wp.array(dtype=wp.int32), lanes: int):
-    """compute_density_alpha with `lanes` threads per particle: lane l sums the neighbours
-    l, l + lanes, ... of each list (lane 0 starting from the particle's own term), the lanes'
-    sums are added by warp shuffles; one lane: compute_density_alpha's sums in its order."""
+    """rho_i (SPH density with Akinci boundary) and the DFSPH factor alpha_i, with `lanes`
+    threads per particle: lane l sums the neighbours l, l + lanes, ... of each list (lane 0
+    starting from the particle's own term), the lanes' sums are added by warp shuffles; one
+    lane: the sums in list order."""
     tid = wp.tid()
     i = tid // lanes
     lane = tid - i * lanes
@@ -770,80 +694,9 @@ def check_convergence(err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dty
 
 
 @wp.kernel
-def compute_normals(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec3)):
-    """Akinci 2013 surface normal n_i = h_i sum_j (m_j / rho_j) grad W_ij."""
-    i = wp.tid()
-    if i >= F.count[0]:
-        return
-    qi = F.xh[i]
-    xi = pos(qi)
-    hi = qi[3]
-    n = wp.vec3(0.0)
-    for k in range(N.f_count[i]):
-        j = N.f_list[k * N.f_stride + i]
-        qj = F.xh[j]
-        hij = 0.5 * (hi + qj[3])
-        n += (F.mass[j] / F.density[j]) * cubic_grad_w(xi - pos(qj), hij)
-    normal[i] = hi * n
-
-
-@wp.kernel
-def compute_non_pressure_accel(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                               dt: float, gravity: wp.vec3, xsph: float, gamma: float,
-                               beta: float, normal: wp.array(dtype=wp.vec3),
-                               accel: wp.array(dtype=wp.vec3)):
-    """a_i = g + XSPH viscosity + Akinci 2013 cohesion/curvature + adhesion to boundary.
-    Adhesion reactions go to boundary_force."""
-    i = wp.tid()
-    if i >= F.count[0]:
-        return
-    qi = F.xh[i]
-    xi = pos(qi)
-    vi = F.v[i]
-    hi = qi[3]
-    mi = F.mass[i]
-    rho_i = F.density[i]
-    ni = normal[i]
-    a = gravity
-    visc = wp.vec3(0.0)
-    for k in range(N.f_count[i]):
-        j = N.f_list[k * N.f_stride + i]
-        qj = F.xh[j]
-        d = xi - pos(qj)
-        r = wp.length(d)
-        hij = 0.5 * (hi + qj[3])
-        mj = F.mass[j]
-        rho_j = F.density[j]
-        visc += xsph_term(vi, F.v[j], mj, rho_i, rho_j, r, hij)
-        if gamma != 0.0:
-            kij = 2.0 * rho0 / (rho_i + rho_j)
-            st = -gamma * (ni - normal[j])  # curvature term / m_i
-            if r > 1.0e-9:
-                st -= gamma * mj * cohesion_c(r, hij) * (d / r)  # cohesion / m_i
-            a += kij * st
-    a += (xsph / dt) * visc
-    if beta != 0.0 or xsph != 0.0:
-        for k in range(N.b_count[i]):
-            b = N.b_list[k * N.b_stride + i]
-            qb = B.xv[b]
-            d = xi - pos(qb)
-            r = wp.length(d)
-            hib = 0.5 * (hi + B.h)
-            f = wp.vec3(0.0)
-            if beta != 0.0 and r > 1.0e-9:
-                f = -beta * mi * (rho0 * qb[3]) * adhesion_a(r, hib) * (d / r)  # [N]
-            if xsph != 0.0:
-                # wall friction (Akinci 2012 Sec. 4.2 in XSPH form)
-                f += (xsph / dt) * mi * xsph_boundary_term(vi, B.v[b], qb[3], r, hib)
-            a += f / mi
-            add_boundary_force(B, b, -f)
-    accel[i] = a
-
-
-@wp.kernel
 def compute_normals_laned(F: FluidView, N: NeighborView, normal: wp.array(dtype=wp.vec3), lanes: int):
-    """compute_normals with `lanes` threads per particle (the pressure iterations' lanes; one
-    lane: its sum in its order)."""
+    """Akinci 2013 surface normal n_i = h_i sum_j (m_j / rho_j) grad W_ij, with `lanes` threads
+    per particle (the pressure iterations' lanes; one lane: the sum in list order)."""
     tid = wp.tid()
     i = tid // lanes
     lane = tid - i * lanes
@@ -868,11 +721,11 @@ def compute_non_pressure_accel_laned(F: FluidView, B: BoundaryView, N: NeighborV
                                      dt: float, gravity: wp.vec3, xsph: float, gamma: float,
                                      beta: float, normal: wp.array(dtype=wp.vec3),
                                      accel: wp.array(dtype=wp.vec3), lanes: int):
-    """compute_non_pressure_accel with `lanes` threads per particle: lane l takes the fluid and
-    boundary neighbours l, l + lanes, ... (lane 0 starting from gravity, and after the lanes'
-    fluid sums and the viscosity are added, from their total), each lane applies the adhesion
-    reactions of its own boundary neighbours; one lane: compute_non_pressure_accel's sums in its
-    order, bit for bit."""
+    """a_i = g + XSPH viscosity + Akinci 2013 cohesion/curvature + adhesion to boundary
+    (adhesion reactions to boundary_force), with `lanes` threads per particle: lane l takes the
+    fluid and boundary neighbours l, l + lanes, ... (lane 0 starting from gravity, and after
+    the lanes' fluid sums and the viscosity are added, from their total), each lane applies
+    the adhesion reactions of its own boundary neighbours; one lane: the sums in list order."""
     tid = wp.tid()
     i = tid // lanes
     lane = tid - i * lanes
