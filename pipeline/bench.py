@@ -766,11 +766,9 @@ SUITE = (
     _in_contact("scene (diffusion in line)", "fig3_full", "porous.concurrent_diffusion=false"),
     # the twenty-third session's defaults, each turned back: each frame checked on the host
     # before the next is queued (shot.pipelined_frames off), the list builds reading each
-    # candidate's index before its position (liquid.sorted_candidates off); and the lanes
-    # sharing a cell's candidates (liquid.candidate_lanes, timed slower, off)
+    # candidate's index before its position (liquid.sorted_candidates off)
     _in_contact("scene (frames in turn)", "fig1_full", "shot.pipelined_frames=false"),
     _in_contact("scene (unsorted candidates)", "fig1_full", "liquid.sorted_candidates=false"),
-    _in_contact("scene (candidate lanes)", "fig1_full", "liquid.candidate_lanes=4"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

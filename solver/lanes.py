@@ -118,28 +118,6 @@ def lane_scan_exclusive_int(v: int, lanes: int) -> int:
     ...
 
 
-_WARP_MAX_INT = """
-#if defined(__CUDA_ARCH__)
-    int r = v;
-    for (int o = 16; o > 0; o >>= 1) {
-        const int t = __shfl_xor_sync(0xffffffffu, r, o);
-        r = r > t ? r : t;
-    }
-    return r;
-#else
-    return v;
-#endif
-"""
-
-
-@wp.func_native(_WARP_MAX_INT)
-def warp_max_int(v: int) -> int:
-    """The largest v over the 32 threads of this thread's warp (an xor butterfly of shuffles):
-    a trip count the whole warp agrees on, so a loop with lane sums inside runs the same passes
-    on every lane (every thread of the warp must call it); on the CPU v."""
-    ...
-
-
 ALLOWED = (1, 2, 4, 8, 16, 32)
 """Lanes per item a laned launch may use [count]."""
 

@@ -468,16 +468,10 @@ class LiquidSolver:
         self.list_lanes = (device_lanes(ll, d, "liquid.list_lanes", count=C, most=8) if use_laned(ll) else 0)
         """Threads per particle of the neighbour-list builds (LiquidParams.list_lanes: 0 = the
         one-thread kernel; on the CPU 1 for any laned setting) [count]."""
-        cl = getattr(p, "candidate_lanes", 0)
-        self.candidate_lanes = (0 if cl in (0, "0") else
-                                device_lanes(cl, d, "liquid.candidate_lanes", count=C, most=16))
-        """Threads per particle sharing a cell's candidates in the list builds
-        (LiquidParams.candidate_lanes; 0 = off; 1 on the CPU for any other setting) [count]."""
-        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d, cooperative=coop, lanes=self.list_lanes,
-                                            candidate_lanes=self.candidate_lanes)
+        self.fluid_neighbors = NeighborList(C, max_fluid_neighbors, d, cooperative=coop, lanes=self.list_lanes)
         """Fluid-fluid neighbour lists (self excluded)."""
         self.boundary_neighbors = NeighborList(C, max_boundary_neighbors, d, cooperative=coop,
-                                               lanes=self.list_lanes, candidate_lanes=self.candidate_lanes)
+                                               lanes=self.list_lanes)
         """Fluid-boundary neighbour lists."""
         self._side_stream = side_stream(d, bool(getattr(p, "concurrent_lists", True)))
         """Second CUDA stream for the fluid-boundary lists (LiquidParams.concurrent_lists), or None."""
@@ -877,10 +871,11 @@ class LiquidSolver:
                 return
 
     def restart_frame_speed(self):
-        """Queue the restart of the frame's speed maximum (what `end_frame` does after its
-        read; Simulation.begin_frame_end queues it behind the batched copy instead, so the next
-        frame's substeps may be queued before the checks run)."""
-        wp.launch(_end_frame_speed_max, dim=1, inputs=[self.speed_max], device=self.device)
+        """Queue the restart of the frame's speed maximum once a step has run (what `end_frame`
+        does after its read; Simulation.begin_frame_end queues it behind the batched copy
+        instead, so the next frame's substeps may be queued before the checks run)."""
+        if self._stats["steps"] > 0:
+            wp.launch(_end_frame_speed_max, dim=1, inputs=[self.speed_max], device=self.device)
 
     def end_frame(self, t: float = float("nan"), host=None, restart: bool = True):
         """Once per frame (host read of two floats and two ints): raise when a source's

@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 from .build_options import module_options
 from .determinism import is_deterministic
-from .lanes import lane_scan_exclusive_int, lane_sum_int, laned_dim, warp_max_int
+from .lanes import lane_scan_exclusive_int, lane_sum_int, laned_dim
 
 wp.set_module_options(module_options("sph"))  # forward-only kernels; fast math per WICK_FAST_MATH
 
@@ -41,7 +41,7 @@ build_neighbor_list_coop; `wick bench --precompile-cuda` builds these variants t
 
 __all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "grid_near", "cell_morton", "list_near",
            "launch_listed_walk", "LISTED_BLOCKS",
-           "build_neighbor_list", "build_neighbor_list_candidates", "MORTON_BITS"]
+           "build_neighbor_list", "MORTON_BITS"]
 
 MORTON_BITS = 10
 """Bits per axis of the cell Morton code (`cell_morton`): cell coordinates wrap every
@@ -613,109 +613,6 @@ def build_neighbor_list_laned(
             out_count[i] = wp.min(total, max_neighbors)
 
 
-@wp.func
-def _candidate_kept(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, s: int, grid: GridView,
-                    px: wp.array(dtype=wp.vec3), ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4),
-                    packed: int, exclude_self: int):
-    """_list_cell's test of the candidate at sorted slot s of cell cc: its index if it is a
-    neighbour of query i, else -1 (the same reads in the same order for each `packed`)."""
-    j = int(-1)
-    q = wp.vec4(0.0)
-    if packed == 2:
-        q = grid.sorted_xh[s]
-    else:
-        j = grid.sorted_index[s]
-        if exclude_self != 0 and j == i:
-            return -1
-        if packed != 0:
-            q = pxh[j]
-        else:
-            xp = px[j]
-            q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
-    xj = wp.vec3(q[0], q[1], q[2])
-    if not same_cell(xj, cc, grid.inv_cell_size):
-        return -1
-    hj = q[3]
-    if packed == 0:
-        hj = ph[j]
-    hij = 0.5 * (hi + hj)
-    if wp.length_sq(xi - xj) < hij * hij:
-        if packed == 2:
-            j = grid.sorted_index[s]
-            if exclude_self != 0 and j == i:
-                return -1
-        return j
-    return -1
-
-
-@wp.kernel
-def build_neighbor_list_candidates(
-    qx: wp.array(dtype=wp.vec3),
-    qh: wp.array(dtype=wp.float32),
-    qcount: wp.array(dtype=wp.int32),
-    grid: GridView,
-    px: wp.array(dtype=wp.vec3),
-    ph: wp.array(dtype=wp.float32),
-    pxh: wp.array(dtype=wp.vec4),
-    packed: int,
-    exclude_self: int,
-    max_neighbors: int,
-    stride: int,
-    count: int,
-    lanes: int,
-    out_count: wp.array(dtype=wp.int32),
-    out_list: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-):
-    """`build_neighbor_list` with `lanes` threads of a warp per query point sharing each cell's
-    candidates (LiquidParams.candidate_lanes): the lanes walk the 27 cells together, lane l
-    testing the cell's slots l, l + lanes, ...; an exclusive scan of the kept flags over the
-    lanes (warp shuffles) places each kept neighbour after those of the lanes before it, so
-    the list is written in slot order, in one walk: the same lists in the same order as
-    build_neighbor_list's, with each thread's chain of dependent loads about 1 / lanes as long.
-    The passes over a cell run as often as the warp's fullest cell needs (`warp_max_int`), so
-    every lane of the warp reaches every shuffle. On the CPU one lane walks every slot."""
-    tid = wp.tid()
-    i = tid // lanes
-    lane = tid - i * lanes
-    active = i < count
-    if active:
-        active = i < qcount[0]
-    xi = wp.vec3(0.0)
-    hi = float(0.0)
-    c = wp.vec3i(0, 0, 0)
-    if active:
-        xi = qx[i]
-        hi = qh[i]
-        c = grid_cell(xi, grid.inv_cell_size)
-    n = int(0)
-    for nb in range(27):
-        cc = neighbor_cell(c, nb)
-        s0 = int(0)
-        m = int(0)
-        if active:
-            b = grid_hash(cc, grid.mask)
-            s0 = grid.cell_start[b]
-            m = grid.cell_end[b] - s0
-        passes = warp_max_int(m)
-        for base in range(0, passes, lanes):
-            k = base + lane
-            j = int(-1)
-            if active and k < m:
-                j = _candidate_kept(i, xi, hi, cc, s0 + k, grid, px, ph, pxh, packed, exclude_self)
-            kept = int(0)
-            if j >= 0:
-                kept = 1
-            pos = n + lane_scan_exclusive_int(kept, lanes)
-            if kept != 0 and pos < max_neighbors:
-                out_list[pos * stride + i] = j
-            n += lane_sum_int(kept, lanes)
-    if active and lane == 0:
-        if n > max_neighbors:
-            wp.atomic_max(overflow, 0, n)
-        out_count[i] = wp.min(n, max_neighbors)
-
-
 @wp.kernel
 def list_near(count: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), grid: GridView,
               n_listed: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32)):
@@ -760,7 +657,7 @@ class NeighborList:
     """Capped neighbour lists of `capacity` query points against one `UniformGrid`."""
 
     def __init__(self, capacity: int, max_neighbors: int, device=None, cooperative: bool = False,
-                 lanes: int = 0, candidate_lanes: int = 0):
+                 lanes: int = 0):
         self.device = wp.get_device(device)
         self.cooperative = bool(cooperative)
         """Build with `build_neighbor_list_coop` (a block of COOP_LANES lanes per query point;
@@ -769,10 +666,6 @@ class NeighborList:
         """Build with `build_neighbor_list_laned`, this many threads of a warp per query point
         (LiquidParams.list_lanes, through lanes.device_lanes: 1 on the CPU; the same lists);
         0: `build_neighbor_list` (or the cooperative form) [count]."""
-        self.candidate_lanes = int(candidate_lanes)
-        """Build with `build_neighbor_list_candidates`, this many threads of a warp per query
-        point sharing each cell's candidates (LiquidParams.candidate_lanes, through
-        lanes.device_lanes: 1 on the CPU; the same lists); 0: not (`lanes` or one thread) [count]."""
         self.capacity = int(max(1, capacity))
         self.max_neighbors = int(max_neighbors)
         """Cap per query point [count]."""
@@ -798,12 +691,6 @@ class NeighborList:
         packed = 2 if grid.points_fresh else (1 if pxh is not None else 0)
         inputs = [qx, qh, qcount, grid.view, px, ph, pxh if packed == 1 else self._no_points, int(packed),
                   1 if exclude_self else 0, self.max_neighbors, self.stride, self.count, self.list, self.overflow]
-        if self.candidate_lanes > 0 and not self.cooperative:
-            L = self.candidate_lanes
-            dim = (self.capacity * L + 31) // 32 * 32  # (whole warps even with one lane: warp_max_int)
-            wp.launch(build_neighbor_list_candidates, dim=dim, device=self.device,
-                      inputs=inputs[:-3] + [self.capacity, L] + inputs[-3:])
-            return
         if self.lanes > 0 and not self.cooperative:
             L = self.lanes
             wp.launch(build_neighbor_list_laned, dim=laned_dim(self.capacity, L), device=self.device,

@@ -420,9 +420,7 @@ class Simulation:
                                 ("coupler", self.coupler.frame_state_reads())):
                     reads.update({f"state/{part}/{k}": v for k, v in r.items()})
             pending = self._check_staging.queue(reads)
-            restart = self.liquid._stats["steps"] > 0
-            if restart:
-                self.liquid.restart_frame_speed()
+            self.liquid.restart_frame_speed()
         return FrameEnd(pending, self.time, self.frame_index, state)
 
     def finish_frame_end(self, end: "FrameEnd"):

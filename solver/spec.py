@@ -94,13 +94,6 @@ class LiquidParams:
     neighbour search of fig1_full 4.3 -> 5.0 ms per frame, eighteenth session); auto = 8, 4, 2 or 1 by the
     capacity (lanes.device_lanes); on the CPU anything but 1 runs the laned kernel with one lane
     (the same lists)."""
-    candidate_lanes: Any = 0
-    """GPU speed choice: threads of a warp per particle sharing each grid cell's candidates in
-    the neighbour-list builds (0 = off; 1, 2, 4, 8, 16 or "auto"; solver/neighbors.py
-    build_neighbor_list_candidates): the lanes test a cell's candidates l, l + lanes, ... and
-    a warp scan writes the kept ones in slot order, in one walk (list_lanes walks twice): the
-    same lists in the same order. On the CPU any setting but 0 runs it with one lane (the same
-    lists). Overrides list_lanes."""
     sorted_candidates: bool = True
     """GPU speed choice: the liquid and boundary grids keep each sorted slot's (x, h)
     (solver/neighbors.py UniformGrid sorted_points, 16 bytes per point), so the list builds read

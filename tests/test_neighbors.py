@@ -164,14 +164,13 @@ def test_sorted_candidates_give_the_same_lists_in_the_same_order(counting):
     for (qa, qb, qc, n, excl, width) in ((xd, hd, cnt, n_active, True, 48), (xd, hd, cnt, n_active, True, 256),
                                         (qxd, qhd, qcnt, 400, False, 32)):
         out = []
-        for g, pxh, cand in ((plain, xh, 0), (grid, None, 0), (grid, None, 8 if d.is_cuda else 1),
-                             (plain, xh, 4 if d.is_cuda else 1)):
-            nl = NeighborList(cap, width, device=d, candidate_lanes=cand)
+        for g, pxh in ((plain, xh), (grid, None)):
+            nl = NeighborList(cap, width, device=d)
             nl.build(qa, qb, qc, g, xd, hd, exclude_self=excl, pxh=pxh)
             c = nl.count.numpy()[:n]
             lst = nl.list.numpy().reshape(width, nl.stride).T[:n]
             out.append((c.tolist(), [lst[i, :c[i]].tolist() for i in range(n)], int(nl.overflow.numpy()[0])))
-        assert out[0] == out[1] == out[2] == out[3], (excl, width)
+        assert out[0] == out[1], (excl, width)
         assert sum(out[0][0]) > 5 * n  # not vacuous
         if width == 48:
             assert out[0][2] > 48  # rows overflowed the cap
@@ -180,11 +179,9 @@ def test_sorted_candidates_give_the_same_lists_in_the_same_order(counting):
 
 
 def test_cooperative_and_laned_lists_are_the_same_lists_in_the_same_order():
-    """build_neighbor_list_coop (a block of lanes per query point, a scan over the lanes),
+    """build_neighbor_list_coop (a block of lanes per query point, a scan over the lanes) and
     build_neighbor_list_laned (lanes of a warp per query point, each over its own run of cells;
-    one lane on the CPU, 2, 4 and 8 on a GPU) and build_neighbor_list_candidates (lanes of a
-    warp sharing each cell's candidates; up to 16 on a GPU) write exactly what
-    build_neighbor_list writes: the
+    one lane on the CPU, 2, 4 and 8 on a GPU) write exactly what build_neighbor_list writes: the
     same neighbours in the same order, the same counts, the same overflow, also when rows
     overflow their cap."""
     rng = np.random.default_rng(7)
@@ -198,12 +195,10 @@ def test_cooperative_and_laned_lists_are_the_same_lists_in_the_same_order():
     grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=256)
     grid.build(xd, cnt)
     out = []
-    Ls = (1, 2, 4, 8) if d.is_cuda else (1,)
-    forms = ([(False, 0, 0), (True, 0, 0)] + [(False, L, 0) for L in Ls]
-             + [(False, 0, L) for L in Ls + ((16,) if d.is_cuda else ())])  # (build_neighbor_list_candidates)
-    for coop, lanes, cand in forms:
+    forms = [(False, 0), (True, 0)] + [(False, L) for L in ((1, 2, 4, 8) if d.is_cuda else (1,))]
+    for coop, lanes in forms:
         for width in (256, 24):  # 24: many rows overflow
-            nl = NeighborList(cap, width, device=d, cooperative=coop, lanes=lanes, candidate_lanes=cand)
+            nl = NeighborList(cap, width, device=d, cooperative=coop, lanes=lanes)
             nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
             c = nl.count.numpy()[:n]
             lst = nl.list.numpy().reshape(width, nl.stride).T[:n]

@@ -42,14 +42,9 @@ def _files(out):
             and "checkpoints" not in p.parts}
 
 
-def test_overlapped_output_is_bitwise_the_output_in_turn(shot, tmp_path):
-    a, b = tmp_path / "overlap", tmp_path / "in_turn"
-    assert main(["run", str(shot), "--out", str(a), "--quiet"]) == 0
-    assert main(["run", str(shot), "--out", str(b), "--quiet", "--set", "output.overlap=false"]) == 0
-    fa, fb = _files(a), _files(b)
-    frames = [k for k in fa if k.startswith("usd/frames/")]
-    assert len(frames) == 5 and len([k for k in fa if k.startswith("states/")]) == 5
-    assert fa.keys() == fb.keys()
+def _assert_same_files(a, b, fa, fb):
+    """The files of output folders a and b (`_files`) are bitwise the same: each .npz array by
+    array, the rest byte for byte."""
     for k in fa:
         if k.endswith(".npz"):
             with np.load(a / k) as za, np.load(b / k) as zb:
@@ -58,6 +53,17 @@ def test_overlapped_output_is_bitwise_the_output_in_turn(shot, tmp_path):
                     assert za[n].tobytes() == zb[n].tobytes(), (k, n)
         else:
             assert fa[k] == fb[k], k
+
+
+def test_overlapped_output_is_bitwise_the_output_in_turn(shot, tmp_path):
+    a, b = tmp_path / "overlap", tmp_path / "in_turn"
+    assert main(["run", str(shot), "--out", str(a), "--quiet"]) == 0
+    assert main(["run", str(shot), "--out", str(b), "--quiet", "--set", "output.overlap=false"]) == 0
+    fa, fb = _files(a), _files(b)
+    frames = [k for k in fa if k.startswith("usd/frames/")]
+    assert len(frames) == 5 and len([k for k in fa if k.startswith("states/")]) == 5
+    assert fa.keys() == fb.keys()
+    _assert_same_files(a, b, fa, fb)
     rows = (a / "timings.csv").read_text().splitlines()
     assert len(rows) == 6 and all(float(r.split(",")[2]) > 0.0 for r in rows[1:])  # output_ms measured
 
@@ -136,14 +142,7 @@ def test_pipelined_frames_check_each_frame_while_the_next_simulates_and_write_th
     assert all(f[2] == f[1] for f in serial if f[0] == "finish")
     fa, fb = _files(a), _files(b)
     assert len([k for k in fa if k.startswith("states/")]) == 5 and fa.keys() == fb.keys()
-    for k in fa:
-        if k.endswith(".npz"):
-            with np.load(a / k) as za, np.load(b / k) as zb:
-                assert za.files == zb.files
-                for n in za.files:
-                    assert za[n].tobytes() == zb[n].tobytes(), (k, n)
-        else:
-            assert fa[k] == fb[k], k
+    _assert_same_files(a, b, fa, fb)
     assert (a / "ledger.csv").read_text() == (b / "ledger.csv").read_text()
     for ck in sorted((a / "checkpoints").glob("*.npz")):
         with np.load(ck) as za, np.load(b / "checkpoints" / ck.name) as zb:

@@ -659,7 +659,6 @@ class Coupler:
         """(A6) the compounds' inertia for the next liquid step's yields, from this
         attachment's (A2) and the cloth's masses now (`yield_inertia`)."""
         if self.compliant_pores:
-            self._yield = None  # (the view again: the liquid's boundary arrays may have been re-bound)
             wp.launch(am.node_yield_inertia, dim=self.node_count, device=self.device,
                       inputs=[self._yield_view(self.sub_dt)], outputs=[self.yield_inertia])
 
