@@ -289,6 +289,8 @@ class LiquidSolver:
             max_boundary_neighbors = int(getattr(p, "max_boundary_neighbors", 48))
         self.sorted_candidates = bool(getattr(p, "sorted_candidates", True))
         """The liquid and boundary grids keep their sorted points (LiquidParams.sorted_candidates)."""
+        self.row_walks = bool(getattr(p, "row_walks", True))
+        """The list builds walk the liquid and boundary grids by rows (LiquidParams.row_walks)."""
         lanes = getattr(p, "solver_lanes", 1)
         self.laned = use_laned(lanes)
         """The pressure iterations as the *_laned kernels (LiquidParams.solver_lanes auto or > 1)."""
@@ -460,7 +462,8 @@ class LiquidSolver:
         self._alloc_boundary()
 
         # ---- neighbour search ---------------------------------------------------------
-        self.fluid_grid = UniformGrid(C, self.h_max, d, sorted_points=self.sorted_candidates)
+        self.fluid_grid = UniformGrid(C, self.h_max, d, sorted_points=self.sorted_candidates,
+                                      row_walks=self.row_walks)
         """Grid over the liquid particles (cell = largest support; with
         LiquidParams.sorted_candidates each slot's (x, h) too)."""
         coop = bool(getattr(p, "cooperative_lists", False))
@@ -520,7 +523,8 @@ class LiquidSolver:
         `fixed_reactions`, int64[3 B]; else one element."""
         self.boundary_support = wp.full(max(n, 1), self.h0, dtype=wp.float32, device=d)
         self._boundary_count_dev = wp.array([n], dtype=wp.int32, device=d)
-        self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d, sorted_points=self.sorted_candidates)
+        self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d, sorted_points=self.sorted_candidates,
+                                         row_walks=self.row_walks)
         """Grid over the boundary particles (with LiquidParams.sorted_candidates each slot's
         (x, h) too)."""
         self._boundary_dirty = True

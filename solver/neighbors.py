@@ -65,6 +65,11 @@ class GridView:
     near: wp.array(dtype=wp.int32)
     """With `UniformGrid(dilate=True)`: near[b] = 1 where some point lies within one cell (the
     27 around) of a cell of bucket b, int32[table_size]; else one element, 1 (`grid_near`)."""
+    rows: int
+    """1 where each bucket's slots directly follow the previous bucket's (the counting sort:
+    cell_end[b] == cell_start[b + 1]), so the three cells of a row of a 27-cell walk, which
+    `grid_hash` puts in consecutive buckets inside one brick, are one slot range (`_list_row`);
+    0 after the radix sort (empty buckets are 0..0 there)."""
     sorted_xh: wp.array(dtype=wp.vec4)
     """With `UniformGrid(sorted_points=True)`: (x, h) of the point at each sorted slot
     [m, m], vec4[capacity] (`build` with the supports h): a walk over a cell reads its
@@ -110,24 +115,37 @@ _FMIX_C2 = wp.constant(wp.uint32(0xC2B2AE35))
 """MurmurHash3 fmix32 multipliers (above 2^31: uint32 constants, not int literals)."""
 
 
+ROW_BITS = wp.constant(3)
+"""log2 of the cells of a brick along x (`grid_hash`) [count]."""
+ROW_MASK = wp.constant(7)
+"""The cell's x within its brick: c_x & ROW_MASK [count]."""
+
+
 @wp.func
 def grid_hash(c: wp.vec3i, mask: int):
-    """Bucket of cell c: the cell's primes summed (mod 2^32), then MurmurHash3's 32-bit
-    finaliser (fmix32), masked to the table.
+    """Bucket of cell c. The cells come in bricks of 2^ROW_BITS = 8 along x: the brick
+    (c_x >> 3, c_y, c_z) is hashed (its primes summed mod 2^32, then MurmurHash3's 32-bit
+    finaliser, fmix32) to a group of 8 consecutive buckets, and the cell takes the bucket
+    c_x & 7 of its group (masked to the table). So the three cells c_x - 1, c_x, c_x + 1 of a
+    walk's row take three consecutive buckets, unless the row crosses a brick's edge (c_x & 7
+    = 0 or 7), and after the counting sort they are one range of slots (`_list_row`): 9 bucket
+    lookups of a 27-cell walk in 6 of 8 rows instead of 27. The bricks spread as well as the
+    cells did (the same load per group of buckets as per bucket).
 
     The XOR form of Teschner et al. 2003 (x p1 ^ y p2 ^ z p3) maps distinct cells to the same
     32-bit value: the 3,481 cells of fig1_full's flat 1.2 m sheet of pore particles gave 2,949
     values and 2,479 buckets, so a grid walk near the cloth visited 1.8x the pores of its 27
     cells (1.3x the particles of a liquid block). Summed and mixed, the sheet's cells take
     3,393 buckets and the walks 1.14x / 1.04x (tests/test_neighbors_hash.py)."""
-    h = wp.uint32(c[0]) * wp.uint32(73856093) + wp.uint32(c[1]) * wp.uint32(19349663) + wp.uint32(
+    bx = c[0] >> ROW_BITS
+    h = wp.uint32(bx) * wp.uint32(73856093) + wp.uint32(c[1]) * wp.uint32(19349663) + wp.uint32(
         c[2]) * wp.uint32(83492791)
     h = h ^ (h >> wp.uint32(16))
     h = h * _FMIX_C1
     h = h ^ (h >> wp.uint32(13))
     h = h * _FMIX_C2
     h = h ^ (h >> wp.uint32(16))
-    return int(h & wp.uint32(mask))
+    return int(((h << wp.uint32(ROW_BITS)) | wp.uint32(c[0] & ROW_MASK)) & wp.uint32(mask))
 
 
 @wp.func
@@ -297,7 +315,8 @@ class UniformGrid:
     """Hashed uniform grid over up to `capacity` points (active ones: index < count[0])."""
 
     def __init__(self, capacity: int, cell_size: float, device=None, table_size: int | None = None,
-                 dilate: bool = False, counting: bool | None = None, sorted_points: bool = False):
+                 dilate: bool = False, counting: bool | None = None, sorted_points: bool = False,
+                 row_walks: bool = True):
         self.device = wp.get_device(device)
         self.capacity = int(max(1, capacity))
         """Maximum number of points [count]."""
@@ -358,6 +377,10 @@ class UniformGrid:
         """Stand-in for the supports of a build without sorted points (never read)."""
         self.points_fresh = False
         """The last `build` wrote `sorted_xh` (the neighbour lists read it only then)."""
+        self.row_walks = bool(row_walks) and self.counting and self.table_size > 7
+        """The list builds read each row of three cells inside a brick of `grid_hash` as one
+        range of slots (GridView.rows; LiquidParams.row_walks): only after the counting sort,
+        whose buckets' slots follow each other."""
 
     @property
     def view(self) -> GridView:
@@ -367,6 +390,7 @@ class UniformGrid:
         g.sorted_index = self.sorted_index
         g.inv_cell_size = 1.0 / self.cell_size
         g.mask = self.table_size - 1
+        g.rows = 1 if self.row_walks else 0
         g.near = self.near
         g.sorted_xh = self.sorted_xh
         return g
@@ -427,17 +451,18 @@ class UniformGrid:
 
 
 @wp.func
-def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
-               ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
-               write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
-    """The grid points of cell cc within (h_i + h_j) / 2 of x_i: returns n + their number;
-    with write != 0 the k-th of them goes to out_list[(n + k) * stride + i] while n + k <
-    max_neighbors. The points are px / ph; with packed == 1 pxh = (x, h) (one 128-bit load
-    per candidate instead of four); with packed == 2 the grid's own sorted_xh, read in slot
-    order, and a candidate's index only when it is kept (one load per candidate and no
-    dependent one). The same tests in the same order, so the same lists."""
-    b = grid_hash(cc, grid.mask)
-    for s in range(grid.cell_start[b], grid.cell_end[b]):
+def _list_slots(i: int, xi: wp.vec3, hi: float, s0: int, s1: int, cx0: int, cx1: int, cy: int, cz: int,
+                grid: GridView, px: wp.array(dtype=wp.vec3), ph: wp.array(dtype=wp.float32),
+                pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int, write: int, n: int,
+                max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
+    """The grid points at sorted slots s0 .. s1 - 1 that lie in the cells (cx0 .. cx1, cy, cz)
+    and within (h_i + h_j) / 2 of x_i: returns n + their number; with write != 0 the k-th of
+    them goes to out_list[(n + k) * stride + i] while n + k < max_neighbors. The points are
+    px / ph; with packed == 1 pxh = (x, h) (one 128-bit load per candidate instead of four);
+    with packed == 2 the grid's own sorted_xh, read in slot order, and a candidate's index
+    only when it is kept (one load per candidate and no dependent one). The same tests in the
+    same order, so the same lists."""
+    for s in range(s0, s1):
         j = int(-1)
         q = wp.vec4(0.0)
         if packed == 2:
@@ -452,8 +477,9 @@ def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px:
                 xp = px[j]
                 q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
         xj = wp.vec3(q[0], q[1], q[2])
-        if not same_cell(xj, cc, grid.inv_cell_size):
-            continue  # another cell sharing this hash bucket
+        cj = grid_cell(xj, grid.inv_cell_size)
+        if cj[1] != cy or cj[2] != cz or cj[0] < cx0 or cj[0] > cx1:
+            continue  # another cell sharing these hash buckets
         hj = q[3]
         if packed == 0:
             hj = ph[j]
@@ -466,6 +492,38 @@ def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px:
             if write != 0 and n < max_neighbors:
                 out_list[n * stride + i] = j
             n += 1
+    return n
+
+
+@wp.func
+def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
+               ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
+               write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
+    """The grid points of cell cc within (h_i + h_j) / 2 of x_i (`_list_slots` over the cell's
+    bucket): returns n + their number, written from out_list[n * stride + i] on."""
+    b = grid_hash(cc, grid.mask)
+    return _list_slots(i, xi, hi, grid.cell_start[b], grid.cell_end[b], cc[0], cc[0], cc[1], cc[2], grid, px, ph,
+                       pxh, packed, exclude_self, write, n, max_neighbors, stride, out_list)
+
+
+@wp.func
+def _list_row(i: int, xi: wp.vec3, hi: float, c: wp.vec3i, cy: int, cz: int, grid: GridView,
+              px: wp.array(dtype=wp.vec3), ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4),
+              packed: int, exclude_self: int, write: int, n: int, max_neighbors: int, stride: int,
+              out_list: wp.array(dtype=wp.int32)):
+    """The grid points of the row of cells (c_x - 1 .. c_x + 1, cy, cz) within (h_i + h_j) / 2
+    of x_i, in the order of three `_list_cell` walks from c_x - 1 to c_x + 1: where the row lies
+    inside one brick of `grid_hash` and the grid's buckets are contiguous (`GridView.rows`),
+    its three buckets are consecutive and their slots one range (two lookups instead of six,
+    one loop); else the three cells one by one."""
+    lx = c[0] & ROW_MASK
+    if grid.rows != 0 and lx > 0 and lx < ROW_MASK:
+        b = grid_hash(wp.vec3i(c[0] - 1, cy, cz), grid.mask)
+        return _list_slots(i, xi, hi, grid.cell_start[b], grid.cell_end[b + 2], c[0] - 1, c[0] + 1, cy, cz, grid,
+                           px, ph, pxh, packed, exclude_self, write, n, max_neighbors, stride, out_list)
+    for dx in range(3):
+        n = _list_cell(i, xi, hi, wp.vec3i(c[0] + dx - 1, cy, cz), grid, px, ph, pxh, packed, exclude_self, write,
+                       n, max_neighbors, stride, out_list)
     return n
 
 
@@ -490,7 +548,8 @@ def build_neighbor_list(
     (points px / ph, or with packed != 0 the (x, h) words pxh).
 
     Writes out_count[i] (capped at max_neighbors) and out_list[k * stride + i] (k-th
-    neighbour of i, in the order of the 27 cells (x fastest) and of the points in each cell;
+    neighbour of i, in the order of the 27 cells (x fastest) and of the points in each cell,
+    the cells walked as 9 rows along x (`_list_row`: one slot range per row where it can);
     column-major so that threads i, i+1, ... touch consecutive words); overflow[0] receives the
     largest uncapped count seen (atomic max). `build_neighbor_list_coop` builds the same lists
     with a block of lanes per query point."""
@@ -501,9 +560,9 @@ def build_neighbor_list(
     hi = qh[i]
     c = grid_cell(xi, grid.inv_cell_size)
     n = int(0)
-    for nb in range(27):
-        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
-                       max_neighbors, stride, out_list)
+    for r in range(9):  # the 27 cells as 9 rows along x (dz outer, dy inner: neighbor_cell's order)
+        n = _list_row(i, xi, hi, c, c[1] + r % 3 - 1, c[2] + r // 3 - 1, grid, px, ph, pxh, packed, exclude_self,
+                      1, n, max_neighbors, stride, out_list)
     if n > max_neighbors:
         wp.atomic_max(overflow, 0, n)
     out_count[i] = wp.min(n, max_neighbors)

@@ -100,6 +100,12 @@ class LiquidParams:
     a candidate's position in slot order with one load and its index only when it is a
     neighbour, instead of the index and then the position (two dependent loads per candidate).
     The same lists in the same order (bitwise the same shot)."""
+    row_walks: bool = True
+    """GPU speed choice: the neighbour-list builds walk the 27 cells around a particle as 9 rows
+    of 3 cells along x, a row inside one brick of 8 cells of neighbors.grid_hash as one range
+    of the grid's sorted slots (two lookups instead of six, one loop); the same lists in the
+    same order (the counting sort only; the radix sort of shot.deterministic walks cell by
+    cell)."""
     concurrent_lists: bool = True
     """CUDA only: the boundary particles' update (the pores copied in, their grid sorted) and
     the fluid-boundary neighbour lists on a second stream while the fluid grid is sorted and

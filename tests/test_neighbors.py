@@ -178,22 +178,28 @@ def test_sorted_candidates_give_the_same_lists_in_the_same_order(counting):
             assert all(i not in row for i, row in enumerate(out[1][1]))
 
 
-def test_cooperative_and_laned_lists_are_the_same_lists_in_the_same_order():
+@pytest.mark.parametrize("counting", [True, False], ids=["counting", "radix"])
+def test_cooperative_and_laned_lists_are_the_same_lists_in_the_same_order(counting):
     """build_neighbor_list_coop (a block of lanes per query point, a scan over the lanes) and
     build_neighbor_list_laned (lanes of a warp per query point, each over its own run of cells;
-    one lane on the CPU, 2, 4 and 8 on a GPU) write exactly what build_neighbor_list writes: the
-    same neighbours in the same order, the same counts, the same overflow, also when rows
-    overflow their cap."""
+    one lane on the CPU, 2, 4 and 8 on a GPU), both walking the 27 cells one by one, write
+    exactly what build_neighbor_list writes with its 9 row walks (one slot range per row inside
+    a brick of grid_hash after the counting sort, three cells where a row crosses a brick or
+    after the radix sort): the same neighbours in the same order, the same counts, the same
+    overflow, also when rows overflow their cap."""
     rng = np.random.default_rng(7)
     cap, n = 900, 800
-    x = rng.uniform(0.0, 0.3, size=(cap, 3)).astype(np.float32)
+    x = rng.uniform(-0.05, 0.25, size=(cap, 3)).astype(np.float32)
     h = rng.uniform(0.05, 0.09, size=cap).astype(np.float32)
     d = wp.get_device(DEVICE)
     xd = wp.array(x, dtype=wp.vec3, device=d)
     hd = wp.array(h, dtype=wp.float32, device=d)
     cnt = wp.array([n], dtype=wp.int32, device=d)
-    grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=256)
+    grid = UniformGrid(cap, cell_size=float(h.max()), device=d, table_size=256, counting=counting)
     grid.build(xd, cnt)
+    assert grid.view.rows == (1 if counting else 0)
+    cells = np.floor(x[:n] / float(h.max())).astype(int)
+    assert {0, 7} & set((cells[:, 0] & 7).tolist()) and {1, 2} <= set((cells[:, 0] & 7).tolist())  # both row paths
     out = []
     forms = [(False, 0), (True, 0)] + [(False, L) for L in ((1, 2, 4, 8) if d.is_cuda else (1,))]
     for coop, lanes in forms:

@@ -65,25 +65,30 @@ def test_liquid_block_walks_stay_close_to_ideal():
     assert _walk_ratio(block, q, 0.0206, 1 << 17) < 1.1  # the XOR hash: 1.3
 
 
-def test_bucket_is_murmur3_fmix32_of_the_summed_primes():
+def test_bucket_is_murmur3_fmix32_of_the_summed_primes_of_the_brick():
     """Exact reference: the bucket of a cell, negative coordinates included, is MurmurHash3's
-    fmix32 of x p1 + y p2 + z p3 (mod 2^32), masked (Python integers)."""
+    fmix32 of bx p1 + y p2 + z p3 (mod 2^32) for its brick bx = floor(x / 8), times 8, plus
+    x mod 8, masked (Python integers). So a row of three cells inside a brick takes three
+    consecutive buckets (the row walks of the neighbour lists)."""
     rng = np.random.default_rng(2)
     cells = rng.integers(-2000, 2000, size=(200, 3))
     mask = (1 << 20) - 1
 
     def ref(x, y, z):
         m = 0xFFFFFFFF
-        h = (x * 73856093 + y * 19349663 + z * 83492791) & m
+        h = ((x >> 3) * 73856093 + y * 19349663 + z * 83492791) & m
         h ^= h >> 16
         h = (h * 0x85EBCA6B) & m
         h ^= h >> 13
         h = (h * 0xC2B2AE35) & m
         h ^= h >> 16
-        return h & mask
+        return ((h << 3) | (x & 7)) & mask
 
     got = _buckets(cells, mask + 1)
     assert list(got) == [ref(*map(int, c)) for c in cells]
+    row = np.array([[8 * 5 + k, -3, 7] for k in range(8)])  # one brick: consecutive buckets
+    b = _buckets(row, mask + 1)
+    assert list(np.diff(b)) == [1] * 7 and b[0] % 8 == 0
 
 
 def test_counting_sort_grid_is_the_radix_sort_grid_bit_for_bit_on_the_cpu():
