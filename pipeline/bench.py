@@ -769,6 +769,9 @@ SUITE = (
     # candidate's index before its position (liquid.sorted_candidates off)
     _in_contact("scene (frames in turn)", "fig1_full", "shot.pipelined_frames=false"),
     _in_contact("scene (unsorted candidates)", "fig1_full", "liquid.sorted_candidates=false"),
+    # the twenty-fourth session's row walks turned back: the list builds walk cell by cell
+    # (liquid.row_walks off)
+    _in_contact("scene (cell walks)", "fig1_full", "liquid.row_walks=false"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)
