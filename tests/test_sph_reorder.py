@@ -277,8 +277,11 @@ def test_neighbours_are_close_in_memory_after_the_reorder(device):
     assert mean1 < mean0 / 5.0
     assert med1 < med0 / 30.0
     assert blocks1 < blocks0 / 5.0  # what a GPU warp actually fetches
-    # the hashed order of the neighbour grid (one cell contiguous, neighbouring cells anywhere)
-    # is far less coherent than the Z-order
+    # the hashed order of the neighbour grid (a brick of 8 cells along x contiguous, the
+    # neighbouring bricks anywhere: neighbors.grid_hash) keeps a particle's pairs far apart:
+    # median |i - j| 266 against the Z-order's 23 here. Its warps gather from about as few
+    # 128-byte blocks (15.6 against 18.3; 1.5x more with the cell-by-cell hash before the
+    # twenty-fourth session), since a warp's 32 queries mostly share one brick row.
     ls.fluid_grid.build(ls.x, ls.count)
     order = ls.fluid_grid.sorted_index.numpy()[:ls.active_count()].copy()
     for name in BUILTIN:
@@ -286,7 +289,7 @@ def test_neighbours_are_close_in_memory_after_the_reorder(device):
         h[:len(order)] = h[:len(order)][order]
         getattr(ls, name).assign(h)
     _, med_h, blocks_h = _pair_spread(ls)
-    assert blocks_h > 1.5 * blocks1 and med_h > 2.0 * med1
+    assert med_h > 5.0 * med1 and blocks_h < blocks0 / 5.0
 
 
 def _falling_block(interval):
