@@ -451,18 +451,17 @@ class UniformGrid:
 
 
 @wp.func
-def _list_slots(i: int, xi: wp.vec3, hi: float, s0: int, s1: int, cx0: int, cx1: int, cy: int, cz: int,
-                grid: GridView, px: wp.array(dtype=wp.vec3), ph: wp.array(dtype=wp.float32),
-                pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int, write: int, n: int,
-                max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
-    """The grid points at sorted slots s0 .. s1 - 1 that lie in the cells (cx0 .. cx1, cy, cz)
-    and within (h_i + h_j) / 2 of x_i: returns n + their number; with write != 0 the k-th of
-    them goes to out_list[(n + k) * stride + i] while n + k < max_neighbors. The points are
-    px / ph; with packed == 1 pxh = (x, h) (one 128-bit load per candidate instead of four);
-    with packed == 2 the grid's own sorted_xh, read in slot order, and a candidate's index
-    only when it is kept (one load per candidate and no dependent one). The same tests in the
-    same order, so the same lists."""
-    for s in range(s0, s1):
+def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
+               ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
+               write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
+    """The grid points of cell cc within (h_i + h_j) / 2 of x_i: returns n + their number;
+    with write != 0 the k-th of them goes to out_list[(n + k) * stride + i] while n + k <
+    max_neighbors. The points are px / ph; with packed == 1 pxh = (x, h) (one 128-bit load
+    per candidate instead of four); with packed == 2 the grid's own sorted_xh, read in slot
+    order, and a candidate's index only when it is kept (one load per candidate and no
+    dependent one). The same tests in the same order, so the same lists."""
+    b = grid_hash(cc, grid.mask)
+    for s in range(grid.cell_start[b], grid.cell_end[b]):
         j = int(-1)
         q = wp.vec4(0.0)
         if packed == 2:
@@ -477,9 +476,8 @@ def _list_slots(i: int, xi: wp.vec3, hi: float, s0: int, s1: int, cx0: int, cx1:
                 xp = px[j]
                 q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
         xj = wp.vec3(q[0], q[1], q[2])
-        cj = grid_cell(xj, grid.inv_cell_size)
-        if cj[1] != cy or cj[2] != cz or cj[0] < cx0 or cj[0] > cx1:
-            continue  # another cell sharing these hash buckets
+        if not same_cell(xj, cc, grid.inv_cell_size):
+            continue  # another cell sharing this hash bucket
         hj = q[3]
         if packed == 0:
             hj = ph[j]
@@ -496,34 +494,69 @@ def _list_slots(i: int, xi: wp.vec3, hi: float, s0: int, s1: int, cx0: int, cx1:
 
 
 @wp.func
-def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
-               ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
-               write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
-    """The grid points of cell cc within (h_i + h_j) / 2 of x_i (`_list_slots` over the cell's
-    bucket): returns n + their number, written from out_list[n * stride + i] on."""
-    b = grid_hash(cc, grid.mask)
-    return _list_slots(i, xi, hi, grid.cell_start[b], grid.cell_end[b], cc[0], cc[0], cc[1], cc[2], grid, px, ph,
-                       pxh, packed, exclude_self, write, n, max_neighbors, stride, out_list)
-
-
-@wp.func
-def _list_row(i: int, xi: wp.vec3, hi: float, c: wp.vec3i, cy: int, cz: int, grid: GridView,
-              px: wp.array(dtype=wp.vec3), ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4),
-              packed: int, exclude_self: int, write: int, n: int, max_neighbors: int, stride: int,
-              out_list: wp.array(dtype=wp.int32)):
-    """The grid points of the row of cells (c_x - 1 .. c_x + 1, cy, cz) within (h_i + h_j) / 2
-    of x_i, in the order of three `_list_cell` walks from c_x - 1 to c_x + 1: where the row lies
-    inside one brick of `grid_hash` and the grid's buckets are contiguous (`GridView.rows`),
-    its three buckets are consecutive and their slots one range (two lookups instead of six,
-    one loop); else the three cells one by one."""
+def _list_row(i: int, xi: wp.vec3, hi: float, c: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
+              ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
+              write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
+    """`_list_cell` over the row of cells (c_x - 1 .. c_x + 1, c_y, c_z) in one loop, for a
+    grid whose buckets are contiguous (`GridView.rows`). `grid_hash` puts the cells of a brick
+    of 8 along x in consecutive buckets, so the row is one range of slots when it lies inside
+    one brick (0 < c_x & 7 < 7) and two when it crosses a brick's edge: 2 or 4 lookups instead
+    of 6, and one loop over both ranges (the same loop for every thread of a warp, whichever
+    way its row falls). A slot of a cell outside the row (another cell sharing these buckets)
+    is skipped. The same points in the same order as three `_list_cell` walks from c_x - 1 to
+    c_x + 1."""
     lx = c[0] & ROW_MASK
-    if grid.rows != 0 and lx > 0 and lx < ROW_MASK:
-        b = grid_hash(wp.vec3i(c[0] - 1, cy, cz), grid.mask)
-        return _list_slots(i, xi, hi, grid.cell_start[b], grid.cell_end[b + 2], c[0] - 1, c[0] + 1, cy, cz, grid,
-                           px, ph, pxh, packed, exclude_self, write, n, max_neighbors, stride, out_list)
-    for dx in range(3):
-        n = _list_cell(i, xi, hi, wp.vec3i(c[0] + dx - 1, cy, cz), grid, px, ph, pxh, packed, exclude_self, write,
-                       n, max_neighbors, stride, out_list)
+    b = grid_hash(wp.vec3i(c[0] - 1, c[1], c[2]), grid.mask)
+    a0 = grid.cell_start[b]
+    a1 = int(0)
+    p0 = int(0)
+    p1 = int(0)
+    if lx == 0:  # c_x - 1 ends its brick; c_x, c_x + 1 begin the next
+        a1 = grid.cell_end[b]
+        b2 = grid_hash(c, grid.mask)
+        p0 = grid.cell_start[b2]
+        p1 = grid.cell_end[b2 + 1]
+    elif lx == ROW_MASK:  # c_x + 1 begins the next brick
+        a1 = grid.cell_end[b + 1]
+        b2 = grid_hash(wp.vec3i(c[0] + 1, c[1], c[2]), grid.mask)
+        p0 = grid.cell_start[b2]
+        p1 = grid.cell_end[b2]
+    else:
+        a1 = grid.cell_end[b + 2]
+    na = a1 - a0
+    for k in range(na + p1 - p0):
+        s = a0 + k
+        if k >= na:
+            s = p0 + k - na
+        j = int(-1)
+        q = wp.vec4(0.0)
+        if packed == 2:
+            q = grid.sorted_xh[s]
+        else:
+            j = grid.sorted_index[s]
+            if exclude_self != 0 and j == i:
+                continue
+            if packed != 0:
+                q = pxh[j]
+            else:
+                xp = px[j]
+                q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
+        xj = wp.vec3(q[0], q[1], q[2])
+        cj = grid_cell(xj, grid.inv_cell_size)
+        if cj[1] != c[1] or cj[2] != c[2] or wp.abs(cj[0] - c[0]) > 1:
+            continue  # another cell sharing these hash buckets
+        hj = q[3]
+        if packed == 0:
+            hj = ph[j]
+        hij = 0.5 * (hi + hj)
+        if wp.length_sq(xi - xj) < hij * hij:
+            if packed == 2:
+                j = grid.sorted_index[s]
+                if exclude_self != 0 and j == i:
+                    continue
+            if write != 0 and n < max_neighbors:
+                out_list[n * stride + i] = j
+            n += 1
     return n
 
 
@@ -560,9 +593,14 @@ def build_neighbor_list(
     hi = qh[i]
     c = grid_cell(xi, grid.inv_cell_size)
     n = int(0)
-    for r in range(9):  # the 27 cells as 9 rows along x (dz outer, dy inner: neighbor_cell's order)
-        n = _list_row(i, xi, hi, c, c[1] + r % 3 - 1, c[2] + r // 3 - 1, grid, px, ph, pxh, packed, exclude_self,
-                      1, n, max_neighbors, stride, out_list)
+    if grid.rows != 0:
+        for r in range(9):  # the 27 cells as 9 rows along x (dz outer, dy inner: neighbor_cell's order)
+            n = _list_row(i, xi, hi, wp.vec3i(c[0], c[1] + r % 3 - 1, c[2] + r // 3 - 1), grid, px, ph, pxh,
+                          packed, exclude_self, 1, n, max_neighbors, stride, out_list)
+    else:
+        for nb in range(27):
+            n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
+                           max_neighbors, stride, out_list)
     if n > max_neighbors:
         wp.atomic_max(overflow, 0, n)
     out_count[i] = wp.min(n, max_neighbors)

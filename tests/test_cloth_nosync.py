@@ -19,8 +19,7 @@ from wick.solver.spec import ClothSpec, ColliderSpec, SceneSpec
 from cloth_helpers import edge_triangle_intersections, grid
 
 
-def _buckling_sheet(device, pd_split: bool = True, incremental: bool = True, persistent: bool = False,
-                    gather_lanes="auto"):
+def _buckling_sheet(device, pd_split: bool = True, incremental: bool = True, persistent: bool = False):
     """The wavy vertical sheet of test_cloth_collisions that folds onto itself on the ground:
     self-collision, CCD, fail-safe reverts, a collider, and wet bonds (saturation 0.9)."""
     n = 12
@@ -31,7 +30,6 @@ def _buckling_sheet(device, pd_split: bool = True, incremental: bool = True, per
     sc = SceneSpec(cloths=[ClothSpec("c", v, t, initial_saturation=0.9)], colliders=[ground])
     sc.cloth.pd_split = pd_split
     sc.cloth.persistent_loops = persistent
-    sc.cloth.gather_lanes = gather_lanes
     sc.collision.incremental = incremental
     return ClothSolver(sc, device), t, sc.frame_dt / sc.substeps
 

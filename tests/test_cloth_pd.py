@@ -176,23 +176,20 @@ def test_frame_state_normals_are_area_weighted_per_cloth(device):
     assert fs["cloth_a_points"][3].tolist() == va[3].tolist()
 
 
-@pytest.mark.parametrize("lanes", [1, "auto"], ids=["one-thread", "laned"])
-def test_split_iteration_is_the_fused_one(device, lanes):
+def test_split_iteration_is_the_fused_one(device):
     """cloth_solver.pd_split (each constraint projected once by pd_local, gathered per node by pd_global)
-    does the arithmetic of the fused iteration in the same order, both the one-thread
-    pd_iteration (gather_lanes 1) and pd_iteration_laned (auto: one lane on the CPU; on a GPU
-    the split's lanes, each lane projecting its own items): the same folding wet sheet
-    (contacts, reverts, bonds) ends bitwise the same on the CPU after 40 substeps. On a GPU,
-    whose compiler may contract the kernels differently, the folding's contacts amplify that
-    rounding to millimetres over 40 substeps (1.9 mm on an H200), so there the bound is 1 cm:
-    a node that dropped one of its triangles (the split gather's last) ends 7 cm off (measured
-    on the CPU)."""
+    does the arithmetic of the fused pd_iteration in the same order: the same folding wet
+    sheet (contacts, reverts, bonds) ends bitwise the same on the CPU after 40 substeps. On a
+    GPU, whose compiler may contract the two kernels differently, the folding's contacts
+    amplify that rounding to millimetres over 40 substeps (1.9 mm on an H200), so there the
+    bound is 1 cm: a node that dropped one of its triangles (the split gather's last) ends
+    7 cm off (measured on the CPU)."""
     from test_cloth_nosync import _buckling_sheet
 
     out = {}
     for split in (False, True):
-        s, _, dt = _buckling_sheet(device, pd_split=split, gather_lanes=lanes)
-        assert s.pd.split is split and s.pd.laned is (lanes == "auto")
+        s, _, dt = _buckling_sheet(device, pd_split=split)
+        assert s.pd.split is split
         for _ in range(40):
             s.step(dt)
         out[split] = s.x.numpy()

@@ -387,112 +387,6 @@ def pd_global_laned(
                                   gamma, omega, x_prev)
 
 
-@wp.func
-def pd_gather_projected(
-    i: int,
-    lane: int,
-    lanes: int,
-    x: wp.array(dtype=wp.vec3),
-    tri: wp.array(dtype=wp.int32),
-    dm_inv: wp.array(dtype=wp.mat22),
-    tri_w_strain: wp.array(dtype=float),
-    tri_w_shear: wp.array(dtype=float),
-    lo: wp.array(dtype=float),
-    hi: wp.array(dtype=float),
-    hinge: wp.array(dtype=wp.vec4i),
-    K: wp.array(dtype=wp.vec4),
-    rest_len: wp.array(dtype=float),
-    w_bend: wp.array(dtype=float),
-    node_tri_start: wp.array(dtype=wp.int32),
-    node_tri: wp.array(dtype=wp.int32),
-    node_hinge_start: wp.array(dtype=wp.int32),
-    node_hinge: wp.array(dtype=wp.int32),
-):
-    """Lane `lane` of `lanes`'s share of node i's gradient sum_i w_i S^T A^T (A S x - p), each
-    item's local step (the projection, one SVD per triangle) done by the lane itself: the
-    node's incident items lane, lane + lanes, ... (its triangles, then its hinges, increasing),
-    pd_gather's order and terms without the residual buffers (with lanes = 1 the order of
-    constraints.constraint_gradient, whose zero-weight items add nothing either way)."""
-    t0 = node_tri_start[i]
-    nt = node_tri_start[i + 1] - t0
-    h0 = node_hinge_start[i]
-    total = nt + node_hinge_start[i + 1] - h0
-    grad = wp.vec3(0.0)
-    q = lane
-    while q < total:
-        if q < nt:
-            code = node_tri[t0 + q]
-            t = code // 3
-            if tri_w_strain[t] + tri_w_shear[t] > 0.0:
-                r0, r1 = triangle_residual(t, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi)
-                grad = grad + triangle_corner_gradient(r0, r1, dm_inv[t], code - 3 * t)
-        else:
-            code = node_hinge[h0 + q - nt]
-            e = code // 4
-            if w_bend[e] > 0.0:
-                grad = grad + hinge_residual(e, x, hinge, K, rest_len, w_bend) * K[e][code - 4 * e]
-        q += lanes
-    return grad
-
-
-@wp.kernel
-def pd_iteration_laned(
-    x: wp.array(dtype=wp.vec3),
-    s: wp.array(dtype=wp.vec3),
-    m_solid: wp.array(dtype=float),
-    m_liquid: wp.array(dtype=float),
-    m_added: wp.array(dtype=float),
-    n_added: wp.array(dtype=wp.vec3),
-    diag_static: wp.array(dtype=float),
-    pinned: wp.array(dtype=wp.int32),
-    pin_target: wp.array(dtype=wp.vec3),
-    inv_h2: float,
-    tau: float,
-    gamma: float,
-    omega: float,
-    tri: wp.array(dtype=wp.int32),
-    dm_inv: wp.array(dtype=wp.mat22),
-    tri_w_strain: wp.array(dtype=float),
-    tri_w_shear: wp.array(dtype=float),
-    lo: wp.array(dtype=float),
-    hi: wp.array(dtype=float),
-    hinge: wp.array(dtype=wp.vec4i),
-    K: wp.array(dtype=wp.vec4),
-    rest_len: wp.array(dtype=float),
-    w_bend: wp.array(dtype=float),
-    node_tri_start: wp.array(dtype=wp.int32),
-    node_tri: wp.array(dtype=wp.int32),
-    node_hinge_start: wp.array(dtype=wp.int32),
-    node_hinge: wp.array(dtype=wp.int32),
-    node_count: int,
-    lanes: int,
-    x_prev: wp.array(dtype=wp.vec3),
-):
-    """One whole PD iteration in one launch with `lanes` threads per node
-    (cloth_solver.pd_split false with gather_lanes auto or > 1): lane l projects the node's
-    incident items l, l + lanes, ... itself (pd_gather_projected: the local step, each triangle
-    by its 3 nodes and each hinge by its 4, spread over the lanes), the partial gradients are
-    summed by warp shuffles, and the node's first lane does the Jacobi step and the Chebyshev
-    blend (Wang 2015 eq. 11). The same terms in the same order as the split iteration with the
-    same lanes (pd_local + pd_global_laned), in one launch instead of two and without the
-    residual buffers; x_prev holds x^{k-1} on entry and x^{k+1} on exit (as pd_iteration)."""
-    tid = wp.tid()
-    i = tid // lanes
-    lane = tid - i * lanes
-    grad = wp.vec3(0.0)
-    if i < node_count:
-        if pinned[i] < 0:
-            grad = pd_gather_projected(i, lane, lanes, x, tri, dm_inv, tri_w_strain, tri_w_shear, lo, hi, hinge, K,
-                                       rest_len, w_bend, node_tri_start, node_tri, node_hinge_start, node_hinge)
-    grad = lane_sum_vec3(grad, lanes)  # (every lane of the warp, also those past the last node)
-    if lane == 0 and i < node_count:
-        if pinned[i] >= 0:
-            x_prev[i] = pin_target[pinned[i]]
-        else:
-            jacobi_chebyshev_step(i, grad, x, s, m_solid, m_liquid, m_added, n_added, diag_static, inv_h2, tau,
-                                  gamma, omega, x_prev)
-
-
 @wp.kernel
 def pd_persistent(
     buf0: wp.array(dtype=wp.vec3),
@@ -672,8 +566,7 @@ class JacobiPD:
         projects its own triangles and hinges, so each triangle 3 times, each hinge 4). The
         same arithmetic in the same order either way (cloth_solver.pd_split)."""
         self.laned = use_laned(lanes)
-        """With cloth_solver.gather_lanes auto or > 1: the split's global step as pd_global_laned
-        (else pd_global), and the fused iteration as pd_iteration_laned (else pd_iteration)."""
+        """The split's global step as pd_global_laned (cloth_solver.gather_lanes auto or > 1), else pd_global."""
         self.lanes = device_lanes(lanes, d, count=n_nodes)
         """Threads per node of pd_global_laned (cloth_solver.gather_lanes on a GPU; 1 on the
         CPU, where the laned kernel is the one-thread gather bit for bit)."""
@@ -762,16 +655,11 @@ class JacobiPD:
                               outputs=[bufs[(k + off + 1) % 2]])
             return
         for k in range(self.iterations):
-            fin = [bufs[(k + off) % 2], self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
-                   cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
-                   float(cs.added_mass_tangential), self.gamma, self.omegas[k],
-                   cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
-                   cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w,
-                   self.node_tri_start, self.node_tri, self.node_hinge_start, self.node_hinge]
-            if self.laned:
-                wp.launch(pd_iteration_laned, dim=laned_dim(self.n, self.lanes), device=dev,
-                          block_dim=cs.node_block_dim, inputs=fin + [self.n, self.lanes],
-                          outputs=[bufs[(k + off + 1) % 2]])
-            else:
-                wp.launch(pd_iteration, dim=self.n, device=dev, block_dim=cs.node_block_dim, inputs=fin,
-                          outputs=[bufs[(k + off + 1) % 2]])
+            wp.launch(pd_iteration, dim=self.n, device=dev, block_dim=cs.node_block_dim,
+                      inputs=[bufs[(k + off) % 2], self.s, cs.node_solid_mass, cs.node_liquid_mass, cs.node_added_mass,
+                              cs.node_added_normal, cs.node_diag, cs.node_pin_slot, cs.pin_target, inv_h2,
+                              float(cs.added_mass_tangential), self.gamma, self.omegas[k],
+                              cs.tri_indices, cs.tri_dm_inv, cs.tri_w_strain, cs.tri_w_shear,
+                              cs.tri_compress, cs.tri_stretch, cs.hinge, cs.hinge_K, cs.hinge_rest, cs.hinge_w,
+                              self.node_tri_start, self.node_tri, self.node_hinge_start, self.node_hinge],
+                      outputs=[bufs[(k + off + 1) % 2]])
