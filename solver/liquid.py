@@ -291,6 +291,8 @@ class LiquidSolver:
         """The liquid and boundary grids keep their sorted points (LiquidParams.sorted_candidates)."""
         self.row_walks = bool(getattr(p, "row_walks", True))
         """The list builds walk the liquid and boundary grids by rows (LiquidParams.row_walks)."""
+        self.boundary_near_flags = bool(getattr(p, "boundary_near_flags", False))
+        """The boundary grid is dilated, so far queries skip their walk (LiquidParams.boundary_near_flags)."""
         lanes = getattr(p, "solver_lanes", 1)
         self.laned = use_laned(lanes)
         """The pressure iterations as the *_laned kernels (LiquidParams.solver_lanes auto or > 1)."""
@@ -524,7 +526,7 @@ class LiquidSolver:
         self.boundary_support = wp.full(max(n, 1), self.h0, dtype=wp.float32, device=d)
         self._boundary_count_dev = wp.array([n], dtype=wp.int32, device=d)
         self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d, sorted_points=self.sorted_candidates,
-                                         row_walks=self.row_walks)
+                                         row_walks=self.row_walks, dilate=self.boundary_near_flags)
         """Grid over the boundary particles (with LiquidParams.sorted_candidates each slot's
         (x, h) too)."""
         self._boundary_dirty = True

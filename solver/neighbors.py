@@ -584,8 +584,10 @@ def build_neighbor_list(
     neighbour of i, in the order of the 27 cells (x fastest) and of the points in each cell,
     the cells walked as 9 rows along x (`_list_row`: one slot range per row where it can);
     column-major so that threads i, i+1, ... touch consecutive words); overflow[0] receives the
-    largest uncapped count seen (atomic max). `build_neighbor_list_coop` builds the same lists
-    with a block of lanes per query point."""
+    largest uncapped count seen (atomic max). A query far from every point of a dilated grid
+    (`grid_near` false, `UniformGrid(dilate=True)`) reads one word and keeps an empty list, the
+    same list. `build_neighbor_list_coop` builds the same lists with a block of lanes per
+    query point."""
     i = wp.tid()
     if i >= qcount[0]:
         return
@@ -593,6 +595,9 @@ def build_neighbor_list(
     hi = qh[i]
     c = grid_cell(xi, grid.inv_cell_size)
     n = int(0)
+    if not grid_near(grid, c):  # (a dilated grid: no point in the 27 cells, an empty list)
+        out_count[i] = 0
+        return
     if grid.rows != 0:
         for r in range(9):  # the 27 cells as 9 rows along x (dz outer, dy inner: neighbor_cell's order)
             n = _list_row(i, xi, hi, wp.vec3i(c[0], c[1] + r % 3 - 1, c[2] + r // 3 - 1), grid, px, ph, pxh,

@@ -106,6 +106,11 @@ class LiquidParams:
     of the grid's sorted slots (two lookups instead of six, one loop); the same lists in the
     same order (the counting sort only; the radix sort of shot.deterministic walks cell by
     cell)."""
+    boundary_near_flags: bool = False
+    """GPU speed choice: the boundary grid is dilated (neighbors.UniformGrid dilate: a flag per
+    bucket set around every boundary particle, 4 bytes per bucket), so a liquid particle with
+    no boundary particle in its 27 cells reads one word instead of walking them to build its
+    empty fluid-boundary list. The same lists."""
     concurrent_lists: bool = True
     """CUDA only: the boundary particles' update (the pores copied in, their grid sorted) and
     the fluid-boundary neighbour lists on a second stream while the fluid grid is sorted and

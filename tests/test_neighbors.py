@@ -254,3 +254,40 @@ def test_dilated_grid_near_flags_never_miss_a_point_and_skip_far_queries():
     plain.build(px, wp.array([n], dtype=wp.int32, device=d))
     wp.launch(_near_of, dim=len(q), inputs=[qd, plain.view], outputs=[out], device=d)
     assert out.numpy().all()
+
+
+def test_dilated_grid_gives_the_same_lists_and_empty_lists_far_away():
+    """build_neighbor_list against a dilated grid (UniformGrid(dilate=True), what
+    liquid.boundary_near_flags builds for the boundary) skips a query with no point in its 27
+    cells: the same lists in the same order as against the plain grid, the far queries'
+    lists empty (a sheet of points and queries above and far above it)."""
+    rng = np.random.default_rng(13)
+    g = np.arange(-0.3, 0.3, 0.01)
+    X, Z = np.meshgrid(g, g)
+    pts = np.stack([X.ravel(), np.zeros(X.size), Z.ravel()], 1).astype(np.float32)
+    n = len(pts)
+    h = np.full(n, 0.03, np.float32)
+    q = np.concatenate([rng.uniform([-0.3, -0.02, -0.3], [0.3, 0.02, 0.3], (600, 3)),
+                        rng.uniform([-0.3, 0.1, -0.3], [0.3, 0.5, 0.3], (600, 3))]).astype(np.float32)
+    qh = np.full(len(q), 0.03, np.float32)
+    d = wp.get_device(DEVICE)
+    xd = wp.array(pts, dtype=wp.vec3, device=d)
+    hd = wp.array(h, dtype=wp.float32, device=d)
+    qd = wp.array(q, dtype=wp.vec3, device=d)
+    qhd = wp.array(qh, dtype=wp.float32, device=d)
+    cnt = wp.array([n], dtype=wp.int32, device=d)
+    qc = wp.array([len(q)], dtype=wp.int32, device=d)
+    out = []
+    for dilate in (False, True):
+        grid = UniformGrid(n, 0.03, device=d, dilate=dilate, sorted_points=True)
+        grid.build(xd, cnt, h=hd)
+        nl = NeighborList(len(q), 64, device=d)
+        nl.count.fill_(-1)  # (every count is written, the far ones too)
+        nl.build(qd, qhd, qc, grid, xd, hd, exclude_self=False)
+        c = nl.count.numpy()
+        lst = nl.list.numpy().reshape(64, nl.stride).T
+        out.append((c.tolist(), [lst[i, :c[i]].tolist() for i in range(len(q))]))
+    assert out[0] == out[1]
+    c = np.array(out[1][0])
+    assert (c[:600] > 0).mean() > 0.9 and (c[600:] == 0).all()
+    assert [set(r) for r in out[1][1]] == _brute(pts, h, q, qh, False)
