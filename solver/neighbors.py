@@ -128,9 +128,11 @@ def grid_hash(c: wp.vec3i, mask: int):
     finaliser, fmix32) to a group of 8 consecutive buckets, and the cell takes the bucket
     c_x & 7 of its group (masked to the table). So the three cells c_x - 1, c_x, c_x + 1 of a
     walk's row take three consecutive buckets, unless the row crosses a brick's edge (c_x & 7
-    = 0 or 7), and after the counting sort they are one range of slots (`_list_row`): 9 bucket
-    lookups of a 27-cell walk in 6 of 8 rows instead of 27. The bricks spread as well as the
-    cells did (the same load per group of buckets as per bucket).
+    = 0 or 7), and after the counting sort they are one range of slots (`_list_row`: two
+    lookups for such a row, four across a brick's edge, against six cell by cell). The bricks
+    spread as well as the cells did (the same load per group of buckets as per bucket: a
+    27-cell walk of fig1_full's block visits 198.7 slots against 198.3 with the cells hashed
+    one by one).
 
     The XOR form of Teschner et al. 2003 (x p1 ^ y p2 ^ z p3) maps distinct cells to the same
     32-bit value: the 3,481 cells of fig1_full's flat 1.2 m sheet of pore particles gave 2,949
