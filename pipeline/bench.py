@@ -774,6 +774,9 @@ SUITE = (
     _in_contact("scene (cell walks)", "fig1_full", "liquid.row_walks=false"),
     # the boundary grid dilated, so far queries skip their walk (liquid.boundary_near_flags, off)
     _in_contact("scene (boundary near flags)", "fig1_full", "liquid.boundary_near_flags=true"),
+    # the work beside the liquid step started after its lists, beside its solves
+    # (coupling.side_after_lists, off)
+    _in_contact("scene (side after lists)", "fig1_full", "coupling.side_after_lists=true"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

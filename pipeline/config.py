@@ -410,6 +410,10 @@ class CouplingSection(_Model):
                                      "the work that reads only the cloth as it stands (the wet bonds' search, the "
                                      "meshes of the liquid-cloth CCD) runs on a second GPU stream beside the liquid "
                                      "step. Serial order only (ignored with concurrent_cloth).")
+    side_after_lists: bool = Field(False, description="CUDA only, a GPU speed choice with the same result: the work "
+                                   "beside the liquid step (the concurrent diffusion, the overlapped cloth preparation) "
+                                   "starts after the liquid's neighbour lists, beside its pressure solves, instead of "
+                                   "at the start of the substep, where it shares the GPU with the list builds.")
     concurrent_cloth: bool = Field(False, description="GPU speed choice that changes the coupling slightly: the "
                                    "cloth's step runs beside the liquid's on a second GPU stream, so the cloth takes "
                                    "the liquid's forces of the previous substep corrected by a prediction from the "

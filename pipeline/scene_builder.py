@@ -201,6 +201,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
                                   concurrent_cloth=cfg.coupling.concurrent_cloth,
                                   compliant_pores=cfg.coupling.compliant_pores,
                                   overlap_cloth_prep=cfg.coupling.overlap_cloth_prep,
+                                  side_after_lists=cfg.coupling.side_after_lists,
                                   cooperative_walks=cfg.coupling.cooperative_walks,
                                   pore_walk_lanes=cfg.coupling.pore_walk_lanes,
                                   liquid_walk_lanes=cfg.coupling.liquid_walk_lanes,

@@ -775,7 +775,23 @@ class LiquidSolver:
         self._stats["steps"] += 1
         self._stats_fresh = False
 
+    def step_lists(self, dt: float):
+        """The first part of `step(dt)`: the boundary update, the supports, the grids and the
+        neighbour lists (steps 1-2). `step_solves(dt)` must follow before anything else of the
+        liquid runs (Simulation._beside_liquid_parts with CouplingParams.side_after_lists)."""
+        self._launch_lists(float(dt))
+
+    def step_solves(self, dt: float):
+        """The rest of `step(dt)` after `step_lists(dt)`: the densities, both DFSPH solves, the
+        non-pressure forces, advection (steps 3-8) and the host bookkeeping."""
+        self._launch_solves(float(dt))
+        self._after_step(float(dt))
+
     def _launch_step(self, dt: float):
+        self._launch_lists(dt)
+        self._launch_solves(dt)
+
+    def _launch_lists(self, dt: float):
         d = self.device
         C = self.capacity
         dt = float(dt)
@@ -806,8 +822,15 @@ class LiquidSolver:
         self.fluid_neighbors.build(self.x, self.support, self.count, self.fluid_grid,
                                    self.x, self.support, exclude_self=True, pxh=self.xh)
         join()
-        F, B, N = self._views()
         mark("sph_neighbor_search")
+
+    def _launch_solves(self, dt: float):
+        """Steps 3-8 of `_launch_step`: after the grids and lists of `_launch_lists`."""
+        d = self.device
+        C = self.capacity
+        dt = float(dt)
+        mark = self.mark or (lambda name: None)
+        F, B, N = self._views()
         # 3. densities and factors alpha
         L, CL = self.lanes, laned_dim(C, self.lanes)  # (liquid.solver_lanes; 1: the one-thread sums)
         wp.launch(dfsph.compute_density_alpha_laned, dim=CL, inputs=[F, B, N, self.rho0, self.n_neighbors, L],

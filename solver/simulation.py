@@ -225,10 +225,16 @@ class Simulation:
         Inside one capture a forked stream cannot stay unjoined across the liquid's
         `wp.capture_while` loops (CUDA error 904, measured on an H200 in the eighteenth
         session), so the side part is a graph of its own. The same launches as
-        `_device_substep`, on the same inputs."""
+        `_device_substep`, on the same inputs.
+
+        With CouplingParams.side_after_lists the parts are (lists, side, solves, post): the
+        pores and the liquid's grids and lists first (`liquid.step_lists`), then the side part
+        beside the rest of the liquid step (`liquid.step_solves`) instead of beside all of it.
+        The side part reads and writes nothing of the liquid step either way."""
         liq, co, cl = self.liquid, self.coupler, self.cloth
         diffuse = bool(co.has_cloth and co.concurrent_diffusion)
         overlap = bool(co.overlap_prep and co._prep_stream is not None)
+        after_lists = bool(getattr(self.scene.coupling, "side_after_lists", False))
 
         def marked(fn):
             def run():
@@ -250,6 +256,15 @@ class Simulation:
             if not overlap:
                 co.liquid_cloth_ccd(dt)
 
+        def lists():
+            co.update_pore_particles()
+            liq.step_lists(dt)
+
+        def solves():
+            liq.step_solves(dt)  # (the host bookkeeping of step() here, once, while recording)
+            if not overlap:
+                co.liquid_cloth_ccd(dt)
+
         def post():
             if overlap:
                 co.liquid_cloth_ccd(dt, prepared=True)
@@ -258,6 +273,8 @@ class Simulation:
             co.porous_step(dt, prep_beside=overlap)
             liq.compact()
 
+        if after_lists:
+            return (marked(lists), marked(side), marked(solves), marked(post))
         return (None, marked(side), marked(main), marked(post))
 
     def _multi_graph(self):

@@ -362,6 +362,12 @@ class CouplingParams:
     runs on a second CUDA stream beside the liquid step and beside (A3)'s share of the
     cloth's motion, instead of before them (Simulation._beside_liquid_parts). The same
     launches on the same inputs, so the same results; on the CPU they run in place."""
+    side_after_lists: bool = False
+    """CUDA graphs, serial order, a GPU speed choice: the work beside the liquid step (the
+    concurrent diffusion, the overlapped cloth preparation) starts after the liquid's grids
+    and neighbour lists, beside its DFSPH solves, instead of at the start of the substep
+    beside the lists too (Simulation._beside_liquid_parts). The same launches on the same
+    inputs, so the same results."""
     concurrent_cloth: bool = False
     """The cloth's step runs beside the liquid's (a second CUDA stream; Simulation.
     _concurrent_parts): the cloth takes the liquid's forces of the previous substep, corrected

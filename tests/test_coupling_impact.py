@@ -304,20 +304,25 @@ def test_overlapped_cloth_prep_gives_the_serial_frames_bitwise(monkeypatch):
     is bitwise the serial substep, through the impact (CCD hits) and the wet bonds. With the
     side streams, the attachment and (A3)'s share walk a pore grid of their own (sorted in the
     first part), and porous_step sorts the moved pores into the porous stages' grid before the
-    share (beside it on a GPU)."""
+    share (beside it on a GPU). coupling.side_after_lists: the same with the side part after the
+    liquid's lists (the parts lists, side, solves, post)."""
     import wick.solver.coupling.coupler as coupler_mod
 
     monkeypatch.setattr(coupler_mod, "run_beside", lambda side, device, work: (work(), coupler_mod.no_join)[1])
     FR = 18
     out = []
-    for parts in (False, True):
+    for parts in (False, True, "after lists"):
         if parts:  # (objects stand for the side streams; run_beside runs the work at once)
             monkeypatch.setattr(coupler_mod, "side_stream", lambda device, enabled: object() if enabled else None)
-        sim = Simulation(prepare_scene(_scene()), DEVICE)
+        sc = _scene()
+        sc.coupling.side_after_lists = parts == "after lists"  # (lists, side, solves, post)
+        sim = Simulation(prepare_scene(sc), DEVICE)
+        if parts == "after lists":
+            assert sim._beside_liquid_parts(sim.scene.frame_dt / sim.scene.substeps)[0] is not None
         co = sim.coupler
         assert co.overlap_prep
-        assert (co._prep_stream is not None) == parts  # (no stream on the CPU: in place)
-        assert (co.attach_grid is not co.pore_grid) == parts
+        assert (co._prep_stream is not None) == bool(parts)  # (no stream on the CPU: in place)
+        assert (co.attach_grid is not co.pore_grid) == bool(parts)
         calls = []
         prep = sim.cloth.prepare_step
         sim.cloth.prepare_step = lambda: (calls.append(1), prep())[1]
@@ -351,10 +356,11 @@ def test_overlapped_cloth_prep_gives_the_serial_frames_bitwise(monkeypatch):
         assert builds.count("attach") == (steps if parts else 0)
     assert out[0][1] > 0  # the CCD stopped particles: its meshes mattered
     assert out[0][0][-1][3].shape[0] > 100
-    assert out[0][1] == out[1][1]
-    for fa, fb in zip(out[0][0], out[1][0]):
-        for a, b in zip(fa, fb):
-            np.testing.assert_array_equal(a, b)
+    for k in (1, 2):  # the side part beside the whole liquid step, and after its lists
+        assert out[0][1] == out[k][1]
+        for fa, fb in zip(out[0][0], out[k][0]):
+            for a, b in zip(fa, fb):
+                np.testing.assert_array_equal(a, b)
 
 
 @CPU_ONLY

@@ -239,3 +239,20 @@ def test_overlapped_cloth_prep_on_cuda_gives_the_serial_frames():
         out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"], int(sim.coupler.ccd.hits.numpy()[0])))
     assert out[0][3] > 0
     _assert_same_shots(out)
+
+
+@cuda
+def test_side_part_after_the_lists_on_cuda_gives_the_same_frames():
+    """coupling.side_after_lists on CUDA: the concurrent diffusion and the overlapped cloth
+    preparation replayed on their stream after the liquid's grids and lists (the parts lists,
+    side, solves, post of Simulation._beside_liquid_parts) give the shot of the side part
+    beside the whole liquid step to round-off (float atomics are unordered); the ledger exact."""
+    out = []
+    for after in (False, True):
+        def switch(sc, after=after):
+            sc.coupling.side_after_lists = after
+        sim, led = _switch_shot(switch, True, 18)
+        assert isinstance(sim._graph, list) and (sim._graph[0] is not None) == after
+        out.append((sim.liquid.active_count(), sim.cloth.x.numpy(), led["absorbed"], int(sim.coupler.ccd.hits.numpy()[0])))
+    assert out[0][3] > 0
+    _assert_same_shots(out)
