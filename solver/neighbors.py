@@ -68,7 +68,7 @@ class GridView:
     rows: int
     """1 where each bucket's slots directly follow the previous bucket's (the counting sort:
     cell_end[b] == cell_start[b + 1]), so the three cells of a row of a 27-cell walk, which
-    `grid_hash` puts in consecutive buckets inside one brick, are one slot range (`_list_row`);
+    `grid_hash` puts in consecutive buckets inside one brick, are one slot range (`_row_slots`);
     0 after the radix sort (empty buckets are 0..0 there)."""
     sorted_xh: wp.array(dtype=wp.vec4)
     """With `UniformGrid(sorted_points=True)`: (x, h) of the point at each sorted slot
@@ -128,7 +128,7 @@ def grid_hash(c: wp.vec3i, mask: int):
     finaliser, fmix32) to a group of 8 consecutive buckets, and the cell takes the bucket
     c_x & 7 of its group (masked to the table). So the three cells c_x - 1, c_x, c_x + 1 of a
     walk's row take three consecutive buckets, unless the row crosses a brick's edge (c_x & 7
-    = 0 or 7), and after the counting sort they are one range of slots (`_list_row`: two
+    = 0 or 7), and after the counting sort they are one range of slots (`_row_slots`: two
     lookups for such a row, four across a brick's edge, against six cell by cell). The bricks
     spread as well as the cells did (the same load per group of buckets as per bucket: a
     27-cell walk of fig1_full's block visits 198.7 slots against 198.3 with the cells hashed
@@ -453,78 +453,18 @@ class UniformGrid:
 
 
 @wp.func
-def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
-               ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
-               write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
-    """The grid points of cell cc within (h_i + h_j) / 2 of x_i: returns n + their number;
-    with write != 0 the k-th of them goes to out_list[(n + k) * stride + i] while n + k <
-    max_neighbors. The points are px / ph; with packed == 1 pxh = (x, h) (one 128-bit load
-    per candidate instead of four); with packed == 2 the grid's own sorted_xh, read in slot
-    order, and a candidate's index only when it is kept (one load per candidate and no
-    dependent one). The same tests in the same order, so the same lists."""
-    b = grid_hash(cc, grid.mask)
-    for s in range(grid.cell_start[b], grid.cell_end[b]):
-        j = int(-1)
-        q = wp.vec4(0.0)
-        if packed == 2:
-            q = grid.sorted_xh[s]
-        else:
-            j = grid.sorted_index[s]
-            if exclude_self != 0 and j == i:
-                continue
-            if packed != 0:
-                q = pxh[j]
-            else:
-                xp = px[j]
-                q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
-        xj = wp.vec3(q[0], q[1], q[2])
-        if not same_cell(xj, cc, grid.inv_cell_size):
-            continue  # another cell sharing this hash bucket
-        hj = q[3]
-        if packed == 0:
-            hj = ph[j]
-        hij = 0.5 * (hi + hj)
-        if wp.length_sq(xi - xj) < hij * hij:
-            if packed == 2:
-                j = grid.sorted_index[s]
-                if exclude_self != 0 and j == i:
-                    continue
-            if write != 0 and n < max_neighbors:
-                out_list[n * stride + i] = j
-            n += 1
-    return n
-
-
-@wp.func
-def _list_row(i: int, xi: wp.vec3, hi: float, c: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
-              ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
-              write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
-    """`_list_cell` over the row of cells (c_x - 1 .. c_x + 1, c_y, c_z) in one loop, for a
-    grid whose buckets are contiguous (`GridView.rows`). `grid_hash` puts the cells of a brick
-    of 8 along x in consecutive buckets, so the row is one range of slots when it lies inside
-    one brick (0 < c_x & 7 < 7) and two when it crosses a brick's edge: 2 or 4 lookups instead
-    of 6, and one loop over both ranges (the same loop for every thread of a warp, whichever
-    way its row falls). A slot of a cell outside the row (another cell sharing these buckets)
-    is skipped. The same points in the same order as three `_list_cell` walks from c_x - 1 to
-    c_x + 1."""
-    lx = c[0] & ROW_MASK
-    b = grid_hash(wp.vec3i(c[0] - 1, c[1], c[2]), grid.mask)
-    a0 = grid.cell_start[b]
-    a1 = int(0)
-    p0 = int(0)
-    p1 = int(0)
-    if lx == 0:  # c_x - 1 ends its brick; c_x, c_x + 1 begin the next
-        a1 = grid.cell_end[b]
-        b2 = grid_hash(c, grid.mask)
-        p0 = grid.cell_start[b2]
-        p1 = grid.cell_end[b2 + 1]
-    elif lx == ROW_MASK:  # c_x + 1 begins the next brick
-        a1 = grid.cell_end[b + 1]
-        b2 = grid_hash(wp.vec3i(c[0] + 1, c[1], c[2]), grid.mask)
-        p0 = grid.cell_start[b2]
-        p1 = grid.cell_end[b2]
-    else:
-        a1 = grid.cell_end[b + 2]
+def _list_slots(i: int, xi: wp.vec3, hi: float, a0: int, a1: int, p0: int, p1: int, cx0: int, cx1: int, cy: int,
+                cz: int, grid: GridView, px: wp.array(dtype=wp.vec3), ph: wp.array(dtype=wp.float32),
+                pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int, write: int, n: int,
+                max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
+    """The grid points at the sorted slots a0 .. a1 - 1, then p0 .. p1 - 1 (one loop), that lie
+    in the cells (cx0 .. cx1, cy, cz) and within (h_i + h_j) / 2 of x_i: returns n + their
+    number; with write != 0 the k-th of them goes to out_list[(n + k) * stride + i] while
+    n + k < max_neighbors. A slot of another cell sharing these hash buckets is skipped. The
+    points are px / ph; with packed == 1 pxh = (x, h) (one 128-bit load per candidate instead
+    of four); with packed == 2 the grid's own sorted_xh, read in slot order, and a candidate's
+    index only when it is kept (one load per candidate and no dependent one). The same tests
+    in the same order, so the same lists."""
     na = a1 - a0
     for k in range(na + p1 - p0):
         s = a0 + k
@@ -545,7 +485,7 @@ def _list_row(i: int, xi: wp.vec3, hi: float, c: wp.vec3i, grid: GridView, px: w
                 q = wp.vec4(xp[0], xp[1], xp[2], 0.0)
         xj = wp.vec3(q[0], q[1], q[2])
         cj = grid_cell(xj, grid.inv_cell_size)
-        if cj[1] != c[1] or cj[2] != c[2] or wp.abs(cj[0] - c[0]) > 1:
+        if cj[1] != cy or cj[2] != cz or cj[0] < cx0 or cj[0] > cx1:
             continue  # another cell sharing these hash buckets
         hj = q[3]
         if packed == 0:
@@ -560,6 +500,46 @@ def _list_row(i: int, xi: wp.vec3, hi: float, c: wp.vec3i, grid: GridView, px: w
                 out_list[n * stride + i] = j
             n += 1
     return n
+
+
+@wp.func
+def _list_cell(i: int, xi: wp.vec3, hi: float, cc: wp.vec3i, grid: GridView, px: wp.array(dtype=wp.vec3),
+               ph: wp.array(dtype=wp.float32), pxh: wp.array(dtype=wp.vec4), packed: int, exclude_self: int,
+               write: int, n: int, max_neighbors: int, stride: int, out_list: wp.array(dtype=wp.int32)):
+    """`_list_slots` over the bucket of cell cc, keeping the points of cc (the cooperative and
+    laned builds, which walk cell by cell)."""
+    b = grid_hash(cc, grid.mask)
+    return _list_slots(i, xi, hi, grid.cell_start[b], grid.cell_end[b], 0, 0, cc[0], cc[0], cc[1], cc[2], grid, px,
+                       ph, pxh, packed, exclude_self, write, n, max_neighbors, stride, out_list)
+
+
+@wp.func
+def _row_slots(c: wp.vec3i, grid: GridView):
+    """The slot ranges (a0, a1, p0, p1) of the row of cells c_x - 1 .. c_x + 1 (at c_y, c_z) of
+    a grid whose buckets are contiguous (`GridView.rows`). `grid_hash` puts the cells of a brick
+    of 8 along x in consecutive buckets, so the row is one range when it lies inside one brick
+    (0 < c_x & 7 < 7; p0 = p1) and two when it crosses a brick's edge: 2 or 4 lookups instead
+    of 6. `_list_slots` over them finds the points of three `_list_cell` walks from c_x - 1 to
+    c_x + 1, in the same order."""
+    lx = c[0] & ROW_MASK
+    b = grid_hash(wp.vec3i(c[0] - 1, c[1], c[2]), grid.mask)
+    a0 = grid.cell_start[b]
+    a1 = int(0)
+    p0 = int(0)
+    p1 = int(0)
+    if lx == 0:  # c_x - 1 ends its brick; c_x, c_x + 1 begin the next
+        a1 = grid.cell_end[b]
+        b2 = grid_hash(c, grid.mask)
+        p0 = grid.cell_start[b2]
+        p1 = grid.cell_end[b2 + 1]
+    elif lx == ROW_MASK:  # c_x + 1 begins the next brick
+        a1 = grid.cell_end[b + 1]
+        b2 = grid_hash(wp.vec3i(c[0] + 1, c[1], c[2]), grid.mask)
+        p0 = grid.cell_start[b2]
+        p1 = grid.cell_end[b2]
+    else:
+        a1 = grid.cell_end[b + 2]
+    return a0, a1, p0, p1
 
 
 @wp.kernel
@@ -584,7 +564,7 @@ def build_neighbor_list(
 
     Writes out_count[i] (capped at max_neighbors) and out_list[k * stride + i] (k-th
     neighbour of i, in the order of the 27 cells (x fastest) and of the points in each cell,
-    the cells walked as 9 rows along x (`_list_row`: one slot range per row where it can);
+    the cells walked as 9 rows along x (`_row_slots`: one slot range per row where it can);
     column-major so that threads i, i+1, ... touch consecutive words); overflow[0] receives the
     largest uncapped count seen (atomic max). A query far from every point of a dilated grid
     (`grid_near` false, `UniformGrid(dilate=True)`) reads one word and keeps an empty list, the
@@ -600,14 +580,19 @@ def build_neighbor_list(
     if not grid_near(grid, c):  # (a dilated grid: no point in the 27 cells, an empty list)
         out_count[i] = 0
         return
+    # (each walk one call deep from the kernel: nested walk functions measured 3x slower on an H200)
     if grid.rows != 0:
         for r in range(9):  # the 27 cells as 9 rows along x (dz outer, dy inner: neighbor_cell's order)
-            n = _list_row(i, xi, hi, wp.vec3i(c[0], c[1] + r % 3 - 1, c[2] + r // 3 - 1), grid, px, ph, pxh,
-                          packed, exclude_self, 1, n, max_neighbors, stride, out_list)
+            cr = wp.vec3i(c[0], c[1] + r % 3 - 1, c[2] + r // 3 - 1)
+            a0, a1, p0, p1 = _row_slots(cr, grid)
+            n = _list_slots(i, xi, hi, a0, a1, p0, p1, c[0] - 1, c[0] + 1, cr[1], cr[2], grid, px, ph, pxh, packed,
+                            exclude_self, 1, n, max_neighbors, stride, out_list)
     else:
         for nb in range(27):
-            n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
-                           max_neighbors, stride, out_list)
+            cc = neighbor_cell(c, nb)
+            b = grid_hash(cc, grid.mask)
+            n = _list_slots(i, xi, hi, grid.cell_start[b], grid.cell_end[b], 0, 0, cc[0], cc[0], cc[1], cc[2], grid,
+                            px, ph, pxh, packed, exclude_self, 1, n, max_neighbors, stride, out_list)
     if n > max_neighbors:
         wp.atomic_max(overflow, 0, n)
     out_count[i] = wp.min(n, max_neighbors)

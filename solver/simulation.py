@@ -250,12 +250,6 @@ class Simulation:
                 co.prepare_ccd_pass1()
                 co.prepare_attach_grid()
 
-        def main():
-            co.update_pore_particles()
-            liq.step(dt)  # host bookkeeping of step() runs once, while recording
-            if not overlap:
-                co.liquid_cloth_ccd(dt)
-
         def lists():
             co.update_pore_particles()
             liq.step_lists(dt)
@@ -264,6 +258,10 @@ class Simulation:
             liq.step_solves(dt)  # (the host bookkeeping of step() here, once, while recording)
             if not overlap:
                 co.liquid_cloth_ccd(dt)
+
+        def main():  # (liquid.step is step_lists then step_solves)
+            lists()
+            solves()
 
         def post():
             if overlap:
