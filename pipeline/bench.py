@@ -777,6 +777,10 @@ SUITE = (
     # the work beside the liquid step started after its lists, beside its solves
     # (coupling.side_after_lists, off)
     _in_contact("scene (side after lists)", "fig1_full", "coupling.side_after_lists=true"),
+    # the liquid's and the boundary's grids in cells of half the support, the lists over the
+    # 125 cells around a particle (liquid.fine_cells, twenty-fifth session, off until timed)
+    _in_contact("scene (fine cells)", "fig1_full", "liquid.fine_cells=true"),
+    _in_contact("scene (fine cells)", "fig3_full", "liquid.fine_cells=true"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

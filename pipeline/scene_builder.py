@@ -93,7 +93,8 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         cfl_number=L.cfl_number,
         reorder_interval=L.reorder_interval,
         concurrent_lists=L.concurrent_lists, cooperative_lists=L.cooperative_lists, solver_lanes=L.solver_lanes,
-        list_lanes=L.list_lanes, sorted_candidates=L.sorted_candidates, row_walks=L.row_walks, boundary_near_flags=L.boundary_near_flags,
+        list_lanes=L.list_lanes, sorted_candidates=L.sorted_candidates, row_walks=L.row_walks,
+        boundary_near_flags=L.boundary_near_flags, fine_cells=L.fine_cells,
         max_fluid_neighbors=L.max_fluid_neighbors, max_boundary_neighbors=L.max_boundary_neighbors,
     )
     if L.domain is not None:

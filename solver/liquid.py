@@ -293,6 +293,9 @@ class LiquidSolver:
         """The list builds walk the liquid and boundary grids by rows (LiquidParams.row_walks)."""
         self.boundary_near_flags = bool(getattr(p, "boundary_near_flags", False))
         """The boundary grid is dilated, so far queries skip their walk (LiquidParams.boundary_near_flags)."""
+        self.grid_reach = 2 if bool(getattr(p, "fine_cells", False)) else 1
+        """Cells per support of the liquid and boundary grids, the cells a list build walks on
+        each side (LiquidParams.fine_cells: 2, cells of h_max / 2) [count]."""
         lanes = getattr(p, "solver_lanes", 1)
         self.laned = use_laned(lanes)
         """The pressure iterations as the *_laned kernels (LiquidParams.solver_lanes auto or > 1)."""
@@ -464,10 +467,10 @@ class LiquidSolver:
         self._alloc_boundary()
 
         # ---- neighbour search ---------------------------------------------------------
-        self.fluid_grid = UniformGrid(C, self.h_max, d, sorted_points=self.sorted_candidates,
-                                      row_walks=self.row_walks)
-        """Grid over the liquid particles (cell = largest support; with
-        LiquidParams.sorted_candidates each slot's (x, h) too)."""
+        self.fluid_grid = UniformGrid(C, self.h_max / self.grid_reach, d, sorted_points=self.sorted_candidates,
+                                      row_walks=self.row_walks, reach=self.grid_reach)
+        """Grid over the liquid particles (cell = largest support, half of it with
+        LiquidParams.fine_cells; with LiquidParams.sorted_candidates each slot's (x, h) too)."""
         coop = bool(getattr(p, "cooperative_lists", False))
         ll = getattr(p, "list_lanes", 1)
         self.list_lanes = (device_lanes(ll, d, "liquid.list_lanes", count=C, most=8) if use_laned(ll) else 0)
@@ -525,8 +528,9 @@ class LiquidSolver:
         `fixed_reactions`, int64[3 B]; else one element."""
         self.boundary_support = wp.full(max(n, 1), self.h0, dtype=wp.float32, device=d)
         self._boundary_count_dev = wp.array([n], dtype=wp.int32, device=d)
-        self.boundary_grid = UniformGrid(max(n, 1), self.h_max, d, sorted_points=self.sorted_candidates,
-                                         row_walks=self.row_walks, dilate=self.boundary_near_flags)
+        self.boundary_grid = UniformGrid(max(n, 1), self.h_max / self.grid_reach, d,
+                                         sorted_points=self.sorted_candidates, row_walks=self.row_walks,
+                                         dilate=self.boundary_near_flags, reach=self.grid_reach)
         """Grid over the boundary particles (with LiquidParams.sorted_candidates each slot's
         (x, h) too)."""
         self._boundary_dirty = True

@@ -3,7 +3,7 @@
 A particle at x lies in cell c = floor(x / cell_size) (cell_size = the largest support radius
 h_max); the cell coordinates are hashed into a power-of-two table, particles are sorted by
 hash with `wp.utils.radix_sort_pairs` and each table slot gets its [start, end) range in the
-sorted order. A query visits the 27 cells around the query point; because two cells can share
+sorted order. A query visits the 27 cells around the query point (125 of half the size with `reach=2`); because two cells can share
 a hash slot, every candidate's own cell is compared with the visited cell so no particle is
 seen twice.
 
@@ -41,7 +41,7 @@ build_neighbor_list_coop; `wick bench --precompile-cuda` builds these variants t
 
 __all__ = ["GridView", "UniformGrid", "NeighborList", "grid_cell", "grid_hash", "grid_near", "cell_morton", "list_near",
            "launch_listed_walk", "LISTED_BLOCKS",
-           "build_neighbor_list", "MORTON_BITS"]
+           "build_neighbor_list", "build_neighbor_list_fine", "reach_cell", "MORTON_BITS"]
 
 MORTON_BITS = 10
 """Bits per axis of the cell Morton code (`cell_morton`): cell coordinates wrap every
@@ -75,6 +75,10 @@ class GridView:
     [m, m], vec4[capacity] (`build` with the supports h): a walk over a cell reads its
     candidates' positions in slot order, one load each, and the index only for the ones it
     keeps; else one element (never read)."""
+    reach: int
+    """Cells a walk visits on each side of the query's cell [count]: 1 for cells of the largest
+    support (the 27 around), 2 for cells of half of it (`UniformGrid(reach=2)`,
+    LiquidParams.fine_cells: the 125 around, as 25 rows of 5 with `rows`)."""
 
 
 @wp.func
@@ -92,8 +96,17 @@ def neighbor_cell(c: wp.vec3i, k: int):
 
 
 @wp.func
+def reach_cell(c: wp.vec3i, k: int, r: int):
+    """Cell k (0 .. (2r + 1)^3 - 1) of the block of (2r + 1)^3 cells around cell c, x fastest,
+    then y, then z (three nested loops over dz, dy, dx in -r .. r); r = 1 is `neighbor_cell`."""
+    w = 2 * r + 1
+    return wp.vec3i(c[0] + k % w - r, c[1] + (k // w) % w - r, c[2] + k // (w * w) - r)
+
+
+@wp.func
 def grid_near(grid: GridView, c: wp.vec3i):
-    """May a grid point lie in one of the 27 cells around cell c? False only where none does
+    """May a grid point lie in one of the 27 cells around cell c (the (2 reach + 1)^3 of the
+    grid's walk)? False only where none does
     (exact: a walk over those cells would find nothing), true also where another cell of the
     same hash bucket has points near it; always true for a grid built without `dilate`. A
     walk from a query far from every point then reads one word instead of 27 buckets."""
@@ -274,14 +287,20 @@ def _gather_sorted_points(
 
 @wp.kernel
 def _mark_near(x: wp.array(dtype=wp.vec3), count: wp.array(dtype=wp.int32), inv_cell_size: float, mask: int,
-               near: wp.array(dtype=wp.int32)):
-    """near[bucket] = 1 for the 27 cells around each active point's cell (UniformGrid dilate)."""
+               reach: int, near: wp.array(dtype=wp.int32)):
+    """near[bucket] = 1 for the 27 cells around each active point's cell (UniformGrid dilate;
+    the (2 reach + 1)^3 with a reach of 2)."""
     tid = wp.tid()
     if tid >= count[0]:
         return
     c = grid_cell(x[tid], inv_cell_size)
-    for nb in range(27):
-        near[grid_hash(neighbor_cell(c, nb), mask)] = 1
+    if reach == 1:
+        for nb in range(27):
+            near[grid_hash(neighbor_cell(c, nb), mask)] = 1
+    else:
+        w = 2 * reach + 1
+        for nb in range(w * w * w):
+            near[grid_hash(reach_cell(c, nb, reach), mask)] = 1
 
 
 @wp.kernel
@@ -318,12 +337,18 @@ class UniformGrid:
 
     def __init__(self, capacity: int, cell_size: float, device=None, table_size: int | None = None,
                  dilate: bool = False, counting: bool | None = None, sorted_points: bool = False,
-                 row_walks: bool = True):
+                 row_walks: bool = True, reach: int = 1):
         self.device = wp.get_device(device)
         self.capacity = int(max(1, capacity))
         """Maximum number of points [count]."""
+        if int(reach) not in (1, 2):
+            raise ValueError(f"UniformGrid: reach must be 1 or 2 cells, got {reach}")
+        self.reach = int(reach)
+        """Cells a query walks on each side of its own [count]: 1 (cell_size = the largest
+        support radius, the 27 cells around) or 2 (cell_size = half of it, the 125 around:
+        about 60 % of the candidates of the 27 larger cells for a query, in 25 rows of 5)."""
         self.cell_size = float(cell_size)
-        """Cell edge length = largest support radius [m]."""
+        """Cell edge length [m]: the largest support radius / reach."""
         if table_size is None:
             table_size = 1 << int(np.ceil(np.log2(max(64, 2 * self.capacity))))
         if table_size & (table_size - 1):
@@ -395,6 +420,7 @@ class UniformGrid:
         g.rows = 1 if self.row_walks else 0
         g.near = self.near
         g.sorted_xh = self.sorted_xh
+        g.reach = self.reach
         return g
 
     def build(self, x: wp.array, count: wp.array, h: wp.array | None = None):
@@ -429,14 +455,14 @@ class UniformGrid:
                           outputs=[self.sorted_xh], device=d)
         if self.dilate:
             self.near.zero_()
-            wp.launch(_mark_near, dim=n, inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1],
+            wp.launch(_mark_near, dim=n, inputs=[x, count, 1.0 / self.cell_size, self.table_size - 1, self.reach],
                       outputs=[self.near], device=d)
 
     def sort_spatial(self, x: wp.array, count: wp.array):
         """A spatially coherent order of the points, for reordering per-point data (issue 7).
 
         Writes `sorted_index[k]`, k < count[0]: the point indices sorted by the Z-order
-        (Morton) code of their cell (`cell_morton`, cells of `cell_size`; ties keep index
+        (Morton) code of their cell (`cell_morton`, cells of `cell_size` x `reach`, the support; ties keep index
         order: the radix sort is stable), and `keys[k]` their codes; inactive points
         (index >= count[0]) get the sentinel 2^30 and sort to the end. Two launches (keys,
         radix sort over the capacity), no host read, no allocation: capturable.
@@ -447,7 +473,8 @@ class UniformGrid:
         d = self.device
         n = self.capacity
         sentinel = 1 << (3 * MORTON_BITS)
-        wp.launch(_compute_morton_keys, dim=n, inputs=[x, count, 1.0 / self.cell_size, sentinel],
+        # (cells of the support, cell_size * reach: the same order with either reach)
+        wp.launch(_compute_morton_keys, dim=n, inputs=[x, count, 1.0 / (self.cell_size * self.reach), sentinel],
                   outputs=[self.keys, self.sorted_index], device=d)
         wp.utils.radix_sort_pairs(self.keys, self.sorted_index, n, 0, 3 * MORTON_BITS + 1)
 
@@ -542,6 +569,83 @@ def _row_slots(c: wp.vec3i, grid: GridView):
     return a0, a1, p0, p1
 
 
+@wp.func
+def _row_slots_wide(c: wp.vec3i, r: int, grid: GridView):
+    """The slot ranges (a0, a1, p0, p1) of the row of cells c_x - r .. c_x + r (at c_y, c_z;
+    r < 8) of a grid whose buckets are contiguous (`GridView.rows`): `_row_slots` for any reach.
+    From its first cell x0 = c_x - r to the end of x0's brick of 8 (x0 | 7) it is one range of
+    consecutive buckets; the rest, if the row crosses the brick's edge, a second one from the
+    next brick's first cell. A row of 5 (reach 2) is one range in 4 of the 8 places in a brick,
+    two in the others."""
+    x0 = c[0] - r
+    x1 = c[0] + r
+    e = x0 | ROW_MASK  # (the last cell of x0's brick; two's complement: also for x0 < 0)
+    b = grid_hash(wp.vec3i(x0, c[1], c[2]), grid.mask)
+    a0 = grid.cell_start[b]
+    a1 = int(0)
+    p0 = int(0)
+    p1 = int(0)
+    if x1 <= e:
+        a1 = grid.cell_end[b + x1 - x0]
+    else:
+        a1 = grid.cell_end[b + e - x0]
+        b2 = grid_hash(wp.vec3i(e + 1, c[1], c[2]), grid.mask)
+        p0 = grid.cell_start[b2]
+        p1 = grid.cell_end[b2 + x1 - e - 1]
+    return a0, a1, p0, p1
+
+
+@wp.kernel
+def build_neighbor_list_fine(
+    qx: wp.array(dtype=wp.vec3),
+    qh: wp.array(dtype=wp.float32),
+    qcount: wp.array(dtype=wp.int32),
+    grid: GridView,
+    px: wp.array(dtype=wp.vec3),
+    ph: wp.array(dtype=wp.float32),
+    pxh: wp.array(dtype=wp.vec4),
+    packed: int,
+    exclude_self: int,
+    max_neighbors: int,
+    stride: int,
+    out_count: wp.array(dtype=wp.int32),
+    out_list: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """`build_neighbor_list` over a grid of cells of half the largest support
+    (`UniformGrid(reach=2)`, LiquidParams.fine_cells): the 125 cells around the query's cell,
+    walked as 25 rows of 5 along x (`_row_slots_wide`: one or two slot ranges a row) after the
+    counting sort, else cell by cell. The candidates are those of a box 2.5 supports wide
+    instead of 3 (about 0.58 of them: (5/6)^3), found in more, shorter ranges. The same
+    neighbours as the 27-cell build; their order in a list is that of the finer cells (x
+    fastest, then y, then z), so sums over a list may round differently."""
+    i = wp.tid()
+    if i >= qcount[0]:
+        return
+    xi = qx[i]
+    hi = qh[i]
+    c = grid_cell(xi, grid.inv_cell_size)
+    n = int(0)
+    if not grid_near(grid, c):  # (a dilated grid: no point in the 125 cells, an empty list)
+        out_count[i] = 0
+        return
+    if grid.rows != 0:
+        for r in range(25):  # 25 rows along x (dz outer, dy inner: reach_cell's order)
+            cr = wp.vec3i(c[0], c[1] + r % 5 - 2, c[2] + r // 5 - 2)
+            a0, a1, p0, p1 = _row_slots_wide(cr, 2, grid)
+            n = _list_slots(i, xi, hi, a0, a1, p0, p1, c[0] - 2, c[0] + 2, cr[1], cr[2], grid, px, ph, pxh, packed,
+                            exclude_self, 1, n, max_neighbors, stride, out_list)
+    else:
+        for nb in range(125):
+            cc = reach_cell(c, nb, 2)
+            b = grid_hash(cc, grid.mask)
+            n = _list_slots(i, xi, hi, grid.cell_start[b], grid.cell_end[b], 0, 0, cc[0], cc[0], cc[1], cc[2], grid,
+                            px, ph, pxh, packed, exclude_self, 1, n, max_neighbors, stride, out_list)
+    if n > max_neighbors:
+        wp.atomic_max(overflow, 0, n)
+    out_count[i] = wp.min(n, max_neighbors)
+
+
 @wp.kernel
 def build_neighbor_list(
     qx: wp.array(dtype=wp.vec3),
@@ -627,15 +731,18 @@ def build_neighbor_list_coop(
     xi = qx[i]
     hi = qh[i]
     c = grid_cell(xi, grid.inv_cell_size)
+    R = grid.reach
+    w = 2 * R + 1
+    cells = w * w * w  # (27 cells; 125 with a reach of 2)
     cnt = int(0)
-    for nb in range(lane, 27, wp.block_dim()):
-        cnt = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 0, cnt,
+    for nb in range(lane, cells, wp.block_dim()):
+        cnt = _list_cell(i, xi, hi, reach_cell(c, nb, R), grid, px, ph, pxh, packed, exclude_self, 0, cnt,
                          max_neighbors, stride, out_list)
     t = wp.tile(cnt)
     n = wp.untile(wp.tile_scan_exclusive(t))
     total = wp.tile_sum(t)
-    for nb in range(lane, 27, wp.block_dim()):
-        n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
+    for nb in range(lane, cells, wp.block_dim()):
+        n = _list_cell(i, xi, hi, reach_cell(c, nb, R), grid, px, ph, pxh, packed, exclude_self, 1, n,
                        max_neighbors, stride, out_list)
     if lane == 0:
         m = total[0]
@@ -679,22 +786,25 @@ def build_neighbor_list_laned(
     xi = wp.vec3(0.0)
     hi = float(0.0)
     c = wp.vec3i(0, 0, 0)
-    per = (27 + lanes - 1) // lanes
-    first = wp.min(27, lane * per)
-    last = wp.min(27, first + per)
+    R = grid.reach
+    w = 2 * R + 1
+    cells = w * w * w  # (27 cells; 125 with a reach of 2)
+    per = (cells + lanes - 1) // lanes
+    first = wp.min(cells, lane * per)
+    last = wp.min(cells, first + per)
     cnt = int(0)
     if active:
         xi = qx[i]
         hi = qh[i]
         c = grid_cell(xi, grid.inv_cell_size)
         for nb in range(first, last):
-            cnt = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 0, cnt,
+            cnt = _list_cell(i, xi, hi, reach_cell(c, nb, R), grid, px, ph, pxh, packed, exclude_self, 0, cnt,
                              max_neighbors, stride, out_list)
     n = lane_scan_exclusive_int(cnt, lanes)
     total = lane_sum_int(cnt, lanes)
     if active:
         for nb in range(first, last):
-            n = _list_cell(i, xi, hi, neighbor_cell(c, nb), grid, px, ph, pxh, packed, exclude_self, 1, n,
+            n = _list_cell(i, xi, hi, reach_cell(c, nb, R), grid, px, ph, pxh, packed, exclude_self, 1, n,
                            max_neighbors, stride, out_list)
         if lane == 0:
             if total > max_neighbors:
@@ -785,5 +895,5 @@ class NeighborList:
             wp.launch(build_neighbor_list_laned, dim=laned_dim(self.capacity, L), device=self.device,
                       inputs=inputs[:-3] + [self.capacity, L] + inputs[-3:])
             return
-        launch_walk(build_neighbor_list, build_neighbor_list_coop, self.capacity, inputs, self.cooperative,
-                    self.device)
+        kernel = build_neighbor_list_fine if getattr(grid, "reach", 1) == 2 else build_neighbor_list
+        launch_walk(kernel, build_neighbor_list_coop, self.capacity, inputs, self.cooperative, self.device)

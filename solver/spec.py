@@ -111,6 +111,12 @@ class LiquidParams:
     bucket set around every boundary particle, 4 bytes per bucket), so a liquid particle with
     no boundary particle in its 27 cells reads one word instead of walking them to build its
     empty fluid-boundary list. The same lists."""
+    fine_cells: bool = False
+    """GPU speed choice: the liquid's and the boundary's grids have cells of half the largest
+    support, and the neighbour-list builds walk the 125 cells around a particle (25 rows of 5
+    along x) instead of the 27 cells of the support: about 0.58 of the candidates ((5/6)^3)
+    in more, shorter slot ranges. The same neighbours; their order in a list follows the finer
+    cells, so sums over a list may round differently (not bitwise the 27-cell shot)."""
     concurrent_lists: bool = True
     """CUDA only: the boundary particles' update (the pores copied in, their grid sorted) and
     the fluid-boundary neighbour lists on a second stream while the fluid grid is sorted and

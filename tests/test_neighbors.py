@@ -291,3 +291,90 @@ def test_dilated_grid_gives_the_same_lists_and_empty_lists_far_away():
     c = np.array(out[1][0])
     assert (c[:600] > 0).mean() > 0.9 and (c[600:] == 0).all()
     assert [set(r) for r in out[1][1]] == _brute(pts, h, q, qh, False)
+
+
+@pytest.mark.parametrize("counting", [True, False], ids=["counting", "radix"])
+def test_fine_cells_give_the_brute_force_neighbours_in_every_form(counting):
+    """UniformGrid(reach=2) (liquid.fine_cells): cells of half the largest support, a query
+    walks the 125 cells around its own. build_neighbor_list_fine (25 rows of 5 after the
+    counting sort: one slot range where the row lies inside a brick of 8, two where it
+    crosses one; cell by cell after the radix sort), the cooperative and the laned builds find
+    exactly the brute-force neighbours of mixed supports, in the same order as one another
+    (the finer cells', x fastest), also with a small table (colliding buckets), the sorted
+    points and narrow rows that overflow. And they hold fewer candidates than the 27 cells of
+    the support: the point of the switch."""
+    rng = np.random.default_rng(21)
+    cap, n = 900, 800
+    x = rng.uniform(-0.12, 0.2, size=(cap, 3)).astype(np.float32)
+    h = rng.uniform(0.05, 0.09, size=cap).astype(np.float32)
+    hmax = float(h.max())
+    d = wp.get_device(DEVICE)
+    xd = wp.array(x, dtype=wp.vec3, device=d)
+    hd = wp.array(h, dtype=wp.float32, device=d)
+    cnt = wp.array([n], dtype=wp.int32, device=d)
+    ref = _brute(x[:n], h[:n], x[:n], h[:n], True)
+    cells = np.floor(x[:n] / np.float32(0.5 * hmax)).astype(int)
+    lx = set((cells[:, 0] & 7).tolist())
+    assert {0, 1, 6, 7} & lx and {2, 3, 4, 5} & lx  # rows across a brick's edge and inside one
+    for table, points in ((256, False), (4096, True)):
+        grid = UniformGrid(cap, cell_size=0.5 * hmax, device=d, table_size=table, counting=counting,
+                           sorted_points=points, reach=2)
+        grid.build(xd, cnt, h=hd)
+        assert grid.view.reach == 2 and grid.view.rows == (1 if counting else 0)
+        out = []
+        forms = [(False, 0), (True, 0)] + [(False, L) for L in ((1, 2, 4, 8) if d.is_cuda else (1,))]
+        for coop, lanes in forms:
+            for width in (256, 24):
+                nl = NeighborList(cap, width, device=d, cooperative=coop, lanes=lanes)
+                nl.build(xd, hd, cnt, grid, xd, hd, exclude_self=True)
+                c = nl.count.numpy()[:n]
+                lst = nl.list.numpy().reshape(width, nl.stride).T[:n]
+                out.append((c.tolist(), [lst[i, :c[i]].tolist() for i in range(n)], int(nl.overflow.numpy()[0])))
+        assert [set(r) for r in out[0][1]] == ref
+        assert out[0][2] == 0 and out[1][2] > 24
+        for k in range(1, len(forms)):
+            assert out[2 * k] == out[0] and out[2 * k + 1] == out[1], (table, forms[k])
+    # the candidates: points in the walked cells, 125 of h / 2 against 27 of h
+    def candidates(cs, r):
+        c = np.floor(x[:n] / np.float32(cs)).astype(int)
+        return np.mean([(np.abs(c - c[i]).max(1) <= r).sum() for i in range(n)])
+    assert candidates(0.5 * hmax, 2) < 0.75 * candidates(hmax, 1)
+
+
+def test_fine_cells_near_flags_and_boundary_volumes():
+    """A dilated grid of reach 2 flags the buckets within two cells of a point (never a miss
+    against brute force over the 125 cells), and the Akinci volumes over it are those over
+    the grid of the support (the same sums in another order: float rounding)."""
+    from wick.solver.sph.boundary_akinci2012 import compute_boundary_volume
+    rng = np.random.default_rng(3)
+    cs = 0.02
+    n = 2500
+    pts = np.column_stack([rng.uniform(0, 0.6, n), 0.3 + rng.uniform(-0.005, 0.005, n),
+                           rng.uniform(0, 0.6, n)]).astype(np.float32)
+    d = wp.get_device(DEVICE)
+    px = wp.array(pts, dtype=wp.vec3, device=d)
+    cnt = wp.array([n], dtype=wp.int32, device=d)
+    grid = UniformGrid(n, cell_size=cs, device=d, dilate=True, reach=2, table_size=1 << 16)  # (~15k marked cells)
+    grid.build(px, cnt)
+    q = rng.uniform(-0.1, 0.7, size=(20000, 3)).astype(np.float32)
+    qd = wp.array(q, dtype=wp.vec3, device=d)
+    out = wp.zeros(len(q), dtype=wp.int32, device=d)
+    wp.launch(_near_of, dim=len(q), inputs=[qd, grid.view], outputs=[out], device=d)
+    near = out.numpy().astype(bool)
+    occupied = {tuple(c) for c in np.floor(pts * np.float32(1.0 / cs)).astype(np.int64)}
+    qc = np.floor(q * np.float32(1.0 / cs)).astype(np.int64)
+    r = range(-2, 3)
+    truth = np.array([any((c[0] + a, c[1] + b, c[2] + e) in occupied for a in r for b in r for e in r) for c in qc])
+    assert truth.sum() > 1000 and not np.any(truth & ~near)
+    assert (~near).sum() > 0.5 * (~truth).sum()
+    # Akinci volumes: support 2 cs, over the grid of cell 2 cs (reach 1) and of cs (reach 2)
+    hb = 2 * cs
+    vols = []
+    for cell, reach in ((hb, 1), (cs, 2)):
+        g = UniformGrid(n, cell_size=cell, device=d, reach=reach)
+        g.build(px, cnt)
+        v = wp.zeros(n, dtype=wp.float32, device=d)
+        wp.launch(compute_boundary_volume, dim=n, inputs=[px, n, g.view, hb, 1.0, n], outputs=[v], device=d)
+        vols.append(v.numpy())
+    assert vols[0].min() > 0
+    np.testing.assert_allclose(vols[1], vols[0], rtol=2e-6)

@@ -62,9 +62,10 @@ def compute_boundary_volume(
     xb = bx[b]
     c = grid_cell(xb, grid.inv_cell_size)
     delta = float(0.0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
+    R = grid.reach  # (cells walked on each side: 1, or 2 for a grid of half-support cells)
+    for dz in range(-R, R + 1):
+        for dy in range(-R, R + 1):
+            for dx in range(-R, R + 1):
                 cc = wp.vec3i(c[0] + dx, c[1] + dy, c[2] + dz)
                 hb = grid_hash(cc, grid.mask)
                 for s in range(grid.cell_start[hb], grid.cell_end[hb]):
