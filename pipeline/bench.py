@@ -781,6 +781,9 @@ SUITE = (
     # 125 cells around a particle (liquid.fine_cells, twenty-fifth session, off until timed)
     _in_contact("scene (fine cells)", "fig1_full", "liquid.fine_cells=true"),
     _in_contact("scene (fine cells)", "fig3_full", "liquid.fine_cells=true"),
+    # two pressure iterations per pass of the DFSPH loops, the second gated (liquid.solve_unroll,
+    # twenty-fifth session, off until timed)
+    _in_contact("scene (unrolled solves)", "fig1_full", "liquid.solve_unroll=2"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

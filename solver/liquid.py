@@ -411,6 +411,12 @@ class LiquidSolver:
         `wp.capture_while` condition; set by `dfsph.check_convergence` from the residuals,
         the iteration count and the min / max iteration caps)."""
         self._live = wp.zeros(1, dtype=wp.int32, device=d)
+        self.solve_unroll = max(1, int(getattr(p, "solve_unroll", 1)))
+        """Pressure iterations per pass of a solve's device loop (LiquidParams.solve_unroll;
+        1: the loop's condition after every iteration) [count]."""
+        self._gate_live = wp.zeros(1, dtype=wp.int32, device=d)
+        """Whether the gated iteration of an unrolled loop pass runs, int32[1] (copied from the
+        loop flag by its residual kernel, read by its increment and (A6)'s yield)."""
         self.speed_max = wp.zeros(1 + int(SLOTS), dtype=wp.float32, device=d)
         """Largest particle speed [m/s], float32[1 + SLOTS]: [0] of the frame so far (before the
         last step; `end_frame()` reads and resets it), [1:] of the last step, spread over SLOTS
@@ -711,7 +717,42 @@ class LiquidSolver:
                       device=d)
             apply()
 
-        self._run_loop(iteration, it_cap)
+        def gated():
+            # an iteration that does nothing once the solve stopped (the residual copies the flag
+            # to _gate_live; the increment and the yield read it): bitwise `iteration` otherwise
+            L = lanes if self.laned else 1  # (one lane: the one-thread kernels' sums, bit for bit)
+            CLg, live = laned_dim(C, L), self._gate_live
+            if kind == "divergence":
+                wp.launch(dfsph.compute_divergence_residual_gated, dim=CLg,
+                          inputs=[F, B, N, self.rho0, dt, self.MIN_DIVERGENCE_NEIGHBORS, self.n_neighbors, self._dk,
+                                  self._err, self._err_max, self.not_converged, L, live], device=d)
+            else:
+                wp.launch(dfsph.compute_density_residual_gated, dim=CLg,
+                          inputs=[F, B, N, self.rho0, dt, self.drip_age, self.drip_limit_age, self._dk, self._err,
+                                  self._err_max, self.not_converged, L, live], device=d)
+            wp.launch(dfsph.apply_pressure_laned_gated, dim=CLg,
+                      inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._err, self._err_max, float(scale),
+                              float(tol), float(max_tol), int(it_min), it_cap, slot, self.solve_iterations,
+                              self.solve_residual, self.not_converged, L, live], device=d)
+            if self.boundary_response is not None:
+                self.boundary_response(dt, live)
+
+        U = self.solve_unroll if loop_on_device else 1
+        if U > 1:
+            # LiquidParams.solve_unroll: the first iteration ahead of the loop (always live:
+            # begin_solve raised the flag, it_cap >= 1), then U iterations per pass of the loop,
+            # the U - 1 after the first gated, so the loop's condition is met (a conditional
+            # node's round trip in a CUDA graph) once per U iterations instead of once per one
+            iteration()
+
+            def body():
+                iteration()
+                for _ in range(U - 1):
+                    gated()
+
+            self._run_loop(body, it_cap)
+        else:
+            self._run_loop(iteration, it_cap)
 
     def _loop_on_device(self) -> bool:
         """`_run_loop` is a `wp.capture_while` (the CPU, or a CUDA graph with conditional

@@ -111,6 +111,12 @@ class LiquidParams:
     bucket set around every boundary particle, 4 bytes per bucket), so a liquid particle with
     no boundary particle in its 27 cells reads one word instead of walking them to build its
     empty fluid-boundary list. The same lists."""
+    solve_unroll: int = 1
+    """GPU speed choice: pressure iterations per pass of each DFSPH solve's device loop (1..4).
+    With U > 1 the solve's first iteration runs ahead of the loop and each pass runs U, the
+    U - 1 after the first gated on the loop flag (they do nothing once the solve has stopped),
+    so a CUDA graph meets the loop's conditional node once per U iterations. The same
+    iterations, bitwise the same solve; the cost is up to U - 1 empty iterations per solve."""
     fine_cells: bool = False
     """GPU speed choice: the liquid's and the boundary's grids have cells of half the largest
     support, and the neighbour-list builds walk the 125 cells around a particle (25 rows of 5

@@ -117,7 +117,7 @@ SHARE_GUARD = 2.0
 SHARE_GUARD x v_ref (v_ref of A4) [-]."""
 
 __all__ = ["attach_liquid", "pore_attached_mass", "node_coupling", "pore_attached_mass_approach_laned",
-           "node_predicted_force", "node_pore_entry", "YieldView", "node_yield", "node_yield_inertia", "pore_pressure_yield", "pore_velocity_change",
+           "node_predicted_force", "node_pore_entry", "YieldView", "node_yield", "node_yield_inertia", "pore_pressure_yield", "pore_pressure_yield_gated", "pore_velocity_change",
            "share_motion", "SHARE_GUARD", "reference_attachment"]
 
 
@@ -680,6 +680,26 @@ def pore_pressure_yield(
 
     v_p = sum_k w_pk v_k^n of the cloth at the substep's start. Each pore recomputes its three
     nodes' dv (one launch instead of a node pass and a pore pass)."""
+    p = wp.tid()
+    n = pore_nodes[p]
+    w = Y.pore_w[p]
+    boundary_v[Y.offset + p] = (pore_v[p] + w[0] * node_yield(n[0], Y) + w[1] * node_yield(n[1], Y)
+                                + w[2] * node_yield(n[2], Y))
+
+
+@wp.kernel
+def pore_pressure_yield_gated(
+    Y: YieldView,
+    pore_nodes: wp.array(dtype=wp.vec3i),
+    pore_v: wp.array(dtype=wp.vec3),
+    live: wp.array(dtype=wp.int32),
+    boundary_v: wp.array(dtype=wp.vec3),
+):
+    """pore_pressure_yield after a gated pressure iteration (LiquidParams.solve_unroll):
+    nothing when live[0] == 0 (the iteration did not run; the velocities it would write are
+    those already there, since the reactions have not changed)."""
+    if live[0] == 0:
+        return
     p = wp.tid()
     n = pore_nodes[p]
     w = Y.pore_w[p]

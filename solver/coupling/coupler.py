@@ -681,9 +681,16 @@ class Coupler:
         self._yield = (float(dt), Y)
         return Y
 
-    def _pressure_yield(self, dt: float):
+    def _pressure_yield(self, dt: float, live: wp.array | None = None):
         """(A6) after a pressure increment of the liquid: the pores' boundary velocities from
-        their nodes' compound response to the reactions so far (one launch)."""
+        their nodes' compound response to the reactions so far (one launch); with `live`, after
+        a gated iteration of an unrolled loop (LiquidParams.solve_unroll): nothing when
+        live[0] == 0."""
+        if live is not None:
+            wp.launch(am.pore_pressure_yield_gated, dim=self.pore_count, device=self.device,
+                      inputs=[self._yield_view(dt), self.pore_nodes, self.pore_v, live],
+                      outputs=[self.liquid.boundary_v])
+            return
         wp.launch(am.pore_pressure_yield, dim=self.pore_count, device=self.device,
                   inputs=[self._yield_view(dt), self.pore_nodes, self.pore_v], outputs=[self.liquid.boundary_v])
 

@@ -516,6 +516,96 @@ def apply_pressure_laned_checked(F: FluidView, B: BoundaryView, N: NeighborView,
                          residual, active)
 
 
+# ---- unrolled device loops (LiquidParams.solve_unroll): the later iterations of a loop pass
+# run gated. The residual reads the loop flag `active` as the ungated one does (nothing in its
+# launch writes it) and its first thread copies it to `live`; the increment and (A6)'s yield
+# read `live`, which nothing in their launches writes (the increment's first thread writes
+# `active`). So a gated iteration after the solve stopped writes nothing, and one before is
+# the ungated iteration, bit for bit.
+
+@wp.kernel
+def compute_divergence_residual_gated(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                      dt: float, min_neighbors: int,
+                                      n_neighbors: wp.array(dtype=wp.int32),
+                                      dk: wp.array(dtype=wp.vec2),
+                                      err_sum: wp.array(dtype=wp.float32),
+                                      err_max: wp.array(dtype=wp.float32),
+                                      active: wp.array(dtype=wp.int32), lanes: int,
+                                      live: wp.array(dtype=wp.int32)):
+    """compute_divergence_residual_laned that also copies the loop flag to live[0] (thread 0)."""
+    tid = wp.tid()
+    if tid == 0:
+        live[0] = active[0]
+    if active[0] == 0:
+        return
+    i = tid // lanes
+    lane = tid - i * lanes
+    ok = int(0)
+    part = float(0.0)
+    if i < F.count[0]:
+        if n_neighbors[i] >= min_neighbors and F.alpha[i] > 0.0:
+            ok = 1
+            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
+    rate = lane_sum_float(part, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    if ok == 0:
+        put_dk(F, dk, i, 0.0)
+        return
+    divergence_increment(F, i, rate, F.alpha[i], dt, dk, err_sum, err_max)
+
+
+@wp.kernel
+def compute_density_residual_gated(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                   dt: float,
+                                   drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
+                                   dk: wp.array(dtype=wp.vec2),
+                                   err_sum: wp.array(dtype=wp.float32),
+                                   err_max: wp.array(dtype=wp.float32),
+                                   active: wp.array(dtype=wp.int32), lanes: int,
+                                   live: wp.array(dtype=wp.int32)):
+    """compute_density_residual_laned that also copies the loop flag to live[0] (thread 0)."""
+    tid = wp.tid()
+    if tid == 0:
+        live[0] = active[0]
+    if active[0] == 0:
+        return
+    i = tid // lanes
+    lane = tid - i * lanes
+    ok = int(0)
+    part = float(0.0)
+    if i < F.count[0]:
+        if F.alpha[i] > 0.0:
+            ok = 1
+            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
+    rate = lane_sum_float(part, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    if ok == 0:
+        put_dk(F, dk, i, 0.0)
+        return
+    density_increment(F, i, density_ratio_after(i, F, rho0, dt, rate, drip_age, drip_limit_age), F.alpha[i], dt, dk,
+                      err_sum, err_max)
+
+
+@wp.kernel
+def apply_pressure_laned_gated(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                               dk: wp.array(dtype=wp.vec2), kappa: wp.array(dtype=wp.float32),
+                               err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
+                               scale: float, tol: float, max_tol: float, it_min: int, it_max: int, slot: int,
+                               iterations: wp.array(dtype=wp.int32), residual: wp.array(dtype=wp.float32),
+                               active: wp.array(dtype=wp.int32), lanes: int, live: wp.array(dtype=wp.int32)):
+    """apply_pressure_laned_checked of a gated iteration: nothing when live[0] == 0 (the
+    residual before it found the solve stopped)."""
+    if live[0] == 0:
+        return
+    tid = wp.tid()
+    pressure_increment_laned(tid, lanes, F, B, N, rho0, dt, dk, kappa)
+    if tid == 0:
+        convergence_step(err_sum, err_max, F.count, scale, tol, max_tol, it_min, it_max, slot, iterations,
+                         residual, active)
+
+
 @wp.kernel
 def warm_start_divergence_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
                                 factor: float, min_neighbors: int,
