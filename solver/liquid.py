@@ -411,6 +411,8 @@ class LiquidSolver:
         `wp.capture_while` condition; set by `dfsph.check_convergence` from the residuals,
         the iteration count and the min / max iteration caps)."""
         self._live = wp.zeros(1, dtype=wp.int32, device=d)
+        self.fused_warm_start = bool(getattr(p, "fused_warm_start", False))
+        """The divergence solve's warm start runs in the densities' pass (LiquidParams.fused_warm_start)."""
         self.solve_unroll = max(1, int(getattr(p, "solve_unroll", 1)))
         """Pressure iterations per pass of a solve's device loop (LiquidParams.solve_unroll;
         1: the loop's condition after every iteration) [count]."""
@@ -663,7 +665,9 @@ class LiquidSolver:
         # per particle; one lane: the one-thread sums)
         lanes, CL = self.lanes, laned_dim(C, self.lanes)
         # warm start (Bender & Koschier 2017): apply part of last step's pressure first
-        if kind == "divergence":
+        if kind == "divergence" and self.fused_warm_start:
+            pass  # (the warm start ran with the densities: compute_density_alpha_warm_laned)
+        elif kind == "divergence":
             wp.launch(dfsph.warm_start_divergence_laned, dim=CL,
                       inputs=[F, B, N, self.rho0, dfsph.WARM_START_FACTOR, self.MIN_DIVERGENCE_NEIGHBORS,
                               self.n_neighbors, kap, self._dk, lanes], device=d)
@@ -878,8 +882,13 @@ class LiquidSolver:
         F, B, N = self._views()
         # 3. densities and factors alpha
         L, CL = self.lanes, laned_dim(C, self.lanes)  # (liquid.solver_lanes; 1: the one-thread sums)
-        wp.launch(dfsph.compute_density_alpha_laned, dim=CL, inputs=[F, B, N, self.rho0, self.n_neighbors, L],
-                  device=d)
+        if self.fused_warm_start:  # (with the divergence solve's warm start: LiquidParams.fused_warm_start)
+            wp.launch(dfsph.compute_density_alpha_warm_laned, dim=CL,
+                      inputs=[F, B, N, self.rho0, self.n_neighbors, L, dfsph.WARM_START_FACTOR,
+                              self.MIN_DIVERGENCE_NEIGHBORS, self.kappa_v, self._dk], device=d)
+        else:
+            wp.launch(dfsph.compute_density_alpha_laned, dim=CL, inputs=[F, B, N, self.rho0, self.n_neighbors, L],
+                      device=d)
         mark("sph_density_alpha")
         # 4. divergence-free solve
         self._solve(F, B, N, dt, "divergence")

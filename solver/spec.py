@@ -111,6 +111,11 @@ class LiquidParams:
     bucket set around every boundary particle, 4 bytes per bucket), so a liquid particle with
     no boundary particle in its 27 cells reads one word instead of walking them to build its
     empty fluid-boundary list. The same lists."""
+    fused_warm_start: bool = False
+    """GPU speed choice: the divergence-free solve's warm start (its D_i, a pass over the
+    neighbour lists) is summed in the densities' pass (dfsph.compute_density_alpha_warm_laned:
+    one pass over the lists less per substep; each pair's kernel gradient serves both). Nothing
+    moves between the two, so the same arithmetic."""
     solve_unroll: int = 1
     """GPU speed choice: pressure iterations per pass of each DFSPH solve's device loop (1..4).
     With U > 1 the solve's first iteration runs ahead of the loop and each pass runs U, the

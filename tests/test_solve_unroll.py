@@ -17,9 +17,10 @@ from test_coupling_impact import _scene
 DEVICE = os.environ.get("WICK_TEST_DEVICE", "cpu")
 
 
-def _shot(unroll: int, frames: int):
+def _shot(unroll: int, frames: int, fused: bool = False):
     sc = _scene()
     sc.liquid.solve_unroll = unroll
+    sc.liquid.fused_warm_start = fused
     sim = Simulation(prepare_scene(sc), DEVICE)
     assert sim.liquid.solve_unroll == unroll
     sim.prime()
@@ -37,7 +38,8 @@ def _shot(unroll: int, frames: int):
 
 
 def test_unrolled_solve_loops_give_the_same_shot_bitwise():
-    """The ball on the damp hammock through its impact (the compliant pores' yield in every
+    """(and liquid.fused_warm_start: the divergence solve's warm start in the densities' pass.)
+    The ball on the damp hammock through its impact (the compliant pores' yield in every
     iteration) with 1, 2 and 3 iterations per loop pass: the same particles, velocities,
     pressures, cloth and pore velocities, bit for bit, and the same iteration counts and
     residuals; the counts are not all multiples of 2 or 3 (so the gated iterations after a
@@ -47,11 +49,11 @@ def test_unrolled_solve_loops_give_the_same_shot_bitwise():
     ref = _shot(1, 10)
     its = [i for f in ref["its"] for i in f]
     assert max(its) >= 2 and any(i % 2 for i in its) and any(i % 3 for i in its)
-    for u in (2, 3):
-        got = _shot(u, 10)
+    for u, fused in ((2, False), (3, False), (1, True)):
+        got = _shot(u, 10, fused)
         assert got["n"] == ref["n"] and got["its"] == ref["its"]
         for k in ("x", "v", "kappa", "cloth", "cloth_v", "bv", "residual"):
-            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k} with solve_unroll={u}")
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k} with solve_unroll={u}, fused={fused}")
         assert got["ledger"] == ref["ledger"]
 
 
@@ -62,8 +64,9 @@ def test_unrolled_solve_loops_on_cuda():
     exact."""
     if DEVICE == "cpu":
         pytest.skip("needs WICK_TEST_DEVICE=cuda:0 (the CPU test above is bitwise)")
-    a, b = _shot(1, 10), _shot(2, 10)
-    assert b["graph_ok"] and a["graph_ok"]
-    assert a["ledger"]["error"] < 1e-5 and b["ledger"]["error"] < 1e-5
-    assert abs(a["n"] - b["n"]) <= max(3, a["n"] // 100)
-    assert np.abs(a["cloth"] - b["cloth"]).max() < 2e-3
+    a = _shot(1, 10)
+    for b in (_shot(2, 10), _shot(1, 10, fused=True)):
+        assert b["graph_ok"] and a["graph_ok"]
+        assert a["ledger"]["error"] < 1e-5 and b["ledger"]["error"] < 1e-5
+        assert abs(a["n"] - b["n"]) <= max(3, a["n"] // 100)
+        assert np.abs(a["cloth"] - b["cloth"]).max() < 2e-3

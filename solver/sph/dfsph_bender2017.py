@@ -720,6 +720,79 @@ def compute_density_alpha_laned(F: FluidView, B: BoundaryView, N: NeighborView, 
 
 
 @wp.kernel
+def compute_density_alpha_warm_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                     n_neighbors: wp.array(dtype=wp.int32), lanes: int, factor: float,
+                                     min_neighbors: int, kappa_v: wp.array(dtype=wp.float32),
+                                     dk: wp.array(dtype=wp.vec2)):
+    """compute_density_alpha_laned and warm_start_divergence_laned in one pass over the lists
+    (LiquidParams.fused_warm_start): nothing moves between the two (the divergence solve
+    starts from the velocities the densities were summed at), and the kernel gradient of each
+    pair serves both sums. rho_i, alpha_i and n_neighbors as compute_density_alpha_laned;
+    D_i (density_rate_part's sum, the same terms in the same order per lane) for the warm
+    start: dk_i = factor * max(k^v_i, 0) where the fluid is compressing (D_i > 0, enough
+    neighbours, alpha_i > 0), else 0; kappa_v = 0."""
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    rho_hat = float(0.0)
+    grad_sum = wp.vec3(0.0)
+    sq_sum = float(0.0)
+    rate = float(0.0)
+    nf = int(0)
+    nb = int(0)
+    if i < F.count[0]:
+        qi = F.xh[i]
+        xi = pos(qi)
+        hi = qi[3]
+        vi = F.v[i]
+        Vi = F.mass[i] / rho0
+        if lane == 0:
+            rho_hat = Vi * cubic_w0(hi)
+        nf = N.f_count[i]
+        for k in range(lane, nf, lanes):
+            j = N.f_list[k * N.f_stride + i]
+            qj = F.xh[j]
+            d = xi - pos(qj)
+            hij = 0.5 * (hi + qj[3])
+            Vj = F.mass[j] / rho0
+            rho_hat += Vj * cubic_w(wp.length(d), hij)
+            g = cubic_grad_w(d, hij)
+            grad_sum += Vj * g
+            sq_sum += Vi * Vj * wp.dot(g, g)
+            uj = F.vv[j]  # (v_j, V_j = m_j / rho0)
+            rate += uj[3] * wp.dot(vi - pos(uj), g)
+        nb = N.b_count[i]
+        for k in range(lane, nb, lanes):
+            b = N.b_list[k * N.b_stride + i]
+            qb = B.xv[b]
+            d = xi - pos(qb)
+            hib = 0.5 * (hi + B.h)
+            Vb = qb[3]
+            rho_hat += Vb * cubic_w(wp.length(d), hib)
+            g = cubic_grad_w(d, hib)
+            grad_sum += Vb * g
+            rate += Vb * wp.dot(vi - B.v[b], g)
+    rho_hat = lane_sum_float(rho_hat, lanes)
+    grad_sum = lane_sum_vec3(grad_sum, lanes)
+    sq_sum = lane_sum_float(sq_sum, lanes)
+    rate = lane_sum_float(rate, lanes)
+    if lane != 0 or i >= F.count[0]:
+        return
+    F.density[i] = rho0 * rho_hat
+    den = wp.dot(grad_sum, grad_sum) + sq_sum
+    alpha = float(0.0)
+    if den > 1.0e-6:
+        alpha = 1.0 / den
+    F.alpha[i] = alpha
+    n_neighbors[i] = nf + nb
+    w = float(0.0)
+    if nf + nb >= min_neighbors and alpha > 0.0 and rate > 0.0:
+        w = factor * wp.max(kappa_v[i], 0.0)
+    put_dk(F, dk, i, w)
+    kappa_v[i] = 0.0
+
+
+@wp.kernel
 def begin_solve(slot: int, iterations: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
                 live: wp.array(dtype=wp.int32), err_sum: wp.array(dtype=wp.float32),
                 err_max: wp.array(dtype=wp.float32)):
