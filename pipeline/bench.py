@@ -786,6 +786,8 @@ SUITE = (
     _in_contact("scene (unrolled solves)", "fig1_full", "liquid.solve_unroll=2"),
     # the divergence solve's warm start in the densities' pass (liquid.fused_warm_start, off until timed)
     _in_contact("scene (fused warm start)", "fig1_full", "liquid.fused_warm_start=true"),
+    # the first collision iteration ahead of its loop (collision.peel_first_iteration, off until timed)
+    _in_contact("scene (peeled collision loop)", "fig1_full", "collision.peel_first_iteration=true"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

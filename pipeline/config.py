@@ -364,6 +364,9 @@ class CollisionSection(_Model):
     skip_unchanged_refits: bool = Field(False, description="GPU speed choice: refit a cloth triangle BVH only where "
                                         "one of its boxes changed since its last refit (the same BVHs; timed: no gain "
                                         "with static_test_in_iterations).")
+    peel_first_iteration: bool = Field(False, description="GPU speed choice: the substep's first collision iteration "
+                                       "runs ahead of the collision loop's conditional node (the loop is always armed "
+                                       "then), one check of the loop's condition less per substep (bitwise the same).")
     static_test_in_iterations: bool = Field(True, description="The collision iterations also run the fail-safe's "
                                             "static edge-triangle test in their BVH walk, so the fail-safe's first "
                                             "pass tests only the pairs with a node that moved or was flagged, and "

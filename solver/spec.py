@@ -490,6 +490,11 @@ class CollisionParams:
     per frame of fig1_full, H100), but with static_test_in_iterations a resting substep has no
     fail-safe pass, and then its conditional nodes only cost (docs/performance.md, twelfth
     session)."""
+    peel_first_iteration: bool = False
+    """GPU speed choice: the substep's first collision iteration runs ahead of the collision
+    loop's conditional node (the loop is always armed at a substep's start: record_passes), so
+    in a CUDA graph the loop checks its condition once per iteration after the first instead
+    of once more. The same iterations, bitwise the same result."""
     static_test_in_iterations: bool = True
     """The collision iterations' edge walk also runs the fail-safe's static edge-triangle test
     on the pairs it tests, and a hit flags its five nodes dirty, so the fail-safe's first pass

@@ -1794,6 +1794,8 @@ class BridsonCollisions:
         self.incremental = bool(getattr(p, "incremental", True))
         """Test only the pairs with a dirty node after the substep's first pass
         (CollisionParams.incremental): the same result, fewer tests."""
+        self.peel_first = bool(getattr(p, "peel_first_iteration", False))
+        """The substep's first collision iteration ahead of the loop (CollisionParams.peel_first_iteration)."""
         self.skip_refits = bool(getattr(p, "skip_unchanged_refits", False))
         """Refit a triangle BVH only where its stale flag is up (CollisionParams.skip_unchanged_refits)."""
         self.early_static = bool(getattr(p, "static_test_in_iterations", True) and self.incremental
@@ -2166,7 +2168,12 @@ class BridsonCollisions:
         # every later one would see the same input and move nothing either): on the device
         # (the loop state was armed by the previous substep's record_passes, or at construction)
         if self.iterations > 0 and (self.colliders is not None or self.self_collision):
-            run_while(self.resolve_active, self._resolve_iteration, self.iterations, x0=x0, x1=x1)
+            if self.peel_first:  # (resolve_active is 1 here: armed by record_passes / at construction)
+                self._resolve_iteration(x0=x0, x1=x1)
+                if self.iterations > 1:
+                    run_while(self.resolve_active, self._resolve_iteration, self.iterations - 1, x0=x0, x1=x1)
+            else:
+                run_while(self.resolve_active, self._resolve_iteration, self.iterations, x0=x0, x1=x1)
         mark("cloth_collision_iterations")
         if self.colliders is not None:
             self._collider_pass(x0, x1)
