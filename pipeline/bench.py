@@ -778,16 +778,18 @@ SUITE = (
     # (coupling.side_after_lists, off)
     _in_contact("scene (side after lists)", "fig1_full", "coupling.side_after_lists=true"),
     # the liquid's and the boundary's grids in cells of half the support, the lists over the
-    # 125 cells around a particle (liquid.fine_cells, twenty-fifth session, off until timed)
+    # 125 cells around a particle (liquid.fine_cells, twenty-fifth session: slower on an H200, off)
     _in_contact("scene (fine cells)", "fig1_full", "liquid.fine_cells=true"),
     _in_contact("scene (fine cells)", "fig3_full", "liquid.fine_cells=true"),
     # two pressure iterations per pass of the DFSPH loops, the second gated (liquid.solve_unroll,
-    # twenty-fifth session, off until timed)
+    # twenty-fifth session: no gain on an H200, off)
     _in_contact("scene (unrolled solves)", "fig1_full", "liquid.solve_unroll=2"),
-    # the divergence solve's warm start in the densities' pass (liquid.fused_warm_start, off until timed)
-    _in_contact("scene (fused warm start)", "fig1_full", "liquid.fused_warm_start=true"),
-    # the first collision iteration ahead of its loop (collision.peel_first_iteration, off until timed)
-    _in_contact("scene (peeled collision loop)", "fig1_full", "collision.peel_first_iteration=true"),
+    # the divergence solve's warm start in a pass of its own again (liquid.fused_warm_start, on
+    # since the twenty-fifth session)
+    _in_contact("scene (warm start apart)", "fig1_full", "liquid.fused_warm_start=false"),
+    # the first collision iteration inside its loop again (collision.peel_first_iteration, on
+    # since the twenty-fifth session)
+    _in_contact("scene (collision loop unpeeled)", "fig1_full", "collision.peel_first_iteration=false"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

@@ -411,7 +411,7 @@ class LiquidSolver:
         `wp.capture_while` condition; set by `dfsph.check_convergence` from the residuals,
         the iteration count and the min / max iteration caps)."""
         self._live = wp.zeros(1, dtype=wp.int32, device=d)
-        self.fused_warm_start = bool(getattr(p, "fused_warm_start", False))
+        self.fused_warm_start = bool(getattr(p, "fused_warm_start", True))
         """The divergence solve's warm start runs in the densities' pass (LiquidParams.fused_warm_start)."""
         self.solve_unroll = max(1, int(getattr(p, "solve_unroll", 1)))
         """Pressure iterations per pass of a solve's device loop (LiquidParams.solve_unroll;

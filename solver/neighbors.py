@@ -720,7 +720,9 @@ def build_neighbor_list_coop(
     overflow: wp.array(dtype=wp.int32),
 ):
     """`build_neighbor_list` with one block of lanes per query point (wp.launch_tiled): lane l
-    counts the neighbours in cells l, l + B, ... (B = block_dim), an exclusive scan over the
+    counts the neighbours in its own run of ceil(cells / B) consecutive cells (B = block_dim;
+    one cell each for 27 cells and 32 lanes, four for the 125 of a grid of reach 2), an
+    exclusive scan over the
     lanes (wp.tile_scan_exclusive) gives each lane where its neighbours start, and a second
     walk of the same cells writes them there. The lists are the same, in the same order, as
     build_neighbor_list's (lane l of 32 holds cell l alone; on the CPU B = 1 and one lane
@@ -734,14 +736,19 @@ def build_neighbor_list_coop(
     R = grid.reach
     w = 2 * R + 1
     cells = w * w * w  # (27 cells; 125 with a reach of 2)
+    # lane l walks its own run of consecutive cells (one cell each for 27 cells and 32 lanes),
+    # so the scan over the lanes lists the neighbours in the cells' order
+    per = (cells + wp.block_dim() - 1) // wp.block_dim()
+    first = wp.min(cells, lane * per)
+    last = wp.min(cells, first + per)
     cnt = int(0)
-    for nb in range(lane, cells, wp.block_dim()):
+    for nb in range(first, last):
         cnt = _list_cell(i, xi, hi, reach_cell(c, nb, R), grid, px, ph, pxh, packed, exclude_self, 0, cnt,
                          max_neighbors, stride, out_list)
     t = wp.tile(cnt)
     n = wp.untile(wp.tile_scan_exclusive(t))
     total = wp.tile_sum(t)
-    for nb in range(lane, cells, wp.block_dim()):
+    for nb in range(first, last):
         n = _list_cell(i, xi, hi, reach_cell(c, nb, R), grid, px, ph, pxh, packed, exclude_self, 1, n,
                        max_neighbors, stride, out_list)
     if lane == 0:

@@ -111,11 +111,12 @@ class LiquidParams:
     bucket set around every boundary particle, 4 bytes per bucket), so a liquid particle with
     no boundary particle in its 27 cells reads one word instead of walking them to build its
     empty fluid-boundary list. The same lists."""
-    fused_warm_start: bool = False
+    fused_warm_start: bool = True
     """GPU speed choice: the divergence-free solve's warm start (its D_i, a pass over the
     neighbour lists) is summed in the densities' pass (dfsph.compute_density_alpha_warm_laned:
     one pass over the lists less per substep; each pair's kernel gradient serves both). Nothing
-    moves between the two, so the same arithmetic."""
+    moves between the two, so the same arithmetic. On since the twenty-fifth session (H200:
+    fig1_full 33.85 → 33.62 ms per frame, the divergence solve's stage 1.54 → 1.34 ms)."""
     solve_unroll: int = 1
     """GPU speed choice: pressure iterations per pass of each DFSPH solve's device loop (1..4).
     With U > 1 the solve's first iteration runs ahead of the loop and each pass runs U, the
@@ -490,11 +491,12 @@ class CollisionParams:
     per frame of fig1_full, H100), but with static_test_in_iterations a resting substep has no
     fail-safe pass, and then its conditional nodes only cost (docs/performance.md, twelfth
     session)."""
-    peel_first_iteration: bool = False
+    peel_first_iteration: bool = True
     """GPU speed choice: the substep's first collision iteration runs ahead of the collision
     loop's conditional node (the loop is always armed at a substep's start: record_passes), so
     in a CUDA graph the loop checks its condition once per iteration after the first instead
-    of once more. The same iterations, bitwise the same result."""
+    of once more. The same iterations, bitwise the same result. On since the twenty-fifth
+    session (H200: fig1_full 33.85 → 33.67 ms per frame)."""
     static_test_in_iterations: bool = True
     """The collision iterations' edge walk also runs the fail-safe's static edge-triangle test
     on the pairs it tests, and a hit flags its five nodes dirty, so the fail-safe's first pass

@@ -259,8 +259,9 @@ def test_dilated_grid_near_flags_never_miss_a_point_and_skip_far_queries():
 def test_dilated_grid_gives_the_same_lists_and_empty_lists_far_away():
     """build_neighbor_list against a dilated grid (UniformGrid(dilate=True), what
     liquid.boundary_near_flags builds for the boundary) skips a query with no point in its 27
-    cells: the same lists in the same order as against the plain grid, the far queries'
-    lists empty (a sheet of points and queries above and far above it)."""
+    cells: the same lists in the same order as against the plain grid (on the CPU; on a GPU
+    the same neighbours, since two grids built there order their buckets anew), the far
+    queries' lists empty (a sheet of points and queries above and far above it)."""
     rng = np.random.default_rng(13)
     g = np.arange(-0.3, 0.3, 0.01)
     X, Z = np.meshgrid(g, g)
@@ -287,7 +288,10 @@ def test_dilated_grid_gives_the_same_lists_and_empty_lists_far_away():
         c = nl.count.numpy()
         lst = nl.list.numpy().reshape(64, nl.stride).T
         out.append((c.tolist(), [lst[i, :c[i]].tolist() for i in range(len(q))]))
-    assert out[0] == out[1]
+    if not d.is_cuda:
+        assert out[0] == out[1]
+    else:  # (two grids built on a GPU: the counting sort's atomics order each bucket anew)
+        assert out[0][0] == out[1][0] and [sorted(r) for r in out[0][1]] == [sorted(r) for r in out[1][1]]
     c = np.array(out[1][0])
     assert (c[:600] > 0).mean() > 0.9 and (c[600:] == 0).all()
     assert [set(r) for r in out[1][1]] == _brute(pts, h, q, qh, False)

@@ -1794,7 +1794,7 @@ class BridsonCollisions:
         self.incremental = bool(getattr(p, "incremental", True))
         """Test only the pairs with a dirty node after the substep's first pass
         (CollisionParams.incremental): the same result, fewer tests."""
-        self.peel_first = bool(getattr(p, "peel_first_iteration", False))
+        self.peel_first = bool(getattr(p, "peel_first_iteration", True))
         """The substep's first collision iteration ahead of the loop (CollisionParams.peel_first_iteration)."""
         self.skip_refits = bool(getattr(p, "skip_unchanged_refits", False))
         """Refit a triangle BVH only where its stale flag is up (CollisionParams.skip_unchanged_refits)."""
