@@ -94,7 +94,7 @@ def _check_skipping_counts(counts, st, launches, refits):
     assert counts["launch"] == launches + counts["refit"] - 1, (counts, st)
 
 
-def _hammock(device, pd_split, skip_refits=False, early_static=True, persistent=False):
+def _hammock(device, pd_split, skip_refits=False, early_static=True, persistent=False, peel=True):
     n = 12
     v, t = grid(n, 0.6, origin=(-0.3, -0.3), y=0.45)
     floor = ColliderSpec(name="floor", kind="plane", center=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), size=4.0)
@@ -106,6 +106,7 @@ def _hammock(device, pd_split, skip_refits=False, early_static=True, persistent=
     sc.cloth.persistent_loops = persistent
     sc.collision.skip_unchanged_refits = skip_refits
     sc.collision.static_test_in_iterations = early_static
+    sc.collision.peel_first_iteration = peel
     return ClothSolver(sc, device), sc.frame_dt / sc.substeps
 
 
@@ -121,7 +122,8 @@ def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
     """A hanging sheet far from the floor and from itself: one collision iteration, no
     fail-safe pass (no node is dirty after the iteration, so the fail-safe has nothing to
     test: collision.static_test_in_iterations), two strain-limit passes (its edges are within
-    their limits), no bond. 52 graph nodes with the fused PD iteration; the split (the
+    their limits), no bond. 51 graph nodes with the fused PD iteration (52 before the
+    collision loop's first iteration was peeled: test_peeled_collision_loop_saves_a_node); the split (the
     default) adds exactly one launch per PD iteration, and is still faster on the GPU
     (pd_local / pd_global: 40 registers each, one thread per constraint; docs/performance.md)."""
     s, dt = _hammock(device, pd_split)
@@ -133,11 +135,12 @@ def test_resting_cloth_graph_nodes(device, monkeypatch, pd_split):
     assert st["adhesion_passes"] == 0
     launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=pd_split)
     assert (counts["launch"], counts["refit"]) == (launches, refits) == ((55 if pd_split else 35), 2)
-    # graph nodes on the GPU: a refit is a memset + a kernel; 13 nodes of conditional overhead
-    # (2 while loops, the collision iterations' with one trip, the fail-safe's with none; 4
-    # branches: 1 of them the dirty-BVH refit of the incremental contact passes, not taken)
+    # graph nodes on the GPU: a refit is a memset + a kernel; 12 nodes of conditional overhead
+    # (2 while loops, the collision iterations' with its one iteration ahead of it and no trip,
+    # the fail-safe's with none; 4 branches: 1 of them the dirty-BVH refit of the incremental
+    # contact passes, not taken)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
-    assert nodes == (52 + s.pd.iterations if pd_split else 52), nodes  # 83 / 63 with the fail-safe
+    assert nodes == (51 + s.pd.iterations if pd_split else 51), nodes  # 83 / 63 with the fail-safe
     # pass (twelfth session); 104 before issue 7's fusions (84 launches, 5 refits); 55 before the
     # vertex / edge contact split (one launch more per pass: 255 -> 119 and 162 registers per thread)
 
@@ -146,7 +149,7 @@ def test_resting_cloth_persistent_loops_graph_nodes(device, monkeypatch):
     """cloth_solver.persistent_loops (off by default: no faster on an H100): the 20 PD iterations are one launch and
     the strain-limit passes another (solver/grid_barrier.py), and the strain limiter's branch
     is gone (its flag is read inside the launch): the resting hammock's substep is 15 launches
-    and 2 refits, 30 graph nodes (and the barrier counter's two memsets) against 72 with a
+    and 2 refits, 29 graph nodes (and the barrier counter's two memsets) against 71 with a
     launch per pass (the split, above)."""
     s, dt = _hammock(device, True, persistent=True)
     assert s.pd.persistent and s.strain_limiter.persistent
@@ -157,7 +160,7 @@ def test_resting_cloth_persistent_loops_graph_nodes(device, monkeypatch):
     launches, refits = _expected(st, s.pd.iterations, bonds=False, free=False, split=True, persistent=True)
     assert (counts["launch"], counts["refit"]) == (launches, refits) == (15, 2)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
-    assert nodes == (52 + s.pd.iterations) - (2 * s.pd.iterations - 1) - (2 - 1) - 2 == 30, nodes
+    assert nodes == (51 + s.pd.iterations) - (2 * s.pd.iterations - 1) - (2 - 1) - 2 == 29, nodes
 
 
 def test_resting_cloth_skips_unchanged_refits(device, monkeypatch):
@@ -175,7 +178,7 @@ def test_resting_cloth_skips_unchanged_refits(device, monkeypatch):
     _check_skipping_counts(counts, st, launches, refits)
     assert (counts["launch"], counts["refit"]) == (60, 2)
     nodes = counts["launch"] + 2 * counts["refit"] + counts["conditional"]
-    assert nodes == 59 + 2 * 4 + 16 + 3  # (the default's 83)
+    assert nodes == 59 + 2 * 4 + 16 + 3 - 1  # (the default's 82; - 1: the peeled collision loop)
 
 
 @pytest.mark.parametrize("skip_refits", [False, True], ids=["refits", "skip-unchanged"])
@@ -204,3 +207,22 @@ def test_colliding_wet_sheet_launches_follow_its_trip_counts(device, monkeypatch
     st = {"collision_iterations": 4, "failsafe_passes": 3, "strain_limit_passes": 16}
     assert _expected(st, 20, bonds=True, free=True, incremental=False, gated=False) == (100, 8)
     assert _expected(st, 20, bonds=True, free=True) == (101, 14)
+
+
+def test_peeled_collision_loop_saves_a_node(device, monkeypatch):
+    """collision.peel_first_iteration (the default): the resting hammock's one collision
+    iteration runs ahead of the loop's conditional node, so the loop's body never runs and its
+    condition kernel (one node) is not reached: the same launches and refits, one node less
+    than with the iteration inside the loop, and the same cloth."""
+    out = []
+    for peel in (True, False):
+        s, dt = _hammock(device, True, peel=peel)
+        assert s.collisions.peel_first is peel
+        for _ in range(30):
+            s.step(dt)
+        counts, st = _count_substep(s, dt, monkeypatch)
+        assert st["collision_iterations"] == 1
+        out.append((counts["launch"], counts["refit"], counts["conditional"], s.x.numpy()))
+    (l1, r1, c1, x1), (l0, r0, c0, x0) = out
+    assert (l1, r1) == (l0, r0) and c1 == c0 - 1
+    np.testing.assert_array_equal(x1, x0)
