@@ -790,6 +790,8 @@ SUITE = (
     # the first collision iteration inside its loop again (collision.peel_first_iteration, on
     # since the twenty-fifth session)
     _in_contact("scene (collision loop unpeeled)", "fig1_full", "collision.peel_first_iteration=false"),
+    # the surface normals in the divergence solve's warm-start pass (liquid.fused_normals, off until timed)
+    _in_contact("scene (fused normals)", "fig1_full", "liquid.fused_normals=true"),
     # the GPU speed switches, each against its default, on fig1_full (timed on an H100 in the
     # sixth session: the cooperative per-pore walks, the concurrent lists and edge blocks of
     # 128 were faster and are the defaults; docs/performance.md)

@@ -95,7 +95,7 @@ def build_scene(cfg: ShotConfig) -> S.SceneSpec:
         concurrent_lists=L.concurrent_lists, cooperative_lists=L.cooperative_lists, solver_lanes=L.solver_lanes,
         list_lanes=L.list_lanes, sorted_candidates=L.sorted_candidates, row_walks=L.row_walks,
         boundary_near_flags=L.boundary_near_flags, fine_cells=L.fine_cells, solve_unroll=L.solve_unroll,
-        fused_warm_start=L.fused_warm_start,
+        fused_warm_start=L.fused_warm_start, fused_normals=L.fused_normals,
         max_fluid_neighbors=L.max_fluid_neighbors, max_boundary_neighbors=L.max_boundary_neighbors,
     )
     if L.domain is not None:

@@ -413,6 +413,8 @@ class LiquidSolver:
         self._live = wp.zeros(1, dtype=wp.int32, device=d)
         self.fused_warm_start = bool(getattr(p, "fused_warm_start", True))
         """The divergence solve's warm start runs in the densities' pass (LiquidParams.fused_warm_start)."""
+        self.fused_normals = bool(getattr(p, "fused_normals", False))
+        """The surface normals are summed in the divergence solve's warm-start increment (LiquidParams.fused_normals)."""
         self.solve_unroll = max(1, int(getattr(p, "solve_unroll", 1)))
         """Pressure iterations per pass of a solve's device loop (LiquidParams.solve_unroll;
         1: the loop's condition after every iteration) [count]."""
@@ -686,7 +688,15 @@ class LiquidSolver:
             if self.boundary_response is not None:  # (a compliant boundary: the cloth's pores, A6)
                 self.boundary_response(dt)
 
-        apply()
+        if kind == "divergence" and self._normals_in_warm_start():
+            # (LiquidParams.fused_normals: the surface normals summed in this increment's pass)
+            L = lanes if self.laned else 1
+            wp.launch(dfsph.apply_pressure_normals_laned, dim=laned_dim(C, L),
+                      inputs=[F, B, N, self.rho0, dt, self._dk, kap, self._live, L, self.normal], device=d)
+            if self.boundary_response is not None:
+                self.boundary_response(dt)
+        else:
+            apply()
         loop_on_device = self._loop_on_device()
 
         def iteration():
@@ -757,6 +767,11 @@ class LiquidSolver:
             self._run_loop(body, it_cap)
         else:
             self._run_loop(iteration, it_cap)
+
+    def _normals_in_warm_start(self) -> bool:
+        """The surface normals are summed in the divergence solve's warm-start increment
+        (LiquidParams.fused_normals, with surface tension on)."""
+        return bool(self.fused_normals and float(self.params.surface_tension) != 0.0)
 
     def _loop_on_device(self) -> bool:
         """`_run_loop` is a `wp.capture_while` (the CPU, or a CUDA graph with conditional
@@ -895,7 +910,7 @@ class LiquidSolver:
         mark("sph_divergence_solve")
         # 5. non-pressure forces
         p = self.params
-        if p.surface_tension != 0.0:
+        if p.surface_tension != 0.0 and not self._normals_in_warm_start():
             wp.launch(dfsph.compute_normals_laned, dim=CL, inputs=[F, N, self.normal, L], device=d)
         wp.launch(dfsph.compute_non_pressure_accel_laned, dim=CL,
                   inputs=[F, B, N, self.rho0, dt, wp.vec3(*self.gravity), float(p.xsph_viscosity),

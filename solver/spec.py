@@ -117,6 +117,12 @@ class LiquidParams:
     one pass over the lists less per substep; each pair's kernel gradient serves both). Nothing
     moves between the two, so the same arithmetic. On since the twenty-fifth session (H200:
     fig1_full 33.85 → 33.62 ms per frame, the divergence solve's stage 1.54 → 1.34 ms)."""
+    fused_normals: bool = False
+    """GPU speed choice: the Akinci 2013 surface normals (with surface tension on) are summed in
+    the divergence solve's warm-start increment (dfsph.apply_pressure_normals_laned), a pass over
+    the lists that reads the same pairs, instead of a pass of their own before the non-pressure
+    forces: the positions and densities they read do not change in the solve, so the same
+    normals (bitwise on the CPU). Off until it is timed (twenty-fifth session)."""
     solve_unroll: int = 1
     """GPU speed choice: pressure iterations per pass of each DFSPH solve's device loop (1..4).
     With U > 1 the solve's first iteration runs ahead of the loop and each pass runs U, the

@@ -17,13 +17,15 @@ from test_coupling_impact import _scene
 DEVICE = os.environ.get("WICK_TEST_DEVICE", "cpu")
 
 
-def _shot(unroll: int, frames: int, fused: bool = False, peel: bool = False):
+def _shot(unroll: int, frames: int, fused: bool = False, peel: bool = False, normals: bool = False):
     sc = _scene()
     sc.liquid.solve_unroll = unroll
     sc.liquid.fused_warm_start = fused
+    sc.liquid.fused_normals = normals
     sc.collision.peel_first_iteration = peel
     sim = Simulation(prepare_scene(sc), DEVICE)
     assert sim.liquid.solve_unroll == unroll
+    assert sim.liquid._normals_in_warm_start() is normals  # (the scene has surface tension)
     sim.prime()
     graphs = []
     its = []
@@ -40,7 +42,9 @@ def _shot(unroll: int, frames: int, fused: bool = False, peel: bool = False):
 
 def test_unrolled_solve_loops_give_the_same_shot_bitwise():
     """(and liquid.fused_warm_start: the divergence solve's warm start in the densities' pass;
-    collision.peel_first_iteration: the first collision iteration ahead of its loop.)
+    collision.peel_first_iteration: the first collision iteration ahead of its loop;
+    liquid.fused_normals: the surface normals in the divergence solve's warm-start pass; and
+    all of them at once.)
     The ball on the damp hammock through its impact (the compliant pores' yield in every
     iteration) with 1, 2 and 3 iterations per loop pass: the same particles, velocities,
     pressures, cloth and pore velocities, bit for bit, and the same iteration counts and
@@ -51,11 +55,12 @@ def test_unrolled_solve_loops_give_the_same_shot_bitwise():
     ref = _shot(1, 10)
     its = [i for f in ref["its"] for i in f]
     assert max(its) >= 2 and any(i % 2 for i in its) and any(i % 3 for i in its)
-    for u, fused, peel in ((2, False, False), (3, False, False), (1, True, False), (1, False, True)):
-        got = _shot(u, 10, fused, peel)
+    for u, fused, peel, normals in ((2, False, False, False), (3, False, False, False), (1, True, False, False),
+                                    (1, False, True, False), (1, False, False, True), (2, True, True, True)):
+        got = _shot(u, 10, fused, peel, normals)
         assert got["n"] == ref["n"] and got["its"] == ref["its"]
         for k in ("x", "v", "kappa", "cloth", "cloth_v", "bv", "residual"):
-            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k} with solve_unroll={u}, fused={fused}, peel={peel}")
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k} with solve_unroll={u}, fused={fused}, peel={peel}, normals={normals}")
         assert got["ledger"] == ref["ledger"]
 
 
@@ -67,7 +72,7 @@ def test_unrolled_solve_loops_on_cuda():
     if DEVICE == "cpu":
         pytest.skip("needs WICK_TEST_DEVICE=cuda:0 (the CPU test above is bitwise)")
     a = _shot(1, 10)
-    for b in (_shot(2, 10), _shot(1, 10, fused=True), _shot(1, 10, peel=True)):
+    for b in (_shot(2, 10), _shot(1, 10, fused=True), _shot(1, 10, peel=True), _shot(1, 10, normals=True)):
         assert b["graph_ok"] and a["graph_ok"]
         assert a["ledger"]["error"] < 1e-5 and b["ledger"]["error"] < 1e-5
         assert abs(a["n"] - b["n"]) <= max(3, a["n"] // 100)

@@ -498,6 +498,41 @@ def pressure_increment_laned(tid: int, lanes: int, F: FluidView, B: BoundaryView
 
 
 @wp.kernel
+def apply_pressure_normals_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
+                                 dk: wp.array(dtype=wp.vec2), kappa: wp.array(dtype=wp.float32),
+                                 live: wp.array(dtype=wp.int32), lanes: int, normal: wp.array(dtype=wp.vec3)):
+    """apply_pressure_laned and compute_normals_laned in one pass over the lists
+    (LiquidParams.fused_normals), for the divergence solve's warm-start increment: the normals
+    read only positions and the densities of step 3, which the solves do not change, so they
+    are the ones compute_normals_laned would sum after the solve (the same terms in the same
+    order per lane). Does nothing when live[0] == 0 (never, for the warm start)."""
+    if live[0] == 0:
+        return
+    tid = wp.tid()
+    i = tid // lanes
+    lane = tid - i * lanes
+    dv = wp.vec3(0.0)
+    n = wp.vec3(0.0)
+    hi = float(0.0)
+    if i < F.count[0]:
+        dv = pressure_dv_part(i, lane, lanes, F, B, N, rho0, dk)
+        qi = F.xh[i]
+        xi = pos(qi)
+        hi = qi[3]
+        for k in range(lane, N.f_count[i], lanes):
+            j = N.f_list[k * N.f_stride + i]
+            qj = F.xh[j]
+            hij = 0.5 * (hi + qj[3])
+            n += (F.mass[j] / F.density[j]) * cubic_grad_w(xi - pos(qj), hij)
+    dv = lane_sum_vec3(dv, lanes)
+    n = lane_sum_vec3(n, lanes)
+    if lane == 0 and i < F.count[0]:
+        set_velocity(F, i, F.v[i] + dt * dv)
+        kappa[i] = kappa[i] + dk[i][0]
+        normal[i] = hi * n
+
+
+@wp.kernel
 def apply_pressure_laned_checked(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, dt: float,
                                  dk: wp.array(dtype=wp.vec2), kappa: wp.array(dtype=wp.float32),
                                  err_sum: wp.array(dtype=wp.float32), err_max: wp.array(dtype=wp.float32),
