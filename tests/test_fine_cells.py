@@ -7,7 +7,6 @@ lists add in the finer cells' order, must be the default's to round-off."""
 import os
 
 import numpy as np
-import warp as wp
 
 from wick.io.sampling import prepare_scene
 from wick.solver.simulation import Simulation
@@ -33,7 +32,7 @@ def _shot(fine: bool, frames: int):
                       int(lq.boundary_neighbors.count.numpy()[:n].sum())))
     led = sim.ledger()
     return dict(n=lq.active_count(), x=sim.cloth.x.numpy(), absorbed=led["absorbed"], error=led["error"],
-                pairs=pairs, stats=sim.liquid.stats() if hasattr(sim.liquid, "stats") else None)
+                pairs=pairs)
 
 
 def test_fine_cells_give_the_default_impact():

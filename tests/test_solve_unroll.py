@@ -40,6 +40,8 @@ def _shot(unroll: int, frames: int, fused: bool = False, peel: bool = False, nor
                 its=its, residual=lq.solve_residual.numpy(), ledger=sim.ledger(), graph_ok=all(graphs))
 
 
+@pytest.mark.skipif(DEVICE != "cpu", reason="bitwise on the CPU only (a GPU's float atomics are unordered): "
+                    "test_unrolled_solve_loops_on_cuda")
 def test_unrolled_solve_loops_give_the_same_shot_bitwise():
     """(and liquid.fused_warm_start: the divergence solve's warm start in the densities' pass;
     collision.peel_first_iteration: the first collision iteration ahead of its loop;
@@ -50,8 +52,6 @@ def test_unrolled_solve_loops_give_the_same_shot_bitwise():
     pressures, cloth and pore velocities, bit for bit, and the same iteration counts and
     residuals; the counts are not all multiples of 2 or 3 (so the gated iterations after a
     stop did run, and wrote nothing)."""
-    if DEVICE != "cpu":
-        pytest.skip("bitwise on the CPU only (a GPU's float atomics are unordered): test_unrolled_solve_loops_on_cuda")
     ref = _shot(1, 10)
     its = [i for f in ref["its"] for i in f]
     assert max(its) >= 2 and any(i % 2 for i in its) and any(i % 3 for i in its)
@@ -64,13 +64,12 @@ def test_unrolled_solve_loops_give_the_same_shot_bitwise():
         assert got["ledger"] == ref["ledger"]
 
 
+@pytest.mark.skipif(DEVICE == "cpu", reason="needs WICK_TEST_DEVICE=cuda:0 (the CPU test above is bitwise)")
 def test_unrolled_solve_loops_on_cuda():
     """On a GPU (WICK_TEST_DEVICE=cuda:0): two iterations per pass, captured in the substep's
     CUDA graph (conditional nodes), give the default impact to round-off (float atomics are
     unordered there): the same count to a few particles, the cloth within 2 mm, the ledger
     exact."""
-    if DEVICE == "cpu":
-        pytest.skip("needs WICK_TEST_DEVICE=cuda:0 (the CPU test above is bitwise)")
     a = _shot(1, 10)
     for b in (_shot(2, 10), _shot(1, 10, fused=True), _shot(1, 10, peel=True), _shot(1, 10, normals=True)):
         assert b["graph_ok"] and a["graph_ok"]

@@ -665,6 +665,14 @@ def node_yield(k: int, Y: YieldView):
     return dv
 
 
+@wp.func
+def pore_yield_velocity(p: int, Y: YieldView, pore_nodes: wp.array(dtype=wp.vec3i), pore_v: wp.array(dtype=wp.vec3)):
+    """v_b of pore particle p: v_p + sum_k w_pk dv_k, dv_k = node_yield(k) (pore_pressure_yield)."""
+    n = pore_nodes[p]
+    w = Y.pore_w[p]
+    return pore_v[p] + w[0] * node_yield(n[0], Y) + w[1] * node_yield(n[1], Y) + w[2] * node_yield(n[2], Y)
+
+
 @wp.kernel
 def pore_pressure_yield(
     Y: YieldView,
@@ -681,10 +689,7 @@ def pore_pressure_yield(
     v_p = sum_k w_pk v_k^n of the cloth at the substep's start. Each pore recomputes its three
     nodes' dv (one launch instead of a node pass and a pore pass)."""
     p = wp.tid()
-    n = pore_nodes[p]
-    w = Y.pore_w[p]
-    boundary_v[Y.offset + p] = (pore_v[p] + w[0] * node_yield(n[0], Y) + w[1] * node_yield(n[1], Y)
-                                + w[2] * node_yield(n[2], Y))
+    boundary_v[Y.offset + p] = pore_yield_velocity(p, Y, pore_nodes, pore_v)
 
 
 @wp.kernel
@@ -701,10 +706,7 @@ def pore_pressure_yield_gated(
     if live[0] == 0:
         return
     p = wp.tid()
-    n = pore_nodes[p]
-    w = Y.pore_w[p]
-    boundary_v[Y.offset + p] = (pore_v[p] + w[0] * node_yield(n[0], Y) + w[1] * node_yield(n[1], Y)
-                                + w[2] * node_yield(n[2], Y))
+    boundary_v[Y.offset + p] = pore_yield_velocity(p, Y, pore_nodes, pore_v)
 
 
 @wp.kernel

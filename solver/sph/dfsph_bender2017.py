@@ -411,18 +411,13 @@ def apply_pressure(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float, 
 # lane of a warp must reach the shuffle, so nothing returns early but on a flag that is the
 # same for the whole launch.
 
-@wp.kernel
-def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                                      dt: float, min_neighbors: int,
-                                      n_neighbors: wp.array(dtype=wp.int32),
-                                      dk: wp.array(dtype=wp.vec2),
-                                      err_sum: wp.array(dtype=wp.float32),
-                                      err_max: wp.array(dtype=wp.float32),
-                                      active: wp.array(dtype=wp.int32), lanes: int):
-    """compute_divergence_residual with `lanes` threads per particle (above)."""
-    if active[0] == 0:
-        return
-    tid = wp.tid()
+@wp.func
+def divergence_residual_lane(tid: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                             dt: float, min_neighbors: int, n_neighbors: wp.array(dtype=wp.int32),
+                             dk: wp.array(dtype=wp.vec2), err_sum: wp.array(dtype=wp.float32),
+                             err_max: wp.array(dtype=wp.float32)):
+    """Thread `tid`'s part of a laned divergence residual (compute_divergence_residual_laned and
+    its gated form): its lane's share of D_i, the lane sum, and lane 0's increment."""
     i = tid // lanes
     lane = tid - i * lanes
     ok = int(0)
@@ -441,17 +436,26 @@ def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: Neighbor
 
 
 @wp.kernel
-def compute_density_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
-                                   dt: float,
-                                   drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
-                                   dk: wp.array(dtype=wp.vec2),
-                                   err_sum: wp.array(dtype=wp.float32),
-                                   err_max: wp.array(dtype=wp.float32),
-                                   active: wp.array(dtype=wp.int32), lanes: int):
-    """compute_density_residual with `lanes` threads per particle (above)."""
+def compute_divergence_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                      dt: float, min_neighbors: int,
+                                      n_neighbors: wp.array(dtype=wp.int32),
+                                      dk: wp.array(dtype=wp.vec2),
+                                      err_sum: wp.array(dtype=wp.float32),
+                                      err_max: wp.array(dtype=wp.float32),
+                                      active: wp.array(dtype=wp.int32), lanes: int):
+    """compute_divergence_residual with `lanes` threads per particle (above)."""
     if active[0] == 0:
         return
-    tid = wp.tid()
+    divergence_residual_lane(wp.tid(), lanes, F, B, N, rho0, dt, min_neighbors, n_neighbors, dk, err_sum, err_max)
+
+
+@wp.func
+def density_residual_lane(tid: int, lanes: int, F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                          dt: float, drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
+                          dk: wp.array(dtype=wp.vec2), err_sum: wp.array(dtype=wp.float32),
+                          err_max: wp.array(dtype=wp.float32)):
+    """Thread `tid`'s part of a laned density residual (compute_density_residual_laned and its
+    gated form): its lane's share of D_i, the lane sum, and lane 0's increment."""
     i = tid // lanes
     lane = tid - i * lanes
     ok = int(0)
@@ -468,6 +472,20 @@ def compute_density_residual_laned(F: FluidView, B: BoundaryView, N: NeighborVie
         return
     density_increment(F, i, density_ratio_after(i, F, rho0, dt, rate, drip_age, drip_limit_age), F.alpha[i], dt, dk,
                       err_sum, err_max)
+
+
+@wp.kernel
+def compute_density_residual_laned(F: FluidView, B: BoundaryView, N: NeighborView, rho0: float,
+                                   dt: float,
+                                   drip_age: wp.array(dtype=wp.float32), drip_limit_age: float,
+                                   dk: wp.array(dtype=wp.vec2),
+                                   err_sum: wp.array(dtype=wp.float32),
+                                   err_max: wp.array(dtype=wp.float32),
+                                   active: wp.array(dtype=wp.int32), lanes: int):
+    """compute_density_residual with `lanes` threads per particle (above)."""
+    if active[0] == 0:
+        return
+    density_residual_lane(wp.tid(), lanes, F, B, N, rho0, dt, drip_age, drip_limit_age, dk, err_sum, err_max)
 
 
 @wp.kernel
@@ -573,21 +591,7 @@ def compute_divergence_residual_gated(F: FluidView, B: BoundaryView, N: Neighbor
         live[0] = active[0]
     if active[0] == 0:
         return
-    i = tid // lanes
-    lane = tid - i * lanes
-    ok = int(0)
-    part = float(0.0)
-    if i < F.count[0]:
-        if n_neighbors[i] >= min_neighbors and F.alpha[i] > 0.0:
-            ok = 1
-            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
-    rate = lane_sum_float(part, lanes)
-    if lane != 0 or i >= F.count[0]:
-        return
-    if ok == 0:
-        put_dk(F, dk, i, 0.0)
-        return
-    divergence_increment(F, i, rate, F.alpha[i], dt, dk, err_sum, err_max)
+    divergence_residual_lane(tid, lanes, F, B, N, rho0, dt, min_neighbors, n_neighbors, dk, err_sum, err_max)
 
 
 @wp.kernel
@@ -605,22 +609,7 @@ def compute_density_residual_gated(F: FluidView, B: BoundaryView, N: NeighborVie
         live[0] = active[0]
     if active[0] == 0:
         return
-    i = tid // lanes
-    lane = tid - i * lanes
-    ok = int(0)
-    part = float(0.0)
-    if i < F.count[0]:
-        if F.alpha[i] > 0.0:
-            ok = 1
-            part = density_rate_part(i, lane, lanes, F, B, N, rho0)
-    rate = lane_sum_float(part, lanes)
-    if lane != 0 or i >= F.count[0]:
-        return
-    if ok == 0:
-        put_dk(F, dk, i, 0.0)
-        return
-    density_increment(F, i, density_ratio_after(i, F, rho0, dt, rate, drip_age, drip_limit_age), F.alpha[i], dt, dk,
-                      err_sum, err_max)
+    density_residual_lane(tid, lanes, F, B, N, rho0, dt, drip_age, drip_limit_age, dk, err_sum, err_max)
 
 
 @wp.kernel
